@@ -1,0 +1,1 @@
+"""reflexd.sim_backend."""
