@@ -1,0 +1,606 @@
+"""Discrete dynamic movement primitive in a task frame — paper eqs. (3)-(5), (20)-(21), (33).
+
+Model (normalised time t~ = t / tau, ' = d/dt~)::
+
+    s' = -gamma s                                   canonical system, eq. (5), s(0) = 1
+    x' = v,  v' = K (g - x) - D v + A f(s) + u_r    transformation system, eq. (3)
+    f(s) = theta^T Psi(s),  psi_i = phi_i(s) s / sum_k phi_k(s),  phi_i = exp(-h_i (s - c_i)^2)
+
+``u_r`` is an optional extra forcing (the reactive skill of :mod:`reactive`); it
+enters the same linear system, which is why a reaction can be added, blended or
+scaled in forcing space and the path follows linearly.
+
+Decisions (skills.md §1):
+
+* **Task frame (Holes 1 and 2).** With ``scaling="task"`` (the default for d = 2
+  or 3) the DMP is learned and generalised in a frame attached to the task:
+  x' along start -> goal, z' up (board z), y' = z' x x' (to the left). The
+  along-path axis has amplitude A = path length (it scales with the task); the
+  lateral and vertical axes have A = 1 m (absolute: a 4 cm obstacle needs 4 cm
+  of clearance at any path length). This keeps vertical motion when start and
+  goal share a height (eq. (3)'s A = g - x0 would be 0 there) and keeps a left
+  detour on the left when the heading changes sign (elementwise scaling mirrors
+  it). ``scaling="elementwise"`` is the paper-literal A = g - x0 per axis, kept
+  to show its defect; ``scaling="absolute"`` uses A = 1 on every axis (the 1-D
+  stiffness DMP uses it). A start->goal direction within 1e-9 of vertical takes
+  y' from the board's y axis; a zero-length task uses the identity frame.
+* **Basis.** Centres evenly spaced in *time* (c_i = exp(-gamma t_i)), widths
+  from the spacing so neighbours cross at ``overlap`` of their peak.
+* **Fitting.** f_target from eq. (21) with derivatives from a Savitzky-Golay
+  filter (cubic, window ``sg_window_s`` = 15 ms by default, i.e. 15 samples at
+  1 kHz: long enough to cut sensor noise of ~0.02 mm, short enough to keep
+  the < 2 % bandwidth loss of a 2 s reach negligible). Several demonstrations
+  are each time-normalised to t~ in [0, 1] and fitted together by ridge
+  regression (relative ridge ``ridge``), no k-means.
+* **Integration.** The transformation system is linear and time-invariant in
+  (x, v); it is discretised exactly for a forcing held over each step
+  (zero-order hold, matrix exponential), the held value being the forcing at
+  the step's midpoint (second order in dt; the reported acceleration at tick k
+  uses that same held forcing, an O(dt) offset of the jerk times dt/2). The batch rollout runs the resulting
+  second-order recursion with :func:`scipy.signal.lfilter`; the online
+  :class:`DMPStepper` runs the same recursion one tick at a time without
+  allocating. Both are stable at any dt and agree to rounding.
+* The paper's eq. (33) typo ``T X' = V'`` is read as ``T X' = V``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, expm
+from scipy.ndimage import correlate1d
+from scipy.signal import lfilter, savgol_coeffs
+
+__all__ = [
+    "DMP",
+    "DMPStepper",
+    "Rollout",
+    "TaskFrame",
+    "task_frame",
+    "smooth_derivatives",
+    "ZohFilter",
+]
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A rolled-out trajectory: ``t_s`` (T,), ``x`` (T, d) position, ``xd`` (T, d)
+    velocity (units/s), ``xdd`` (T, d) acceleration (units/s^2)."""
+
+    t_s: np.ndarray
+    x: np.ndarray
+    xd: np.ndarray
+    xdd: np.ndarray
+
+
+@dataclass(frozen=True)
+class TaskFrame:
+    """Frame of a task: ``origin`` (d,), rotation ``R`` (d, d) whose columns are the
+    task axes in the world frame, and path ``length``. World = origin + R @ task."""
+
+    origin: np.ndarray
+    R: np.ndarray
+    length: float
+
+    def to_task(self, x_world: np.ndarray) -> np.ndarray:
+        """(..., d) world points -> task-frame points."""
+        return (np.asarray(x_world) - self.origin) @ self.R
+
+    def to_world(self, x_task: np.ndarray) -> np.ndarray:
+        """(..., d) task-frame points -> world points."""
+        return np.asarray(x_task) @ self.R.T + self.origin
+
+
+def task_frame(start: np.ndarray, goal: np.ndarray) -> TaskFrame:
+    """Task frame of start -> goal (module docstring): x' along, z' up, y' = z' x x'.
+
+    For d = 2 the frame is x' along and y' rotated +90 degrees; for other d the
+    identity. ``start``/``goal`` of shape (d,).
+    """
+    start = np.asarray(start, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    d = start.shape[0]
+    delta = goal - start
+    length = float(np.linalg.norm(delta))
+    if length < 1e-12 or d not in (2, 3):
+        return TaskFrame(start.copy(), np.eye(d), length)
+    ex = delta / length
+    if d == 2:
+        R = np.array([[ex[0], -ex[1]], [ex[1], ex[0]]])
+        return TaskFrame(start.copy(), R, length)
+    up = np.array([0.0, 0.0, 1.0])
+    ey = np.cross(up, ex)
+    if np.linalg.norm(ey) < 1e-9:  # vertical task: take y' from the board's y axis
+        ey = np.array([0.0, 1.0, 0.0]) - ex * ex[1]
+    ey /= np.linalg.norm(ey)
+    ez = np.cross(ex, ey)
+    return TaskFrame(start.copy(), np.column_stack([ex, ey, ez]), length)
+
+
+def smooth_derivatives(x: np.ndarray, dt: float, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky-Golay (cubic) smoothed position, velocity and acceleration of
+    ``x`` (T, d) sampled every ``dt`` seconds; ``window`` odd number of samples.
+
+    Interior samples use the central filter; the first and last ``window // 2``
+    samples use the one-sided fits of the same polynomial (the 'interp' edge
+    mode of scipy's savgol_filter, done once with cached coefficients).
+    """
+    T = x.shape[0]
+    window = min(window, T if T % 2 else T - 1)
+    if window < 5:
+        raise ValueError(f"a demonstration needs at least 5 samples, got {T}")
+    half = window // 2
+    out = []
+    for deriv in (0, 1, 2):
+        c = _sg_coeffs(window, deriv) / dt**deriv
+        # correlate: y[k] = sum_j c[j] x[k - half + j]; edges replaced below
+        y = correlate1d(x, c, axis=0, mode="nearest")
+        edge = _sg_edge(window, deriv) / dt**deriv  # (half, window)
+        y[:half] = edge @ x[:window]
+        # the last samples: the same fit on the time-reversed tail
+        y[T - half:] = (edge[::-1] * _edge_sign(deriv)) @ x[T - window:][::-1]
+        out.append(y)
+    return out[0], out[1], out[2]
+
+
+_SG_CACHE: dict[tuple[int, int], np.ndarray] = {}
+_SG_EDGE_CACHE: dict[tuple[int, int], np.ndarray] = {}
+
+
+def _sg_coeffs(window: int, deriv: int) -> np.ndarray:
+    key = (window, deriv)
+    if key not in _SG_CACHE:
+        # use="dot" gives coefficients to apply as a correlation (y = c . window)
+        _SG_CACHE[key] = savgol_coeffs(window, 3, deriv=deriv, use="dot")
+    return _SG_CACHE[key]
+
+
+def _sg_edge(window: int, deriv: int) -> np.ndarray:
+    """(half, window) matrix giving the polynomial fit's value/derivative at the
+    first ``half`` samples from the first ``window`` samples."""
+    key = (window, deriv)
+    if key not in _SG_EDGE_CACHE:
+        half = window // 2
+        n = np.arange(window, dtype=float)
+        V = np.vander(n, 4, increasing=True)  # cubic fit
+        P = np.linalg.pinv(V)  # (4, window): polynomial coefficients
+        rows = []
+        for k in range(half):
+            if deriv == 0:
+                e = np.array([1.0, k, k**2, k**3])
+            elif deriv == 1:
+                e = np.array([0.0, 1.0, 2 * k, 3 * k**2])
+            else:
+                e = np.array([0.0, 0.0, 2.0, 6.0 * k])
+            rows.append(e @ P)
+        _SG_EDGE_CACHE[key] = np.array(rows)
+    return _SG_EDGE_CACHE[key]
+
+
+def _edge_sign(deriv: int) -> float:
+    # Mirroring time flips the sign of odd derivatives.
+    return -1.0 if deriv % 2 else 1.0
+
+
+class ZohFilter:
+    """Exact zero-order-hold discretisation of x'' = -K x - D x' + u at step h.
+
+    State z = (x, v); z[k+1] = Phi z[k] + Gam u[k]. Used by the batch rollout
+    (via lfilter) and the online stepper, and by :mod:`reactive` to turn a
+    forcing into the path deviation it causes.
+    """
+
+    def __init__(self, K: float, D: float, h: float) -> None:
+        if not (K > 0 and D >= 0 and h > 0):
+            raise ValueError(f"need K > 0, D >= 0, h > 0; got K={K}, D={D}, h={h}")
+        A = np.array([[0.0, 1.0], [-K, -D]])
+        M = np.zeros((3, 3))
+        M[:2, :2] = A * h
+        M[1, 2] = h
+        E = expm(M)
+        self.Phi = E[:2, :2]
+        self.Gam = E[:2, 2]
+        self.K, self.D, self.h = float(K), float(D), float(h)
+        p11, p12, p21, p22 = self.Phi.ravel()
+        g1, g2 = self.Gam
+        self.a = np.array([1.0, -(p11 + p22), p11 * p22 - p12 * p21])
+        self.bx = np.array([0.0, g1, p12 * g2 - p22 * g1])
+        self.bv = np.array([0.0, g2, p21 * g1 - p11 * g2])
+
+    def run(self, u: np.ndarray, x0: np.ndarray, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States x[k], v[k] for k = 0..T-1 given u (T, d) and the initial state (d,)."""
+        T = u.shape[0]
+        p11, p12, p21, p22 = self.Phi.ravel()
+        x1 = p11 * x0 + p12 * v0 + self.Gam[0] * u[0]
+        v1 = p21 * x0 + p22 * v0 + self.Gam[1] * u[0]
+        # x[k] = -a1 x[k-1] - a2 x[k-2] + bx1 u[k-1] + bx2 u[k-2] for k >= 2;
+        # the first two samples enter as an initial impulse.
+        wx = np.zeros_like(u)
+        wv = np.zeros_like(u)
+        if T > 2:
+            wx[2:] = self.bx[1] * u[1:-1] + self.bx[2] * u[:-2]
+            wv[2:] = self.bv[1] * u[1:-1] + self.bv[2] * u[:-2]
+        a1 = self.a[1]
+        wx[0] = x0
+        wv[0] = v0
+        if T > 1:
+            wx[1] = x1 + a1 * x0
+            wv[1] = v1 + a1 * v0
+        x = lfilter([1.0], self.a, wx, axis=0)
+        v = lfilter([1.0], self.a, wv, axis=0)
+        return x, v
+
+
+_SCALINGS = ("task", "elementwise", "absolute")
+
+
+class DMP:
+    """Discrete DMP with a task frame (module docstring).
+
+    Args:
+        n_basis: number of Gaussian kernels.
+        K: spring constant of eq. (3) in normalised time; D defaults to 2 sqrt(K)
+            (critically damped).
+        gamma: canonical decay; s at the end of the demonstration is exp(-gamma).
+        scaling: "task" (default for d in {2, 3}), "elementwise" (paper eq. 3),
+            "absolute"; None picks "task" for d in {2, 3} else "absolute".
+        overlap: value of a kernel at its neighbour's centre.
+        ridge: ridge of the weight fit, relative to the mean diagonal of the Gram matrix.
+        sg_window_s: Savitzky-Golay window for the derivatives of the demonstration, s.
+
+    Lifecycle: construct, :meth:`fit` (or :meth:`fit_many`), then :meth:`rollout`
+    or :meth:`stepper`. Attributes set by fitting: ``weights`` (n_basis, d),
+    ``duration_s``, ``dt_s``, ``start``, ``goal`` (d,) of the (first) demonstration.
+    """
+
+    def __init__(
+        self,
+        n_basis: int = 50,
+        *,
+        K: float = 156.25,
+        D: float | None = None,
+        gamma: float = 4.0,
+        scaling: str | None = None,
+        overlap: float = 0.5,
+        ridge: float = 1e-9,
+        sg_window_s: float = 0.015,
+    ) -> None:
+        if n_basis < 2:
+            raise ValueError(f"n_basis must be >= 2, got {n_basis}")
+        if scaling is not None and scaling not in _SCALINGS:
+            raise ValueError(f"scaling must be one of {_SCALINGS} or None, got {scaling!r}")
+        if not (0 < overlap < 1):
+            raise ValueError(f"overlap must be in (0, 1), got {overlap}")
+        self.n_basis = int(n_basis)
+        self.K = float(K)
+        self.D = float(2.0 * np.sqrt(K) if D is None else D)
+        self.gamma = float(gamma)
+        self.scaling = scaling
+        self.overlap = float(overlap)
+        self.ridge = float(ridge)
+        self.sg_window_s = float(sg_window_s)
+        t_c = np.linspace(0.0, 1.0, self.n_basis)
+        self.centres = np.exp(-self.gamma * t_c)
+        spacing = np.abs(np.diff(self.centres))
+        spacing = np.append(spacing, spacing[-1])
+        self.widths = -np.log(self.overlap) / spacing**2
+        self._neg_widths = -self.widths
+        self.weights: np.ndarray | None = None
+        self.duration_s = 0.0
+        self.dt_s = 0.0
+        self.start: np.ndarray | None = None
+        self.goal: np.ndarray | None = None
+        self._basis_cache: dict[tuple[int, float], np.ndarray] = {}
+
+    # -- basis ----------------------------------------------------------------
+    def phase(self, t_norm: np.ndarray) -> np.ndarray:
+        """Canonical phase s at normalised times t~ (eq. 5 solved)."""
+        return np.exp(-self.gamma * np.asarray(t_norm, dtype=float))
+
+    def basis(self, s: np.ndarray) -> np.ndarray:
+        """Psi(s): (T, n_basis) normalised kernels times s, eq. (4).
+
+        The kernels are evaluated at s clipped to [c_min, c_max]: between
+        neighbouring centres the nearest kernel is >= overlap**(1/4) of its peak,
+        so the normaliser never underflows, and beyond the last centre the
+        normalised basis is flat anyway (the factor s still goes to 0).
+        Kernels below exp(-37) are flushed to zero so subnormal numbers (100x
+        slower arithmetic) stay out of exp and of the Gram matrix.
+        """
+        s = np.asarray(s, dtype=float)
+        sc = np.clip(s, self.centres[-1], self.centres[0])[:, None]
+        arg = sc - self.centres
+        np.square(arg, out=arg)
+        arg *= self._neg_widths
+        phi = np.zeros_like(arg)
+        np.exp(arg, out=phi, where=arg > -37.0)
+        norm = phi.sum(axis=1)
+        np.divide(s, norm, out=norm)
+        phi *= norm[:, None]
+        return phi
+
+    def _basis_grid(self, T: int, h: float, offset: float = 0.0) -> np.ndarray:
+        key = (T, h, offset)
+        B = self._basis_cache.get(key)
+        if B is None:
+            B = self.basis(self.phase((np.arange(T) + offset) * h))
+            if len(self._basis_cache) > 16:
+                self._basis_cache.clear()
+            self._basis_cache[key] = B
+        return B
+
+    # -- scaling --------------------------------------------------------------
+    def _policy(self, d: int) -> str:
+        if self.scaling is not None:
+            if self.scaling == "task" and d not in (2, 3):
+                raise ValueError(f"scaling='task' needs d = 2 or 3, got d = {d}")
+            return self.scaling
+        return "task" if d in (2, 3) else "absolute"
+
+    def frame(self, start: np.ndarray, goal: np.ndarray) -> TaskFrame:
+        """The frame in which this DMP integrates a task start -> goal."""
+        d = np.shape(start)[0]
+        if self._policy(d) == "task":
+            return task_frame(start, goal)
+        return TaskFrame(np.asarray(start, dtype=float).copy(), np.eye(d),
+                         float(np.linalg.norm(np.asarray(goal) - start)))
+
+    def amplitude(self, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """A of eq. (3) for a task, (d,), in the integration frame."""
+        start = np.asarray(start, dtype=float)
+        goal = np.asarray(goal, dtype=float)
+        d = start.shape[0]
+        pol = self._policy(d)
+        if pol == "elementwise":
+            return goal - start
+        A = np.ones(d)
+        if pol == "task":
+            L = float(np.linalg.norm(goal - start))
+            A[0] = L if L > 1e-12 else 1.0
+        return A
+
+    # -- fitting --------------------------------------------------------------
+    def forcing_targets(self, t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, TaskFrame]:
+        """Eq. (21): A f_target on the demonstration's samples, in the task frame.
+
+        Returns (t_norm (T,), Af_target (T, d), tau_s, frame). Af is the forcing
+        *times* the amplitude; divide by ``amplitude()`` for f.
+        """
+        t_s, x = _check_demo(t_s, x)
+        tau = float(t_s[-1] - t_s[0])
+        dt = tau / (t_s.shape[0] - 1)
+        fr = self.frame(x[0], x[-1])
+        xt = fr.to_task(x)
+        w = max(5, int(round(self.sg_window_s / dt)) | 1)
+        xs, xd, xdd = smooth_derivatives(xt, dt, w)
+        g = fr.to_task(x[-1])
+        # eq. (21) in normalised time: v = tau x_dot, tau v_dot = tau^2 x_ddot
+        Af = tau**2 * xdd - self.K * (g - xs) + self.D * tau * xd
+        t_norm = (t_s - t_s[0]) / tau
+        return t_norm, Af, tau, fr
+
+    def fit(self, t_s: np.ndarray, x: np.ndarray) -> "DMP":
+        """Fit to one demonstration: ``t_s`` (T,) strictly increasing, ``x`` (T, d).
+
+        Returns self. Raises ValueError for bad shapes, non-finite or
+        non-increasing times.
+        """
+        return self.fit_many([(t_s, x)])
+
+    def fit_many(self, demos: Sequence[tuple[np.ndarray, np.ndarray]]) -> "DMP":
+        """Fit several demonstrations of one skill together (each normalised to
+        its own duration; the DMP's nominal duration and start/goal are the
+        first demonstration's). Returns self."""
+        if not demos:
+            raise ValueError("fit_many needs at least one demonstration")
+        rows_B, rows_Y = [], []
+        d = None
+        for t_s, x in demos:
+            t_norm, Af, tau, fr = self.forcing_targets(t_s, x)
+            x = np.asarray(x, dtype=float)
+            if d is None:
+                d = x.shape[1]
+                self.duration_s = tau
+                self.dt_s = tau / (len(t_norm) - 1)
+                self.start = x[0].copy()
+                self.goal = x[-1].copy()
+            elif x.shape[1] != d:
+                raise ValueError(f"all demonstrations must have the same d; got {x.shape[1]} and {d}")
+            A = self.amplitude(x[0], x[-1])
+            if np.any(np.abs(A) < 1e-12):
+                # paper-literal scaling with g = x0 on an axis: the forcing cannot act there
+                A = np.where(np.abs(A) < 1e-12, np.inf, A)
+            rows_B.append(self._basis_grid(len(t_norm), float(t_norm[1])) if _uniform(t_norm)
+                          else self.basis(self.phase(t_norm)))
+            rows_Y.append(Af / A)
+        B = np.vstack(rows_B) if len(rows_B) > 1 else rows_B[0]
+        Y = np.vstack(rows_Y) if len(rows_Y) > 1 else rows_Y[0]
+        G = B.T @ B
+        G[np.diag_indices_from(G)] += self.ridge * float(np.trace(G)) / G.shape[0]
+        self.weights = cho_solve(cho_factor(G, lower=True, check_finite=False), B.T @ Y,
+                                 check_finite=False)
+        return self
+
+    # -- rollout --------------------------------------------------------------
+    def _require_fit(self) -> None:
+        if self.weights is None:
+            raise RuntimeError("DMP is not fitted: call fit() first")
+
+    def forcing(self, t_norm: np.ndarray) -> np.ndarray:
+        """f(s(t~)) (T, d), unscaled by A."""
+        self._require_fit()
+        return self.basis(self.phase(t_norm)) @ self.weights
+
+    def _plan(self, start, goal, duration_s, dt_s):
+        self._require_fit()
+        assert self.start is not None and self.goal is not None
+        start = self.start if start is None else np.asarray(start, dtype=float)
+        goal = self.goal if goal is None else np.asarray(goal, dtype=float)
+        d = self.weights.shape[1]
+        if start.shape != (d,) or goal.shape != (d,):
+            raise ValueError(f"start and goal must have shape ({d},), got {start.shape}, {goal.shape}")
+        if not (np.all(np.isfinite(start)) and np.all(np.isfinite(goal))):
+            raise ValueError("start and goal must be finite")
+        tau = self.duration_s if duration_s is None else float(duration_s)
+        dt = self.dt_s if dt_s is None else float(dt_s)
+        if not (tau > 0 and np.isfinite(tau)):
+            raise ValueError(f"duration_s must be > 0, got {duration_s}")
+        if not (dt > 0 and np.isfinite(dt)):
+            raise ValueError(f"dt_s must be > 0, got {dt_s}")
+        return start, goal, tau, dt
+
+    def forcing_table(self, start=None, goal=None, duration_s=None, dt_s=None,
+                      n_steps: int | None = None) -> tuple[np.ndarray, TaskFrame, float, float]:
+        """Input u[k] = K g' + A f(s(t~_k + h/2)) of the discretised system, in the task frame.
+
+        Returns (u (T, d), frame, tau_s, dt_s); T = round(tau/dt) + 1 unless given.
+        """
+        start, goal, tau, dt = self._plan(start, goal, duration_s, dt_s)
+        fr = self.frame(start, goal)
+        g_t = fr.to_task(goal)
+        A = self.amplitude(start, goal)
+        T = int(round(tau / dt)) + 1 if n_steps is None else int(n_steps)
+        h = dt / tau
+        # forcing held over step k is f at the step's midpoint: second-order
+        # accurate (reproduction RMSE 0.0002 mm instead of 0.07 mm at 1 kHz)
+        u = self._basis_grid(T, h, 0.5) @ self.weights
+        u *= A
+        u += self.K * g_t
+        return u, fr, tau, dt
+
+    def rollout(self, start=None, goal=None, duration_s=None, dt_s=None,
+                extra_forcing: np.ndarray | None = None) -> Rollout:
+        """Integrate the DMP for a (new) start, goal and duration, eq. (33).
+
+        Args:
+            start, goal: (d,) in the world frame; default: the demonstration's.
+            duration_s: tau; default the demonstration's duration.
+            dt_s: sample period; default the demonstration's.
+            extra_forcing: optional (T, d) additional forcing in the task frame
+                (normalised-time units), e.g. a reactive skill.
+        Returns a :class:`Rollout` with T = round(duration/dt) + 1 samples from
+        t = 0 to t = duration, starting at rest at ``start``.
+        """
+        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s)
+        if extra_forcing is not None:
+            if extra_forcing.shape != u.shape:
+                raise ValueError(f"extra_forcing must have shape {u.shape}, got {extra_forcing.shape}")
+            u = u + extra_forcing
+        return self._integrate(u, fr, tau, dt)
+
+    def _integrate(self, u: np.ndarray, fr: TaskFrame, tau: float, dt: float) -> Rollout:
+        zf = self.zoh(dt / tau)
+        d = u.shape[1]
+        x, v = zf.run(u, np.zeros(d), np.zeros(d))
+        acc = u - self.K * x - self.D * v
+        t = np.arange(u.shape[0]) * dt
+        R = fr.R
+        return Rollout(t, x @ R.T + fr.origin, (v @ R.T) / tau, (acc @ R.T) / tau**2)
+
+    def zoh(self, h: float) -> ZohFilter:
+        """Cached exact discretisation of the transformation system at step h."""
+        cache = self.__dict__.setdefault("_zoh_cache", {})
+        zf = cache.get(h)
+        if zf is None:
+            zf = ZohFilter(self.K, self.D, h)
+            cache[h] = zf
+        return zf
+
+    def stepper(self, start=None, goal=None, duration_s=None, dt_s=None,
+                extra_forcing: np.ndarray | None = None) -> "DMPStepper":
+        """An online integrator of the same rollout (see :class:`DMPStepper`)."""
+        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s)
+        if extra_forcing is not None:
+            if extra_forcing.shape != u.shape:
+                raise ValueError(f"extra_forcing must have shape {u.shape}, got {extra_forcing.shape}")
+            u = u + extra_forcing
+        goal_t = fr.to_task(self.goal if goal is None else np.asarray(goal, dtype=float))
+        return DMPStepper(self, u, self.K * goal_t, fr, tau, dt)
+
+
+class DMPStepper:
+    """One DMP step per control tick, no allocation per step.
+
+    Built by :meth:`DMP.stepper`. ``step()`` returns a (3, d) view whose rows are
+    position, velocity (units/s) and acceleration (units/s^2) in the world frame
+    at the current tick, then advances one tick. Past the end of the forcing
+    table the forcing is zero (s ~ 0) and the system settles on the goal. The
+    returned array is overwritten by the next call: copy it to keep it.
+    ``reset()`` returns to the start.
+    """
+
+    def __init__(self, dmp: DMP, u: np.ndarray, u_hold: np.ndarray, fr: TaskFrame, tau: float,
+                 dt: float) -> None:
+        d = u.shape[1]
+        self.d = d
+        self.dt_s = dt
+        self.tau_s = tau
+        self.n_steps = u.shape[0]
+        zf = dmp.zoh(dt / tau)
+        # after the table the forcing is zero (s ~ 0): hold u = K g'
+        self._u = np.vstack([u, u_hold[None, :]])
+        # S = [x'; v; u] (3, d): task-frame state and the input of this tick
+        self._S = np.zeros((3, d))
+        self._Sx_v = self._S[0:2]
+        self._Su = self._S[2]
+        self._PG = np.column_stack([zf.Phi, zf.Gam])  # (2, 3): z+ = [Phi | Gam] [z; u]
+        self._P = np.array([
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0 / tau, 0.0],
+            [-dmp.K / tau**2, -dmp.D / tau**2, 1.0 / tau**2],
+        ])
+        self._RT = np.ascontiguousarray(fr.R.T)
+        self._origin = fr.origin.copy()
+        self._z = np.zeros((2, d))
+        self._tmp = np.zeros((3, d))
+        self._out = np.zeros((3, d))
+        self._out_pos = self._out[0]
+        self.k = 0
+
+    def reset(self) -> None:
+        """Back to the start, at rest."""
+        self._S[0:2] = 0.0
+        self.k = 0
+
+    def step(self) -> np.ndarray:
+        """Reference at the current tick (3, d) and advance one tick."""
+        k = self.k if self.k < self.n_steps else self.n_steps
+        np.copyto(self._Su, self._u[k])
+        np.dot(self._P, self._S, out=self._tmp)
+        np.dot(self._tmp, self._RT, out=self._out)
+        self._out_pos += self._origin
+        np.dot(self._PG, self._S, out=self._z)
+        np.copyto(self._Sx_v, self._z)
+        self.k += 1
+        return self._out
+
+    @property
+    def done(self) -> bool:
+        """True once the forcing table is exhausted (t >= duration)."""
+        return self.k >= self.n_steps
+
+
+def _uniform(t_norm: np.ndarray) -> bool:
+    d = np.diff(t_norm)
+    return bool(np.all(np.abs(d - d[0]) <= 1e-9 * max(abs(d[0]), 1e-300)))
+
+
+def _check_demo(t_s, x) -> tuple[np.ndarray, np.ndarray]:
+    t_s = np.asarray(t_s, dtype=float)
+    x = np.asarray(x, dtype=float)
+    if t_s.ndim != 1:
+        raise ValueError(f"t_s must have shape (T,), got {t_s.shape}")
+    if x.ndim != 2 or x.shape[0] != t_s.shape[0]:
+        raise ValueError(f"x must have shape (T, d) with T = {t_s.shape[0]}, got {x.shape}")
+    if t_s.shape[0] < 5:
+        raise ValueError(f"a demonstration needs at least 5 samples, got {t_s.shape[0]}")
+    if not (np.all(np.isfinite(t_s)) and np.all(np.isfinite(x))):
+        raise ValueError("demonstration contains NaN or inf")
+    dt = np.diff(t_s)
+    if np.any(dt <= 0):
+        raise ValueError("t_s must be strictly increasing")
+    if not np.allclose(dt, dt[0], rtol=1e-6, atol=0):
+        raise ValueError("t_s must be evenly sampled (resample the demonstration first)")
+    return t_s, x
