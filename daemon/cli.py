@@ -1,0 +1,319 @@
+"""The ``reflexd`` command line.
+
+Commands of this release: ``synth`` (simulated demonstrations to recordings),
+``learn`` (recordings to a skill file, with the learning curve),
+``generalize`` (a skill to a reference CSV and a figure) and ``demo`` (all of
+them on the paper's scenario). Errors in the user's input end the command with
+``reflexd: error: ...`` on stderr and exit status 2; nothing is half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .. import __version__
+
+log = logging.getLogger("reflexd")
+
+#: The paper's generalisation scenario (Fig. 9), cm.
+PAPER_START_CM = (4.0, 6.0, 0.0)
+PAPER_GOAL_CM = (18.0, 4.0, 0.0)
+PAPER_OBSTACLE_CM = (10.0, 5.0, 4.0)
+PAPER_STRATEGY = "left-forward"
+
+
+class CliError(Exception):
+    """An error to report to the user without a traceback."""
+
+
+def _vec(text: str, n: int, name: str) -> np.ndarray:
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        v = np.array([float(p) for p in parts])
+    except ValueError:
+        raise CliError(f"--{name}: expected {n} numbers separated by commas, got {text!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise CliError(f"--{name}: expected {n} finite numbers separated by commas, got {text!r}")
+    return v
+
+
+def parse_strategy(text: str, strategy_map: dict[str, float]) -> float:
+    """A strategy as a number, a direction name, or two names joined by '-'
+    (their midpoint: 'left-forward' = (left + forward) / 2)."""
+    t = text.strip().lower()
+    try:
+        v = float(t)
+        if not np.isfinite(v):
+            raise ValueError
+        return v
+    except ValueError:
+        pass
+    names = t.split("-")
+    if all(n in strategy_map for n in names) and 1 <= len(names) <= 2:
+        return float(np.mean([strategy_map[n] for n in names]))
+    raise CliError(f"--strategy: {text!r} is neither a number nor one of "
+                   f"{sorted(strategy_map)} (or two of them joined by '-', e.g. left-forward)")
+
+
+def write_reference_csv(path: Path, g) -> Path:
+    """CSV ``t_s,x_m,y_m,z_m,stiffness``, one row per sample of the reference."""
+    data = np.column_stack([g.t_s, g.x, g.stiffness])
+    tmp = path.with_name(path.name + ".tmp")
+    np.savetxt(tmp, data, delimiter=",", header="t_s,x_m,y_m,z_m,stiffness", comments="",
+               fmt=["%.6f", "%.9f", "%.9f", "%.9f", "%.6f"])
+    tmp.replace(path)
+    return path
+
+
+# ---------------------------------------------------------------------------
+# commands
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from ..sim_backend.demonstrator import synthesize
+    from .recordings import write_trial
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
+    for t in trials:
+        write_trial(out / f"{t.trial_id}.mcap", t)
+    print(f"wrote {len(trials)} synthetic recordings to {out}/")
+    return 0
+
+
+def _print_curve(skill) -> None:
+    print("reactive learning curve (paper Fig. 8):")
+    print("| groups | columns | forcing error (rel.) | path RMSE (mm) |")
+    print("|---:|---:|---:|---:|")
+    for p in skill.curve:
+        print(f"| {p.groups} | {p.columns} | {p.forcing_rel_rmse:.4f} | {p.path_rmse_m * 1e3:.3f} |")
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    from ..skills.skill import LearnConfig
+    from ..skills.skillfile import save_skill, skill_hash
+    from .learn import learn_from_trials
+    from .recordings import find_recordings, read_trials
+
+    paths = find_recordings(args.recordings)
+    if not paths:
+        raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
+    trials = read_trials(paths)
+    cfg = LearnConfig(max_groups=args.max_groups, normalise=args.normalise, rank=args.rank,
+                      seed=args.seed, n_basis=args.n_basis)
+    skill = learn_from_trials(trials, cfg, sources=[str(p) for p in paths])
+    counts: dict[str, int] = {}
+    for t in trials:
+        counts[t.label.key] = counts.get(t.label.key, 0) + 1
+    print(f"learned from {len(trials)} trials in {len(counts)} groups:")
+    for k in sorted(counts):
+        print(f"  {k:<22} {counts[k]} trials")
+    _print_curve(skill)
+    save_skill(skill, args.output)
+    print(f"skill written to {args.output} (sha256 {skill_hash(skill)[:12]})")
+    return 0
+
+
+def _generalize(skill, start, goal, obstacle, strategy, args):
+    from ..skills.skill import generalize
+
+    return generalize(skill, start, goal, obstacle, strategy,
+                      duration_s=getattr(args, "duration_s", None),
+                      dt_s=getattr(args, "dt_s", 0.001),
+                      extrapolate=getattr(args, "extrapolate", False))
+
+
+def _summary(g) -> None:
+    print(f"reference: {g.t_s.shape[0]} samples over {g.duration_s:.3f} s")
+    print(f"  goal error      {g.goal_error_m * 1e3:.3f} mm")
+    if np.isfinite(g.clearance_m):
+        print(f"  clearance       {g.clearance_m * 1e3:.1f} mm from the obstacle's box")
+        print(f"  inputs          " + ", ".join(f"{k}={v:.3g}" for k, v in g.inputs.items()))
+        print(f"  peak stiffness  {g.stiffness.max():.3f}")
+    for n in g.notes:
+        print(f"  note: {n}")
+
+
+def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
+    from .plots import plot_generalization
+    from .recordings import RecordingError, read_trials
+
+    demos = []
+    recs = [Path(p) for p in skill.provenance.get("recordings", [])]
+    if recs and all(p.exists() for p in recs):
+        try:
+            demos = read_trials(recs)
+        except RecordingError as e:
+            log.warning("demonstrations not drawn: %s", e)
+    variants, low_tall = [], []
+    if obstacle is not None:
+        for name, val in sorted(skill.strategy_map.items()):
+            try:
+                variants.append((name, _generalize(skill, start, goal, obstacle, val, args_like)))
+            except ValueError:
+                pass
+        lo_h, hi_h = skill.ranges["height"]
+        for name, hgt in (("low obstacle", lo_h), ("tall obstacle", hi_h)):
+            o = np.array([obstacle[0], obstacle[1], hgt])
+            try:
+                low_tall.append((name, _generalize(skill, start, goal, o, strategy, args_like)))
+            except ValueError:
+                pass
+    plot_generalization(path, skill, g, obstacle, demos, variants, low_tall)
+
+
+def cmd_generalize(args: argparse.Namespace) -> int:
+    from ..skills.skillfile import load_skill
+
+    skill = load_skill(args.skill)
+    scale = 0.01 if args.unit == "cm" else 1.0
+    start = _vec(args.start, 3, "start") * scale
+    goal = _vec(args.goal, 3, "goal") * scale
+    obstacle = None
+    strategy = None
+    if args.obstacle is not None:
+        obstacle = _vec(args.obstacle, 3, "obstacle") * scale
+        if args.strategy is None:
+            raise CliError("--obstacle needs --strategy (a number or left, forward, right, left-forward, ...)")
+        strategy = parse_strategy(args.strategy, skill.strategy_map)
+    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    write_reference_csv(Path(args.out), g)
+    _summary(g)
+    print(f"reference written to {args.out}")
+    if args.plot:
+        _plot(args.plot, skill, g, obstacle, strategy, args, start, goal)
+        print(f"figure written to {args.plot}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from ..sim_backend.demonstrator import synthesize
+    from ..skills.skill import LearnConfig
+    from ..skills.skillfile import save_skill, skill_hash
+    from .learn import learn_from_trials
+    from .recordings import read_trials, write_trial
+
+    out = Path(args.out)
+    rec_dir = out / "recordings"
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    steps = 4
+    print(f"[1/{steps}] synthesising demonstrations (simulated demonstrator, seed {args.seed}) ...")
+    trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
+    paths = [write_trial(rec_dir / f"{t.trial_id}.mcap", t) for t in trials]
+    size = sum(p.stat().st_size for p in paths)
+    print(f"      {len(trials)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
+    print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
+    trials = read_trials(paths)
+    skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
+    skill_path = save_skill(skill, out / "skill.json")
+    _print_curve(skill)
+    print(f"[3/{steps}] generalising to the paper's scenario "
+          f"(start {PAPER_START_CM} cm, goal {PAPER_GOAL_CM} cm, "
+          f"{PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at {PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
+    start = np.array(PAPER_START_CM) / 100
+    goal = np.array(PAPER_GOAL_CM) / 100
+    obstacle = np.array(PAPER_OBSTACLE_CM) / 100
+    strategy = parse_strategy(PAPER_STRATEGY, skill.strategy_map)
+    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    csv = write_reference_csv(out / "reference.csv", g)
+    _summary(g)
+    print(f"[4/{steps}] plotting ...")
+    fig = out / "generalization.png"
+    _plot(fig, skill, g, obstacle, strategy, args, start, goal)
+    ordinary = [t for t in trials if t.label.kind == "ordinary"]
+    rep = skill.ordinary.rollout()
+    print()
+    print("| result | value |")
+    print("|---|---|")
+    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
+    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
+          f"({len(ordinary)} demonstrations) |")
+    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
+          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
+    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
+    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
+    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
+    print(f"| ordinary reproduction end error | {np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3:.3f} mm |")
+    print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
+    print()
+    print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figure {fig}")
+    return 0
+
+
+# ---------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="reflexd", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"reflexd {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="write simulated demonstrations as recordings")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("learn", help="learn a skill from recordings")
+    s.add_argument("recordings", nargs="+", help="recordings (*.mcap) or folders of them")
+    s.add_argument("-o", "--output", required=True, help="skill file to write (JSON)")
+    s.add_argument("--max-groups", type=int, default=20, help="cap on enhancement groups")
+    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf")
+    s.add_argument("--rank", type=int, default=None, help="style rank (default: by energy)")
+    s.add_argument("--n-basis", type=int, default=50)
+    s.add_argument("--seed", type=int, default=0, help="seed of the enhancement nodes")
+    s.set_defaults(func=cmd_learn)
+
+    s = sub.add_parser("generalize", help="generalise a skill to a new task")
+    s.add_argument("skill", help="skill file (JSON)")
+    s.add_argument("--start", required=True, help="X,Y,Z")
+    s.add_argument("--goal", required=True, help="X,Y,Z")
+    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
+    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
+    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
+    s.add_argument("--duration-s", type=float, default=None)
+    s.add_argument("--dt-s", type=float, default=0.001)
+    s.add_argument("--extrapolate", action="store_true",
+                   help="allow inputs outside the demonstrated range")
+    s.add_argument("--out", required=True, help="reference CSV to write")
+    s.add_argument("--plot", help="figure to write (PNG)")
+    s.set_defaults(func=cmd_generalize)
+
+    s = sub.add_parser("demo", help="synthesise, learn, generalise and plot the paper's scenario")
+    s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
+    s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from ..skills.skillfile import SkillFileError
+    from .recordings import RecordingError
+
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, RecordingError, SkillFileError, ValueError, OSError) as e:
+        print(f"reflexd: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("reflexd: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
