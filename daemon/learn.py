@@ -3,8 +3,9 @@ turn its EMG into a stiffness profile, hand the arrays to :mod:`reflexd.skills`.
 
 * **Movement cut.** A trial is recorded with rest before and after (the stylus
   press that starts and ends it). The movement runs from the first to the last
-  sample whose speed (central differences of a 15 ms moving average) exceeds
-  ``onset_speed_frac`` (2 %) of the trial's peak speed. At 2 % of peak speed a
+  sample whose speed (central differences of a 40 ms moving average) exceeds
+  ``onset_speed_frac`` (2 %) of the trial's peak speed and 5 mm/s (the
+  speed noise of a still hand on a 0.02 mm encoder after the 40 ms average). At 2 % of peak speed a
   minimum-jerk reach has covered under 0.5 % of its length, so the DMP, which
   starts and ends at rest, loses nothing measurable.
 * **Stiffness.** The EMG calibration (rest and MVC levels per channel) is
@@ -29,16 +30,17 @@ __all__ = ["movement_span", "trial_to_demo", "learn_from_trials"]
 log = logging.getLogger(__name__)
 
 
-def movement_span(t_s: np.ndarray, p: np.ndarray, onset_speed_frac: float = 0.02) -> tuple[int, int]:
+def movement_span(t_s: np.ndarray, p: np.ndarray, onset_speed_frac: float = 0.02,
+                  min_speed_m_s: float = 0.005) -> tuple[int, int]:
     """Indices (first, last) of the movement in a trial (module docstring)."""
     dt = float(np.median(np.diff(t_s)))
-    w = max(1, int(round(0.015 / dt)))
+    w = max(1, int(round(0.040 / dt)))
     kernel = np.ones(w) / w
     ps = np.column_stack([np.convolve(p[:, i], kernel, mode="same") for i in range(p.shape[1])])
     speed = np.linalg.norm(np.gradient(ps, dt, axis=0), axis=1)
     speed[: w] = 0.0  # the moving average's edges are not motion
     speed[-w:] = 0.0
-    thr = onset_speed_frac * speed.max()
+    thr = max(onset_speed_frac * speed.max(), min_speed_m_s)
     idx = np.nonzero(speed > thr)[0]
     if idx.size < 10:
         raise ValueError("no movement found in the trial (speed never rises above 2 % of its peak)")

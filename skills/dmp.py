@@ -249,6 +249,8 @@ class DMP:
         overlap: value of a kernel at its neighbour's centre.
         ridge: ridge of the weight fit, relative to the mean diagonal of the Gram matrix.
         sg_window_s: Savitzky-Golay window for the derivatives of the demonstration, s.
+        tail: a rollout longer than the duration fades the forcing out over
+            this fraction of tau after t = tau (then only the spring acts).
 
     Lifecycle: construct, :meth:`fit` (or :meth:`fit_many`), then :meth:`rollout`
     or :meth:`stepper`. Attributes set by fitting: ``weights`` (n_basis, d),
@@ -266,6 +268,7 @@ class DMP:
         overlap: float = 0.5,
         ridge: float = 1e-9,
         sg_window_s: float = 0.015,
+        tail: float = 0.05,
     ) -> None:
         if n_basis < 2:
             raise ValueError(f"n_basis must be >= 2, got {n_basis}")
@@ -281,6 +284,7 @@ class DMP:
         self.overlap = float(overlap)
         self.ridge = float(ridge)
         self.sg_window_s = float(sg_window_s)
+        self.tail = float(tail)
         t_c = np.linspace(0.0, 1.0, self.n_basis)
         self.centres = np.exp(-self.gamma * t_c)
         spacing = np.abs(np.diff(self.centres))
@@ -466,12 +470,21 @@ class DMP:
         # forcing held over step k is f at the step's midpoint: second-order
         # accurate (reproduction RMSE 0.0002 mm instead of 0.07 mm at 1 kHz)
         u = self._basis_grid(T, h, 0.5) @ self.weights
+        n_main = int(np.floor(1.0 / h - 0.5)) + 1
+        if T > n_main:
+            # Past the demonstrated duration the forcing fades out over
+            # ``tail`` of tau (C2): the weights of the last kernels encode how
+            # the demonstration ended, and extrapolating them (f ~ s w) would
+            # push the reference off the goal while it settles.
+            t_tail = (np.arange(n_main, T) + 0.5) * h
+            v = np.clip((1.0 + self.tail - t_tail) / self.tail, 0.0, 1.0)
+            u[n_main:] *= (v * v * v * (v * (6.0 * v - 15.0) + 10.0))[:, None]
         u *= A
         u += self.K * g_t
         return u, fr, tau, dt
 
     def rollout(self, start=None, goal=None, duration_s=None, dt_s=None,
-                extra_forcing: np.ndarray | None = None) -> Rollout:
+                extra_forcing: np.ndarray | None = None, n_steps: int | None = None) -> Rollout:
         """Integrate the DMP for a (new) start, goal and duration, eq. (33).
 
         Args:
@@ -480,10 +493,12 @@ class DMP:
             dt_s: sample period; default the demonstration's.
             extra_forcing: optional (T, d) additional forcing in the task frame
                 (normalised-time units), e.g. a reactive skill.
-        Returns a :class:`Rollout` with T = round(duration/dt) + 1 samples from
-        t = 0 to t = duration, starting at rest at ``start``.
+            n_steps: number of samples T; default round(duration/dt) + 1. More
+                samples run on past the duration (s -> 0) while the system settles.
+        Returns a :class:`Rollout` with T samples from t = 0 (by default to
+        t = duration), starting at rest at ``start``.
         """
-        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s)
+        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s, n_steps)
         if extra_forcing is not None:
             if extra_forcing.shape != u.shape:
                 raise ValueError(f"extra_forcing must have shape {u.shape}, got {extra_forcing.shape}")
@@ -509,9 +524,10 @@ class DMP:
         return zf
 
     def stepper(self, start=None, goal=None, duration_s=None, dt_s=None,
-                extra_forcing: np.ndarray | None = None) -> "DMPStepper":
+                extra_forcing: np.ndarray | None = None,
+                n_steps: int | None = None) -> "DMPStepper":
         """An online integrator of the same rollout (see :class:`DMPStepper`)."""
-        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s)
+        u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s, n_steps)
         if extra_forcing is not None:
             if extra_forcing.shape != u.shape:
                 raise ValueError(f"extra_forcing must have shape {u.shape}, got {extra_forcing.shape}")

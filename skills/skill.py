@@ -35,7 +35,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .dmp import DMP, DMPStepper
+from .dmp import DMP, DMPStepper, smooth_derivatives
 from .fuzzy import RuleBase
 from .reactive import LearningCurvePoint, ReactiveBasis, fit_reactive
 
@@ -234,22 +234,44 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     stiff.start = np.array([np.mean([d.stiffness[0] for d in ordinary])])
     stiff.goal = np.array([np.mean([d.stiffness[-1] for d in ordinary])])
 
-    # Step 2: reactive targets (eq. 23) on the obstacle-relative phase
+    # Step 2: reactive targets (eq. 23) on the obstacle-relative phase.
+    # Each reaction is re-timed onto the ordinary skill's progress along the
+    # path: its lateral, vertical and stiffness values are taken as functions
+    # of the along-path coordinate p and read at p_ord(t~), the ordinary
+    # reference's coordinate at the same normalised time. The reaction's shape
+    # in space is kept exactly, its timing becomes the ordinary one, and the
+    # along-path channel carries no reactive forcing. (Comparing the trials in
+    # their own normalised time instead would turn the demonstrator's slowdown
+    # into an along-path "deviation" spanning the whole movement, which places
+    # the blended reaction early.) The slowdown itself survives as the class's
+    # duration ratio, a uniform time scaling that leaves the path unchanged.
+    # Delta f = Delta'' + D Delta' + K Delta in normalised time: eq. (23) with the
+    # sign of D corrected (subtracting (21) from (22) gives +D (v^N - v)).
     per_demo = []
     for d in reactive:
-        t_norm, Af, tau, fr = dmp.forcing_targets(d.t_s, d.x_m)
-        A = dmp.amplitude(d.x_m[0], d.x_m[-1])
-        dF = Af - dmp.forcing(t_norm) * A
-        tk, Afk, _, _ = stiff.forcing_targets(d.t_s, d.stiffness[:, None])
-        dFk = Afk - stiff.forcing(tk)
-        h_d = float(t_norm[1])
-        ro = dmp.rollout(d.x_m[0], d.x_m[-1], duration_s=tau, dt_s=float(d.t_s[1] - d.t_s[0]))
-        xp = fr.to_task(ro.x)[:, 0]
+        fr = dmp.frame(d.x_m[0], d.x_m[-1])
+        tau = float(d.t_s[-1] - d.t_s[0])
+        n = d.t_s.shape[0]
+        h_d = 1.0 / (n - 1)
+        ro = dmp.rollout(d.x_m[0], d.x_m[-1], duration_s=1.0, dt_s=h_d)
+        rk = stiff.rollout(stiff.start, stiff.goal, duration_s=1.0, dt_s=h_d)
+        xo = fr.to_task(ro.x)
+        xt = fr.to_task(d.x_m)
+        p_n = np.maximum.accumulate(xt[:, 0])
+        p_n = p_n + np.arange(n) * 1e-12  # strictly increasing for interpolation
+        p_ord = np.clip(xo[:, 0], p_n[0], p_n[-1])
+        lat = np.interp(p_ord, p_n, xt[:, 1]) - xo[:, 1]
+        ver = np.interp(p_ord, p_n, xt[:, 2]) - xo[:, 2]
+        stf = np.interp(p_ord, p_n, d.stiffness) - rk.x[:, 0]
+        dev = np.column_stack([np.zeros(n), lat, ver, stf])
+        w = max(5, int(round(dmp.sg_window_s / tau / h_d)) | 1)
+        y, yd, ydd = smooth_derivatives(dev, h_d, w)
+        dF = ydd + dmp.D * yd + dmp.K * y
+        dF[:, 0] = 0.0
         p_o = float(fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[0])
-        t_obs = _crossing_time(xp, p_o, h_d)
-        dev = fr.to_task(d.x_m)[:, 1:3] - fr.to_task(ro.x)[:, 1:3]
+        t_obs = _crossing_time(xo[:, 0], p_o, h_d)
         per_demo.append(dict(
-            demo=d, sigma=t_norm - t_obs, dF=np.hstack([dF, dFk]), tau=tau, dev=dev,
+            demo=d, sigma=np.arange(n) * h_d - t_obs, dF=dF, tau=tau, dev=dev[:, 1:3],
             inputs=(p_o / fr.length, float(d.obstacle_xyh_m[2]), float(d.strategy)),
         ))
 
@@ -257,11 +279,8 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     # demonstration from the ordinary skill exceeds onset_frac of the largest
     # deviation (at least 1 mm). Measured on positions, not on forcing targets:
     # second derivatives of recorded paths carry sensor noise of several
-    # percent of the reaction's forcing everywhere. The along-path channel is
-    # left out on purpose: a local slowdown, once each trial is normalised to
-    # its own duration, shifts the timing of the whole movement; that global
-    # part is carried by the duration ratio, the local part inside the window
-    # by the reactive forcing. The gate ramps are added outside this span.
+    # percent of the reaction's forcing everywhere. The gate ramps are added
+    # outside this span.
     peak_dev = max(float(np.abs(pd["dev"]).max()) for pd in per_demo)
     thr = max(1e-3, config.onset_frac * peak_dev)
     lo, hi = np.inf, -np.inf
@@ -299,10 +318,9 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                        rank=config.rank, energy=config.energy, seed=config.seed)
 
     # Step 3: fuzzy rules, one per class (eq. 29), sets from the class inputs
-    widths = np.zeros(3)
-    for i in range(3):
-        widths[i] = config.width_factor * _level_gap(inputs[:, i])
-    rules = RuleBase(list(INPUT_NAMES), inputs, np.tile(widths, (len(names), 1)), rule_names=names)
+    widths = np.column_stack([config.width_factor * _level_gaps(inputs[:, i]) for i in range(3)])
+    rules = RuleBase(list(INPUT_NAMES), inputs, widths, rule_names=names,
+                     input_kinds=("path_fraction", "absolute", "strategy"))
     ranges = {n: (float(inputs[:, i].min()), float(inputs[:, i].max()))
               for i, n in enumerate(INPUT_NAMES)}
     size = float(np.mean([d.obstacle_size_m for d in reactive]))
@@ -312,16 +330,29 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                  dict(provenance or {}) | {"distance_margin": config.distance_margin})
 
 
-def _level_gap(values: np.ndarray) -> float:
-    """Typical gap between the distinct levels of an input (clusters closer than
-    10 % of the range are one level); 1.0 if there is a single level."""
-    v = np.sort(values)
-    rng = v[-1] - v[0]
+def _level_gaps(values: np.ndarray) -> np.ndarray:
+    """Width basis of each rule's set on one input: the gap from its level to the
+    nearest other level. Values closer than 10 % of the range are one level
+    (trial-to-trial scatter of a demonstrated condition); a single level gets
+    1.0 (the input does not discriminate). Per-set widths matter for unevenly
+    spaced centres such as the paper's directions 0, 0.8, 1: one common width
+    would let 'forward' take a third of the weight at 'left'."""
+    v = np.asarray(values, dtype=float)
+    order = np.sort(v)
+    rng = order[-1] - order[0]
     if rng <= 0:
-        return 1.0
-    splits = np.nonzero(np.diff(v) > 0.1 * rng)[0]
-    levels = len(splits) + 1
-    return float(rng / (levels - 1)) if levels > 1 else 1.0
+        return np.ones_like(v)
+    splits = np.nonzero(np.diff(order) > 0.1 * rng)[0]
+    groups = np.split(order, splits + 1)
+    levels = np.array([g.mean() for g in groups])
+    if levels.size == 1:
+        return np.ones_like(v)
+    out = np.empty_like(v)
+    for k, x in enumerate(v):
+        li = int(np.argmin(np.abs(levels - x)))
+        others = np.delete(levels, li)
+        out[k] = float(np.min(np.abs(others - levels[li])))
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -342,6 +373,8 @@ def generalize(
     guard_margin_m: float = 0.002,
     max_gain: float = 3.0,
     guard: bool = True,
+    settle_s: float | None = None,
+    settle_tol_m: float = 2e-4,
 ) -> Generalized:
     """Generalise the skill to a new task (module docstring).
 
@@ -349,11 +382,17 @@ def generalize(
         start, goal: (3,) board frame, m.
         obstacle_xyh_m: (3,) obstacle footprint centre x, y and height (m), or None.
         strategy: direction value (DEFAULT_STRATEGY_MAP scale); required with an obstacle.
-        duration_s: movement duration; default the ordinary duration times the
-            blended duration ratio of the reactive classes.
+        duration_s: movement duration; default the demonstrated mean speed
+            (see :func:`_speed_preserving_duration`) times the blended duration
+            ratio of the reactive classes.
         dt_s: sample period of the reference.
         extrapolate: allow inputs outside the demonstrated range.
         clearance_m, guard_margin_m, max_gain, guard: clearance guard (module docstring).
+        settle_s, settle_tol_m: the reference runs on after the movement (and
+            after a reaction that outlasts it) for at most ``settle_s`` (default
+            0.6 tau: the DMP spring's error then decays below 0.5 %) until it
+            is within ``settle_tol_m`` of the goal and slower than
+            ``settle_tol_m`` per tau; the still tail after that is cut.
     Raises GeneralizationError (a ValueError) naming the input that is out of range.
     """
     start = _vec3(start, "start")
@@ -370,7 +409,7 @@ def generalize(
     k0, k1 = stiff.start, stiff.goal
 
     if obstacle_xyh_m is None:
-        tau = dmp.duration_s if duration_s is None else float(duration_s)
+        tau = _speed_preserving_duration(skill, start, goal) if duration_s is None else float(duration_s)
         ro = dmp.rollout(start, goal, tau, dt_s)
         rk = stiff.rollout(k0, k1, tau, dt_s)
         T = ro.t_s.shape[0]
@@ -409,20 +448,31 @@ def generalize(
     if info.fallback:
         notes.append(f"rule base fallback: {info.fallback} (max firing strength {info.max_strength:.3g})")
     theta = np.tensordot(w, skill.class_weights, axes=1)  # (n_columns, 4)
-    tau = dmp.duration_s * float(w @ skill.duration_ratio) if duration_s is None else float(duration_s)
+    tau = (_speed_preserving_duration(skill, start, goal) * float(w @ skill.duration_ratio)
+           if duration_s is None else float(duration_s))
 
     ro = dmp.rollout(start, goal, tau, dt_s)
-    T = ro.t_s.shape[0]
     h = dt_s / tau
     t_obs = _crossing_time(fr.to_task(ro.x)[:, 0], p_o, h)
-    sig = (np.arange(T) + 0.5) * h - t_obs
-    if (t_obs + skill.basis.sigma_lo < -h or t_obs + skill.basis.sigma_hi > 1.0 + h):
-        msg = (f"the learned reaction (phase {skill.basis.sigma_lo:.3f}..{skill.basis.sigma_hi:.3f} "
-               f"around the obstacle at phase {t_obs:.3f}) does not fit in the movement")
+    dF_full, dev_full, t_full = _reaction_on_task(skill, theta, fr.length, t_obs, h)
+    # Its front cannot start before the movement does: the path deviation the
+    # reaction would have made before t = 0 must stay below 1 mm.
+    before = np.abs(dev_full[t_full < 0.0, 1:3])
+    if before.size and before.max() > 1e-3:
+        msg = (f"the obstacle is too close to the start for the learned reaction "
+               f"({before.max() * 1e3:.1f} mm of it would fall before the movement starts)")
         if not extrapolate:
             raise GeneralizationError(msg + "; move the obstacle or pass extrapolate=True")
         notes.append(msg)
-    dF = skill.basis.design(sig) @ theta  # (T, 4), task frame + stiffness
+    # The reaction may run on past the ordinary duration (an obstacle near the
+    # goal): the reference is extended until it has ended, then settles.
+    T = max(ro.t_s.shape[0], int(np.ceil(t_full[-1] / h)) + 1)
+    n_settle = int(round((0.6 * tau if settle_s is None else settle_s) / dt_s))
+    T += n_settle
+    ro = dmp.rollout(start, goal, tau, dt_s, n_steps=T)
+    t_mid = (np.arange(T) + 0.5) * h
+    dF = np.column_stack([np.interp(t_mid, t_full, dF_full[:, c], left=0.0, right=0.0)
+                          for c in range(4)])  # (T, 4): task frame + stiffness
     zf = dmp.zoh(h)
     dx, _ = zf.run(dF[:, :3], np.zeros(3), np.zeros(3))
     x_ord_t = fr.to_task(ro.x)
@@ -447,22 +497,93 @@ def generalize(
         else:
             notes.append("clearance guard failed; reaction unscaled")
     extra = gain * dF[:, :3]
-    r = dmp.rollout(start, goal, tau, dt_s, extra_forcing=extra)
-    rk_ord = stiff.rollout(k0, k1, tau, dt_s)
-    rk = stiff.rollout(k0, k1, tau, dt_s, extra_forcing=dF[:, 3:4])
-    clear = float(box_clearance(r.x, lo_b, hi_b).min())
-    return Generalized(r.t_s, r.x, r.xd, r.xdd, rk.x[:, 0], ro.x, rk_ord.x[:, 0], w,
-                       info.fallback, gain, clear, float(np.linalg.norm(r.x[-1] - goal)),
-                       start, goal, tau, dt_s, notes, extra, dF[:, 3:4].copy(),
-                       dict(zip(INPUT_NAMES, map(float, x_in))))
+    r = dmp.rollout(start, goal, tau, dt_s, extra_forcing=extra, n_steps=T)
+    # cut the settling tail once the reference is still at the goal
+    moving = (np.linalg.norm(r.x - goal, axis=1) > settle_tol_m) | \
+             (np.linalg.norm(r.xd, axis=1) > settle_tol_m / tau)
+    last = int(np.nonzero(moving)[0][-1]) + 2 if moving.any() else 1
+    n = min(T, max(last, ro.t_s.shape[0] - n_settle))
+    rk_ord = stiff.rollout(k0, k1, tau, dt_s, n_steps=n)
+    rk = stiff.rollout(k0, k1, tau, dt_s, extra_forcing=dF[:n, 3:4], n_steps=n)
+    clear = float(box_clearance(r.x[:n], lo_b, hi_b).min())
+    return Generalized(r.t_s[:n], r.x[:n], r.xd[:n], r.xdd[:n], rk.x[:, 0], ro.x[:n],
+                       rk_ord.x[:, 0], w, info.fallback, gain, clear,
+                       float(np.linalg.norm(r.x[n - 1] - goal)), start, goal, tau, dt_s, notes,
+                       extra[:n].copy(), dF[:n, 3:4].copy(), dict(zip(INPUT_NAMES, map(float, x_in))))
+
+
+def _reaction_on_task(skill: Skill, theta: np.ndarray, length_m: float, t_obs: float,
+                      h: float) -> tuple[np.ndarray, np.ndarray]:
+    """The blended reactive forcing for a task of path length ``length_m``.
+
+    The learned reaction lives on sigma in units of the demonstrated ordinary
+    duration. On a task of another length the ordinary reference covers the
+    same fraction of its path per unit of normalised time, so for the reaction
+    to keep its size in space its normalised duration scales by
+    c = L_demo / L. A forcing does not simply stretch with time (K and D are
+    fixed in normalised time), so the learned forcing F is first turned into
+    the deviation it causes, d with d' and d'' = F - D d' - K d (exact
+    discretisation), and the task's forcing is rebuilt from the stretched
+    deviation: F_task = d'' / c^2 + D d' / c + K d. For c = 1 it is F itself.
+
+    Returns (forcing (N, 4), the deviation it causes (N, 4), their normalised
+    task times (N,)).
+    """
+    dmp, stiff = skill.ordinary, skill.stiffness
+    assert dmp.start is not None and dmp.goal is not None
+    L0 = float(np.linalg.norm(dmp.goal - dmp.start))
+    c = L0 / length_m if length_m > 1e-9 else 1.0
+    b = skill.basis
+    h_l = min(h / max(c, 1.0), 5e-4)
+    sig = np.arange(b.sigma_lo, b.sigma_hi + h_l, h_l)
+    F = b.design(sig) @ theta
+    out = np.empty_like(F)
+    dev = np.empty_like(F)
+    vel = np.empty_like(F)
+    for cols, m in ((slice(0, 3), dmp), (slice(3, 4), stiff)):
+        zf = m.zoh(h_l)
+        Fc = F[:, cols]
+        dev[:, cols], vel[:, cols] = zf.run(Fc, np.zeros(Fc.shape[1]), np.zeros(Fc.shape[1]))
+    # On a path shorter than the demonstrations an obstacle at the same
+    # fraction of the path is closer to the start in metres; if the reaction's
+    # lead (where its path deviation exceeds 0.5 mm) no longer fits before it,
+    # the reaction is compressed in time (a quicker reaction, as a person makes
+    # when the obstacle is nearer), down to half its demonstrated duration.
+    # The clearance guard then judges the result.
+    big = np.nonzero(np.abs(dev[:, 1:3]).max(axis=1) > 5e-4)[0]
+    on = sig[big[0]] if big.size else 0.0
+    if on < 0 and t_obs + c * on < 0:
+        c = max(min(c, t_obs / -on), 0.5)
+    for cols, m in ((slice(0, 3), dmp), (slice(3, 4), stiff)):
+        d, v = dev[:, cols], vel[:, cols]
+        a = F[:, cols] - m.D * v - m.K * d
+        out[:, cols] = a / c**2 + m.D * v / c + m.K * d
+    return out, dev, t_obs + c * sig
+
+
+def _speed_preserving_duration(skill: Skill, start: np.ndarray, goal: np.ndarray) -> float:
+    """Default duration of a new task: the demonstrated mean speed along the path.
+
+    With tau proportional to the path length, the along-path coordinate of the
+    ordinary reference scales with the task while its speed profile does not,
+    so a reaction placed in time around the obstacle keeps its size in space
+    (a 2 cm box needs the same detour on a 10 cm path as on a 19 cm one).
+    """
+    dmp = skill.ordinary
+    assert dmp.start is not None and dmp.goal is not None
+    L0 = float(np.linalg.norm(dmp.goal - dmp.start))
+    L = float(np.linalg.norm(goal - start))
+    return dmp.duration_s * (L / L0 if L0 > 1e-9 else 1.0)
 
 
 def reference_steppers(skill: Skill, g: Generalized) -> tuple[DMPStepper, DMPStepper]:
     """Online steppers (position, stiffness) reproducing a generalised reference
     tick by tick (for the control loop)."""
-    pos = skill.ordinary.stepper(g.start, g.goal, g.duration_s, g.dt_s, extra_forcing=g.extra_forcing)
+    n = g.t_s.shape[0]
+    pos = skill.ordinary.stepper(g.start, g.goal, g.duration_s, g.dt_s,
+                                 extra_forcing=g.extra_forcing, n_steps=n)
     k = skill.stiffness.stepper(skill.stiffness.start, skill.stiffness.goal, g.duration_s, g.dt_s,
-                                extra_forcing=g.extra_forcing_stiffness)
+                                extra_forcing=g.extra_forcing_stiffness, n_steps=n)
     return pos, k
 
 

@@ -1,0 +1,225 @@
+"""Message schemas of reflexd's MCAP files: one registry, JSON Schema, JSON messages.
+
+Every channel reflexd writes is declared here, as ``topic -> (schema name,
+schema dict)`` in :data:`CHANNELS`. Schemas are JSON Schema (draft 2020-12)
+with MCAP schema encoding ``"jsonschema"`` and message encoding ``"json"``, so
+Foxglove decodes and plots them without plugins.
+
+Times inside messages are ``{"sec": int, "nsec": int}`` objects rather than
+int64 nanoseconds: JavaScript readers parse JSON numbers as doubles and would
+round nanosecond stamps (2**53 ns is only ~104 days). ``nsec`` is always in
+``[0, 1e9)``, so times before the epoch have a negative ``sec``.
+
+Foxglove derives its datatypes from the schema and rejects some constructs
+(see its ``parseJsonSchema``): every property needs one ``type`` string, every
+object needs ``properties``, array items must be scalars or objects (no arrays
+of arrays), and ``oneOf`` is only for numeric enums. Hence: EMG samples are a
+flat sample-major list, and an absent obstacle is an omitted key, not ``null``.
+
+The daemon adds its own channels later with :func:`register`.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+__all__ = [
+    "ARM_STATE_TOPIC",
+    "CHANNELS",
+    "DEMO_TRIAL_TOPIC",
+    "EMG_RAW_TOPIC",
+    "MESSAGE_ENCODING",
+    "SCHEMA_ENCODING",
+    "TIME_SCHEMA",
+    "known_schema_names",
+    "register",
+    "schema_data",
+    "stamp_from_json",
+    "stamp_to_json",
+]
+
+#: MCAP schema encoding of every schema here.
+SCHEMA_ENCODING = "jsonschema"
+#: MCAP message encoding of every channel here.
+MESSAGE_ENCODING = "json"
+
+_DRAFT = "https://json-schema.org/draft/2020-12/schema"
+_NS_PER_S = 1_000_000_000
+
+ARM_STATE_TOPIC = "/arm/state"
+EMG_RAW_TOPIC = "/emg/raw"
+DEMO_TRIAL_TOPIC = "/demo/trial"
+
+#: A time, as Foxglove recognises it (an object with exactly ``sec`` and ``nsec``).
+TIME_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "properties": {
+        "sec": {"type": "integer"},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": _NS_PER_S - 1},
+    },
+    "required": ["sec", "nsec"],
+    "additionalProperties": False,
+}
+
+
+def _vector(n: int, description: str) -> dict[str, Any]:
+    """Schema of a fixed-length list of ``n`` numbers."""
+    return {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": n,
+        "maxItems": n,
+        "description": description,
+    }
+
+
+_STRING_MAP: dict[str, Any] = {"type": "object", "properties": {},
+                               "additionalProperties": {"type": "string"}}
+
+ARM_STATE_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.ArmState",
+    "description": "One sample of the arm (1 kHz).",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "sample time"},
+        "t_s": {"type": "number", "description": "time since the recording's t0, s: the "
+                "exact float64 that rounds to stamp (optional; stamp is authoritative)"},
+        "q_rad": _vector(3, "joint angles, rad (device convention, joint 3 absolute)"),
+        "qd_rad_s": _vector(3, "joint velocities, rad/s"),
+        "gimbal_rad": _vector(3, "gimbal angles, rad"),
+        "buttons": {"type": "integer", "minimum": 0,
+                    "description": "stylus button bitmask (button 1 = bit 0)"},
+        "p_board_tool_m": _vector(3, "tool position in the board frame, m"),
+    },
+    "required": ["stamp", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "p_board_tool_m"],
+}
+
+EMG_BATCH_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.EmgBatch",
+    "description": "Raw EMG samples as the armband delivers them (usually 2 per message).",
+    "type": "object",
+    "properties": {
+        "stamps": {"type": "array", "items": TIME_SCHEMA,
+                   "description": "nominal time of each sample"},
+        "t_s": {"type": "array", "items": {"type": "number"},
+                "description": "time of each sample since the recording's t0, s (optional)"},
+        "samples": {
+            "type": "array",
+            "items": {"type": "integer", "minimum": -128, "maximum": 127},
+            "description": "raw ADC counts (int8), 8 per sample, sample-major: "
+                           "len(samples) == 8 * len(stamps)",
+        },
+        "lost": {"type": "integer", "minimum": 0,
+                 "description": "samples known lost before this batch"},
+    },
+    "required": ["stamps", "samples", "lost"],
+}
+
+_OBSTACLE_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "the obstacle; absent for an ordinary trial",
+    "properties": {
+        "p_board_m": _vector(2, "centre of the footprint on the board, m"),
+        "height_m": {"type": "number", "exclusiveMinimum": 0, "description": "height, m"},
+        "size_m": {"type": "number", "exclusiveMinimum": 0,
+                   "description": "side of the square footprint, m"},
+    },
+    "required": ["p_board_m", "height_m", "size_m"],
+}
+
+DEMO_TRIAL_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.DemoTrial",
+    "description": "Condition and task of one demonstration (once, at the recording's start).",
+    "type": "object",
+    "properties": {
+        "trial_id": {"type": "string"},
+        "t0": {**TIME_SCHEMA, "description": "absolute time of t_s == 0"},
+        "label": {
+            "type": "object",
+            "properties": {
+                "kind": {"type": "string", "enum": ["ordinary", "reactive"]},
+                "distance": {"type": "string"},
+                "height": {"type": "string"},
+                "direction": {"type": "string"},
+            },
+            "required": ["kind"],
+            "additionalProperties": {"type": "string"},
+        },
+        "start_board_m": _vector(3, "nominal start in the board frame, m"),
+        "goal_board_m": _vector(3, "nominal goal in the board frame, m"),
+        "obstacle": _OBSTACLE_SCHEMA,
+        "synthetic": {"type": "boolean", "description": "made by the simulated demonstrator"},
+        "meta": _STRING_MAP,
+    },
+    "required": ["trial_id", "t0", "label", "start_board_m", "goal_board_m", "synthetic",
+                 "meta"],
+}
+
+#: topic -> (schema name, JSON Schema). Extend with :func:`register`, not by assignment.
+CHANNELS: dict[str, tuple[str, dict[str, Any]]] = {
+    ARM_STATE_TOPIC: ("reflexd.ArmState", ARM_STATE_SCHEMA),
+    EMG_RAW_TOPIC: ("reflexd.EmgBatch", EMG_BATCH_SCHEMA),
+    DEMO_TRIAL_TOPIC: ("reflexd.DemoTrial", DEMO_TRIAL_SCHEMA),
+}
+
+
+def register(topic: str, name: str, schema: dict[str, Any]) -> None:
+    """Declare the schema of a channel.
+
+    Registering the same (name, schema) again is a no-op, so modules may
+    register at import time.
+
+    Raises:
+        ValueError: ``topic`` is already registered with a different schema, or
+            ``schema`` is not a JSON object schema.
+    """
+    if not isinstance(schema, dict) or schema.get("type") != "object":
+        raise ValueError(f"schema of {topic} must be a JSON Schema dict of type 'object'")
+    old = CHANNELS.get(topic)
+    if old is not None and old != (name, schema):
+        raise ValueError(f"topic {topic} is already registered with schema {old[0]!r}")
+    CHANNELS[topic] = (name, schema)
+
+
+def schema_data(topic: str) -> bytes:
+    """The bytes stored in the MCAP Schema record of ``topic`` (UTF-8 JSON).
+
+    Raises:
+        KeyError: ``topic`` is not registered.
+    """
+    return json.dumps(CHANNELS[topic][1], separators=(",", ":"), sort_keys=True).encode()
+
+
+def known_schema_names() -> set[str]:
+    """Names of every registered schema."""
+    return {name for name, _ in CHANNELS.values()}
+
+
+def stamp_to_json(ns: int) -> dict[str, int]:
+    """Integer nanoseconds -> ``{"sec": s, "nsec": n}`` with ``0 <= n < 1e9`` (exact)."""
+    sec, nsec = divmod(int(ns), _NS_PER_S)
+    return {"sec": sec, "nsec": nsec}
+
+
+def stamp_from_json(d: Any) -> int:
+    """``{"sec": s, "nsec": n}`` -> integer nanoseconds (exact inverse of :func:`stamp_to_json`).
+
+    Raises:
+        ValueError: ``d`` is not such an object, the values are not integers
+            (booleans are not), or ``nsec`` is outside ``[0, 1e9)``.
+    """
+    if type(d) is not dict:
+        raise ValueError(f"a time must be an object {{sec, nsec}}, got {type(d).__name__}")
+    try:
+        sec, nsec = d["sec"], d["nsec"]
+    except KeyError as e:
+        raise ValueError(f"a time needs key {e.args[0]!r}") from None
+    if type(sec) is not int or type(nsec) is not int:
+        raise ValueError("a time's sec and nsec must be integers")
+    if not 0 <= nsec < _NS_PER_S:
+        raise ValueError(f"a time's nsec must be in [0, 1e9), got {nsec}")
+    return sec * _NS_PER_S + nsec

@@ -1,0 +1,635 @@
+"""EMG -> muscle stiffness factor X^sf (Remark 4, eq. 37; spec ``skills.md`` section 4).
+
+Input: MYO raw EMG, 8 channels of int8 at 200 Hz, delivered two samples at a
+time. Output: the dimensionless stiffness factor ``X^sf`` of eq. (37),
+``K_imp = k_s X^sf``.
+
+Pipeline, per channel ``c`` and sample ``n``:
+
+1. Offset removal: a one-pole high-pass (first-order Butterworth designed by
+   the bilinear transform, ``scipy.signal.butter(1, highpass_hz, "highpass")``;
+   -3 dB exactly at ``highpass_hz``, default 10 Hz, unit gain at Nyquist).
+   This is a DC blocker ``y[n] = k (x[n] - x[n-1]) + p y[n-1]``; 10 Hz also
+   attenuates motion artefact (mostly below 10-20 Hz) while passing the EMG
+   band that a 200 Hz stream carries (20-100 Hz). Its state starts from the
+   *first sample* (``x[-1] = x[0]``, ``y[-1] = 0``) so an armband offset
+   produces no start transient.
+2. Rectification ``|y|``.
+3. Envelope: 2nd-order Butterworth low-pass, default 3 Hz, zero initial
+   state (DC gain 1; group delay about 75 ms at DC).
+4. Normalisation by the calibration ``(env_c - rest_c) / (mvc_c - rest_c)``
+   and a weighted channel sum ``sum_c w_c (...)``, then **one** clip to [0, 1]
+   giving the activation ``a``.
+5. :class:`StiffnessMap`: monotone saturating ``a -> X^sf``.
+
+Implementation note (why one scalar low-pass, and no per-channel clip).
+Steps 3 and 4 are linear and time-invariant, so
+``sum_c w_c (LP(|y_c|) - rest_c) / (mvc_c - rest_c)
+= LP(sum_c g_c |y_c|) - sum_c g_c rest_c`` with ``g_c = w_c / (mvc_c - rest_c)``:
+the online filter runs one low-pass instead of eight. Clipping each channel to
+[0, 1] before combining would break this identity, and it would also bias the
+rest level upwards: a channel whose envelope fluctuates around its rest level
+would have its negative excursions cut off while the positive ones count.
+The clip therefore happens once, after combining. Consequence: per-channel
+envelopes are not available online (use :func:`envelopes_offline`).
+
+Online vs offline. :class:`EmgStiffnessFilter` is causal and stateful (for the
+control loop). :func:`activation_offline` with ``zero_phase=False`` computes
+the same numbers from a whole recording with ``scipy.signal`` (a test checks
+them against each other sample by sample, 1e-12). With ``zero_phase=True``
+(default, for learning from recordings) the envelope low-pass runs forward
+and backward (``sosfiltfilt``): no lag (the causal envelope trails a step by
+about 15 samples at the defaults), but its effective magnitude response is
+the *square* of the causal one (-6 dB at ``lowpass_hz`` instead of -3 dB,
+twice the stop-band attenuation in dB, so a smoother envelope), and it is not
+realisable online. The offset-removal high-pass stays the causal one in both
+modes: its phase does not move the envelope (rectification discards phase),
+while a forward-backward high-pass would square its magnitude too and remove
+a few per cent more EMG power, so calibrated levels would no longer match the
+online filter. With the same rectified signal and DC gain 1 in both
+low-passes, steady envelope levels agree between online and offline.
+
+Staleness (spec section 4): this module does not read clocks. When EMG is
+stale or missing the caller must use :attr:`StiffnessMap.safe_x` (and log
+it), then :meth:`EmgStiffnessFilter.reset` once data returns, because the
+filter state is stale too. ``safe_x`` defaults to 1.0 = ``x_min``: the
+nominal rest stiffness ``K_imp = k_s``, which is also the lowest the map
+commands. Low is the safe side: a stiff arm driven by a wrong or old
+reference produces larger contact forces, while the controller's robust term
+keeps tracking stable at low stiffness.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import signal
+
+__all__ = [
+    "N_CHANNELS",
+    "EmgCalibration",
+    "EmgStiffnessFilter",
+    "StiffnessMap",
+    "activation_offline",
+    "envelopes_offline",
+    "estimate_calibration",
+    "stiffness_offline",
+]
+
+#: MYO armband channel count.
+N_CHANNELS = 8
+
+_DEFAULT_FS_HZ = 200.0
+_DEFAULT_HIGHPASS_HZ = 10.0
+_DEFAULT_LOWPASS_HZ = 3.0
+_MIN_ZERO_PHASE_SAMPLES = 10   # sosfiltfilt's default padding needs N > 9
+_INT8 = np.dtype(np.int8)
+_F64 = np.dtype(np.float64)
+
+
+# ---------------------------------------------------------------- helpers
+def _channel_vector(value: Any, name: str) -> np.ndarray:
+    """(8,) finite float64 read-only copy, or ValueError naming the field/channel."""
+    if isinstance(value, (str, bytes)):
+        raise ValueError(f"{name} must be {N_CHANNELS} numbers")
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {N_CHANNELS} numbers") from exc
+    if arr.shape != (N_CHANNELS,):
+        raise ValueError(f"{name} must have shape ({N_CHANNELS},), got {arr.shape}")
+    for c in range(N_CHANNELS):
+        if not math.isfinite(arr[c]):
+            raise ValueError(f"{name}[channel {c}] must be finite, got {arr[c]!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _number_list(value: Any, key: str) -> list[float]:
+    if not isinstance(value, (list, tuple)) or len(value) != N_CHANNELS:
+        raise ValueError(f"{key!r} must be a list of {N_CHANNELS} numbers")
+    for c, v in enumerate(value):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{key!r}[{c}] must be a number, got {type(v).__name__}")
+    return [float(v) for v in value]
+
+
+def _check_keys(d: Any, what: str, required: Sequence[str], optional: Sequence[str]) -> None:
+    if not isinstance(d, Mapping):
+        raise ValueError(f"{what} must be a mapping, got {type(d).__name__}")
+    allowed = set(required) | set(optional)
+    for key in d:
+        if key not in allowed:
+            raise ValueError(f"unknown key {key!r} in {what} (allowed: {sorted(allowed)})")
+    for key in required:
+        if key not in d:
+            raise ValueError(f"missing key {key!r} in {what}")
+
+
+def _check_rates(fs_hz: float, highpass_hz: float, lowpass_hz: float) -> tuple[float, float, float]:
+    fs, hp, lp = float(fs_hz), float(highpass_hz), float(lowpass_hz)
+    if not (math.isfinite(fs) and fs > 0.0):
+        raise ValueError(f"fs_hz must be finite and > 0, got {fs_hz!r}")
+    for name, f in (("highpass_hz", hp), ("lowpass_hz", lp)):
+        if not (math.isfinite(f) and 0.0 < f < 0.5 * fs):
+            raise ValueError(f"{name} must be in (0, fs_hz/2 = {0.5 * fs}), got {f!r}")
+    return fs, hp, lp
+
+
+def _design(fs_hz: float, highpass_hz: float, lowpass_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """(hp_sos (1, 6), lp_sos (1, 6)): 1st-order Butterworth HP, 2nd-order LP."""
+    fs, hp, lp = _check_rates(fs_hz, highpass_hz, lowpass_hz)
+    hp_sos = signal.butter(1, hp, btype="highpass", fs=fs, output="sos")
+    lp_sos = signal.butter(2, lp, btype="lowpass", fs=fs, output="sos")
+    return hp_sos, lp_sos
+
+
+def _check_recording(samples: Any, name: str = "samples") -> np.ndarray:
+    """(N, 8) finite float64 copy of a recording (int8 or float input)."""
+    arr = np.asarray(samples)
+    if arr.dtype == np.bool_ or not (np.issubdtype(arr.dtype, np.integer)
+                                     or np.issubdtype(arr.dtype, np.floating)):
+        raise ValueError(f"{name} must be an integer or float array, got dtype {arr.dtype}")
+    if arr.ndim != 2 or arr.shape[1] != N_CHANNELS or arr.shape[0] < 1:
+        raise ValueError(f"{name} must have shape (N>=1, {N_CHANNELS}), got {arr.shape}")
+    out = arr.astype(np.float64)
+    if not np.all(np.isfinite(out)):
+        raise ValueError(f"{name} contains non-finite values")
+    return out
+
+
+# ------------------------------------------------------------- calibration
+@dataclass(frozen=True, eq=False)
+class EmgCalibration:
+    """Per-channel envelope levels used to normalise the EMG (section 4).
+
+    Attributes:
+        rest: (8,) envelope level at rest, raw EMG units (int8 counts).
+        mvc: (8,) envelope level at maximum voluntary contraction, same units,
+            ``mvc > rest`` per channel.
+        channel_weights: (8,) nonnegative weights summing to 1 (tolerance
+            1e-9) used to combine channels; default uniform.
+
+    Raises:
+        ValueError: naming the field and channel on bad data.
+    """
+
+    rest: np.ndarray
+    mvc: np.ndarray
+    channel_weights: np.ndarray = field(
+        default_factory=lambda: np.full(N_CHANNELS, 1.0 / N_CHANNELS))
+
+    def __post_init__(self) -> None:
+        rest = _channel_vector(self.rest, "rest")
+        mvc = _channel_vector(self.mvc, "mvc")
+        w = _channel_vector(self.channel_weights, "channel_weights")
+        for c in range(N_CHANNELS):
+            if not mvc[c] > rest[c]:
+                raise ValueError(
+                    f"mvc[channel {c}] = {mvc[c]!r} must exceed rest[channel {c}] = {rest[c]!r}")
+            if w[c] < 0.0:
+                raise ValueError(f"channel_weights[channel {c}] must be >= 0, got {w[c]!r}")
+        total = float(w.sum())
+        if abs(total - 1.0) > 1e-9:
+            raise ValueError(f"channel_weights must sum to 1, got {total!r}")
+        object.__setattr__(self, "rest", rest)
+        object.__setattr__(self, "mvc", mvc)
+        object.__setattr__(self, "channel_weights", w)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, EmgCalibration):
+            return NotImplemented
+        return (np.array_equal(self.rest, other.rest) and np.array_equal(self.mvc, other.mvc)
+                and np.array_equal(self.channel_weights, other.channel_weights))
+
+    __hash__ = None  # type: ignore[assignment]  # arrays: equal but unhashable
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able representation (floats round-trip exactly)."""
+        return {"rest": self.rest.tolist(), "mvc": self.mvc.tolist(),
+                "channel_weights": self.channel_weights.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> EmgCalibration:
+        """Inverse of :meth:`to_dict`; ``channel_weights`` optional (uniform).
+
+        Raises:
+            ValueError: naming the missing, unknown or malformed key.
+        """
+        _check_keys(d, "EMG calibration", ("rest", "mvc"), ("channel_weights",))
+        kwargs: dict[str, Any] = {"rest": _number_list(d["rest"], "rest"),
+                                  "mvc": _number_list(d["mvc"], "mvc")}
+        if "channel_weights" in d:
+            kwargs["channel_weights"] = _number_list(d["channel_weights"], "channel_weights")
+        return cls(**kwargs)
+
+
+def envelopes_offline(
+    samples: np.ndarray,
+    fs_hz: float = _DEFAULT_FS_HZ,
+    highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+    lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    zero_phase: bool = True,
+) -> np.ndarray:
+    """Per-channel envelopes of a recording (pipeline steps 1-3).
+
+    Args:
+        samples: (N, 8) raw EMG (int8 counts; float accepted), N >= 10 when
+            ``zero_phase`` (``sosfiltfilt``'s padding).
+        fs_hz: sample rate, Hz.
+        highpass_hz: offset-removal cut-off, Hz.
+        lowpass_hz: envelope cut-off, Hz.
+        zero_phase: forward-backward envelope low-pass (no lag, squared
+            magnitude); ``False`` gives the causal low-pass with the online
+            initial state. The offset-removal high-pass is causal in both.
+
+    Returns:
+        (N, 8) envelopes in raw EMG units.
+    """
+    x = _check_recording(samples)
+    hp_sos, lp_sos = _design(fs_hz, highpass_hz, lowpass_hz)
+    if zero_phase and x.shape[0] < _MIN_ZERO_PHASE_SAMPLES:
+        raise ValueError(f"zero-phase filtering needs at least {_MIN_ZERO_PHASE_SAMPLES} "
+                         f"samples, got {x.shape[0]}")
+    # Offset removal is the causal DC blocker in both modes, started at
+    # y[-1] = 0, x[-1] = x[0] (first output 0); in transposed direct form II
+    # that is the state -b0 * x[0].
+    zi_hp = np.zeros((1, 2, N_CHANNELS))
+    zi_hp[0, 0, :] = -hp_sos[0, 0] * x[0]
+    rectified = np.abs(signal.sosfilt(hp_sos, x, axis=0, zi=zi_hp)[0])
+    if zero_phase:
+        # sosfiltfilt starts each pass from the steady state of its first
+        # (padded) sample, so the envelope has no start transient either.
+        return signal.sosfiltfilt(lp_sos, rectified, axis=0)
+    return signal.sosfilt(lp_sos, rectified, axis=0)
+
+
+def estimate_calibration(
+    samples_list: Sequence[np.ndarray],
+    fs_hz: float = _DEFAULT_FS_HZ,
+    rest_percentile: float = 5.0,
+    mvc_percentile: float = 99.5,
+    *,
+    highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+    lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    channel_weights: np.ndarray | Sequence[float] | None = None,
+) -> EmgCalibration:
+    """Rest and MVC levels per channel from calibration recordings.
+
+    Each recording is filtered on its own with the zero-phase offline
+    pipeline (:func:`envelopes_offline`, so joins between recordings make no
+    transient), the envelopes are pooled, and per channel
+    ``rest = percentile(env, rest_percentile)``,
+    ``mvc = percentile(env, mvc_percentile)``. The pool must therefore hold
+    both relaxed periods (more than ``rest_percentile`` % of all samples) and
+    maximal contractions (more than ``100 - mvc_percentile`` %); percentiles
+    rather than min/max make the levels robust to filter ripple and spikes.
+    Use the same ``highpass_hz`` / ``lowpass_hz`` as the online filter: the
+    steady levels then agree (both filters have DC gain 1).
+
+    Args:
+        samples_list: recordings, each (N_k, 8) int8 (float accepted).
+        fs_hz: sample rate, Hz.
+        rest_percentile: percentile for the rest level, in [0, 100).
+        mvc_percentile: percentile for the MVC level, in (rest_percentile, 100].
+        highpass_hz, lowpass_hz: pipeline cut-offs, Hz.
+        channel_weights: (8,) weights for the calibration (default uniform).
+
+    Raises:
+        ValueError: no recordings, bad percentiles, bad recordings, or a
+            channel whose MVC level does not exceed its rest level.
+    """
+    if isinstance(samples_list, np.ndarray) or len(samples_list) == 0:
+        raise ValueError("samples_list must be a non-empty sequence of (N, 8) arrays")
+    lo, hi = float(rest_percentile), float(mvc_percentile)
+    if not (0.0 <= lo < hi <= 100.0):
+        raise ValueError(f"need 0 <= rest_percentile < mvc_percentile <= 100, got {lo}, {hi}")
+    envs = []
+    for k, s in enumerate(samples_list):
+        try:
+            envs.append(envelopes_offline(s, fs_hz, highpass_hz, lowpass_hz, zero_phase=True))
+        except ValueError as exc:
+            raise ValueError(f"recording {k}: {exc}") from exc
+    pooled = np.concatenate(envs, axis=0)
+    rest = np.percentile(pooled, lo, axis=0)
+    mvc = np.percentile(pooled, hi, axis=0)
+    if channel_weights is None:
+        return EmgCalibration(rest=rest, mvc=mvc)
+    return EmgCalibration(rest=rest, mvc=mvc, channel_weights=np.asarray(channel_weights))
+
+
+# ----------------------------------------------------------- stiffness map
+@dataclass(frozen=True)
+class StiffnessMap:
+    """Monotone saturating map from activation to stiffness factor (eq. 37).
+
+    ``X(a) = x_min + (x_max - x_min) (1 - exp(-a/a_sat)) / (1 - exp(-1/a_sat))``
+    for ``a`` clipped to [0, 1]; ``X(0) = x_min`` and ``X(1) = x_max`` exactly.
+    Smaller ``a_sat`` saturates earlier.
+
+    Attributes:
+        x_min: stiffness factor at rest (dimensionless, > 0).
+        x_max: stiffness factor at MVC (> x_min).
+        a_sat: saturation activation (> 0).
+        safe_x: factor to use when EMG is stale or missing, in
+            [x_min, x_max]; default 1.0 = the nominal rest stiffness (see the
+            module docstring for why low is safe).
+    """
+
+    x_min: float = 1.0
+    x_max: float = 3.0
+    a_sat: float = 0.4
+    safe_x: float = 1.0
+
+    def __post_init__(self) -> None:
+        vals = {}
+        for name in ("x_min", "x_max", "a_sat", "safe_x"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ValueError(f"{name} must be a number, got {type(v).__name__}")
+            v = float(v)
+            if not math.isfinite(v):
+                raise ValueError(f"{name} must be finite, got {v!r}")
+            object.__setattr__(self, name, v)
+            vals[name] = v
+        if not vals["x_min"] > 0.0:
+            raise ValueError(f"x_min must be > 0, got {vals['x_min']!r}")
+        if not vals["x_max"] > vals["x_min"]:
+            raise ValueError(f"x_max must exceed x_min, got {vals['x_max']!r}")
+        if not vals["a_sat"] > 0.0:
+            raise ValueError(f"a_sat must be > 0, got {vals['a_sat']!r}")
+        if not vals["x_min"] <= vals["safe_x"] <= vals["x_max"]:
+            raise ValueError(f"safe_x must be in [x_min, x_max], got {vals['safe_x']!r}")
+
+    def __call__(self, a: np.ndarray | float) -> np.ndarray:
+        """Stiffness factor for activations ``a`` (any shape; clipped to [0, 1]).
+
+        Raises:
+            ValueError: non-finite activation.
+        """
+        aa = np.asarray(a, dtype=np.float64)
+        if not np.all(np.isfinite(aa)):
+            raise ValueError("activation must be finite")
+        aa = np.clip(aa, 0.0, 1.0)
+        # expm1 keeps precision for small a; dividing the same expression at
+        # a = 1 gives exactly 1, the clamp and the a >= 1 branch make the
+        # endpoint exact after the lerp's rounding.
+        g = np.expm1(-aa / self.a_sat) / math.expm1(-1.0 / self.a_sat)
+        x = np.minimum(self.x_min + (self.x_max - self.x_min) * g, self.x_max)
+        return np.where(aa >= 1.0, self.x_max, x)
+
+    def scalar(self, a: float) -> float:
+        """Scalar :meth:`__call__` for the hot path (same formula, math module).
+
+        ``a`` must be finite (not checked here; the filter guarantees it).
+        """
+        if a <= 0.0:
+            a = 0.0
+        elif a >= 1.0:
+            return self.x_max
+        g = math.expm1(-a / self.a_sat) / math.expm1(-1.0 / self.a_sat)
+        x = self.x_min + (self.x_max - self.x_min) * g
+        return x if x < self.x_max else self.x_max
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"x_min": self.x_min, "x_max": self.x_max, "a_sat": self.a_sat,
+                "safe_x": self.safe_x}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> StiffnessMap:
+        """Inverse of :meth:`to_dict`; every key optional (defaults).
+
+        Raises:
+            ValueError: naming the unknown or malformed key.
+        """
+        keys = ("x_min", "x_max", "a_sat", "safe_x")
+        _check_keys(d, "stiffness map", (), keys)
+        for key in d:
+            v = d[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ValueError(f"{key!r} must be a number, got {type(v).__name__}")
+        return cls(**{k: float(v) for k, v in d.items()})
+
+
+# ------------------------------------------------------------ online filter
+class EmgStiffnessFilter:
+    """Causal, stateful EMG -> stiffness pipeline for the control loop.
+
+    One call of :meth:`process` consumes a batch (typically the MYO's two
+    samples) and returns ``X^sf`` after its last sample. The per-channel DC
+    blockers run on Python floats; the weighted channel sum feeds one scalar
+    biquad (see the module docstring for the identity). No numpy array is
+    allocated per call. Measured on the development machine (2 cores,
+    ``OPENBLAS_NUM_THREADS=1``, median of 7 x 20000 calls): about 3.2 us per
+    2-sample call, i.e. 1.6 us per sample of 8 channels (the same pipeline
+    with ``scipy.signal.sosfilt`` and carried ``zi`` takes about 26 us per
+    sample).
+
+    Args:
+        calibration: rest/MVC levels and channel weights.
+        stiffness_map: activation -> stiffness factor.
+        fs_hz: sample rate, Hz (MYO raw: 200).
+        highpass_hz: offset-removal cut-off, Hz (first-order Butterworth).
+        lowpass_hz: envelope cut-off, Hz (second-order Butterworth).
+
+    State before the first sample: ``activation = envelope = 0.0``,
+    ``stiffness = stiffness_map.safe_x``, ``n_samples = 0``.
+    """
+
+    def __init__(
+        self,
+        calibration: EmgCalibration,
+        stiffness_map: StiffnessMap | None = None,
+        fs_hz: float = _DEFAULT_FS_HZ,
+        highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+        lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    ) -> None:
+        if not isinstance(calibration, EmgCalibration):
+            raise ValueError("calibration must be an EmgCalibration")
+        smap = StiffnessMap() if stiffness_map is None else stiffness_map
+        if not isinstance(smap, StiffnessMap):
+            raise ValueError("stiffness_map must be a StiffnessMap")
+        self._fs_hz, self._highpass_hz, self._lowpass_hz = _check_rates(
+            fs_hz, highpass_hz, lowpass_hz)
+        hp_sos, lp_sos = _design(fs_hz, highpass_hz, lowpass_hz)
+        self.calibration = calibration
+        self.stiffness_map = smap
+        self._hk = float(hp_sos[0, 0])           # DC blocker gain k
+        self._hp = float(-hp_sos[0, 4])          # DC blocker pole p
+        b0, b1, b2, _, a1, a2 = (float(v) for v in lp_sos[0])
+        self._lp = (b0, b1, b2, a1, a2)
+        span = calibration.mvc - calibration.rest
+        g = calibration.channel_weights / span
+        self._g = g.tolist()
+        self._offset = float(np.dot(g, calibration.rest))
+        self._xp = [0.0] * N_CHANNELS
+        self._yp = [0.0] * N_CHANNELS
+        self.reset()
+
+    def reset(self) -> None:
+        """Return to the initial state (next sample re-initialises the DC blockers)."""
+        for c in range(N_CHANNELS):
+            self._xp[c] = 0.0
+            self._yp[c] = 0.0
+        self._s1 = 0.0
+        self._s2 = 0.0
+        self._started = False
+        self._n = 0
+        self._env = 0.0
+        self._act = 0.0
+        self._x = self.stiffness_map.safe_x
+
+    @property
+    def fs_hz(self) -> float:
+        return self._fs_hz
+
+    @property
+    def highpass_hz(self) -> float:
+        return self._highpass_hz
+
+    @property
+    def lowpass_hz(self) -> float:
+        return self._lowpass_hz
+
+    @property
+    def activation(self) -> float:
+        """Activation ``a`` in [0, 1] after the last sample."""
+        return self._act
+
+    @property
+    def envelope(self) -> float:
+        """Combined normalised envelope before the clip (``a`` unclipped)."""
+        return self._env
+
+    @property
+    def stiffness(self) -> float:
+        """Stiffness factor ``X^sf`` after the last sample (``safe_x`` before any)."""
+        return self._x
+
+    @property
+    def n_samples(self) -> int:
+        """Samples consumed since construction or :meth:`reset`."""
+        return self._n
+
+    def process(self, samples: np.ndarray) -> float:
+        """Consume a batch of raw EMG and return ``X^sf`` after its last sample.
+
+        Args:
+            samples: (n >= 1, 8) int8 counts (float64 accepted, must be finite).
+
+        Returns:
+            The stiffness factor (dimensionless).
+
+        Raises:
+            ValueError: not an ndarray, wrong dtype or shape, non-finite values.
+        """
+        if type(samples) is not np.ndarray:
+            raise ValueError(f"samples must be a numpy array, got {type(samples).__name__}")
+        shape = samples.shape
+        if len(shape) != 2 or shape[1] != N_CHANNELS or shape[0] < 1:
+            raise ValueError(f"samples must have shape (n>=1, {N_CHANNELS}), got {shape}")
+        dt = samples.dtype
+        rows = samples.tolist()
+        if dt != _INT8:
+            if dt != _F64:
+                raise ValueError(f"samples must be int8 (or float64), got dtype {dt}")
+            isfinite = math.isfinite
+            for row in rows:
+                if not all(map(isfinite, row)):
+                    raise ValueError("samples contain non-finite values")
+        xp = self._xp
+        yp = self._yp
+        g = self._g
+        k = self._hk
+        p = self._hp
+        b0, b1, b2, a1, a2 = self._lp
+        s1 = self._s1
+        s2 = self._s2
+        if not self._started:
+            # Start the DC blockers at the first sample: no offset transient.
+            xp[:] = rows[0]
+            self._started = True
+        v = 0.0
+        for row in rows:
+            u = 0.0
+            c = 0
+            for x in row:
+                y = k * (x - xp[c]) + p * yp[c]
+                xp[c] = x
+                yp[c] = y
+                u += g[c] * abs(y)
+                c += 1
+            # Transposed direct form II biquad on the combined rectified signal.
+            v = b0 * u + s1
+            s1 = b1 * u - a1 * v + s2
+            s2 = b2 * u - a2 * v
+        self._s1 = s1
+        self._s2 = s2
+        self._n += len(rows)
+        env = v - self._offset
+        self._env = env
+        act = 0.0 if env < 0.0 else (1.0 if env > 1.0 else env)
+        self._act = act
+        x_sf = self.stiffness_map.scalar(act)
+        self._x = x_sf
+        return x_sf
+
+
+# ------------------------------------------------------------------ offline
+def activation_offline(
+    samples: np.ndarray,
+    fs_hz: float,
+    calibration: EmgCalibration,
+    highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+    lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    zero_phase: bool = True,
+) -> np.ndarray:
+    """Activation per sample of a recording (pipeline steps 1-4).
+
+    Computed literally: eight per-channel envelopes (:func:`envelopes_offline`),
+    normalised per channel, weighted sum, one clip to [0, 1].
+
+    Args:
+        samples: (N, 8) raw EMG (int8 counts; float accepted).
+        fs_hz: sample rate, Hz.
+        calibration: rest/MVC levels and channel weights.
+        highpass_hz, lowpass_hz: cut-offs, Hz.
+        zero_phase: ``True`` (default, for learning): forward-backward, no lag,
+            squared magnitude response. ``False``: causal, equal sample by
+            sample to :class:`EmgStiffnessFilter` fed the same samples from
+            its initial state.
+
+    Returns:
+        (N,) activations in [0, 1].
+    """
+    if not isinstance(calibration, EmgCalibration):
+        raise ValueError("calibration must be an EmgCalibration")
+    env = envelopes_offline(samples, fs_hz, highpass_hz, lowpass_hz, zero_phase=zero_phase)
+    norm = (env - calibration.rest) / (calibration.mvc - calibration.rest)
+    return np.clip(norm @ calibration.channel_weights, 0.0, 1.0)
+
+
+def stiffness_offline(
+    samples: np.ndarray,
+    fs_hz: float,
+    calibration: EmgCalibration,
+    stiffness_map: StiffnessMap | None = None,
+    highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+    lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    zero_phase: bool = True,
+) -> np.ndarray:
+    """Stiffness factor ``X^sf`` per sample of a recording (pipeline steps 1-5).
+
+    Args: as :func:`activation_offline`, plus ``stiffness_map`` (default
+    :class:`StiffnessMap()`).
+
+    Returns:
+        (N,) stiffness factors (dimensionless).
+    """
+    smap = StiffnessMap() if stiffness_map is None else stiffness_map
+    a = activation_offline(samples, fs_hz, calibration, highpass_hz, lowpass_hz, zero_phase)
+    return smap(a)
