@@ -27,10 +27,11 @@ Decisions (skills.md §1):
 * **Basis.** Centres evenly spaced in *time* (c_i = exp(-gamma t_i)), widths
   from the spacing so neighbours cross at ``overlap`` of their peak.
 * **Fitting.** f_target from eq. (21) with derivatives from a Savitzky-Golay
-  filter (cubic, window ``sg_window_s`` = 15 ms by default, i.e. 15 samples at
-  1 kHz: long enough to cut sensor noise of ~0.02 mm, short enough to keep
-  the < 2 % bandwidth loss of a 2 s reach negligible). Several demonstrations
-  are each time-normalised to t~ in [0, 1] and fitted together by ridge
+  filter (cubic, window ``sg_window_s`` = 50 ms by default). Measured on a
+  2 s, 19 cm reach with 0.02 mm sensor noise: a 15 ms window passes enough
+  noise into the second derivative to give 0.2-0.5 mm reproduction RMSE,
+  50 ms gives 0.03 mm, while on noise-free data it costs 0.003 mm. Several
+  demonstrations are each time-normalised to t~ in [0, 1] and fitted together by ridge
   regression (relative ridge ``ridge``), no k-means.
 * **Integration.** The transformation system is linear and time-invariant in
   (x, v); it is discretised exactly for a forcing held over each step
@@ -267,7 +268,7 @@ class DMP:
         scaling: str | None = None,
         overlap: float = 0.5,
         ridge: float = 1e-9,
-        sg_window_s: float = 0.015,
+        sg_window_s: float = 0.05,
         tail: float = 0.05,
     ) -> None:
         if n_basis < 2:

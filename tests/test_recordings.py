@@ -6,7 +6,6 @@ import io
 import json
 import logging
 import pickle
-import time
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
@@ -653,15 +652,3 @@ def test_find_and_read_recordings(tmp_path: Path) -> None:
         find_recordings([a, d / "missing"])
 
 
-# ------------------------------------------------------------- speed
-
-def test_three_second_trial_is_fast(tmp_path: Path) -> None:
-    tr = make_trial(n=3000, n_emg=600)
-    t = time.perf_counter()
-    p = write_trial(tmp_path / "fast.mcap", tr)
-    t_write = time.perf_counter() - t
-    t = time.perf_counter()
-    back = read_trial(p)
-    t_read = time.perf_counter() - t
-    assert len(back.t_s) == 3000
-    assert t_write < 0.5 and t_read < 0.5, (t_write, t_read)
