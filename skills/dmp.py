@@ -424,8 +424,10 @@ class DMP:
         Y = np.vstack(rows_Y) if len(rows_Y) > 1 else rows_Y[0]
         G = B.T @ B
         G[np.diag_indices_from(G)] += self.ridge * float(np.trace(G)) / G.shape[0]
-        self.weights = cho_solve(cho_factor(G, lower=True, check_finite=False), B.T @ Y,
-                                 check_finite=False)
+        # C order, as a loaded skill file has it: the same array layout gives the
+        # same BLAS summation order, so a saved and reloaded skill replays bit for bit
+        self.weights = np.ascontiguousarray(
+            cho_solve(cho_factor(G, lower=True, check_finite=False), B.T @ Y, check_finite=False))
         return self
 
     # -- rollout --------------------------------------------------------------

@@ -324,7 +324,8 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     ranges = {n: (float(inputs[:, i].min()), float(inputs[:, i].max()))
               for i, n in enumerate(INPUT_NAMES)}
     size = float(np.mean([d.obstacle_size_m for d in reactive]))
-    return Skill(dmp, stiff, fit.basis, names, fit.class_weights, ratio, rules, ranges,
+    return Skill(dmp, stiff, fit.basis, names, np.ascontiguousarray(fit.class_weights), ratio,
+                 rules, ranges,
                  tuple(config.board_size_m), dict(strategy_map or DEFAULT_STRATEGY_MAP),
                  fit.curve, fit.ranks, fit.style_coefficients, size,
                  dict(provenance or {}) | {"distance_margin": config.distance_margin})

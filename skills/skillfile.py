@@ -12,7 +12,7 @@ Layout (version 1)::
      "emg": {...}, "provenance": {...}}
 
 where a DMP is ``{"n_basis", "K", "D", "gamma", "scaling", "overlap", "ridge",
-"sg_window_s", "weights" (n_basis x d), "duration_s", "dt_s", "start", "goal"}``.
+"sg_window_s", "tail", "weights" (n_basis x d), "duration_s", "dt_s", "start", "goal"}``.
 
 Floats are written with Python's shortest round-trip repr, so save -> load ->
 save is byte-identical and every array comes back bit for bit. Loading checks
@@ -67,7 +67,7 @@ def _dmp_to_dict(d: DMP) -> dict:
     assert d.weights is not None and d.start is not None and d.goal is not None
     return {
         "n_basis": d.n_basis, "K": d.K, "D": d.D, "gamma": d.gamma, "scaling": d.scaling,
-        "overlap": d.overlap, "ridge": d.ridge, "sg_window_s": d.sg_window_s,
+        "overlap": d.overlap, "ridge": d.ridge, "sg_window_s": d.sg_window_s, "tail": d.tail,
         "weights": _arr(d.weights), "duration_s": d.duration_s, "dt_s": d.dt_s,
         "start": _arr(d.start), "goal": _arr(d.goal),
     }
@@ -181,12 +181,14 @@ class _Reader:
             raise self.fail(where, f"expected an object, got {type(d).__name__}")
         n = self.number(d, "n_basis", where, positive=True, integer=True)
         scaling = self.string(d, "scaling", where, nullable=True)
+        params = dict(K=self.number(d, "K", where, positive=True), D=self.number(d, "D", where),
+                      gamma=self.number(d, "gamma", where, positive=True), scaling=scaling,
+                      overlap=self.number(d, "overlap", where, positive=True),
+                      ridge=self.number(d, "ridge", where),
+                      sg_window_s=self.number(d, "sg_window_s", where, positive=True),
+                      tail=self.number(d, "tail", where, positive=True))
         try:
-            m = DMP(int(n), K=self.number(d, "K", where, positive=True),
-                    D=self.number(d, "D", where), gamma=self.number(d, "gamma", where, positive=True),
-                    scaling=scaling, overlap=self.number(d, "overlap", where, positive=True),
-                    ridge=self.number(d, "ridge", where),
-                    sg_window_s=self.number(d, "sg_window_s", where, positive=True))
+            m = DMP(int(n), **params)
         except ValueError as e:
             raise self.fail(where, str(e)) from None
         m.weights = self.array(self.get(d, "weights", where), f"{where}.weights", (int(n), dim))
