@@ -123,7 +123,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
 
 
 def _generalize(skill, start, goal, obstacle, strategy, args):
-    from ..skills.skill import generalize
+    from ..skills.generalize import generalize
 
     return generalize(skill, start, goal, obstacle, strategy,
                       duration_s=getattr(args, "duration_s", None),
@@ -132,7 +132,8 @@ def _generalize(skill, start, goal, obstacle, strategy, args):
 
 
 def _summary(g) -> None:
-    print(f"reference: {g.t_s.shape[0]} samples over {g.duration_s:.3f} s")
+    print(f"reference: {g.t_s.shape[0]} samples, {g.t_s[-1]:.3f} s "
+          f"(movement duration {g.duration_s:.3f} s, then the reaction's end and settling)")
     print(f"  goal error      {g.goal_error_m * 1e3:.3f} mm")
     if np.isfinite(g.clearance_m):
         print(f"  clearance       {g.clearance_m * 1e3:.1f} mm from the obstacle's box")

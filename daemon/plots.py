@@ -13,7 +13,8 @@ from typing import Sequence
 import numpy as np
 
 from ..drivers.types import Trial
-from ..skills.skill import Generalized, Skill
+from ..skills.generalize import Generalized
+from ..skills.skill import Skill
 
 __all__ = ["plot_generalization", "PlotUnavailable"]
 

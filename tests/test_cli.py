@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from reflexd.daemon.cli import main, parse_strategy
-from reflexd.skills.skill import generalize
+from reflexd.skills.generalize import generalize
 from reflexd.skills.skillfile import load_skill, save_skill
 
 

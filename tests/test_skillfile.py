@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from reflexd.skills.skill import generalize
+from reflexd.skills.generalize import generalize
 from reflexd.skills.skillfile import (
     SkillFileError,
     dumps_skill,
