@@ -14,7 +14,7 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -137,7 +137,7 @@ def _summary(g) -> None:
     print(f"  goal error      {g.goal_error_m * 1e3:.3f} mm")
     if np.isfinite(g.clearance_m):
         print(f"  clearance       {g.clearance_m * 1e3:.1f} mm from the obstacle's box")
-        print(f"  inputs          " + ", ".join(f"{k}={v:.3g}" for k, v in g.inputs.items()))
+        print("  inputs          " + ", ".join(f"{k}={v:.3g}" for k, v in g.inputs.items()))
         print(f"  peak stiffness  {g.stiffness.max():.3f}")
     for n in g.notes:
         print(f"  note: {n}")
@@ -183,7 +183,8 @@ def cmd_generalize(args: argparse.Namespace) -> int:
     if args.obstacle is not None:
         obstacle = _vec(args.obstacle, 3, "obstacle") * scale
         if args.strategy is None:
-            raise CliError("--obstacle needs --strategy (a number or left, forward, right, left-forward, ...)")
+            raise CliError("--obstacle needs --strategy "
+                           "(a number or left, forward, right, left-forward, ...)")
         strategy = parse_strategy(args.strategy, skill.strategy_map)
     g = _generalize(skill, start, goal, obstacle, strategy, args)
     write_reference_csv(Path(args.out), g)
@@ -243,7 +244,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
     print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
     print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
-    print(f"| ordinary reproduction end error | {np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3:.3f} mm |")
+    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
+    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
     print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figure {fig}")

@@ -17,7 +17,7 @@ turn its EMG into a stiffness profile, hand the arrays to :mod:`reflexd.skills`.
 from __future__ import annotations
 
 import logging
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -75,7 +75,7 @@ def trial_to_demo(trial: Trial, calibration: EmgCalibration, smap: StiffnessMap,
     return Demo(t - t[0], x, k, trial.label.key, obstacle, size, strategy, trial.trial_id)
 
 
-def learn_from_trials(trials: Sequence[Trial], config: LearnConfig = LearnConfig(),
+def learn_from_trials(trials: Sequence[Trial], config: LearnConfig | None = None,
                       calibration: EmgCalibration | None = None,
                       smap: StiffnessMap | None = None,
                       strategy_map: dict[str, float] | None = None,
@@ -84,6 +84,7 @@ def learn_from_trials(trials: Sequence[Trial], config: LearnConfig = LearnConfig
     a class of demonstrations is missing or a trial cannot be used."""
     if not trials:
         raise ValueError("no trials to learn from")
+    config = config or LearnConfig()
     smap = smap or StiffnessMap()
     if calibration is None:
         emgs = [t.emg for t in trials if t.emg.shape[0] >= 16]

@@ -8,7 +8,7 @@ clear error when it is missing.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -64,7 +64,7 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
         ax.plot(t.p_board_tool_m[:, 0] * 100, t.p_board_tool_m[:, 1] * 100, color="0.8", lw=0.6,
                 label="demonstrations (synthetic)" if i == 0 and t.synthetic else
                 ("demonstrations" if i == 0 else None))
-    for i, (name, v) in enumerate(variants):
+    for i, (_name, v) in enumerate(variants):
         ax.plot(v.x[:, 0] * 100, v.x[:, 1] * 100, color="0.5", lw=1, ls="--",
                 label="other strategies" if i == 0 else None)
     ax.plot(g.x_ordinary[:, 0] * 100, g.x_ordinary[:, 1] * 100, color="tab:blue", lw=2,
@@ -86,7 +86,7 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     ex = ex / np.linalg.norm(ex)
     along = lambda x: ((x[:, :2] - g.start[:2]) @ ex) * 100  # noqa: E731
     ax.plot(along(g.x_ordinary), g.x_ordinary[:, 2] * 100, color="tab:blue", lw=2, label="ordinary")
-    for i, (name, v) in enumerate(variants):
+    for _name, v in variants:
         ax.plot(along(v.x), v.x[:, 2] * 100, color="0.5", lw=1, ls="--")
     ax.plot(along(g.x), g.x[:, 2] * 100, color="tab:red", lw=2, label="generalised")
     if obstacle_xyh_m is not None:

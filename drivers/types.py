@@ -14,7 +14,7 @@ read-only once a value has been handed on.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -94,7 +94,7 @@ class EmgBatch:
         return int(self.stamp_ns.shape[0])
 
 
-class Direction(str, Enum):
+class Direction(StrEnum):
     """How the demonstrator passes the obstacle (the paper's strategy t3)."""
 
     LEFT = "left"
@@ -154,7 +154,7 @@ class TrialLabel:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, str]) -> "TrialLabel":
+    def from_dict(cls, d: dict[str, str]) -> TrialLabel:
         d = dict(d)
         kind = d.pop("kind", "reactive" if "direction" in d else "ordinary")
         distance = d.pop("distance", None)
@@ -165,7 +165,7 @@ class TrialLabel:
                    extra={str(k): str(v) for k, v in d.items()})
 
     @classmethod
-    def parse(cls, text: str) -> "TrialLabel":
+    def parse(cls, text: str) -> TrialLabel:
         """Parse ``"distance=long,height=tall,direction=left"`` or ``"ordinary"``."""
         text = text.strip()
         if text in ("", "ordinary", "kind=ordinary"):

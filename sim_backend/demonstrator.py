@@ -711,7 +711,7 @@ def synthesize(config: DemoConfig = DemoConfig(), trials_per_condition: int = 5,
     labels = condition_labels()
     per_condition = np.random.SeedSequence(seed).spawn(len(labels))
     trials: list[Trial] = []
-    for c, (label, cond_seq) in enumerate(zip(labels, per_condition)):
+    for c, (label, cond_seq) in enumerate(zip(labels, per_condition, strict=True)):
         obstacle = obstacle_for(label, config)
         for k, trial_seq in enumerate(cond_seq.spawn(trials_per_condition)):
             trial_id = f"{label.key.replace('/', '-')}-{k:03d}"

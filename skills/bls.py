@@ -180,8 +180,8 @@ def activate(z: ArrayLike, activation: str = "sigmoid") -> FloatArray:
     ``[2.3e-16, 1 - 2.2e-16]`` (strictly inside ``(0, 1)``).
     ``"softplus"``: ``log(1 + exp(z))`` (``= logaddexp(0, z)``), with ``z`` clipped
     below at ``-36`` and ``softplus(z) = z`` above 36 (exact to rounding), values
-    ``>= 2.3e-16``; no floating-point flag is raised for any finite ``z``. Raises ValueError for another name or a
-    non-finite ``z``.
+    ``>= 2.3e-16``; no floating-point flag is raised for any finite ``z``.
+    Raises ValueError for another name or a non-finite ``z``.
     """
     act = _check_activation(activation)
     zz = np.asarray(z, dtype=np.float64)

@@ -47,7 +47,7 @@ Decisions (skills.md §1):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, expm
@@ -367,7 +367,8 @@ class DMP:
         return A
 
     # -- fitting --------------------------------------------------------------
-    def forcing_targets(self, t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, TaskFrame]:
+    def forcing_targets(self, t_s: np.ndarray, x: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, float, TaskFrame]:
         """Eq. (21): A f_target on the demonstration's samples, in the task frame.
 
         Returns (t_norm (T,), Af_target (T, d), tau_s, frame). Af is the forcing
@@ -386,7 +387,7 @@ class DMP:
         t_norm = (t_s - t_s[0]) / tau
         return t_norm, Af, tau, fr
 
-    def fit(self, t_s: np.ndarray, x: np.ndarray) -> "DMP":
+    def fit(self, t_s: np.ndarray, x: np.ndarray) -> DMP:
         """Fit to one demonstration: ``t_s`` (T,) strictly increasing, ``x`` (T, d).
 
         Returns self. Raises ValueError for bad shapes, non-finite or
@@ -394,7 +395,7 @@ class DMP:
         """
         return self.fit_many([(t_s, x)])
 
-    def fit_many(self, demos: Sequence[tuple[np.ndarray, np.ndarray]]) -> "DMP":
+    def fit_many(self, demos: Sequence[tuple[np.ndarray, np.ndarray]]) -> DMP:
         """Fit several demonstrations of one skill together (each normalised to
         its own duration; the DMP's nominal duration and start/goal are the
         first demonstration's). Returns self."""
@@ -528,7 +529,7 @@ class DMP:
 
     def stepper(self, start=None, goal=None, duration_s=None, dt_s=None,
                 extra_forcing: np.ndarray | None = None,
-                n_steps: int | None = None) -> "DMPStepper":
+                n_steps: int | None = None) -> DMPStepper:
         """An online integrator of the same rollout (see :class:`DMPStepper`)."""
         u, fr, tau, dt = self.forcing_table(start, goal, duration_s, dt_s, n_steps)
         if extra_forcing is not None:

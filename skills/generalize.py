@@ -239,7 +239,8 @@ def generalize(
     return Generalized(r.t_s[:n], r.x[:n], r.xd[:n], r.xdd[:n], rk.x[:, 0], ro.x[:n],
                        rk_ord.x[:, 0], w, info.fallback, gain, clear,
                        float(np.linalg.norm(r.x[n - 1] - goal)), start, goal, tau, dt_s, notes,
-                       extra[:n].copy(), dF[:n, 3:4].copy(), dict(zip(INPUT_NAMES, map(float, x_in))))
+                       extra[:n].copy(), dF[:n, 3:4].copy(),
+                       dict(zip(INPUT_NAMES, map(float, x_in), strict=True)))
 
 
 def _reaction_on_task(skill: Skill, theta: np.ndarray, length_m: float, t_obs: float,

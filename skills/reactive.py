@@ -53,7 +53,7 @@ below ``tol_m``, stops improving (less than ``min_gain`` over three groups) or
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -167,7 +167,7 @@ class ReactiveBasis:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ReactiveBasis":
+    def from_dict(cls, d: dict) -> ReactiveBasis:
         groups = [EnhancementGroup.from_dict(g) for g in d["groups"]]
         return cls(float(d["sigma_lo"]), float(d["sigma_hi"]), int(d["n_kernels"]),
                    str(d["normalise"]), float(d["gate_frac"]), float(d["overlap"]),

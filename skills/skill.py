@@ -17,7 +17,7 @@ Generalisation lives in :mod:`reflexd.skills.generalize`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

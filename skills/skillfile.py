@@ -169,7 +169,7 @@ class _Reader:
             a = np.array(v, dtype=float)
         except (TypeError, ValueError):
             raise self.fail(name, "expected a numeric array") from None
-        if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape, strict=True)):
             want = "(" + ", ".join("n" if s is None else str(s) for s in shape) + ")"
             raise self.fail(name, f"expected shape {want}, got {a.shape}")
         if not np.all(np.isfinite(a)):

@@ -64,9 +64,9 @@ def test_same_seed_is_identical_and_another_seed_differs() -> None:
     b = dm.synthesize(trials_per_condition=1, seed=7)
     c = dm.synthesize(trials_per_condition=1, seed=8)
     assert len(a) == len(b) == len(c) == 13
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=True):
         _assert_trials_equal(x, y)
-    for x, z in zip(a, c):
+    for x, z in zip(a, c, strict=True):
         assert not np.array_equal(x.p_board_tool_m[:100], z.p_board_tool_m[:100])
         n = min(x.emg.shape[0], z.emg.shape[0])
         assert not np.array_equal(x.emg[:n], z.emg[:n])
