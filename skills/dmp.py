@@ -50,7 +50,7 @@ from dataclasses import dataclass
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, expm
+from scipy.linalg import expm
 from scipy.ndimage import correlate1d
 from scipy.signal import lfilter, savgol_coeffs
 
@@ -111,12 +111,14 @@ def task_frame(start: np.ndarray, goal: np.ndarray) -> TaskFrame:
     if d == 2:
         R = np.array([[ex[0], -ex[1]], [ex[1], ex[0]]])
         return TaskFrame(start.copy(), R, length)
-    up = np.array([0.0, 0.0, 1.0])
-    ey = np.cross(up, ex)
-    if np.linalg.norm(ey) < 1e-9:  # vertical task: take y' from the board's y axis
-        ey = np.array([0.0, 1.0, 0.0]) - ex * ex[1]
-    ey /= np.linalg.norm(ey)
-    ez = np.cross(ex, ey)
+    a, b, c = float(ex[0]), float(ex[1]), float(ex[2])
+    n = (a * a + b * b) ** 0.5  # |z x ex|; scalar algebra: np.cross costs 20 us a call
+    if n < 1e-9:  # vertical task: take y' from the board's y axis
+        ey = np.array([0.0, 1.0, 0.0]) - ex * b
+        ey /= np.linalg.norm(ey)
+    else:
+        ey = np.array([-b / n, a / n, 0.0])
+    ez = np.array([b * ey[2] - c * ey[1], c * ey[0] - a * ey[2], a * ey[1] - b * ey[0]])
     return TaskFrame(start.copy(), np.column_stack([ex, ey, ez]), length)
 
 
@@ -311,16 +313,16 @@ class DMP:
         neighbouring centres the nearest kernel is >= overlap**(1/4) of its peak,
         so the normaliser never underflows, and beyond the last centre the
         normalised basis is flat anyway (the factor s still goes to 0).
-        Kernels below exp(-37) are flushed to zero so subnormal numbers (100x
-        slower arithmetic) stay out of exp and of the Gram matrix.
+        Kernels are floored at exp(-37) (1e-16 of the nearest one) so subnormal
+        numbers (100x slower arithmetic) stay out of exp and of the Gram matrix.
         """
         s = np.asarray(s, dtype=float)
         sc = np.clip(s, self.centres[-1], self.centres[0])[:, None]
-        arg = sc - self.centres
-        np.square(arg, out=arg)
-        arg *= self._neg_widths
-        phi = np.zeros_like(arg)
-        np.exp(arg, out=phi, where=arg > -37.0)
+        phi = sc - self.centres
+        np.square(phi, out=phi)
+        phi *= self._neg_widths
+        np.maximum(phi, -37.0, out=phi)
+        np.exp(phi, out=phi)
         norm = phi.sum(axis=1)
         np.divide(s, norm, out=norm)
         phi *= norm[:, None]
@@ -425,10 +427,11 @@ class DMP:
         Y = np.vstack(rows_Y) if len(rows_Y) > 1 else rows_Y[0]
         G = B.T @ B
         G[np.diag_indices_from(G)] += self.ridge * float(np.trace(G)) / G.shape[0]
-        # C order, as a loaded skill file has it: the same array layout gives the
-        # same BLAS summation order, so a saved and reloaded skill replays bit for bit
-        self.weights = np.ascontiguousarray(
-            cho_solve(cho_factor(G, lower=True, check_finite=False), B.T @ Y, check_finite=False))
+        # G is symmetric positive definite (ridge > 0); numpy's solve has a
+        # fraction of scipy's call overhead at this size. C order, as a loaded
+        # skill file has it: the same array layout gives the same BLAS summation
+        # order, so a saved and reloaded skill replays bit for bit.
+        self.weights = np.ascontiguousarray(np.linalg.solve(G, B.T @ Y))
         return self
 
     # -- rollout --------------------------------------------------------------
@@ -616,11 +619,12 @@ def _check_demo(t_s, x) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"x must have shape (T, d) with T = {t_s.shape[0]}, got {x.shape}")
     if t_s.shape[0] < 5:
         raise ValueError(f"a demonstration needs at least 5 samples, got {t_s.shape[0]}")
-    if not (np.all(np.isfinite(t_s)) and np.all(np.isfinite(x))):
+    if not (np.isfinite(t_s).all() and np.isfinite(x).all()):
         raise ValueError("demonstration contains NaN or inf")
     dt = np.diff(t_s)
-    if np.any(dt <= 0):
+    lo, hi = dt.min(), dt.max()
+    if lo <= 0:
         raise ValueError("t_s must be strictly increasing")
-    if not np.allclose(dt, dt[0], rtol=1e-6, atol=0):
+    if hi - lo > 1e-6 * hi:
         raise ValueError("t_s must be evenly sampled (resample the demonstration first)")
     return t_s, x

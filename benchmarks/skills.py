@@ -1,0 +1,456 @@
+"""Skills benchmark: reflexd.skills against peer libraries, side by side in one run.
+
+Run it as::
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/skills.py [--quick] [--json PATH]
+
+It prints one Markdown table ``metric | reflexd | peer | peer_value | ratio``
+(times in microseconds, errors in mm; ``ratio = peer_value / reflexd``, so a
+ratio above 1 means reflexd is faster or more accurate), a few footnotes and
+one line describing the machine and settings.
+
+What is measured:
+
+* **DMP** on one 3-D demonstration: 1000 samples over 2 s of a minimum-jerk
+  reach (0.02, 0.03, 0) -> (0.20, 0.09, 0) m with a 2 cm lateral bow and a
+  3 cm vertical lift, plus 0.02 mm of seeded Gaussian noise; 50 kernels.
+  reflexd's :class:`reflexd.skills.dmp.DMP` against movement_primitives'
+  ``DMP`` (execution_time 2 s, dt 2 ms): fitting (a fresh object each time, as
+  a user would), a whole rollout, one online step, and the RMSE of each
+  library's default rollout against the demonstration.
+* **Fuzzy** blending of the paper's 12 rules against simpful, **incremental
+  broad learning** against a batch re-solve and the **EMG** filter against
+  scipy's ``sosfilt``: the functions of ``bench_fuzzy_emg.py`` and
+  ``bench_bls.py`` beside this file.
+* **Generalisation**: one call of :func:`reflexd.skills.generalize.generalize` on
+  the paper scenario, for a skill learned once from the synthetic
+  demonstrator.
+
+Timing: ``time.perf_counter_ns`` around loops of many calls, after a warm-up;
+the median over at least 7 repeats of the time per call. BLAS runs on one
+thread (set below, before numpy is imported). ``--quick`` runs fewer calls;
+``--json PATH`` also writes the raw numbers.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["OPENBLAS_NUM_THREADS"] = "1"
+os.environ["OMP_NUM_THREADS"] = "1"
+os.environ["MKL_NUM_THREADS"] = "1"
+
+import argparse
+import contextlib
+import ctypes
+import json
+import platform
+import statistics
+import sys
+import time
+import types
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_bls  # from the benchmarks folder, put on sys.path above
+import bench_fuzzy_emg
+from reflexd.daemon.learn import learn_from_trials
+from reflexd.sim_backend.demonstrator import synthesize
+from reflexd.skills.dmp import DMP
+
+from reflexd.skills.generalize import generalize
+
+N_SAMPLES = 1000
+DURATION_S = 2.0
+N_BASIS = 50
+PEER_DT_S = 0.002
+NOISE_M = 2e-5
+MIN_REPEATS = 7
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Calls per timed loop and repeats; ``quick`` shrinks the loops."""
+
+    quick: bool
+    repeats: int
+    fit_calls: int
+    peer_fit_calls: int
+    rollout_calls: int
+    peer_rollout_calls: int
+    steps: int
+    peer_steps: int
+    generalize_calls: int
+    bls_repeats: int
+
+    @classmethod
+    def make(cls, quick: bool) -> Settings:
+        if quick:
+            return cls(True, MIN_REPEATS, 10, 4, 40, 1, 2000, 1000, 2, MIN_REPEATS)
+        return cls(False, 15, 30, 10, 100, 3, 5000, 1000, 4, 15)
+
+
+@dataclass(frozen=True)
+class Row:
+    """One table row; ``None`` prints as ``-``."""
+
+    metric: str
+    reflexd: float
+    peer: str
+    peer_value: float | None
+    ratio: float | None
+    fmt: str = "time"
+
+
+# -- timing -------------------------------------------------------------------
+def median_us_per_call(loop: Callable[[int], None], calls: int, repeats: int) -> float:
+    """Median over ``repeats`` of the time per call of ``loop(calls)``, us.
+
+    ``loop(n)`` makes ``n`` calls; one warm-up loop of ``calls`` runs first.
+    """
+    loop(calls)
+    per_call = []
+    for _ in range(max(repeats, MIN_REPEATS)):
+        t0 = time.perf_counter_ns()
+        loop(calls)
+        per_call.append((time.perf_counter_ns() - t0) / calls)
+    return statistics.median(per_call) / 1e3
+
+
+def ratio(peer: float | None, ours: float) -> float | None:
+    return None if peer is None or ours == 0 else peer / ours
+
+
+# -- DMP ----------------------------------------------------------------------
+def demonstration(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The 3-D demonstration: times (T,) and positions (T, 3), m."""
+    t_s = np.linspace(0.0, DURATION_S, N_SAMPLES)
+    u = t_s / DURATION_S
+    s = u**3 * (10.0 + u * (-15.0 + 6.0 * u))  # minimum-jerk phase 0 -> 1
+    start = np.array([0.02, 0.03, 0.0])
+    goal = np.array([0.20, 0.09, 0.0])
+    along = goal - start
+    left = np.array([-along[1], along[0], 0.0]) / np.linalg.norm(along)
+    bump = np.sin(np.pi * s)
+    x = (start + s[:, None] * along + 0.02 * bump[:, None] * left
+         + 0.03 * (bump**2)[:, None] * np.array([0.0, 0.0, 1.0]))
+    x += np.random.default_rng(seed).normal(0.0, NOISE_M, x.shape)
+    return t_s, x
+
+
+def peer_dmp_class() -> tuple[type, str | None]:
+    """movement_primitives' ``DMP`` and a note if it needed the fallback import.
+
+    ``movement_primitives.dmp/__init__`` also imports the Cartesian DMPs, which
+    need pytransform3d; without it the plain ``DMP`` is loaded from
+    ``movement_primitives.dmp._dmp`` directly (the same class).
+    """
+    try:
+        from movement_primitives.dmp import DMP as PeerDMP
+        return PeerDMP, None
+    except ModuleNotFoundError as exc:
+        if exc.name != "pytransform3d":
+            raise
+    import movement_primitives
+
+    pkg = types.ModuleType("movement_primitives.dmp")
+    pkg.__path__ = [str(Path(movement_primitives.__file__).parent / "dmp")]
+    sys.modules["movement_primitives.dmp"] = pkg
+    from movement_primitives.dmp._dmp import DMP as PeerDMP
+    return PeerDMP, ("pytransform3d is not installed, so `movement_primitives.dmp` does not "
+                     "import; its `DMP` was loaded from `movement_primitives.dmp._dmp` (same class)")
+
+
+def rmse_mm(a: np.ndarray, b: np.ndarray) -> float:
+    """sqrt(mean_k |a_k - b_k|^2) over samples of 3-D points, in mm."""
+    return 1e3 * float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))))
+
+
+def bench_dmp(cfg: Settings) -> dict:
+    """Fit, rollout, online step and reproduction RMSE of both DMPs."""
+    PeerDMP, import_note = peer_dmp_class()
+    from movement_primitives.dmp._dmp import DEFAULT_DMP_STEP_FUNCTION
+
+    t_s, x = demonstration()
+
+    def peer_new():
+        return PeerDMP(n_dims=3, execution_time=DURATION_S, dt=PEER_DT_S,
+                       n_weights_per_dim=N_BASIS)
+
+    def fit_ours(n: int) -> None:
+        for _ in range(n):
+            DMP(n_basis=N_BASIS).fit(t_s, x)
+
+    def fit_peer(n: int) -> None:
+        for _ in range(n):
+            peer_new().imitate(t_s, x)
+
+    def new_peer(n: int) -> None:
+        for _ in range(n):
+            peer_new()
+
+    ours = DMP(n_basis=N_BASIS).fit(t_s, x)
+    peer = peer_new()
+    peer.imitate(t_s, x)
+    peer.configure(start_y=x[0].copy(), goal_y=x[-1].copy())
+
+    def rollout_ours(n: int) -> None:
+        for _ in range(n):
+            ours.rollout()
+
+    def rollout_cold(n: int) -> None:  # first rollout of a just-fitted DMP (basis not cached)
+        for _ in range(n):
+            DMP(n_basis=N_BASIS).fit(t_s, x).rollout()
+
+    def rollout_peer(n: int) -> None:
+        for _ in range(n):
+            peer.open_loop()
+
+    stepper = ours.stepper()
+    peer_episode = int(round(DURATION_S / PEER_DT_S))
+
+    def step_ours(n: int) -> None:
+        step = stepper.step
+        left = n
+        while left:
+            stepper.reset()
+            m = min(left, stepper.n_steps)
+            for _ in range(m):
+                step()
+            left -= m
+
+    def step_peer(n: int) -> None:
+        step = peer.step
+        left = n
+        while left:
+            peer.reset()
+            y, yd = peer.current_y.copy(), peer.current_yd.copy()
+            m = min(left, peer_episode)
+            for _ in range(m):
+                y, yd = step(y, yd)
+            left -= m
+
+    r = cfg.repeats
+    fit_us = median_us_per_call(fit_ours, cfg.fit_calls, r)
+    peer_fit_us = median_us_per_call(fit_peer, cfg.peer_fit_calls, r)
+    peer_ctor_us = median_us_per_call(new_peer, cfg.fit_calls, r)
+    rollout_us = median_us_per_call(rollout_ours, cfg.rollout_calls, r)
+    fit_and_rollout_us = median_us_per_call(rollout_cold, cfg.fit_calls, r)
+    peer_rollout_us = median_us_per_call(rollout_peer, cfg.peer_rollout_calls, r)
+    step_us = median_us_per_call(step_ours, cfg.steps, r)
+    peer_step_us = median_us_per_call(step_peer, cfg.peer_steps, r)
+
+    ro = ours.rollout()
+    if ro.x.shape != x.shape or not np.allclose(ro.t_s, t_s, rtol=0, atol=1e-9):
+        raise AssertionError("reflexd's default rollout is not on the demonstration's times")
+    T_peer, Y_peer = peer.open_loop()
+    Y_on_demo = np.column_stack([np.interp(t_s, T_peer, Y_peer[:, k]) for k in range(3)])
+    return {
+        "fit_us": fit_us,
+        "peer_fit_us": peer_fit_us,
+        "peer_constructor_us": peer_ctor_us,
+        "rollout_us": rollout_us,
+        "fit_then_first_rollout_us": fit_and_rollout_us,
+        "peer_rollout_us": peer_rollout_us,
+        "rollout_samples": int(ro.x.shape[0]),
+        "peer_rollout_samples": int(Y_peer.shape[0]),
+        "step_us": step_us,
+        "peer_step_us": peer_step_us,
+        "rmse_mm": rmse_mm(ro.x, x),
+        "peer_rmse_mm": rmse_mm(Y_on_demo, x),
+        "peer_step_function": DEFAULT_DMP_STEP_FUNCTION,
+        "peer_import_note": import_note,
+    }
+
+
+# -- generalisation -----------------------------------------------------------
+def bench_generalize(cfg: Settings) -> dict:
+    """Median time of one ``generalize`` on the paper scenario (learning not timed)."""
+    skill = learn_from_trials(synthesize(trials_per_condition=3, seed=0))
+    task = ([0.04, 0.06, 0.0], [0.18, 0.04, 0.0], [0.10, 0.05, 0.04], 0.9)
+
+    def loop(n: int) -> None:
+        for _ in range(n):
+            generalize(skill, *task)
+
+    return {"generalize_us": median_us_per_call(loop, cfg.generalize_calls, cfg.repeats)}
+
+
+# -- table --------------------------------------------------------------------
+def dmp_rows(d: dict) -> list[Row]:
+    return [
+        Row("dmp fit (us)", d["fit_us"], "movement_primitives", d["peer_fit_us"],
+            ratio(d["peer_fit_us"], d["fit_us"])),
+        Row("dmp rollout 1000 steps (us)", d["rollout_us"], "movement_primitives",
+            d["peer_rollout_us"], ratio(d["peer_rollout_us"], d["rollout_us"])),
+        Row("dmp online step (us)", d["step_us"], "movement_primitives", d["peer_step_us"],
+            ratio(d["peer_step_us"], d["step_us"])),
+        Row("dmp reproduction rmse (mm)", d["rmse_mm"], "movement_primitives",
+            d["peer_rmse_mm"], ratio(d["peer_rmse_mm"], d["rmse_mm"]), "mm"),
+    ]
+
+
+def other_rows(fuzzy: dict, bls: list[dict], emg: dict, gen: dict) -> list[Row]:
+    rows = [
+        Row("fuzzy blend 12 rules (us)", fuzzy["reflexd_us"], "simpful", fuzzy["simpful_us"],
+            ratio(fuzzy["simpful_us"], fuzzy["reflexd_us"])),
+        Row("fuzzy max abs diff", fuzzy["max_abs_diff"], "simpful", None, None, "diff"),
+    ]
+    for case in bls:
+        name = case["case"]
+        rows.append(Row(f"add 1 group, {name} (us)", case["incremental_us"], "batch re-solve",
+                        case["batch_us"], ratio(case["batch_us"], case["incremental_us"])))
+        rows.append(Row(f"add 1 group, {name} max rel diff", case["max_rel_diff"],
+                        "batch re-solve", None, None, "diff"))
+    rows.append(Row("emg online per sample (us)", emg["reflexd_us_per_sample"],
+                    "scipy sosfilt (zi)", emg["peer_us_per_sample"],
+                    ratio(emg["peer_us_per_sample"], emg["reflexd_us_per_sample"])))
+    rows.append(Row("generalize paper scenario (us)", gen["generalize_us"], "-", None, None))
+    return rows
+
+
+def fmt_value(v: float | None, kind: str) -> str:
+    if v is None:
+        return "-"
+    if kind == "diff":
+        return f"{v:.2e}"
+    if kind == "mm":
+        return f"{v:.4f}"
+    return f"{v:.2f}" if v < 100 else f"{v:.0f}"
+
+
+def markdown_table(rows: list[Row]) -> str:
+    lines = ["| metric | reflexd | peer | peer_value | ratio |",
+             "| --- | ---: | --- | ---: | ---: |"]
+    for r in rows:
+        rat = "-" if r.ratio is None else f"{r.ratio:.2f}"
+        lines.append(f"| {r.metric} | {fmt_value(r.reflexd, r.fmt)} | {r.peer} | "
+                     f"{fmt_value(r.peer_value, r.fmt)} | {rat} |")
+    return "\n".join(lines)
+
+
+def footnotes(d: dict) -> list[str]:
+    notes = [
+        f"movement_primitives DMP: a fresh object per fit, as for reflexd (its constructor "
+        f"costs {d['peer_constructor_us']:.0f} us of the fit time, so it is not hoisted); "
+        f"integration `{d['peer_step_function']}` at dt = {PEER_DT_S * 1e3:g} ms "
+        f"({d['peer_rollout_samples']} samples, interpolated onto the demonstration's "
+        f"{d['rollout_samples']} times for the RMSE). Both `step` loops reset once per 2 s "
+        f"episode of about 1000 steps.",
+        f"reflexd DMP: rollout and step on a fitted DMP (forcing basis cached); fit + first "
+        f"rollout of a fresh DMP takes {d['fit_then_first_rollout_us']:.0f} us. RMSE is the "
+        f"3-D Euclidean error over all samples against the noisy demonstration (noise floor "
+        f"{NOISE_M * 1e3 * 3 ** 0.5:.3f} mm).",
+    ]
+    if d["peer_import_note"]:
+        notes.append(d["peer_import_note"] + ".")
+    return notes
+
+
+# -- machine ------------------------------------------------------------------
+def _openblas() -> tuple[int | None, str | None]:
+    """(threads, core name) reported by the OpenBLAS that numpy loaded, if any.
+
+    scipy may load its own OpenBLAS too; numpy's (under ``numpy.libs``) is preferred.
+    """
+    paths: list[str] = []
+    with contextlib.suppress(OSError), open("/proc/self/maps") as maps:
+        for line in maps:
+            path = line.split()[-1]
+            if "openblas" in path.lower() and ".so" in path and path not in paths:
+                paths.append(path)
+    if not paths:
+        return None, None
+    paths.sort(key=lambda p: "numpy" not in p)
+    lib = ctypes.CDLL(paths[0])
+
+    def call(names: tuple[str, ...], restype):
+        for name in names:
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn.restype = restype
+                return fn()
+        return None
+
+    threads = call(("scipy_openblas_get_num_threads64_", "scipy_openblas_get_num_threads",
+                    "openblas_get_num_threads64_", "openblas_get_num_threads"), ctypes.c_int)
+    core = call(("scipy_openblas_get_corename64_", "scipy_openblas_get_corename",
+                 "openblas_get_corename64_", "openblas_get_corename"), ctypes.c_char_p)
+    return threads, core.decode() if core else None
+
+
+def _cpu_model() -> str:
+    with contextlib.suppress(OSError), open("/proc/cpuinfo") as f:
+        for line in f:
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or "unknown"
+
+
+def machine_info(cfg: Settings) -> dict:
+    threads, core = _openblas()
+    blas = "unknown"
+    with contextlib.suppress(Exception):
+        dep = np.show_config(mode="dicts")["Build Dependencies"]["blas"]
+        blas = f"{dep['name']} {dep['version']}"
+    return {
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "blas": blas,
+        "blas_threads": threads,
+        "blas_core": core,
+        "cpu": _cpu_model(),
+        "logical_cpus": os.cpu_count(),
+        "mode": "quick" if cfg.quick else "full",
+        "repeats": cfg.repeats,
+        "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE"),
+    }
+
+
+def machine_line(m: dict) -> str:
+    threads = m["blas_threads"] if m["blas_threads"] is not None else os.environ["OPENBLAS_NUM_THREADS"]
+    core = f", core {m['blas_core']}" if m["blas_core"] else ""
+    return (f"numpy {m['numpy']} ({m['blas']}{core}), BLAS threads {threads}, "
+            f"CPU {m['cpu']} x{m['logical_cpus']}, Python {m['python']}, "
+            f"{m['mode']} run, median of {m['repeats']} repeats")
+
+
+# -- main ---------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="fewer calls per timed loop")
+    ap.add_argument("--json", metavar="PATH", type=Path, help="also write the raw numbers here")
+    args = ap.parse_args(argv)
+    cfg = Settings.make(args.quick)
+
+    dmp = bench_dmp(cfg)
+    with contextlib.redirect_stdout(sys.stderr):  # keep stdout to the table
+        fuzzy = bench_fuzzy_emg.bench_fuzzy()
+        emg = bench_fuzzy_emg.bench_emg()
+        bls = bench_bls.bench_bls(repeats=cfg.bls_repeats)
+        gen = bench_generalize(cfg)
+    rows = dmp_rows(dmp) + other_rows(fuzzy, bls, emg, gen)
+    machine = machine_info(cfg)
+
+    print(markdown_table(rows))
+    print()
+    for note in footnotes(dmp):
+        print(note)
+    print(machine_line(machine))
+    if machine["openblas_coretype"] is not None:
+        print(f"WARNING: OPENBLAS_CORETYPE={machine['openblas_coretype']} is set in the "
+              "environment; it can select a slower BLAS kernel (left as is).")
+
+    if args.json is not None:
+        raw = {"machine": machine, "dmp": dmp, "fuzzy": fuzzy, "bls": bls, "emg": emg,
+               "generalize": gen, "rows": [asdict(r) for r in rows]}
+        args.json.write_text(json.dumps(raw, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
