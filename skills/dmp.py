@@ -50,9 +50,10 @@ from dataclasses import dataclass
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import expm
-from scipy.ndimage import correlate1d
-from scipy.signal import lfilter, savgol_coeffs
+
+from .frames import TaskFrame, task_frame
+from .smoothing import smooth_derivatives
+from .zoh import DMPStepper, ZohFilter
 
 __all__ = [
     "DMP",
@@ -74,166 +75,6 @@ class Rollout:
     x: np.ndarray
     xd: np.ndarray
     xdd: np.ndarray
-
-
-@dataclass(frozen=True)
-class TaskFrame:
-    """Frame of a task: ``origin`` (d,), rotation ``R`` (d, d) whose columns are the
-    task axes in the world frame, and path ``length``. World = origin + R @ task."""
-
-    origin: np.ndarray
-    R: np.ndarray
-    length: float
-
-    def to_task(self, x_world: np.ndarray) -> np.ndarray:
-        """(..., d) world points -> task-frame points."""
-        return (np.asarray(x_world) - self.origin) @ self.R
-
-    def to_world(self, x_task: np.ndarray) -> np.ndarray:
-        """(..., d) task-frame points -> world points."""
-        return np.asarray(x_task) @ self.R.T + self.origin
-
-
-def task_frame(start: np.ndarray, goal: np.ndarray) -> TaskFrame:
-    """Task frame of start -> goal (module docstring): x' along, z' up, y' = z' x x'.
-
-    For d = 2 the frame is x' along and y' rotated +90 degrees; for other d the
-    identity. ``start``/``goal`` of shape (d,).
-    """
-    start = np.asarray(start, dtype=float)
-    goal = np.asarray(goal, dtype=float)
-    d = start.shape[0]
-    delta = goal - start
-    length = float(np.linalg.norm(delta))
-    if length < 1e-12 or d not in (2, 3):
-        return TaskFrame(start.copy(), np.eye(d), length)
-    ex = delta / length
-    if d == 2:
-        R = np.array([[ex[0], -ex[1]], [ex[1], ex[0]]])
-        return TaskFrame(start.copy(), R, length)
-    a, b, c = float(ex[0]), float(ex[1]), float(ex[2])
-    n = (a * a + b * b) ** 0.5  # |z x ex|; scalar algebra: np.cross costs 20 us a call
-    if n < 1e-9:  # vertical task: take y' from the board's y axis
-        ey = np.array([0.0, 1.0, 0.0]) - ex * b
-        ey /= np.linalg.norm(ey)
-    else:
-        ey = np.array([-b / n, a / n, 0.0])
-    ez = np.array([b * ey[2] - c * ey[1], c * ey[0] - a * ey[2], a * ey[1] - b * ey[0]])
-    return TaskFrame(start.copy(), np.column_stack([ex, ey, ez]), length)
-
-
-def smooth_derivatives(x: np.ndarray, dt: float, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Savitzky-Golay (cubic) smoothed position, velocity and acceleration of
-    ``x`` (T, d) sampled every ``dt`` seconds; ``window`` odd number of samples.
-
-    Interior samples use the central filter; the first and last ``window // 2``
-    samples use the one-sided fits of the same polynomial (the 'interp' edge
-    mode of scipy's savgol_filter, done once with cached coefficients).
-    """
-    T = x.shape[0]
-    window = min(window, T if T % 2 else T - 1)
-    if window < 5:
-        raise ValueError(f"a demonstration needs at least 5 samples, got {T}")
-    half = window // 2
-    out = []
-    for deriv in (0, 1, 2):
-        c = _sg_coeffs(window, deriv) / dt**deriv
-        # correlate: y[k] = sum_j c[j] x[k - half + j]; edges replaced below
-        y = correlate1d(x, c, axis=0, mode="nearest")
-        edge = _sg_edge(window, deriv) / dt**deriv  # (half, window)
-        y[:half] = edge @ x[:window]
-        # the last samples: the same fit on the time-reversed tail
-        y[T - half:] = (edge[::-1] * _edge_sign(deriv)) @ x[T - window:][::-1]
-        out.append(y)
-    return out[0], out[1], out[2]
-
-
-_SG_CACHE: dict[tuple[int, int], np.ndarray] = {}
-_SG_EDGE_CACHE: dict[tuple[int, int], np.ndarray] = {}
-
-
-def _sg_coeffs(window: int, deriv: int) -> np.ndarray:
-    key = (window, deriv)
-    if key not in _SG_CACHE:
-        # use="dot" gives coefficients to apply as a correlation (y = c . window)
-        _SG_CACHE[key] = savgol_coeffs(window, 3, deriv=deriv, use="dot")
-    return _SG_CACHE[key]
-
-
-def _sg_edge(window: int, deriv: int) -> np.ndarray:
-    """(half, window) matrix giving the polynomial fit's value/derivative at the
-    first ``half`` samples from the first ``window`` samples."""
-    key = (window, deriv)
-    if key not in _SG_EDGE_CACHE:
-        half = window // 2
-        n = np.arange(window, dtype=float)
-        V = np.vander(n, 4, increasing=True)  # cubic fit
-        P = np.linalg.pinv(V)  # (4, window): polynomial coefficients
-        rows = []
-        for k in range(half):
-            if deriv == 0:
-                e = np.array([1.0, k, k**2, k**3])
-            elif deriv == 1:
-                e = np.array([0.0, 1.0, 2 * k, 3 * k**2])
-            else:
-                e = np.array([0.0, 0.0, 2.0, 6.0 * k])
-            rows.append(e @ P)
-        _SG_EDGE_CACHE[key] = np.array(rows)
-    return _SG_EDGE_CACHE[key]
-
-
-def _edge_sign(deriv: int) -> float:
-    # Mirroring time flips the sign of odd derivatives.
-    return -1.0 if deriv % 2 else 1.0
-
-
-class ZohFilter:
-    """Exact zero-order-hold discretisation of x'' = -K x - D x' + u at step h.
-
-    State z = (x, v); z[k+1] = Phi z[k] + Gam u[k]. Used by the batch rollout
-    (via lfilter) and the online stepper, and by :mod:`reactive` to turn a
-    forcing into the path deviation it causes.
-    """
-
-    def __init__(self, K: float, D: float, h: float) -> None:
-        if not (K > 0 and D >= 0 and h > 0):
-            raise ValueError(f"need K > 0, D >= 0, h > 0; got K={K}, D={D}, h={h}")
-        A = np.array([[0.0, 1.0], [-K, -D]])
-        M = np.zeros((3, 3))
-        M[:2, :2] = A * h
-        M[1, 2] = h
-        E = expm(M)
-        self.Phi = E[:2, :2]
-        self.Gam = E[:2, 2]
-        self.K, self.D, self.h = float(K), float(D), float(h)
-        p11, p12, p21, p22 = self.Phi.ravel()
-        g1, g2 = self.Gam
-        self.a = np.array([1.0, -(p11 + p22), p11 * p22 - p12 * p21])
-        self.bx = np.array([0.0, g1, p12 * g2 - p22 * g1])
-        self.bv = np.array([0.0, g2, p21 * g1 - p11 * g2])
-
-    def run(self, u: np.ndarray, x0: np.ndarray, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """States x[k], v[k] for k = 0..T-1 given u (T, d) and the initial state (d,)."""
-        T = u.shape[0]
-        p11, p12, p21, p22 = self.Phi.ravel()
-        x1 = p11 * x0 + p12 * v0 + self.Gam[0] * u[0]
-        v1 = p21 * x0 + p22 * v0 + self.Gam[1] * u[0]
-        # x[k] = -a1 x[k-1] - a2 x[k-2] + bx1 u[k-1] + bx2 u[k-2] for k >= 2;
-        # the first two samples enter as an initial impulse.
-        wx = np.zeros_like(u)
-        wv = np.zeros_like(u)
-        if T > 2:
-            wx[2:] = self.bx[1] * u[1:-1] + self.bx[2] * u[:-2]
-            wv[2:] = self.bv[1] * u[1:-1] + self.bv[2] * u[:-2]
-        a1 = self.a[1]
-        wx[0] = x0
-        wv[0] = v0
-        if T > 1:
-            wx[1] = x1 + a1 * x0
-            wv[1] = v1 + a1 * v0
-        x = lfilter([1.0], self.a, wx, axis=0)
-        v = lfilter([1.0], self.a, wv, axis=0)
-        return x, v
 
 
 _SCALINGS = ("task", "elementwise", "absolute")
@@ -540,69 +381,7 @@ class DMP:
                 raise ValueError(f"extra_forcing must have shape {u.shape}, got {extra_forcing.shape}")
             u = u + extra_forcing
         goal_t = fr.to_task(self.goal if goal is None else np.asarray(goal, dtype=float))
-        return DMPStepper(self, u, self.K * goal_t, fr, tau, dt)
-
-
-class DMPStepper:
-    """One DMP step per control tick, no allocation per step.
-
-    Built by :meth:`DMP.stepper`. ``step()`` returns a (3, d) view whose rows are
-    position, velocity (units/s) and acceleration (units/s^2) in the world frame
-    at the current tick, then advances one tick. Past the end of the forcing
-    table the forcing is zero (s ~ 0) and the system settles on the goal. The
-    returned array is overwritten by the next call: copy it to keep it.
-    ``reset()`` returns to the start.
-    """
-
-    def __init__(self, dmp: DMP, u: np.ndarray, u_hold: np.ndarray, fr: TaskFrame, tau: float,
-                 dt: float) -> None:
-        d = u.shape[1]
-        self.d = d
-        self.dt_s = dt
-        self.tau_s = tau
-        self.n_steps = u.shape[0]
-        zf = dmp.zoh(dt / tau)
-        # after the table the forcing is zero (s ~ 0): hold u = K g'
-        self._u = np.vstack([u, u_hold[None, :]])
-        # S = [x'; v; u] (3, d): task-frame state and the input of this tick
-        self._S = np.zeros((3, d))
-        self._Sx_v = self._S[0:2]
-        self._Su = self._S[2]
-        self._PG = np.column_stack([zf.Phi, zf.Gam])  # (2, 3): z+ = [Phi | Gam] [z; u]
-        self._P = np.array([
-            [1.0, 0.0, 0.0],
-            [0.0, 1.0 / tau, 0.0],
-            [-dmp.K / tau**2, -dmp.D / tau**2, 1.0 / tau**2],
-        ])
-        self._RT = np.ascontiguousarray(fr.R.T)
-        self._origin = fr.origin.copy()
-        self._z = np.zeros((2, d))
-        self._tmp = np.zeros((3, d))
-        self._out = np.zeros((3, d))
-        self._out_pos = self._out[0]
-        self.k = 0
-
-    def reset(self) -> None:
-        """Back to the start, at rest."""
-        self._S[0:2] = 0.0
-        self.k = 0
-
-    def step(self) -> np.ndarray:
-        """Reference at the current tick (3, d) and advance one tick."""
-        k = self.k if self.k < self.n_steps else self.n_steps
-        np.copyto(self._Su, self._u[k])
-        np.dot(self._P, self._S, out=self._tmp)
-        np.dot(self._tmp, self._RT, out=self._out)
-        self._out_pos += self._origin
-        np.dot(self._PG, self._S, out=self._z)
-        np.copyto(self._Sx_v, self._z)
-        self.k += 1
-        return self._out
-
-    @property
-    def done(self) -> bool:
-        """True once the forcing table is exhausted (t >= duration)."""
-        return self.k >= self.n_steps
+        return DMPStepper(self.zoh(dt / tau), u, self.K * goal_t, fr, tau, dt)
 
 
 def _uniform(t_norm: np.ndarray) -> bool:

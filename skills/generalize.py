@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dmp import DMPStepper
+from .zoh import DMPStepper
 from .skill import INPUT_NAMES, Skill, crossing_time
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",

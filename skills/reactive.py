@@ -58,7 +58,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .bls import EnhancementGroup, IncrementalRidge, make_group_from_seed, ridge_solve
-from .dmp import ZohFilter
+from .zoh import ZohFilter
 
 __all__ = [
     "ReactiveBasis",

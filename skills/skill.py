@@ -21,7 +21,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .dmp import DMP, smooth_derivatives
+from .dmp import DMP
+from .smoothing import smooth_derivatives
 from .fuzzy import RuleBase
 from .reactive import LearningCurvePoint, ReactiveBasis, fit_reactive
 

@@ -1,0 +1,124 @@
+"""The DMP transformation system discretised exactly (zero-order hold), and the
+online stepper that runs it one control tick at a time."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import expm
+from scipy.signal import lfilter
+
+from .frames import TaskFrame
+
+__all__ = ["ZohFilter", "DMPStepper"]
+
+
+class ZohFilter:
+    """Exact zero-order-hold discretisation of x'' = -K x - D x' + u at step h.
+
+    State z = (x, v); z[k+1] = Phi z[k] + Gam u[k]. Used by the batch rollout
+    (via lfilter) and the online stepper, and by :mod:`reactive` to turn a
+    forcing into the path deviation it causes.
+    """
+
+    def __init__(self, K: float, D: float, h: float) -> None:
+        if not (K > 0 and D >= 0 and h > 0):
+            raise ValueError(f"need K > 0, D >= 0, h > 0; got K={K}, D={D}, h={h}")
+        A = np.array([[0.0, 1.0], [-K, -D]])
+        M = np.zeros((3, 3))
+        M[:2, :2] = A * h
+        M[1, 2] = h
+        E = expm(M)
+        self.Phi = E[:2, :2]
+        self.Gam = E[:2, 2]
+        self.K, self.D, self.h = float(K), float(D), float(h)
+        p11, p12, p21, p22 = self.Phi.ravel()
+        g1, g2 = self.Gam
+        self.a = np.array([1.0, -(p11 + p22), p11 * p22 - p12 * p21])
+        self.bx = np.array([0.0, g1, p12 * g2 - p22 * g1])
+        self.bv = np.array([0.0, g2, p21 * g1 - p11 * g2])
+
+    def run(self, u: np.ndarray, x0: np.ndarray, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States x[k], v[k] for k = 0..T-1 given u (T, d) and the initial state (d,)."""
+        T = u.shape[0]
+        p11, p12, p21, p22 = self.Phi.ravel()
+        x1 = p11 * x0 + p12 * v0 + self.Gam[0] * u[0]
+        v1 = p21 * x0 + p22 * v0 + self.Gam[1] * u[0]
+        # x[k] = -a1 x[k-1] - a2 x[k-2] + bx1 u[k-1] + bx2 u[k-2] for k >= 2;
+        # the first two samples enter as an initial impulse.
+        wx = np.zeros_like(u)
+        wv = np.zeros_like(u)
+        if T > 2:
+            wx[2:] = self.bx[1] * u[1:-1] + self.bx[2] * u[:-2]
+            wv[2:] = self.bv[1] * u[1:-1] + self.bv[2] * u[:-2]
+        a1 = self.a[1]
+        wx[0] = x0
+        wv[0] = v0
+        if T > 1:
+            wx[1] = x1 + a1 * x0
+            wv[1] = v1 + a1 * v0
+        x = lfilter([1.0], self.a, wx, axis=0)
+        v = lfilter([1.0], self.a, wv, axis=0)
+        return x, v
+
+
+class DMPStepper:
+    """One DMP step per control tick, no allocation per step.
+
+    Built by :meth:`reflexd.skills.dmp.DMP.stepper` from the discretised system
+    ``zf`` (step dt/tau) and the forcing table ``u`` (T, d) in the task frame.
+    ``step()`` returns a (3, d) view whose rows are
+    position, velocity (units/s) and acceleration (units/s^2) in the world frame
+    at the current tick, then advances one tick. Past the end of the forcing
+    table the forcing is zero (s ~ 0) and the system settles on the goal. The
+    returned array is overwritten by the next call: copy it to keep it.
+    ``reset()`` returns to the start.
+    """
+
+    def __init__(self, zf: ZohFilter, u: np.ndarray, u_hold: np.ndarray, fr: TaskFrame,
+                 tau: float, dt: float) -> None:
+        d = u.shape[1]
+        self.d = d
+        self.dt_s = dt
+        self.tau_s = tau
+        self.n_steps = u.shape[0]
+        # after the table the forcing is zero (s ~ 0): hold u = K g'
+        self._u = np.vstack([u, u_hold[None, :]])
+        # S = [x'; v; u] (3, d): task-frame state and the input of this tick
+        self._S = np.zeros((3, d))
+        self._Sx_v = self._S[0:2]
+        self._Su = self._S[2]
+        self._PG = np.column_stack([zf.Phi, zf.Gam])  # (2, 3): z+ = [Phi | Gam] [z; u]
+        self._P = np.array([
+            [1.0, 0.0, 0.0],
+            [0.0, 1.0 / tau, 0.0],
+            [-zf.K / tau**2, -zf.D / tau**2, 1.0 / tau**2],
+        ])
+        self._RT = np.ascontiguousarray(fr.R.T)
+        self._origin = fr.origin.copy()
+        self._z = np.zeros((2, d))
+        self._tmp = np.zeros((3, d))
+        self._out = np.zeros((3, d))
+        self._out_pos = self._out[0]
+        self.k = 0
+
+    def reset(self) -> None:
+        """Back to the start, at rest."""
+        self._S[0:2] = 0.0
+        self.k = 0
+
+    def step(self) -> np.ndarray:
+        """Reference at the current tick (3, d) and advance one tick."""
+        k = self.k if self.k < self.n_steps else self.n_steps
+        np.copyto(self._Su, self._u[k])
+        np.dot(self._P, self._S, out=self._tmp)
+        np.dot(self._tmp, self._RT, out=self._out)
+        self._out_pos += self._origin
+        np.dot(self._PG, self._S, out=self._z)
+        np.copyto(self._Sx_v, self._z)
+        self.k += 1
+        return self._out
+
+    @property
+    def done(self) -> bool:
+        """True once the forcing table is exhausted (t >= duration)."""
+        return self.k >= self.n_steps
