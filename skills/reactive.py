@@ -58,6 +58,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .bls import EnhancementGroup, IncrementalRidge, make_group_from_seed, ridge_solve
+from .smoothing import smooth_derivatives
 from .zoh import ZohFilter
 
 __all__ = [
@@ -66,6 +67,7 @@ __all__ = [
     "ReactiveFit",
     "fit_reactive",
     "smoothstep",
+    "forcing_of_deviation",
 ]
 
 _NORMALISE = ("rbf", "paper")
@@ -75,6 +77,23 @@ def smoothstep(v: np.ndarray) -> np.ndarray:
     """Quintic C2 smoothstep on [0, 1] (0 below, 1 above)."""
     v = np.clip(v, 0.0, 1.0)
     return v * v * v * (v * (6.0 * v - 15.0) + 10.0)
+
+
+def forcing_of_deviation(dev: np.ndarray, h: float, K: float, D: float, window: int) -> np.ndarray:
+    """Eq. (23): the reactive forcing that makes the DMP deviate by ``dev``.
+
+    With Delta = x^N - x on a normalised-time grid of step ``h``,
+    Delta f = Delta'' + D Delta' + K Delta (Savitzky-Golay derivatives over
+    ``window`` samples). Subtracting eq. (21) from eq. (22) gives +D (v^N - v);
+    the paper prints -D, which would not reproduce the demonstration.
+
+    Args:
+        dev: (N, c) deviations; h: grid step (normalised time); K, D: the DMP's
+            spring and damping; window: odd number of samples.
+    Returns (N, c).
+    """
+    y, yd, ydd = smooth_derivatives(dev, h, window)
+    return ydd + D * yd + K * y
 
 
 @dataclass

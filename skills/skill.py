@@ -22,9 +22,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from .dmp import DMP
-from .smoothing import smooth_derivatives
 from .fuzzy import RuleBase
-from .reactive import LearningCurvePoint, ReactiveBasis, fit_reactive
+from .reactive import LearningCurvePoint, ReactiveBasis, fit_reactive, forcing_of_deviation
 
 __all__ = [
     "Demo",
@@ -190,8 +189,7 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
         stf = np.interp(p_ord, p_n, d.stiffness) - rk.x[:, 0]
         dev = np.column_stack([np.zeros(n), lat, ver, stf])
         w = max(5, int(round(dmp.sg_window_s / tau / h_d)) | 1)
-        y, yd, ydd = smooth_derivatives(dev, h_d, w)
-        dF = ydd + dmp.D * yd + dmp.K * y
+        dF = forcing_of_deviation(dev, h_d, dmp.K, dmp.D, w)
         dF[:, 0] = 0.0
         p_o = float(fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[0])
         t_obs = crossing_time(xo[:, 0], p_o, h_d)

@@ -139,3 +139,21 @@ def test_smoothstep_is_c2_and_clipped():
     assert s[0] == 0.0 and s[-1] == 1.0
     d2 = np.diff(s, 2)
     assert np.abs(d2).max() < 1e-5
+
+
+def test_eq23_damping_sign_reproduces_the_deviation():
+    """The target of eq. (23) with +D drives the DMP along the demonstrated
+    deviation; the printed -D does not."""
+    from reflexd.skills.reactive import forcing_of_deviation
+
+    K, D = 156.25, 25.0
+    zoh = ZohFilter(K, D, H)
+    t = np.arange(0.0, 0.6, H)
+    dev = 0.03 * smoothstep((t - 0.05) / 0.15) * smoothstep((0.55 - t) / 0.15)
+    F = forcing_of_deviation(dev[:, None], H, K, D, 31)
+    mid = lambda f: 0.5 * (f[:-1] + f[1:])  # noqa: E731 - held over each step, as the rollout does
+    x, _ = zoh.run(mid(F), np.zeros(1), np.zeros(1))
+    assert np.abs(x[:, 0] - dev[:-1]).max() < 1e-4  # 0.1 mm on a 30 mm detour
+    F_paper = F - 2 * D * np.gradient(dev, H)[:, None]  # the same target with -D
+    x_paper, _ = zoh.run(mid(F_paper), np.zeros(1), np.zeros(1))
+    assert np.abs(x_paper[:, 0] - dev[:-1]).max() > 3e-3
