@@ -76,10 +76,16 @@ def write_reference_csv(path: Path, g) -> Path:
 # commands
 
 
+def _check_trials(n: int) -> None:
+    if n < 1:
+        raise CliError(f"--trials: need at least 1 trial per condition, got {n}")
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from ..sim_backend.demonstrator import synthesize
     from .recordings import write_trial
 
+    _check_trials(args.trials)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
@@ -203,6 +209,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .learn import learn_from_trials
     from .recordings import read_trials, write_trial
 
+    _check_trials(args.trials)
     out = Path(args.out)
     rec_dir = out / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
@@ -256,7 +263,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="reflexd", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="reflexd",
+        description="Learn ordinary and reactive motor skills from demonstrations and "
+                    "generalise them to new tasks.")
     p.add_argument("--version", action="version", version=f"reflexd {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     sub = p.add_subparsers(dest="command", required=True)
@@ -284,8 +294,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
     s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
     s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
-    s.add_argument("--duration-s", type=float, default=None)
-    s.add_argument("--dt-s", type=float, default=0.001)
+    s.add_argument("--duration-s", type=float, default=None,
+                   help="movement duration, s (default: the demonstrated speed)")
+    s.add_argument("--dt-s", type=float, default=0.001, help="sample period, s (default 0.001)")
     s.add_argument("--extrapolate", action="store_true",
                    help="allow inputs outside the demonstrated range")
     s.add_argument("--out", required=True, help="reference CSV to write")
