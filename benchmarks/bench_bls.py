@@ -26,7 +26,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import time
 
 import numpy as np
-from reflexd.skills.bls import IncrementalRidge, make_group, ridge_solve
+from reflexd.skills.bls import make_group
+from reflexd.skills.ridge import IncrementalRidge, ridge_solve
 
 
 def _paper_scale_case(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

@@ -22,7 +22,8 @@ import time
 from collections.abc import Callable
 
 import numpy as np
-from reflexd.skills.emg import EmgCalibration, EmgStiffnessFilter
+from reflexd.skills.emg import EmgStiffnessFilter
+from reflexd.skills.emg_calibration import EmgCalibration
 from reflexd.skills.fuzzy import RuleBase
 from scipy import signal
 

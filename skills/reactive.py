@@ -57,7 +57,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .bls import EnhancementGroup, IncrementalRidge, make_group_from_seed, ridge_solve
+from .bls import EnhancementGroup, make_group_from_seed
+from .ridge import IncrementalRidge, ridge_solve
 from .smoothing import smooth_derivatives
 from .zoh import ZohFilter
 

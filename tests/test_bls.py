@@ -1,4 +1,4 @@
-"""Tests of reflexd.skills.bls: enhancement groups (eq. 13), ridge solvers, Greville (9)."""
+"""Tests of reflexd.skills.bls (enhancement groups, eq. 13), .ridge (ridge solvers), .greville (9)."""
 
 from __future__ import annotations
 
@@ -11,14 +11,12 @@ from hypothesis import strategies as st
 from reflexd.skills.bls import (
     ACTIVATIONS,
     EnhancementGroup,
-    IncrementalRidge,
-    NearlyDependentColumnsError,
     activate,
-    greville_add,
     make_group,
     make_group_from_seed,
-    ridge_solve,
 )
+from reflexd.skills.greville import greville_add
+from reflexd.skills.ridge import IncrementalRidge, NearlyDependentColumnsError, ridge_solve
 
 
 def rel_err(x: np.ndarray, ref: np.ndarray) -> float:

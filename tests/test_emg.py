@@ -10,15 +10,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from reflexd.skills.emg import (
-    N_CHANNELS,
-    EmgCalibration,
     EmgStiffnessFilter,
-    StiffnessMap,
     activation_offline,
     envelopes_offline,
     estimate_calibration,
     stiffness_offline,
 )
+from reflexd.skills.emg_calibration import N_CHANNELS, EmgCalibration, StiffnessMap
 
 FS_HZ = 200.0
 REST_AMP = 3.0

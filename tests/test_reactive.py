@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reflexd.skills.bls import ridge_solve
+from reflexd.skills.ridge import ridge_solve
 from reflexd.skills.dmp import ZohFilter
 from reflexd.skills.reactive import ReactiveBasis, fit_reactive, smoothstep
 
