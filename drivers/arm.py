@@ -1,0 +1,200 @@
+"""The arm interface: one small class every arm backend implements.
+
+Lifecycle: construct (no I/O) -> :meth:`Arm.open` -> :meth:`Arm.read` /
+:meth:`Arm.write` at the control rate -> :meth:`Arm.close` (safe to call twice;
+also on ``with`` exit). ``write`` checks every command at the boundary: a
+non-finite torque, a wrong shape or a torque above the limits makes the backend
+command zero torque and raises :class:`~reflexd.drivers.errors.CommandRejected`.
+
+Units are SI at this interface (rad, rad/s, N m); device units (the Touch's
+mN m) stay inside the backends. Joint angles follow the device's convention:
+joint 3 is the *absolute* lower-arm angle (elbow = q3 - q2).
+
+A simulated backend advances its physics by one period on every ``write`` (the
+command holds for one tick, as on the device), so it steps only when the
+control loop ticks it.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from .errors import CommandRejected, NotOpen
+from .types import ArmState
+
+__all__ = ["Arm", "ArmLimits", "ArmModel", "check_torque"]
+
+
+@dataclass(frozen=True)
+class ArmLimits:
+    """Limits of an arm, per joint (3,), device convention.
+
+    Attributes:
+        tau_max_nm: largest torque magnitude the actuators accept, N m.
+        qd_max_rad_s: largest safe joint speed, rad/s.
+        q_min_rad, q_max_rad: joint range, rad.
+    """
+
+    tau_max_nm: np.ndarray
+    qd_max_rad_s: np.ndarray
+    q_min_rad: np.ndarray
+    q_max_rad: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("tau_max_nm", "qd_max_rad_s", "q_min_rad", "q_max_rad"):
+            a = np.asarray(getattr(self, name), dtype=float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"ArmLimits.{name} must be 3 finite numbers, got {a!r}")
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+        if np.any(self.tau_max_nm <= 0) or np.any(self.qd_max_rad_s <= 0):
+            raise ValueError("ArmLimits: torque and speed limits must be > 0")
+        if np.any(self.q_min_rad >= self.q_max_rad):
+            raise ValueError("ArmLimits: q_min_rad must be below q_max_rad")
+
+
+class ArmModel(Protocol):
+    """Kinematics and rigid-body dynamics of an arm, device joint convention.
+
+    Every method takes (3,) arrays (SI) and returns new arrays unless an
+    ``out`` is given.
+    """
+
+    def fk(self, q_rad: np.ndarray) -> np.ndarray:
+        """Tool position in the board frame, m."""
+        ...
+
+    def ik(self, p_board_m: np.ndarray) -> np.ndarray:
+        """Joint angles reaching a board-frame point; ValueError if unreachable."""
+        ...
+
+    def jacobian(self, q_rad: np.ndarray) -> np.ndarray:
+        """(3, 3) d p_board / d q."""
+        ...
+
+    def mass_matrix(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """M(q) (3, 3), kg m^2."""
+        ...
+
+    def coriolis(self, q_rad: np.ndarray, qd_rad_s: np.ndarray,
+                 out: np.ndarray | None = None) -> np.ndarray:
+        """C(q, qd) (3, 3) with M_dot - 2 C skew-symmetric."""
+        ...
+
+    def gravity(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """G(q) (3,), N m."""
+        ...
+
+
+def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarray:
+    """The boundary check of :meth:`Arm.write`: shape (3,), finite, within limits.
+
+    Returns the command as a float64 array; raises CommandRejected naming what
+    is wrong.
+    """
+    tau = np.asarray(tau_nm, dtype=float)
+    if tau.shape != (3,):
+        raise CommandRejected(device, f"shape {tau.shape}, expected (3,)", tau.copy())
+    if not np.all(np.isfinite(tau)):
+        raise CommandRejected(device, "non-finite torque", tau.copy())
+    over = np.abs(tau) > limits.tau_max_nm * (1.0 + 1e-12)
+    if np.any(over):
+        j = int(np.argmax(over))
+        raise CommandRejected(
+            device, f"joint {j + 1} torque {tau[j]:.4g} N m above the limit "
+            f"{limits.tau_max_nm[j]:.4g} N m", tau.copy())
+    return tau
+
+
+class Arm(ABC):
+    """An arm backend (module docstring). Subclasses implement the ``_open``,
+    ``_close``, ``_read`` and ``_write`` hooks; the lifecycle and the command
+    check live here so every backend behaves the same."""
+
+    #: backend name in the registry
+    backend: str = "?"
+
+    def __init__(self) -> None:
+        self._open_flag = False
+
+    # -- interface -----------------------------------------------------------
+    @property
+    @abstractmethod
+    def limits(self) -> ArmLimits:
+        """The arm's limits."""
+
+    @property
+    @abstractmethod
+    def model(self) -> ArmModel:
+        """The arm's kinematics and dynamics."""
+
+    @property
+    @abstractmethod
+    def period_s(self) -> float:
+        """The servo period this arm runs at, s."""
+
+    @property
+    def is_open(self) -> bool:
+        return self._open_flag
+
+    @property
+    def name(self) -> str:
+        """Backend and instance, for messages."""
+        return f"arm/{self.backend}"
+
+    def open(self) -> None:
+        """Connect and power up; idempotent. Raises DeviceError subclasses."""
+        if not self._open_flag:
+            self._open()
+            self._open_flag = True
+
+    def close(self) -> None:
+        """Command zero torque and disconnect; safe to call twice."""
+        if self._open_flag:
+            self._open_flag = False
+            self._close()
+
+    def read(self) -> ArmState:
+        """The latest state. Raises NotOpen outside the lifecycle."""
+        if not self._open_flag:
+            raise NotOpen(self.name, "read() before open() or after close()")
+        return self._read()
+
+    def write(self, tau_nm: np.ndarray) -> None:
+        """Command joint torques (3,), N m, for the next period.
+
+        A non-finite or out-of-limit command is refused: the backend commands
+        zero torque, then CommandRejected is raised.
+        """
+        if not self._open_flag:
+            raise NotOpen(self.name, "write() before open() or after close()")
+        try:
+            tau = check_torque(self.name, tau_nm, self.limits)
+        except CommandRejected:
+            self._write(np.zeros(3))
+            raise
+        self._write(tau)
+
+    def __enter__(self) -> "Arm":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- backend hooks -------------------------------------------------------
+    @abstractmethod
+    def _open(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+    @abstractmethod
+    def _read(self) -> ArmState: ...
+
+    @abstractmethod
+    def _write(self, tau_nm: np.ndarray) -> None: ...

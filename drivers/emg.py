@@ -1,0 +1,100 @@
+"""The EMG interface: raw armband samples, polled without blocking.
+
+Lifecycle as for :class:`reflexd.drivers.arm.Arm`: construct (no I/O),
+``open()``, ``poll(now_ns)`` every control tick, ``close()`` (safe twice, also
+on ``with`` exit). ``poll`` returns the samples that arrived since the last call
+(often none: the armband delivers 2 samples a notification, in bursts per BLE
+connection interval) and never blocks. ``now_ns`` is the caller's clock, so
+simulated and replayed time drop in unchanged.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import NotOpen
+from .types import EMG_CHANNELS, EmgBatch
+
+__all__ = ["Emg", "EmgStatus", "empty_batch"]
+
+
+@dataclass(frozen=True)
+class EmgStatus:
+    """Link status of an EMG source.
+
+    Attributes:
+        connected: the stream is up.
+        battery_pct: battery level, or None when unknown.
+        lost_samples: samples known lost since open (from the sample clock).
+        received_samples: samples delivered since open.
+        last_sample_ns: stamp of the newest sample, or None before the first.
+    """
+
+    connected: bool
+    battery_pct: int | None
+    lost_samples: int
+    received_samples: int
+    last_sample_ns: int | None
+
+
+def empty_batch() -> EmgBatch:
+    """A batch with no samples."""
+    return EmgBatch(np.zeros(0, dtype=np.int64), np.zeros((0, EMG_CHANNELS), dtype=np.int8))
+
+
+class Emg(ABC):
+    """An EMG backend (module docstring)."""
+
+    backend: str = "?"
+
+    def __init__(self) -> None:
+        self._open_flag = False
+
+    @property
+    def is_open(self) -> bool:
+        return self._open_flag
+
+    @property
+    def name(self) -> str:
+        return f"emg/{self.backend}"
+
+    def open(self) -> None:
+        """Connect and start streaming; idempotent."""
+        if not self._open_flag:
+            self._open()
+            self._open_flag = True
+
+    def close(self) -> None:
+        """Stop streaming and disconnect; safe to call twice."""
+        if self._open_flag:
+            self._open_flag = False
+            self._close()
+
+    def poll(self, now_ns: int) -> EmgBatch:
+        """Samples that arrived up to ``now_ns`` and were not returned before."""
+        if not self._open_flag:
+            raise NotOpen(self.name, "poll() before open() or after close()")
+        return self._poll(int(now_ns))
+
+    @abstractmethod
+    def status(self) -> EmgStatus:
+        """Current link status."""
+
+    def __enter__(self) -> "Emg":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @abstractmethod
+    def _open(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+    @abstractmethod
+    def _poll(self, now_ns: int) -> EmgBatch: ...
