@@ -179,7 +179,7 @@ class Arm(ABC):
             raise
         self._write(tau)
 
-    def __enter__(self) -> "Arm":
+    def __enter__(self) -> Arm:
         self.open()
         return self
 

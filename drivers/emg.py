@@ -83,7 +83,7 @@ class Emg(ABC):
     def status(self) -> EmgStatus:
         """Current link status."""
 
-    def __enter__(self) -> "Emg":
+    def __enter__(self) -> Emg:
         self.open()
         return self
 
