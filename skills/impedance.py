@@ -1,0 +1,325 @@
+"""Time-delay-estimation adaptive impedance control — paper eqs. (1), (37)-(44),
+with the sign, switching and unit holes of skills.md §5 closed.
+
+Plant (eq. 1, device joint convention)::
+
+    M(q) qdd + C(q, qd) qd + G(q) + tau_e = tau,    tau_e = f(qd) - J^T F_e
+
+The lumped unknown tau_e (friction, contact, model error) is estimated from the
+previous tick (Hole 6: the sign consistent with eq. 1)::
+
+    tau_e_hat = tau(t-L) - M qdd(t-L) - C qd(t-L) - G(q(t-L))
+
+and the law is, with e = q_d - q, r = e_dot + k e::
+
+    tau = M (qdd_d + k e_dot) + C (qd_d + k e) + G + tau_e_hat + K_imp r
+
+which gives exactly eq. (42): M r_dot + (C + K_imp) r = tau_e - tau_e_hat.
+
+Decisions:
+
+* **The delayed signals.** tau(t-L) is the torque *applied* on the previous tick
+  (after the clamp: that is what acted on the plant). qdd(t-L) is the velocity
+  difference over the last tick, (qd(t) - qd(t-L)) / L: for a torque held
+  over the tick it is the mean acceleration that torque produced, so it pairs
+  with tau(t-L) and with M, C, G evaluated at the previous state (kept from the
+  previous tick, not recomputed). It is low-passed (first order,
+  ``accel_cutoff_hz``, default 150 Hz at 1 kHz) because differentiating an
+  encoder amplifies its noise by 1/L; the filter's lag is the price, set to zero
+  by ``accel_cutoff_hz=None``. The first tick has no history: tau_e_hat = 0.
+* **K_imp (Hole 7).** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
+  per joint, makes K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of
+  Gamma eps at r = 0 (chatter) and a division by zero. ``law="literal"`` keeps
+  it (with sign(0) = 0); the default ``law="boundary"`` replaces sign(r) with
+  sat(r / phi) over a boundary layer of width ``phi_rad_s``, continuous at 0.
+* **Units (Hole 8).** The paper's k_s = 10, eps = 1, Gamma = 100 have no units;
+  on a Touch-sized arm Gamma eps = 100 N m would saturate every tick. Defaults
+  are SI for the simulated Touch: k = 25 1/s, k_s = 0.05 N m s/rad,
+  Gamma eps = 0.004 N m, phi = 0.1 rad/s. The paper's numbers are reachable by
+  configuration (``ImpedanceGains(k_per_s=..., ks_nm_s_rad=10, gamma=100, eps_nm=1)``).
+* **Clamp.** The output is clamped to the actuator limits; both the unclamped
+  and the clamped torque are reported (``LawTerms``), with which joints saturated.
+* ``tde=False`` drops tau_e_hat: the same law as plain computed torque with an
+  impedance term (the comparison controller of the benchmarks).
+
+No allocation per tick: every intermediate lives in buffers made in
+``__init__``; :meth:`TdeImpedanceLaw.step` writes into them and returns the same
+:class:`LawTerms` object every call.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+__all__ = ["DynamicsModel", "ImpedanceGains", "LawTerms", "TdeImpedanceLaw", "JointPD"]
+
+_LAWS = ("boundary", "literal")
+
+
+class DynamicsModel(Protocol):
+    """What the law needs of the arm: M, C, G writing into ``out`` (3,) / (3, 3)."""
+
+    def mass_matrix(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray: ...
+
+    def coriolis(self, q_rad: np.ndarray, qd_rad_s: np.ndarray,
+                 out: np.ndarray | None = None) -> np.ndarray: ...
+
+    def gravity(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ImpedanceGains:
+    """Gains of the TDE adaptive impedance law (module docstring for units).
+
+    Attributes:
+        k_per_s: k of r = e_dot + k e, 1/s.
+        ks_nm_s_rad: k_s of eq. (37), K_imp = k_s X^sf, N m s/rad (scalar or 3 values).
+        gamma: Gamma of eq. (40), dimensionless.
+        eps_nm: eps of eq. (40), N m (Gamma eps is the robust torque floor).
+        phi_rad_s: boundary-layer width on r, rad/s (law="boundary").
+        law: "boundary" (default) or "literal" (eq. 40 as printed).
+        accel_cutoff_hz: low-pass on the differentiated velocity, Hz, or None.
+        tde: include the time-delay estimate (False: computed torque + impedance).
+    """
+
+    k_per_s: float = 25.0
+    ks_nm_s_rad: float | tuple[float, float, float] = 0.05
+    gamma: float = 1.0
+    eps_nm: float = 0.004
+    phi_rad_s: float = 0.1
+    law: str = "boundary"
+    accel_cutoff_hz: float | None = 150.0
+    tde: bool = True
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.k_per_s) and self.k_per_s >= 0):
+            raise ValueError(f"ImpedanceGains.k_per_s must be >= 0, got {self.k_per_s!r}")
+        ks = np.broadcast_to(np.asarray(self.ks_nm_s_rad, dtype=float), (3,))
+        if not (np.all(np.isfinite(ks)) and np.all(ks > 0)):
+            raise ValueError(f"ImpedanceGains.ks_nm_s_rad must be > 0, got {self.ks_nm_s_rad!r}")
+        for name in ("gamma", "eps_nm", "phi_rad_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"ImpedanceGains.{name} must be >= 0, got {v!r}")
+        if self.law not in _LAWS:
+            raise ValueError(f"ImpedanceGains.law must be one of {_LAWS}, got {self.law!r}")
+        if self.law == "boundary" and self.phi_rad_s <= 0:
+            raise ValueError("ImpedanceGains.phi_rad_s must be > 0 with law='boundary'")
+        c = self.accel_cutoff_hz
+        if c is not None and not (math.isfinite(c) and c > 0):
+            raise ValueError(f"ImpedanceGains.accel_cutoff_hz must be > 0 or None, got {c!r}")
+
+
+class LawTerms:
+    """The terms of one tick (arrays (3,), overwritten every tick: copy to keep).
+
+    Attributes:
+        tau_nm: clamped torque to apply, N m.
+        tau_unclamped_nm: the law's output before the clamp, N m.
+        tau_e_hat_nm: the time-delay estimate, N m.
+        k_imp_nm_s_rad: K_imp per joint (effective, K_imp r / r where r != 0).
+        r_rad_s: r = e_dot + k e.
+        e_rad, ed_rad_s: joint error and its rate.
+        saturated: bool (3,), joints at the clamp.
+        v_lyapunov: V = r^T M r of eq. (41).
+    """
+
+    __slots__ = ("tau_nm", "tau_unclamped_nm", "tau_e_hat_nm", "k_imp_nm_s_rad", "r_rad_s",
+                 "e_rad", "ed_rad_s", "saturated", "v_lyapunov")
+
+    def __init__(self) -> None:
+        self.tau_nm = np.zeros(3)
+        self.tau_unclamped_nm = np.zeros(3)
+        self.tau_e_hat_nm = np.zeros(3)
+        self.k_imp_nm_s_rad = np.zeros(3)
+        self.r_rad_s = np.zeros(3)
+        self.e_rad = np.zeros(3)
+        self.ed_rad_s = np.zeros(3)
+        self.saturated = np.zeros(3, dtype=bool)
+        self.v_lyapunov = 0.0
+
+
+class TdeImpedanceLaw:
+    """The law of the module docstring, one call per control tick.
+
+    Args:
+        model: M, C, G of the arm the law runs on (nominal; it never sees the plant).
+        gains: :class:`ImpedanceGains`.
+        tau_max_nm: (3,) actuator limits for the clamp, N m.
+        period_s: control period L, s.
+
+    Lifecycle: construct, then :meth:`step` every tick; :meth:`reset` forgets
+    the history (first tick again: tau_e_hat = 0).
+    """
+
+    def __init__(self, model: DynamicsModel, gains: ImpedanceGains, tau_max_nm: np.ndarray,
+                 period_s: float) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        tmax = np.asarray(tau_max_nm, dtype=float)
+        if tmax.shape != (3,) or not np.all(tmax > 0):
+            raise ValueError(f"tau_max_nm must be 3 values > 0, got {tau_max_nm!r}")
+        self.model = model
+        self.gains = gains
+        self.period_s = float(period_s)
+        self._tmax = tmax.copy()
+        self._ntmax = -tmax
+        self._ks = np.broadcast_to(np.asarray(gains.ks_nm_s_rad, dtype=float), (3,)).copy()
+        self._ge = float(gains.gamma * gains.eps_nm)
+        self._k = float(gains.k_per_s)
+        c = gains.accel_cutoff_hz
+        self._alpha = 1.0 if c is None else 1.0 - math.exp(-2.0 * math.pi * c * period_s)
+        self.terms = LawTerms()
+        # model terms now and at the previous tick (swapped, not copied)
+        self._M, self._Mp = np.zeros((3, 3)), np.zeros((3, 3))
+        self._C, self._Cp = np.zeros((3, 3)), np.zeros((3, 3))
+        self._G, self._Gp = np.zeros(3), np.zeros(3)
+        self._qd_prev = np.zeros(3)
+        self._tau_prev = np.zeros(3)
+        self._qdd_f = np.zeros(3)
+        self._v1 = np.zeros(3)
+        self._v2 = np.zeros(3)
+        self._have_prev = False
+
+    def reset(self) -> None:
+        """Forget the previous tick."""
+        self._have_prev = False
+        self._qdd_f[:] = 0.0
+
+    def step(self, q: np.ndarray, qd: np.ndarray, q_des: np.ndarray, qd_des: np.ndarray,
+             qdd_des: np.ndarray, stiffness: float) -> LawTerms:
+        """Torque for this tick.
+
+        Args:
+            q, qd: measured joint angles (rad) and velocities (rad/s), (3,).
+            q_des, qd_des, qdd_des: joint reference, (3,).
+            stiffness: the stiffness factor X^sf (dimensionless, > 0).
+        Returns the :class:`LawTerms` (the same object every call).
+        Raises ValueError when an input is not finite (nothing is updated then;
+        the caller must drive its safe stop).
+        """
+        t = self.terms
+        if not (math.isfinite(stiffness) and stiffness > 0):
+            raise ValueError(f"stiffness must be finite and > 0, got {stiffness!r}")
+        for name, a in (("q", q), ("qd", qd), ("q_des", q_des), ("qd_des", qd_des),
+                        ("qdd_des", qdd_des)):
+            if not (math.isfinite(a[0]) and math.isfinite(a[1]) and math.isfinite(a[2])):
+                raise ValueError(f"{name} is not finite: {a!r}")
+        m = self.model
+        M, C, G = self._M, self._C, self._G
+        m.mass_matrix(q, out=M)
+        m.coriolis(q, qd, out=C)
+        m.gravity(q, out=G)
+        e, ed, r, v1, v2 = t.e_rad, t.ed_rad_s, t.r_rad_s, self._v1, self._v2
+        k = self._k
+        np.subtract(q_des, q, out=e)
+        np.subtract(qd_des, qd, out=ed)
+        np.multiply(e, k, out=r)
+        r += ed
+        # tau = M (qdd_d + k ed) + C (qd_d + k e) + G + tau_e_hat + K_imp r
+        np.multiply(ed, k, out=v1)
+        v1 += qdd_des
+        tau = t.tau_unclamped_nm
+        np.dot(M, v1, out=tau)
+        np.multiply(e, k, out=v1)
+        v1 += qd_des
+        np.dot(C, v1, out=v2)
+        tau += v2
+        tau += G
+        # time-delay estimate from the previous tick
+        th = t.tau_e_hat_nm
+        if self.gains.tde and self._have_prev:
+            np.subtract(qd, self._qd_prev, out=v1)
+            v1 *= 1.0 / self.period_s
+            qf = self._qdd_f
+            # first-order low-pass: qf += alpha (raw - qf)
+            v1 -= qf
+            v1 *= self._alpha
+            qf += v1
+            np.dot(self._Mp, qf, out=th)
+            np.dot(self._Cp, self._qd_prev, out=v2)
+            th += v2
+            th += self._Gp
+            np.subtract(self._tau_prev, th, out=th)
+            tau += th
+        else:
+            th[:] = 0.0
+        # impedance term: sign(r) max(ks X |r|, Gamma eps), sign -> sat(r/phi)
+        kimp = t.k_imp_nm_s_rad
+        ge = self._ge
+        phi = self.gains.phi_rad_s
+        boundary = self.gains.law == "boundary"
+        for i in range(3):
+            ri = float(r[i])
+            kx = float(self._ks[i]) * stiffness
+            mag = max(kx * abs(ri), ge)
+            if boundary:
+                s = ri / phi
+                s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
+            else:
+                s = (ri > 0) - (ri < 0)
+            ti = s * mag
+            tau[i] += ti
+            kimp[i] = ti / ri if ri != 0.0 else kx
+        # V = r^T M r (eq. 41)
+        np.dot(M, r, out=v2)
+        t.v_lyapunov = float(np.dot(r, v2))
+        # clamp
+        out = t.tau_nm
+        np.clip(tau, self._ntmax, self._tmax, out=out)
+        np.not_equal(out, tau, out=t.saturated)
+        if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
+            raise ValueError(f"the law produced a non-finite torque {tau!r}")
+        # keep this tick for the next estimate (swap buffers, no copies of M, C, G)
+        self._Mp, self._M = self._M, self._Mp
+        self._Cp, self._C = self._C, self._Cp
+        self._Gp, self._G = self._G, self._Gp
+        self._qd_prev[:] = qd
+        self._tau_prev[:] = out
+        self._have_prev = True
+        return t
+
+
+class JointPD:
+    """A joint PD with gravity compensation, tau = Kp e + Kd e_dot + G(q), clamped.
+
+    The baseline a user would write first (the benchmark's ``pd``).
+
+    Args:
+        model: provides G(q).
+        kp_nm_rad, kd_nm_s_rad: gains per joint (3,) or scalars.
+        tau_max_nm: (3,) limits.
+    """
+
+    def __init__(self, model: DynamicsModel, kp_nm_rad, kd_nm_s_rad, tau_max_nm) -> None:
+        self.model = model
+        self.kp = np.broadcast_to(np.asarray(kp_nm_rad, dtype=float), (3,)).copy()
+        self.kd = np.broadcast_to(np.asarray(kd_nm_s_rad, dtype=float), (3,)).copy()
+        self._tmax = np.asarray(tau_max_nm, dtype=float).copy()
+        self.terms = LawTerms()
+        self._G = np.zeros(3)
+        self._v = np.zeros(3)
+
+    def reset(self) -> None:
+        """Stateless; for interface symmetry."""
+
+    def step(self, q, qd, q_des, qd_des, qdd_des, stiffness) -> LawTerms:
+        """Torque for this tick (stiffness and qdd_des unused). Same return as the TDE law."""
+        t = self.terms
+        self.model.gravity(q, out=self._G)
+        np.subtract(q_des, q, out=t.e_rad)
+        np.subtract(qd_des, qd, out=t.ed_rad_s)
+        tau = t.tau_unclamped_nm
+        np.multiply(self.kp, t.e_rad, out=tau)
+        np.multiply(self.kd, t.ed_rad_s, out=self._v)
+        tau += self._v
+        tau += self._G
+        np.clip(tau, -self._tmax, self._tmax, out=t.tau_nm)
+        np.not_equal(t.tau_nm, tau, out=t.saturated)
+        if not np.all(np.isfinite(t.tau_nm)):
+            raise ValueError(f"the PD produced a non-finite torque {tau!r}")
+        return t

@@ -1,0 +1,257 @@
+"""The TDE adaptive impedance law on a rigid-body model: eq. (42) holds, V
+decreases, the clamp holds, the literal switching law chatters, no allocation."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from reflexd.skills.impedance import ImpedanceGains, JointPD, TdeImpedanceLaw
+
+L = 0.001
+TMAX = np.array([0.2, 0.35, 0.2])
+
+
+class ArmLike:
+    """A 3-DOF yaw-pitch-pitch arm (absolute third angle), C from the Christoffel
+    symbols of M by central differences: test-only, slow but exact enough."""
+
+    def __init__(self, scale: float = 1.0) -> None:
+        self.m1, self.m2, self.l1, self.c1, self.c2 = 0.05 * scale, 0.04 * scale, 0.134, 0.067, 0.066
+        self.I0, self.Ia, self.Ib, self.Ip = 1e-4 * scale, 2e-6 * scale, 6e-5 * scale, 6e-5 * scale
+
+    def mass_matrix(self, q, out=None):
+        _, q2, q3 = q
+        rc2 = self.l1 * np.cos(q2) + self.c2 * np.sin(q3)
+        M = np.zeros((3, 3)) if out is None else out
+        M[:] = 0.0
+        M[0, 0] = (self.I0 + self.m1 * self.c1**2 * np.cos(q2) ** 2 + self.Ia * np.sin(q2) ** 2
+                   + self.Ib * np.cos(q2) ** 2 + self.m2 * rc2**2 + self.Ia * np.cos(q3) ** 2
+                   + self.Ib * np.sin(q3) ** 2)
+        M[1, 1] = self.m1 * self.c1**2 + self.Ip + self.m2 * self.l1**2
+        M[2, 2] = self.m2 * self.c2**2 + self.Ip
+        M[1, 2] = M[2, 1] = self.m2 * self.l1 * self.c2 * np.sin(q3 - q2)
+        return M
+
+    def _dM(self, q):
+        h = 1e-6
+        d = np.zeros((3, 3, 3))
+        for k in range(3):
+            dq = np.zeros(3)
+            dq[k] = h
+            d[k] = (self.mass_matrix(q + dq) - self.mass_matrix(q - dq)) / (2 * h)
+        return d  # d[k] = dM/dq_k
+
+    def coriolis(self, q, qd, out=None):
+        d = self._dM(np.asarray(q, float))
+        C = np.zeros((3, 3)) if out is None else out
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = 0.5 * sum((d[k][i, j] + d[j][i, k] - d[i][j, k]) * qd[k] for k in range(3))
+        return C
+
+    def gravity(self, q, out=None):
+        g = 9.81
+        G = np.zeros(3) if out is None else out
+        G[0] = 0.0
+        G[1] = g * (self.m1 * self.c1 + self.m2 * self.l1) * np.cos(q[1])
+        G[2] = g * self.m2 * self.c2 * np.sin(q[2])
+        return G
+
+
+def qdd_plant(model, q, qd, tau, tau_e):
+    """Forward dynamics of eq. (1): M qdd + C qd + G + tau_e = tau."""
+    M = model.mass_matrix(q)
+    return np.linalg.solve(M, tau - model.coriolis(q, qd) @ qd - model.gravity(q) - tau_e)
+
+
+def simulate(law, plant, ref, tau_e_fn, n_ticks, q0, substeps=4):
+    """Closed loop: the law at 1 kHz, the plant integrated with RK4, torque held per tick."""
+    q, qd = np.array(q0, float), np.zeros(3)
+    log = []
+    for k in range(n_ticks):
+        t = k * L
+        qdes, qddes, qdddes = ref(t)
+        terms = law.step(q, qd, qdes, qddes, qdddes, 1.5)
+        tau = terms.tau_nm.copy()
+        log.append(dict(t=t, q=q.copy(), qd=qd.copy(), tau=tau, th=terms.tau_e_hat_nm.copy(),
+                        r=terms.r_rad_s.copy(), k=terms.k_imp_nm_s_rad.copy(),
+                        V=terms.v_lyapunov, e=terms.e_rad.copy(), unc=terms.tau_unclamped_nm.copy(),
+                        qdd_d=qdddes.copy(), ed=terms.ed_rad_s.copy()))
+        h = L / substeps
+        for s in range(substeps):
+            ts = t + s * h
+            def f(qq, vv, tt, tau=tau):
+                return vv, qdd_plant(plant, qq, vv, tau, tau_e_fn(tt))
+            k1 = f(q, qd, ts)
+            k2 = f(q + h / 2 * k1[0], qd + h / 2 * k1[1], ts + h / 2)
+            k3 = f(q + h / 2 * k2[0], qd + h / 2 * k2[1], ts + h / 2)
+            k4 = f(q + h * k3[0], qd + h * k3[1], ts + h)
+            q = q + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            qd = qd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+    return log
+
+
+def smooth_ref(t):
+    w = 2 * np.pi * 0.8
+    q = np.array([0.2 * np.sin(w * t), 0.6 + 0.15 * np.sin(w * t), 0.5 + 0.1 * np.cos(w * t)])
+    qd = np.array([0.2 * w * np.cos(w * t), 0.15 * w * np.cos(w * t), -0.1 * w * np.sin(w * t)])
+    qdd = np.array([-0.2 * w**2 * np.sin(w * t), -0.15 * w**2 * np.sin(w * t),
+                    -0.1 * w**2 * np.cos(w * t)])
+    return q, qd, qdd
+
+
+def disturbance(t):
+    """A known, smooth tau_e (N m): friction-like and a slow contact-like push."""
+    return np.array([0.01 * np.sin(3 * t), 0.03 + 0.02 * np.sin(5 * t), -0.02 * np.cos(4 * t)])
+
+
+BIG = np.array([50.0, 50.0, 50.0])  # no clamp where the algebra is checked
+
+
+def test_error_dynamics_eq42_hold_with_a_known_disturbance():
+    model = ArmLike()
+    law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
+    log = simulate(law, model, smooth_ref, disturbance, 400, [0.0, 0.6, 0.6])
+    k = law.gains.k_per_s
+    worst = 0.0
+    est_err = []
+    for entry in log[5:]:
+        q, qd, tau = entry["q"], entry["qd"], entry["tau"]
+        qdd = qdd_plant(model, q, qd, tau, disturbance(entry["t"]))  # right after tau is applied
+        rdot = entry["qdd_d"] - qdd + k * entry["ed"]
+        M, C = model.mass_matrix(q), model.coriolis(q, qd)
+        lhs = M @ rdot + C @ entry["r"] + entry["k"] * entry["r"]
+        rhs = disturbance(entry["t"]) - entry["th"]
+        worst = max(worst, float(np.abs(lhs - rhs).max()))
+        est_err.append(np.abs(rhs).max())
+    assert worst < 1e-9  # (42) is an identity of the law and the plant
+    # and the estimate is good: tau_e - tau_e_hat is a small fraction of tau_e
+    assert max(est_err) < 0.05 * np.abs(disturbance(0.0)).max() + 2e-3
+
+
+def test_tde_cancels_a_disturbance_along_a_moving_reference():
+    model = ArmLike()
+    good = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
+    log = simulate(good, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])
+    e_good = np.abs(np.array([x["e"] for x in log[100:]])).max()
+    no_tde = TdeImpedanceLaw(model, ImpedanceGains(tde=False), BIG, L)
+    log2 = simulate(no_tde, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])
+    e_none = np.abs(np.array([x["e"] for x in log2[100:]])).max()
+    assert e_good < 0.2 * e_none
+
+
+def test_v_decreases_without_disturbance():
+    model = ArmLike()
+    law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
+    hold = lambda t: (np.array([0.1, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
+    log = simulate(law, model, hold, lambda t: np.zeros(3), 300, [0.0, 0.6, 0.6])
+    V = np.array([x["V"] for x in log])
+    assert V[0] > 1e-6
+    active = V[1:] > 1e-10
+    assert np.all(np.diff(V)[active] <= 1e-12)
+    assert V[-1] < 1e-3 * V[0]
+
+
+def test_torque_never_exceeds_the_limits(rng):
+    model = ArmLike()
+    for law in (TdeImpedanceLaw(model, ImpedanceGains(), TMAX, L),
+                TdeImpedanceLaw(model, ImpedanceGains(law="literal", gamma=100, eps_nm=1.0), TMAX, L),
+                JointPD(model, 2.0, 0.05, TMAX)):
+        for _ in range(300):
+            q = rng.uniform(-1, 1.5, 3)
+            qd = rng.normal(0, 20, 3)
+            t = law.step(q, qd, rng.uniform(-3, 3, 3), rng.normal(0, 50, 3), rng.normal(0, 500, 3),
+                         float(rng.uniform(0.5, 3)))
+            assert np.all(np.abs(t.tau_nm) <= TMAX)
+            assert np.array_equal(t.saturated, np.abs(t.tau_unclamped_nm) > TMAX)
+        assert t.saturated.any()
+
+
+def test_literal_law_switches_and_boundary_layer_is_continuous():
+    model = ArmLike()
+    q = np.array([0.0, 0.6, 0.5])
+    out = {}
+    for law_name in ("literal", "boundary"):
+        law = TdeImpedanceLaw(model, ImpedanceGains(law=law_name, tde=False, k_per_s=0.0), BIG, L)
+        taus = []
+        for dv in (-1e-6, 1e-6):
+            law.reset()
+            t = law.step(q, np.zeros(3), q, np.array([0.0, dv, 0.0]), np.zeros(3), 1.0)
+            taus.append(t.tau_nm[1] - model.gravity(q)[1])
+        out[law_name] = taus[1] - taus[0]
+    ge = ImpedanceGains().gamma * ImpedanceGains().eps_nm
+    assert out["literal"] == pytest.approx(2 * ge, rel=1e-3)  # a jump of 2 Gamma eps across r = 0
+    assert abs(out["boundary"]) < 1e-6
+
+
+def test_tde_removes_a_constant_disturbance_the_others_keep():
+    model = ArmLike()
+    hold = lambda t: (np.array([0.0, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
+    dist = lambda t: np.array([0.0, 0.05, 0.03])  # noqa: E731  e.g. an unmodelled payload
+    errs = {}
+    for name, law in (("tde", TdeImpedanceLaw(model, ImpedanceGains(), TMAX, L)),
+                      ("ct", TdeImpedanceLaw(model, ImpedanceGains(tde=False), TMAX, L)),
+                      ("pd", JointPD(model, 2.0, 0.05, TMAX))):
+        log = simulate(law, model, hold, dist, 800, [0.0, 0.7, 0.5])
+        errs[name] = np.abs(log[-1]["e"]).max()
+    assert errs["tde"] < 1e-4
+    assert errs["ct"] > 10 * errs["tde"] and errs["pd"] > 10 * errs["tde"]
+
+
+def test_nan_input_raises_and_changes_nothing():
+    model = ArmLike()
+    law = TdeImpedanceLaw(model, ImpedanceGains(), TMAX, L)
+    q = np.array([0.0, 0.6, 0.5])
+    law.step(q, np.zeros(3), q, np.zeros(3), np.zeros(3), 1.0)
+    before = law.terms.tau_nm.copy()
+    with pytest.raises(ValueError, match="q_des"):
+        law.step(q, np.zeros(3), np.array([np.nan, 0, 0]), np.zeros(3), np.zeros(3), 1.0)
+    with pytest.raises(ValueError, match="stiffness"):
+        law.step(q, np.zeros(3), q, np.zeros(3), np.zeros(3), float("nan"))
+    np.testing.assert_array_equal(law.terms.tau_nm, before)
+
+
+def test_step_does_not_allocate():
+    model = ArmLike()
+
+    class Fast:  # a model with preallocated outputs, as the real one
+        def __init__(self):
+            self.M, self.C, self.G = model.mass_matrix(np.zeros(3)), np.zeros((3, 3)), np.zeros(3)
+
+        def mass_matrix(self, q, out=None):
+            out[:] = self.M
+            return out
+
+        def coriolis(self, q, qd, out=None):
+            out[:] = 0.0
+            return out
+
+        def gravity(self, q, out=None):
+            out[:] = 0.01
+            return out
+
+    law = TdeImpedanceLaw(Fast(), ImpedanceGains(), TMAX, L)
+    q, z = np.array([0.0, 0.6, 0.5]), np.zeros(3)
+    first = law.step(q, z, q, z, z, 1.0)
+    assert law.step(q, z, q, z, z, 1.0) is first
+    tracemalloc.start()
+    s0 = tracemalloc.take_snapshot()
+    for _ in range(500):
+        law.step(q, z, q, z, z, 1.0)
+    s1 = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in s1.compare_to(s0, "filename") if "impedance" in str(s.traceback))
+    assert grown < 256
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(k_per_s=-1.0), "k_per_s"), (dict(ks_nm_s_rad=0.0), "ks_nm_s_rad"),
+    (dict(law="switch"), "law"), (dict(phi_rad_s=0.0), "phi_rad_s"),
+    (dict(accel_cutoff_hz=-5.0), "accel_cutoff_hz"),
+])
+def test_bad_gains_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        ImpedanceGains(**kw)
