@@ -171,6 +171,11 @@ class SimArmConfig:
             a 1024-line encoder read in quadrature through a capstan of about
             3.7 : 1, which matches the vendor's nominal 0.055 mm (> 450 dpi)
             resolution at the 0.13 m links (unverified).
+        velocity_filter_hz: cut-off of a first-order low-pass on the
+            differentiated encoder angles, Hz (None = raw backward difference).
+            Devices report a filtered velocity estimate (OpenHaptics' velocity
+            is smoothed internally; its filter is not published), so a
+            device-like sensing setup uses a filter of the order of 100 Hz.
         mass_scale, inertia_scale: plant error: every link mass, and every
             rotational inertia about the centres of mass, of the simulated
             URDF times these (the reported model stays nominal).
@@ -196,6 +201,7 @@ class SimArmConfig:
     friction_tanh_width_rad_s: float = 0.05
     sensor_noise_rad: float = 0.0
     encoder_resolution_rad: float = 0.0
+    velocity_filter_hz: float | None = None
     mass_scale: float = 1.0
     inertia_scale: float = 1.0
     friction_scale: float = 1.0
@@ -218,6 +224,8 @@ class SimArmConfig:
             num(name, positive=True)
         for name in ("sensor_noise_rad", "encoder_resolution_rad", "friction_scale"):
             num(name, positive=False)
+        if self.velocity_filter_hz is not None:
+            num("velocity_filter_hz", positive=True)
         if not isinstance(self.gripper, (bool, np.bool_)):
             raise ValueError(f"SimArmConfig.gripper must be a bool, got {self.gripper!r}")
         object.__setattr__(self, "gripper", bool(self.gripper))
@@ -299,6 +307,9 @@ class SimArm(Arm):
         self._fric_b = [s * b for b in cfg.friction_viscous_nm_s_rad]
         self._fric_c = [s * c for c in cfg.friction_coulomb_nm]
         self._fric_w = cfg.friction_tanh_width_rad_s
+        self._vel_alpha = (1.0 if cfg.velocity_filter_hz is None else
+                           1.0 - math.exp(-2.0 * math.pi * cfg.velocity_filter_hz / cfg.rate_hz))
+        self._qd_meas = np.zeros(3)
         self._ideal_sensor = cfg.sensor_noise_rad == 0.0 and cfg.encoder_resolution_rad == 0.0
         self._push_dev_n = (None if cfg.push is None else
                             (cfg.board_placement.R_device_board @ np.array(cfg.push.force_board_n)).tolist())
@@ -450,9 +461,16 @@ class SimArm(Arm):
                 q += cfg.sensor_noise_rad * self._rng.standard_normal(3)
             if cfg.encoder_resolution_rad > 0:
                 q = np.round(q / cfg.encoder_resolution_rad) * cfg.encoder_resolution_rad
-            # The arm starts at rest; afterwards the driver differentiates its encoders.
-            qd = np.zeros(3) if first else (q - self._q_meas) / self._period_s
+            # The arm starts at rest; afterwards the driver differentiates its
+            # encoders, optionally through the device's velocity filter.
+            if first:
+                qd = np.zeros(3)
+            else:
+                qd = (q - self._q_meas) / self._period_s
+                if self._vel_alpha < 1.0:
+                    qd = self._qd_meas + self._vel_alpha * (qd - self._qd_meas)
             self._q_meas = q
+            self._qd_meas = qd
         stamp_ns = int(round(self._step * 1e9 / cfg.rate_hz))
         self._state = ArmState(stamp_ns=stamp_ns, q_rad=q, qd_rad_s=qd, gimbal_rad=np.zeros(3),
                                buttons=0, p_board_tool_m=self._model.fk(q))

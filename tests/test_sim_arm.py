@@ -323,6 +323,21 @@ def test_noise_and_quantisation_are_in_the_measurement_only() -> None:
         np.testing.assert_allclose(a.read().qd_rad_s, (a.read().q_rad - s_prev) / 1e-3, atol=1e-9)
 
 
+def test_velocity_filter_smooths_the_differentiated_encoders() -> None:
+    res = 4.1e-4
+    raw_cfg = SimArmConfig(q0_rad=Q_MID, encoder_resolution_rad=res, sensor_noise_rad=1e-4, seed=1)
+    filt_cfg = dataclasses.replace(raw_cfg, velocity_filter_hz=100.0)
+    with SimArm(raw_cfg) as a, SimArm(filt_cfg) as b:
+        err_a, err_b = [], []
+        for _ in range(300):
+            for arm, errs in ((a, err_a), (b, err_b)):
+                arm.write(np.clip(arm.model.gravity(arm.read().q_rad), -0.19, 0.19))
+                errs.append(arm.read().qd_rad_s - arm.true_joint_state()[1])
+        assert np.std(err_b[50:]) < 0.5 * np.std(err_a[50:])
+    with pytest.raises(ValueError, match="velocity_filter_hz"):
+        SimArmConfig(velocity_filter_hz=-1.0)
+
+
 def test_noise_is_reproducible_from_the_seed() -> None:
     cfg = SimArmConfig(q0_rad=Q_MID, sensor_noise_rad=1e-4, seed=11)
     a = run_zero_torque(cfg, 10)
