@@ -17,13 +17,14 @@ control loop ticks it.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
-from .errors import CommandRejected, NotOpen
+from .device import Device
+from .errors import CommandRejected
 from .types import ArmState
 
 __all__ = ["Arm", "ArmLimits", "ArmModel", "check_torque"]
@@ -110,16 +111,12 @@ def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarr
     return tau
 
 
-class Arm(ABC):
+class Arm(Device):
     """An arm backend (module docstring). Subclasses implement the ``_open``,
     ``_close``, ``_read`` and ``_write`` hooks; the lifecycle and the command
     check live here so every backend behaves the same."""
 
-    #: backend name in the registry
-    backend: str = "?"
-
-    def __init__(self) -> None:
-        self._open_flag = False
+    kind = "arm"
 
     # -- interface -----------------------------------------------------------
     @property
@@ -137,31 +134,13 @@ class Arm(ABC):
     def period_s(self) -> float:
         """The servo period this arm runs at, s."""
 
-    @property
-    def is_open(self) -> bool:
-        return self._open_flag
-
-    @property
-    def name(self) -> str:
-        """Backend and instance, for messages."""
-        return f"arm/{self.backend}"
-
-    def open(self) -> None:
-        """Connect and power up; idempotent. Raises DeviceError subclasses."""
-        if not self._open_flag:
-            self._open()
-            self._open_flag = True
-
     def close(self) -> None:
         """Command zero torque and disconnect; safe to call twice."""
-        if self._open_flag:
-            self._open_flag = False
-            self._close()
+        super().close()
 
     def read(self) -> ArmState:
         """The latest state. Raises NotOpen outside the lifecycle."""
-        if not self._open_flag:
-            raise NotOpen(self.name, "read() before open() or after close()")
+        self._check_open("read()")
         return self._read()
 
     def write(self, tau_nm: np.ndarray) -> None:
@@ -170,8 +149,7 @@ class Arm(ABC):
         A non-finite or out-of-limit command is refused: the backend commands
         zero torque, then CommandRejected is raised.
         """
-        if not self._open_flag:
-            raise NotOpen(self.name, "write() before open() or after close()")
+        self._check_open("write()")
         try:
             tau = check_torque(self.name, tau_nm, self.limits)
         except CommandRejected:
@@ -179,20 +157,7 @@ class Arm(ABC):
             raise
         self._write(tau)
 
-    def __enter__(self) -> Arm:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
     # -- backend hooks -------------------------------------------------------
-    @abstractmethod
-    def _open(self) -> None: ...
-
-    @abstractmethod
-    def _close(self) -> None: ...
-
     @abstractmethod
     def _read(self) -> ArmState: ...
 

@@ -10,12 +10,12 @@ simulated and replayed time drop in unchanged.
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import NotOpen
+from .device import Device
 from .types import EMG_CHANNELS, EmgBatch
 
 __all__ = ["Emg", "EmgStatus", "empty_batch"]
@@ -45,56 +45,19 @@ def empty_batch() -> EmgBatch:
     return EmgBatch(np.zeros(0, dtype=np.int64), np.zeros((0, EMG_CHANNELS), dtype=np.int8))
 
 
-class Emg(ABC):
+class Emg(Device):
     """An EMG backend (module docstring)."""
 
-    backend: str = "?"
-
-    def __init__(self) -> None:
-        self._open_flag = False
-
-    @property
-    def is_open(self) -> bool:
-        return self._open_flag
-
-    @property
-    def name(self) -> str:
-        return f"emg/{self.backend}"
-
-    def open(self) -> None:
-        """Connect and start streaming; idempotent."""
-        if not self._open_flag:
-            self._open()
-            self._open_flag = True
-
-    def close(self) -> None:
-        """Stop streaming and disconnect; safe to call twice."""
-        if self._open_flag:
-            self._open_flag = False
-            self._close()
+    kind = "emg"
 
     def poll(self, now_ns: int) -> EmgBatch:
         """Samples that arrived up to ``now_ns`` and were not returned before."""
-        if not self._open_flag:
-            raise NotOpen(self.name, "poll() before open() or after close()")
+        self._check_open("poll()")
         return self._poll(int(now_ns))
 
     @abstractmethod
     def status(self) -> EmgStatus:
         """Current link status."""
-
-    def __enter__(self) -> Emg:
-        self.open()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    @abstractmethod
-    def _open(self) -> None: ...
-
-    @abstractmethod
-    def _close(self) -> None: ...
 
     @abstractmethod
     def _poll(self, now_ns: int) -> EmgBatch: ...
