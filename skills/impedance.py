@@ -24,9 +24,11 @@ Decisions:
   over the tick it is the mean acceleration that torque produced, so it pairs
   with tau(t-L) and with M, C, G evaluated at the previous state (kept from the
   previous tick, not recomputed). It is low-passed (first order,
-  ``accel_cutoff_hz``, default 150 Hz at 1 kHz) because differentiating an
-  encoder amplifies its noise by 1/L; the filter's lag is the price, set to zero
-  by ``accel_cutoff_hz=None``. The first tick has no history: tau_e_hat = 0.
+  ``accel_cutoff_hz``, default 50 Hz at 1 kHz) because differentiating an
+  encoder amplifies its noise by 1/L: with the Touch's 4.1e-4 rad counts the
+  control benchmark's tuning picks 50 Hz (150 Hz saturates the joints on
+  quantisation noise), while with ideal sensors 150 Hz tracks better. The
+  filter's lag is the price; ``accel_cutoff_hz=None`` removes it. The first tick has no history: tau_e_hat = 0.
 * **K_imp (Hole 7).** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
   per joint, makes K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of
   Gamma eps at r = 0 (chatter) and a division by zero. ``law="literal"`` keeps
@@ -92,7 +94,7 @@ class ImpedanceGains:
     eps_nm: float = 0.004
     phi_rad_s: float = 0.1
     law: str = "boundary"
-    accel_cutoff_hz: float | None = 150.0
+    accel_cutoff_hz: float | None = 50.0
     tde: bool = True
 
     def __post_init__(self) -> None:
