@@ -33,9 +33,11 @@ import numpy as np  # noqa: E402
 
 from reflexd.daemon.closed_loop import run_closed_loop  # noqa: E402
 from reflexd.daemon.learn import learn_from_trials  # noqa: E402
-from reflexd.drivers.touch_model import TOUCH_LIMITS, TouchModel  # noqa: E402
+from reflexd.drivers.touch_inertia import TOUCH_LIMITS  # noqa: E402
+from reflexd.drivers.touch_model import TouchModel  # noqa: E402
 from reflexd.sim_backend.demonstrator import synthesize  # noqa: E402
-from reflexd.sim_backend.sim_arm import SimArm, SimArmConfig  # noqa: E402
+from reflexd.sim_backend.sim_arm import SimArm  # noqa: E402
+from reflexd.sim_backend.sim_arm_config import SimArmConfig  # noqa: E402
 from reflexd.skills.generalize import generalize, reference_steppers  # noqa: E402
 from reflexd.skills.impedance import ImpedanceGains, JointPD, TdeImpedanceLaw  # noqa: E402
 from reflexd.skills.joint_reference import JointReference  # noqa: E402

@@ -28,7 +28,8 @@ Decisions:
   encoder amplifies its noise by 1/L: with the Touch's 4.1e-4 rad counts the
   control benchmark's tuning picks 50 Hz (150 Hz saturates the joints on
   quantisation noise), while with ideal sensors 150 Hz tracks better. The
-  filter's lag is the price; ``accel_cutoff_hz=None`` removes it. The first tick has no history: tau_e_hat = 0.
+  filter's lag is the price; ``accel_cutoff_hz=None`` removes it. The first
+  tick has no history: tau_e_hat = 0.
 * **K_imp (Hole 7).** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
   per joint, makes K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of
   Gamma eps at r = 0 (chatter) and a division by zero. ``law="literal"`` keeps

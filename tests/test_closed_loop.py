@@ -11,9 +11,11 @@ import pytest
 from reflexd.daemon.closed_loop import run_closed_loop
 from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import CommandRejected
-from reflexd.drivers.touch_model import TOUCH_LIMITS, TouchModel
+from reflexd.drivers.touch_inertia import TOUCH_LIMITS
+from reflexd.drivers.touch_model import TouchModel
 from reflexd.drivers.types import ArmState
-from reflexd.sim_backend.sim_arm import SimArm, SimArmConfig
+from reflexd.sim_backend.sim_arm import SimArm
+from reflexd.sim_backend.sim_arm_config import SimArmConfig
 from reflexd.skills.generalize import generalize, reference_steppers
 from reflexd.skills.impedance import ImpedanceGains, TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.types import EMG_CHANNELS, EmgBatch
-from reflexd.sim_backend.sim_emg import SAMPLE_PERIOD_NS, SimEmg, SimEmgConfig
+from reflexd.sim_backend.sim_emg import SAMPLE_PERIOD_NS, SimEmg
+from reflexd.sim_backend.sim_emg_config import SimEmgConfig
 from reflexd.skills.emg import EmgStiffnessFilter, estimate_calibration
 from scipy import signal
 

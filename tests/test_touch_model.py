@@ -8,18 +8,18 @@ from importlib.resources import as_file
 import numpy as np
 import pytest
 from reflexd.drivers import touch_kinematics as tk
-from reflexd.drivers.touch_model import (
+from reflexd.drivers.touch_inertia import (
     DEFAULT_INERTIA,
     T_DEVICE_FROM_SERIAL,
     TIP_RADIUS_M,
     TOUCH_LIMITS,
     TouchInertia,
-    TouchModel,
     device_from_serial,
     serial_from_device,
     serial_torque_from_device,
     urdf_resource,
 )
+from reflexd.drivers.touch_model import TouchModel
 
 T = T_DEVICE_FROM_SERIAL
 GEOM = tk.DEFAULT_GEOMETRY
