@@ -16,7 +16,12 @@ object needs ``properties``, array items must be scalars or objects (no arrays
 of arrays), and ``oneOf`` is only for numeric enums. Hence: EMG samples are a
 flat sample-major list, and an absent obstacle is an omitted key, not ``null``.
 
-The daemon adds its own channels later with :func:`register`.
+The daemon's run-log channels (``/arm/command``, ``/reference``,
+``/emg/stiffness``, ``/loop/timing``, ``/events``) are declared at the end of
+this module with :func:`register`; ``/arm/state`` and ``/emg/raw`` are shared
+with the recordings. In those run-log channels a non-finite float (a NaN the
+supervisor is about to trip on) is written as JSON ``null``: JSON has no NaN,
+and a bare ``NaN`` token would make JavaScript readers reject the whole message.
 """
 
 from __future__ import annotations
@@ -25,12 +30,18 @@ import json
 from typing import Any
 
 __all__ = [
+    "ARM_COMMAND_TOPIC",
     "ARM_STATE_TOPIC",
     "CHANNELS",
     "DEMO_TRIAL_TOPIC",
     "EMG_RAW_TOPIC",
+    "EMG_STIFFNESS_TOPIC",
+    "EVENTS_TOPIC",
+    "LOOP_TIMING_TOPIC",
     "MESSAGE_ENCODING",
+    "REFERENCE_TOPIC",
     "SCHEMA_ENCODING",
+    "STIFFNESS_SOURCES",
     "TIME_SCHEMA",
     "known_schema_names",
     "register",
@@ -50,6 +61,14 @@ _NS_PER_S = 1_000_000_000
 ARM_STATE_TOPIC = "/arm/state"
 EMG_RAW_TOPIC = "/emg/raw"
 DEMO_TRIAL_TOPIC = "/demo/trial"
+ARM_COMMAND_TOPIC = "/arm/command"
+REFERENCE_TOPIC = "/reference"
+EMG_STIFFNESS_TOPIC = "/emg/stiffness"
+LOOP_TIMING_TOPIC = "/loop/timing"
+EVENTS_TOPIC = "/events"
+
+#: Where the stiffness of a tick came from (``/emg/stiffness`` field ``source``).
+STIFFNESS_SOURCES = ("emg", "skill", "safe")
 
 #: A time, as Foxglove recognises it (an object with exactly ``sec`` and ``nsec``).
 TIME_SCHEMA: dict[str, Any] = {
@@ -223,3 +242,103 @@ def stamp_from_json(d: Any) -> int:
     if not 0 <= nsec < _NS_PER_S:
         raise ValueError(f"a time's nsec must be in [0, 1e9), got {nsec}")
     return sec * _NS_PER_S + nsec
+
+
+# ------------------------------------------------ the daemon's run-log channels
+
+def _bools(n: int, description: str) -> dict[str, Any]:
+    """Schema of a fixed-length list of ``n`` booleans."""
+    return {"type": "array", "items": {"type": "boolean"}, "minItems": n, "maxItems": n,
+            "description": description}
+
+
+ARM_COMMAND_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.ArmCommand",
+    "description": "What the control law computed and the arm was sent, once per tick.",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "tick time (the arm sample it acted on)"},
+        "tau_nm": _vector(3, "joint torque sent to the arm after the clamp, N m"),
+        "tau_unclamped_nm": _vector(3, "the law's torque before the clamp, N m"),
+        "tau_e_hat_nm": _vector(3, "time-delay estimate of the unknown dynamics, N m"),
+        "k_imp_nm_s_rad": _vector(3, "effective impedance gain per joint, N m s/rad"),
+        "r_rad_s": _vector(3, "sliding variable r = e_dot + k e, rad/s"),
+        "saturated": _bools(3, "joint torque at the clamp"),
+        "supervisor_state": {"type": "string", "description": "safety supervisor state"},
+    },
+    "required": ["stamp", "tau_nm", "tau_unclamped_nm", "tau_e_hat_nm", "k_imp_nm_s_rad",
+                 "r_rad_s", "saturated", "supervisor_state"],
+}
+
+REFERENCE_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.Reference",
+    "description": "The reference of one tick: tool path (board frame), joint reference, stiffness.",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "tick time"},
+        "p_board_m": _vector(3, "reference tool position, board frame, m"),
+        "v_board_m_s": _vector(3, "reference tool velocity, board frame, m/s"),
+        "a_board_m_s2": _vector(3, "reference tool acceleration, board frame, m/s^2"),
+        "q_rad": _vector(3, "joint reference, rad"),
+        "stiffness": {"type": "number", "description": "stiffness factor X^sf (dimensionless)"},
+    },
+    "required": ["stamp", "p_board_m", "v_board_m_s", "a_board_m_s2", "q_rad", "stiffness"],
+}
+
+EMG_STIFFNESS_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.Stiffness",
+    "description": "The stiffness factor used this tick and where it came from.",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "tick time"},
+        "stiffness": {"type": "number", "description": "stiffness factor X^sf (dimensionless)"},
+        "activation": {"type": "number", "description": "EMG activation a in [0, 1] "
+                       "(dimensionless; the last value when the source is not emg)"},
+        "source": {"type": "string", "enum": list(STIFFNESS_SOURCES),
+                   "description": "live EMG, the skill's stiffness profile, or the safe value"},
+    },
+    "required": ["stamp", "stiffness", "activation", "source"],
+}
+
+LOOP_TIMING_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.LoopTiming",
+    "description": "Timing of one control tick.",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "the tick's deadline"},
+        "k": {"type": "integer", "minimum": 0, "description": "tick index since start"},
+        "lateness_ns": {"type": "integer", "description": "wake-up time minus deadline, ns"},
+        "tick_cost_ns": {"type": "integer", "minimum": 0,
+                         "description": "time spent in the tick's work, ns"},
+        "overruns": {"type": "integer", "minimum": 0, "description": "missed deadlines so far"},
+        "log_drops": {"type": "integer", "minimum": 0,
+                      "description": "log records dropped so far (full hand-off)"},
+    },
+    "required": ["stamp", "k", "lateness_ns", "tick_cost_ns", "overruns", "log_drops"],
+}
+
+EVENT_SCHEMA: dict[str, Any] = {
+    "$schema": _DRAFT,
+    "title": "reflexd.Event",
+    "description": "A discrete event: a supervisor transition, a trip, a command, a warning.",
+    "type": "object",
+    "properties": {
+        "stamp": {**TIME_SCHEMA, "description": "time of the event"},
+        "kind": {"type": "string", "description": "what happened, e.g. transition, trip"},
+        "from_state": {"type": "string", "description": "supervisor state before ('' if n/a)"},
+        "to_state": {"type": "string", "description": "supervisor state after ('' if n/a)"},
+        "reason": {"type": "string", "description": "why, in words"},
+        "detail": {**_STRING_MAP, "description": "further fields, as strings"},
+    },
+    "required": ["stamp", "kind", "from_state", "to_state", "reason", "detail"],
+}
+
+register(ARM_COMMAND_TOPIC, "reflexd.ArmCommand", ARM_COMMAND_SCHEMA)
+register(REFERENCE_TOPIC, "reflexd.Reference", REFERENCE_SCHEMA)
+register(EMG_STIFFNESS_TOPIC, "reflexd.Stiffness", EMG_STIFFNESS_SCHEMA)
+register(LOOP_TIMING_TOPIC, "reflexd.LoopTiming", LOOP_TIMING_SCHEMA)
+register(EVENTS_TOPIC, "reflexd.Event", EVENT_SCHEMA)

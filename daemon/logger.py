@@ -1,0 +1,727 @@
+"""The control side of the MCAP run log: pack numbers, hand whole batches to a writer process.
+
+Why a process: threads of one process share the GIL, and a busy encoding
+thread was measured to drag a 1 kHz Python loop down to about 160 Hz; closing a
+compressed MCAP chunk blocks its caller for milliseconds. So the control thread
+only packs each channel's numbers into a fixed binary record (``struct``
+``pack_into`` a preallocated buffer, no allocation beyond the call itself),
+and once per tick :meth:`Logger.flush_tick` hands the batch to the writer
+process (:mod:`reflexd.daemon.log_writer`) with one non-blocking ``os.write``
+on a pipe. JSON encoding, zstd compression, rotation and file I/O all happen
+in that process.
+
+Lifecycle::
+
+    log = Logger.start("run.mcap", config_text, {"skill_sha256": h}, {"skill.json": raw})
+    ...                       # every tick:
+    log.log_arm_state(...); log.log_command(...); log.log_reference(...)
+    log.log_stiffness(...); log.log_timing(...); log.flush_tick()
+    ...                       # now and then: if not log.writer_alive(): event + policy
+    log.close()               # end marker, writer finishes the file (footer + summary)
+
+Hand-off and drops. The pipe is the bounded queue (``queue_bytes``, raised
+with ``F_SETPIPE_SZ``); its write end is non-blocking, so the tick path never
+waits. A batch is written whole or not at all: a write that finds no room
+(``EAGAIN``) drops the whole batch, counted in :attr:`Logger.drops` (records,
+not batches). A batch larger than ``PIPE_BUF`` (4 KiB; a normal tick is about
+450 bytes, so only ticks with EMG or events, or several ticks flushed at once)
+can be written in part: the unwritten tail is kept and written first on the
+next flush, before anything else, so the byte stream never loses a record
+boundary; while that tail cannot be completed, new batches are dropped (and
+counted) instead of queued, so the kept tail never grows beyond one batch.
+A record that does not fit in the batch buffer (``batch_bytes``) is dropped and
+counted at once.
+
+Start method: the writer is started with multiprocessing's ``spawn`` (default)
+or ``forkserver`` context, never ``fork``: the control process may hold
+PyBullet, a BLE event loop thread and locks that a forked child would inherit
+in an undefined state. Only the pipe's read end and a status pipe cross into
+the child. As with any spawned multiprocessing child, the main module is
+imported again in the writer, so a script that starts a logger must do it
+under ``if __name__ == "__main__":`` (console-script entry points do). Do
+not ``fork`` the control process while a logger is open: a forked child would
+hold the pipe's write end open, and the writer would not see EOF when the
+daemon dies. The writer is a daemonic process: if the owner
+never calls :meth:`Logger.close`, interpreter exit sends it SIGTERM, which
+still finishes the file.
+
+Liveness: a dead writer shows as ``EPIPE`` on the next flush or as an exit
+status in :meth:`Logger.writer_alive`; from then on every record is dropped and
+counted. The daemon polls :meth:`Logger.writer_alive` (not necessarily every
+tick: it costs a ``waitpid``) and raises its event / stop policy; records
+logged after the writer died, including that event, go nowhere.
+
+Under systemd use ``KillMode=mixed``: with the default ``control-group`` the
+writer gets SIGTERM at the same time as the daemon and finishes the file before
+the daemon's last ticks (its stop ramp) reach it.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import logging
+import math
+import multiprocessing
+import os
+import select
+import signal
+import time
+from collections.abc import Mapping, Sequence
+from enum import IntEnum
+from multiprocessing.connection import Connection
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from ..drivers.errors import ReflexdError
+from ..drivers.types import EmgBatch
+from .log_writer import (
+    ARM_STATE,
+    COMMAND,
+    EMG_HEAD,
+    END,
+    EVENT_HEAD,
+    HEADER,
+    K_ARM_STATE,
+    K_COMMAND,
+    K_EMG,
+    K_END,
+    K_EVENT,
+    K_REFERENCE,
+    K_STIFFNESS,
+    K_TIMING,
+    LOG_FORMAT,
+    MAX_EVENT_STR,
+    REFERENCE,
+    RESERVED_METADATA_KEYS,
+    STIFFNESS,
+    STR_LEN,
+    TIMING,
+    WriterConfig,
+    WriterSummary,
+    log_files,
+    run_writer,
+    software_versions,
+    stray_parts,
+)
+
+__all__ = [
+    "DEFAULT_BATCH_BYTES",
+    "DEFAULT_QUEUE_BYTES",
+    "SUPERVISOR_STATE_NAMES",
+    "LogWriterError",
+    "Logger",
+    "StiffnessSource",
+    "WriterSummary",
+    "log_files",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Default pipe capacity requested, bytes (about 2 s of 1 kHz ticks; Linux's
+#: unprivileged ceiling is /proc/sys/fs/pipe-max-size, 1 MiB by default).
+DEFAULT_QUEUE_BYTES = 1 << 20
+#: Default capacity of the per-tick batch buffer, bytes.
+DEFAULT_BATCH_BYTES = 64 * 1024
+#: Supervisor state names by code, as in design.md (code = index).
+SUPERVISOR_STATE_NAMES = ("IDLE", "ARMED", "RUNNING", "STOPPING", "FAULT", "ESTOP")
+
+_ARM_LEN = ARM_STATE.size - HEADER.size
+_COMMAND_LEN = COMMAND.size - HEADER.size
+_REFERENCE_LEN = REFERENCE.size - HEADER.size
+_STIFFNESS_LEN = STIFFNESS.size - HEADER.size
+_TIMING_LEN = TIMING.size - HEADER.size
+_END_LEN = END.size - HEADER.size
+_MAX_U32 = 0xFFFFFFFF
+_KILL_GRACE_S = 2.0
+
+
+class StiffnessSource(IntEnum):
+    """Where a tick's stiffness came from (``/emg/stiffness`` field ``source``)."""
+
+    EMG = 0
+    SKILL = 1
+    SAFE = 2
+
+
+class LogWriterError(ReflexdError):
+    """The writer process could not be started (it died or did not answer in time)."""
+
+
+def _set_pipe_size(fd: int, want: int) -> int:
+    """Ask for a pipe of ``want`` bytes; return the capacity obtained (bytes)."""
+    try:
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, want)
+    except OSError as e:
+        logger.warning("log pipe: cannot raise capacity to %d bytes (%s; see "
+                       "/proc/sys/fs/pipe-max-size); using the default", want, e)
+    return int(fcntl.fcntl(fd, fcntl.F_GETPIPE_SZ))
+
+
+def _check_str_map(what: str, d: Mapping[Any, Any]) -> dict[str, str]:
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in d.items()):
+        raise ValueError(f"{what} must map strings to strings")
+    return dict(d)
+
+
+class Logger:
+    """The control side of one run log. Create with :meth:`start`; not thread-safe
+    (one control thread packs and flushes).
+
+    Every ``log_*`` method packs one record into the batch buffer: it never
+    blocks and does no I/O; a record that does not fit is dropped and counted.
+    Vectors are (3,) sequences of floats (numpy arrays as the law produces
+    them), packed as float64, so values arrive bit-exact; stamps are integer
+    ns >= 0 (a negative stamp is skipped by the writer and counted as invalid).
+    They raise only ``struct.error`` for values that are not numbers or out of
+    range (a caller bug) -- and then pack nothing.
+    """
+
+    __slots__ = ("_proc", "_fd", "_status", "_path", "_queue_bytes", "_buf", "_view", "_cap",
+                 "_n", "_nrec", "_rem", "_rem_view", "_rem_off", "_rem_len", "_drops",
+                 "_bytes_sent", "_records_sent", "_partial_writes", "_emg_lost", "_dead",
+                 "_summary", "_block")
+
+    def __init__(self, proc: multiprocessing.process.BaseProcess, fd: int, status: Connection,
+                 path: Path, queue_bytes: int, batch_bytes: int, block_when_full: bool) -> None:
+        """Internal: use :meth:`start`."""
+        self._proc = proc
+        self._fd = fd
+        self._status = status
+        self._path = path
+        self._queue_bytes = queue_bytes
+        self._buf = bytearray(batch_bytes)
+        self._view = memoryview(self._buf)
+        self._cap = batch_bytes
+        self._n = 0  # bytes packed in the current batch
+        self._nrec = 0  # records in the current batch
+        self._rem = bytearray(batch_bytes)  # unwritten tail of a partly written batch
+        self._rem_view = memoryview(self._rem)
+        self._rem_off = 0
+        self._rem_len = 0
+        self._drops = 0
+        self._bytes_sent = 0
+        self._records_sent = 0
+        self._partial_writes = 0
+        self._block = block_when_full
+        self._emg_lost = 0
+        self._dead = False
+        self._summary: WriterSummary | None = None
+
+    # ------------------------------------------------------------ lifecycle
+
+    @classmethod
+    def start(cls, path: str | os.PathLike[str], config_text: str, metadata: Mapping[str, str],
+              attachments: Mapping[str, bytes], *, rotate_bytes: int | None = None,
+              rotate_s: float | None = None, queue_bytes: int = DEFAULT_QUEUE_BYTES,
+              batch_bytes: int = DEFAULT_BATCH_BYTES, chunk_bytes: int = 256 * 1024,
+              flush_interval_s: float = 0.5, t0_ns: int = 0,
+              state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
+              overwrite: bool = False, block_when_full: bool = False,
+              start_timeout_s: float = 10.0,
+              context: str = "spawn", writer_cpus: set[int] | None = None) -> Logger:
+        """Start the writer process on ``path`` and return the logger.
+
+        Args:
+            path: first file of the log (``*.mcap``); rotation parts get
+                ``_0001``, ``_0002`` ... before the suffix.
+            config_text: the daemon's configuration (TOML text), metadata key ``config``.
+            metadata: further metadata keys (versions of what the caller knows,
+                ``skill_sha256`` ...); may not use the keys the logger fills
+                (``format``, ``kind``, ``part``, ``config`` and the software versions).
+            attachments: name -> bytes (the skill file), in every file.
+            rotate_bytes: new file at the first chunk boundary at or past this
+                size, bytes (None: no limit).
+            rotate_s: new file when a record is stamped this long after the
+                file's first message, s of log time (None: no limit).
+            queue_bytes: pipe capacity to ask for, bytes (see :attr:`queue_bytes`).
+            batch_bytes: capacity of one tick's batch, bytes.
+            chunk_bytes: uncompressed bytes per MCAP chunk (the most a kill -9 loses).
+            flush_interval_s: a chunk open this long (wall time) is closed, s.
+            t0_ns: time stamped on the first file's attachments, ns.
+            state_names: supervisor state names, by code (a sequence: code = index).
+            overwrite: replace an existing log at ``path`` (and its parts).
+            block_when_full: for a ``lockstep`` clock only: :meth:`flush_tick`
+                waits for room instead of dropping, so a loop faster than the
+                writer loses nothing (it slows to the writer's pace). Never with
+                a ``realtime`` clock: it makes the tick path block.
+            start_timeout_s: how long to wait for the writer to open the file, s.
+            context: ``"spawn"`` or ``"forkserver"`` (not ``"fork"``: see the module doc).
+            writer_cpus: CPUs to run the writer on (None: inherit this process's affinity).
+
+        Blocks until the writer has opened the first file (typically a few
+        hundred ms for the spawn).
+
+        Raises:
+            ValueError: a bad argument (named).
+            FileExistsError: a log exists at ``path`` and ``overwrite`` is False.
+            OSError: the writer cannot create the file (as the writer saw it).
+            LogWriterError: the writer died or did not answer within ``start_timeout_s``.
+        """
+        if context not in ("spawn", "forkserver"):
+            raise ValueError(f"context must be 'spawn' or 'forkserver', got {context!r} "
+                             "(fork would copy PyBullet, threads and locks into the writer)")
+        if not isinstance(config_text, str):
+            raise ValueError("config_text must be a string")
+        md = _check_str_map("metadata", metadata)
+        versions = {**software_versions(), "numpy": np.__version__}
+        clash = (RESERVED_METADATA_KEYS | set(versions)) & set(md)
+        if clash:
+            raise ValueError(f"metadata keys {sorted(clash)} are filled by the logger")
+        atts: dict[str, bytes] = {}
+        for name, data in attachments.items():
+            if not isinstance(name, str) or not isinstance(data, (bytes, bytearray, memoryview)):
+                raise ValueError("attachments must map names (str) to bytes")
+            atts[name] = bytes(data)
+        if rotate_bytes is not None and (not isinstance(rotate_bytes, int) or rotate_bytes <= 0):
+            raise ValueError(f"rotate_bytes must be a positive int or None, got {rotate_bytes!r}")
+        if rotate_s is not None and not (math.isfinite(rotate_s) and rotate_s > 0):
+            raise ValueError(f"rotate_s must be a positive number of seconds or None, got {rotate_s!r}")
+        if batch_bytes < 4096:
+            raise ValueError(f"batch_bytes must be >= 4096, got {batch_bytes}")
+        if queue_bytes < 4096 or chunk_bytes < 1024:
+            raise ValueError("queue_bytes must be >= 4096 and chunk_bytes >= 1024")
+        if not (math.isfinite(flush_interval_s) and flush_interval_s > 0):
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        if not isinstance(t0_ns, int) or t0_ns < 0:
+            raise ValueError(f"t0_ns must be an int >= 0, got {t0_ns!r}")
+        names = dict(enumerate(state_names)) if not isinstance(state_names, Mapping) \
+            else dict(state_names)
+        if not all(isinstance(k, int) and 0 <= k <= 255 and isinstance(v, str)
+                   for k, v in names.items()):
+            raise ValueError("state_names must map codes 0..255 to strings")
+
+        p = Path(path)
+        existing = stray_parts(p)
+        if existing and not overwrite:
+            raise FileExistsError(errno.EEXIST, "log exists (pass overwrite=True to replace it)",
+                                  str(existing[0]))
+        for q in existing:
+            q.unlink()
+
+        cfg = WriterConfig(
+            path=str(p), metadata={"format": str(LOG_FORMAT), "kind": "run",
+                                   "config": config_text, **versions, **md},
+            attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
+            rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
+            cpus=None if writer_cpus is None else frozenset(writer_cpus))
+        ctx = multiprocessing.get_context(context)
+        rfd, wfd = os.pipe()
+        data_r = Connection(rfd, writable=False)
+        status_r, status_w = ctx.Pipe(duplex=False)
+        try:
+            got = _set_pipe_size(wfd, queue_bytes)
+            os.set_blocking(wfd, False)
+            proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
+                               name="reflexd-log-writer", daemon=True)
+            proc.start()
+        except BaseException:
+            os.close(wfd)
+            status_r.close()
+            raise
+        finally:
+            data_r.close()  # the child has its own copies now
+            status_w.close()
+        try:
+            msg = status_r.recv() if status_r.poll(start_timeout_s) else None
+        except EOFError:
+            msg = ("died",)
+        if msg is None or msg[0] != "ready":
+            os.close(wfd)
+            status_r.close()
+            proc.join(_KILL_GRACE_S)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            if msg is not None and msg[0] == "error":
+                raise OSError(msg[1], msg[2], msg[3])
+            if msg is None:
+                raise LogWriterError(f"log writer did not open {p} within {start_timeout_s} s")
+            raise LogWriterError(f"log writer died while starting (exit code {proc.exitcode}; "
+                                 "its traceback is on stderr; a main module that starts a "
+                                 "Logger must guard it with if __name__ == '__main__')")
+        logger.info("logging to %s (writer pid %d, pipe %d bytes)", p, proc.pid, got)
+        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full)
+
+    def close(self, timeout_s: float = 5.0) -> WriterSummary | None:
+        """Hand off what is left plus the end marker, and wait for the writer to finish.
+
+        Blocks up to about ``timeout_s`` (waiting for pipe room and for the
+        writer), plus a 2 s grace when the writer must be stopped: a writer
+        still running at the deadline gets SIGTERM (it finishes its file), then
+        SIGKILL. Safe to call twice (returns the first result).
+
+        Returns:
+            The writer's summary (files, counts, why it ended), or None when the
+            writer was already dead or never answered.
+        """
+        if self._fd < 0:
+            return self._summary
+        deadline = time.monotonic() + timeout_s
+        if not self._dead:
+            drops = self._drops
+            tail = (bytes(self._rem_view[self._rem_off:self._rem_len]) + bytes(self._view[:self._n])
+                    + END.pack(K_END, _END_LEN, drops))
+            if self._write_all(tail, deadline):
+                self._records_sent += self._nrec
+                self._bytes_sent += len(tail)
+            else:
+                self._drops += self._nrec
+        elif self._nrec:
+            self._drops += self._nrec
+        self._n = self._nrec = self._rem_len = self._rem_off = 0
+        os.close(self._fd)  # EOF for the writer, in case the end marker did not make it
+        self._fd = -1
+        self._read_summary(deadline)
+        self._proc.join(max(0.0, deadline - time.monotonic()))
+        if self._proc.is_alive():
+            logger.warning("log writer (pid %d) still busy after %.1f s: terminating it",
+                           self._proc.pid, timeout_s)
+            self._proc.terminate()  # it finishes its file on SIGTERM ...
+            try:
+                os.kill(self._proc.pid, signal.SIGCONT)  # ... even if someone stopped it
+            except ProcessLookupError:
+                pass
+            self._proc.join(_KILL_GRACE_S)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+            self._read_summary(time.monotonic())  # a SIGTERMed writer reports too
+        self._status.close()
+        if self._summary is not None:
+            logger.info("log closed: %d messages in %d file(s), %d records dropped",
+                        self._summary.messages, len(self._summary.files), self._drops)
+        return self._summary
+
+    def _read_summary(self, deadline: float) -> None:
+        """Take the writer's ``("done", summary)`` if it comes before ``deadline``."""
+        if self._summary is not None:
+            return
+        try:
+            if self._status.poll(max(0.0, deadline - time.monotonic())):
+                msg = self._status.recv()
+                if msg[0] == "done":
+                    self._summary = msg[1]
+        except (EOFError, OSError):
+            pass
+
+    def _write_all(self, data: bytes | memoryview, deadline: float | None) -> bool:
+        """Write ``data`` whole, waiting for room until ``deadline`` (monotonic s; None:
+        for as long as the writer lives). Used by :meth:`close` and in
+        ``block_when_full`` mode only; False if the deadline passed or the writer died."""
+        view = memoryview(data)
+        off = 0
+        poller = select.poll()
+        poller.register(self._fd, select.POLLOUT)
+        while off < len(view):
+            try:
+                off += os.write(self._fd, view[off:])
+                continue
+            except BlockingIOError:
+                pass
+            except BrokenPipeError:
+                self._mark_dead("broken pipe")
+                return False
+            if deadline is None:
+                if not self.writer_alive():
+                    return False
+                poller.poll(100)
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0:
+                logger.warning("log pipe still full at close: %d bytes not handed off",
+                               len(view) - off)
+                return False
+            poller.poll(math.ceil(left * 1000))
+        return True
+
+    def __enter__(self) -> Logger:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ state
+
+    @property
+    def path(self) -> Path:
+        """The log's first file."""
+        return self._path
+
+    @property
+    def drops(self) -> int:
+        """Records dropped so far (full pipe, full batch buffer, dead writer)."""
+        return self._drops
+
+    @property
+    def bytes_sent(self) -> int:
+        """Bytes handed to the pipe so far."""
+        return self._bytes_sent
+
+    @property
+    def records_sent(self) -> int:
+        """Records handed to the pipe so far (a partly written batch counts as sent)."""
+        return self._records_sent
+
+    @property
+    def partial_writes(self) -> int:
+        """Batches the pipe took only in part (their tail was sent on a later flush)."""
+        return self._partial_writes
+
+    @property
+    def queue_bytes(self) -> int:
+        """Capacity of the pipe obtained from the kernel, bytes."""
+        return self._queue_bytes
+
+    @property
+    def writer_pid(self) -> int | None:
+        """Process id of the writer."""
+        return self._proc.pid
+
+    @property
+    def writer_exitcode(self) -> int | None:
+        """The writer's exit status once it has exited (negative: killed by that signal)."""
+        return self._proc.exitcode
+
+    @property
+    def summary(self) -> WriterSummary | None:
+        """The writer's summary once :meth:`close` has returned it."""
+        return self._summary
+
+    def files(self) -> list[Path]:
+        """The log's files that exist now, in order."""
+        return log_files(self._path)
+
+    def writer_alive(self) -> bool:
+        """False once the writer has exited or its pipe has closed (``EPIPE``).
+
+        Non-blocking (one ``waitpid(WNOHANG)``); logs an error the first time it
+        finds the writer dead.
+        """
+        if self._dead:
+            return False
+        code = self._proc.exitcode
+        if code is not None:
+            self._mark_dead(f"exit code {code}")
+            return False
+        return True
+
+    def _mark_dead(self, why: str) -> None:
+        if not self._dead:
+            self._dead = True
+            logger.error("log writer (pid %s) is gone (%s): %s is no longer written; "
+                         "records are dropped from now on", self._proc.pid, why, self._path)
+
+    # ------------------------------------------------------------ the tick path
+
+    def log_arm_state(self, stamp_ns: int, q_rad: Sequence[float], qd_rad_s: Sequence[float],
+                      gimbal_rad: Sequence[float], buttons: int,
+                      p_board_tool_m: Sequence[float]) -> None:
+        """``/arm/state``: sample time (ns), q (rad), qd (rad/s), gimbal (rad), button
+        bitmask, tool position in the board frame (m)."""
+        off = self._n
+        end = off + ARM_STATE.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:  # one tolist() per vector is cheaper than 3 numpy scalar reads
+            q, qd, g, p = q_rad.tolist(), qd_rad_s.tolist(), gimbal_rad.tolist(), \
+                p_board_tool_m.tolist()  # type: ignore[attr-defined]
+        except AttributeError:  # plain sequences
+            q, qd, g, p = q_rad, qd_rad_s, gimbal_rad, p_board_tool_m
+        ARM_STATE.pack_into(self._buf, off, K_ARM_STATE, _ARM_LEN, stamp_ns,
+                            q[0], q[1], q[2], qd[0], qd[1], qd[2], g[0], g[1], g[2], buttons,
+                            p[0], p[1], p[2])
+        self._n = end
+        self._nrec += 1
+
+    def log_command(self, stamp_ns: int, tau_nm: Sequence[float],
+                    tau_unclamped_nm: Sequence[float], tau_e_hat_nm: Sequence[float],
+                    k_imp_nm_s_rad: Sequence[float], r_rad_s: Sequence[float],
+                    saturated: Sequence[bool], state: int) -> None:
+        """``/arm/command``: torque sent (clamped, N m), unclamped torque (N m), TDE
+        estimate (N m), impedance gain (N m s/rad), r (rad/s), per-joint
+        saturation flags, supervisor state code (an int or IntEnum, named by
+        ``state_names``)."""
+        off = self._n
+        end = off + COMMAND.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:
+            t, u, h, k, r, s = (tau_nm.tolist(), tau_unclamped_nm.tolist(),  # type: ignore[attr-defined]
+                                tau_e_hat_nm.tolist(), k_imp_nm_s_rad.tolist(),  # type: ignore[attr-defined]
+                                r_rad_s.tolist(), saturated.tolist())  # type: ignore[attr-defined]
+        except AttributeError:
+            t, u, h, k, r, s = (tau_nm, tau_unclamped_nm, tau_e_hat_nm, k_imp_nm_s_rad, r_rad_s,
+                                saturated)
+        COMMAND.pack_into(self._buf, off, K_COMMAND, _COMMAND_LEN, stamp_ns,
+                          t[0], t[1], t[2], u[0], u[1], u[2], h[0], h[1], h[2],
+                          k[0], k[1], k[2], r[0], r[1], r[2], s[0], s[1], s[2], state)
+        self._n = end
+        self._nrec += 1
+
+    def log_reference(self, stamp_ns: int, p_board_m: Sequence[float],
+                      v_board_m_s: Sequence[float], a_board_m_s2: Sequence[float],
+                      q_rad: Sequence[float], stiffness: float) -> None:
+        """``/reference``: tool position (m), velocity (m/s), acceleration (m/s^2) in the
+        board frame, joint reference (rad), stiffness factor X^sf (dimensionless)."""
+        off = self._n
+        end = off + REFERENCE.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:
+            p, v, a, q = (p_board_m.tolist(), v_board_m_s.tolist(),  # type: ignore[attr-defined]
+                          a_board_m_s2.tolist(), q_rad.tolist())  # type: ignore[attr-defined]
+        except AttributeError:
+            p, v, a, q = p_board_m, v_board_m_s, a_board_m_s2, q_rad
+        REFERENCE.pack_into(self._buf, off, K_REFERENCE, _REFERENCE_LEN, stamp_ns,
+                            p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2],
+                            q[0], q[1], q[2], stiffness)
+        self._n = end
+        self._nrec += 1
+
+    def log_stiffness(self, stamp_ns: int, stiffness: float, activation: float,
+                      source: int) -> None:
+        """``/emg/stiffness``: stiffness factor X^sf and EMG activation (dimensionless),
+        ``source`` a :class:`StiffnessSource` (a code outside it is skipped by the
+        writer and counted as invalid)."""
+        off = self._n
+        end = off + STIFFNESS.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        STIFFNESS.pack_into(self._buf, off, K_STIFFNESS, _STIFFNESS_LEN, stamp_ns,
+                            stiffness, activation, source)
+        self._n = end
+        self._nrec += 1
+
+    def log_timing(self, stamp_ns: int, k: int, lateness_ns: int, tick_cost_ns: int,
+                   overruns: int) -> None:
+        """``/loop/timing``: tick index, lateness (ns), tick cost (ns), overruns so far;
+        ``log_drops`` is this logger's :attr:`drops` at the call."""
+        off = self._n
+        end = off + TIMING.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        TIMING.pack_into(self._buf, off, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns,
+                         tick_cost_ns, overruns, self._drops)
+        self._n = end
+        self._nrec += 1
+
+    def log_emg(self, batch: EmgBatch) -> None:
+        """``/emg/raw``: one batch as the armband delivered it (log time = first sample).
+
+        An empty batch writes nothing; its ``lost`` count is carried into the next
+        batch written.
+        """
+        n = len(batch)
+        if n == 0:
+            self._emg_lost += int(batch.lost)
+            return
+        length = EMG_HEAD.size - HEADER.size + 16 * n
+        off = self._n
+        end = off + HEADER.size + length
+        if end > self._cap:
+            self._drops += 1
+            return
+        stamps = np.ascontiguousarray(batch.stamp_ns, dtype="<i8")
+        lost = min(int(batch.lost) + self._emg_lost, _MAX_U32)
+        EMG_HEAD.pack_into(self._buf, off, K_EMG, length, int(stamps[0]), n, lost)
+        p = off + EMG_HEAD.size
+        self._view[p:p + 8 * n] = stamps.tobytes()
+        self._view[p + 8 * n:end] = np.ascontiguousarray(batch.samples, dtype=np.int8).tobytes()
+        self._emg_lost = 0
+        self._n = end
+        self._nrec += 1
+
+    def log_event(self, stamp_ns: int, kind: str, *, from_state: str = "", to_state: str = "",
+                  reason: str = "", detail: Mapping[str, str] | None = None) -> None:
+        """``/events``: a transition, trip or notice. Strings are sent as UTF-8, each
+        cut at ``MAX_EVENT_STR`` (8 KiB) bytes; ``detail`` keys and values are
+        converted with ``str``. An event too large for the batch buffer is dropped
+        and counted. A rare call: it encodes strings, still no I/O."""
+        parts = [kind, from_state, to_state, reason]
+        if detail:
+            for key, value in detail.items():
+                parts += (str(key), str(value))
+        enc = [str(s).encode("utf-8", "replace")[:MAX_EVENT_STR] for s in parts]
+        n_detail = (len(enc) - 4) // 2
+        length = EVENT_HEAD.size - HEADER.size + sum(STR_LEN.size + len(b) for b in enc)
+        off = self._n
+        end = off + HEADER.size + length
+        if end > self._cap or n_detail > 0xFFFF:
+            self._drops += 1
+            return
+        EVENT_HEAD.pack_into(self._buf, off, K_EVENT, length, stamp_ns, n_detail)
+        p = off + EVENT_HEAD.size
+        for b in enc:
+            STR_LEN.pack_into(self._buf, p, len(b))
+            p += STR_LEN.size
+            self._view[p:p + len(b)] = b
+            p += len(b)
+        self._n = end
+        self._nrec += 1
+
+    def flush_tick(self) -> bool:
+        """Hand the records packed since the last flush to the writer; never blocks.
+
+        One non-blocking ``os.write`` (two when the tail of a partly written batch
+        is pending). Returns True when the batch was handed off (or was empty),
+        False when it was dropped (counted in :attr:`drops`): no room in the
+        pipe, the previous batch's tail still pending, or the writer dead.
+        (With ``block_when_full``, for lockstep clocks, it waits for room instead,
+        for as long as the writer lives.)
+
+        Raises:
+            RuntimeError: the logger is closed (the descriptor may belong to
+                something else by now).
+        """
+        fd = self._fd
+        if fd < 0:
+            raise RuntimeError("flush_tick() on a closed Logger")
+        n, nrec = self._n, self._nrec
+        self._n = self._nrec = 0
+        if self._dead:
+            self._drops += nrec
+            return nrec == 0
+        if self._block:
+            if n and not self._write_all(self._view[:n], None):
+                self._drops += nrec
+                return False
+            self._bytes_sent += n
+            self._records_sent += nrec
+            return True
+        try:
+            if self._rem_len:  # the stream must continue with the tail of the last batch
+                sent = os.write(fd, self._rem_view[self._rem_off:self._rem_len])
+                self._bytes_sent += sent
+                self._rem_off += sent
+                if self._rem_off < self._rem_len:
+                    self._drops += nrec
+                    return nrec == 0
+                self._rem_off = self._rem_len = 0
+            if n == 0:
+                return True
+            sent = os.write(fd, self._view[:n])
+        except BlockingIOError:
+            self._drops += nrec
+            return False
+        except BrokenPipeError:
+            self._mark_dead("broken pipe")
+            self._drops += nrec
+            return False
+        self._bytes_sent += sent
+        self._records_sent += nrec
+        if sent < n:  # a batch > PIPE_BUF partly written: keep its tail for next time
+            k = n - sent
+            self._rem_view[:k] = self._view[sent:n]
+            self._rem_len = k
+            self._partial_writes += 1
+        return True
