@@ -259,7 +259,77 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_config(args: argparse.Namespace):
+    """The run's Config: the file (or defaults) with the CLI flags on top."""
+    from .config import Config, load_config
+
+    cfg = load_config(args.config) if args.config else Config()
+    over: dict[str, object] = {}
+    for flag, key in (("arm", "run.arm"), ("emg", "run.emg"), ("skill", "run.skill"),
+                      ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
+                      ("duration_s", "run.duration_s"), ("log", "run.log"),
+                      ("socket", "run.socket"), ("strategy", "task.strategy")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over[key] = v
+    unit = "cm" if args.unit == "cm" else "m"
+    for flag, key, n in (("start", "start", 3), ("goal", "goal", 3), ("obstacle", "obstacle", 3)):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over[f"task.{key}_{unit}"] = tuple(_vec(v, n, flag))
+    return cfg.with_overrides(**over) if over else cfg
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .runner import Runner
+
+    cfg = _run_config(args)
+    result = Runner(cfg, serve_socket=not args.no_socket).run()
+    files = ", ".join(str(p) for p in result.log_files) or "no log"
+    print(f"run ended in {result.state.value}: {result.reason} "
+          f"({result.ticks} ticks, {result.missed} missed deadlines, "
+          f"{result.log_drops} log records dropped; {files})")
+    if result.failed:
+        print(f"reflexd: error: the run ended in {result.state.value}: {result.reason}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_client(args: argparse.Namespace) -> int:
+    import json
+
+    from .config import default_socket_path
+    from .control_socket import ControlSocketError, request
+
+    path = args.socket or default_socket_path()
+    payload: dict[str, object] = {}
+    if args.command == "load":
+        payload = {"path": str(Path(args.path).resolve())}
+    elif args.command == "task":
+        scale = 0.01 if args.unit == "cm" else 1.0
+        payload = {"start": (_vec(args.start, 3, "start") * scale).tolist(),
+                   "goal": (_vec(args.goal, 3, "goal") * scale).tolist(),
+                   "obstacle": None if args.obstacle is None
+                   else (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
+                   "strategy": args.strategy, "unit": "m"}
+    try:
+        result = request(path, args.command, payload)
+    except ControlSocketError as e:
+        raise CliError(str(e)) from None
+    print(json.dumps(result, indent=1, sort_keys=True))
+    return 0
+
+
 # ---------------------------------------------------------------------------
+
+
+def _task_flags(s: argparse.ArgumentParser, required: bool) -> None:
+    s.add_argument("--start", required=required, help="X,Y,Z")
+    s.add_argument("--goal", required=required, help="X,Y,Z")
+    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
+    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
+    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -308,6 +378,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("run", help="run the controller on a skill (the daemon)")
+    s.add_argument("--config", help="TOML configuration (flags override it)")
+    s.add_argument("--arm", help="arm backend (sim)")
+    s.add_argument("--emg", help="EMG backend (sim, or none)")
+    s.add_argument("--skill", help="skill file (JSON)")
+    _task_flags(s, required=False)
+    s.add_argument("--clock", choices=("realtime", "lockstep"))
+    s.add_argument("--rate-hz", type=float)
+    s.add_argument("--duration-s", type=float)
+    s.add_argument("--log", help="MCAP log file")
+    s.add_argument("--socket", help="control socket path")
+    s.add_argument("--no-socket", action="store_true", help="run without the control socket")
+    s.set_defaults(func=cmd_run)
+
+    for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
+                       ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
+                       ("load", "load a skill file"), ("task", "set the next task")):
+        s = sub.add_parser(name, help=text + " (over the control socket)")
+        s.add_argument("--socket", help="control socket path")
+        if name == "load":
+            s.add_argument("path", help="skill file (JSON)")
+        if name == "task":
+            _task_flags(s, required=True)
+        s.set_defaults(func=cmd_client, command=name)
     return p
 
 
@@ -316,12 +411,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    from ..drivers.errors import ReflexdError
     from ..skills.skillfile import SkillFileError
     from .recordings import RecordingError
 
     try:
         return int(args.func(args) or 0)
-    except (CliError, RecordingError, SkillFileError, ValueError, OSError) as e:
+    except (CliError, RecordingError, SkillFileError, ReflexdError, ValueError, OSError) as e:
         print(f"reflexd: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,409 @@
+"""The control daemon's run: wire the configured arm, EMG, skill, law,
+supervisor, logger, control socket and systemd notifier together and run the
+fixed-rate loop until the task ends, the duration runs out, a stop arrives or
+the supervisor faults.
+
+One tick (design.md): the pacer wakes at its absolute deadline and reads now
+once; arm.read(); emg.poll(now); reference step (online DMP with the blended
+reaction) and stiffness (live EMG when an EMG backend is present and fresh,
+the safe value while it is stale, the skill's profile without EMG); joint
+reference; TDE law; supervisor (which may replace the command by the stop
+ramp or zero); arm.write(); log hand-off; socket requests between ticks; the
+systemd watchdog while healthy. Any exception inside a tick makes the
+supervisor fault and command its safe torque before it propagates
+(libfranka's rule).
+
+Threads: the loop runs on the calling thread; the control socket has its own
+(near idle); the MCAP encoder is a separate process. The socket never touches
+loop state: requests go through a bounded queue the loop drains, status comes
+from a snapshot the loop refreshes.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..drivers.registry import arm_backend, emg_backend
+from ..skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
+from ..skills.generalize import generalize, reference_steppers
+from ..skills.impedance import TdeImpedanceLaw
+from ..skills.joint_reference import JointReference
+from ..skills.skillfile import load_skill, skill_hash
+from .clock import LockstepClock, Pacer, RealtimeClock
+from .config import Clock as ClockKind
+from .config import Config
+from .control_socket import CommandRefused, ControlSocketServer
+from .realtime import RealtimePolicy, apply_realtime, undo_realtime
+from .sdnotify import Notifier
+from .supervisor import State, Supervisor
+from .supervisor import SupervisorConfig as SupervisorSettings
+
+__all__ = ["RunResult", "Runner", "resolve_strategy"]
+
+log = logging.getLogger(__name__)
+
+_STATE_CODE = {s: i for i, s in enumerate(State)}
+_SRC_EMG, _SRC_SKILL, _SRC_SAFE = 0, 1, 2
+
+
+@dataclass
+class RunResult:
+    """How a run ended.
+
+    Attributes:
+        state: the supervisor's final state.
+        reason: why it ended (task done, duration, stop request, the fault's reason).
+        ticks: ticks run; missed: deadlines missed; log_drops: log records dropped.
+        log_files: the MCAP files written.
+    """
+
+    state: State
+    reason: str
+    ticks: int
+    missed: int
+    log_drops: int
+    log_files: list[Path]
+
+    @property
+    def failed(self) -> bool:
+        return self.state in (State.FAULT, State.ESTOP)
+
+
+def resolve_strategy(value: str | float | None, strategy_map: dict[str, float]) -> float | None:
+    """A strategy number, a direction name, or two names joined by '-' (their midpoint)."""
+    if value is None or isinstance(value, (int, float)):
+        return None if value is None else float(value)
+    names = str(value).strip().lower().split("-")
+    if 1 <= len(names) <= 2 and all(n in strategy_map for n in names):
+        return float(np.mean([strategy_map[n] for n in names]))
+    try:
+        return float(value)
+    except ValueError:
+        raise ValueError(f"task.strategy: {value!r} is neither a number nor one of "
+                         f"{sorted(strategy_map)} (or two joined by '-')") from None
+
+
+class Runner:
+    """One run of the daemon on a :class:`~reflexd.daemon.config.Config`.
+
+    Construct (no I/O), then :meth:`run` (blocks until the run ends; returns a
+    :class:`RunResult`). ``serve_socket=False`` runs without the control socket
+    (tests, batch runs). ``emg_activation`` sets the simulated armband's
+    activation (the sim EMG backend only).
+    """
+
+    def __init__(self, config: Config, *, serve_socket: bool = True,
+                 emg_activation: float | None = None) -> None:
+        self.config = config.check_for_run()
+        self.serve_socket = serve_socket
+        self.emg_activation = emg_activation
+        self._requests: queue.Queue = queue.Queue(maxsize=64)
+        self._status_lock = threading.Lock()
+        self._status: dict[str, Any] = {"state": State.IDLE.value}
+        self._stop_flag = False
+        self._stop_reason = ""
+
+    # -- socket side (server thread) ------------------------------------------
+    def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
+        if command == "status":
+            with self._status_lock:
+                return dict(self._status)
+        done = threading.Event()
+        slot: dict[str, Any] = {}
+        try:
+            self._requests.put_nowait((command, args, done, slot))
+        except queue.Full:
+            raise CommandRefused("the control loop is busy; try again") from None
+        if not done.wait(2.0):
+            raise CommandRefused("the control loop did not answer in time")
+        if "refused" in slot:
+            raise CommandRefused(slot["refused"])
+        return slot.get("result", {})
+
+    # -- loop side -------------------------------------------------------------
+    def _apply_requests(self, now_ns: int, sup: Supervisor) -> None:
+        while True:
+            try:
+                command, args, done, slot = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                if command == "stop":
+                    v = sup.stop(now_ns, "stop requested over the control socket")
+                    self._stop_flag = True
+                    self._stop_reason = "stop requested"
+                elif command == "estop":
+                    v = sup.estop(now_ns, "estop requested over the control socket")
+                elif command == "reset":
+                    v = sup.reset(now_ns)
+                else:
+                    slot["refused"] = (f"{command!r} is accepted only between runs; "
+                                       f"this run is {sup.state.value}")
+                    continue
+                if v:
+                    slot["result"] = {"state": sup.state.value}
+                else:
+                    slot["refused"] = v.reason
+            finally:
+                done.set()
+
+    def _request_stop(self, signum: int, _frame: object) -> None:
+        self._stop_flag = True
+        self._stop_reason = f"signal {signal.Signals(signum).name}"
+
+    def run(self) -> RunResult:
+        """Run until the end (module docstring)."""
+        cfg = self.config
+        run = cfg.run
+        skill_path = Path(str(run.skill))
+        skill = load_skill(skill_path)
+        task = cfg.task
+        start = np.array(task.start_m if task.start_m is not None else skill.ordinary.start)
+        goal = np.array(task.goal_m if task.goal_m is not None else skill.ordinary.goal)
+        obstacle = None if task.obstacle_m is None else np.array(task.obstacle_m)
+        strategy = resolve_strategy(task.strategy, skill.strategy_map)
+        period_s = 1.0 / run.rate_hz
+        g = generalize(skill, start, goal, obstacle, strategy, dt_s=period_s)
+        pos, stiff_skill = reference_steppers(skill, g)
+
+        arm_cls = arm_backend(run.arm)
+        if run.arm == "sim":
+            import dataclasses
+
+            from ..drivers.touch_model import TouchModel
+
+            # the simulated board carries the task's obstacle unless [sim] places others
+            obstacles = cfg.sim.obstacles_m or (() if obstacle is None else (tuple(obstacle),))
+            q0 = tuple(TouchModel().ik(g.x[0]))
+            arm = arm_cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
+                                              obstacles_board_m=obstacles))
+        else:
+            arm = arm_cls()
+        emg = None
+        emg_filter = None
+        smap = StiffnessMap.from_dict(skill.emg["map"]) if skill.emg.get("map") else StiffnessMap()
+        if run.emg != "none":
+            emg_cls = emg_backend(run.emg)
+            if run.emg == "sim":
+                from ..sim_backend.sim_emg_config import SimEmgConfig
+
+                level = 0.06 if self.emg_activation is None else self.emg_activation
+                emg = emg_cls(SimEmgConfig(activation_level=level))
+            else:
+                emg = emg_cls()
+            if not skill.emg.get("calibration"):
+                raise ValueError(f"{skill_path}: emg.calibration: missing; learn the skill "
+                                 "from recordings with EMG or run with --emg none")
+            emg_filter = EmgStiffnessFilter(EmgCalibration.from_dict(skill.emg["calibration"]), smap)
+
+        model = arm.model
+        law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s)
+        jref = JointReference(model)
+        sc = cfg.supervisor
+        sup = Supervisor(SupervisorSettings(
+            arm_stale_ns=int(sc.arm_stale_ms * 1e6), emg_stale_ns=int(sc.emg_stale_ms * 1e6),
+            emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
+            stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad), arm.limits)
+        realtime = run.clock == ClockKind.REALTIME
+        clock = RealtimeClock(run.pacing.value) if realtime else LockstepClock(0)
+        period_ns = int(round(period_s * 1e9))
+        pacer = Pacer(clock, period_ns)
+
+        logger = None
+        if run.log is not None:
+            from .logger import Logger
+
+            Path(run.log).parent.mkdir(parents=True, exist_ok=True)
+            logger = Logger.start(
+                run.log, cfg.to_toml(),
+                {"skill_sha256": skill_hash(skill), "arm": run.arm,
+                 "emg": run.emg, "clock": run.clock.value},
+                {skill_path.name: skill_path.read_bytes()},
+                rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
+                rotate_s=run.log_rotate_s, overwrite=True,
+                # lockstep runs as fast as the writer keeps up: wait rather than drop
+                block_when_full=not (run.clock == ClockKind.REALTIME))
+        server = None
+        notifier = Notifier.from_env()
+        rt_report = None
+        old_term = old_int = None
+        if threading.current_thread() is threading.main_thread():
+            old_term = signal.signal(signal.SIGTERM, self._request_stop)
+            old_int = signal.signal(signal.SIGINT, self._request_stop)
+        n_ref = g.t_s.shape[0]
+        max_ticks = None if run.duration_s is None else int(round(run.duration_s * run.rate_hz))
+        ticks = 0
+        reason: str | None = None
+        arm_offset_ns: int | None = None
+        # The sim arm stamps its samples on its own simulated time, which
+        # advances one period a write; paced by the wall clock, a skipped tick
+        # would make it look stale although it is sampled on demand: in
+        # realtime runs its samples are taken as fresh at read.
+        restamp = realtime and run.arm == "sim"
+        emg_last_ns: int | None = None
+        x_emg = smap.safe_x
+        try:
+            arm.open()
+            if emg is not None:
+                emg.open()
+            if self.serve_socket:
+                server = ControlSocketServer(run.socket, self._handle)
+                server.start()
+            if realtime:
+                rt_report = apply_realtime(RealtimePolicy(
+                    fifo_priority=run.realtime_fifo_priority, lock_memory=run.lock_memory,
+                    cpu=run.realtime_cpu))
+                rt_report.log(log)
+            pacer.start()
+            t0 = clock.now_ns()
+            if emg is not None:
+                emg_last_ns = t0  # "opened at": staleness counts from here until a sample comes
+            sup.arm(t0)
+            sup.start(t0)
+            notifier.ready(f"running {skill_path.name}")
+            watchdog_s = notifier.watchdog_interval_s()
+            last_wd = 0.0
+            last_state = sup.state
+            while True:
+                timing = pacer.wait()
+                now = timing.now_ns
+                c0 = time.perf_counter_ns()
+                try:
+                    s = arm.read()
+                    if arm_offset_ns is None or restamp:
+                        arm_offset_ns = now - s.stamp_ns
+                    if emg is not None:
+                        batch = emg.poll(now - t0)
+                        if len(batch):
+                            x_emg = emg_filter.process(batch.samples)
+                            emg_last_ns = now
+                            if logger is not None:
+                                logger.log_emg(batch)
+                    ref = pos.step()
+                    x_skill = float(stiff_skill.step()[0, 0])
+                    if emg is None:
+                        x_sf, src = x_skill, _SRC_SKILL
+                    elif sup.stiffness_ok(now, emg_last_ns):
+                        x_sf, src = x_emg, _SRC_EMG
+                    else:
+                        x_sf, src = smap.safe_x, _SRC_SAFE
+                    q_d, qd_d, qdd_d = jref.step(ref[0], ref[1], ref[2])
+                    terms = law.step(s.q_rad, s.qd_rad_s, q_d, qd_d, qdd_d, x_sf)
+                    stamped = _Restamped(s, s.stamp_ns + arm_offset_ns)
+                    tau = sup.check(now, stamped, terms.tau_nm, emg_last_ns, pacer.missed_ticks)
+                    arm.write(tau)
+                except Exception as exc:
+                    tau = sup.on_exception(now, exc)
+                    if arm.is_open:
+                        try:
+                            arm.write(tau)
+                        except Exception:  # the arm itself failed: nothing more to command
+                            log.exception("could not command the safe torque")
+                    raise
+                ticks += 1
+                if logger is not None:
+                    logger.log_arm_state(now, s.q_rad, s.qd_rad_s, s.gimbal_rad, s.buttons,
+                                         s.p_board_tool_m)
+                    logger.log_command(now, tau, terms.tau_unclamped_nm, terms.tau_e_hat_nm,
+                                       terms.k_imp_nm_s_rad, terms.r_rad_s, terms.saturated,
+                                       _STATE_CODE[sup.state])
+                    logger.log_reference(now, ref[0], ref[1], ref[2], q_d, x_sf)
+                    act = 0.0 if emg_filter is None else emg_filter.activation
+                    logger.log_stiffness(now, x_sf, act, src)
+                    for ev in sup.drain_events():
+                        d = ev.to_dict()
+                        logger.log_event(ev.stamp_ns, str(d["kind"]), from_state=str(d["from_state"]),
+                                         to_state=str(d["to_state"]), reason=str(d["reason"]),
+                                         detail={k: str(v) for k, v in dict(d["detail"]).items()})
+                    logger.log_timing(now, timing.k, timing.lateness_ns,
+                                      time.perf_counter_ns() - c0, pacer.missed_ticks)
+                    logger.flush_tick()
+                    # writer_alive() costs a waitpid: ask ten times a second
+                    if (run.log_required and ticks % 100 == 0 and not logger.writer_alive()
+                            and sup.state == State.RUNNING):
+                        sup.stop(now, "the log writer died and logging is required")
+                        self._stop_flag, self._stop_reason = True, "log writer died"
+                else:
+                    sup.drain_events()
+                self._apply_requests(now, sup)
+                if sup.state != last_state:
+                    notifier.status(f"{sup.state.value}")
+                    last_state = sup.state
+                with self._status_lock:
+                    self._status = {"state": sup.state.value, "tick": ticks,
+                                    "missed": pacer.missed_ticks,
+                                    "tracking_error_mm":
+                                        float(np.linalg.norm(s.p_board_tool_m - ref[0]) * 1e3),
+                                    "stiffness": x_sf, "fault": sup.fault_reason or ""}
+                if watchdog_s and sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
+                    wall = time.monotonic()
+                    if wall - last_wd >= watchdog_s / 2:
+                        notifier.watchdog()
+                        last_wd = wall
+                # end of the run
+                if sup.state == State.RUNNING:
+                    if self._stop_flag:
+                        sup.stop(now, self._stop_reason)
+                        reason = self._stop_reason
+                    elif max_ticks is not None and ticks >= max_ticks:
+                        sup.stop(now, "duration reached")
+                        reason = "duration reached"
+                    elif max_ticks is None and pos.done and ticks >= n_ref:
+                        sup.stop(now, "task done")
+                        reason = "task done"
+                elif sup.state == State.IDLE:
+                    break
+                elif sup.state in (State.FAULT, State.ESTOP):
+                    reason = sup.fault_reason or sup.state.value
+                    # hold the safe command until the ramp is done, then end the run
+                    if np.all(tau == 0.0) or self._stop_flag:
+                        break
+        finally:
+            notifier.stopping("stopping")
+            pacer.flush_overrun_log()
+            if server is not None:
+                server.stop()
+            if emg is not None:
+                emg.close()
+            arm.close()
+            if logger is not None:
+                for ev in sup.drain_events():
+                    d = ev.to_dict()
+                    logger.log_event(ev.stamp_ns, str(d["kind"]), from_state=str(d["from_state"]),
+                                     to_state=str(d["to_state"]), reason=str(d["reason"]))
+                logger.flush_tick()
+                logger.close()
+            if rt_report is not None:
+                undo_realtime(rt_report)
+            if old_term is not None:
+                signal.signal(signal.SIGTERM, old_term)
+                signal.signal(signal.SIGINT, old_int)
+            notifier.close()
+        if reason is None:
+            reason = self._stop_reason or "stopped"
+        return RunResult(sup.state, reason, ticks, pacer.missed_ticks,
+                         0 if logger is None else logger.drops,
+                         [] if logger is None else logger.files())
+
+
+class _Restamped:
+    """An ArmState view with its stamp moved onto the loop's clock (the sim arm
+    stamps on its own simulated time; the supervisor compares with now)."""
+
+    __slots__ = ("_s", "stamp_ns")
+
+    def __init__(self, s: Any, stamp_ns: int) -> None:
+        self._s = s
+        self.stamp_ns = stamp_ns
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._s, name)
