@@ -214,7 +214,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir = out / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    steps = 4
+    steps = 6
     print(f"[1/{steps}] synthesising demonstrations (simulated demonstrator, seed {args.seed}) ...")
     trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
     paths = [write_trial(rec_dir / f"{t.trial_id}.mcap", t) for t in trials]
@@ -238,6 +238,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[4/{steps}] plotting ...")
     fig = out / "generalization.png"
     _plot(fig, skill, g, obstacle, strategy, args, start, goal)
+    print(f"[5/{steps}] running the daemon in lockstep on the simulated arm and armband ...")
+    run_log = out / "run.mcap"
+    result, run_stats = _demo_run(skill, skill_path, run_log, g)
+    print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
+    print(f"[6/{steps}] plotting the run ...")
+    from .plots import plot_run, read_run_log
+
+    log_arrays = read_run_log(run_log)
+    n = min(len(log_arrays["p"]), len(log_arrays["p_ref"]), run_stats["running_ticks"])
+    # the motion only: after the task the stop ramp hands the arm to gravity
+    run_fig = plot_run(out / "run.png", {k: v[:n] for k, v in log_arrays.items()})
+    err = np.linalg.norm(log_arrays["p"][:n] - log_arrays["p_ref"][:n], axis=1) * 1e3
     ordinary = [t for t in trials if t.label.kind == "ordinary"]
     rep = skill.ordinary.rollout()
     print()
@@ -253,10 +265,39 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
     end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
     print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
+    print(f"| run: tracking error (RMSE / max) | {np.sqrt(np.mean(err**2)):.3f} / {err.max():.3f} mm |")
+    print(f"| run: tick cost (median / p99) | {np.median(log_arrays['cost']):.0f} / "
+          f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
+    print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
+    print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
     print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
     print()
-    print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figure {fig}")
-    return 0
+    print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
+          f"{run_fig}, run log {run_log} (open it in Foxglove)")
+    return 0 if not result.failed else 1
+
+
+def _demo_run(skill, skill_path: Path, run_log: Path, g):
+    """The daemon on the paper's task, lockstep, simulated arm and armband; the
+    simulated operator's activation plays the skill's stiffness profile back."""
+    from .config import Config
+    from .runner import Runner
+
+    lift_cm = 0.5  # the tool tip is a 3 mm ball: keep it off the board
+    cfg = Config().with_overrides(**{
+        "run.skill": str(skill_path), "run.log": str(run_log), "run.clock": "lockstep",
+        "task.start_cm": (PAPER_START_CM[0], PAPER_START_CM[1], lift_cm),
+        "task.goal_cm": (PAPER_GOAL_CM[0], PAPER_GOAL_CM[1], lift_cm),
+        "task.obstacle_cm": PAPER_OBSTACLE_CM, "task.strategy": PAPER_STRATEGY})
+    from ..skills.emg_calibration import StiffnessMap
+
+    smap = StiffnessMap.from_dict(skill.emg["map"])
+    frac = np.clip((g.stiffness - smap.x_min) / (smap.x_max - smap.x_min), 0.0, 0.999)
+    activation = -smap.a_sat * np.log1p(-frac * (1.0 - np.exp(-1.0 / smap.a_sat)))
+    t0 = time.perf_counter()
+    result = Runner(cfg, serve_socket=False, emg_activation=(g.t_s, activation)).run()
+    wall = time.perf_counter() - t0
+    return result, {"ticks_per_s": result.ticks / wall, "running_ticks": g.t_s.shape[0]}
 
 
 def _run_config(args: argparse.Namespace):

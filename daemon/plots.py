@@ -124,3 +124,83 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Arrays of a daemon run log for plotting: t_s, p, p_ref (n, 3), tau (n, 3),
+    stiffness (n,), source (n,), tick_cost_us (n,), lateness_us (n,)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    cols: dict[str, list] = {k: [] for k in ("t_arm", "p", "t_ref", "p_ref", "t_cmd", "tau",
+                                             "t_k", "k", "src", "t_tm", "cost", "late")}
+    src_code = {"emg": 0, "skill": 1, "safe": 2}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(
+                topics=["/arm/state", "/reference", "/arm/command", "/emg/stiffness", "/loop/timing"]):
+            d = json.loads(m.data)
+            t = m.log_time * 1e-9
+            if ch.topic == "/arm/state":
+                cols["t_arm"].append(t)
+                cols["p"].append(d["p_board_tool_m"])
+            elif ch.topic == "/reference":
+                cols["t_ref"].append(t)
+                cols["p_ref"].append(d["p_board_m"])
+            elif ch.topic == "/arm/command":
+                cols["t_cmd"].append(t)
+                cols["tau"].append(d["tau_nm"])
+            elif ch.topic == "/emg/stiffness":
+                cols["t_k"].append(t)
+                cols["k"].append(d["stiffness"])
+                cols["src"].append(src_code.get(d["source"], -1))
+            else:
+                cols["t_tm"].append(t)
+                cols["cost"].append(d["tick_cost_ns"] / 1e3)
+                cols["late"].append(d["lateness_ns"] / 1e3)
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+
+
+def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> Path:
+    """The run on the simulated arm (the paper's Fig. 11 analogue): tracking,
+    joint torques, stiffness, loop timing."""
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8))
+    n = min(len(log["p"]), len(log["p_ref"]))
+    err_mm = np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1) * 1e3
+    ax = axs[0, 0]
+    ax.plot(log["p_ref"][:n, 0] * 100, log["p_ref"][:n, 1] * 100, "k--", lw=1, label="reference")
+    ax.plot(log["p"][:n, 0] * 100, log["p"][:n, 1] * 100, color="tab:red", lw=1.5, label="arm")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax2 = ax.inset_axes([0.58, 0.08, 0.38, 0.3])
+    ax2.plot(log["t_arm"][:n], err_mm, lw=0.8)
+    ax2.set_title("tracking error (mm)", fontsize=7)
+    ax2.tick_params(labelsize=6)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title("(a) planned and real path")
+    ax = axs[0, 1]
+    for j in range(3):
+        ax.plot(log["t_cmd"], log["tau"][:, j] * 1e3, lw=0.8, label=f"joint {j + 1}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("torque (mN m)")
+    ax.set_title("(b) joint torques")
+    ax.legend(fontsize=7)
+    ax = axs[1, 0]
+    ax.plot(log["t_k"], log["k"], color="tab:purple")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("stiffness factor X^sf")
+    ax.set_title("(c) stiffness used by the controller")
+    ax = axs[1, 1]
+    ax.hist(log["cost"], bins=60, color="tab:gray")
+    ax.set_xlabel("tick cost (us)")
+    ax.set_ylabel("ticks")
+    ax.set_title(f"(d) loop: median {np.median(log['cost']):.0f} us, "
+                 f"p99 {np.percentile(log['cost'], 99):.0f} us")
+    fig.suptitle(title or "reflexd — run on the simulated arm")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -26,7 +26,8 @@ import queue
 import signal
 import threading
 import time
-from dataclasses import dataclass
+from array import array
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,8 @@ log = logging.getLogger(__name__)
 
 _STATE_CODE = {s: i for i, s in enumerate(State)}
 _SRC_EMG, _SRC_SKILL, _SRC_SAFE = 0, 1, 2
+# tick costs kept for RunResult.timing: the latest 2^17 ticks (about 2 min at 1 kHz), 1 MiB
+_COST_RING = 1 << 17
 
 
 @dataclass
@@ -64,6 +67,11 @@ class RunResult:
         reason: why it ended (task done, duration, stop request, the fault's reason).
         ticks: ticks run; missed: deadlines missed; log_drops: log records dropped.
         log_files: the MCAP files written.
+        timing: the pacer's :meth:`~reflexd.daemon.clock.Pacer.stats`, plus
+            ``tick_cost_p50_ns``/``_p99_ns``/``_p999_ns``/``_max_ns`` (wake-up to
+            the end of the tick's work, over the latest ``tick_cost_samples``
+            ticks) and ``realtime`` (step name -> ``{"status", "detail"}``, empty
+            for lockstep runs).
     """
 
     state: State
@@ -72,6 +80,7 @@ class RunResult:
     missed: int
     log_drops: int
     log_files: list[Path]
+    timing: dict[str, Any] = field(default_factory=dict)
 
     @property
     def failed(self) -> bool:
@@ -98,11 +107,13 @@ class Runner:
     Construct (no I/O), then :meth:`run` (blocks until the run ends; returns a
     :class:`RunResult`). ``serve_socket=False`` runs without the control socket
     (tests, batch runs). ``emg_activation`` sets the simulated armband's
-    activation (the sim EMG backend only).
+    activation: a constant, or a profile ``(times_s, values)`` over the run (the
+    demo plays the skill's stiffness back as the operator's muscle activity;
+    the sim EMG backend only).
     """
 
     def __init__(self, config: Config, *, serve_socket: bool = True,
-                 emg_activation: float | None = None) -> None:
+                 emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.config = config.check_for_run()
         self.serve_socket = serve_socket
         self.emg_activation = emg_activation
@@ -196,8 +207,12 @@ class Runner:
             if run.emg == "sim":
                 from ..sim_backend.sim_emg_config import SimEmgConfig
 
-                level = 0.06 if self.emg_activation is None else self.emg_activation
-                emg = emg_cls(SimEmgConfig(activation_level=level))
+                act = self.emg_activation
+                if isinstance(act, tuple):
+                    emg = emg_cls(SimEmgConfig(activation_times_s=tuple(map(float, act[0])),
+                                               activation_values=tuple(map(float, act[1]))))
+                else:
+                    emg = emg_cls(SimEmgConfig(activation_level=0.06 if act is None else act))
             else:
                 emg = emg_cls()
             if not skill.emg.get("calibration"):
@@ -251,6 +266,7 @@ class Runner:
         restamp = realtime and run.arm == "sim"
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
+        costs = array("q", bytes(8 * _COST_RING))
         try:
             arm.open()
             if emg is not None:
@@ -349,6 +365,7 @@ class Runner:
                     if wall - last_wd >= watchdog_s / 2:
                         notifier.watchdog()
                         last_wd = wall
+                costs[(ticks - 1) % _COST_RING] = time.perf_counter_ns() - c0
                 # end of the run
                 if sup.state == State.RUNNING:
                     if self._stop_flag:
@@ -390,9 +407,17 @@ class Runner:
             notifier.close()
         if reason is None:
             reason = self._stop_reason or "stopped"
+        timing: dict[str, Any] = dict(pacer.stats())
+        n_cost = min(ticks, _COST_RING)
+        c = np.frombuffer(costs, dtype=np.int64)[:n_cost]
+        timing["tick_cost_samples"] = n_cost
+        for key, q in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9), ("max", 100.0)):
+            timing[f"tick_cost_{key}_ns"] = int(np.percentile(c, q)) if n_cost else 0
+        timing["realtime"] = {} if rt_report is None else {
+            r.name: {"status": r.status.value, "detail": r.detail} for r in rt_report.steps}
         return RunResult(sup.state, reason, ticks, pacer.missed_ticks,
                          0 if logger is None else logger.drops,
-                         [] if logger is None else logger.files())
+                         [] if logger is None else logger.files(), timing)
 
 
 class _Restamped:
