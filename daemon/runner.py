@@ -68,9 +68,10 @@ class RunResult:
         ticks: ticks run; missed: deadlines missed; log_drops: log records dropped.
         log_files: the MCAP files written.
         timing: the pacer's :meth:`~reflexd.daemon.clock.Pacer.stats`, plus
-            ``tick_cost_p50_ns``/``_p99_ns``/``_p999_ns``/``_max_ns`` (wake-up to
-            the end of the tick's work, over the latest ``tick_cost_samples``
-            ticks) and ``realtime`` (step name -> ``{"status", "detail"}``, empty
+            ``tick_cost_p50_ns``/``_p99_ns``/``_p999_ns``/``_max_ns``/``_mean_ns``
+            (wake-up to the end of the tick's work, over the latest
+            ``tick_cost_samples`` ticks), ``loop_wall_ns`` (wall time from the
+            pacer's start to the loop's end) and ``realtime`` (step name -> ``{"status", "detail"}``, empty
             for lockstep runs).
     """
 
@@ -173,6 +174,19 @@ class Runner:
 
     def run(self) -> RunResult:
         """Run until the end (module docstring)."""
+        # SIGTERM / SIGINT ask for a clean stop from the very start (a stop
+        # during setup ends the run at its first tick, with the ramp)
+        if threading.current_thread() is not threading.main_thread():
+            return self._run()
+        old_term = signal.signal(signal.SIGTERM, self._request_stop)
+        old_int = signal.signal(signal.SIGINT, self._request_stop)
+        try:
+            return self._run()
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
+
+    def _run(self) -> RunResult:
         cfg = self.config
         run = cfg.run
         skill_path = Path(str(run.skill))
@@ -250,10 +264,6 @@ class Runner:
         server = None
         notifier = Notifier.from_env()
         rt_report = None
-        old_term = old_int = None
-        if threading.current_thread() is threading.main_thread():
-            old_term = signal.signal(signal.SIGTERM, self._request_stop)
-            old_int = signal.signal(signal.SIGINT, self._request_stop)
         n_ref = g.t_s.shape[0]
         max_ticks = None if run.duration_s is None else int(round(run.duration_s * run.rate_hz))
         ticks = 0
@@ -267,6 +277,7 @@ class Runner:
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
         costs = array("q", bytes(8 * _COST_RING))
+        loop_t0_ns = loop_t1_ns = 0
         try:
             arm.open()
             if emg is not None:
@@ -280,6 +291,7 @@ class Runner:
                     cpu=run.realtime_cpu))
                 rt_report.log(log)
             pacer.start()
+            loop_t0_ns = time.perf_counter_ns()
             t0 = clock.now_ns()
             if emg is not None:
                 emg_last_ns = t0  # "opened at": staleness counts from here until a sample comes
@@ -385,6 +397,7 @@ class Runner:
                     if np.all(tau == 0.0) or self._stop_flag:
                         break
         finally:
+            loop_t1_ns = time.perf_counter_ns()
             notifier.stopping("stopping")
             pacer.flush_overrun_log()
             if server is not None:
@@ -401,9 +414,6 @@ class Runner:
                 logger.close()
             if rt_report is not None:
                 undo_realtime(rt_report)
-            if old_term is not None:
-                signal.signal(signal.SIGTERM, old_term)
-                signal.signal(signal.SIGINT, old_int)
             notifier.close()
         if reason is None:
             reason = self._stop_reason or "stopped"
@@ -411,6 +421,8 @@ class Runner:
         n_cost = min(ticks, _COST_RING)
         c = np.frombuffer(costs, dtype=np.int64)[:n_cost]
         timing["tick_cost_samples"] = n_cost
+        timing["tick_cost_mean_ns"] = float(c.mean()) if n_cost else 0.0
+        timing["loop_wall_ns"] = loop_t1_ns - loop_t0_ns
         for key, q in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9), ("max", 100.0)):
             timing[f"tick_cost_{key}_ns"] = int(np.percentile(c, q)) if n_cost else 0
         timing["realtime"] = {} if rt_report is None else {

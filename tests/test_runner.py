@@ -131,3 +131,31 @@ def test_control_socket_during_a_realtime_run(skill_path, tmp_path):
     r = out["r"]
     assert r.state == State.IDLE and r.reason == "stop requested"
     assert not sock.exists()
+
+
+def test_sigterm_ends_the_run_cleanly_and_finishes_the_log(skill_path, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    log = tmp_path / "term.mcap"
+    cmd = [sys.executable, "-m", "reflexd.daemon.cli", "run", "--skill", str(skill_path),
+           "--start", "4,6,0.5", "--goal", "18,4,0.5", "--unit", "cm", "--clock", "realtime",
+           "--duration-s", "60", "--log", str(log), "--no-socket"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while not (log.exists() and log.stat().st_size > 50_000) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "signal SIGTERM" in out
+    with open(log, "rb") as f:
+        summary = make_reader(f).get_summary()  # footer and summary written: a finished file
+    assert summary is not None and summary.statistics.message_count > 0
+    _, events, _, _ = read_log(log)
+    assert events[-1]["to_state"] == "IDLE" and "SIGTERM" in events[-2]["reason"]
