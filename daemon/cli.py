@@ -434,6 +434,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-socket", action="store_true", help="run without the control socket")
     s.set_defaults(func=cmd_run)
 
+    from .replay import register as register_replay
+
+    register_replay(sub)
+
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
                        ("load", "load a skill file"), ("task", "set the next task")):

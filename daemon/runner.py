@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from ..drivers.arm import Arm
+from ..drivers.emg import Emg
 from ..drivers.registry import arm_backend, emg_backend
 from ..skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
 from ..skills.generalize import generalize, reference_steppers
@@ -110,14 +112,22 @@ class Runner:
     (tests, batch runs). ``emg_activation`` sets the simulated armband's
     activation: a constant, or a profile ``(times_s, values)`` over the run (the
     demo plays the skill's stiffness back as the operator's muscle activity;
-    the sim EMG backend only).
+    the sim EMG backend only). ``arm`` / ``emg`` replace the backends that
+    ``run.arm`` / ``run.emg`` name (replay, tests): constructed, not opened;
+    the run opens and closes them. ``emg`` needs ``run.emg`` other than
+    ``"none"``.
     """
 
     def __init__(self, config: Config, *, serve_socket: bool = True,
-                 emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None) -> None:
+                 emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None,
+                 arm: Arm | None = None, emg: Emg | None = None) -> None:
         self.config = config.check_for_run()
+        if emg is not None and self.config.run.emg == "none":
+            raise ValueError('Runner: an emg backend was given but run.emg is "none"')
         self.serve_socket = serve_socket
         self.emg_activation = emg_activation
+        self._arm = arm
+        self._emg = emg
         self._requests: queue.Queue = queue.Queue(maxsize=64)
         self._status_lock = threading.Lock()
         self._status: dict[str, Any] = {"state": State.IDLE.value}
@@ -200,8 +210,10 @@ class Runner:
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=period_s)
         pos, stiff_skill = reference_steppers(skill, g)
 
-        arm_cls = arm_backend(run.arm)
-        if run.arm == "sim":
+        if self._arm is not None:
+            arm = self._arm
+        elif run.arm == "sim":
+            arm_cls = arm_backend(run.arm)
             import dataclasses
 
             from ..drivers.touch_model import TouchModel
@@ -212,15 +224,17 @@ class Runner:
             arm = arm_cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
                                               obstacles_board_m=obstacles))
         else:
-            arm = arm_cls()
+            arm = arm_backend(run.arm)()
         emg = None
         emg_filter = None
         smap = StiffnessMap.from_dict(skill.emg["map"]) if skill.emg.get("map") else StiffnessMap()
         if run.emg != "none":
-            emg_cls = emg_backend(run.emg)
-            if run.emg == "sim":
+            if self._emg is not None:
+                emg = self._emg
+            elif run.emg == "sim":
                 from ..sim_backend.sim_emg_config import SimEmgConfig
 
+                emg_cls = emg_backend(run.emg)
                 act = self.emg_activation
                 if isinstance(act, tuple):
                     emg = emg_cls(SimEmgConfig(activation_times_s=tuple(map(float, act[0])),
@@ -228,7 +242,7 @@ class Runner:
                 else:
                     emg = emg_cls(SimEmgConfig(activation_level=0.06 if act is None else act))
             else:
-                emg = emg_cls()
+                emg = emg_backend(run.emg)()
             if not skill.emg.get("calibration"):
                 raise ValueError(f"{skill_path}: emg.calibration: missing; learn the skill "
                                  "from recordings with EMG or run with --emg none")
