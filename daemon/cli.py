@@ -434,8 +434,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-socket", action="store_true", help="run without the control socket")
     s.set_defaults(func=cmd_run)
 
+    from .record import register as register_record
     from .replay import register as register_replay
 
+    register_record(sub)
     register_replay(sub)
 
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),

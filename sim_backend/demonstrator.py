@@ -113,6 +113,8 @@ of trials generated. Only numpy Generators are used.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from reflexd.drivers import touch_kinematics as tk
 from reflexd.drivers.types import EMG_CHANNELS, Direction, Obstacle, Trial, TrialLabel
@@ -125,10 +127,13 @@ from .demo_path import _Clock, _min_jerk, _PathModel, reaction_bump, task_frame
 __all__ = [
     "GENERATOR_NAME",
     "DemoConfig",
+    "DemoMotion",
     "condition_labels",
     "obstacle_for",
     "reaction_bump",
     "synthesize",
+    "synthesize_condition",
+    "synthesize_motion",
     "synthesize_trial",
     "task_frame",
 ]
@@ -164,11 +169,36 @@ def _jitter(rng: np.random.Generator, frac: float) -> float:
     return 1.0 + float(rng.uniform(-frac, frac))
 
 
+@dataclass(frozen=True)
+class DemoMotion:
+    """One synthetic demonstration with what the demonstrator *did*, not only what was measured.
+
+    Attributes:
+        trial: the trial, exactly as :func:`synthesize_trial` returns it.
+        hand_board_m: (T, 3) the tool path the hand moved, m, board frame, on
+            ``trial.t_s``: the noise-free path plus tremor, without the white
+            sensor noise of ``trial.p_board_tool_m``.
+        activation: (T,) the muscle activation a(t) in [0, 1] on ``trial.t_s``
+            behind ``trial.emg`` (see "EMG" in the module docstring).
+
+    The simulated operator's hand (:mod:`reflexd.sim_backend.sim_hand`) plays
+    ``hand_board_m`` on the simulated arm and the simulated armband plays
+    ``activation``, so both streams come from one simulated person.
+    """
+
+    trial: Trial
+    hand_board_m: np.ndarray
+    activation: np.ndarray
+
+
 def synthesize_trial(label: TrialLabel, obstacle: Obstacle | None, rng: np.random.Generator,
                      config: DemoConfig = DemoConfig(),  # noqa: B008 - frozen, immutable
                      trial_id: str = "trial", *,
                      meta: dict[str, str] | None = None) -> Trial:
     """Synthesize one demonstration trial (synthetic data).
+
+    The trial of :func:`synthesize_motion` with the same arguments (the same
+    draws from ``rng``, so the same trial).
 
     Args:
         label: the condition; a reactive label selects the reaction's direction,
@@ -189,6 +219,16 @@ def synthesize_trial(label: TrialLabel, obstacle: Obstacle | None, rng: np.rando
         ValueError: if label and obstacle disagree, or (never with the default
             placement) if a sample is outside the arm's joint limits.
     """
+    return synthesize_motion(label, obstacle, rng, config, trial_id, meta=meta).trial
+
+
+def synthesize_motion(label: TrialLabel, obstacle: Obstacle | None, rng: np.random.Generator,
+                      config: DemoConfig = DemoConfig(),  # noqa: B008 - frozen, immutable
+                      trial_id: str = "trial", *,
+                      meta: dict[str, str] | None = None) -> DemoMotion:
+    """One demonstration as :func:`synthesize_trial` makes it, with the hand's
+    path and the activation behind it (a :class:`DemoMotion`). Same arguments
+    and errors as :func:`synthesize_trial`."""
     if (label.kind == "reactive") != (obstacle is not None):
         raise ValueError("a reactive trial needs an obstacle and an ordinary one has none")
     cfg = config
@@ -315,10 +355,42 @@ def synthesize_trial(label: TrialLabel, obstacle: Obstacle | None, rng: np.rando
     info = {"synthetic": "true", "generator": GENERATOR_NAME, "seed": "unspecified",
             "condition": label.key, "movement_duration_s": f"{total:.6f}"}
     info.update(meta or {})
-    return Trial(trial_id=trial_id, label=label, t_s=t, p_board_tool_m=measured_board,
-                 q_rad=q, qd_rad_s=qd, gimbal_rad=gimbal, buttons=buttons, emg_t_s=emg_t,
-                 emg=emg, start_board_m=start_nom, goal_board_m=goal_nom, obstacle=obstacle,
-                 synthetic=True, t0_ns=0, meta=info)
+    trial = Trial(trial_id=trial_id, label=label, t_s=t, p_board_tool_m=measured_board,
+                  q_rad=q, qd_rad_s=qd, gimbal_rad=gimbal, buttons=buttons, emg_t_s=emg_t,
+                  emg=emg, start_board_m=start_nom, goal_board_m=goal_nom, obstacle=obstacle,
+                  synthetic=True, t0_ns=0, meta=info)
+    return DemoMotion(trial=trial, hand_board_m=true_board, activation=activation)
+
+
+def synthesize_condition(label: TrialLabel, trials: int, seed: int = 0,
+                         config: DemoConfig = DemoConfig(),  # noqa: B008 - frozen, immutable
+                         obstacle: Obstacle | None = None) -> list[DemoMotion]:
+    """The first ``trials`` demonstrations of one condition, as :func:`synthesize` draws them.
+
+    Trial k uses the generator of spawn key (condition, k) of ``seed``, the
+    condition being ``label``'s index in :func:`condition_labels` (by
+    ``label.key``), so ``[m.trial for m in synthesize_condition(label, n, seed)]``
+    equals the trials of that condition in ``synthesize(config, n, seed)``.
+    ``obstacle`` replaces the condition's standard obstacle (:func:`obstacle_for`)
+    for a reactive label.
+
+    Raises:
+        ValueError: ``trials`` < 0, or an obstacle for an ordinary label.
+    """
+    if trials < 0:
+        raise ValueError(f"trials must be >= 0, got {trials!r}")
+    keys = [lab.key for lab in condition_labels()]
+    c = keys.index(label.key)
+    if obstacle is None:
+        obstacle = obstacle_for(label, config)
+    elif label.kind == "ordinary":
+        raise ValueError("an ordinary condition has no obstacle")
+    cond_seq = np.random.SeedSequence(seed).spawn(len(keys))[c]
+    return [synthesize_motion(label, obstacle, np.random.default_rng(trial_seq), config,
+                              f"{label.key.replace('/', '-')}-{k:03d}",
+                              meta={"seed": str(seed), "condition_index": str(c),
+                                    "trial_index": str(k)})
+            for k, trial_seq in enumerate(cond_seq.spawn(trials))]
 
 
 def synthesize(config: DemoConfig = DemoConfig(),  # noqa: B008 - frozen, immutable

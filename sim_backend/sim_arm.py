@@ -41,6 +41,14 @@ What ``write`` does, in order:
    rest by about ±F_c · dt / M.
 3. **Push**: a constant force (board frame) at the tool tip, in world
    coordinates, while the sim time is inside its window.
+   **Hand** (``config.hand``, a :class:`~reflexd.sim_backend.sim_hand.SimHand`):
+   the simulated operator's finger in the handle, a force at the tool tip
+   from :meth:`SimHand.force_board_n` for the *true* tip position and
+   velocity at the start of the step and the sim time at its end (where the
+   hand aims when the next sample is taken); it adds to the push. The
+   sample's ``buttons`` are the hand's at the sample time (0 without a
+   hand). The hand is part of the plant: a controller or recorder sees it
+   only through :meth:`~Arm.read`, as a person at the device.
 4. Device torques → serial torques ``Tᵀ tau`` (touch_inertia), TORQUE_CONTROL,
    one ``stepSimulation``, then the new sample.
 
@@ -137,6 +145,8 @@ class SimArm(Arm):
         self._push_dev_n = (None if cfg.push is None else
                             (cfg.board_placement.R_device_board @ np.array(cfg.push.force_board_n)).tolist())
         self._push_steps = (0, 0) if cfg.push is None else cfg.push.window_steps(cfg.rate_hz)
+        self._hand = cfg.hand
+        self._R_device_board = cfg.board_placement.R_device_board
         self._cid: int | None = None
         self._body = -1
         self._joints: list[int] = []
@@ -256,9 +266,18 @@ class SimArm(Arm):
         t1 -= b[0] * w1 + c[0] * math.tanh(w1 / w)
         t2 -= b[1] * w2 + c[1] * math.tanh(w2 / w)
         t3 -= b[2] * w3 + c[2] * math.tanh(w3 / w)
-        if self._push_steps[0] <= self._step < self._push_steps[1]:
-            p_tip = self.config.board_placement.board_to_device(self._model.fk(np.array(self._q_true)))
-            p.applyExternalForce(self._body, self._tip, self._push_dev_n, p_tip.tolist(), p.WORLD_FRAME,
+        pushing = self._push_steps[0] <= self._step < self._push_steps[1]
+        if pushing or self._hand is not None:
+            q_true = np.array(self._q_true)
+            p_board = self._model.fk(q_true)
+            p_tip = self.config.board_placement.board_to_device(p_board)
+            force = self._push_dev_n if pushing else [0.0, 0.0, 0.0]
+            if self._hand is not None:
+                v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
+                f_hand = self._R_device_board @ self._hand.force_board_n(
+                    (self._step + 1) * self._period_s, p_board, v_board)
+                force = (np.asarray(force) + f_hand).tolist()
+            p.applyExternalForce(self._body, self._tip, force, p_tip.tolist(), p.WORLD_FRAME,
                                  physicsClientId=cid)
         # Device torques -> serial (URDF) joint torques: tau_serial = T^T tau_dev.
         p.setJointMotorControlArray(self._body, self._joints, p.TORQUE_CONTROL,
@@ -295,8 +314,9 @@ class SimArm(Arm):
             self._q_meas = q
             self._qd_meas = qd
         stamp_ns = int(round(self._step * 1e9 / cfg.rate_hz))
+        buttons = 0 if self._hand is None else self._hand.buttons(self._step * self._period_s)
         self._state = ArmState(stamp_ns=stamp_ns, q_rad=q, qd_rad_s=qd, gimbal_rad=np.zeros(3),
-                               buttons=0, p_board_tool_m=self._model.fk(q))
+                               buttons=buttons, p_board_tool_m=self._model.fk(q))
 
     # -- sim-only diagnostics (never for a controller) ---------------------------
     def contact_force_n(self) -> float:

@@ -17,6 +17,8 @@ import numpy as np
 from reflexd.drivers import touch_kinematics as tk
 from reflexd.drivers.touch_kinematics import DEFAULT_PLACEMENT, BoardPlacement
 
+from .sim_hand import SimHand
+
 __all__ = ["SimArmConfig", "SimPush", "DEFAULT_START_BOARD_M"]
 
 #: The default initial tool position: 1 cm above the paper's start (2, 3, 0) cm.
@@ -103,8 +105,13 @@ class SimArmConfig:
         push: an optional :class:`SimPush` (a ``(force_board_n, start_s,
             duration_s)`` tuple is accepted and converted).
         q0_rad: initial joint angles (3,), rad, device convention; ``None``
-            = the IK of :data:`DEFAULT_START_BOARD_M` (see :meth:`initial_q_rad`).
+            = the IK of the hand's start when a ``hand`` is given, else of
+            :data:`DEFAULT_START_BOARD_M` (see :meth:`initial_q_rad`).
         seed: seed of the measurement-noise generator.
+        hand: an optional :class:`~reflexd.sim_backend.sim_hand.SimHand`, the
+            simulated operator holding the handle: the arm applies its force
+            on the tool tip at every step and reports its stylus buttons in
+            ``ArmState.buttons`` (None: no hand, buttons 0).
 
     When ``sensor_noise_rad`` or ``encoder_resolution_rad`` is set, the
     measured velocity is the backward difference of successive measured
@@ -128,6 +135,7 @@ class SimArmConfig:
     push: SimPush | None = None
     q0_rad: tuple[float, float, float] | None = None
     seed: int = 0
+    hand: SimHand | None = None
 
     def __post_init__(self) -> None:
         def num(name: str, *, positive: bool) -> None:
@@ -173,6 +181,8 @@ class SimArmConfig:
                 raise ValueError("SimArmConfig.push must be a SimPush or (force_board_n, start_s, "
                                  f"duration_s), got {self.push!r}") from e
             object.__setattr__(self, "push", SimPush(force, start, duration))
+        if self.hand is not None and not isinstance(self.hand, SimHand):
+            raise ValueError(f"SimArmConfig.hand must be a SimHand or None, got {type(self.hand).__name__}")
         if self.q0_rad is not None:
             q0 = _vec3(self.q0_rad, "q0_rad")
             if not tk.within_limits(np.array(q0), tol_rad=1e-9):
@@ -183,15 +193,20 @@ class SimArmConfig:
             try:
                 self.initial_q_rad()
             except ValueError as e:
-                raise ValueError("SimArmConfig.q0_rad: the default start "
-                                 f"{DEFAULT_START_BOARD_M} m is unreachable with this "
+                start = (DEFAULT_START_BOARD_M if self.hand is None
+                         else tuple(self.hand.start_board_m.tolist()))
+                what = "default" if self.hand is None else "hand's"
+                raise ValueError(f"SimArmConfig.q0_rad: the {what} start "
+                                 f"{start} m is unreachable with this "
                                  f"board_placement; give q0_rad ({e})") from e
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"SimArmConfig.seed must be an integer >= 0, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
 
     def initial_q_rad(self) -> np.ndarray:
-        """(3,) initial joint angles, rad: ``q0_rad`` or the IK of the default start."""
+        """(3,) initial joint angles, rad: ``q0_rad``, else the IK of the hand's start
+        (the hand takes the handle where its script begins), else of the default start."""
         if self.q0_rad is not None:
             return np.array(self.q0_rad)
-        return tk.ik(self.board_placement.board_to_device(np.array(DEFAULT_START_BOARD_M)))
+        start = np.array(DEFAULT_START_BOARD_M) if self.hand is None else self.hand.start_board_m
+        return tk.ik(self.board_placement.board_to_device(start))
