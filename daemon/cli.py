@@ -203,11 +203,10 @@ def cmd_generalize(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from ..sim_backend.demonstrator import synthesize
     from ..skills.skill import LearnConfig
     from ..skills.skillfile import save_skill, skill_hash
     from .learn import learn_from_trials
-    from .recordings import read_trials, write_trial
+    from .recordings import read_trials
 
     _check_trials(args.trials)
     out = Path(args.out)
@@ -215,11 +214,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     steps = 6
-    print(f"[1/{steps}] synthesising demonstrations (simulated demonstrator, seed {args.seed}) ...")
-    trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
-    paths = [write_trial(rec_dir / f"{t.trial_id}.mcap", t) for t in trials]
+    print(f"[1/{steps}] recording demonstrations: the simulated demonstrator's hand on the "
+          f"simulated arm, with the simulated armband (seed {args.seed}) ...")
+    paths = _demo_record(rec_dir, args.trials, args.seed)
     size = sum(p.stat().st_size for p in paths)
-    print(f"      {len(trials)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
+    print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
     print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
     trials = read_trials(paths)
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
@@ -275,6 +274,32 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
           f"{run_fig}, run log {run_log} (open it in Foxglove)")
     return 0 if not result.failed else 1
+
+
+def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
+    """Record ``trials`` demonstrations of each Table I condition (and ordinary
+    ones) the way a user records them: button-cut trials from a passive arm and
+    an armband, here the simulated arm played by the simulated demonstrator."""
+    from ..sim_backend.demo_config import condition_labels, obstacle_for
+    from .record import RecordSettings, build_sim_plant, record
+
+    for old in rec_dir.glob("*.mcap"):
+        old.unlink()  # a demo folder is the demo's own: start it afresh
+    paths: list[Path] = []
+    for label in condition_labels():
+        obstacle = obstacle_for(label)
+        plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
+        settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
+                                  start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
+                                  synthetic=True, meta=plant.meta, clock="lockstep",
+                                  timeout_s=plant.duration_s + 2.0)
+        result = record(plant.arm, plant.emg, settings)
+        if len(result.paths) != trials:
+            raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials "
+                           f"({result.reason})")
+        paths += result.paths
+        print(f"      {label.key:<22} {len(result.paths)} trials")
+    return paths
 
 
 def _demo_run(skill, skill_path: Path, run_log: Path, g):
