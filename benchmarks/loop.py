@@ -1,0 +1,289 @@
+"""Control-loop benchmark of the reflexd daemon: the real :class:`Runner` on the
+simulated arm and EMG, timed by its own pacer.
+
+Run::
+
+    OPENBLAS_NUM_THREADS=1 python benchmarks/loop.py [--quick] [--duration-s S]
+
+1. A skill is learned once from the simulated demonstrator (3 trials per
+   condition, seed 0) and saved to a temporary folder.
+2. ``realtime``: ``--duration-s`` (60 s; 10 s with ``--quick``) at 1 kHz with
+   the MCAP log on, the control socket on and a client thread of this process
+   asking ``status`` ``--socket-rate-hz`` times a second (50), so the loop
+   shares the GIL with a busy socket thread and a busy client. Reported from
+   the pacer: period error (lateness of each tick's wake-up after its absolute
+   deadline) p50/p99/p99.9/max and the worst stall, missed deadlines (ticks
+   skipped), tick cost (wake-up to the end of the tick's work), log drops,
+   the socket's replies, and which realtime steps the OS granted. The
+   supervisor's ``max_consecutive_overruns`` is raised to ``--overrun-limit``
+   (1000) so that one long stall does not fault the run and end the
+   measurement early; the stalls the daemon's default limit would have
+   tripped on are counted from the log's ``/loop/timing`` instead.
+3. ``lockstep``: ``--lockstep-s`` of simulated time (10 s) as fast as it
+   goes, once with the log on (the writer is waited for, never dropped) and
+   once without; ticks per second of wall time over the loop (set-up excluded).
+
+The task is the paper's scenario: start (4, 6, 0.5) cm, goal (18, 4, 0.5) cm,
+obstacle (10, 5, 4) cm, strategy left-forward. With ``run.duration_s`` given
+the run lasts exactly that many ticks (about 3.5 s of movement, then the
+reference holds the goal), then ramps to a stop.
+
+Prints a Markdown table ``metric | value | goal`` and lines on the machine
+and the realtime steps. A benchmark, not a test: it exits 0 whatever the
+figures (1 only if a run fails).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from importlib import metadata  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+
+from reflexd.daemon.config import Config, SupervisorConfig  # noqa: E402
+from reflexd.daemon.control_socket import ControlSocketError, DaemonNotRunning, request  # noqa: E402
+from reflexd.daemon.learn import learn_from_trials  # noqa: E402
+from reflexd.daemon.runner import Runner, RunResult  # noqa: E402
+from reflexd.sim_backend.demonstrator import synthesize  # noqa: E402
+from reflexd.skills.skillfile import save_skill  # noqa: E402
+
+RATE_HZ = 1000.0
+TASK = {"task.start_cm": (4.0, 6.0, 0.5), "task.goal_cm": (18.0, 4.0, 0.5),
+        "task.obstacle_cm": (10.0, 5.0, 4.0), "task.strategy": "left-forward"}
+GOAL_P99_US = 200.0
+GOAL_MISSED_PCT = 0.1
+GOAL_LOCKSTEP_TPS = 3000.0
+DEFAULT_OVERRUN_LIMIT = SupervisorConfig().max_consecutive_overruns
+
+
+class StatusHammer(threading.Thread):
+    """Asks the daemon's ``status`` over the control socket at a fixed rate
+    (one connection per request, as ``reflexd status`` does) until stopped."""
+
+    def __init__(self, path: Path, rate_hz: float) -> None:
+        super().__init__(name="status-hammer", daemon=True)
+        self.path = path
+        self.period_s = 1.0 / rate_hz
+        self.stop_event = threading.Event()
+        self.latencies_s: list[float] = []
+        self.errors: dict[str, int] = {}
+        self.not_up = 0
+        self.last: dict | None = None
+
+    def run(self) -> None:
+        next_t = time.monotonic()
+        while not self.stop_event.is_set():
+            next_t += self.period_s
+            t = time.monotonic()
+            try:
+                self.last = request(self.path, "status", timeout_s=1.0)
+                self.latencies_s.append(time.monotonic() - t)
+            except DaemonNotRunning:
+                self.not_up += 1  # before the server is up, or after it closed
+            except ControlSocketError as exc:
+                name = type(exc).__name__
+                self.errors[name] = self.errors.get(name, 0) + 1
+            delay = next_t - time.monotonic()
+            if delay < 0:  # fell behind: keep the rate, do not burst
+                next_t = time.monotonic()
+            self.stop_event.wait(max(0.0, delay))
+
+    def stop(self) -> None:
+        self.stop_event.set()
+        self.join(5.0)
+
+
+def learn_skill(folder: Path) -> Path:
+    skill = learn_from_trials(synthesize(trials_per_condition=3, seed=0))
+    return save_skill(skill, folder / "skill.json")
+
+
+def config(skill_path: Path, **over: object) -> Config:
+    base = {"run.skill": str(skill_path), "run.arm": "sim", "run.emg": "sim",
+            "run.rate_hz": RATE_HZ, **TASK}
+    return Config().with_overrides(**(base | over))
+
+
+def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
+                 ) -> tuple[RunResult, StatusHammer, float]:
+    sock = folder / "reflexd.sock"
+    cfg = config(skill_path, **{"run.clock": "realtime", "run.duration_s": args.duration_s,
+                                "run.pacing": args.pacing, "run.log": str(folder / "realtime.mcap"),
+                                "run.socket": str(sock), "run.realtime_cpu": args.cpu,
+                                "supervisor.max_consecutive_overruns": args.overrun_limit})
+    # started before the run, so it is an ordinary thread (the loop's SCHED_FIFO
+    # and pinning are set on the loop's thread only)
+    hammer = StatusHammer(sock, args.socket_rate_hz)
+    hammer.start()
+    t = time.monotonic()
+    try:
+        result = Runner(cfg, serve_socket=True).run()
+    finally:
+        hammer.stop()
+    return result, hammer, time.monotonic() - t
+
+
+def lockstep_run(skill_path: Path, folder: Path, duration_s: float, log: bool) -> RunResult:
+    over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s}
+    if log:
+        over["run.log"] = str(folder / "lockstep.mcap")
+    return Runner(config(skill_path, **over), serve_socket=False).run()
+
+
+def stalls_from_log(files: list[Path]) -> np.ndarray:
+    """Ticks skipped before each served tick, from the run log's ``/loop/timing``
+    (the tick index jumps by skipped + 1)."""
+    ks = []
+    for path in files:
+        with open(path, "rb") as f:
+            for _, _, message in make_reader(f).iter_messages(topics=["/loop/timing"]):
+                ks.append(json.loads(message.data)["k"])
+    return np.diff(np.array(ks, dtype=np.int64)) - 1 if len(ks) > 1 else np.zeros(0, dtype=np.int64)
+
+
+def machine(load_before: str) -> str:
+    model = platform.processor() or "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = os.cpu_count()
+    try:
+        pybullet = metadata.version("pybullet")
+    except metadata.PackageNotFoundError:
+        pybullet = "?"
+    user = "root" if hasattr(os, "geteuid") and os.geteuid() == 0 else "non-root"
+    return (f"Machine: {model}, {os.cpu_count()} logical CPUs ({usable} usable), "
+            f"{platform.system()} {platform.release()} ({platform.version()}), "
+            f"Python {platform.python_version()}, numpy {np.__version__}, pybullet {pybullet}, {user}; "
+            f"load average before the runs {load_before}")
+
+
+def us(ns: float) -> str:
+    return f"{ns / 1e3:.1f} µs"
+
+
+def check(ok: bool, goal: str) -> str:
+    return f"{goal} ({'met' if ok else 'MISSED'})"
+
+
+def pct(values_s: list[float], q: float) -> float:
+    return float(np.percentile(values_s, q)) if values_s else float("nan")
+
+
+def table(rt: RunResult, rt_wall_s: float, hammer: StatusHammer, args: argparse.Namespace,
+          ls_log: RunResult, ls_nolog: RunResult) -> list[tuple[str, str, str]]:
+    t = rt.timing
+    served = int(t["ticks"])
+    missed = int(t["missed_ticks"])
+    missed_pct = 100.0 * float(t["missed_fraction"])
+    steps = t["realtime"]
+    log_bytes = sum(p.stat().st_size for p in rt.log_files if p.exists())
+    skipped = stalls_from_log(rt.log_files)
+    rows = [
+        ("realtime run", f"{args.duration_s:g} s at {RATE_HZ:g} Hz, pacing {args.pacing}: "
+                         f"{served} ticks in {rt_wall_s:.1f} s, ended {rt.state.value} ({rt.reason})", "—"),
+        ("period error p50", us(t["lateness_p50_ns"]), "—"),
+        ("period error p99", us(t["lateness_p99_ns"]),
+         check(t["lateness_p99_ns"] <= GOAL_P99_US * 1e3, f"≤ {GOAL_P99_US:g} µs")),
+        ("period error p99.9", us(t["lateness_p999_ns"]), "—"),
+        ("period error max (served ticks)", us(t["lateness_max_ns"]), "—"),
+        ("worst stall (skipped periods included)", us(t["stall_max_ns"]), "—"),
+        (f"stalls skipping > {DEFAULT_OVERRUN_LIMIT} ticks (trip the default supervisor)",
+         f"{int(np.sum(skipped > DEFAULT_OVERRUN_LIMIT))} (skipping 1: {int(np.sum(skipped == 1))}, "
+         f"2-{DEFAULT_OVERRUN_LIMIT}: {int(np.sum((skipped >= 2) & (skipped <= DEFAULT_OVERRUN_LIMIT)))}; "
+         f"overrun limit here {args.overrun_limit})", "—"),
+        ("missed deadlines", f"{missed} ({missed_pct:.3f} %) in {t['overruns']} overrun(s), "
+                             f"longest streak {t['max_overrun_streak']}",
+         check(missed_pct <= GOAL_MISSED_PCT, f"≤ {GOAL_MISSED_PCT:g} %")),
+        ("tick cost p50 / p99", f"{us(t['tick_cost_p50_ns'])} / {us(t['tick_cost_p99_ns'])}", "—"),
+        ("tick cost p99.9 / max", f"{us(t['tick_cost_p999_ns'])} / {us(t['tick_cost_max_ns'])}", "—"),
+        ("log queue drops", str(rt.log_drops), check(rt.log_drops == 0, "0")),
+        ("log written", f"{log_bytes / 1e6:.1f} MB in {len(rt.log_files)} file(s)", "—"),
+        ("socket status requests (other thread busy)",
+         f"{len(hammer.latencies_s)} answered at {args.socket_rate_hz:g}/s, "
+         f"{sum(hammer.errors.values())} failed; reply p50 {pct(hammer.latencies_s, 50) * 1e3:.2f} ms, "
+         f"p99 {pct(hammer.latencies_s, 99) * 1e3:.2f} ms",
+         check(not hammer.errors, "no failures")),
+        ("SCHED_FIFO / mlockall", f"{steps['sched_fifo']['status']} / {steps['lock_memory']['status']}",
+         "—"),
+    ]
+    for name, r in (("log on", ls_log), ("no log", ls_nolog)):
+        lt = r.timing
+        tps = lt["ticks"] / (lt["loop_wall_ns"] * 1e-9)
+        rows.append((f"lockstep ticks/s ({name})",
+                     f"{tps:,.0f} ({lt['ticks']} ticks in {lt['loop_wall_ns'] * 1e-9:.2f} s; "
+                     f"tick cost p50 {us(lt['tick_cost_p50_ns'])}, p99 {us(lt['tick_cost_p99_ns'])})",
+                     check(tps >= GOAL_LOCKSTEP_TPS, f"≥ {GOAL_LOCKSTEP_TPS:g} (PyBullet)")))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a 10 s realtime run (and 5 s lockstep)")
+    ap.add_argument("--duration-s", type=float, default=None, help="realtime run length, s (60)")
+    ap.add_argument("--lockstep-s", type=float, default=None, help="lockstep simulated time, s (10)")
+    ap.add_argument("--socket-rate-hz", type=float, default=50.0, help="status requests per second (50)")
+    ap.add_argument("--pacing", choices=("sleep", "spin"), default="sleep", help="realtime pacing (sleep)")
+    ap.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU (not pinned)")
+    ap.add_argument("--overrun-limit", type=int, default=1000,
+                    help="supervisor.max_consecutive_overruns of the realtime run (1000, so a stall "
+                         f"does not end the measurement; the daemon's default is {DEFAULT_OVERRUN_LIMIT})")
+    args = ap.parse_args(argv)
+    if args.duration_s is None:
+        args.duration_s = 10.0 if args.quick else 60.0
+    if args.lockstep_s is None:
+        args.lockstep_s = 5.0 if args.quick else 10.0
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    load_before = " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "?"
+
+    with tempfile.TemporaryDirectory(prefix="reflexd-bench-") as tmp:
+        folder = Path(tmp)
+        t = time.monotonic()
+        print("learning the skill ...", file=sys.stderr, flush=True)
+        skill_path = learn_skill(folder)
+        print(f"  {time.monotonic() - t:.1f} s; realtime run of {args.duration_s:g} s ...",
+              file=sys.stderr, flush=True)
+        rt, hammer, rt_wall_s = realtime_run(skill_path, folder, args)
+        print(f"lockstep runs of {args.lockstep_s:g} s ...", file=sys.stderr, flush=True)
+        ls_log = lockstep_run(skill_path, folder, args.lockstep_s, log=True)
+        ls_nolog = lockstep_run(skill_path, folder, args.lockstep_s, log=False)
+        rows = table(rt, rt_wall_s, hammer, args, ls_log, ls_nolog)
+
+    print("| metric | value | goal |")
+    print("|---|---|---|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+    print()
+    print(machine(load_before))
+    steps = rt.timing["realtime"]
+    print("Realtime steps: " + "; ".join(
+        f"{name} {s['status']}" + (f" ({s['detail']})" if s["detail"] else "") for name, s in steps.items()))
+    failed = [r for r in (rt, ls_log, ls_nolog) if r.failed]
+    for r in failed:
+        print(f"run ended {r.state.value}: {r.reason}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
