@@ -350,7 +350,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .runner import Runner
 
     cfg = _run_config(args)
-    result = Runner(cfg, serve_socket=not args.no_socket).run()
+    if args.serve and args.no_socket:
+        raise CliError("--serve takes its tasks over the control socket: drop --no-socket")
+    result = Runner(cfg, serve_socket=not args.no_socket, serve=args.serve).run()
     files = ", ".join(str(p) for p in result.log_files) or "no log"
     print(f"run ended in {result.state.value}: {result.reason} "
           f"({result.ticks} ticks, {result.missed} missed deadlines, "
@@ -457,6 +459,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--log", help="MCAP log file")
     s.add_argument("--socket", help="control socket path")
     s.add_argument("--no-socket", action="store_true", help="run without the control socket")
+    s.add_argument("--serve", action="store_true",
+                   help="after the task, stay up (arm passive) and take the next task or skill "
+                        "over the control socket until stopped (the service's mode)")
     s.set_defaults(func=cmd_run)
 
     from .record import register as register_record

@@ -118,13 +118,17 @@ class Runner:
     ``"none"``.
     """
 
-    def __init__(self, config: Config, *, serve_socket: bool = True,
+    def __init__(self, config: Config, *, serve_socket: bool = True, serve: bool = False,
                  emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None,
                  arm: Arm | None = None, emg: Emg | None = None) -> None:
         self.config = config.check_for_run()
         if emg is not None and self.config.run.emg == "none":
             raise ValueError('Runner: an emg backend was given but run.emg is "none"')
         self.serve_socket = serve_socket
+        self.serve = serve
+        self._pending_task: dict[str, Any] | None = None
+        self._last_p = np.zeros(3)
+        self._pending_skill: Path | None = None
         self.emg_activation = emg_activation
         self._arm = arm
         self._emg = emg
@@ -160,16 +164,43 @@ class Runner:
                 return
             try:
                 if command == "stop":
-                    v = sup.stop(now_ns, "stop requested over the control socket")
                     self._stop_flag = True
                     self._stop_reason = "stop requested"
+                    if self.serve and sup.state == State.IDLE:
+                        # nothing moves: a stop ends the serving daemon
+                        slot["result"] = {"state": sup.state.value, "ending": True}
+                        continue
+                    v = sup.stop(now_ns, "stop requested over the control socket")
                 elif command == "estop":
                     v = sup.estop(now_ns, "estop requested over the control socket")
                 elif command == "reset":
                     v = sup.reset(now_ns)
-                else:
-                    slot["refused"] = (f"{command!r} is accepted only between runs; "
-                                       f"this run is {sup.state.value}")
+                elif not self.serve or sup.state != State.IDLE:
+                    slot["refused"] = (f"{command!r} is accepted only between tasks of a serving "
+                                       f"daemon (reflexd run --serve); it is {sup.state.value}")
+                    continue
+                elif command == "load":
+                    try:
+                        self._skill = load_skill(args["path"])
+                    except ValueError as e:
+                        slot["refused"] = str(e)
+                        continue
+                    self._skill_path = Path(args["path"])
+                    slot["result"] = {"state": sup.state.value, "skill": str(self._skill_path),
+                                      "skill_sha256": skill_hash(self._skill)}
+                    continue
+                else:  # task: planned now so a bad one is refused with its reason
+                    # a served task starts where the tool is (between tasks the
+                    # arm is passive and may have moved): the request's start
+                    # is replaced by the measured tool position
+                    args = dict(args) | {"start_m": self._last_p.copy()}
+                    try:
+                        self._pending_task = self._plan(args)
+                    except ValueError as e:
+                        slot["refused"] = str(e)
+                        continue
+                    slot["result"] = {"state": sup.state.value, "queued": True,
+                                      "start_m": [float(v) for v in self._last_p]}
                     continue
                 if v:
                     slot["result"] = {"state": sup.state.value}
@@ -177,6 +208,19 @@ class Runner:
                     slot["refused"] = v.reason
             finally:
                 done.set()
+
+    def _plan(self, task: dict[str, Any]) -> dict[str, Any]:
+        """Generalise the current skill to a task (start_m, goal_m, obstacle_m, strategy)."""
+        skill = self._skill
+        start = np.array(task.get("start_m") if task.get("start_m") is not None
+                         else skill.ordinary.start, dtype=float)
+        goal = np.array(task.get("goal_m") if task.get("goal_m") is not None
+                        else skill.ordinary.goal, dtype=float)
+        obstacle = None if task.get("obstacle_m") is None else np.array(task["obstacle_m"], dtype=float)
+        strategy = resolve_strategy(task.get("strategy"), skill.strategy_map)
+        g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        pos, stiff = reference_steppers(skill, g)
+        return {"g": g, "pos": pos, "stiff": stiff}
 
     def _request_stop(self, signum: int, _frame: object) -> None:
         self._stop_flag = True
@@ -202,13 +246,12 @@ class Runner:
         skill_path = Path(str(run.skill))
         skill = load_skill(skill_path)
         task = cfg.task
-        start = np.array(task.start_m if task.start_m is not None else skill.ordinary.start)
-        goal = np.array(task.goal_m if task.goal_m is not None else skill.ordinary.goal)
-        obstacle = None if task.obstacle_m is None else np.array(task.obstacle_m)
-        strategy = resolve_strategy(task.strategy, skill.strategy_map)
         period_s = 1.0 / run.rate_hz
-        g = generalize(skill, start, goal, obstacle, strategy, dt_s=period_s)
-        pos, stiff_skill = reference_steppers(skill, g)
+        self._skill, self._skill_path, self._period_s = skill, skill_path, period_s
+        obstacle = None if task.obstacle_m is None else np.array(task.obstacle_m)
+        plan = self._plan({"start_m": task.start_m, "goal_m": task.goal_m,
+                           "obstacle_m": task.obstacle_m, "strategy": task.strategy})
+        g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
 
         if self._arm is not None:
             arm = self._arm
@@ -279,6 +322,10 @@ class Runner:
         notifier = Notifier.from_env()
         rt_report = None
         n_ref = g.t_s.shape[0]
+        ticks_at_start = 0
+        hold_idle = self.serve
+        hold = np.zeros(3)
+        tmax = arm.limits.tau_max_nm * 0.999
         max_ticks = None if run.duration_s is None else int(round(run.duration_s * run.rate_hz))
         ticks = 0
         reason: str | None = None
@@ -342,6 +389,12 @@ class Runner:
                     terms = law.step(s.q_rad, s.qd_rad_s, q_d, qd_d, qdd_d, x_sf)
                     stamped = _Restamped(s, s.stamp_ns + arm_offset_ns)
                     tau = sup.check(now, stamped, terms.tau_nm, emg_last_ns, pacer.missed_ticks)
+                    if hold_idle and sup.state == State.IDLE:
+                        # a serving daemon holds the arm passively between tasks
+                        # (gravity only, clipped: the arm yields to any push)
+                        model.gravity(s.q_rad, out=hold)
+                        np.clip(hold, -tmax, tmax, out=hold)
+                        tau = hold
                     arm.write(tau)
                 except Exception as exc:
                     tau = sup.on_exception(now, exc)
@@ -352,6 +405,7 @@ class Runner:
                             log.exception("could not command the safe torque")
                     raise
                 ticks += 1
+                self._last_p[:] = s.p_board_tool_m
                 if logger is not None:
                     logger.log_arm_state(now, s.q_rad, s.qd_rad_s, s.gimbal_rad, s.buttons,
                                          s.p_board_tool_m)
@@ -400,11 +454,20 @@ class Runner:
                     elif max_ticks is not None and ticks >= max_ticks:
                         sup.stop(now, "duration reached")
                         reason = "duration reached"
-                    elif max_ticks is None and pos.done and ticks >= n_ref:
+                    elif max_ticks is None and pos.done and ticks - ticks_at_start >= n_ref:
                         sup.stop(now, "task done")
                         reason = "task done"
                 elif sup.state == State.IDLE:
-                    break
+                    if not self.serve or self._stop_flag:
+                        break
+                    if self._pending_task is not None:  # the next task of a serving daemon
+                        plan, self._pending_task = self._pending_task, None
+                        g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
+                        n_ref, ticks_at_start = g.t_s.shape[0], ticks
+                        law.reset()
+                        sup.arm(now)
+                        sup.start(now)
+                        reason = None
                 elif sup.state in (State.FAULT, State.ESTOP):
                     reason = sup.fault_reason or sup.state.value
                     # hold the safe command until the ramp is done, then end the run

@@ -159,3 +159,48 @@ def test_sigterm_ends_the_run_cleanly_and_finishes_the_log(skill_path, tmp_path)
     assert summary is not None and summary.statistics.message_count > 0
     _, events, _, _ = read_log(log)
     assert events[-1]["to_state"] == "IDLE" and "SIGTERM" in events[-2]["reason"]
+
+
+def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_path):
+    sock = tmp_path / "serve.sock"
+    cfg = Config().with_overrides(**{
+        "run.skill": str(skill_path), "task.start_cm": (4.0, 6.0, 0.5), "task.goal_cm": (18.0, 4.0, 0.5),
+        "run.clock": "realtime", "run.socket": str(sock), "run.realtime_fifo_priority": None,
+        "run.lock_memory": False})
+    runner = Runner(cfg, serve=True)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
+    th.start()
+
+    last = {}
+
+    def wait_state(want, limit_s=40.0):
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline:
+            if sock.exists():
+                try:
+                    last.update(request(sock, "status"))
+                    if last.get("state") == want:
+                        return True
+                except Exception:  # not listening yet
+                    pass
+            time.sleep(0.02)
+        return False
+
+    try:
+        assert wait_state("RUNNING"), last
+        assert wait_state("IDLE"), last  # the first task is done, the daemon stays up
+        from reflexd.daemon.control_socket import RequestFailed
+
+        # between tasks: a skill loads, a bad one or a bad task is refused and changes nothing
+        assert request(sock, "load", {"path": str(skill_path)})["skill_sha256"]
+        with pytest.raises(RequestFailed):
+            request(sock, "load", {"path": str(tmp_path / "missing.json")})
+        with pytest.raises(RequestFailed, match="strategy"):
+            request(sock, "task", {"start": [0.05, 0.05, 0.006], "goal": [0.15, 0.08, 0.006],
+                                   "obstacle": [0.10, 0.06, 0.04], "strategy": "sideways"})
+        assert request(sock, "status")["state"] == "IDLE"
+        request(sock, "stop")
+    finally:
+        th.join(30)
+    assert out["r"].state == State.IDLE and not out["r"].failed
