@@ -45,21 +45,13 @@ def _vec(text: str, n: int, name: str) -> np.ndarray:
 
 
 def parse_strategy(text: str, strategy_map: dict[str, float]) -> float:
-    """A strategy as a number, a direction name, or two names joined by '-'
-    (their midpoint: 'left-forward' = (left + forward) / 2)."""
-    t = text.strip().lower()
+    """``--strategy``: see :func:`reflexd.skills.generalize.strategy_value`."""
+    from ..skills.generalize import strategy_value
+
     try:
-        v = float(t)
-        if not np.isfinite(v):
-            raise ValueError
-        return v
-    except ValueError:
-        pass
-    names = t.split("-")
-    if all(n in strategy_map for n in names) and 1 <= len(names) <= 2:
-        return float(np.mean([strategy_map[n] for n in names]))
-    raise CliError(f"--strategy: {text!r} is neither a number nor one of "
-                   f"{sorted(strategy_map)} (or two of them joined by '-', e.g. left-forward)")
+        return strategy_value(text, strategy_map)
+    except ValueError as e:
+        raise CliError(f"--strategy: {e}") from None
 
 
 def write_reference_csv(path: Path, g) -> Path:

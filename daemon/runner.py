@@ -37,7 +37,7 @@ from ..drivers.arm import Arm
 from ..drivers.emg import Emg
 from ..drivers.registry import arm_backend, emg_backend
 from ..skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
-from ..skills.generalize import generalize, reference_steppers
+from ..skills.generalize import generalize, reference_steppers, strategy_value
 from ..skills.impedance import TdeImpedanceLaw
 from ..skills.joint_reference import JointReference
 from ..skills.skillfile import load_skill, skill_hash
@@ -91,17 +91,13 @@ class RunResult:
 
 
 def resolve_strategy(value: str | float | None, strategy_map: dict[str, float]) -> float | None:
-    """A strategy number, a direction name, or two names joined by '-' (their midpoint)."""
-    if value is None or isinstance(value, (int, float)):
-        return None if value is None else float(value)
-    names = str(value).strip().lower().split("-")
-    if 1 <= len(names) <= 2 and all(n in strategy_map for n in names):
-        return float(np.mean([strategy_map[n] for n in names]))
+    """``task.strategy`` as a number (:func:`reflexd.skills.generalize.strategy_value`)."""
+    if value is None:
+        return None
     try:
-        return float(value)
-    except ValueError:
-        raise ValueError(f"task.strategy: {value!r} is neither a number nor one of "
-                         f"{sorted(strategy_map)} (or two joined by '-')") from None
+        return strategy_value(value, strategy_map)
+    except ValueError as e:
+        raise ValueError(f"task.strategy: {e}") from None
 
 
 class Runner:
@@ -323,6 +319,7 @@ class Runner:
         rt_report = None
         n_ref = g.t_s.shape[0]
         ticks_at_start = 0
+        status_state: State | None = None
         hold_idle = self.serve
         hold = np.zeros(3)
         tmax = arm.limits.tau_max_nm * 0.999
@@ -387,7 +384,8 @@ class Runner:
                         x_sf, src = smap.safe_x, _SRC_SAFE
                     q_d, qd_d, qdd_d = jref.step(ref[0], ref[1], ref[2])
                     terms = law.step(s.q_rad, s.qd_rad_s, q_d, qd_d, qdd_d, x_sf)
-                    stamped = _Restamped(s, s.stamp_ns + arm_offset_ns)
+                    # only a backend on its own time base needs its stamp moved
+                    stamped = s if arm_offset_ns == 0 else _Restamped(s, s.stamp_ns + arm_offset_ns)
                     tau = sup.check(now, stamped, terms.tau_nm, emg_last_ns, pacer.missed_ticks)
                     if hold_idle and sup.state == State.IDLE:
                         # a serving daemon holds the arm passively between tasks
@@ -434,12 +432,16 @@ class Runner:
                 if sup.state != last_state:
                     notifier.status(f"{sup.state.value}")
                     last_state = sup.state
-                with self._status_lock:
-                    self._status = {"state": sup.state.value, "tick": ticks,
-                                    "missed": pacer.missed_ticks,
-                                    "tracking_error_mm":
-                                        float(np.linalg.norm(s.p_board_tool_m - ref[0]) * 1e3),
-                                    "stiffness": x_sf, "fault": sup.fault_reason or ""}
+                # the socket's status snapshot: refreshed every 20 ticks and on
+                # every state change, not every tick (a dict and a lock each time)
+                if ticks % 20 == 0 or sup.state != status_state:
+                    status_state = sup.state
+                    with self._status_lock:
+                        self._status = {"state": sup.state.value, "tick": ticks,
+                                        "missed": pacer.missed_ticks,
+                                        "tracking_error_mm":
+                                            float(np.linalg.norm(s.p_board_tool_m - ref[0]) * 1e3),
+                                        "stiffness": x_sf, "fault": sup.fault_reason or ""}
                 if watchdog_s and sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
                     wall = time.monotonic()
                     if wall - last_wd >= watchdog_s / 2:

@@ -27,7 +27,7 @@ from .zoh import DMPStepper
 from .skill import INPUT_NAMES, Skill, crossing_time
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
-           "box_clearance"]
+           "box_clearance", "strategy_value"]
 
 
 class GeneralizationError(ValueError):
@@ -323,3 +323,24 @@ def _vec3(v, name: str) -> np.ndarray:
     if a.shape != (3,) or not np.all(np.isfinite(a)):
         raise GeneralizationError(f"{name} must be 3 finite numbers (x, y, z) in metres, got {v!r}")
     return a
+
+
+def strategy_value(value: str | float, strategy_map: dict[str, float]) -> float:
+    """A strategy as a number, a direction name, or two names joined by '-'
+    (their midpoint: 'left-forward' = (left + forward) / 2). Raises ValueError."""
+    if isinstance(value, (int, float)):
+        if not np.isfinite(value):
+            raise ValueError(f"strategy must be finite, got {value!r}")
+        return float(value)
+    t = str(value).strip().lower()
+    try:
+        v = float(t)
+    except ValueError:
+        names = t.split("-")
+        if 1 <= len(names) <= 2 and all(n in strategy_map for n in names):
+            return float(np.mean([strategy_map[n] for n in names]))
+        raise ValueError(f"{value!r} is neither a number nor one of {sorted(strategy_map)} "
+                         "(or two of them joined by '-', e.g. left-forward)") from None
+    if not np.isfinite(v):
+        raise ValueError(f"strategy must be finite, got {value!r}")
+    return v
