@@ -273,7 +273,8 @@ def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
     ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator."""
     from ..sim_backend.demo_config import condition_labels, obstacle_for
-    from .record import RecordSettings, build_sim_plant, record
+    from .record import RecordSettings, record
+    from .record_cli import build_sim_plant
 
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
@@ -456,7 +457,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "over the control socket until stopped (the service's mode)")
     s.set_defaults(func=cmd_run)
 
-    from .record import register as register_record
+    from .record_cli import register as register_record
     from .replay import register as register_replay
 
     register_record(sub)

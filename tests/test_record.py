@@ -10,15 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reflexd.daemon.record import (
-    RecordError,
-    RecordSettings,
-    TrialSegmenter,
-    build_sim_plant,
-    parse_label,
-    record,
-    register,
-)
+from reflexd.daemon.record import RecordError, RecordSettings, TrialSegmenter, record
+from reflexd.daemon.record_cli import build_sim_plant, parse_label, register
 from reflexd.daemon.recordings import read_trial, read_trials
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.touch_model import TouchModel
@@ -283,8 +276,8 @@ def test_a_bad_label_is_refused_naming_it(tmp_path: Path) -> None:
              "--out", str(tmp_path)])
     with pytest.raises(RecordError, match="--obstacle: expected X,Y,HEIGHT"):
         cli(["record", "--label", LABEL, "--obstacle", "10,5", "--out", str(tmp_path)])
-    with pytest.raises(ValueError, match="unknown arm backend 'touch'"):
-        cli(["record", "--arm", "touch", "--emg", "none", "--label", LABEL, "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="unknown arm backend 'touhc'; valid: sim"):
+        cli(["record", "--arm", "touhc", "--emg", "none", "--label", LABEL, "--out", str(tmp_path)])
     assert not list(tmp_path.glob("*.mcap"))
 
 
