@@ -121,7 +121,8 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                  ) -> tuple[RunResult, StatusHammer, float]:
     sock = folder / "reflexd.sock"
     cfg = config(skill_path, **{"run.clock": "realtime", "run.duration_s": args.duration_s,
-                                "run.pacing": args.pacing, "run.log": str(folder / "realtime.mcap"),
+                                "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
+                                "run.log": str(folder / "realtime.mcap"),
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
                                 "supervisor.max_consecutive_overruns": args.overrun_limit})
     # started before the run, so it is an ordinary thread (the loop's SCHED_FIFO
@@ -200,7 +201,8 @@ def table(rt: RunResult, rt_wall_s: float, hammer: StatusHammer, args: argparse.
     log_bytes = sum(p.stat().st_size for p in rt.log_files if p.exists())
     skipped = stalls_from_log(rt.log_files)
     rows = [
-        ("realtime run", f"{args.duration_s:g} s at {RATE_HZ:g} Hz, pacing {args.pacing}: "
+        ("realtime run", f"{args.duration_s:g} s at {RATE_HZ:g} Hz, pacing {args.pacing}"
+                         + (f" (margin {args.spin_margin_us:g} µs)" if args.pacing == "spin" else "") + ": "
                          f"{served} ticks in {rt_wall_s:.1f} s, ended {rt.state.value} ({rt.reason})", "—"),
         ("period error p50", us(t["lateness_p50_ns"]), "—"),
         ("period error p99", us(t["lateness_p99_ns"]),
@@ -245,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep-s", type=float, default=None, help="lockstep simulated time, s (10)")
     ap.add_argument("--socket-rate-hz", type=float, default=50.0, help="status requests per second (50)")
     ap.add_argument("--pacing", choices=("sleep", "spin"), default="sleep", help="realtime pacing (sleep)")
+    ap.add_argument("--spin-margin-us", type=float, default=200.0,
+                    help="with --pacing spin: busy-wait this long before each deadline, us (200)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU (not pinned)")
     ap.add_argument("--overrun-limit", type=int, default=1000,
                     help="supervisor.max_consecutive_overruns of the realtime run (1000, so a stall "

@@ -67,6 +67,11 @@ class RunConfig:
         rate_hz: control rate, Hz (> 0).
         duration_s: run length, s (> 0), or None: until the task ends.
         pacing: :class:`Pacing` of a realtime tick, ``sleep`` or ``spin``.
+        spin_margin_us: with ``spin`` pacing, how long before each deadline the
+            sleep ends and the busy-wait begins, us (>= 0). A wider margin
+            absorbs the scheduler's late wake-ups at the price of one busy CPU
+            for that share of the period (benchmarks/loop.py shows both); a
+            margin of a period or more busy-waits the whole period.
         log: MCAP log file, or None (no log).
         log_required: stop the run if the log writer dies.
         log_rotate_mb: start a new log file after this size, MB (10^6 bytes), or None.
@@ -90,6 +95,7 @@ class RunConfig:
     rate_hz: float = 1000.0
     duration_s: float | None = None
     pacing: Pacing = Pacing.SLEEP
+    spin_margin_us: float = 200.0
     log: Path | None = None
     log_required: bool = False
     log_rotate_mb: float | None = None
@@ -107,6 +113,7 @@ class RunConfig:
         _set(self, "rate_hz", _number("run.rate_hz", self.rate_hz))
         _set(self, "duration_s", _number("run.duration_s", self.duration_s, optional=True))
         _set(self, "pacing", _enum("run.pacing", self.pacing, Pacing))
+        _set(self, "spin_margin_us", _number("run.spin_margin_us", self.spin_margin_us, ">= 0"))
         _set(self, "log", _path("run.log", self.log, optional=True))
         _set(self, "log_required", _bool("run.log_required", self.log_required))
         _set(self, "log_rotate_mb", _number("run.log_rotate_mb", self.log_rotate_mb, optional=True))
@@ -244,6 +251,9 @@ class SupervisorConfig:
         emg_required: a stale or lost EMG stops the run (else: stiffness falls
             back to the skill's and the run goes on).
         max_consecutive_overruns: missed deadlines in a row that trip the supervisor (>= 1).
+        max_overrun_fraction: largest share of missed deadlines over the last
+            ``overrun_window_ticks`` ticks before the supervisor trips, in [0, 1].
+        overrun_window_ticks: length of that window, ticks (>= 1).
         stop_ramp_s: time a stop takes to ramp to zero torque, s (>= 0).
         damping_nm_s_rad: joint damping of the safe command during the ramp, N m s/rad (>= 0).
     """
@@ -256,6 +266,8 @@ class SupervisorConfig:
     emg_stale_ms: float = 100.0
     emg_required: bool = False
     max_consecutive_overruns: int = 10
+    max_overrun_fraction: float = 0.05
+    overrun_window_ticks: int = 1000
     stop_ramp_s: float = 0.2
     damping_nm_s_rad: float = 0.01
 
@@ -265,6 +277,13 @@ class SupervisorConfig:
         _set(self, "emg_required", _bool("supervisor.emg_required", self.emg_required))
         _set(self, "max_consecutive_overruns",
              _integer("supervisor.max_consecutive_overruns", self.max_consecutive_overruns, 1))
+        _set(self, "max_overrun_fraction",
+             _number("supervisor.max_overrun_fraction", self.max_overrun_fraction, ">= 0"))
+        if self.max_overrun_fraction > 1:
+            raise ConfigError("supervisor.max_overrun_fraction",
+                              f"expected a number in [0, 1], got {self.max_overrun_fraction:g}")
+        _set(self, "overrun_window_ticks",
+             _integer("supervisor.overrun_window_ticks", self.overrun_window_ticks, 1))
         _set(self, "stop_ramp_s", _number("supervisor.stop_ramp_s", self.stop_ramp_s, ">= 0"))
         _set(self, "damping_nm_s_rad", _number("supervisor.damping_nm_s_rad", self.damping_nm_s_rad, ">= 0"))
 

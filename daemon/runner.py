@@ -35,20 +35,19 @@ import numpy as np
 
 from ..drivers.arm import Arm
 from ..drivers.emg import Emg
-from ..drivers.registry import arm_backend, emg_backend
-from ..skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
+from ..skills.emg import StiffnessMap
 from ..skills.generalize import generalize, reference_steppers, strategy_value
 from ..skills.impedance import TdeImpedanceLaw
 from ..skills.joint_reference import JointReference
 from ..skills.skillfile import load_skill, skill_hash
-from .clock import LockstepClock, Pacer, RealtimeClock
+from .clock import Pacer
 from .config import Clock as ClockKind
 from .config import Config
 from .control_socket import CommandRefused, ControlSocketServer
 from .realtime import RealtimePolicy, apply_realtime, undo_realtime
 from .sdnotify import Notifier
+from .run_setup import build_arm, build_emg, emg_filter_for, make_clock, supervisor_settings
 from .supervisor import State, Supervisor
-from .supervisor import SupervisorConfig as SupervisorSettings
 
 __all__ = ["RunResult", "Runner", "resolve_strategy"]
 
@@ -124,7 +123,7 @@ class Runner:
         self.serve = serve
         self._pending_task: dict[str, Any] | None = None
         self._last_p = np.zeros(3)
-        self._pending_skill: Path | None = None
+        self._pending_emg: tuple[Any, StiffnessMap] | None = None
         self.emg_activation = emg_activation
         self._arm = arm
         self._emg = emg
@@ -177,10 +176,16 @@ class Runner:
                     continue
                 elif command == "load":
                     try:
-                        self._skill = load_skill(args["path"])
+                        skill = load_skill(args["path"])
+                        # the next tasks' stiffness comes from this skill's
+                        # EMG calibration: a skill without one is refused
+                        # while an armband drives the stiffness
+                        emg_parts = (None if self.config.run.emg == "none"
+                                     else emg_filter_for(skill, Path(args["path"])))
                     except ValueError as e:
                         slot["refused"] = str(e)
                         continue
+                    self._skill, self._pending_emg = skill, emg_parts
                     self._skill_path = Path(args["path"])
                     slot["result"] = {"state": sup.state.value, "skill": str(self._skill_path),
                                       "skill_sha256": skill_hash(self._skill)}
@@ -249,54 +254,20 @@ class Runner:
                            "obstacle_m": task.obstacle_m, "strategy": task.strategy})
         g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
 
-        if self._arm is not None:
-            arm = self._arm
-        elif run.arm == "sim":
-            arm_cls = arm_backend(run.arm)
-            import dataclasses
-
-            from ..drivers.touch_model import TouchModel
-
-            # the simulated board carries the task's obstacle unless [sim] places others
-            obstacles = cfg.sim.obstacles_m or (() if obstacle is None else (tuple(obstacle),))
-            q0 = tuple(TouchModel().ik(g.x[0]))
-            arm = arm_cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
-                                              obstacles_board_m=obstacles))
-        else:
-            arm = arm_backend(run.arm)()
+        arm = self._arm if self._arm is not None else build_arm(cfg, g.x[0], obstacle)
         emg = None
         emg_filter = None
-        smap = StiffnessMap.from_dict(skill.emg["map"]) if skill.emg.get("map") else StiffnessMap()
+        smap = StiffnessMap()
         if run.emg != "none":
-            if self._emg is not None:
-                emg = self._emg
-            elif run.emg == "sim":
-                from ..sim_backend.sim_emg_config import SimEmgConfig
-
-                emg_cls = emg_backend(run.emg)
-                act = self.emg_activation
-                if isinstance(act, tuple):
-                    emg = emg_cls(SimEmgConfig(activation_times_s=tuple(map(float, act[0])),
-                                               activation_values=tuple(map(float, act[1]))))
-                else:
-                    emg = emg_cls(SimEmgConfig(activation_level=0.06 if act is None else act))
-            else:
-                emg = emg_backend(run.emg)()
-            if not skill.emg.get("calibration"):
-                raise ValueError(f"{skill_path}: emg.calibration: missing; learn the skill "
-                                 "from recordings with EMG or run with --emg none")
-            emg_filter = EmgStiffnessFilter(EmgCalibration.from_dict(skill.emg["calibration"]), smap)
+            emg = self._emg if self._emg is not None else build_emg(cfg, self.emg_activation)
+            emg_filter, smap = emg_filter_for(skill, skill_path)
 
         model = arm.model
         law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s)
         jref = JointReference(model)
-        sc = cfg.supervisor
-        sup = Supervisor(SupervisorSettings(
-            arm_stale_ns=int(sc.arm_stale_ms * 1e6), emg_stale_ns=int(sc.emg_stale_ms * 1e6),
-            emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
-            stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad), arm.limits)
+        sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
         realtime = run.clock == ClockKind.REALTIME
-        clock = RealtimeClock(run.pacing.value) if realtime else LockstepClock(0)
+        clock = make_clock(run)
         period_ns = int(round(period_s * 1e9))
         pacer = Pacer(clock, period_ns)
 
@@ -387,10 +358,14 @@ class Runner:
                     # only a backend on its own time base needs its stamp moved
                     stamped = s if arm_offset_ns == 0 else _Restamped(s, s.stamp_ns + arm_offset_ns)
                     tau = sup.check(now, stamped, terms.tau_nm, emg_last_ns, pacer.missed_ticks)
-                    if hold_idle and sup.state == State.IDLE:
+                    if hold_idle and sup.state in (State.IDLE, State.STOPPING):
                         # a serving daemon holds the arm passively between tasks
-                        # (gravity only, clipped: the arm yields to any push)
+                        # (gravity only, clipped: the arm yields to any push);
+                        # its stop ramp ends in that hold rather than in zero
+                        # torque, so the arm does not sag before the next task
+                        # (FAULT and ESTOP still end in the supervisor's zero)
                         model.gravity(s.q_rad, out=hold)
+                        hold += tau
                         np.clip(hold, -tmax, tmax, out=hold)
                         tau = hold
                     arm.write(tau)
@@ -429,6 +404,9 @@ class Runner:
                 else:
                     sup.drain_events()
                 self._apply_requests(now, sup)
+                if self._pending_emg is not None:  # a skill loaded between tasks
+                    (emg_filter, smap), self._pending_emg = self._pending_emg, None
+                    x_emg = smap.safe_x
                 if sup.state != last_state:
                     notifier.status(f"{sup.state.value}")
                     last_state = sup.state

@@ -75,7 +75,7 @@ def test_empty_file_gives_the_defaults():
     assert (r.realtime_fifo_priority, r.realtime_cpu, r.lock_memory) == (80, None, True)
     assert r.period_s == pytest.approx(1e-3)
     assert cfg.task == TaskConfig(None, None, None, None)
-    assert cfg.supervisor == SupervisorConfig(5.0, 100.0, False, 10, 0.2, 0.01)
+    assert cfg.supervisor == SupervisorConfig(5.0, 100.0, False, 10, 0.05, 1000, 0.2, 0.01)
 
 
 def test_controller_defaults_are_the_laws():
@@ -143,6 +143,9 @@ def test_the_briefs_message():
     ("[run]\nrealtime_cpu = -1", "run.realtime_cpu", "an integer >= 0"),
     ("[supervisor]\nmax_consecutive_overruns = 0", "supervisor.max_consecutive_overruns", ">= 1"),
     ("[supervisor]\nstop_ramp_s = -0.1", "supervisor.stop_ramp_s", ">= 0"),
+    ("[supervisor]\nmax_overrun_fraction = 1.5", "supervisor.max_overrun_fraction", "in [0, 1], got 1.5"),
+    ("[supervisor]\noverrun_window_ticks = 0", "supervisor.overrun_window_ticks", ">= 1"),
+    ("[run]\nspin_margin_us = -5", "run.spin_margin_us", ">= 0"),
     ("[controller]\ngamma = -1", "controller.gamma", ">= 0"),
     ("[controller]\nks_nm_s_rad = [0.1, 0.0, 0.1]", "controller.ks_nm_s_rad[1]", "> 0"),
     ("[controller]\nphi_rad_s = 0", "controller.phi_rad_s", 'law = "boundary"'),

@@ -192,10 +192,22 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         assert wait_state("IDLE"), last  # the first task is done, the daemon stays up
         from reflexd.daemon.control_socket import RequestFailed
 
+        # the stop ramp ended in the gravity hold: the tool stays at the goal
+        # (it would sag by centimetres in the 0.2 s ramp to zero torque)
+        tick = last["tick"]
+        while request(sock, "status")["tick"] < tick + 500:
+            time.sleep(0.02)
+        assert request(sock, "status")["tracking_error_mm"] < 3.0
         # between tasks: a skill loads, a bad one or a bad task is refused and changes nothing
         assert request(sock, "load", {"path": str(skill_path)})["skill_sha256"]
         with pytest.raises(RequestFailed):
             request(sock, "load", {"path": str(tmp_path / "missing.json")})
+        # the armband drives the stiffness: a skill without an EMG calibration is refused
+        no_emg = json.loads(skill_path.read_text())
+        no_emg["emg"] = {}
+        (tmp_path / "no_emg.json").write_text(json.dumps(no_emg))
+        with pytest.raises(RequestFailed, match="emg.calibration"):
+            request(sock, "load", {"path": str(tmp_path / "no_emg.json")})
         with pytest.raises(RequestFailed, match="strategy"):
             request(sock, "task", {"start": [0.05, 0.05, 0.006], "goal": [0.15, 0.08, 0.006],
                                    "obstacle": [0.10, 0.06, 0.04], "strategy": "sideways"})

@@ -1,0 +1,96 @@
+"""What a run is built from, read off the configuration: the arm and EMG
+backends, the EMG stiffness filter of a skill, the supervisor's settings and
+the clock.
+
+Kept apart from :mod:`reflexd.daemon.runner` so each piece can be checked on
+its own (a config key reaches the part it configures) and so the loop module
+holds only the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ..drivers.arm import Arm
+from ..drivers.emg import Emg
+from ..drivers.registry import arm_backend, emg_backend
+from ..skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
+from ..skills.skill import Skill
+from .clock import Clock, LockstepClock, RealtimeClock
+from .config import Clock as ClockKind
+from .config import Config, RunConfig
+from .config_sections import SupervisorConfig as SupervisorSection
+from .supervisor import SupervisorConfig as SupervisorSettings
+
+__all__ = ["build_arm", "build_emg", "emg_filter_for", "make_clock", "supervisor_settings"]
+
+
+def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Arm:
+    """The arm that ``run.arm`` names, constructed (not opened).
+
+    The simulated arm starts at the task's first reference point (its joint
+    angles by inverse kinematics) and its board carries the task's obstacle
+    unless ``[sim] obstacles_m`` places others.
+    """
+    run = cfg.run
+    cls = arm_backend(run.arm)
+    if run.arm == "sim":
+        from ..drivers.touch_model import TouchModel
+
+        obstacles = cfg.sim.obstacles_m or (() if obstacle_m is None else (tuple(obstacle_m),))
+        q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
+        return cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
+                                       obstacles_board_m=obstacles))
+    return cls()
+
+
+def emg_filter_for(skill: Skill, skill_path: Path) -> tuple[EmgStiffnessFilter, StiffnessMap]:
+    """The online EMG → stiffness filter of a skill (its calibration and map).
+
+    Raises:
+        ValueError: the skill has no EMG calibration (learned without EMG).
+    """
+    smap = StiffnessMap.from_dict(skill.emg["map"]) if skill.emg.get("map") else StiffnessMap()
+    if not skill.emg.get("calibration"):
+        raise ValueError(f"{skill_path}: emg.calibration: missing; learn the skill "
+                         "from recordings with EMG or run with --emg none")
+    return EmgStiffnessFilter(EmgCalibration.from_dict(skill.emg["calibration"]), smap), smap
+
+
+def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | None) -> Emg | None:
+    """The EMG backend ``run.emg`` names, constructed (not opened), or None for ``"none"``.
+
+    ``activation`` sets the simulated armband's muscle activity: a constant or
+    a profile ``(times_s, values)`` over the run (sim backend only).
+    """
+    name = cfg.run.emg
+    if name == "none":
+        return None
+    cls = emg_backend(name)
+    if name == "sim":
+        from ..sim_backend.sim_emg_config import SimEmgConfig
+
+        if isinstance(activation, tuple):
+            return cls(SimEmgConfig(activation_times_s=tuple(map(float, activation[0])),
+                                    activation_values=tuple(map(float, activation[1]))))
+        return cls(SimEmgConfig(activation_level=0.06 if activation is None else activation))
+    return cls()
+
+
+def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
+    """The supervisor's settings from the ``[supervisor]`` section (ms → ns)."""
+    return SupervisorSettings(
+        arm_stale_ns=int(round(sc.arm_stale_ms * 1e6)), emg_stale_ns=int(round(sc.emg_stale_ms * 1e6)),
+        emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
+        max_overrun_fraction=sc.max_overrun_fraction, overrun_window_ticks=sc.overrun_window_ticks,
+        stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad)
+
+
+def make_clock(run: RunConfig) -> Clock:
+    """The loop's clock: the wall clock paced as ``run.pacing`` says, or lockstep from 0."""
+    if run.clock == ClockKind.REALTIME:
+        return RealtimeClock(run.pacing.value, int(round(run.spin_margin_us * 1e3)))
+    return LockstepClock(0)
