@@ -17,9 +17,11 @@ __all__ = ["ARM_BACKENDS", "EMG_BACKENDS", "arm_backend", "emg_backend"]
 #: name -> "module:Class"
 ARM_BACKENDS: dict[str, str] = {
     "sim": "reflexd.sim_backend.sim_arm:SimArm",
+    "touch": "reflexd.drivers.touch_arm:TouchArm",
 }
 EMG_BACKENDS: dict[str, str] = {
     "sim": "reflexd.sim_backend.sim_emg:SimEmg",
+    "myo": "reflexd.drivers.myo.myo_emg:MyoEmg",
 }
 
 

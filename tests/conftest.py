@@ -11,6 +11,22 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    """Hardware-in-the-loop runs, off unless asked for: the contract tests then
+    also run on the real device."""
+    group = parser.getgroup("reflexd hardware", "run the device contract tests on real hardware")
+    group.addoption("--hil-touch", action="store_true", default=False,
+                    help="also run the Arm contract on a Touch through the installed libHD.so")
+    group.addoption("--hil-myo", metavar="ADDRESS", default=None,
+                    help="also run the Emg contract on the MYO armband with this MAC address "
+                         "(or 'any' for the first one advertising)")
+    group.addoption("--hil-dynamixel", metavar="PORT", default=None,
+                    help="also run the gripper tests on a Dynamixel servo id 1 on this serial port")
+    group.addoption("--hil-can", metavar="INTERFACE:CHANNEL", default=None,
+                    help="also run the actuator tests on a MIT-mode motor id 1 on this CAN bus "
+                         "(e.g. socketcan:can0)")
+
+
 @pytest.fixture(scope="session")
 def synthetic_trials():
     from reflexd.sim_backend.demonstrator import synthesize

@@ -1,0 +1,1 @@
+"""MIT-mode CAN joint actuators (python-can): codec and the actuator backend."""

@@ -1,0 +1,1 @@
+"""MYO armband over BLE (bleak): protocol codec and the ``myo`` Emg backend."""
