@@ -70,22 +70,19 @@ def test_lockstep_run_to_the_end_of_the_task(skill_path, tmp_path):
     assert np.sqrt(np.mean(err**2)) < 1e-3 and err.max() < 2e-3
 
 
-def test_a_fault_ends_the_run_non_zero_with_the_reason(skill_path, tmp_path, capsys):
+def test_a_fault_ends_the_run_non_zero_with_the_reason(skill_path, tmp_path, capsys, monkeypatch):
     # a workspace the task leaves: the supervisor trips, ramps, and the run ends in FAULT
     cfg = config(skill_path, **{"supervisor.max_consecutive_overruns": 10})
     runner = Runner(cfg, serve_socket=False)
-    from reflexd.daemon import runner as runner_mod
+    from reflexd.daemon import run_setup
 
-    orig = runner_mod.SupervisorSettings
+    orig = run_setup.SupervisorSettings
 
     def tight(**kw):
         return orig(**kw, workspace_max_board_m=(0.21, 0.13, 0.02), workspace_margin_m=0.0)
 
-    runner_mod.SupervisorSettings = tight
-    try:
-        result = runner.run()
-    finally:
-        runner_mod.SupervisorSettings = orig
+    monkeypatch.setattr(run_setup, "SupervisorSettings", tight)
+    result = runner.run()
     assert result.state == State.FAULT and result.failed
     assert "workspace" in result.reason
 
