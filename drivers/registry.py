@@ -12,7 +12,16 @@ import importlib
 
 from .errors import BackendUnavailable
 
-__all__ = ["ARM_BACKENDS", "EMG_BACKENDS", "arm_backend", "emg_backend"]
+__all__ = [
+    "ACTUATOR_BACKENDS",
+    "ARM_BACKENDS",
+    "EMG_BACKENDS",
+    "GRIPPER_BACKENDS",
+    "actuator_backend",
+    "arm_backend",
+    "emg_backend",
+    "gripper_backend",
+]
 
 #: name -> "module:Class"
 ARM_BACKENDS: dict[str, str] = {
@@ -22,6 +31,14 @@ ARM_BACKENDS: dict[str, str] = {
 EMG_BACKENDS: dict[str, str] = {
     "sim": "reflexd.sim_backend.sim_emg:SimEmg",
     "myo": "reflexd.drivers.myo.myo_emg:MyoEmg",
+}
+
+#: the small actuators of a desk robot: a gripper servo and a joint actuator
+GRIPPER_BACKENDS: dict[str, str] = {
+    "dynamixel": "reflexd.drivers.dynamixel.gripper:DynamixelGripper",
+}
+ACTUATOR_BACKENDS: dict[str, str] = {
+    "mitcan": "reflexd.drivers.mitcan.actuator:MitCanActuator",
 }
 
 
@@ -44,3 +61,13 @@ def arm_backend(name: str) -> type:
 def emg_backend(name: str) -> type:
     """The Emg class registered as ``name``."""
     return _load("emg", EMG_BACKENDS, name)
+
+
+def gripper_backend(name: str) -> type:
+    """The Gripper class registered as ``name``."""
+    return _load("gripper", GRIPPER_BACKENDS, name)
+
+
+def actuator_backend(name: str) -> type:
+    """The JointActuator class registered as ``name``."""
+    return _load("actuator", ACTUATOR_BACKENDS, name)
