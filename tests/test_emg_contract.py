@@ -1,23 +1,27 @@
 """Contract of every EMG backend (reflexd.drivers.emg.Emg), parametrised over backends.
 
 Each backend enters through an :class:`EmgCase`: a factory of a fresh,
-unopened backend and the clock its ``poll(now_ns)`` is driven with. For
-``"sim"`` the clock is simulated (advancing it costs nothing); a hardware case
-would use the real clock, whose ``advance`` waits. To add a backend, add one
-entry to ``CASES``:
+unopened backend and the clock its ``poll(now_ns)`` is driven with, and the
+registry name the backend reports. For ``"sim"`` the clock is simulated
+(advancing it costs nothing); the other cases use the real clock
+(:class:`RealClock`), whose ``advance`` waits. To add a backend, add one
+entry to ``CASES``. The cases:
 
-* a scripted real MYO backend (bleak with a custom ``backend=`` class): a
-  factory building it on the scripted armband, with a simulated clock if the
-  script is driven by ``now_ns``;
-* hardware: a ``--hil-myo ADDRESS`` option registered in ``conftest.py``
-  (``pytest_addoption``) and a case built from
-  ``request.config.getoption("--hil-myo")``, deselected unless given.
+* ``sim``: the simulated armband (reflexd.sim_backend.sim_emg);
+* ``myo-scripted``: the real ``myo`` backend (bleak's real client code) on the
+  scripted armband of reflexd.drivers.myo.scripted through bleak's
+  ``backend=`` classes, on the real clock (the armband streams in real time);
+* ``myo-hil``: the ``myo`` backend on a real armband over BlueZ, collected only
+  when ``--hil-myo ADDRESS`` is given (``any`` for the first armband
+  advertising), e.g. ``python -m pytest tests/test_emg_contract.py
+  --hil-myo C8:2F:6E:12:34:56``; wear or tap the armband so it is awake.
 
 The tests only use the :class:`Emg` interface and the registry.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,12 +48,39 @@ class SimulatedClock:
         return self.now_ns
 
 
+class RealClock:
+    """The real monotonic clock, ns; ``advance`` waits until ``dt_ns`` after the previous deadline.
+
+    Deadlines are absolute (a late wake-up is caught up, not accumulated), and the
+    first ``advance`` starts them from now. It waits on a threading.Event, not
+    time.sleep, so the test that forbids sleeping in poll() can drive it.
+    """
+
+    def __init__(self) -> None:
+        self._deadline_ns: int | None = None
+        self._wait = threading.Event()
+
+    @property
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def advance(self, dt_ns: int) -> int:
+        if self._deadline_ns is None:
+            self._deadline_ns = time.monotonic_ns()
+        self._deadline_ns += dt_ns
+        while (left := self._deadline_ns - time.monotonic_ns()) > 0:
+            self._wait.wait(left / 1e9)
+        return time.monotonic_ns()
+
+
 @dataclass(frozen=True)
 class EmgCase:
-    """One backend under the contract: ``make()`` -> (unopened backend, its clock)."""
+    """One backend under the contract: ``make()`` -> (unopened backend, its clock); ``backend``
+    is its registry name."""
 
     name: str
-    make: Callable[[], tuple[Emg, SimulatedClock]]
+    make: Callable[[], tuple[Emg, SimulatedClock | RealClock]]
+    backend: str
 
 
 def _sim() -> tuple[Emg, SimulatedClock]:
@@ -57,15 +88,40 @@ def _sim() -> tuple[Emg, SimulatedClock]:
     return emg_backend("sim")(), SimulatedClock(0)
 
 
-CASES = [EmgCase("sim", _sim)]
+def _myo_scripted() -> tuple[Emg, RealClock]:
+    from reflexd.drivers.myo.myo_emg import MyoConfig
+    from reflexd.drivers.myo.scripted import ScriptedArmband
+
+    config = MyoConfig(ble_backend=ScriptedArmband().backends, scan_timeout_s=1.0, connect_timeout_s=10.0,
+                       reconnect_backoff_initial_s=0.05, reconnect_backoff_max_s=0.2)
+    return emg_backend("myo")(config), RealClock()
 
 
-@pytest.fixture(params=CASES, ids=[c.name for c in CASES])
-def case(request: pytest.FixtureRequest) -> EmgCase:
-    return request.param
+def _myo_hil(address: str) -> Callable[[], tuple[Emg, RealClock]]:
+    def make() -> tuple[Emg, RealClock]:
+        from reflexd.drivers.myo.myo_emg import MyoConfig
+
+        config = MyoConfig(address=None if address.lower() == "any" else address, connect_timeout_s=30.0)
+        return emg_backend("myo")(config), RealClock()
+
+    return make
 
 
-def stream(emg: Emg, clock: SimulatedClock, duration_ns: int, step_ns: int = 1 * MS) -> list[EmgBatch]:
+CASES = [EmgCase("sim", _sim, "sim"), EmgCase("myo-scripted", _myo_scripted, "myo")]
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    # The hardware case exists only when --hil-myo is given (otherwise it is not collected).
+    if "case" in metafunc.fixturenames:
+        cases = list(CASES)
+        address = metafunc.config.getoption("--hil-myo")
+        if address:
+            cases.append(EmgCase("myo-hil", _myo_hil(address), "myo"))
+        metafunc.parametrize("case", cases, ids=[c.name for c in cases])
+
+
+def stream(emg: Emg, clock: SimulatedClock | RealClock, duration_ns: int,
+           step_ns: int = 1 * MS) -> list[EmgBatch]:
     """Poll every ``step_ns`` for ``duration_ns`` of the case's clock."""
     batches = []
     for _ in range(duration_ns // step_ns):
@@ -76,7 +132,7 @@ def stream(emg: Emg, clock: SimulatedClock, duration_ns: int, step_ns: int = 1 *
 def test_registry_gives_an_emg_class(case: EmgCase) -> None:
     emg, _ = case.make()
     assert isinstance(emg, Emg)
-    assert emg.backend == case.name and not emg.is_open
+    assert emg.backend == case.backend and not emg.is_open
 
 
 def test_open_and_close_twice(case: EmgCase) -> None:
@@ -117,12 +173,20 @@ def test_poll_never_sleeps_and_returns_batches(case: EmgCase, monkeypatch: pytes
         raise AssertionError("poll() slept")
 
     # A backend that waits for data inside poll() would go through time.sleep;
-    # a hardware case adds a wall-clock bound on top.
+    # a real-clock case adds a wall-clock bound on top (generous: it catches a poll that
+    # waits for the radio, not a slow one).
     monkeypatch.setattr(time, "sleep", no_sleep)
     emg, clock = case.make()
     with emg:
         batches = stream(emg, clock, 500 * MS)
         batches.append(emg.poll(clock.now_ns))  # again at the same instant
+        if isinstance(clock, RealClock):
+            longest = 0
+            for _ in range(200):
+                t = time.monotonic_ns()
+                emg.poll(clock.now_ns)
+                longest = max(longest, time.monotonic_ns() - t)
+            assert longest < 1 * S, "poll() blocked"
     assert all(isinstance(b, EmgBatch) for b in batches)
     full = [b for b in batches if len(b)]
     assert full, "no samples in 0.5 s"
