@@ -446,7 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--emg", help="EMG backend (sim, or none)")
     s.add_argument("--skill", help="skill file (JSON)")
     _task_flags(s, required=False)
-    s.add_argument("--clock", choices=("realtime", "lockstep"))
+    s.add_argument("--clock", choices=("realtime", "lockstep", "device"),
+                   help="realtime: the wall clock paces the loop; lockstep: simulated time; "
+                        "device: the arm's servo loop (touch)")
     s.add_argument("--rate-hz", type=float)
     s.add_argument("--duration-s", type=float)
     s.add_argument("--log", help="MCAP log file")
@@ -457,11 +459,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "over the control socket until stopped (the service's mode)")
     s.set_defaults(func=cmd_run)
 
+    from .devices import register as register_devices
     from .record_cli import register as register_record
     from .replay import register as register_replay
 
     register_record(sub)
     register_replay(sub)
+    register_devices(sub)
 
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),

@@ -54,6 +54,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .config_devices import MyoSection, TouchSection
 from .config_sections import (
     ControllerConfig,
     RunConfig,
@@ -89,6 +90,8 @@ __all__ = [
     "SimConfig",
     "SupervisorConfig",
     "TaskConfig",
+    "TouchSection",
+    "MyoSection",
     "default_socket_path",
     "load_config",
     "parse_config",
@@ -100,13 +103,16 @@ __all__ = [
 _CM_PER_M = 100.0
 
 
-_Section = RunConfig | TaskConfig | ControllerConfig | SupervisorConfig | SimConfig
+_Section = (RunConfig | TaskConfig | ControllerConfig | SupervisorConfig | SimConfig | TouchSection
+            | MyoSection)
 _SECTIONS: dict[str, type[Any]] = {
     "run": RunConfig,
     "task": TaskConfig,
     "controller": ControllerConfig,
     "supervisor": SupervisorConfig,
     "sim": SimConfig,
+    "touch": TouchSection,
+    "myo": MyoSection,
 }
 
 
@@ -164,7 +170,7 @@ class Config:
     """The whole configuration (:func:`load_config`, :func:`parse_config`).
 
     Attributes:
-        run, task, controller, supervisor, sim: one frozen dataclass per section.
+        run, task, controller, supervisor, sim, touch, myo: one frozen dataclass per section.
     """
 
     run: RunConfig = field(default_factory=RunConfig)
@@ -172,11 +178,20 @@ class Config:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    touch: TouchSection = field(default_factory=TouchSection)
+    myo: MyoSection = field(default_factory=MyoSection)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(name, f"expected a {cls.__name__}, got {getattr(self, name)!r}")
+        if self.run.arm not in ("sim", "replay") and self.run.clock == Clock.LOCKSTEP:
+            raise ConfigError("run.clock", f'"lockstep" steps simulated time, but the {self.run.arm} arm '
+                                           'runs in real time: set "realtime" or "device"')
+        if self.run.clock == Clock.DEVICE and self.run.arm != "touch":
+            raise ConfigError("run.clock", f'"device" paces the loop by the arm\'s own servo loop, '
+                                           f'which the {self.run.arm} arm does not have: '
+                                           'set "realtime" or "lockstep"')
         if self.supervisor.emg_required and self.run.emg == NO_EMG:
             raise ConfigError("supervisor.emg_required",
                               'true needs an EMG backend, but run.emg = "none"')

@@ -73,10 +73,12 @@ class ConfigError(ReflexdError, ValueError):
 
 class Clock(StrEnum):
     """``lockstep``: simulated time, one tick per step as fast as possible
-    (deterministic); ``realtime``: the loop paces the wall clock."""
+    (deterministic); ``realtime``: the loop paces the wall clock; ``device``:
+    the arm's own servo loop paces it (the Touch's 1 kHz servo callback)."""
 
     LOCKSTEP = "lockstep"
     REALTIME = "realtime"
+    DEVICE = "device"
 
 
 class Pacing(StrEnum):

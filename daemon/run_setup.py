@@ -44,6 +44,8 @@ def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | N
         q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
         return cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
                                        obstacles_board_m=obstacles))
+    if run.arm == "touch":
+        return cls(cfg.touch.touch_config(run.rate_hz))
     return cls()
 
 
@@ -64,7 +66,8 @@ def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | N
     """The EMG backend ``run.emg`` names, constructed (not opened), or None for ``"none"``.
 
     ``activation`` sets the simulated armband's muscle activity: a constant or
-    a profile ``(times_s, values)`` over the run (sim backend only).
+    a profile ``(times_s, values)`` over the run (sim backend only). The
+    ``myo`` backend is built from ``[myo]``.
     """
     name = cfg.run.emg
     if name == "none":
@@ -77,6 +80,8 @@ def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | N
             return cls(SimEmgConfig(activation_times_s=tuple(map(float, activation[0])),
                                     activation_values=tuple(map(float, activation[1]))))
         return cls(SimEmgConfig(activation_level=0.06 if activation is None else activation))
+    if name == "myo":
+        return cls(cfg.myo.myo_config())
     return cls()
 
 
@@ -89,8 +94,19 @@ def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
         stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad)
 
 
-def make_clock(run: RunConfig) -> Clock:
-    """The loop's clock: the wall clock paced as ``run.pacing`` says, or lockstep from 0."""
+def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:
+    """The loop's clock: the wall clock paced as ``run.pacing`` says, the arm's
+    servo loop (``run.clock = "device"``), or lockstep from 0.
+
+    Raises:
+        ValueError: ``device`` with an arm that has no servo clock.
+    """
     if run.clock == ClockKind.REALTIME:
         return RealtimeClock(run.pacing.value, int(round(run.spin_margin_us * 1e3)))
+    if run.clock == ClockKind.DEVICE:
+        servo_clock = getattr(arm, "servo_clock", None)
+        if servo_clock is None:
+            raise ValueError(f'run.clock: "device" needs an arm with a servo loop of its own '
+                             f'(touch), got run.arm = "{run.arm}"')
+        return servo_clock()
     return LockstepClock(0)

@@ -266,8 +266,9 @@ class Runner:
         law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s)
         jref = JointReference(model)
         sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
-        realtime = run.clock == ClockKind.REALTIME
-        clock = make_clock(run)
+        # the wall clock paces the loop, or the arm's servo loop does (both CLOCK_MONOTONIC)
+        realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
+        clock = make_clock(run, arm)
         period_ns = int(round(period_s * 1e9))
         pacer = Pacer(clock, period_ns)
 
@@ -284,7 +285,7 @@ class Runner:
                 rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
                 rotate_s=run.log_rotate_s, overwrite=True,
                 # lockstep runs as fast as the writer keeps up: wait rather than drop
-                block_when_full=not (run.clock == ClockKind.REALTIME))
+                block_when_full=not realtime)
         server = None
         notifier = Notifier.from_env()
         rt_report = None
@@ -297,12 +298,14 @@ class Runner:
         max_ticks = None if run.duration_s is None else int(round(run.duration_s * run.rate_hz))
         ticks = 0
         reason: str | None = None
-        arm_offset_ns: int | None = None
         # The sim arm stamps its samples on its own simulated time, which
         # advances one period a write; paced by the wall clock, a skipped tick
         # would make it look stale although it is sampled on demand: in
         # realtime runs its samples are taken as fresh at read.
         restamp = realtime and run.arm == "sim"
+        # a device arm stamps its samples on CLOCK_MONOTONIC, the loop's own
+        # timeline: its stamps are used as they are (their age is real)
+        arm_offset_ns: int | None = 0 if realtime and arm.backend not in ("sim", "replay") else None
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
         costs = array("q", bytes(8 * _COST_RING))

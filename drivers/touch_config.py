@@ -108,8 +108,8 @@ def probe(config: TouchConfig | None = None) -> list[Finding]:
         hd.load_library(cfg.library)
         out.append(Finding("touch", True, f"{cfg.library} loads"))
     except hd.HDLibraryError as e:
-        out.append(Finding("touch", False, str(e), "install OpenHaptics 3.4 for Linux, or set "
-                                                   "TouchConfig.library to libHD.so's path"))
+        out.append(Finding("touch", False, str(e), "install OpenHaptics 3.4 for Linux, or give libHD.so's "
+                                                   "path (touch.library in the configuration)"))
     found = hd.find_library_file(cfg.driver_library)
     if found:
         out.append(Finding("touch", True, f"Touch driver found: {found}"))

@@ -146,6 +146,11 @@ def test_the_briefs_message():
     ("[supervisor]\nmax_overrun_fraction = 1.5", "supervisor.max_overrun_fraction", "in [0, 1], got 1.5"),
     ("[supervisor]\noverrun_window_ticks = 0", "supervisor.overrun_window_ticks", ">= 1"),
     ("[run]\nspin_margin_us = -5", "run.spin_margin_us", ">= 0"),
+    ('[touch]\nlibrary = ""', "touch.library", "a non-empty string"),
+    ("[touch]\nstall_timeout_s = 0", "touch.stall_timeout_s", "> 0"),
+    ("[myo]\nreconnect_backoff_max_s = 0.1", "myo.reconnect_backoff_max_s", "at least"),
+    ('[run]\narm = "touch"', "run.clock", 'set "realtime" or "device"'),
+    ('[run]\nclock = "device"', "run.clock", "servo loop"),
     ("[controller]\ngamma = -1", "controller.gamma", ">= 0"),
     ("[controller]\nks_nm_s_rad = [0.1, 0.0, 0.1]", "controller.ks_nm_s_rad[1]", "> 0"),
     ("[controller]\nphi_rad_s = 0", "controller.phi_rad_s", 'law = "boundary"'),
@@ -153,8 +158,8 @@ def test_the_briefs_message():
     ("[sim]\nobstacles_m = [[0.1, 0.05, 0.0]]", "sim.obstacles_m[0][2]", "height > 0"),
     ("[task]\nobstacle_cm = [10, 5, -4]", "task.obstacle_cm[2]", "height > 0 cm"),
     # bad enum, with a suggestion
-    ('[run]\nclock = "real-time"', "run.clock", 'expected one of "lockstep", "realtime", got "real-time"; '
-                                                'did you mean "realtime"?'),
+    ('[run]\nclock = "real-time"', "run.clock",
+     'expected one of "lockstep", "realtime", "device", got "real-time"; did you mean "realtime"?'),
     ('[run]\npacing = "busy"', "run.pacing", '"sleep", "spin"'),
     ('[controller]\nlaw = "literall"', "controller.law", 'did you mean "literal"?'),
     ('[run]\narm = "simm"', "run.arm", 'did you mean "sim"?'),
@@ -399,3 +404,22 @@ def test_sequences_are_stored_as_tuples():
     assert cfg.sim.obstacles_m == ((0.1, 0.05, 0.04),)
     assert isinstance(cfg.sim.obstacles_m[0], tuple) and cfg.controller.ks_nm_s_rad == (1.0, 2.0, 3.0)
     hash(cfg)
+
+
+def test_device_sections_build_the_drivers_configurations():
+    cfg = parse_config('[run]\narm = "touch"\nclock = "device"\nemg = "myo"\n'
+                       '[touch]\nlibrary = "/opt/openhaptics/lib/libHD.so"\nvelocity_filter_hz = "none"\n'
+                       '[myo]\naddress = "AA:BB:CC:DD:EE:FF"\nvibrate_on_connect = false\n')
+    touch = cfg.touch.touch_config(500.0)
+    assert (touch.library, touch.velocity_filter_hz, touch.rate_hz) == ("/opt/openhaptics/lib/libHD.so",
+                                                                        None, 500.0)
+    myo = cfg.myo.myo_config()
+    assert (myo.address, myo.vibrate_on_connect) == ("AA:BB:CC:DD:EE:FF", False)
+    assert parse_config(cfg.to_toml()) == cfg
+
+
+def test_a_malformed_myo_address_is_named_when_the_driver_config_is_built():
+    cfg = parse_config('[myo]\naddress = "not-a-mac"\n')
+    with pytest.raises(ConfigError) as e:
+        cfg.myo.myo_config()
+    assert e.value.key == "myo.address" and "not-a-mac" in str(e.value)
