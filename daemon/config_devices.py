@@ -40,7 +40,8 @@ class TouchSection:
         device_name: the HD device name, or None for the default device.
         require_calibration: refuse a device that needs manual calibration.
         velocity_filter_hz: low-pass cut-off of the joint velocity estimate, Hz,
-            or None for the raw backward difference.
+            or None for the raw backward difference (the default: the
+            controller filters the acceleration itself).
         stall_timeout_s: no servo tick for this long is a stalled device, s.
         open_timeout_s: how long opening waits for the first servo tick, s.
     """
@@ -52,7 +53,7 @@ class TouchSection:
     library: str = "libHD.so"
     device_name: str | None = None
     require_calibration: bool = True
-    velocity_filter_hz: float | None = 100.0
+    velocity_filter_hz: float | None = None
     stall_timeout_s: float = 0.05
     open_timeout_s: float = 1.0
 

@@ -117,6 +117,12 @@ class Arm(Device):
     check live here so every backend behaves the same."""
 
     kind = "arm"
+    #: Whole ticks between :meth:`write` and the start of the command's effect
+    #: on the next states read, beyond one tick: 0 for an arm that steps when
+    #: written (the simulation), 1 for a device whose own servo loop applies a
+    #: command at its next servo tick (controllers that estimate from past
+    #: torques, such as TDE, pair each torque with the motion it caused).
+    command_delay_ticks: int = 0
 
     # -- interface -----------------------------------------------------------
     @property

@@ -150,6 +150,9 @@ class TouchArm(Arm):
     """
 
     backend = "touch"
+    #: a command written between two servo ticks is applied at the next one,
+    #: whose frame has already latched the state: its effect shows one tick later
+    command_delay_ticks = 1
 
     def __init__(self, config: TouchConfig | None = None) -> None:
         super().__init__()

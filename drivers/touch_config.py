@@ -28,7 +28,12 @@ class TouchConfig:
         device_name: the HD device name (None = the default device).
         rate_hz: servo scheduler rate, Hz (100 to 2000).
         require_calibration: refuse to open a device that needs manual calibration.
-        velocity_filter_hz: low-pass cut-off of the joint velocity estimate, Hz
+        velocity_filter_hz: low-pass cut-off of the joint velocity estimate, Hz.
+            Default None (the raw backward difference): the TDE law filters the
+            acceleration it takes from this velocity, and a second filter's
+            lag is a delay the estimate cannot tell from the plant's (on the
+            stub device, 100 Hz here left 60 % of the ticks saturated and
+            2 mm of tracking error against 0.2 % and 1 mm without it).
             (None = raw backward difference); below rate_hz / 2.
         stall_timeout_s: no servo tick for this long is a stalled device, s.
         open_timeout_s: how long open() waits for the first servo tick, s.
@@ -42,7 +47,7 @@ class TouchConfig:
     device_name: str | None = None
     rate_hz: float = 1000.0
     require_calibration: bool = True
-    velocity_filter_hz: float | None = 100.0
+    velocity_filter_hz: float | None = None
     stall_timeout_s: float = 0.05
     open_timeout_s: float = 1.0
     tty_glob: str = "/dev/ttyACM*"

@@ -154,15 +154,34 @@ class TdeImpedanceLaw:
         gains: :class:`ImpedanceGains`.
         tau_max_nm: (3,) actuator limits for the clamp, N m.
         period_s: control period L, s.
+        delay_ticks: whole ticks between writing a command and the start of its
+            effect on the measured velocity, beyond the one tick the estimate
+            always assumes (int >= 0). 0 for an arm that steps when written
+            (the simulation); 1 for a device whose servo loop applies a
+            command at its next servo tick and latches the state before it
+            (the Touch through OpenHaptics). The estimate then pairs the last
+            tick's velocity change with the torque written ``1 + delay_ticks``
+            ticks ago, the torque that produced it. A mismatch here is not a
+            small error: with one tick of unmodelled delay the estimate's own
+            recursion has its poles on the unit circle (tau_k = tau_{k-1} -
+            tau_{k-2} + ..., an oscillation at a sixth of the rate), and the
+            joints chatter between their limits.
 
     Lifecycle: construct, then :meth:`step` every tick; :meth:`reset` forgets
     the history (first tick again: tau_e_hat = 0).
     """
 
     def __init__(self, model: DynamicsModel, gains: ImpedanceGains, tau_max_nm: np.ndarray,
-                 period_s: float) -> None:
+                 period_s: float, delay_ticks: int = 0) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        if isinstance(delay_ticks, bool) or not isinstance(delay_ticks, int) or delay_ticks < 0:
+            raise ValueError(f"delay_ticks must be an int >= 0, got {delay_ticks!r}")
+        self.delay_ticks = delay_ticks
+        # the torques written over the last 1 + delay_ticks ticks, oldest at _tau_i
+        self._tau_ring = np.zeros((delay_ticks + 1, 3))
+        self._tau_i = 0
+        self._ticks = 0
         tmax = np.asarray(tau_max_nm, dtype=float)
         if tmax.shape != (3,) or not np.all(tmax > 0):
             raise ValueError(f"tau_max_nm must be 3 values > 0, got {tau_max_nm!r}")
@@ -192,6 +211,9 @@ class TdeImpedanceLaw:
         """Forget the previous tick."""
         self._have_prev = False
         self._qdd_f[:] = 0.0
+        self._tau_ring[:] = 0.0
+        self._tau_i = 0
+        self._ticks = 0
 
     def step(self, q: np.ndarray, qd: np.ndarray, q_des: np.ndarray, qd_des: np.ndarray,
              qdd_des: np.ndarray, stiffness: float) -> LawTerms:
@@ -235,7 +257,7 @@ class TdeImpedanceLaw:
         tau += G
         # time-delay estimate from the previous tick
         th = t.tau_e_hat_nm
-        if self.gains.tde and self._have_prev:
+        if self.gains.tde and self._have_prev and self._ticks > self.delay_ticks:
             np.subtract(qd, self._qd_prev, out=v1)
             v1 *= 1.0 / self.period_s
             qf = self._qdd_f
@@ -247,7 +269,7 @@ class TdeImpedanceLaw:
             np.dot(self._Cp, self._qd_prev, out=v2)
             th += v2
             th += self._Gp
-            np.subtract(self._tau_prev, th, out=th)
+            np.subtract(self._tau_ring[self._tau_i], th, out=th)
             tau += th
         else:
             th[:] = 0.0
@@ -283,6 +305,11 @@ class TdeImpedanceLaw:
         self._Gp, self._G = self._G, self._Gp
         self._qd_prev[:] = qd
         self._tau_prev[:] = out
+        # the ring's oldest slot takes this tick's torque: it is the one the
+        # estimate pairs with the velocity change 1 + delay_ticks ticks from now
+        self._tau_ring[self._tau_i] = out
+        self._tau_i = (self._tau_i + 1) % self._tau_ring.shape[0]
+        self._ticks += 1
         self._have_prev = True
         return t
 

@@ -67,15 +67,22 @@ def qdd_plant(model, q, qd, tau, tau_e):
     return np.linalg.solve(M, tau - model.coriolis(q, qd) @ qd - model.gravity(q) - tau_e)
 
 
-def simulate(law, plant, ref, tau_e_fn, n_ticks, q0, substeps=4):
-    """Closed loop: the law at 1 kHz, the plant integrated with RK4, torque held per tick."""
+def simulate(law, plant, ref, tau_e_fn, n_ticks, q0, substeps=4, transport_ticks=0):
+    """Closed loop: the law at 1 kHz, the plant integrated with RK4, torque held per tick.
+
+    ``transport_ticks``: the plant applies each command that many ticks late
+    (a device whose servo loop applies a command at its next tick: 1)."""
     q, qd = np.array(q0, float), np.zeros(3)
+    pending = [np.zeros(3)] * transport_ticks
     log = []
     for k in range(n_ticks):
         t = k * L
         qdes, qddes, qdddes = ref(t)
         terms = law.step(q, qd, qdes, qddes, qdddes, 1.5)
         tau = terms.tau_nm.copy()
+        if transport_ticks:
+            pending.append(tau)
+            tau = pending.pop(0)
         log.append(dict(t=t, q=q.copy(), qd=qd.copy(), tau=tau, th=terms.tau_e_hat_nm.copy(),
                         r=terms.r_rad_s.copy(), k=terms.k_imp_nm_s_rad.copy(),
                         V=terms.v_lyapunov, e=terms.e_rad.copy(), unc=terms.tau_unclamped_nm.copy(),
@@ -255,3 +262,28 @@ def test_step_does_not_allocate():
 def test_bad_gains_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
         ImpedanceGains(**kw)
+
+
+def test_a_device_that_applies_commands_a_tick_late_needs_delay_ticks():
+    # The Touch applies a command at its next servo tick: one tick of transport
+    # delay. Unmodelled, the estimate's recursion oscillates at a sixth of the
+    # rate and the joints chatter between their limits; with delay_ticks=1 the
+    # law pairs each velocity change with the torque that caused it. (The
+    # delay leaves less room for the acceleration filter's lag: 150 Hz here;
+    # at the default 50 Hz a quarter of the ticks still saturate.)
+    model = ArmLike()
+    results = {}
+    for delay in (0, 1):
+        law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=150.0), TMAX, L, delay_ticks=delay)
+        log = simulate(law, model, smooth_ref, disturbance, 1500, [0.0, 0.6, 0.5], substeps=2,
+                       transport_ticks=1)
+        err = np.array([np.abs(e["e"]).max() for e in log[500:]])
+        sat = np.mean([np.any(np.abs(e["unc"]) > TMAX) for e in log[500:]])
+        results[delay] = (float(err.max()), float(sat))
+    assert results[1][0] < 1e-3 and results[1][1] < 0.01, results
+    assert results[0][1] > 0.3 and results[0][0] > 10 * results[1][0], results
+
+
+def test_delay_ticks_is_checked():
+    with pytest.raises(ValueError, match="delay_ticks"):
+        TdeImpedanceLaw(ArmLike(), ImpedanceGains(), TMAX, L, delay_ticks=-1)
