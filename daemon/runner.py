@@ -223,6 +223,39 @@ class Runner:
         pos, stiff = reference_steppers(skill, g)
         return {"g": g, "pos": pos, "stiff": stiff}
 
+    @staticmethod
+    def _hold_gravity(arm: Arm, tmax: np.ndarray) -> None:
+        """Command the gravity torque of the arm's current pose (clipped to its limits)."""
+        s = arm.read()
+        arm.write(np.clip(arm.model.gravity(s.q_rad), -tmax, tmax))
+
+    @staticmethod
+    def _wait_fresh(arm: Arm, clock: Any, max_age_ns: int, timeout_s: float = 1.0) -> None:
+        """Wait (up to ``timeout_s``) until the arm's latest state is younger
+        than ``max_age_ns`` on ``clock``; the first tick then checks it as usual."""
+        deadline = time.monotonic() + timeout_s
+        while arm.read().stamp_ns < clock.now_ns() - max_age_ns // 2 and time.monotonic() < deadline:
+            time.sleep(0.0005)
+
+    @staticmethod
+    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Any) -> bool:
+        """Log a change of the EMG link (lost, back) as an /events warning; returns the new state."""
+        st = emg.status()
+        if st.connected == was_up:
+            return was_up
+        what = "back" if st.connected else "lost"
+        log.warning("EMG link %s (%s): %d samples received, %d lost", what, emg.name,
+                    st.received_samples, st.lost_samples)
+        if logger is not None:
+            detail = {"device": emg.name, "connected": str(st.connected).lower(),
+                      "received_samples": str(st.received_samples), "lost_samples": str(st.lost_samples)}
+            link = getattr(emg, "link_status", None)
+            if link is not None:
+                detail["reconnects"] = str(getattr(link, "reconnects", ""))
+                detail["disconnects"] = str(getattr(link, "disconnects", ""))
+            logger.log_event(now_ns, "warning", reason=f"EMG link {what}", detail=detail)
+        return st.connected
+
     def _request_stop(self, signum: int, _frame: object) -> None:
         self._stop_flag = True
         self._stop_reason = f"signal {signal.Signals(signum).name}"
@@ -263,9 +296,11 @@ class Runner:
             emg_filter, smap = emg_filter_for(skill, skill_path)
 
         model = arm.model
-        law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s)
+        law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s,
+                              delay_ticks=int(arm.command_delay_ticks))
         jref = JointReference(model)
         sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
+        sc_stale_ms = cfg.supervisor.arm_stale_ms
         # the wall clock paces the loop, or the arm's servo loop does (both CLOCK_MONOTONIC)
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
         clock = make_clock(run, arm)
@@ -308,12 +343,20 @@ class Runner:
         arm_offset_ns: int | None = 0 if realtime and arm.backend not in ("sim", "replay") else None
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
+        emg_up = True  # open() returned: the link is up
         costs = array("q", bytes(8 * _COST_RING))
         loop_t0_ns = loop_t1_ns = 0
         try:
-            arm.open()
+            # the armband first: connecting it can take seconds (a BLE scan),
+            # and an open arm waits on zero torque, a Touch's stylus sinking
             if emg is not None:
                 emg.open()
+            arm.open()
+            if arm_offset_ns == 0:
+                # a device arm holds its last command between servo ticks: until
+                # the loop runs, hold it against gravity (passive, as recording
+                # does) rather than let it sink through the setup below
+                self._hold_gravity(arm, tmax)
             if self.serve_socket:
                 server = ControlSocketServer(run.socket, self._handle)
                 server.start()
@@ -322,7 +365,15 @@ class Runner:
                     fifo_priority=run.realtime_fifo_priority, lock_memory=run.lock_memory,
                     cpu=run.realtime_cpu))
                 rt_report.log(log)
-            pacer.start()
+            if arm_offset_ns == 0:
+                # a device arm samples on its own thread: the setup above (the
+                # GC freeze above all) may have held the GIL for tens of ms, so
+                # its latest sample is old. Start on a fresh one.
+                self._wait_fresh(arm, clock, int(round(sc_stale_ms * 1e6)))
+            # paced by the arm's servo loop, the deadlines fall half a period
+            # before its ticks: a tick whose stamp came late (the callback waits
+            # for the GIL) still serves its own deadline, not the next one
+            pacer.start(arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
             loop_t0_ns = time.perf_counter_ns()
             t0 = clock.now_ns()
             if emg is not None:
@@ -413,6 +464,10 @@ class Runner:
                 if sup.state != last_state:
                     notifier.status(f"{sup.state.value}")
                     last_state = sup.state
+                # the EMG link (connected or not) is asked for every 20 ticks;
+                # each change is an /events warning with the link's counters
+                if emg is not None and ticks % 20 == 0:
+                    emg_up = self._note_emg_link(now, emg, emg_up, logger)
                 # the socket's status snapshot: refreshed every 20 ticks and on
                 # every state change, not every tick (a dict and a lock each time)
                 if ticks % 20 == 0 or sup.state != status_state:

@@ -180,7 +180,9 @@ class Supervisor:
         In ARMED, RUNNING and STOPPING a failed check drives FAULT (its event
         names the check and the numbers); the first failing check in the order
         NaN, arm staleness, torque, speed, workspace, EMG, loop health is the
-        one reported. Never raises on bad data: bad data is a fault.
+        one reported (the workspace is not checked in STOPPING: the ramp
+        already leaves the arm to itself). Never raises on bad data: bad data
+        is a fault.
         """
         self._remember(state)
         late = self._count_overruns(overruns)
@@ -372,7 +374,13 @@ class Supervisor:
         p = state.p_board_tool_m
         np.less(p, self._ws_min, out=self._b3)
         outside = self._any3()
-        if not outside:
+        # A stop already drives the safe command and leaves the arm to itself:
+        # a passive Touch sinks under gravity as the ramp ends, and that must
+        # not turn a routine stop into a FAULT. The workspace is not checked
+        # in STOPPING; everything else is.
+        if self._state is State.STOPPING:
+            outside = False
+        elif not outside:
             np.greater(p, self._ws_max, out=self._b3)
             outside = self._any3()
         if outside:

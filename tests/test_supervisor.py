@@ -341,6 +341,17 @@ def test_workspace_exit_trips(p, reason):
     assert_ends_safe(run)
 
 
+def test_a_stop_ramp_may_leave_the_workspace():
+    # a passive arm sinking under gravity as the ramp ends is no fault
+    run = Run().running()
+    assert run.sup.stop(run.t, "duration reached")
+    run.tick(state=arm_state(run.t + MS, p=(0.10, 0.05, -0.04)))
+    assert run.sup.state is State.STOPPING
+    # but a check other than the workspace still trips during the ramp
+    run.tick(qd=(0.0, 12.0, 0.0))
+    assert run.sup.state is State.FAULT
+
+
 def test_workspace_margin_is_allowed():
     run = Run().running()
     run.tick(state=arm_state(run.t + MS, p=(0.225, -0.015, 0.165)))
