@@ -81,6 +81,10 @@ class EmgCase:
     name: str
     make: Callable[[], tuple[Emg, SimulatedClock | RealClock]]
     backend: str
+    #: like ``make``, but the link drops about 0.5 s after it starts streaming
+    #: and comes back a few tenths of a second later; None where the link
+    #: cannot be dropped on demand (a real armband)
+    outage: Callable[[], tuple[Emg, SimulatedClock | RealClock]] | None = None
 
 
 def _sim() -> tuple[Emg, SimulatedClock]:
@@ -88,13 +92,26 @@ def _sim() -> tuple[Emg, SimulatedClock]:
     return emg_backend("sim")(), SimulatedClock(0)
 
 
-def _myo_scripted() -> tuple[Emg, RealClock]:
-    from reflexd.drivers.myo.myo_emg import MyoConfig
-    from reflexd.drivers.myo.scripted import ScriptedArmband
+def _sim_outage() -> tuple[Emg, SimulatedClock]:
+    from reflexd.sim_backend.sim_emg_config import SimEmgConfig
 
-    config = MyoConfig(ble_backend=ScriptedArmband().backends, scan_timeout_s=1.0, connect_timeout_s=10.0,
+    return emg_backend("sim")(SimEmgConfig(disconnect_at_s=0.5, reconnect_at_s=0.8)), SimulatedClock(0)
+
+
+def _myo_scripted(script: object = None) -> tuple[Emg, RealClock]:
+    from reflexd.drivers.myo.myo_emg import MyoConfig
+    from reflexd.drivers.myo.scripted import ArmbandScript, ScriptedArmband
+
+    armband = ScriptedArmband(ArmbandScript() if script is None else script)
+    config = MyoConfig(ble_backend=armband.backends, scan_timeout_s=1.0, connect_timeout_s=10.0,
                        reconnect_backoff_initial_s=0.05, reconnect_backoff_max_s=0.2)
     return emg_backend("myo")(config), RealClock()
+
+
+def _myo_scripted_outage() -> tuple[Emg, RealClock]:
+    from reflexd.drivers.myo.scripted import ArmbandScript
+
+    return _myo_scripted(ArmbandScript(disconnect_after_s=(0.5,), readvertise_after_s=0.3))
 
 
 def _myo_hil(address: str) -> Callable[[], tuple[Emg, RealClock]]:
@@ -107,7 +124,8 @@ def _myo_hil(address: str) -> Callable[[], tuple[Emg, RealClock]]:
     return make
 
 
-CASES = [EmgCase("sim", _sim, "sim"), EmgCase("myo-scripted", _myo_scripted, "myo")]
+CASES = [EmgCase("sim", _sim, "sim", _sim_outage),
+         EmgCase("myo-scripted", _myo_scripted, "myo", _myo_scripted_outage)]
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
@@ -229,3 +247,31 @@ def test_status_fields(case: EmgCase) -> None:
     assert st.last_sample_ns == int(last.stamp_ns[-1]) <= clock.now_ns
     emg.close()
     assert emg.status().connected is False
+
+
+def test_a_lost_link_goes_stale_and_recovers(case: EmgCase) -> None:
+    if case.outage is None:
+        pytest.skip(f"{case.name}: the link cannot be dropped on demand")
+    emg, clock = case.outage()
+    polls = []  # (now, samples, connected, last_sample_ns)
+    stamps = []
+    with emg:
+        for _ in range(1000):
+            now = clock.advance(2 * MS)
+            b = emg.poll(now)
+            st = emg.status()
+            polls.append((now, len(b), st.connected, st.last_sample_ns))
+            stamps.append(b.stamp_ns)
+    s = np.concatenate(stamps)
+    assert np.all(np.diff(s) > 0), "samples repeated or out of order across the outage"
+    down = [i for i, p in enumerate(polls) if not p[2]]
+    assert down, "the link never reported down"
+    first_down, last_down = down[0], down[-1]
+    assert polls[first_down - 1][2] and polls[-1][2], "connected before and after the outage"
+    # stale: no new sample for longer than the daemon's 100 ms limit while down
+    ages = [now - last for now, _, _, last in polls[first_down:last_down + 1] if last is not None]
+    assert max(ages) > 100 * MS
+    # recovered: the stream is back at its rate after the outage
+    after = sum(n for now, n, _, _ in polls[last_down + 1:])
+    span_s = (polls[-1][0] - polls[last_down][0]) / S
+    assert span_s > 0.3 and after / span_s == pytest.approx(EMG_RATE_HZ, rel=0.25)
