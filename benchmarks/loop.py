@@ -124,7 +124,9 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                                 "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
                                 "run.log": str(folder / "realtime.mcap"),
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
-                                "supervisor.max_consecutive_overruns": args.overrun_limit})
+                                "supervisor.max_consecutive_overruns": args.overrun_limit,
+                                # nor does a bad second: the measurement runs its full length
+                                "supervisor.max_overrun_fraction": 1.0})
     # started before the run, so it is an ordinary thread (the loop's SCHED_FIFO
     # and pinning are set on the loop's thread only)
     hammer = StatusHammer(sock, args.socket_rate_hz)

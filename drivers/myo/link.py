@@ -38,21 +38,27 @@ import contextlib
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, replace
-from enum import StrEnum
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any, TypeVar
 
-import numpy as np
 from bleak import BleakClient, BleakScanner
 from bleak.exc import BleakDBusError, BleakGATTProtocolError
 
 from .protocol import (
     BATTERY_LEVEL_UUID, COMMAND_UUID, CONTROL_SERVICE_UUID, EMG_DATA_UUIDS, EMG_SAMPLES_PER_PAYLOAD,
-    FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID, ClassifierMode, FirmwareInfo, FirmwareVersion, ImuMode,
+    FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID, ClassifierMode, ImuMode,
     MyoProtocolError, SleepMode, VibrationType, decode_battery, decode_emg, decode_firmware_info,
     decode_firmware_version, set_mode, set_sleep_mode, vibrate,
+)
+from .link_status import (
+    LinkStatus,
+    Notification,
+    Phase,
+    SampleBuffer,
+    _Throttle,
+    backoff_s,
+    is_myo_advertisement,
 )
 from .sample_clock import SampleClock
 
@@ -69,119 +75,6 @@ _TEARDOWN_TIMEOUT_S = 2.0
 _BACKOFF_HISTORY = 32
 
 
-class Phase(StrEnum):
-    """Where an attempt failed."""
-
-    NOT_FOUND = "not-found"    # no MYO advertising within the scan
-    DISCOVERY = "discovery"    # the scan itself failed (adapter, D-Bus, permission)
-    CONNECT = "connect"
-    REFUSED = "refused"        # the armband refused a setup write
-    SETUP = "setup"            # a read or subscription of the setup failed
-
-
-@dataclass(frozen=True)
-class LinkStatus:
-    """Snapshot of the link (replaced, never mutated).
-
-    Attributes:
-        connected: a session is set up and streaming.
-        address: the armband of the current or last session.
-        attempts / attempts_done: attempts started / ended (set up or failed) since start.
-        sessions: completed setups; ``reconnects`` = those after the first.
-        disconnects: unexpected disconnects.
-        last_error / last_phase: the latest failed attempt, in words, and where it failed.
-        step: the step the current (or last) attempt is in ("discovery", "connect", ...).
-        refused_writes: setup writes the armband refused.
-        battery_pct: battery level, or None where 2A19 is hidden.
-        firmware / firmware_info: read at the latest setup, or None.
-        backoffs_s: the latest back-off delays waited (at most 32), s.
-        callback_errors / bad_payloads: exceptions caught in callbacks / payloads that did not decode.
-        dropped_samples: samples dropped because the buffer was full (also reported as lost).
-    """
-
-    connected: bool = False
-    address: str | None = None
-    attempts: int = 0
-    attempts_done: int = 0
-    sessions: int = 0
-    disconnects: int = 0
-    last_error: str | None = None
-    last_phase: Phase | None = None
-    step: str | None = None
-    refused_writes: int = 0
-    battery_pct: int | None = None
-    firmware: FirmwareVersion | None = None
-    firmware_info: FirmwareInfo | None = None
-    backoffs_s: tuple[float, ...] = ()
-    callback_errors: int = 0
-    bad_payloads: int = 0
-    dropped_samples: int = 0
-
-    @property
-    def reconnects(self) -> int:
-        return max(0, self.sessions - 1)
-
-
-@dataclass(frozen=True, slots=True)
-class Notification:
-    """One EMG notification as stamped on arrival: ``samples`` (2, 8) int8; ``stamp_ns`` of the
-    first sample on the monotonic clock (the second is 5 ms later); ``lost`` samples detected
-    lost just before it."""
-
-    stamp_ns: int
-    samples: np.ndarray
-    lost: int
-
-
-class SampleBuffer:
-    """Bounded hand-off from the link thread to the control thread.
-
-    ``push`` (link thread) drops the oldest notification when full and counts
-    its samples (and the loss it carried) as lost; ``drain`` (control thread)
-    takes everything with one swap. The lock is held only for an append or the
-    swap, so neither side ever waits on I/O.
-
-    Args:
-        capacity_samples: samples kept at most (rounded down to whole notifications, >= 1).
-    """
-
-    def __init__(self, capacity_samples: int) -> None:
-        self.capacity = max(1, int(capacity_samples) // EMG_SAMPLES_PER_PAYLOAD)
-        self._lock = threading.Lock()
-        self._items: deque[Notification] = deque()
-        self._overflow_lost = 0
-        self.dropped_samples = 0
-
-    def push(self, item: Notification) -> int:
-        """Append; returns the samples dropped to make room (0 unless full)."""
-        dropped = 0
-        with self._lock:
-            if len(self._items) >= self.capacity:
-                old = self._items.popleft()
-                dropped = int(old.samples.shape[0])
-                self._overflow_lost += dropped + old.lost
-                self.dropped_samples += dropped
-            self._items.append(item)
-        return dropped
-
-    def drain(self) -> tuple[deque[Notification], int]:
-        """Everything buffered, oldest first, and the samples lost to overflow since the last drain."""
-        with self._lock:
-            items, self._items = self._items, deque()
-            lost, self._overflow_lost = self._overflow_lost, 0
-        return items, lost
-
-
-def backoff_s(failures: int, initial_s: float, max_s: float) -> float:
-    """Delay before the next attempt after ``failures`` consecutive failures (0 -> none), s."""
-    return 0.0 if failures <= 0 else min(initial_s * 2.0 ** min(failures - 1, 60), max_s)
-
-
-def is_myo_advertisement(device: Any, adv: Any) -> bool:
-    """The advertisement lists the MYO control service."""
-    return CONTROL_SERVICE_UUID in (u.lower() for u in (adv.service_uuids or ()))
-
-
 class _AttemptFailed(Exception):
     def __init__(self, phase: Phase, message: str) -> None:
         super().__init__(message)
@@ -190,25 +83,6 @@ class _AttemptFailed(Exception):
 
 class _Stopped(Exception):
     pass
-
-
-class _Throttle:
-    """At most one log line per key every ``period_s``; says how many were suppressed."""
-
-    def __init__(self, period_s: float = 5.0) -> None:
-        self.period_s = period_s
-        self._seen: dict[str, tuple[float, int]] = {}
-
-    def log(self, key: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
-        now = time.monotonic()
-        last, suppressed = self._seen.get(key, (None, 0))
-        if last is not None and now - last < self.period_s:
-            self._seen[key] = (last, suppressed + 1)
-            return
-        if suppressed:
-            msg, args = msg + " (%d similar suppressed)", (*args, suppressed)
-        _log.log(level, msg, *args, exc_info=exc_info)
-        self._seen[key] = (now, 0)
 
 
 class MyoLink:
