@@ -140,7 +140,7 @@ def parse_obstacle(text: str | None, unit: str, label: TrialLabel) -> Obstacle |
 
 def cmd_record(args: argparse.Namespace) -> int:
     """``reflexd record`` (see :func:`register`)."""
-    from ..drivers.registry import arm_backend, emg_backend
+    from ..drivers.registry import emg_backend
 
     label = parse_label(args.label)
     obstacle = parse_obstacle(args.obstacle, args.unit, label)
@@ -165,11 +165,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         if timeout is None:
             timeout = plant.duration_s + 2.0
     else:
-        arm = arm_backend(args.arm)()
-        emg = None
-        if args.emg != "none":
-            emg_cls = emg_backend(args.emg)
-            emg = emg_cls()
+        arm, emg = _device_backends(args)
     settings = RecordSettings(label=label, out_dir=Path(args.out), trials=args.trials,
                               obstacle=obstacle, start_board_m=start, goal_board_m=goal,
                               synthetic=args.arm == "sim", meta=meta, clock=clock,
@@ -191,6 +187,22 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
+    """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
+    and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
+    from ..drivers.registry import arm_backend, emg_backend
+    from .config import Config, load_config
+
+    cfg = load_config(args.config) if args.config else Config()
+    arm_cls = arm_backend(args.arm)
+    arm = arm_cls(cfg.touch.touch_config()) if args.arm == "touch" else arm_cls()
+    emg = None
+    if args.emg != "none":
+        emg_cls = emg_backend(args.emg)
+        emg = emg_cls(cfg.myo.myo_config()) if args.emg == "myo" else emg_cls()
+    return arm, emg
+
+
 def register(subparsers: Any) -> argparse.ArgumentParser:
     """Add the ``record`` subcommand to ``subparsers`` (of :func:`argparse.ArgumentParser.add_subparsers`).
 
@@ -203,6 +215,7 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                     "(gravity compensation); stylus button 1 starts a trial and ends it. "
                     "With --arm sim the simulated operator demonstrates on the simulated arm.")
     s.add_argument("--arm", default="sim", help="arm backend: sim, or a device backend (default sim)")
+    s.add_argument("--config", help="TOML configuration: the device sections [touch] and [myo]")
     s.add_argument("--emg", default="sim", help="EMG backend: sim, a device backend, or none (default sim)")
     s.add_argument("--label", required=True,
                    help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left'")

@@ -50,8 +50,8 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, t
     skill_path = save_skill(learned_skill, tmp_path / "skill.json")
     stub = StubHD(stub_path)
     stub.reset()
-    # a Touch-like device: the joint inertias and gravity of reflexd's Touch model
-    stub.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.074, b_nm=0.016)
+    # a Touch-like device: the joint inertias and gravity amplitudes of reflexd's Touch model
+    stub.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
     # the stylus is where the task starts (the daemon does not move it there)
     stub.set_state(TouchModel().ik(np.array(START_CM) / 100.0))
     armband = ScriptedArmband(ArmbandScript(disconnect_after_s=(1.0,), readvertise_after_s=0.5,
