@@ -22,6 +22,7 @@ from a snapshot the loop refreshes.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import signal
 import threading
@@ -224,6 +225,14 @@ class Runner:
         return {"g": g, "pos": pos, "stiff": stiff}
 
     @staticmethod
+    def _other_cpus(cpu: int | None) -> set[int] | None:
+        """The CPUs this process may use except ``cpu`` (None: no pinning, or nothing left)."""
+        if cpu is None or not hasattr(os, "sched_getaffinity"):
+            return None
+        others = os.sched_getaffinity(0) - {cpu}
+        return others or None
+
+    @staticmethod
     def _hold_gravity(arm: Arm, tmax: np.ndarray) -> None:
         """Command the gravity torque of the arm's current pose (clipped to its limits)."""
         s = arm.read()
@@ -320,7 +329,9 @@ class Runner:
                 rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
                 rotate_s=run.log_rotate_s, overwrite=True,
                 # lockstep runs as fast as the writer keeps up: wait rather than drop
-                block_when_full=not realtime)
+                block_when_full=not realtime,
+                # a loop pinned to a CPU keeps it to itself: the writer runs on the others
+                writer_cpus=self._other_cpus(run.realtime_cpu) if realtime else None)
         server = None
         notifier = Notifier.from_env()
         rt_report = None

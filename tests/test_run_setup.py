@@ -33,3 +33,15 @@ def test_the_simulated_armband_gets_the_activation(level):
     emg = build_emg(Config().with_overrides(**{"run.emg": "sim"}), level)
     assert emg is not None and emg.backend == "sim" and emg.config.activation_level == level
     assert build_emg(Config().with_overrides(**{"run.emg": "none"}), level) is None
+
+
+def test_a_pinned_loop_keeps_its_cpu_from_the_log_writer():
+    import os
+
+    from reflexd.daemon.runner import Runner
+
+    cpus = os.sched_getaffinity(0)
+    assert Runner._other_cpus(None) is None
+    c = min(cpus)
+    assert Runner._other_cpus(c) == ((cpus - {c}) or None)
+    assert Runner._other_cpus(max(cpus) + 1) == cpus  # a CPU outside the set takes nothing away
