@@ -56,6 +56,7 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -410,6 +411,22 @@ def run_writer(data: Connection, status: Connection, cfg: WriterConfig) -> None:
     status.close()
     if code:
         sys.exit(code)
+
+
+def exec_main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of the writer interpreter of ``Logger.start(context="exec")``:
+    ``argv[1:]`` are the file descriptors of the record pipe's read end and of
+    the status socket, over which the :class:`WriterConfig` arrives first."""
+    args = sys.argv if argv is None else argv
+    data_fd, status_fd = int(args[1]), int(args[2])
+    status = Connection(status_fd)
+    try:
+        cfg = status.recv()
+    except (EOFError, OSError):
+        sys.exit(1)  # the logger went away before it sent the configuration
+    if not isinstance(cfg, WriterConfig):
+        sys.exit(2)
+    run_writer(Connection(data_fd, writable=False), status, cfg)
 
 
 def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:

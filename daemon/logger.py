@@ -24,18 +24,19 @@ Hand-off and drops, and the packing of records: :mod:`reflexd.daemon.log_pack`
 writer: :mod:`reflexd.daemon.log_records`. This module starts, watches and
 closes the writer process.
 
-Start method: the writer is started with multiprocessing's ``spawn`` (default)
-or ``forkserver`` context, never ``fork``: the control process may hold
-PyBullet, a BLE event loop thread and locks that a forked child would inherit
-in an undefined state. Only the pipe's read end and a status pipe cross into
-the child. As with any spawned multiprocessing child, the main module is
-imported again in the writer, so a script that starts a logger must do it
-under ``if __name__ == "__main__":`` (console-script entry points do). Do
-not ``fork`` the control process while a logger is open: a forked child would
-hold the pipe's write end open, and the writer would not see EOF when the
-daemon dies. The writer is a daemonic process: if the owner
-never calls :meth:`Logger.close`, interpreter exit sends it SIGTERM, which
-still finishes the file.
+Start method: by default (``context="exec"``) the writer is a fresh
+interpreter running only :func:`reflexd.daemon.log_writer.exec_main`, with
+the pipe's read end and one end of a status socket passed as file
+descriptors and its configuration sent over that socket. It never imports the
+caller's main module, so a plain script, a notebook or a test can start a
+logger without an ``if __name__ == "__main__":`` guard (multiprocessing's
+``spawn`` and ``forkserver`` contexts, still available, import it again and
+need the guard). Never ``fork``: the control process may hold PyBullet, a BLE
+event loop thread and locks that a forked child would inherit in an undefined
+state. Do not ``fork`` the control process while a logger is open: a forked
+child would hold the pipe's write end open, and the writer would not see EOF
+when the daemon dies. If the owner never calls :meth:`Logger.close`, the
+writer sees EOF when the owner's process ends and still finishes the file.
 
 Liveness: a dead writer shows as ``EPIPE`` on the next flush or as an exit
 status in :meth:`Logger.writer_alive`; from then on every record is dropped and
@@ -50,6 +51,7 @@ the daemon's last ticks (its stop ramp) reach it.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import logging
@@ -58,6 +60,9 @@ import multiprocessing
 import os
 import select
 import signal
+import socket
+import subprocess
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
@@ -145,6 +150,66 @@ def _check_str_map(what: str, d: Mapping[Any, Any]) -> dict[str, str]:
     return dict(d)
 
 
+
+class _ExecWriter:
+    """The writer interpreter of ``context="exec"`` behind the part of
+    multiprocessing's Process interface the logger uses."""
+
+    __slots__ = ("_popen",)
+
+    def __init__(self, popen: subprocess.Popen) -> None:
+        self._popen = popen
+
+    @property
+    def pid(self) -> int:
+        return self._popen.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        """None while running; the exit status, or -N after signal N (as multiprocessing)."""
+        return self._popen.poll()
+
+    def is_alive(self) -> bool:
+        return self._popen.poll() is None
+
+    def join(self, timeout: float | None = None) -> None:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._popen.wait(timeout)
+
+    def terminate(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self._popen.terminate()
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self._popen.kill()
+
+
+def _start_exec(rfd: int, cfg: WriterConfig) -> tuple[_ExecWriter, Connection]:
+    """Start the writer interpreter on the pipe's read end ``rfd``; returns it
+    and the parent's end of the status socket (the configuration already sent)."""
+    parent, child = socket.socketpair()
+    status = Connection(parent.detach())
+    child_fd = child.detach()
+    env = dict(os.environ)
+    # the child finds reflexd where this process did (as multiprocessing's spawn passes sys.path)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+    try:
+        popen = subprocess.Popen(
+            [sys.executable, "-c", "from reflexd.daemon.log_writer import exec_main; exec_main()",
+             str(rfd), str(child_fd)],
+            pass_fds=(rfd, child_fd), stdin=subprocess.DEVNULL, env=env, close_fds=True)
+    except BaseException:
+        status.close()
+        raise
+    finally:
+        os.close(child_fd)
+    try:
+        status.send(cfg)
+    except OSError:
+        pass  # the writer died at once: start() reports it from the status socket
+    return _ExecWriter(popen), status
+
 class Logger(TickPath):
     """The control side of one run log. Create with :meth:`start`; not thread-safe
     (one control thread packs and flushes).
@@ -158,7 +223,7 @@ class Logger(TickPath):
                  "_bytes_sent", "_records_sent", "_partial_writes", "_emg_lost", "_dead",
                  "_summary", "_block")
 
-    def __init__(self, proc: multiprocessing.process.BaseProcess, fd: int, status: Connection,
+    def __init__(self, proc: Any, fd: int, status: Connection,
                  path: Path, queue_bytes: int, batch_bytes: int, block_when_full: bool) -> None:
         """Internal: use :meth:`start`."""
         self._proc = proc
@@ -195,7 +260,7 @@ class Logger(TickPath):
               state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
               overwrite: bool = False, block_when_full: bool = False,
               start_timeout_s: float = 10.0,
-              context: str = "spawn", writer_cpus: set[int] | None = None) -> Logger:
+              context: str = "exec", writer_cpus: set[int] | None = None) -> Logger:
         """Start the writer process on ``path`` and return the logger.
 
         Args:
@@ -222,7 +287,9 @@ class Logger(TickPath):
                 writer loses nothing (it slows to the writer's pace). Never with
                 a ``realtime`` clock: it makes the tick path block.
             start_timeout_s: how long to wait for the writer to open the file, s.
-            context: ``"spawn"`` or ``"forkserver"`` (not ``"fork"``: see the module doc).
+            context: ``"exec"`` (default: a fresh interpreter that imports only the
+                writer), ``"spawn"`` or ``"forkserver"`` (multiprocessing's; they
+                import the main module again), never ``"fork"`` (module doc).
             writer_cpus: CPUs to run the writer on (None: inherit this process's affinity).
 
         Blocks until the writer has opened the first file (typically a few
@@ -234,8 +301,8 @@ class Logger(TickPath):
             OSError: the writer cannot create the file (as the writer saw it).
             LogWriterError: the writer died or did not answer within ``start_timeout_s``.
         """
-        if context not in ("spawn", "forkserver"):
-            raise ValueError(f"context must be 'spawn' or 'forkserver', got {context!r} "
+        if context not in ("exec", "spawn", "forkserver"):
+            raise ValueError(f"context must be 'exec', 'spawn' or 'forkserver', got {context!r} "
                              "(fork would copy PyBullet, threads and locks into the writer)")
         if not isinstance(config_text, str):
             raise ValueError("config_text must be a string")
@@ -281,23 +348,33 @@ class Logger(TickPath):
             attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
             rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
             cpus=None if writer_cpus is None else frozenset(writer_cpus))
-        ctx = multiprocessing.get_context(context)
         rfd, wfd = os.pipe()
-        data_r = Connection(rfd, writable=False)
-        status_r, status_w = ctx.Pipe(duplex=False)
         try:
             got = _set_pipe_size(wfd, queue_bytes)
             os.set_blocking(wfd, False)
-            proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
-                               name="reflexd-log-writer", daemon=True)
-            proc.start()
+            if context == "exec":
+                proc, status_r = _start_exec(rfd, cfg)
+            else:
+                ctx = multiprocessing.get_context(context)
+                data_r = Connection(rfd, writable=False)
+                rfd = -1  # owned by data_r now
+                status_r, status_w = ctx.Pipe(duplex=False)
+                try:
+                    proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
+                                       name="reflexd-log-writer", daemon=True)
+                    proc.start()
+                except BaseException:
+                    status_r.close()
+                    raise
+                finally:
+                    data_r.close()  # the child has its own copies now
+                    status_w.close()
         except BaseException:
             os.close(wfd)
-            status_r.close()
             raise
         finally:
-            data_r.close()  # the child has its own copies now
-            status_w.close()
+            if rfd >= 0:
+                os.close(rfd)
         try:
             msg = status_r.recv() if status_r.poll(start_timeout_s) else None
         except EOFError:

@@ -719,3 +719,32 @@ def test_close_is_idempotent_and_the_tick_path_refuses_a_closed_logger(tmp_path:
     assert not log.writer_alive() and log.writer_exitcode == 0
     with pytest.raises(RuntimeError, match="closed"):
         log.flush_tick()
+
+
+def test_a_script_without_a_main_guard_can_log(tmp_path: Path) -> None:
+    # the default writer is a fresh interpreter that never imports the caller's
+    # main module: a plain script runs once, and its log is complete
+    script = tmp_path / "plain.py"
+    log_path = tmp_path / "plain.mcap"
+    script.write_text(textwrap.dedent(f"""
+        print("once", flush=True)
+        from reflexd.daemon.logger import Logger
+        log = Logger.start({str(log_path)!r}, "", {{}}, {{}})
+        log.log_event(1, "warning", reason="from a plain script")
+        log.flush_tick()
+        print(log.close() is not None, flush=True)
+    """))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["once", "True"]
+    with open(log_path, "rb") as f:
+        msgs = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/events"])]
+    assert [m["reason"] for m in msgs] == ["from a plain script"]
+
+
+def test_the_spawn_context_is_still_available(tmp_path: Path) -> None:
+    log = Logger.start(tmp_path / "s.mcap", CONFIG, {}, {}, context="spawn")
+    log.log_event(1, "warning", reason="spawned")
+    log.flush_tick()
+    assert log.close() is not None
