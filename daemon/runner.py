@@ -247,11 +247,14 @@ class Runner:
             time.sleep(0.0005)
 
     @staticmethod
-    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Any) -> bool:
-        """Log a change of the EMG link (lost, back) as an /events warning; returns the new state."""
+    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Any) -> tuple[bool, dict[str, Any]]:
+        """Log a change of the EMG link (lost, back) as an /events warning; returns
+        whether it is up and the link's status for the socket."""
         st = emg.status()
+        summary = {"connected": st.connected, "battery_pct": st.battery_pct,
+                   "received_samples": st.received_samples, "lost_samples": st.lost_samples}
         if st.connected == was_up:
-            return was_up
+            return was_up, summary
         what = "back" if st.connected else "lost"
         log.warning("EMG link %s (%s): %d samples received, %d lost", what, emg.name,
                     st.received_samples, st.lost_samples)
@@ -263,7 +266,7 @@ class Runner:
                 detail["reconnects"] = str(getattr(link, "reconnects", ""))
                 detail["disconnects"] = str(getattr(link, "disconnects", ""))
             logger.log_event(now_ns, "warning", reason=f"EMG link {what}", detail=detail)
-        return st.connected
+        return st.connected, summary
 
     def _request_stop(self, signum: int, _frame: object) -> None:
         self._stop_flag = True
@@ -355,6 +358,7 @@ class Runner:
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
         emg_up = True  # open() returned: the link is up
+        emg_status: dict[str, Any] | None = None  # for the socket's status
         costs = array("q", bytes(8 * _COST_RING))
         loop_t0_ns = loop_t1_ns = 0
         try:
@@ -478,7 +482,7 @@ class Runner:
                 # the EMG link (connected or not) is asked for every 20 ticks;
                 # each change is an /events warning with the link's counters
                 if emg is not None and ticks % 20 == 0:
-                    emg_up = self._note_emg_link(now, emg, emg_up, logger)
+                    emg_up, emg_status = self._note_emg_link(now, emg, emg_up, logger)
                 # the socket's status snapshot: refreshed every 20 ticks and on
                 # every state change, not every tick (a dict and a lock each time)
                 if ticks % 20 == 0 or sup.state != status_state:
@@ -489,6 +493,8 @@ class Runner:
                                         "tracking_error_mm":
                                             float(np.linalg.norm(s.p_board_tool_m - ref[0]) * 1e3),
                                         "stiffness": x_sf, "fault": sup.fault_reason or ""}
+                        if emg_status is not None:
+                            self._status["emg"] = emg_status
                 if watchdog_s and sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
                     wall = time.monotonic()
                     if wall - last_wd >= watchdog_s / 2:

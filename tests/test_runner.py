@@ -195,6 +195,9 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         while request(sock, "status")["tick"] < tick + 500:
             time.sleep(0.02)
         assert request(sock, "status")["tracking_error_mm"] < 3.0
+        # the armband's link is part of the status
+        emg = request(sock, "status")["emg"]
+        assert emg["connected"] is True and emg["received_samples"] > 100 and emg["lost_samples"] >= 0
         # between tasks: a skill loads, a bad one or a bad task is refused and changes nothing
         assert request(sock, "load", {"path": str(skill_path)})["skill_sha256"]
         with pytest.raises(RequestFailed):
