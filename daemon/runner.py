@@ -372,6 +372,16 @@ class Runner:
                 # the loop runs, hold it against gravity (passive, as recording
                 # does) rather than let it sink through the setup below
                 self._hold_gravity(arm, tmax)
+                # a device's tool is where the operator left it, not at the
+                # configured start: the task starts from there (as a served
+                # task does), so the reference begins where the tool is
+                p_tool = arm.read().p_board_tool_m.copy()
+                log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm",
+                         *(p_tool * 1e3))
+                plan = self._plan({"start_m": p_tool, "goal_m": task.goal_m,
+                                   "obstacle_m": task.obstacle_m, "strategy": task.strategy})
+                g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
+                n_ref = g.t_s.shape[0]
             if self.serve_socket:
                 server = ControlSocketServer(run.socket, self._handle)
                 server.start()

@@ -52,8 +52,8 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, t
     stub.reset()
     # a Touch-like device: the joint inertias and gravity amplitudes of reflexd's Touch model
     stub.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
-    # the stylus is where the task starts (the daemon does not move it there)
-    stub.set_state(TouchModel().ik(np.array(START_CM) / 100.0))
+    # the stylus rests 1 cm off the configured start: the task starts where it is
+    stub.set_state(TouchModel().ik(np.array(START_CM) / 100.0 + [0.0, 0.01, 0.0]))
     armband = ScriptedArmband(ArmbandScript(disconnect_after_s=(1.0,), readvertise_after_s=0.5,
                                             activation=0.3))
     log = tmp_path / "run.mcap"
@@ -103,3 +103,4 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, t
     n = min(len(arm), len(ref), 2500)
     err = np.linalg.norm(np.array(arm[:n]) - np.array(ref[:n]), axis=1)
     assert np.sqrt(np.mean(err**2)) < 6e-3
+    assert abs(ref[0][1] - (START_CM[1] / 100.0 + 0.01)) < 3e-3  # the reference began at the tool
