@@ -331,6 +331,10 @@ def _run_config(args: argparse.Namespace):
         v = getattr(args, flag, None)
         if v is not None:
             over[key] = v
+    if (args.arm not in (None, "sim", "replay") and args.clock is None
+            and cfg.run.clock == "lockstep"):
+        # --arm names a device and nothing chose the clock: a device runs in real time
+        over["run.clock"] = "realtime"
     unit = "cm" if args.unit == "cm" else "m"
     for flag, key, n in (("start", "start", 3), ("goal", "goal", 3), ("obstacle", "obstacle", 3)):
         v = getattr(args, flag, None)

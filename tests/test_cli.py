@@ -104,3 +104,17 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert len(list((out / "recordings").glob("*.mcap"))) == 13
     text = capsys.readouterr().out
     assert "| generalised path: clearance |" in text
+
+
+def test_run_on_a_device_arm_defaults_to_the_realtime_clock(tmp_path):
+    from reflexd.daemon.cli import _run_config, build_parser
+
+    def clock(*flags):
+        return _run_config(build_parser().parse_args(["run", *flags])).run.clock.value
+
+    assert clock("--arm", "touch") == "realtime"
+    assert clock("--arm", "touch", "--clock", "device") == "device"
+    assert clock("--arm", "sim") == "lockstep" and clock() == "lockstep"
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text('[run]\nclock = "realtime"\n')
+    assert clock("--config", str(cfg), "--arm", "touch") == "realtime"
