@@ -124,6 +124,8 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                                 "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
                                 "run.log": str(folder / "realtime.mcap"),
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
+                                "run.lock_memory": not args.no_lock_memory,
+                                "run.realtime_fifo_priority": None if args.no_fifo else 80,
                                 "supervisor.max_consecutive_overruns": args.overrun_limit,
                                 # nor does a bad second: the measurement runs its full length
                                 "supervisor.max_overrun_fraction": 1.0})
@@ -251,6 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pacing", choices=("sleep", "spin"), default="sleep", help="realtime pacing (sleep)")
     ap.add_argument("--spin-margin-us", type=float, default=200.0,
                     help="with --pacing spin: busy-wait this long before each deadline, us (200)")
+    ap.add_argument("--no-fifo", action="store_true",
+                    help="default scheduling instead of SCHED_FIFO (run.realtime_fifo_priority = none)")
+    ap.add_argument("--no-lock-memory", action="store_true",
+                    help="do not ask for mlockall (run.lock_memory = false)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU (not pinned)")
     ap.add_argument("--overrun-limit", type=int, default=1000,
                     help="supervisor.max_consecutive_overruns of the realtime run (1000, so a stall "

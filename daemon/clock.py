@@ -121,8 +121,11 @@ class RealtimeClock:
         remaining_ns = coarse_ns - time.monotonic_ns()
         if remaining_ns > 0:
             time.sleep(remaining_ns * 1e-9)
+        # time.sleep(0) gives up the GIL on every turn: a busy-wait that kept it
+        # held the control socket's and the BLE thread's requests off for the
+        # interpreter's switch interval (5 ms), replies then took 8-13 ms
         while time.monotonic_ns() < deadline_ns:
-            pass
+            time.sleep(0)
 
     def __repr__(self) -> str:
         return f"RealtimeClock(pacing={self._pacing.value!r}, spin_margin_ns={self._spin_margin_ns})"
