@@ -10,6 +10,8 @@ holds only the loop.
 from __future__ import annotations
 
 import dataclasses
+import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +27,8 @@ from .config import Config, RunConfig
 from .config_sections import SupervisorConfig as SupervisorSection
 from .supervisor import SupervisorConfig as SupervisorSettings
 
-__all__ = ["build_arm", "build_emg", "emg_filter_for", "make_clock", "supervisor_settings"]
+__all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clock", "other_cpus",
+           "supervisor_settings", "wait_fresh"]
 
 
 def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Arm:
@@ -110,3 +113,28 @@ def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:
                              f'(touch), got run.arm = "{run.arm}"')
         return servo_clock()
     return LockstepClock(0)
+
+
+def other_cpus(cpu: int | None) -> set[int] | None:
+    """The CPUs this process may use except ``cpu``, for the log writer of a
+    loop pinned to ``cpu`` (None: no pinning, or nothing left)."""
+    if cpu is None or not hasattr(os, "sched_getaffinity"):
+        return None
+    others = os.sched_getaffinity(0) - {cpu}
+    return others or None
+
+
+def hold_gravity(arm: Arm, tau_max_nm: np.ndarray) -> None:
+    """Command the gravity torque of the arm's current pose, clipped to ``±tau_max_nm``
+    (a device arm holds it until the next command)."""
+    s = arm.read()
+    arm.write(np.clip(arm.model.gravity(s.q_rad), -tau_max_nm, tau_max_nm))
+
+
+def wait_fresh(arm: Arm, clock: Clock, max_age_ns: int, timeout_s: float = 1.0) -> None:
+    """Wait (polling, up to ``timeout_s``) until the arm's latest state is younger
+    than half of ``max_age_ns`` on ``clock``: a device arm whose servo thread was
+    held off by the setup starts the loop on a fresh sample. Blocks the caller."""
+    deadline = time.monotonic() + timeout_s
+    while arm.read().stamp_ns < clock.now_ns() - max_age_ns // 2 and time.monotonic() < deadline:
+        time.sleep(0.0005)

@@ -22,7 +22,6 @@ from a snapshot the loop refreshes.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import signal
 import threading
@@ -47,7 +46,16 @@ from .config import Config
 from .control_socket import CommandRefused, ControlSocketServer
 from .realtime import RealtimePolicy, apply_realtime, undo_realtime
 from .sdnotify import Notifier
-from .run_setup import build_arm, build_emg, emg_filter_for, make_clock, supervisor_settings
+from .run_setup import (
+    build_arm,
+    build_emg,
+    emg_filter_for,
+    hold_gravity,
+    make_clock,
+    other_cpus,
+    supervisor_settings,
+    wait_fresh,
+)
 from .supervisor import State, Supervisor
 
 __all__ = ["RunResult", "Runner", "resolve_strategy"]
@@ -225,28 +233,6 @@ class Runner:
         return {"g": g, "pos": pos, "stiff": stiff}
 
     @staticmethod
-    def _other_cpus(cpu: int | None) -> set[int] | None:
-        """The CPUs this process may use except ``cpu`` (None: no pinning, or nothing left)."""
-        if cpu is None or not hasattr(os, "sched_getaffinity"):
-            return None
-        others = os.sched_getaffinity(0) - {cpu}
-        return others or None
-
-    @staticmethod
-    def _hold_gravity(arm: Arm, tmax: np.ndarray) -> None:
-        """Command the gravity torque of the arm's current pose (clipped to its limits)."""
-        s = arm.read()
-        arm.write(np.clip(arm.model.gravity(s.q_rad), -tmax, tmax))
-
-    @staticmethod
-    def _wait_fresh(arm: Arm, clock: Any, max_age_ns: int, timeout_s: float = 1.0) -> None:
-        """Wait (up to ``timeout_s``) until the arm's latest state is younger
-        than ``max_age_ns`` on ``clock``; the first tick then checks it as usual."""
-        deadline = time.monotonic() + timeout_s
-        while arm.read().stamp_ns < clock.now_ns() - max_age_ns // 2 and time.monotonic() < deadline:
-            time.sleep(0.0005)
-
-    @staticmethod
     def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Any) -> tuple[bool, dict[str, Any]]:
         """Log a change of the EMG link (lost, back) as an /events warning; returns
         whether it is up and the link's status for the socket."""
@@ -312,7 +298,6 @@ class Runner:
                               delay_ticks=int(arm.command_delay_ticks))
         jref = JointReference(model)
         sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
-        sc_stale_ms = cfg.supervisor.arm_stale_ms
         # the wall clock paces the loop, or the arm's servo loop does (both CLOCK_MONOTONIC)
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
         clock = make_clock(run, arm)
@@ -334,7 +319,7 @@ class Runner:
                 # lockstep runs as fast as the writer keeps up: wait rather than drop
                 block_when_full=not realtime,
                 # a loop pinned to a CPU keeps it to itself: the writer runs on the others
-                writer_cpus=self._other_cpus(run.realtime_cpu) if realtime else None)
+                writer_cpus=other_cpus(run.realtime_cpu) if realtime else None)
         server = None
         notifier = Notifier.from_env()
         rt_report = None
@@ -352,9 +337,10 @@ class Runner:
         # would make it look stale although it is sampled on demand: in
         # realtime runs its samples are taken as fresh at read.
         restamp = realtime and run.arm == "sim"
-        # a device arm stamps its samples on CLOCK_MONOTONIC, the loop's own
-        # timeline: its stamps are used as they are (their age is real)
-        arm_offset_ns: int | None = 0 if realtime and arm.backend not in ("sim", "replay") else None
+        # a device arm samples on its own thread and stamps on CLOCK_MONOTONIC,
+        # the loop's own timeline: its stamps are used as they are (their age is real)
+        device_arm = realtime and arm.backend not in ("sim", "replay")
+        arm_offset_ns: int | None = 0 if device_arm else None
         emg_last_ns: int | None = None
         x_emg = smap.safe_x
         emg_up = True  # open() returned: the link is up
@@ -367,14 +353,15 @@ class Runner:
             if emg is not None:
                 emg.open()
             arm.open()
-            if arm_offset_ns == 0:
+            if device_arm:
                 # a device arm holds its last command between servo ticks: until
                 # the loop runs, hold it against gravity (passive, as recording
                 # does) rather than let it sink through the setup below
-                self._hold_gravity(arm, tmax)
+                hold_gravity(arm, tmax)
                 # a device's tool is where the operator left it, not at the
                 # configured start: the task starts from there (as a served
-                # task does), so the reference begins where the tool is
+                # task does), so the reference begins where the tool is; the
+                # plan above checked the task before any device was opened
                 p_tool = arm.read().p_board_tool_m.copy()
                 log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm",
                          *(p_tool * 1e3))
@@ -390,11 +377,11 @@ class Runner:
                     fifo_priority=run.realtime_fifo_priority, lock_memory=run.lock_memory,
                     cpu=run.realtime_cpu))
                 rt_report.log(log)
-            if arm_offset_ns == 0:
+            if device_arm:
                 # a device arm samples on its own thread: the setup above (the
                 # GC freeze above all) may have held the GIL for tens of ms, so
                 # its latest sample is old. Start on a fresh one.
-                self._wait_fresh(arm, clock, int(round(sc_stale_ms * 1e6)))
+                wait_fresh(arm, clock, int(round(cfg.supervisor.arm_stale_ms * 1e6)))
             # paced by the arm's servo loop, the deadlines fall half a period
             # before its ticks: a tick whose stamp came late (the callback waits
             # for the GIL) still serves its own deadline, not the next one

@@ -38,10 +38,10 @@ def test_the_simulated_armband_gets_the_activation(level):
 def test_a_pinned_loop_keeps_its_cpu_from_the_log_writer():
     import os
 
-    from reflexd.daemon.runner import Runner
+    from reflexd.daemon.run_setup import other_cpus
 
     cpus = os.sched_getaffinity(0)
-    assert Runner._other_cpus(None) is None
+    assert other_cpus(None) is None
     c = min(cpus)
-    assert Runner._other_cpus(c) == ((cpus - {c}) or None)
-    assert Runner._other_cpus(max(cpus) + 1) == cpus  # a CPU outside the set takes nothing away
+    assert other_cpus(c) == ((cpus - {c}) or None)
+    assert other_cpus(max(cpus) + 1) == cpus  # a CPU outside the set takes nothing away
