@@ -12,13 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from .config_values import ConfigError, _bool, _number
+from .config_values import ConfigError, _bool, _number, _set
 
 __all__ = ["MyoSection", "TouchSection"]
-
-
-def _set(obj: object, name: str, value: object) -> None:
-    object.__setattr__(obj, name, value)
 
 
 def _text(key: str, v: object, *, optional: bool = False) -> str | None:

@@ -34,6 +34,7 @@ from .config_values import (
     _number,
     _obstacle,
     _path,
+    _set,
     _vec3,
     default_socket_path,
 )
@@ -45,10 +46,6 @@ __all__ = [
     "SupervisorConfig",
     "TaskConfig",
 ]
-
-
-def _set(obj: object, name: str, value: object) -> None:
-    object.__setattr__(obj, name, value)
 
 
 # ---------------------------------------------------------------------------

@@ -100,6 +100,11 @@ class Law(StrEnum):
 # validators: each names the key and what it expected
 
 
+def _set(obj: object, name: str, value: object) -> None:
+    """Set a field of a frozen section dataclass from its ``__post_init__`` (the checked value)."""
+    object.__setattr__(obj, name, value)
+
+
 def _got(v: object) -> str:
     """``v`` as the user wrote it (TOML-like)."""
     if v is None:
