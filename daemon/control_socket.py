@@ -322,7 +322,7 @@ class ControlSocketServer:
                 if now >= next_sweep_s:
                     next_sweep_s = now + self._wake_interval_s
                     self._sweep_idle(now)
-        except Exception:
+        except Exception:  # the server thread must end with a word, not a silent traceback
             log.critical("the control socket loop failed; the socket no longer answers", exc_info=True)
 
     def _drain_wake(self) -> None:
@@ -338,7 +338,7 @@ class ControlSocketServer:
             return  # closed earlier in this turn
         try:
             self._service(c, mask)
-        except Exception as e:
+        except Exception as e:  # one client's failure must not end the server: drop that client
             self._log_once(f"client:{type(e).__name__}", logging.ERROR,
                            "dropping a control client after an unexpected error", exc_info=True)
             self._close(c, "dropped_error")
@@ -469,7 +469,7 @@ class ControlSocketServer:
             code = e.code if e.code in ("refused", "bad_args") else "refused"
             self._stats[code] += 1
             return _encode(_error(code, e.message, rid))
-        except Exception as e:
+        except Exception as e:  # a handler bug is an "internal" reply, never a dead socket
             self._stats["internal"] += 1
             self._log_once(f"handler:{type(e).__name__}", logging.ERROR,
                            "control handler failed on %r; answering 'internal'", command, exc_info=True)

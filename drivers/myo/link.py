@@ -156,7 +156,7 @@ class MyoLink:
         loop = asyncio.new_event_loop()
         try:
             loop.run_until_complete(self._main())
-        except Exception:
+        except Exception:  # the thread ends; status() shows it down and the supervisor acts on that
             _log.exception("MYO link thread failed")
         finally:
             try:
@@ -344,7 +344,7 @@ class MyoLink:
         try:
             async with asyncio.timeout(_TEARDOWN_TIMEOUT_S):
                 await client.disconnect()
-        except Exception as e:
+        except Exception as e:  # best effort: the client is abandoned either way
             _log.info("MYO: disconnect of an abandoned client failed: %s", e)
 
     async def _teardown(self) -> None:
@@ -357,7 +357,7 @@ class MyoLink:
                 try:
                     async with asyncio.timeout(_TEARDOWN_TIMEOUT_S):
                         await client.write_gatt_char(COMMAND_UUID, command, response=True)
-                except Exception as e:
+                except Exception as e:  # best effort on close: the link goes down regardless
                     _log.info("MYO: %s on close failed: %s", what, e)
             await self._drop(client)
         self._set(connected=False)
@@ -373,7 +373,7 @@ class MyoLink:
             self._set(connected=False, disconnects=self.status.disconnects + 1)
             if self._session_lost is not None:
                 self._session_lost.set()
-        except Exception:
+        except Exception:  # bleak swallows callback errors: count and log them here instead
             self._callback_error("disconnected callback")
 
     def _on_emg(self, sender: Any, data: bytearray) -> None:
@@ -391,7 +391,7 @@ class MyoLink:
                 self._throttle.log("overflow", logging.WARNING,
                                    "MYO: sample buffer full (%d samples); oldest dropped, counted lost",
                                    self.buffer.capacity * EMG_SAMPLES_PER_PAYLOAD)
-        except Exception:
+        except Exception:  # bleak swallows callback errors: count and log them here instead
             self._callback_error("EMG callback")
 
     def _callback_error(self, where: str) -> None:

@@ -336,7 +336,7 @@ async def _probe(address: str | None, timeout_s: float, ble_backend: tuple[type,
     scan_kw = {} if scanner_cls is None else {"backend": scanner_cls}
     try:
         seen = await BleakScanner.discover(timeout=timeout_s, return_adv=True, **scan_kw)
-    except Exception as e:
+    except Exception as e:  # a probe reports, never raises: the error becomes the finding
         _, words, hint = classify_error(e)
         return [Finding("bluetooth", False, f"Bluetooth unusable: {words}",
                         hint or "check 'bluetoothctl show' and 'systemctl status bluetooth'")]
@@ -368,5 +368,5 @@ async def _read_details(device: object, client_cls: type | None, timeout_s: floa
                 else:
                     words += ", battery not exposed"
                 return words
-    except Exception as e:
+    except Exception as e:  # optional detail of a probe: say why it is missing
         return f", details not readable ({type(e).__name__}: {e})"
