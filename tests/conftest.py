@@ -27,6 +27,24 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                          "(e.g. socketcan:can0)")
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "hil(option): a hardware test, collected only when the "
+                                       "command line gives that option (e.g. --hil-can)")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Hardware tests (``@pytest.mark.hil("--hil-...")``) are deselected, not
+    skipped, unless their option is given: a plain run does not list them."""
+    keep, drop = [], []
+    for item in items:
+        mark = item.get_closest_marker("hil")
+        wanted = mark is None or config.getoption(mark.args[0])
+        (keep if wanted else drop).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep
+
+
 @pytest.fixture(scope="session")
 def synthetic_trials():
     from reflexd.sim_backend.demonstrator import synthesize
@@ -44,3 +62,22 @@ def learned_skill(synthetic_trials):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def stub_path(tmp_path_factory):
+    """The libHD stub, compiled once per test session (tests/hdstub.py)."""
+    import hdstub
+
+    return hdstub.build_stub(tmp_path_factory.mktemp("hdstub"))
+
+
+@pytest.fixture
+def stub(stub_path):
+    """A handle on the stub's controls, reset before and after the test."""
+    import hdstub
+
+    s = hdstub.StubHD(stub_path)
+    s.reset()
+    yield s
+    s.reset()

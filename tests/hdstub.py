@@ -130,6 +130,11 @@ class StubHD:
                      a_nm: float = 0.02, b_nm: float = 0.01) -> None:
         self.cdll.stubhd_set_dynamics(_vec(inertia), _vec(damping), a_nm, b_nm)
 
+    def touch_like(self) -> None:
+        """The joint inertias (kg m^2) and gravity amplitudes (N m) of reflexd's
+        Touch model, so the controllers that use that model meet a plant like it."""
+        self.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
+
     def free_motion(self) -> None:
         """No gravity and no damping: the arm keeps its velocity until a stop."""
         self.set_dynamics(damping=(0.0, 0.0, 0.0), a_nm=0.0, b_nm=0.0)

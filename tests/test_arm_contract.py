@@ -82,7 +82,7 @@ def _stub_case(request: pytest.FixtureRequest) -> ArmCase:
     from reflexd.drivers.touch_arm import TouchConfig
 
     tmp: Path = request.getfixturevalue("tmp_path")
-    stub = hdstub.StubHD(hdstub.build_stub(request.getfixturevalue("tmp_path_factory").mktemp("hdstub")))
+    stub = hdstub.StubHD(request.getfixturevalue("stub_path"))
     stub.reset()
     request.addfinalizer(stub.reset)
     (tmp / "ttyACM0").touch()

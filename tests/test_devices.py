@@ -34,10 +34,8 @@ def test_a_configured_device_that_is_missing_exits_one_and_says_why(capsys, tmp_
     assert "cannot load" in out and str(tmp_path / "libHD.so") in out
 
 
-def test_the_stub_library_loads_for_the_touch_probe(capsys, tmp_path):
-    from hdstub import build_stub
-
-    lib = build_stub(tmp_path)
+def test_the_stub_library_loads_for_the_touch_probe(stub_path):
+    lib = stub_path
     cfg = Config().with_overrides(**{"run.arm": "touch", "run.clock": "realtime",
                                      "touch.library": str(lib)})
     (check,) = [c for c in checks_for(cfg, _args()) if c.device == "touch"]

@@ -13,7 +13,6 @@ import json
 
 import numpy as np
 import pytest
-from hdstub import StubHD, build_stub
 from mcap.reader import make_reader
 from reflexd.daemon.config import Config
 from reflexd.daemon.runner import Runner
@@ -25,11 +24,6 @@ from reflexd.skills.skillfile import save_skill
 
 START_CM = (4.0, 6.0, 0.5)
 GOAL_CM = (18.0, 4.0, 0.5)
-
-
-@pytest.fixture(scope="module")
-def stub_path(tmp_path_factory):
-    return build_stub(tmp_path_factory.mktemp("hd"))
 
 
 def read(path):
@@ -45,13 +39,10 @@ def read(path):
 
 
 @pytest.mark.parametrize("clock", ["device", "realtime"])
-def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, tmp_path, learned_skill,
-                                                                     clock):
+def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, stub, tmp_path,
+                                                                     learned_skill, clock):
     skill_path = save_skill(learned_skill, tmp_path / "skill.json")
-    stub = StubHD(stub_path)
-    stub.reset()
-    # a Touch-like device: the joint inertias and gravity amplitudes of reflexd's Touch model
-    stub.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
+    stub.touch_like()
     # the stylus rests 1 cm off the configured start: the task starts where it is
     stub.set_state(TouchModel().ik(np.array(START_CM) / 100.0 + [0.0, 0.01, 0.0]))
     armband = ScriptedArmband(ArmbandScript(disconnect_after_s=(1.0,), readvertise_after_s=0.5,

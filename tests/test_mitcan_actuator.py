@@ -6,7 +6,7 @@ generous deadlines, never fixed sleeps.
 Hardware: ``pytest tests/test_mitcan_actuator.py --hil-can socketcan:can0``
 also runs the ``test_hil_*`` cases on motor id 1 (zero-torque commands only;
 the motor must be free to turn). ``REFLEXD_HIL_CAN_RANGES`` names the range
-preset (default ``ak80_9``). Without ``--hil-can`` they are skipped.
+preset (default ``ak80_9``). Without ``--hil-can`` they are deselected (``@pytest.mark.hil``).
 """
 
 from __future__ import annotations
@@ -309,8 +309,6 @@ def test_probe_on_the_virtual_bus(channel):
 @pytest.fixture
 def hil_can(request) -> tuple[str, str]:
     spec = request.config.getoption("--hil-can")
-    if not spec:
-        pytest.skip("hardware test: pass --hil-can INTERFACE:CHANNEL")
     interface, sep, hil_channel = spec.partition(":")
     if not sep or not interface or not hil_channel:
         pytest.fail(f"--hil-can wants INTERFACE:CHANNEL, got {spec!r}")
@@ -323,11 +321,13 @@ def _hil_actuator(interface: str, hil_channel: str) -> MitCanActuator:
                                        reply_timeout_s=0.5, stale_after_s=0.5))
 
 
+@pytest.mark.hil("--hil-can")
 def test_hil_probe_finds_the_motor(hil_can):
     findings = probe(*hil_can, timeout_s=0.5)
     assert findings and all(f.ok for f in findings), findings
 
 
+@pytest.mark.hil("--hil-can")
 def test_hil_enable_zero_torque_disable(hil_can):
     with _hil_actuator(*hil_can) as a:
         a.enable()

@@ -26,19 +26,6 @@ SPEC_FUNCTIONS = [
 ]
 
 
-@pytest.fixture(scope="session")
-def stub_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return hdstub.build_stub(tmp_path_factory.mktemp("hdstub"))
-
-
-@pytest.fixture
-def stub(stub_path: Path):
-    s = hdstub.StubHD(stub_path)
-    s.reset()
-    yield s
-    s.reset()
-
-
 @pytest.fixture
 def lib(stub_path: Path, stub: hdstub.StubHD) -> hd.HDLibrary:
     return hd.load_library(str(stub_path))

@@ -19,7 +19,6 @@ from reflexd.drivers.types import ArmState, TrialLabel
 from reflexd.sim_backend.demo_config import DemoConfig, obstacle_for
 from reflexd.sim_backend.demonstrator import synthesize, synthesize_condition
 
-pytest.importorskip("pybullet")
 
 LABEL = "distance=short,height=tall,direction=left"
 SEED = 4

@@ -7,15 +7,14 @@ from __future__ import annotations
 import threading
 
 import numpy as np
-from hdstub import StubHD, build_stub
+from hdstub import StubHD
 from reflexd.daemon.cli import main
 from reflexd.daemon.recordings import read_trial
 
 
 def record_once(tmp_path, stub: StubHD, lib, name: str, extra: list[str]):
     stub.reset()
-    # a Touch-like device: the inertias and gravity amplitudes of reflexd's Touch model
-    stub.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
+    stub.touch_like()
     stub.set_state([0.0, 0.6, 0.6])
     cfg = tmp_path / "lab.toml"
     cfg.write_text(f'[touch]\nlibrary = "{lib}"\n')
@@ -49,9 +48,8 @@ def record_once(tmp_path, stub: StubHD, lib, name: str, extra: list[str]):
     return read_trial(path)
 
 
-def test_a_trial_is_recorded_from_the_touch_stub_with_gravity_compensation(tmp_path):
-    lib = build_stub(tmp_path / "hd")
-    stub = StubHD(lib)
+def test_a_trial_is_recorded_from_the_touch_stub_with_gravity_compensation(tmp_path, stub_path, stub):
+    lib = stub_path
     held = record_once(tmp_path, stub, lib, "held", [])
     # the trial spans press to press: about 0.9 s of 1 kHz samples
     assert 0.7 < held.t_s[-1] < 1.5

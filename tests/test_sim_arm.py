@@ -8,16 +8,13 @@ import sys
 
 import numpy as np
 import pytest
-
-pytest.importorskip("pybullet")
-
-from reflexd.drivers.errors import CommandRejected, NotOpen  # noqa: E402
-from reflexd.drivers.registry import arm_backend  # noqa: E402
-from reflexd.drivers.touch_kinematics import BoardPlacement  # noqa: E402
-from reflexd.drivers.touch_inertia import TIP_RADIUS_M  # noqa: E402
-from reflexd.drivers.touch_model import TouchModel  # noqa: E402
-from reflexd.sim_backend.sim_arm import SimArm  # noqa: E402
-from reflexd.sim_backend.sim_arm_config import DEFAULT_START_BOARD_M, SimArmConfig, SimPush  # noqa: E402
+from reflexd.drivers.errors import CommandRejected, NotOpen
+from reflexd.drivers.registry import arm_backend
+from reflexd.drivers.touch_kinematics import BoardPlacement
+from reflexd.drivers.touch_inertia import TIP_RADIUS_M
+from reflexd.drivers.touch_model import TouchModel
+from reflexd.sim_backend.sim_arm import SimArm
+from reflexd.sim_backend.sim_arm_config import DEFAULT_START_BOARD_M, SimArmConfig, SimPush
 
 NOMINAL = TouchModel()
 NO_FRICTION = dict(friction_viscous_nm_s_rad=(0.0, 0.0, 0.0), friction_coulomb_nm=(0.0, 0.0, 0.0))

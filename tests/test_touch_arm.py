@@ -19,19 +19,6 @@ from reflexd.drivers.touch_model import TOUCH_LIMITS
 MS = 1_000_000
 
 
-@pytest.fixture(scope="session")
-def stub_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return hdstub.build_stub(tmp_path_factory.mktemp("hdstub"))
-
-
-@pytest.fixture
-def stub(stub_path: Path):
-    s = hdstub.StubHD(stub_path)
-    s.reset()
-    yield s
-    s.reset()
-
-
 @pytest.fixture
 def make_arm(stub_path: Path, stub: hdstub.StubHD, tmp_path: Path):
     """TouchArm factory on the stub (a fake, usable tty); every arm is closed at teardown."""

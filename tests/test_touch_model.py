@@ -99,7 +99,7 @@ def test_urdf_mass_properties_and_geometry_equal_the_model(gripper: bool) -> Non
 @pytest.fixture(scope="module")
 def bullet():
     """One DIRECT client with both URDFs loaded, gravity along device -y."""
-    p = pytest.importorskip("pybullet")
+    import pybullet as p  # a required dependency: a missing one is an error, not a skip
     cid = p.connect(p.DIRECT)
     p.setGravity(0.0, -9.81, 0.0, physicsClientId=cid)
     bodies = {}
