@@ -53,11 +53,11 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
-from reflexd.daemon.config import Config, SupervisorConfig  # noqa: E402
-from reflexd.daemon.control_socket import ControlSocketError, DaemonNotRunning, request  # noqa: E402
-from reflexd.daemon.learn import learn_from_trials  # noqa: E402
-from reflexd.daemon.runner import Runner, RunResult  # noqa: E402
-from reflexd.sim_backend.demonstrator import synthesize  # noqa: E402
+from reflexd.daemon.config.root import Config, SupervisorConfig  # noqa: E402
+from reflexd.daemon.control.server import ControlSocketError, DaemonNotRunning, request  # noqa: E402
+from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
+from reflexd.daemon.loop.runner import Runner, RunResult  # noqa: E402
+from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
 from reflexd.skills.skillfile import save_skill  # noqa: E402
 
 RATE_HZ = 1000.0

@@ -59,8 +59,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_bls  # from the benchmarks folder, put on sys.path above
 import bench_fuzzy_emg
-from reflexd.daemon.learn import learn_from_trials
-from reflexd.sim_backend.demonstrator import synthesize
+from reflexd.daemon.recording.learn import learn_from_trials
+from reflexd.sim_backend.demonstrator.trials import synthesize
 from reflexd.skills.dmp import DMP
 
 from reflexd.skills.generalize import generalize

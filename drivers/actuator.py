@@ -36,8 +36,8 @@ from abc import abstractmethod
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
-from .device import Device
-from .errors import CommandRejected, DeviceError, DeviceTimeout
+from reflexd.drivers.device import Device
+from reflexd.drivers.errors import CommandRejected, DeviceError, DeviceTimeout
 
 __all__ = ["ActuatorLimits", "ActuatorState", "JointCommand", "JointActuator", "check_command"]
 

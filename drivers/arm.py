@@ -23,9 +23,9 @@ from typing import Protocol
 
 import numpy as np
 
-from .device import Device
-from .errors import CommandRejected
-from .types import ArmState
+from reflexd.drivers.device import Device
+from reflexd.drivers.errors import CommandRejected
+from reflexd.drivers.types import ArmState
 
 __all__ = ["Arm", "ArmLimits", "ArmModel", "check_torque"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
-from .errors import NotOpen
+from reflexd.drivers.errors import NotOpen
 
 __all__ = ["Device"]
 

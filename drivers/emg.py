@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .device import Device
-from .types import EMG_CHANNELS, EmgBatch
+from reflexd.drivers.device import Device
+from reflexd.drivers.types import EMG_CHANNELS, EmgBatch
 
 __all__ = ["Emg", "EmgStatus", "empty_batch"]
 

@@ -26,8 +26,8 @@ import math
 from abc import abstractmethod
 from dataclasses import dataclass
 
-from .device import Device
-from .errors import CommandRejected
+from reflexd.drivers.device import Device
+from reflexd.drivers.errors import CommandRejected
 
 __all__ = ["Gripper", "GripperLimits", "GripperState", "check_gripper_command"]
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import importlib
 
-from .errors import BackendUnavailable
+from reflexd.drivers.errors import BackendUnavailable
 
 __all__ = [
     "ACTUATOR_BACKENDS",
@@ -25,12 +25,12 @@ __all__ = [
 
 #: name -> "module:Class"
 ARM_BACKENDS: dict[str, str] = {
-    "sim": "reflexd.sim_backend.sim_arm:SimArm",
-    "touch": "reflexd.drivers.touch_arm:TouchArm",
+    "sim": "reflexd.sim_backend.arm:SimArm",
+    "touch": "reflexd.drivers.touch.arm:TouchArm",
 }
 EMG_BACKENDS: dict[str, str] = {
-    "sim": "reflexd.sim_backend.sim_emg:SimEmg",
-    "myo": "reflexd.drivers.myo.myo_emg:MyoEmg",
+    "sim": "reflexd.sim_backend.emg:SimEmg",
+    "myo": "reflexd.drivers.myo.emg:MyoEmg",
 }
 
 #: the small actuators of a desk robot: a gripper servo and a joint actuator

@@ -2,7 +2,7 @@
 :class:`~reflexd.drivers.emg.Emg` that feed recorded inputs back to a controller.
 
 Both are built from in-memory arrays (:class:`ArmTrack`, :class:`EmgTrack`)
-and know no file format: :mod:`reflexd.daemon.replay_log` fills them from an
+and know no file format: :mod:`reflexd.daemon.runlog.read` fills them from an
 MCAP run log, a test can fill them by hand. Nothing here reads a clock or does
 I/O, so a replay is as deterministic as the controller that consumes it.
 
@@ -30,7 +30,7 @@ Not thread-safe: one control loop drives one instance.
 
 Why these are not in :mod:`reflexd.drivers.registry`: the registry constructs
 a backend without arguments, and a replay backend needs its track (and the
-arm's model and limits); :mod:`reflexd.daemon.replay` constructs them.
+arm's model and limits); :mod:`reflexd.daemon.loop.replay` constructs them.
 """
 
 from __future__ import annotations
@@ -39,10 +39,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .arm import Arm, ArmLimits, ArmModel
-from .emg import Emg, EmgStatus, empty_batch
-from .errors import DeviceError
-from .types import EMG_CHANNELS, ArmState, EmgBatch
+from reflexd.drivers.arm import Arm, ArmLimits, ArmModel
+from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
+from reflexd.drivers.errors import DeviceError
+from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch
 
 __all__ = ["ArmTrack", "EmgTrack", "ReplayArm", "ReplayEmg", "ReplayExhausted"]
 

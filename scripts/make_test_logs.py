@@ -5,10 +5,10 @@ Usage::
     OPENBLAS_NUM_THREADS=1 python scripts/make_test_logs.py [--out tests/data]
 
 Learns a skill from simulated demonstrations (fixed seeds), then runs the
-daemon's :class:`~reflexd.daemon.runner.Runner` in ``lockstep`` on the
+daemon's :class:`~reflexd.daemon.loop.runner.Runner` in ``lockstep`` on the
 simulated arm (and armband) for a second or so per log, with the MCAP log on.
 Each log carries its config and the skill (attachment ``skill.json``), so
-``reflexd replay LOG --compare`` needs nothing else; ``tests/test_replay.py``
+``reflexd replay LOG --compare`` needs nothing else; ``tests/daemon/test_replay.py``
 replays every ``*.mcap`` here and expects bit-identical commands.
 
 The logs are kept small (each under about 300 KB, the skill attachment is
@@ -54,10 +54,10 @@ LOGS: dict[str, tuple[dict[str, Any], str]] = {
 
 
 def main(argv: list[str] | None = None) -> int:
-    from reflexd.daemon.config import Config
-    from reflexd.daemon.learn import learn_from_trials
-    from reflexd.daemon.runner import Runner
-    from reflexd.sim_backend.demonstrator import synthesize
+    from reflexd.daemon.config.root import Config
+    from reflexd.daemon.recording.learn import learn_from_trials
+    from reflexd.daemon.loop.runner import Runner
+    from reflexd.sim_backend.demonstrator.trials import synthesize
     from reflexd.skills.skillfile import save_skill, skill_hash
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -46,15 +46,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit
 
-from ._checks import (
+from reflexd.skills._checks import (
     FloatArray,
     _as_matrix,
     _as_nonneg_float,
     _as_pos_int,
     _as_positive_float,
 )
-from .greville import greville_add
-from .ridge import (
+from reflexd.skills.greville import greville_add
+from reflexd.skills.ridge import (
     DEFAULT_PIVOT_TOL,
     IncrementalRidge,
     NearlyDependentColumnsError,

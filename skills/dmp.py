@@ -51,9 +51,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .frames import TaskFrame, task_frame
-from .smoothing import smooth_derivatives
-from .zoh import DMPStepper, ZohFilter
+from reflexd.skills.frames import TaskFrame, task_frame
+from reflexd.skills.smoothing import smooth_derivatives
+from reflexd.skills.zoh import DMPStepper, ZohFilter
 
 __all__ = [
     "DMP",

@@ -71,7 +71,7 @@ from typing import Any
 import numpy as np
 from scipy import signal
 
-from .emg_calibration import N_CHANNELS, EmgCalibration, StiffnessMap
+from reflexd.skills.emg_calibration import N_CHANNELS, EmgCalibration, StiffnessMap
 
 # N_CHANNELS, EmgCalibration and StiffnessMap live in .emg_calibration and stay
 # importable from here (daemon.learn, tests and benchmarks import them from here).

@@ -66,8 +66,8 @@ from typing import Any
 
 import numpy as np
 
-from ._checks import _check_number_matrix, _check_str_list
-from ._fuzzy_kernels import _PY_KERNEL_MAX_CELLS, _make_py_kernel
+from reflexd.skills._checks import _check_number_matrix, _check_str_list
+from reflexd.skills._fuzzy_kernels import _PY_KERNEL_MAX_CELLS, _make_py_kernel
 
 __all__ = [
     "INPUT_KINDS",

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .zoh import DMPStepper
-from .skill import INPUT_NAMES, Skill, crossing_time
+from reflexd.skills.zoh import DMPStepper
+from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
            "box_clearance", "strategy_value"]

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._checks import _as_matrix, _as_nonneg_float
+from reflexd.skills._checks import _as_matrix, _as_nonneg_float
 
 __all__ = [
     "greville_add",

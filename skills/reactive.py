@@ -57,10 +57,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .bls import EnhancementGroup, make_group_from_seed
-from .ridge import IncrementalRidge, ridge_solve
-from .smoothing import smooth_derivatives
-from .zoh import ZohFilter
+from reflexd.skills.bls import EnhancementGroup, make_group_from_seed
+from reflexd.skills.ridge import IncrementalRidge, ridge_solve
+from reflexd.skills.smoothing import smooth_derivatives
+from reflexd.skills.zoh import ZohFilter
 
 __all__ = [
     "ReactiveBasis",

@@ -45,7 +45,7 @@ import scipy.linalg as sla
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
-from ._checks import FloatArray, _as_matrix, _as_nonneg_float, _as_positive_float
+from reflexd.skills._checks import FloatArray, _as_matrix, _as_nonneg_float, _as_positive_float
 
 __all__ = [
     "DEFAULT_PIVOT_TOL",

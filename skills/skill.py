@@ -21,9 +21,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .dmp import DMP
-from .fuzzy import RuleBase
-from .reactive import LearningCurvePoint, ReactiveBasis, fit_reactive, forcing_of_deviation
+from reflexd.skills.dmp import DMP
+from reflexd.skills.fuzzy import RuleBase
+from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis, fit_reactive, forcing_of_deviation
 
 __all__ = [
     "Demo",

@@ -31,11 +31,11 @@ from typing import Any
 
 import numpy as np
 
-from .bls import EnhancementGroup
-from .dmp import DMP
-from .fuzzy import RuleBase
-from .reactive import LearningCurvePoint, ReactiveBasis
-from .skill import Skill
+from reflexd.skills.bls import EnhancementGroup
+from reflexd.skills.dmp import DMP
+from reflexd.skills.fuzzy import RuleBase
+from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis
+from reflexd.skills.skill import Skill
 
 __all__ = ["SkillFileError", "FORMAT", "VERSION", "skill_to_dict", "skill_from_dict",
            "save_skill", "load_skill", "dumps_skill", "skill_hash"]

@@ -7,7 +7,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.signal import lfilter
 
-from .frames import TaskFrame
+from reflexd.skills.frames import TaskFrame
 
 __all__ = ["ZohFilter", "DMPStepper"]
 

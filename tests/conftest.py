@@ -47,14 +47,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 
 @pytest.fixture(scope="session")
 def synthetic_trials():
-    from reflexd.sim_backend.demonstrator import synthesize
+    from reflexd.sim_backend.demonstrator.trials import synthesize
 
     return synthesize(trials_per_condition=3, seed=7)
 
 
 @pytest.fixture(scope="session")
 def learned_skill(synthetic_trials):
-    from reflexd.daemon.learn import learn_from_trials
+    from reflexd.daemon.recording.learn import learn_from_trials
 
     return learn_from_trials(synthetic_trials)
 
@@ -66,8 +66,8 @@ def rng() -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def stub_path(tmp_path_factory):
-    """The libHD stub, compiled once per test session (tests/hdstub.py)."""
-    import hdstub
+    """The libHD stub, compiled once per test session (tests/standins/hdstub.py)."""
+    from standins import hdstub
 
     return hdstub.build_stub(tmp_path_factory.mktemp("hdstub"))
 
@@ -75,7 +75,7 @@ def stub_path(tmp_path_factory):
 @pytest.fixture
 def stub(stub_path):
     """A handle on the stub's controls, reset before and after the test."""
-    import hdstub
+    from standins import hdstub
 
     s = hdstub.StubHD(stub_path)
     s.reset()

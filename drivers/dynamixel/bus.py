@@ -34,9 +34,9 @@ from collections.abc import Mapping, Sequence
 
 import serial
 
-from ..device import Device
-from ..errors import DeviceError, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
-from . import protocol as p
+from reflexd.drivers.device import Device
+from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
+from reflexd.drivers.dynamixel import protocol as p
 
 __all__ = ["DynamixelBus", "DynamixelError", "latency_timer_ms", "USB_SERIAL_SYSFS", "DIALOUT_HINT"]
 

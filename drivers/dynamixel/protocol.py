@@ -23,7 +23,7 @@ from __future__ import annotations
 from collections.abc import Iterator, Mapping, Sequence
 from typing import NamedTuple
 
-from ..errors import ProtocolError
+from reflexd.drivers.errors import ProtocolError
 
 __all__ = [
     "HEADER", "BROADCAST_ID", "MAX_ID", "MAX_PACKET_BYTES",

@@ -35,14 +35,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ..actuator import ActuatorLimits, ActuatorState, JointActuator, JointCommand
-from ..errors import BackendUnavailable, DeviceError, DeviceTimeout
-from ..probe import Finding
-from .bus import (
+from reflexd.drivers.actuator import ActuatorLimits, ActuatorState, JointActuator, JointCommand
+from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceTimeout
+from reflexd.drivers.probe import Finding
+from reflexd.drivers.mitcan.bus import (
     BusCounters, ClockNs, MitCanBus, MotorCounters, MotorSlot, socketcan_link_problem,
     socketcan_unavailable, up_hint,
 )
-from .protocol import (
+from reflexd.drivers.mitcan.protocol import (
     ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, PRESETS, ZERO_POSITION, MotorRanges, motor_ranges, pack_command,
 )
 

@@ -26,9 +26,9 @@ from pathlib import Path
 
 import can
 
-from ..actuator import ActuatorState
-from ..errors import BackendUnavailable, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
-from .protocol import REPLY_LENGTHS, MitProtocolError, MotorRanges, unpack_reply
+from reflexd.drivers.actuator import ActuatorState
+from reflexd.drivers.errors import BackendUnavailable, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
+from reflexd.drivers.mitcan.protocol import REPLY_LENGTHS, MitProtocolError, MotorRanges, unpack_reply
 
 __all__ = [
     "ClockNs", "BusCounters", "MotorCounters", "MotorSlot", "MitCanBus",

@@ -41,7 +41,7 @@ from dataclasses import dataclass, fields
 from types import MappingProxyType
 from typing import NamedTuple
 
-from ..errors import ProtocolError
+from reflexd.drivers.errors import ProtocolError
 
 __all__ = [
     "P_BITS", "V_BITS", "KP_BITS", "KD_BITS", "T_BITS",

@@ -45,13 +45,13 @@ from typing import TYPE_CHECKING, Any, TypeVar
 from bleak import BleakClient, BleakScanner
 from bleak.exc import BleakDBusError, BleakGATTProtocolError
 
-from .protocol import (
+from reflexd.drivers.myo.protocol import (
     BATTERY_LEVEL_UUID, COMMAND_UUID, CONTROL_SERVICE_UUID, EMG_DATA_UUIDS, EMG_SAMPLES_PER_PAYLOAD,
     FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID, ClassifierMode, ImuMode,
     MyoProtocolError, SleepMode, VibrationType, decode_battery, decode_emg, decode_firmware_info,
     decode_firmware_version, set_mode, set_sleep_mode, vibrate,
 )
-from .link_status import (
+from reflexd.drivers.myo.link_status import (
     LinkStatus,
     Notification,
     Phase,
@@ -60,10 +60,10 @@ from .link_status import (
     backoff_s,
     is_myo_advertisement,
 )
-from .sample_clock import SampleClock
+from reflexd.drivers.myo.sample_clock import SampleClock
 
 if TYPE_CHECKING:
-    from .myo_emg import MyoConfig
+    from reflexd.drivers.myo.emg import MyoConfig
 
 __all__ = ["MyoLink", "LinkStatus", "Phase", "SampleBuffer", "Notification", "backoff_s",
            "is_myo_advertisement"]

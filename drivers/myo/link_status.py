@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .protocol import CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_PAYLOAD, FirmwareInfo, FirmwareVersion
+from reflexd.drivers.myo.protocol import CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_PAYLOAD, FirmwareInfo, FirmwareVersion
 
 __all__ = ["LinkStatus", "Notification", "Phase", "SampleBuffer", "backoff_s", "is_myo_advertisement"]
 

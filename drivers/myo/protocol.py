@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import ProtocolError
+from reflexd.drivers.errors import ProtocolError
 
 __all__ = [
     "MyoProtocolError",

@@ -60,7 +60,7 @@ armband did meanwhile is unknown), the counter k continues and stamps keep
 increasing. :attr:`SampleClock.reanchors` counts these.
 
 :class:`TimelineMap` maps stamps from the backend's monotonic clock onto a
-caller's clock (module docstring of :mod:`reflexd.drivers.myo.myo_emg`).
+caller's clock (module docstring of :mod:`reflexd.drivers.myo.emg`).
 
 Threads: neither class is thread-safe; each is driven by one thread.
 """

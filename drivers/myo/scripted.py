@@ -43,10 +43,10 @@ import numpy as np
 from bleak.exc import BleakDBusError, BleakDeviceNotFoundError, BleakGATTProtocolError
 from bleak.exc import BleakGATTProtocolErrorCode as Att
 
-from .protocol import (
+from reflexd.drivers.myo.protocol import (
     BATTERY_LEVEL_UUID, EMG_DATA_UUIDS, FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID, IMU_DATA_UUID,
 )
-from .scripted_gatt import ScriptedMyoClient, ScriptedMyoScanner
+from reflexd.drivers.myo.scripted_gatt import ScriptedMyoClient, ScriptedMyoScanner
 
 __all__ = ["ArmbandScript", "ScriptedArmband", "ScriptedMyoClient", "ScriptedMyoScanner"]
 

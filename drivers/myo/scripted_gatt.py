@@ -20,14 +20,14 @@ from bleak.backends.service import BleakGATTService, BleakGATTServiceCollection
 from bleak.exc import BleakDBusError, BleakError, BleakGATTProtocolError
 from bleak.exc import BleakGATTProtocolErrorCode as Att
 
-from .protocol import (
+from reflexd.drivers.myo.protocol import (
     BATTERY_LEVEL_UUID, BATTERY_SERVICE_UUID, CLASSIFIER_EVENT_UUID, CLASSIFIER_SERVICE_UUID, COMMAND_UUID,
     CONTROL_SERVICE_UUID, EMG_DATA_UUIDS, EMG_SERVICE_UUID, FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID,
     IMU_DATA_UUID, IMU_SERVICE_UUID, MOTION_EVENT_UUID,
 )
 
 if TYPE_CHECKING:
-    from .scripted import ScriptedArmband
+    from reflexd.drivers.myo.scripted import ScriptedArmband
 
 __all__ = ["ScriptedMyoClient", "ScriptedMyoScanner"]
 
@@ -194,6 +194,6 @@ class ScriptedMyoScanner(BaseBleakScanner):
 
 
 def _armband_type() -> type:
-    from .scripted import ScriptedArmband  # the armband module imports this one
+    from reflexd.drivers.myo.scripted import ScriptedArmband  # the armband module imports this one
 
     return ScriptedArmband

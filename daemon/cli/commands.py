@@ -1,0 +1,507 @@
+"""The ``reflexd`` command line.
+
+Commands of this release: ``synth`` (simulated demonstrations to recordings),
+``learn`` (recordings to a skill file, with the learning curve),
+``generalize`` (a skill to a reference CSV and a figure) and ``demo`` (all of
+them on the paper's scenario). Errors in the user's input end the command with
+``reflexd: error: ...`` on stderr and exit status 2; nothing is half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+from collections.abc import Sequence
+
+import numpy as np
+
+from reflexd import __version__
+
+log = logging.getLogger("reflexd")
+
+#: The paper's generalisation scenario (Fig. 9), cm.
+PAPER_START_CM = (4.0, 6.0, 0.0)
+PAPER_GOAL_CM = (18.0, 4.0, 0.0)
+PAPER_OBSTACLE_CM = (10.0, 5.0, 4.0)
+PAPER_STRATEGY = "left-forward"
+
+
+class CliError(Exception):
+    """An error to report to the user without a traceback."""
+
+
+def _vec(text: str, n: int, name: str) -> np.ndarray:
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        v = np.array([float(p) for p in parts])
+    except ValueError:
+        raise CliError(f"--{name}: expected {n} numbers separated by commas, got {text!r}") from None
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise CliError(f"--{name}: expected {n} finite numbers separated by commas, got {text!r}")
+    return v
+
+
+def parse_strategy(text: str, strategy_map: dict[str, float]) -> float:
+    """``--strategy``: see :func:`reflexd.skills.generalize.strategy_value`."""
+    from reflexd.skills.generalize import strategy_value
+
+    try:
+        return strategy_value(text, strategy_map)
+    except ValueError as e:
+        raise CliError(f"--strategy: {e}") from None
+
+
+def write_reference_csv(path: Path, g) -> Path:
+    """CSV ``t_s,x_m,y_m,z_m,stiffness``, one row per sample of the reference."""
+    data = np.column_stack([g.t_s, g.x, g.stiffness])
+    tmp = path.with_name(path.name + ".tmp")
+    np.savetxt(tmp, data, delimiter=",", header="t_s,x_m,y_m,z_m,stiffness", comments="",
+               fmt=["%.6f", "%.9f", "%.9f", "%.9f", "%.6f"])
+    tmp.replace(path)
+    return path
+
+
+# ---------------------------------------------------------------------------
+# commands
+
+
+def _check_trials(n: int) -> None:
+    if n < 1:
+        raise CliError(f"--trials: need at least 1 trial per condition, got {n}")
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from reflexd.sim_backend.demonstrator.trials import synthesize
+    from reflexd.daemon.recording.trials import write_trial
+
+    _check_trials(args.trials)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
+    for t in trials:
+        write_trial(out / f"{t.trial_id}.mcap", t)
+    print(f"wrote {len(trials)} synthetic recordings to {out}/")
+    return 0
+
+
+def _print_curve(skill) -> None:
+    print("reactive learning curve (paper Fig. 8):")
+    print("| groups | columns | forcing error (rel.) | path RMSE (mm) |")
+    print("|---:|---:|---:|---:|")
+    for p in skill.curve:
+        print(f"| {p.groups} | {p.columns} | {p.forcing_rel_rmse:.4f} | {p.path_rmse_m * 1e3:.3f} |")
+
+
+def cmd_learn(args: argparse.Namespace) -> int:
+    from reflexd.skills.skill import LearnConfig
+    from reflexd.skills.skillfile import save_skill, skill_hash
+    from reflexd.daemon.recording.learn import learn_from_trials
+    from reflexd.daemon.recording.trials import find_recordings, read_trials
+
+    paths = find_recordings(args.recordings)
+    if not paths:
+        raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
+    trials = read_trials(paths)
+    cfg = LearnConfig(max_groups=args.max_groups, normalise=args.normalise, rank=args.rank,
+                      seed=args.seed, n_basis=args.n_basis)
+    skill = learn_from_trials(trials, cfg, sources=[str(p) for p in paths])
+    counts: dict[str, int] = {}
+    for t in trials:
+        counts[t.label.key] = counts.get(t.label.key, 0) + 1
+    print(f"learned from {len(trials)} trials in {len(counts)} groups:")
+    for k in sorted(counts):
+        print(f"  {k:<22} {counts[k]} trials")
+    _print_curve(skill)
+    save_skill(skill, args.output)
+    print(f"skill written to {args.output} (sha256 {skill_hash(skill)[:12]})")
+    return 0
+
+
+def _generalize(skill, start, goal, obstacle, strategy, args):
+    from reflexd.skills.generalize import generalize
+
+    return generalize(skill, start, goal, obstacle, strategy,
+                      duration_s=getattr(args, "duration_s", None),
+                      dt_s=getattr(args, "dt_s", 0.001),
+                      extrapolate=getattr(args, "extrapolate", False))
+
+
+def _summary(g) -> None:
+    print(f"reference: {g.t_s.shape[0]} samples, {g.t_s[-1]:.3f} s "
+          f"(movement duration {g.duration_s:.3f} s, then the reaction's end and settling)")
+    print(f"  goal error      {g.goal_error_m * 1e3:.3f} mm")
+    if np.isfinite(g.clearance_m):
+        print(f"  clearance       {g.clearance_m * 1e3:.1f} mm from the obstacle's box")
+        print("  inputs          " + ", ".join(f"{k}={v:.3g}" for k, v in g.inputs.items()))
+        print(f"  peak stiffness  {g.stiffness.max():.3f}")
+    for n in g.notes:
+        print(f"  note: {n}")
+
+
+def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
+    from reflexd.daemon.cli.plots import plot_generalization
+    from reflexd.daemon.recording.trials import RecordingError, read_trials
+
+    demos = []
+    recs = [Path(p) for p in skill.provenance.get("recordings", [])]
+    if recs and all(p.exists() for p in recs):
+        try:
+            demos = read_trials(recs)
+        except RecordingError as e:
+            log.warning("demonstrations not drawn: %s", e)
+    variants, low_tall = [], []
+    if obstacle is not None:
+        for name, val in sorted(skill.strategy_map.items()):
+            try:
+                variants.append((name, _generalize(skill, start, goal, obstacle, val, args_like)))
+            except ValueError:
+                pass
+        lo_h, hi_h = skill.ranges["height"]
+        for name, hgt in (("low obstacle", lo_h), ("tall obstacle", hi_h)):
+            o = np.array([obstacle[0], obstacle[1], hgt])
+            try:
+                low_tall.append((name, _generalize(skill, start, goal, o, strategy, args_like)))
+            except ValueError:
+                pass
+    plot_generalization(path, skill, g, obstacle, demos, variants, low_tall)
+
+
+def cmd_generalize(args: argparse.Namespace) -> int:
+    from reflexd.skills.skillfile import load_skill
+
+    skill = load_skill(args.skill)
+    scale = 0.01 if args.unit == "cm" else 1.0
+    start = _vec(args.start, 3, "start") * scale
+    goal = _vec(args.goal, 3, "goal") * scale
+    obstacle = None
+    strategy = None
+    if args.obstacle is not None:
+        obstacle = _vec(args.obstacle, 3, "obstacle") * scale
+        if args.strategy is None:
+            raise CliError("--obstacle needs --strategy "
+                           "(a number or left, forward, right, left-forward, ...)")
+        strategy = parse_strategy(args.strategy, skill.strategy_map)
+    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    write_reference_csv(Path(args.out), g)
+    _summary(g)
+    print(f"reference written to {args.out}")
+    if args.plot:
+        _plot(args.plot, skill, g, obstacle, strategy, args, start, goal)
+        print(f"figure written to {args.plot}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from reflexd.skills.skill import LearnConfig
+    from reflexd.skills.skillfile import save_skill, skill_hash
+    from reflexd.daemon.recording.learn import learn_from_trials
+    from reflexd.daemon.recording.trials import read_trials
+
+    _check_trials(args.trials)
+    out = Path(args.out)
+    rec_dir = out / "recordings"
+    rec_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    steps = 6
+    print(f"[1/{steps}] recording demonstrations: the simulated demonstrator's hand on the "
+          f"simulated arm, with the simulated armband (seed {args.seed}) ...")
+    paths = _demo_record(rec_dir, args.trials, args.seed)
+    size = sum(p.stat().st_size for p in paths)
+    print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
+    print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
+    trials = read_trials(paths)
+    skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
+    skill_path = save_skill(skill, out / "skill.json")
+    _print_curve(skill)
+    print(f"[3/{steps}] generalising to the paper's scenario "
+          f"(start {PAPER_START_CM} cm, goal {PAPER_GOAL_CM} cm, "
+          f"{PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at {PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
+    start = np.array(PAPER_START_CM) / 100
+    goal = np.array(PAPER_GOAL_CM) / 100
+    obstacle = np.array(PAPER_OBSTACLE_CM) / 100
+    strategy = parse_strategy(PAPER_STRATEGY, skill.strategy_map)
+    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    csv = write_reference_csv(out / "reference.csv", g)
+    _summary(g)
+    print(f"[4/{steps}] plotting ...")
+    fig = out / "generalization.png"
+    _plot(fig, skill, g, obstacle, strategy, args, start, goal)
+    print(f"[5/{steps}] running the daemon in lockstep on the simulated arm and armband ...")
+    run_log = out / "run.mcap"
+    result, run_stats = _demo_run(skill, skill_path, run_log, g)
+    print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
+    print(f"[6/{steps}] plotting the run ...")
+    from reflexd.daemon.cli.plots import plot_run, read_run_log
+
+    log_arrays = read_run_log(run_log)
+    n = min(len(log_arrays["p"]), len(log_arrays["p_ref"]), run_stats["running_ticks"])
+    # the motion only: after the task the stop ramp hands the arm to gravity
+    run_fig = plot_run(out / "run.png", {k: v[:n] for k, v in log_arrays.items()})
+    err = np.linalg.norm(log_arrays["p"][:n] - log_arrays["p_ref"][:n], axis=1) * 1e3
+    ordinary = [t for t in trials if t.label.kind == "ordinary"]
+    rep = skill.ordinary.rollout()
+    print()
+    print("| result | value |")
+    print("|---|---|")
+    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
+    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
+          f"({len(ordinary)} demonstrations) |")
+    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
+          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
+    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
+    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
+    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
+    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
+    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
+    print(f"| run: tracking error (RMSE / max) | {np.sqrt(np.mean(err**2)):.3f} / {err.max():.3f} mm |")
+    print(f"| run: tick cost (median / p99) | {np.median(log_arrays['cost']):.0f} / "
+          f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
+    print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
+    print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
+    print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
+    print()
+    print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
+          f"{run_fig}, run log {run_log} (open it in Foxglove)")
+    return 0 if not result.failed else 1
+
+
+def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
+    """Record ``trials`` demonstrations of each Table I condition (and ordinary
+    ones) the way a user records them: button-cut trials from a passive arm and
+    an armband, here the simulated arm played by the simulated demonstrator."""
+    from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
+    from reflexd.daemon.recording.record import RecordSettings, record
+    from reflexd.daemon.cli.record import build_sim_plant
+
+    for old in rec_dir.glob("*.mcap"):
+        old.unlink()  # a demo folder is the demo's own: start it afresh
+    paths: list[Path] = []
+    for label in condition_labels():
+        obstacle = obstacle_for(label)
+        plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
+        settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
+                                  start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
+                                  synthetic=True, meta=plant.meta, clock="lockstep",
+                                  timeout_s=plant.duration_s + 2.0)
+        result = record(plant.arm, plant.emg, settings)
+        if len(result.paths) != trials:
+            raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials "
+                           f"({result.reason})")
+        paths += result.paths
+        print(f"      {label.key:<22} {len(result.paths)} trials")
+    return paths
+
+
+def _demo_run(skill, skill_path: Path, run_log: Path, g):
+    """The daemon on the paper's task, lockstep, simulated arm and armband; the
+    simulated operator's activation plays the skill's stiffness profile back."""
+    from reflexd.daemon.config.root import Config
+    from reflexd.daemon.loop.runner import Runner
+
+    lift_cm = 0.5  # the tool tip is a 3 mm ball: keep it off the board
+    cfg = Config().with_overrides(**{
+        "run.skill": str(skill_path), "run.log": str(run_log), "run.clock": "lockstep",
+        "task.start_cm": (PAPER_START_CM[0], PAPER_START_CM[1], lift_cm),
+        "task.goal_cm": (PAPER_GOAL_CM[0], PAPER_GOAL_CM[1], lift_cm),
+        "task.obstacle_cm": PAPER_OBSTACLE_CM, "task.strategy": PAPER_STRATEGY})
+    from reflexd.skills.emg_calibration import StiffnessMap
+
+    smap = StiffnessMap.from_dict(skill.emg["map"])
+    frac = np.clip((g.stiffness - smap.x_min) / (smap.x_max - smap.x_min), 0.0, 0.999)
+    activation = -smap.a_sat * np.log1p(-frac * (1.0 - np.exp(-1.0 / smap.a_sat)))
+    t0 = time.perf_counter()
+    result = Runner(cfg, serve_socket=False, emg_activation=(g.t_s, activation)).run()
+    wall = time.perf_counter() - t0
+    return result, {"ticks_per_s": result.ticks / wall, "running_ticks": g.t_s.shape[0]}
+
+
+def _run_config(args: argparse.Namespace):
+    """The run's Config: the file (or defaults) with the CLI flags on top."""
+    from reflexd.daemon.config.root import Config, load_config
+
+    cfg = load_config(args.config) if args.config else Config()
+    over: dict[str, object] = {}
+    for flag, key in (("arm", "run.arm"), ("emg", "run.emg"), ("skill", "run.skill"),
+                      ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
+                      ("duration_s", "run.duration_s"), ("log", "run.log"),
+                      ("socket", "run.socket"), ("strategy", "task.strategy")):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over[key] = v
+    if (args.arm not in (None, "sim", "replay") and args.clock is None
+            and cfg.run.clock == "lockstep"):
+        # --arm names a device and nothing chose the clock: a device runs in real time
+        over["run.clock"] = "realtime"
+    unit = "cm" if args.unit == "cm" else "m"
+    for flag, key, n in (("start", "start", 3), ("goal", "goal", 3), ("obstacle", "obstacle", 3)):
+        v = getattr(args, flag, None)
+        if v is not None:
+            over[f"task.{key}_{unit}"] = tuple(_vec(v, n, flag))
+    return cfg.with_overrides(**over) if over else cfg
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from reflexd.daemon.loop.runner import Runner
+
+    cfg = _run_config(args)
+    if args.serve and args.no_socket:
+        raise CliError("--serve takes its tasks over the control socket: drop --no-socket")
+    result = Runner(cfg, serve_socket=not args.no_socket, serve=args.serve).run()
+    files = ", ".join(str(p) for p in result.log_files) or "no log"
+    print(f"run ended in {result.state.value}: {result.reason} "
+          f"({result.ticks} ticks, {result.missed} missed deadlines, "
+          f"{result.log_drops} log records dropped; {files})")
+    if result.failed:
+        print(f"reflexd: error: the run ended in {result.state.value}: {result.reason}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_client(args: argparse.Namespace) -> int:
+    import json
+
+    from reflexd.daemon.config.root import default_socket_path
+    from reflexd.daemon.control.server import ControlSocketError, request
+
+    path = args.socket or default_socket_path()
+    payload: dict[str, object] = {}
+    if args.command == "load":
+        payload = {"path": str(Path(args.path).resolve())}
+    elif args.command == "task":
+        scale = 0.01 if args.unit == "cm" else 1.0
+        payload = {"start": (_vec(args.start, 3, "start") * scale).tolist(),
+                   "goal": (_vec(args.goal, 3, "goal") * scale).tolist(),
+                   "obstacle": None if args.obstacle is None
+                   else (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
+                   "strategy": args.strategy, "unit": "m"}
+    try:
+        result = request(path, args.command, payload)
+    except ControlSocketError as e:
+        raise CliError(str(e)) from None
+    print(json.dumps(result, indent=1, sort_keys=True))
+    return 0
+
+
+# ---------------------------------------------------------------------------
+
+
+def _task_flags(s: argparse.ArgumentParser, required: bool) -> None:
+    s.add_argument("--start", required=required, help="X,Y,Z")
+    s.add_argument("--goal", required=required, help="X,Y,Z")
+    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
+    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
+    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="reflexd",
+        description="Learn ordinary and reactive motor skills from demonstrations and "
+                    "generalise them to new tasks.")
+    p.add_argument("--version", action="version", version=f"reflexd {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("synth", help="write simulated demonstrations as recordings")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_synth)
+
+    s = sub.add_parser("learn", help="learn a skill from recordings")
+    s.add_argument("recordings", nargs="+", help="recordings (*.mcap) or folders of them")
+    s.add_argument("-o", "--output", required=True, help="skill file to write (JSON)")
+    s.add_argument("--max-groups", type=int, default=20, help="cap on enhancement groups")
+    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf")
+    s.add_argument("--rank", type=int, default=None, help="style rank (default: by energy)")
+    s.add_argument("--n-basis", type=int, default=50)
+    s.add_argument("--seed", type=int, default=0, help="seed of the enhancement nodes")
+    s.set_defaults(func=cmd_learn)
+
+    s = sub.add_parser("generalize", help="generalise a skill to a new task")
+    s.add_argument("skill", help="skill file (JSON)")
+    s.add_argument("--start", required=True, help="X,Y,Z")
+    s.add_argument("--goal", required=True, help="X,Y,Z")
+    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
+    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
+    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
+    s.add_argument("--duration-s", type=float, default=None,
+                   help="movement duration, s (default: the demonstrated speed)")
+    s.add_argument("--dt-s", type=float, default=0.001, help="sample period, s (default 0.001)")
+    s.add_argument("--extrapolate", action="store_true",
+                   help="allow inputs outside the demonstrated range")
+    s.add_argument("--out", required=True, help="reference CSV to write")
+    s.add_argument("--plot", help="figure to write (PNG)")
+    s.set_defaults(func=cmd_generalize)
+
+    s = sub.add_parser("demo", help="synthesise, learn, generalise and plot the paper's scenario")
+    s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
+    s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("run", help="run the controller on a skill (the daemon)")
+    s.add_argument("--config", help="TOML configuration (flags override it)")
+    s.add_argument("--arm", help="arm backend (sim)")
+    s.add_argument("--emg", help="EMG backend (sim, or none)")
+    s.add_argument("--skill", help="skill file (JSON)")
+    _task_flags(s, required=False)
+    s.add_argument("--clock", choices=("realtime", "lockstep", "device"),
+                   help="realtime: the wall clock paces the loop; lockstep: simulated time; "
+                        "device: the arm's servo loop (touch)")
+    s.add_argument("--rate-hz", type=float)
+    s.add_argument("--duration-s", type=float)
+    s.add_argument("--log", help="MCAP log file")
+    s.add_argument("--socket", help="control socket path")
+    s.add_argument("--no-socket", action="store_true", help="run without the control socket")
+    s.add_argument("--serve", action="store_true",
+                   help="after the task, stay up (arm passive) and take the next task or skill "
+                        "over the control socket until stopped (the service's mode)")
+    s.set_defaults(func=cmd_run)
+
+    from reflexd.daemon.cli.devices import register as register_devices
+    from reflexd.daemon.cli.record import register as register_record
+    from reflexd.daemon.loop.replay import register as register_replay
+
+    register_record(sub)
+    register_replay(sub)
+    register_devices(sub)
+
+    for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
+                       ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
+                       ("load", "load a skill file"), ("task", "set the next task")):
+        s = sub.add_parser(name, help=text + " (over the control socket)")
+        s.add_argument("--socket", help="control socket path")
+        if name == "load":
+            s.add_argument("path", help="skill file (JSON)")
+        if name == "task":
+            _task_flags(s, required=True)
+        s.set_defaults(func=cmd_client, command=name)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from reflexd.drivers.errors import ReflexdError
+    from reflexd.skills.skillfile import SkillFileError
+    from reflexd.daemon.recording.trials import RecordingError
+
+    try:
+        return int(args.func(args) or 0)
+    except (CliError, RecordingError, SkillFileError, ReflexdError, ValueError, OSError) as e:
+        print(f"reflexd: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("reflexd: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

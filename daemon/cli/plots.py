@@ -1,0 +1,206 @@
+"""Paper-like figures of a generalised skill (matplotlib, drawn off-screen).
+
+matplotlib is an optional dependency (the ``plots`` extra); importing this
+module does not import it, :func:`plot_generalization` does, and raises a
+clear error when it is missing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from collections.abc import Sequence
+
+import numpy as np
+
+from reflexd.drivers.types import Trial
+from reflexd.skills.generalize import Generalized
+from reflexd.skills.skill import Skill
+
+__all__ = ["plot_generalization", "PlotUnavailable"]
+
+
+class PlotUnavailable(RuntimeError):
+    """matplotlib is not installed."""
+
+
+def _mpl():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise PlotUnavailable("plotting needs matplotlib: pip install 'reflexd[plots]'") from e
+    return plt
+
+
+def _box(ax, xyh: np.ndarray, size: float, **kw) -> None:
+    from matplotlib.patches import Rectangle
+
+    h = size / 2
+    ax.add_patch(Rectangle(((xyh[0] - h) * 100, (xyh[1] - h) * 100), size * 100, size * 100, **kw))
+
+
+def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
+                        obstacle_xyh_m: np.ndarray | None,
+                        demos: Sequence[Trial] = (),
+                        variants: Sequence[tuple[str, Generalized]] = (),
+                        low_tall: Sequence[tuple[str, Generalized]] = ()) -> Path:
+    """Draw the figure: (a) top view of the board with demonstrations, the
+    ordinary and generalised paths and the obstacle; (b) height along the path;
+    (c) stiffness; (d) the learning curve. Axes in cm as in the paper.
+
+    ``variants`` are other strategies to draw in grey (Fig. 9c); ``low_tall``
+    the same task with the low and tall obstacle for the stiffness panel (Fig. 9d).
+    """
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
+    ax = axs[0, 0]
+    bx, by = skill.board_size_m
+    ax.set_xlim(-1, bx * 100 + 1)
+    ax.set_ylim(-1, by * 100 + 1)
+    ax.add_patch(plt.Rectangle((0, 0), bx * 100, by * 100, fill=False, lw=1.5, color="k"))
+    for i, t in enumerate(demos):
+        ax.plot(t.p_board_tool_m[:, 0] * 100, t.p_board_tool_m[:, 1] * 100, color="0.8", lw=0.6,
+                label="demonstrations (synthetic)" if i == 0 and t.synthetic else
+                ("demonstrations" if i == 0 else None))
+    for i, (_name, v) in enumerate(variants):
+        ax.plot(v.x[:, 0] * 100, v.x[:, 1] * 100, color="0.5", lw=1, ls="--",
+                label="other strategies" if i == 0 else None)
+    ax.plot(g.x_ordinary[:, 0] * 100, g.x_ordinary[:, 1] * 100, color="tab:blue", lw=2,
+            label="ordinary (generalised)")
+    ax.plot(g.x[:, 0] * 100, g.x[:, 1] * 100, color="tab:red", lw=2, label="generalised reaction")
+    if obstacle_xyh_m is not None:
+        _box(ax, obstacle_xyh_m, skill.obstacle_size_m, color="k", alpha=0.35,
+             label=f"obstacle {obstacle_xyh_m[2] * 100:.0f} cm")
+    ax.plot(*(g.start[:2] * 100), "go", label="start")
+    ax.plot(*(g.goal[:2] * 100), "k*", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.set_title("(a) paths on the board")
+    ax.legend(fontsize=7, loc="upper left")
+
+    ax = axs[0, 1]
+    ex = (g.goal - g.start)[:2]
+    ex = ex / np.linalg.norm(ex)
+    along = lambda x: ((x[:, :2] - g.start[:2]) @ ex) * 100  # noqa: E731
+    ax.plot(along(g.x_ordinary), g.x_ordinary[:, 2] * 100, color="tab:blue", lw=2, label="ordinary")
+    for _name, v in variants:
+        ax.plot(along(v.x), v.x[:, 2] * 100, color="0.5", lw=1, ls="--")
+    ax.plot(along(g.x), g.x[:, 2] * 100, color="tab:red", lw=2, label="generalised")
+    if obstacle_xyh_m is not None:
+        p_o = float((obstacle_xyh_m[:2] - g.start[:2]) @ ex) * 100
+        s = skill.obstacle_size_m * 100
+        ax.add_patch(plt.Rectangle((p_o - s / 2, 0), s, obstacle_xyh_m[2] * 100, color="k", alpha=0.35))
+    ax.set_xlabel("distance along the path (cm)")
+    ax.set_ylabel("height z (cm)")
+    ax.set_title(f"(b) side view — clearance {g.clearance_m * 1e3:.1f} mm")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=7)
+
+    ax = axs[1, 0]
+    ax.plot(g.t_s, g.stiffness_ordinary, color="tab:blue", label="ordinary")
+    for name, v in low_tall:
+        ax.plot(v.t_s, v.stiffness, ls="--", label=name)
+    ax.plot(g.t_s, g.stiffness, color="tab:red", lw=2, label="generalised")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("stiffness factor X^sf")
+    ax.set_title("(c) muscle stiffness")
+    ax.legend(fontsize=7)
+
+    ax = axs[1, 1]
+    if skill.curve:
+        gr = [p.groups for p in skill.curve]
+        ax.semilogy(gr, [p.path_rmse_m * 1e3 for p in skill.curve], "o-", label="path RMSE (mm)")
+        ax.semilogy(gr, [p.forcing_rel_rmse for p in skill.curve], "s--", label="forcing error (rel.)")
+        ax.set_xlabel("enhancement groups")
+        ax.legend(fontsize=7)
+    ax.set_title("(d) reactive learning curve")
+    fig.suptitle("reflexd — generalised skill" + (" (synthetic demonstrations)"
+                                                 if skill.provenance.get("synthetic") else ""))
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
+    """Arrays of a daemon run log for plotting: t_s, p, p_ref (n, 3), tau (n, 3),
+    stiffness (n,), source (n,), tick_cost_us (n,), lateness_us (n,)."""
+    import json
+
+    from mcap.reader import make_reader
+
+    cols: dict[str, list] = {k: [] for k in ("t_arm", "p", "t_ref", "p_ref", "t_cmd", "tau",
+                                             "t_k", "k", "src", "t_tm", "cost", "late")}
+    src_code = {"emg": 0, "skill": 1, "safe": 2}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(
+                topics=["/arm/state", "/reference", "/arm/command", "/emg/stiffness", "/loop/timing"]):
+            d = json.loads(m.data)
+            t = m.log_time * 1e-9
+            if ch.topic == "/arm/state":
+                cols["t_arm"].append(t)
+                cols["p"].append(d["p_board_tool_m"])
+            elif ch.topic == "/reference":
+                cols["t_ref"].append(t)
+                cols["p_ref"].append(d["p_board_m"])
+            elif ch.topic == "/arm/command":
+                cols["t_cmd"].append(t)
+                cols["tau"].append(d["tau_nm"])
+            elif ch.topic == "/emg/stiffness":
+                cols["t_k"].append(t)
+                cols["k"].append(d["stiffness"])
+                cols["src"].append(src_code.get(d["source"], -1))
+            else:
+                cols["t_tm"].append(t)
+                cols["cost"].append(d["tick_cost_ns"] / 1e3)
+                cols["late"].append(d["lateness_ns"] / 1e3)
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+
+
+def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> Path:
+    """The run on the simulated arm (the paper's Fig. 11 analogue): tracking,
+    joint torques, stiffness, loop timing."""
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8))
+    n = min(len(log["p"]), len(log["p_ref"]))
+    err_mm = np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1) * 1e3
+    ax = axs[0, 0]
+    ax.plot(log["p_ref"][:n, 0] * 100, log["p_ref"][:n, 1] * 100, "k--", lw=1, label="reference")
+    ax.plot(log["p"][:n, 0] * 100, log["p"][:n, 1] * 100, color="tab:red", lw=1.5, label="arm")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax2 = ax.inset_axes([0.58, 0.08, 0.38, 0.3])
+    ax2.plot(log["t_arm"][:n], err_mm, lw=0.8)
+    ax2.set_title("tracking error (mm)", fontsize=7)
+    ax2.tick_params(labelsize=6)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.set_title("(a) planned and real path")
+    ax = axs[0, 1]
+    for j in range(3):
+        ax.plot(log["t_cmd"], log["tau"][:, j] * 1e3, lw=0.8, label=f"joint {j + 1}")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("torque (mN m)")
+    ax.set_title("(b) joint torques")
+    ax.legend(fontsize=7)
+    ax = axs[1, 0]
+    ax.plot(log["t_k"], log["k"], color="tab:purple")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("stiffness factor X^sf")
+    ax.set_title("(c) stiffness used by the controller")
+    ax = axs[1, 1]
+    ax.hist(log["cost"], bins=60, color="tab:gray")
+    ax.set_xlabel("tick cost (us)")
+    ax.set_ylabel("ticks")
+    ax.set_title(f"(d) loop: median {np.median(log['cost']):.0f} us, "
+                 f"p99 {np.percentile(log['cost'], 99):.0f} us")
+    fig.suptitle(title or "reflexd — run on the simulated arm")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,236 @@
+"""The ``reflexd record`` command: its arguments, the label and obstacle
+parsers, and the simulated plant that ``--arm sim`` records from.
+
+The recorder itself is :func:`reflexd.daemon.recording.record.record`; this module
+builds what it is given (the arm and the armband, from the registry or the
+simulated operator) from the command line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.types import Obstacle, TrialLabel
+from reflexd.daemon.recording.record import RecordError, RecordSettings, record
+
+__all__ = ["SimPlant", "build_sim_plant", "cmd_record", "parse_label", "parse_obstacle", "register"]
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------- the simulated plant
+
+@dataclass
+class SimPlant:
+    """The simulated arm (with its hand) and armband of a simulated session.
+
+    Attributes:
+        arm: the :class:`~reflexd.sim_backend.arm.SimArm` (its config holds the hand).
+        emg: the :class:`~reflexd.sim_backend.emg.SimEmg`, or None.
+        duration_s: length of the hand's script, s (a bound for the session's timeout).
+        start_board_m, goal_board_m: the demonstrator's nominal task, m.
+        meta: metadata describing the simulated operator.
+    """
+
+    arm: Arm
+    emg: Emg | None
+    duration_s: float
+    start_board_m: tuple[float, float, float]
+    goal_board_m: tuple[float, float, float]
+    meta: dict[str, str]
+
+
+def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
+                    obstacle: Obstacle | None = None, emg: bool = True,
+                    rate_hz: float = 1000.0, hand_options: dict[str, Any] | None = None) -> SimPlant:
+    """The simulated operator at the simulated arm: ``trials`` demonstrations of ``label``.
+
+    The demonstrations are the simulated demonstrator's
+    (:func:`~reflexd.sim_backend.demonstrator.trials.synthesize_condition` with
+    ``seed``: demonstration k is trial k of that condition in
+    ``synthesize(seed=seed)``), played by a
+    :class:`~reflexd.sim_backend.demonstrator.hand.SimHand` (``hand_options`` are its
+    keyword arguments) given to the arm's configuration; the board carries the
+    obstacle. With ``emg``, a simulated armband whose activation is the
+    demonstrator's over the hand's script (seeded with ``seed``).
+
+    Raises:
+        RecordError: the demonstrator cannot produce the condition (e.g. an
+            obstacle too close to the start or goal, or out of reach).
+    """
+    from reflexd.sim_backend.demonstrator import hand as sim_hand
+    from reflexd.sim_backend.demonstrator.config import DemoConfig
+    from reflexd.sim_backend.demonstrator.trials import synthesize_condition
+    from reflexd.sim_backend.arm import SimArm, SimArmConfig
+
+    demo_cfg = DemoConfig(arm_rate_hz=rate_hz)
+    try:
+        motions = synthesize_condition(label, trials, seed, demo_cfg, obstacle)
+    except ValueError as e:
+        raise RecordError(f"the simulated demonstrator cannot perform {label.key!r}: {e}") from None
+    hand = sim_hand.SimHand(motions, **(hand_options or {}))
+    ob = motions[0].trial.obstacle
+    obstacles = () if ob is None else ((float(ob.p_board_m[0]), float(ob.p_board_m[1]),
+                                        float(ob.height_m)),)
+    try:
+        arm_cfg = SimArmConfig(rate_hz=rate_hz, obstacles_board_m=obstacles, hand=hand, seed=seed)
+    except ValueError as e:
+        raise RecordError(f"cannot place the simulated arm: {e}") from None
+    armband = None
+    if emg:
+        from reflexd.sim_backend.emg import SimEmg
+        from reflexd.sim_backend.emg_config import SimEmgConfig
+
+        times, values = hand.activation_profile()
+        armband = SimEmg(SimEmgConfig(activation_times_s=tuple(times.tolist()),
+                                      activation_values=tuple(values.tolist()), seed=seed))
+    meta = {"simulated_hand": "true", "synthetic": "true", "seed": str(seed),
+            "generator": "reflexd.sim_backend.demonstrator via reflexd.sim_backend.demonstrator.hand",
+            "demonstrations": ",".join(m.trial.trial_id for m in motions), **hand.describe()}
+    return SimPlant(SimArm(arm_cfg), armband, hand.duration_s, tuple(demo_cfg.start_board_m),
+                    tuple(demo_cfg.goal_board_m), meta)
+
+
+# ---------------------------------------------------------------- the command
+
+def parse_label(text: str) -> TrialLabel:
+    """``--label`` text to a :class:`TrialLabel`; RecordError naming the label if invalid."""
+    try:
+        return TrialLabel.parse(text)
+    except ValueError as e:
+        raise RecordError(f"--label {text!r}: {e} (e.g. 'ordinary' or "
+                          "'distance=long,height=tall,direction=left')") from None
+
+
+def parse_obstacle(text: str | None, unit: str, label: TrialLabel) -> Obstacle | None:
+    """The session's obstacle: ``--obstacle X,Y,HEIGHT`` in ``unit``, else the standard one
+    of a reactive label (the simulated demonstrator's positions, Table I), else None."""
+    from reflexd.sim_backend.demonstrator.config import DemoConfig, obstacle_for
+
+    if text is None:
+        return obstacle_for(label)
+    if label.kind == "ordinary":
+        raise RecordError(f"--obstacle: the label {label.key!r} is ordinary (no obstacle); "
+                          "give a reactive --label or drop --obstacle")
+    parts = [p for p in text.replace(" ", "").split(",") if p]
+    try:
+        v = np.array([float(p) for p in parts])
+    except ValueError:
+        v = np.zeros(0)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise RecordError(f"--obstacle: expected X,Y,HEIGHT (3 finite numbers), got {text!r}")
+    scale = {"cm": 0.01, "m": 1.0}.get(unit)
+    if scale is None:
+        raise RecordError(f"--unit must be cm or m, got {unit!r}")
+    v = v * scale
+    try:
+        return Obstacle(v[:2], float(v[2]), DemoConfig().obstacle_size_m)
+    except ValueError as e:
+        raise RecordError(f"--obstacle {text!r}: {e}") from None
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    """``reflexd record`` (see :func:`register`)."""
+    from reflexd.drivers.registry import emg_backend
+
+    label = parse_label(args.label)
+    obstacle = parse_obstacle(args.obstacle, args.unit, label)
+    if args.trials < 1:
+        raise RecordError(f"--trials: need at least 1 trial, got {args.trials}")
+    if args.seed < 0:
+        raise RecordError(f"--seed must be >= 0, got {args.seed}")
+    clock = args.clock or ("lockstep" if args.arm == "sim" else "realtime")
+    meta: dict[str, str] = {}
+    start = goal = None
+    timeout = args.timeout_s
+    if args.arm == "sim":
+        if args.emg not in ("sim", "none"):
+            emg_backend(args.emg)  # an unknown name fails here with the valid ones
+            raise RecordError(f"--emg {args.emg}: with --arm sim the EMG comes from the simulated "
+                              "operator: use --emg sim or --emg none")
+        plant = build_sim_plant(label, args.trials, args.seed, obstacle=obstacle,
+                                emg=args.emg == "sim")
+        arm, emg = plant.arm, plant.emg
+        meta.update(plant.meta)
+        start, goal = plant.start_board_m, plant.goal_board_m
+        if timeout is None:
+            timeout = plant.duration_s + 2.0
+    else:
+        arm, emg = _device_backends(args)
+    settings = RecordSettings(label=label, out_dir=Path(args.out), trials=args.trials,
+                              obstacle=obstacle, start_board_m=start, goal_board_m=goal,
+                              synthetic=args.arm == "sim", meta=meta, clock=clock,
+                              gravity_compensation=not args.zero_torque, timeout_s=timeout)
+    if clock == "realtime":
+        print(f"recording {args.trials} trial(s) of {label.key}: press button 1 to start "
+              "a trial and again to end it (Ctrl-C to stop)")
+    t0 = time.perf_counter()
+    result = record(arm, emg, settings,
+                    on_trial=lambda p, t: print(f"  {p} ({t.t_s[-1]:.2f} s, "
+                                                f"{t.emg_t_s.shape[0]} EMG samples)"))
+    wall = time.perf_counter() - t0
+    extra = f", {result.ignored_presses} short press(es) ignored" if result.ignored_presses else ""
+    print(f"{len(result.paths)} recording(s) of {label.key} in {settings.out_dir}/ "
+          f"({result.reason}; {result.ticks} ticks in {wall:.1f} s{extra})")
+    if result.reason == "timeout" and len(result.paths) < args.trials:
+        raise RecordError(f"timed out after {settings.timeout_s:.1f} s with "
+                          f"{len(result.paths)} of {args.trials} trial(s) recorded")
+    return 0
+
+
+def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
+    """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
+    and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
+    from reflexd.drivers.registry import arm_backend, emg_backend
+    from reflexd.daemon.config.root import Config, load_config
+
+    cfg = load_config(args.config) if args.config else Config()
+    arm_cls = arm_backend(args.arm)
+    arm = arm_cls(cfg.touch.touch_config()) if args.arm == "touch" else arm_cls()
+    emg = None
+    if args.emg != "none":
+        emg_cls = emg_backend(args.emg)
+        emg = emg_cls(cfg.myo.myo_config()) if args.emg == "myo" else emg_cls()
+    return arm, emg
+
+
+def register(subparsers: Any) -> argparse.ArgumentParser:
+    """Add the ``record`` subcommand to ``subparsers`` (of :func:`argparse.ArgumentParser.add_subparsers`).
+
+    Errors in the arguments are raised as :class:`RecordError` (a ValueError)
+    with a plain message, for the CLI to print.
+    """
+    s = subparsers.add_parser(
+        "record", help="record demonstrations from a passive arm (button 1 starts and ends a trial)",
+        description="Record demonstrations, one recording per trial. The arm is held passive "
+                    "(gravity compensation); stylus button 1 starts a trial and ends it. "
+                    "With --arm sim the simulated operator demonstrates on the simulated arm.")
+    s.add_argument("--arm", default="sim", help="arm backend: sim, or a device backend (default sim)")
+    s.add_argument("--config", help="TOML configuration: the device sections [touch] and [myo]")
+    s.add_argument("--emg", default="sim", help="EMG backend: sim, a device backend, or none (default sim)")
+    s.add_argument("--label", required=True,
+                   help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left'")
+    s.add_argument("--trials", type=int, default=5,
+                   help="trials to record (with --arm sim: demonstrations to play; default 5)")
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
+    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (default: the condition's standard one)")
+    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of --obstacle (default m)")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--clock", choices=("lockstep", "realtime"),
+                   help="loop clock (default lockstep with --arm sim, realtime otherwise)")
+    s.add_argument("--zero-torque", action="store_true",
+                   help="command zero torque instead of gravity compensation")
+    s.add_argument("--timeout-s", type=float, default=None,
+                   help="end the session after this long, s (default: none; with --arm sim the "
+                        "simulated operator's script length)")
+    s.set_defaults(func=cmd_record)
+    return s

@@ -1,0 +1,1 @@
+"""The daemon's configuration: TOML sections, their values and validation."""

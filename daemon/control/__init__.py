@@ -1,0 +1,1 @@
+"""How the outside talks to a running daemon: the control socket and sd_notify."""

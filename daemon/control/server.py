@@ -1,0 +1,587 @@
+"""The daemon's control socket: line-delimited JSON over a Unix stream socket.
+
+The protocol (request and reply lines, error codes, commands and their
+arguments) is in :mod:`reflexd.daemon.control.protocol`, the client in
+:mod:`reflexd.daemon.control.client`; their names are importable from here too.
+
+Decoupling: the server owns no daemon state. It calls
+``handler(command, args) -> dict`` on its own thread for each valid request;
+the daemon's handler enqueues into a bounded queue that the control loop
+drains between ticks and answers from a latest-value status snapshot, so it
+returns in microseconds. It must not block: while it runs, no other client is
+served. It raises :class:`CommandRefused` to refuse (-> ``refused``) or
+:class:`InvalidArguments` (-> ``bad_args``); any other exception becomes an
+``internal`` reply, logged with its traceback once per exception type, and the
+server keeps running. So does a result that is not a dict or not strict JSON
+(NaN included): the handler must map non-finite values to null itself.
+
+Threads: :class:`ControlSocketServer` runs one non-daemon thread with a
+``selectors`` event loop over non-blocking sockets (no thread per client). It
+wakes on socket activity, on :meth:`~ControlSocketServer.stop` (a self-pipe)
+and once per ``wake_interval_s`` (1 s) to close idle clients, so it stays near
+idle next to the 1 kHz control loop it shares the GIL with. Per client it
+buffers at most ``max_line_bytes + 1`` incoming and ``max_out_bytes`` outgoing
+bytes; a client that exceeds the outgoing bound (it sends without reading) is
+dropped, as is one idle for ``idle_timeout_s``. At most ``max_clients`` are
+connected; the next one gets a ``refused`` line and is closed (a full server
+first reads its clients once, so those that already hung up free their
+slots). It handles at most ``lines_per_turn`` lines of one client per loop
+turn, so one client pipelining thousands of requests does not starve the
+others.
+
+:func:`request` is the client the CLI's ``reflexd status|stop|estop|reset|load|task``
+use: one connection per request, one deadline for connect, send and reply.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import os
+import selectors
+import socket
+import stat
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from reflexd.daemon.control.client import request
+from reflexd.daemon.control.protocol import (
+    COMMANDS,
+    ERROR_CODES,
+    MAX_ID_CHARS as MAX_ID_CHARS,
+    MAX_ID_INT as MAX_ID_INT,
+    MAX_PATH_BYTES as MAX_PATH_BYTES,
+    MAX_STRATEGY_CHARS as MAX_STRATEGY_CHARS,
+    BadRequest,
+    CommandError,
+    CommandRefused,
+    ControlSocketError,
+    ControlSocketTimeout,
+    DaemonNotRunning,
+    InvalidArguments,
+    RequestFailed,
+    SocketInUse,
+    _decode,
+    _encode,
+    _error,
+    _short,
+    validate_args,
+    validate_request,
+)
+
+__all__ = [
+    "COMMANDS",
+    "ERROR_CODES",
+    "DEFAULT_MAX_LINE_BYTES",
+    "DEFAULT_MAX_CLIENTS",
+    "DEFAULT_MAX_OUT_BYTES",
+    "Handler",
+    "BadRequest",
+    "CommandError",
+    "CommandRefused",
+    "InvalidArguments",
+    "ControlSocketError",
+    "SocketInUse",
+    "DaemonNotRunning",
+    "ControlSocketTimeout",
+    "RequestFailed",
+    "validate_request",
+    "validate_args",
+    "ControlSocketServer",
+    "request",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_LINE_BYTES = 64 * 1024
+DEFAULT_MAX_CLIENTS = 32
+DEFAULT_MAX_OUT_BYTES = 1024 * 1024
+DEFAULT_IDLE_TIMEOUT_S = 60.0
+SOCKET_MODE = 0o660
+
+#: ``handler(command, args) -> result``; see the module docstring.
+Handler = Callable[[str, dict[str, Any]], Mapping[str, Any]]
+
+
+# --------------------------------------------------------------------------- server
+
+@dataclass(eq=False)
+class _Client:
+    sock: socket.socket
+    last_active_s: float
+    inbuf: bytearray = field(default_factory=bytearray)
+    outbuf: bytearray = field(default_factory=bytearray)
+    discarding: bool = False
+    read_closed: bool = False
+    closed: bool = False
+    events: int = 0
+
+
+_LISTENER = object()
+_WAKE = object()
+_STAT_KEYS = ("connections", "requests", "handled", "bad_json", "too_long", "unknown_command",
+              "bad_args", "refused", "internal", "rejected_connections", "dropped_slow",
+              "dropped_idle", "dropped_error", "peak_inbuf_bytes", "peak_outbuf_bytes")
+
+
+class ControlSocketServer:
+    """The control socket's server: one thread, one selector, many clients.
+
+    Lifecycle: construct (no I/O) -> :meth:`start` (binds, starts the thread) ->
+    :meth:`stop` (joins the thread, closes every connection, removes the socket
+    file). Also a context manager. Not restartable: make a new one.
+
+    Args:
+        path: the socket's file system path (at most 107 bytes, the sun_path limit).
+        handler: called on the server thread for each valid request; see the module docstring.
+        max_line_bytes: the longest request line accepted, without its newline.
+        max_clients: connections served at once; more are answered ``refused`` and closed.
+        max_out_bytes: replies buffered for a client that does not read; beyond, it is dropped.
+        idle_timeout_s: a client silent for this long is closed.
+        wake_interval_s: the loop's longest sleep (idle-client sweep period).
+        lines_per_turn: lines of one client handled per loop turn (fairness).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], handler: Handler, *,
+                 max_line_bytes: int = DEFAULT_MAX_LINE_BYTES,
+                 max_clients: int = DEFAULT_MAX_CLIENTS,
+                 max_out_bytes: int = DEFAULT_MAX_OUT_BYTES,
+                 idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+                 wake_interval_s: float = 1.0,
+                 lines_per_turn: int = 64) -> None:
+        if max_line_bytes < 64 or max_clients < 1 or max_out_bytes < 1024 or lines_per_turn < 1:
+            raise ValueError("max_line_bytes >= 64, max_clients >= 1, max_out_bytes >= 1024 and "
+                             "lines_per_turn >= 1 are required")
+        if not (idle_timeout_s > 0 and wake_interval_s > 0):
+            raise ValueError("idle_timeout_s and wake_interval_s must be > 0")
+        self.path = os.fspath(path)
+        self._handler = handler
+        self._max_line = int(max_line_bytes)
+        self._max_clients = int(max_clients)
+        self._max_out = int(max_out_bytes)
+        self._idle_timeout_s = float(idle_timeout_s)
+        self._wake_interval_s = float(wake_interval_s)
+        self._lines_per_turn = int(lines_per_turn)
+        self._stats = dict.fromkeys(_STAT_KEYS, 0)
+        self._logged: set[str] = set()
+        self._clients: dict[int, _Client] = {}
+        self._backlog: set[_Client] = set()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._listener: socket.socket | None = None
+        self._sel: selectors.BaseSelector | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self._file_id: tuple[int, int] | None = None
+        self._accept_paused_until_s = 0.0
+        self._stopped = False
+
+    # ------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> ControlSocketServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def running(self) -> bool:
+        """True between :meth:`start` and :meth:`stop` while the thread lives."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def stats(self) -> dict[str, int]:
+        """A copy of the counters (requests, replies by error code, dropped clients,
+        peak buffer sizes). Safe from any thread; does not block."""
+        return dict(self._stats)
+
+    def start(self) -> None:
+        """Bind the socket (mode 0660), listen and start the server thread.
+
+        A stale socket file (nothing answers on it) is replaced; a live one is left
+        alone. Blocks for at most about a second (the probe of an existing file).
+
+        Raises:
+            SocketInUse: another server answers on the path.
+            ControlSocketError: the path exists and is not a socket, is too long,
+                or cannot be bound (the cause chained).
+            RuntimeError: already started, or stopped.
+        """
+        if self._thread is not None or self._stopped:
+            raise RuntimeError("the control socket server was already started; make a new one")
+        _clear_stale(self.path)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        bound = False
+        try:
+            try:
+                sock.bind(self.path)
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:  # someone bound it since the probe
+                    raise SocketInUse(f"another reflexd is running on {self.path}") from e
+                raise ControlSocketError(f"cannot bind the control socket {self.path}: {e}") from e
+            bound = True
+            # Nobody can connect before listen(), so chmod here closes the window
+            # without touching the process-wide umask.
+            os.chmod(self.path, SOCKET_MODE)
+            st = os.stat(self.path)
+            self._file_id = (st.st_dev, st.st_ino)
+            sock.listen(128)
+            sock.setblocking(False)
+        except BaseException:
+            sock.close()
+            if bound:
+                _unlink_quietly(self.path)
+            raise
+        self._listener = sock
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(sock, selectors.EVENT_READ, _LISTENER)
+        self._sel.register(self._wake_r, selectors.EVENT_READ, _WAKE)
+        self._thread = threading.Thread(target=self._run, name="reflexd-control-socket", daemon=False)
+        self._thread.start()
+        log.info("control socket listening on %s", self.path)
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the thread, close every connection and remove the socket file.
+
+        Idempotent; safe before :meth:`start`. Blocks until the thread has
+        finished (one loop turn, normally well under a millisecond). The file is
+        removed only if it is still the one this server bound.
+
+        Raises:
+            ControlSocketError: the thread did not finish within ``timeout_s``.
+            RuntimeError: called from the server thread (from the handler).
+        """
+        if self._stopped:
+            return
+        if self._thread is not None and threading.current_thread() is self._thread:
+            raise RuntimeError("ControlSocketServer.stop() called from its own thread (the handler)")
+        self._stopped = True
+        self._stopping.set()
+        if self._thread is not None:
+            self._wake()
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                raise ControlSocketError(f"the control socket thread did not stop within {timeout_s} s")
+        for c in list(self._clients.values()):
+            self._close(c, None)
+        for s in (self._listener, self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        if self._sel is not None:
+            self._sel.close()
+        if self._file_id is not None:
+            try:
+                st = os.stat(self.path)
+                if (st.st_dev, st.st_ino) == self._file_id:
+                    os.unlink(self.path)
+            except FileNotFoundError:
+                pass
+        log.info("control socket on %s closed", self.path)
+
+    def _wake(self) -> None:
+        assert self._wake_w is not None
+        try:
+            self._wake_w.send(b"x")
+        except BlockingIOError:
+            pass  # a wake-up is already pending
+
+    # ------------------------------------------------------------ event loop
+
+    def _run(self) -> None:
+        assert self._sel is not None
+        next_sweep_s = time.monotonic() + self._wake_interval_s
+        try:
+            while not self._stopping.is_set():
+                timeout = 0.0 if self._backlog else self._wake_interval_s
+                events = self._sel.select(timeout)
+                serviced: set[_Client] = set()
+                listener_ready = False
+                for key, mask in events:
+                    if key.data is _LISTENER:
+                        listener_ready = True
+                    elif key.data is _WAKE:
+                        self._drain_wake()
+                    else:
+                        serviced.add(key.data)
+                        self._guarded(key.data, mask)
+                if listener_ready:  # after the clients, so the slots of those that left are free
+                    self._accept()
+                for c in list(self._backlog - serviced):
+                    self._guarded(c, 0)
+                now = time.monotonic()
+                if self._accept_paused_until_s and now >= self._accept_paused_until_s:
+                    self._accept_paused_until_s = 0.0
+                    assert self._listener is not None
+                    self._sel.register(self._listener, selectors.EVENT_READ, _LISTENER)
+                if now >= next_sweep_s:
+                    next_sweep_s = now + self._wake_interval_s
+                    self._sweep_idle(now)
+        except Exception:  # the server thread must end with a word, not a silent traceback
+            log.critical("the control socket loop failed; the socket no longer answers", exc_info=True)
+
+    def _drain_wake(self) -> None:
+        assert self._wake_r is not None
+        try:
+            while self._wake_r.recv(64):
+                pass
+        except BlockingIOError:
+            pass
+
+    def _guarded(self, c: _Client, mask: int) -> None:
+        if c.closed:
+            return  # closed earlier in this turn
+        try:
+            self._service(c, mask)
+        except Exception as e:  # one client's failure must not end the server: drop that client
+            self._log_once(f"client:{type(e).__name__}", logging.ERROR,
+                           "dropping a control client after an unexpected error", exc_info=True)
+            self._close(c, "dropped_error")
+
+    def _accept(self) -> None:
+        assert self._listener is not None and self._sel is not None
+        reaped = False
+        for _ in range(64):
+            try:
+                sock, _addr = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:
+                # EMFILE and the like: the listener stays readable, so stop polling
+                # it for a moment instead of spinning.
+                self._log_once(f"accept:{e.errno}", logging.WARNING,
+                               "control socket cannot accept (%s); pausing accepts for 0.1 s", e)
+                self._sel.unregister(self._listener)
+                self._accept_paused_until_s = time.monotonic() + 0.1
+                return
+            sock.setblocking(False)
+            if len(self._clients) >= self._max_clients and not reaped:
+                # Clients that hung up may not have been read yet: read them once
+                # (non-blocking) so their slots are not held against a newcomer.
+                reaped = True
+                self._reap()
+            if len(self._clients) >= self._max_clients:
+                self._stats["rejected_connections"] += 1
+                self._log_once("too_many", logging.WARNING,
+                               "control socket: more than %d clients; refusing new ones", self._max_clients)
+                try:
+                    sock.send(_encode(_error("refused", f"too many clients ({self._max_clients} connected); "
+                                                        "try again later")), socket.MSG_NOSIGNAL)
+                except OSError:
+                    pass
+                sock.close()
+                continue
+            reaped = False  # a reap per admitted client at most: bounded work
+            c = _Client(sock=sock, last_active_s=time.monotonic())
+            self._clients[sock.fileno()] = c
+            self._stats["connections"] += 1
+            self._update_events(c)
+
+    def _reap(self) -> None:
+        """Read every client a few times (non-blocking): data and then end of file."""
+        for c in list(self._clients.values()):
+            for _ in range(3):
+                if c.closed or c.read_closed:
+                    break
+                self._guarded(c, selectors.EVENT_READ)
+
+    def _service(self, c: _Client, mask: int) -> None:
+        if mask & selectors.EVENT_READ and not c.read_closed:
+            self._read(c)
+        if not c.closed:
+            self._process_lines(c)
+        if not c.closed and c.outbuf and mask & selectors.EVENT_WRITE:
+            self._flush(c)
+        if not c.closed:
+            self._settle(c)
+
+    def _read(self, c: _Client) -> None:
+        room = self._max_line + 1 - len(c.inbuf)
+        if room <= 0:
+            return  # complete lines are waiting in the backlog; they free room first
+        try:
+            data = c.sock.recv(room)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self._close(c, None)
+            return
+        c.last_active_s = time.monotonic()
+        if not data:
+            c.read_closed = True
+            if c.inbuf and b"\n" not in c.inbuf:
+                log.debug("control client closed mid-line; %d bytes dropped", len(c.inbuf))
+                c.inbuf.clear()
+            return
+        if c.discarding:
+            i = data.find(b"\n")
+            if i < 0:
+                return
+            c.discarding = False
+            data = data[i + 1:]
+        c.inbuf += data
+        if len(c.inbuf) > self._stats["peak_inbuf_bytes"]:
+            self._stats["peak_inbuf_bytes"] = len(c.inbuf)
+
+    def _process_lines(self, c: _Client) -> None:
+        for _ in range(self._lines_per_turn):
+            i = c.inbuf.find(b"\n")
+            if i < 0:
+                break
+            line = bytes(c.inbuf[:i])
+            del c.inbuf[: i + 1]
+            if not line.strip():
+                continue
+            self._queue_reply(c, self._answer(line))
+            if c.closed:
+                return
+        if len(c.inbuf) > self._max_line and b"\n" not in c.inbuf:
+            c.inbuf.clear()
+            c.discarding = True
+            self._stats["too_long"] += 1
+            self._queue_reply(c, _encode(_error(
+                "too_long", f"line longer than {self._max_line} bytes; discarded up to the next newline")))
+        if b"\n" in c.inbuf:
+            self._backlog.add(c)
+        else:
+            self._backlog.discard(c)
+
+    def _answer(self, line: bytes) -> bytes:
+        """One reply line for one request line; calls the handler for valid ones."""
+        self._stats["requests"] += 1
+        rid: str | int | None = None
+        try:
+            command, args, rid = validate_request(_decode(line))
+        except BadRequest as e:
+            self._stats[e.code] += 1
+            return _encode(_error(e.code, e.message, e.request_id))
+        try:
+            result = self._handler(command, args)
+            if not isinstance(result, Mapping):
+                raise TypeError(f"the handler returned {type(result).__name__}, not a dict")
+            reply = _encode({"ok": True, "id": rid, "result": dict(result)})
+        except CommandError as e:
+            code = e.code if e.code in ("refused", "bad_args") else "refused"
+            self._stats[code] += 1
+            return _encode(_error(code, e.message, rid))
+        except Exception as e:  # a handler bug is an "internal" reply, never a dead socket
+            self._stats["internal"] += 1
+            self._log_once(f"handler:{type(e).__name__}", logging.ERROR,
+                           "control handler failed on %r; answering 'internal'", command, exc_info=True)
+            return _encode(_error("internal", f"{command} failed inside the daemon: "
+                                              f"{type(e).__name__}: {_short(str(e), 200)}", rid))
+        self._stats["handled"] += 1
+        return reply
+
+    def _queue_reply(self, c: _Client, data: bytes) -> None:
+        if len(c.outbuf) + len(data) > self._max_out:
+            self._log_once("slow", logging.WARNING,
+                           "dropping a control client that does not read its replies (> %d bytes queued)",
+                           self._max_out)
+            self._close(c, "dropped_slow")
+            return
+        c.outbuf += data
+        if len(c.outbuf) > self._stats["peak_outbuf_bytes"]:
+            self._stats["peak_outbuf_bytes"] = len(c.outbuf)
+        self._flush(c)
+
+    def _flush(self, c: _Client) -> None:
+        while c.outbuf:
+            try:
+                n = c.sock.send(c.outbuf, socket.MSG_NOSIGNAL)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                self._close(c, None)  # the peer is gone; nothing to answer
+                return
+            del c.outbuf[:n]
+            c.last_active_s = time.monotonic()
+
+    def _settle(self, c: _Client) -> None:
+        if c.read_closed and not c.outbuf and c not in self._backlog:
+            self._close(c, None)
+        else:
+            self._update_events(c)
+
+    def _update_events(self, c: _Client) -> None:
+        assert self._sel is not None
+        want = (0 if c.read_closed else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.outbuf else 0)
+        if want == c.events:
+            return
+        if c.events == 0:
+            self._sel.register(c.sock, want, c)
+        elif want == 0:
+            self._sel.unregister(c.sock)
+        else:
+            self._sel.modify(c.sock, want, c)
+        c.events = want
+
+    def _sweep_idle(self, now_s: float) -> None:
+        for c in list(self._clients.values()):
+            if now_s - c.last_active_s > self._idle_timeout_s:
+                log.debug("closing a control client idle for %.0f s", now_s - c.last_active_s)
+                self._close(c, "dropped_idle")
+
+    def _close(self, c: _Client, reason: str | None) -> None:
+        if c.closed:
+            return
+        c.closed = True
+        if reason is not None:
+            self._stats[reason] += 1
+        self._backlog.discard(c)
+        if c.events and self._sel is not None:
+            try:
+                self._sel.unregister(c.sock)
+            except (KeyError, ValueError):
+                pass
+        c.events = 0
+        self._clients.pop(c.sock.fileno(), None)
+        c.sock.close()
+        c.inbuf.clear()
+        c.outbuf.clear()
+
+    def _log_once(self, kind: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
+        if kind in self._logged:
+            log.debug(msg, *args)
+            return
+        self._logged.add(kind)
+        log.log(level, msg + " (further ones logged at debug level)", *args, exc_info=exc_info)
+
+
+def _unlink_quietly(path: str) -> None:
+    try:
+        os.unlink(path)
+    except FileNotFoundError:
+        pass
+
+
+def _clear_stale(path: str) -> None:
+    """Remove ``path`` if it is a socket nobody answers on; refuse anything else."""
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(st.st_mode):
+        raise ControlSocketError(f"{path} exists and is not a socket; not replacing it")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    probe.settimeout(1.0)
+    try:
+        probe.connect(path)
+    except ConnectionRefusedError:
+        log.info("replacing the stale control socket %s", path)
+        _unlink_quietly(path)
+        return
+    except FileNotFoundError:
+        return
+    except (TimeoutError, BlockingIOError) as e:  # a full listen backlog: alive and busy
+        raise SocketInUse(f"another reflexd is running on {path}") from e
+    except OSError as e:
+        raise ControlSocketError(f"cannot check whether {path} is in use: {e}") from e
+    finally:
+        probe.close()
+    raise SocketInUse(f"another reflexd is running on {path}")

@@ -1,0 +1,340 @@
+"""``reflexd replay LOG.mcap [--compare] [--skill SKILL] [--tolerance NM]``: rerun the
+controller on a run log's inputs and compare its commands with the logged ones.
+
+What a replay does (:func:`replay_run`):
+
+1. :func:`~reflexd.daemon.runlog.read.load_run_log` reads the log: its config
+   (TOML, from the ``"reflexd"`` metadata), the skill (the attachment, unless
+   ``--skill`` names another file), the ``/arm/state`` samples, the
+   ``/emg/raw`` batches with the ticks that received them, and the
+   ``/arm/command`` torques.
+2. The logged config runs again with a :class:`~reflexd.daemon.loop.runner.Runner`
+   in ``lockstep`` (whatever clock it was recorded with), without a log, a
+   control socket or realtime settings, on a
+   :class:`~reflexd.drivers.replay.ReplayArm` (tick ``k`` reads the ``k``-th
+   logged sample; the arm's nominal model is rebuilt from the config) and,
+   when the run had EMG, a :class:`~reflexd.drivers.replay.ReplayEmg`. Every
+   other step of the tick -- reference, stiffness, law, supervisor -- is the
+   daemon's own code, so a lockstep log replayed with its own skill gives
+   bit-identical commands.
+3. The commands the replay arm received are compared with the logged
+   ``tau_nm``, tick by tick: per joint the largest absolute difference (N m)
+   and the tick where it happens.
+
+The replay ends where the run ended, or when the log's input runs out (a log
+cut off by kill -9: every tick up to its last complete chunk is replayed, and
+the cut is noted). A skill whose hash differs from the logged
+``skill_sha256`` is reported (the commands will then differ).
+
+Exit status of the command: 0 when the replay ran (with ``--compare``: and
+its commands are within ``--tolerance`` of the logged ones, default 0, i.e.
+bit-identical, for every logged tick); 1 with ``--compare`` otherwise; a file
+that is not a run log ends in ``reflexd: error: FILE: ...`` (status 2, from
+the CLI's error handling).
+
+A log recorded with the ``realtime`` clock is replayed in lockstep: its ticks
+are taken one period apart, so where the recorded timing mattered (missed
+deadlines, jittered stamps, the stop ramp's timing) the commands can differ.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from reflexd.drivers.arm import ArmLimits, ArmModel
+from reflexd.drivers.replay import ReplayArm, ReplayEmg, ReplayExhausted
+from reflexd.skills.skillfile import load_skill, skill_hash
+from reflexd.daemon.config.root import NO_EMG, Clock, Config, parse_config
+from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
+
+__all__ = ["ReplayResult", "arm_model_for", "cmd_replay", "register", "replay_run"]
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    """What a replay found.
+
+    Attributes:
+        files: the log's files read.
+        ticks_logged: ``/arm/state`` samples in the log.
+        ticks_replayed: ticks the replay ran (commands the replay arm received).
+        commands_nm: (ticks_replayed, 3) the replay's commands, N m, row k = tick k.
+        ran_out: the replay wanted more ticks than the log has.
+        end: how the replayed run ended (its final state and reason, or that
+            the input ran out).
+        commands_logged: ``/arm/command`` messages in the log.
+        commands_compared: those of them whose tick the replay reached.
+        max_abs_diff_nm: (3,) per joint, the largest ``|new - logged|`` torque,
+            N m (0 when identical; inf where one side is NaN and the other not).
+        max_diff_tick: per joint, the tick (0-based) of that largest difference,
+            or None when the joint's difference is 0 everywhere.
+        max_diff_t_s: per joint, that tick's time from the log's first tick, s (or None).
+        skill_source: where the skill came from (the attachment's name or a path).
+        skill_sha256: hash of the skill the replay used.
+        logged_skill_sha256: the hash the log records (None when absent).
+        log_complete: no file of the log was cut off.
+        notes: what to know about the log and the replay (cut file, dropped
+            records, realtime recording, skill mismatch, tick counts).
+    """
+
+    files: tuple[Path, ...]
+    ticks_logged: int
+    ticks_replayed: int
+    commands_nm: np.ndarray
+    ran_out: bool
+    end: str
+    commands_logged: int
+    commands_compared: int
+    max_abs_diff_nm: np.ndarray
+    max_diff_tick: tuple[int | None, int | None, int | None]
+    max_diff_t_s: tuple[float | None, float | None, float | None]
+    skill_source: str
+    skill_sha256: str
+    logged_skill_sha256: str | None
+    log_complete: bool
+    notes: tuple[str, ...]
+
+    @property
+    def skill_matches(self) -> bool:
+        """The skill used is the one the log records (False when the log records none)."""
+        return self.logged_skill_sha256 == self.skill_sha256
+
+    @property
+    def max_diff_nm(self) -> float:
+        """The largest difference over all joints, N m."""
+        return float(np.max(self.max_abs_diff_nm))
+
+    @property
+    def ticks_match(self) -> bool:
+        """The replay ran as many ticks as the log holds (and, for a complete log,
+        ended by itself there)."""
+        return (self.ticks_replayed == self.ticks_logged
+                and (not self.log_complete or not self.ran_out))
+
+    def identical(self, tolerance_nm: float = 0.0) -> bool:
+        """Every logged command was reproduced within ``tolerance_nm`` (N m; 0:
+        bit-identical) and the tick counts match."""
+        return (self.ticks_match and self.commands_compared == self.commands_logged
+                and self.max_diff_nm <= tolerance_nm)
+
+
+def arm_model_for(cfg: Config, log_path: Path) -> tuple[ArmModel, ArmLimits]:
+    """The nominal model and limits that the recorded run's controller used.
+
+    For ``run.arm = "sim"`` this is the simulated arm's nominal
+    :class:`~reflexd.drivers.touch.model.TouchModel` (its board placement and
+    gripper from ``cfg``), as :class:`~reflexd.sim_backend.arm.SimArm`
+    reports it.
+
+    Raises:
+        ReplayLogError: an arm backend whose model replay does not know.
+    """
+    from reflexd.drivers.touch.model import TouchModel
+
+    if cfg.run.arm == "sim":
+        sc = cfg.sim.arm_config(cfg.run.rate_hz)
+        model = TouchModel(placement=sc.board_placement, gripper=sc.gripper)
+        return model, model.limits
+    raise ReplayLogError(log_path, f"recorded on arm backend {cfg.run.arm!r}, whose model replay "
+                                   "does not know (it knows 'sim')")
+
+
+def _pick_attachment(log: RunLog, cfg: Config) -> str:
+    """Name of the skill attachment: the one named as run.skill, else the only JSON one."""
+    wanted = None if cfg.run.skill is None else Path(cfg.run.skill).name
+    if wanted in log.attachments:
+        return wanted
+    json_names = [n for n in log.attachments if n.lower().endswith(".json")]
+    if len(json_names) == 1:
+        return json_names[0]
+    if not json_names:
+        raise ReplayLogError(log.path, "the log has no skill attachment; give the skill with --skill")
+    raise ReplayLogError(log.path, f"the log has several JSON attachments {sorted(json_names)} and "
+                                   f"none is named {wanted!r}; give the skill with --skill")
+
+
+def _replay_config(cfg: Config, skill_file: Path) -> Config:
+    """The logged config as a replay runs it: lockstep, no log, the given skill."""
+    return cfg.with_overrides(**{
+        "run.skill": str(skill_file), "run.clock": Clock.LOCKSTEP.value, "run.log": None,
+        "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None})
+
+
+def _abs_diff(new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    """|new - old|, 0 where both are NaN, inf where exactly one is."""
+    with np.errstate(invalid="ignore"):
+        d = np.abs(new - old)
+    nan_new, nan_old = np.isnan(new), np.isnan(old)
+    d[nan_new & nan_old] = 0.0
+    d[nan_new ^ nan_old] = math.inf
+    return d
+
+
+def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> ReplayResult:
+    """Replay the run log at ``log_path`` (module docstring) and compare its commands.
+
+    Args:
+        log_path: the log's first file (``*.mcap``).
+        skill: a skill file to use instead of the log's attachment.
+
+    Returns:
+        The :class:`ReplayResult`.
+
+    Raises:
+        ReplayLogError: the file is not a replayable run log (named).
+        ConfigError: the logged config does not parse with this reflexd.
+        SkillFileError: the skill does not load.
+    """
+    log = load_run_log(log_path)
+    cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
+    notes = list(log.notes)
+    if cfg.run.clock != Clock.LOCKSTEP:
+        notes.append(f"recorded with the {cfg.run.clock.value} clock and replayed in lockstep: "
+                     "where the recorded timing mattered the commands can differ")
+    period_ns = int(round(cfg.run.period_s * 1e9))
+    steps = np.diff(log.arm.stamp_ns)
+    if steps.size and np.any(steps != period_ns):
+        notes.append(f"the logged ticks are not all {period_ns} ns apart (missed deadlines or "
+                     "dropped records): the replay runs them one period apart")
+    with tempfile.TemporaryDirectory(prefix="reflexd-replay-") as tmp:
+        if skill is None:
+            name = _pick_attachment(log, cfg)
+            skill_file = Path(tmp) / Path(name).name
+            skill_file.write_bytes(log.attachments[name])
+            source = f"the log's attachment {name}"
+        else:
+            skill_file = Path(skill)
+            source = str(skill_file)
+        used_hash = skill_hash(load_skill(skill_file))
+        logged_hash = log.skill_sha256
+        if logged_hash is None:
+            notes.append("the log records no skill hash: the skill cannot be checked")
+        elif logged_hash != used_hash:
+            notes.append(f"skill mismatch: the skill used ({source}, sha256 {used_hash[:16]}) is not "
+                         f"the one the log was recorded with (sha256 {logged_hash[:16]}); the "
+                         "commands are expected to differ")
+        run_cfg = _replay_config(cfg, skill_file)
+        model, limits = arm_model_for(cfg, log.path)
+        arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
+        emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
+
+        from reflexd.daemon.loop.runner import Runner
+
+        runner = Runner(run_cfg, serve_socket=False, arm=arm, emg=emg)
+        ran_out = False
+        try:
+            result = runner.run()
+            end = f"{result.state.value}: {result.reason}"
+        except ReplayExhausted:
+            ran_out = True
+            end = f"the log's input ended after {len(log.arm)} ticks"
+
+    new = arm.commands
+    n_new = new.shape[0]
+    stamps = log.arm.stamp_ns
+    # each logged command's tick: the /arm/state sample with the same stamp
+    tick_of = np.searchsorted(stamps, log.command_stamp_ns)
+    in_range = tick_of < stamps.shape[0]
+    known = np.zeros(tick_of.shape, dtype=bool)
+    known[in_range] = stamps[tick_of[in_range]] == log.command_stamp_ns[in_range]
+    if not np.all(known):
+        notes.append(f"{int(np.sum(~known))} logged commands have no /arm/state of their tick "
+                     "and are not compared")
+    reached = known & (tick_of < n_new)
+    ticks = tick_of[reached]
+    diff = _abs_diff(new[ticks], log.command_tau_nm[reached]) if ticks.size else np.zeros((0, 3))
+    max_diff = diff.max(axis=0) if ticks.size else np.zeros(3)
+    at_tick: list[int | None] = []
+    at_t: list[float | None] = []
+    for j in range(3):
+        if ticks.size and max_diff[j] > 0:
+            k = int(ticks[int(np.argmax(diff[:, j]))])
+            at_tick.append(k)
+            at_t.append(float(stamps[k] - stamps[0]) * 1e-9)
+        else:
+            at_tick.append(None)
+            at_t.append(None)
+    n_logged = len(log.arm)
+    if n_new != n_logged:
+        notes.append(f"the replay ran {n_new} ticks, the log holds {n_logged}")
+    elif ran_out and log.complete:
+        notes.append(f"the replay wanted more ticks than the {n_logged} the log holds")
+    return ReplayResult(
+        files=log.files, ticks_logged=n_logged, ticks_replayed=n_new, commands_nm=new.copy(),
+        ran_out=ran_out, end=end,
+        commands_logged=int(log.command_stamp_ns.shape[0]), commands_compared=int(ticks.size),
+        max_abs_diff_nm=max_diff, max_diff_tick=(at_tick[0], at_tick[1], at_tick[2]),
+        max_diff_t_s=(at_t[0], at_t[1], at_t[2]), skill_source=source, skill_sha256=used_hash,
+        logged_skill_sha256=logged_hash, log_complete=log.complete, notes=tuple(notes))
+
+
+# ---------------------------------------------------------------------------
+# the command
+
+
+def _tolerance(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0 (N m), got {text!r}") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0 (N m), got {text!r}")
+    return v
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Handler of ``reflexd replay``: run :func:`replay_run`, print the report; the exit
+    status as the module docstring says. Errors propagate to the CLI's handler."""
+    r = replay_run(args.log, skill=args.skill)
+    print(f"replayed {r.files[0]}: {r.ticks_replayed} of {r.ticks_logged} logged ticks in lockstep "
+          f"with the skill from {r.skill_source} (sha256 {r.skill_sha256[:12]}); "
+          f"replay ended: {r.end}")
+    for n in r.notes:
+        print(f"note: {n}")
+    if not r.skill_matches:
+        logged = r.logged_skill_sha256
+        print(f"reflexd: warning: skill hash mismatch: the log was recorded with sha256 "
+              f"{logged if logged else '(none recorded)'}, the replay used {r.skill_sha256}",
+              file=sys.stderr)
+    if not args.compare:
+        return 0
+    print()
+    print("| joint | max abs diff tau (N m) | at tick | t (s) |")
+    print("|---:|---:|---:|---:|")
+    for j in range(3):
+        k, t = r.max_diff_tick[j], r.max_diff_t_s[j]
+        print(f"| {j + 1} | {float(r.max_abs_diff_nm[j])!r} | {'-' if k is None else k} | "
+              f"{'-' if t is None else f'{t:.6f}'} |")
+    ok = r.identical(args.tolerance)
+    what = "bit-identical" if args.tolerance == 0 else f"within {args.tolerance!r} N m"
+    verdict = what if ok else ("DIFFERENT" if r.ticks_match else "DIFFERENT (tick counts differ)")
+    print(f"max |tau_new - tau_logged| = {r.max_diff_nm!r} N m over {r.commands_compared} of "
+          f"{r.commands_logged} logged commands: {verdict}")
+    return 0 if ok else 1
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``replay`` command to the CLI's subparsers; returns its parser (its
+    handler, :func:`cmd_replay`, is set as ``func``)."""
+    s = subparsers.add_parser(
+        "replay", help="rerun the controller on a run log's inputs (lockstep, deterministic)",
+        description="Rerun the controller in lockstep on the inputs of a run log "
+                    "(reflexd run --log) with its logged config and skill; with --compare, "
+                    "report the largest difference from the logged commands and exit 1 "
+                    "unless it is within --tolerance.")
+    s.add_argument("log", help="run log (MCAP; the first file of a rotated log)")
+    s.add_argument("--compare", action="store_true",
+                   help="compare the new commands with the logged ones (exit 1 if they differ)")
+    s.add_argument("--skill", help="skill file to use instead of the log's attachment")
+    s.add_argument("--tolerance", type=_tolerance, default=0.0, metavar="NM",
+                   help="largest torque difference accepted by --compare, N m (default 0: "
+                        "bit-identical)")
+    s.set_defaults(func=cmd_replay)
+    return s

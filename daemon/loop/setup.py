@@ -1,0 +1,140 @@
+"""What a run is built from, read off the configuration: the arm and EMG
+backends, the EMG stiffness filter of a skill, the supervisor's settings and
+the clock.
+
+Kept apart from :mod:`reflexd.daemon.loop.runner` so each piece can be checked on
+its own (a config key reaches the part it configures) and so the loop module
+holds only the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.registry import arm_backend, emg_backend
+from reflexd.skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
+from reflexd.skills.skill import Skill
+from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
+from reflexd.daemon.config.root import Clock as ClockKind
+from reflexd.daemon.config.root import Config, RunConfig
+from reflexd.daemon.config.sections import SupervisorConfig as SupervisorSection
+from reflexd.daemon.safety.supervisor import SupervisorConfig as SupervisorSettings
+
+__all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clock", "other_cpus",
+           "supervisor_settings", "wait_fresh"]
+
+
+def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Arm:
+    """The arm that ``run.arm`` names, constructed (not opened).
+
+    The simulated arm starts at the task's first reference point (its joint
+    angles by inverse kinematics) and its board carries the task's obstacle
+    unless ``[sim] obstacles_m`` places others.
+    """
+    run = cfg.run
+    cls = arm_backend(run.arm)
+    if run.arm == "sim":
+        from reflexd.drivers.touch.model import TouchModel
+
+        obstacles = cfg.sim.obstacles_m or (() if obstacle_m is None else (tuple(obstacle_m),))
+        q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
+        return cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
+                                       obstacles_board_m=obstacles))
+    if run.arm == "touch":
+        return cls(cfg.touch.touch_config(run.rate_hz))
+    return cls()
+
+
+def emg_filter_for(skill: Skill, skill_path: Path) -> tuple[EmgStiffnessFilter, StiffnessMap]:
+    """The online EMG → stiffness filter of a skill (its calibration and map).
+
+    Raises:
+        ValueError: the skill has no EMG calibration (learned without EMG).
+    """
+    smap = StiffnessMap.from_dict(skill.emg["map"]) if skill.emg.get("map") else StiffnessMap()
+    if not skill.emg.get("calibration"):
+        raise ValueError(f"{skill_path}: emg.calibration: missing; learn the skill "
+                         "from recordings with EMG or run with --emg none")
+    return EmgStiffnessFilter(EmgCalibration.from_dict(skill.emg["calibration"]), smap), smap
+
+
+def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | None) -> Emg | None:
+    """The EMG backend ``run.emg`` names, constructed (not opened), or None for ``"none"``.
+
+    ``activation`` sets the simulated armband's muscle activity: a constant or
+    a profile ``(times_s, values)`` over the run (sim backend only). The
+    ``myo`` backend is built from ``[myo]``.
+    """
+    name = cfg.run.emg
+    if name == "none":
+        return None
+    cls = emg_backend(name)
+    if name == "sim":
+        from reflexd.sim_backend.emg_config import SimEmgConfig
+
+        if isinstance(activation, tuple):
+            return cls(SimEmgConfig(activation_times_s=tuple(map(float, activation[0])),
+                                    activation_values=tuple(map(float, activation[1]))))
+        return cls(SimEmgConfig(activation_level=0.06 if activation is None else activation))
+    if name == "myo":
+        return cls(cfg.myo.myo_config())
+    return cls()
+
+
+def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
+    """The supervisor's settings from the ``[supervisor]`` section (ms → ns)."""
+    return SupervisorSettings(
+        arm_stale_ns=int(round(sc.arm_stale_ms * 1e6)), emg_stale_ns=int(round(sc.emg_stale_ms * 1e6)),
+        emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
+        max_overrun_fraction=sc.max_overrun_fraction, overrun_window_ticks=sc.overrun_window_ticks,
+        stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad)
+
+
+def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:
+    """The loop's clock: the wall clock paced as ``run.pacing`` says, the arm's
+    servo loop (``run.clock = "device"``), or lockstep from 0.
+
+    Raises:
+        ValueError: ``device`` with an arm that has no servo clock.
+    """
+    if run.clock == ClockKind.REALTIME:
+        return RealtimeClock(run.pacing.value, int(round(run.spin_margin_us * 1e3)))
+    if run.clock == ClockKind.DEVICE:
+        servo_clock = getattr(arm, "servo_clock", None)
+        if servo_clock is None:
+            raise ValueError(f'run.clock: "device" needs an arm with a servo loop of its own '
+                             f'(touch), got run.arm = "{run.arm}"')
+        return servo_clock()
+    return LockstepClock(0)
+
+
+def other_cpus(cpu: int | None) -> set[int] | None:
+    """The CPUs this process may use except ``cpu``, for the log writer of a
+    loop pinned to ``cpu`` (None: no pinning, or nothing left)."""
+    if cpu is None or not hasattr(os, "sched_getaffinity"):
+        return None
+    others = os.sched_getaffinity(0) - {cpu}
+    return others or None
+
+
+def hold_gravity(arm: Arm, tau_max_nm: np.ndarray) -> None:
+    """Command the gravity torque of the arm's current pose, clipped to ``±tau_max_nm``
+    (a device arm holds it until the next command)."""
+    s = arm.read()
+    arm.write(np.clip(arm.model.gravity(s.q_rad), -tau_max_nm, tau_max_nm))
+
+
+def wait_fresh(arm: Arm, clock: Clock, max_age_ns: int, timeout_s: float = 1.0) -> None:
+    """Wait (polling, up to ``timeout_s``) until the arm's latest state is younger
+    than half of ``max_age_ns`` on ``clock``: a device arm whose servo thread was
+    held off by the setup starts the loop on a fresh sample. Blocks the caller."""
+    deadline = time.monotonic() + timeout_s
+    while arm.read().stamp_ns < clock.now_ns() - max_age_ns // 2 and time.monotonic() < deadline:
+        time.sleep(0.0005)

@@ -1,0 +1,1 @@
+"""Demonstration recordings: the record loop, the trial files, learning from them."""

@@ -1,0 +1,462 @@
+"""``reflexd record``: record demonstrations from a passive arm, one recording per trial.
+
+The recorder opens an arm and (optionally) an EMG backend, holds the arm
+passive and lets the operator move it: at the arm's rate it commands gravity
+compensation, ``tau = clip(G(q), ±tau_max)`` with ``G`` from ``arm.model``
+(or zero torque), reads the arm, polls the EMG, and cuts the stream into
+trials at the stylus button 1 (bit 0 of ``ArmState.buttons``):
+
+* a press starts a trial, the next press ends it; the trial holds every arm
+  sample from the first sample of the starting press to the last sample of
+  the ending press (as the simulated demonstrator's trials, which hold button
+  1 for their first and last 50 ms);
+* presses shorter than ``min_press_s`` (20 ms) are ignored (contact bounce,
+  a brushed button): one before a trial starts nothing, one inside a trial
+  does not end it;
+* a trial's EMG is every EMG sample stamped within the trial; since the
+  armband delivers late (BLE), a trial is written ``emg_grace_s`` after its
+  end press is released.
+
+Each trial is written as it completes with
+:func:`~reflexd.daemon.recording.trials.write_trial` to ``OUT/<condition>-NNN.mcap``
+(e.g. ``long-tall-left-000.mcap``; numbering continues after the files of the
+condition already in ``OUT``), with the label, the obstacle (from
+``--obstacle`` or, for the standard conditions of Table I, the simulated
+demonstrator's positions), the nominal start and goal (the demonstrator's
+task with ``--arm sim``, else the trial's first and last tool positions) and
+metadata naming the arm, the EMG, the clock and, with ``--arm sim``, the
+simulated hand.
+
+Time. All times are on the loop's clock: ``lockstep`` (simulated time, as fast
+as the machine runs; the default with ``--arm sim``) or ``realtime``
+(CLOCK_MONOTONIC; the default otherwise). Arm samples are placed on it by the
+offset between the first sample's stamp and the tick's time (with the
+simulated arm in realtime, by the tick's time each tick, as the daemon does);
+the EMG is polled with the time since the loop's start, so its stamps share
+that origin. A trial's ``t0_ns`` is its first sample on the loop's clock.
+
+The simulated plant (``--arm sim``). :func:`build_sim_plant` builds the
+simulated arm with a :class:`~reflexd.sim_backend.demonstrator.hand.SimHand` in its
+configuration, playing ``--trials`` demonstrations of the condition by the
+simulated demonstrator one after the other (with rests, returns and the
+button presses), and, for ``--emg sim``, a simulated armband whose activation
+is the same demonstrator's over the same script: both streams come from one
+simulated person. The recorder itself (:func:`record`) is given only the
+:class:`~reflexd.drivers.arm.Arm` and :class:`~reflexd.drivers.emg.Emg`
+objects and sees only what ``arm.read()`` and ``emg.poll()`` return, as with a
+person at a real Touch. (With the realtime clock the simulated arm steps once
+per tick, so skipped ticks delay the hand against the armband's wall-clock
+stream; use lockstep for simulated recordings.)
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import signal
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Trial, TrialLabel
+from reflexd.daemon.loop.clock import Clock, LockstepClock, Pacer, RealtimeClock
+
+__all__ = [
+    "RecordError",
+    "RecordResult",
+    "RecordSettings",
+    "TrialSegmenter",
+    "record",
+]
+
+log = logging.getLogger(__name__)
+
+#: Name of the recorder in the recordings' metadata.
+RECORDER_NAME = "reflexd.daemon.recording.record"
+#: Button 1 (bit 0 of ``ArmState.buttons``) starts and ends trials.
+TRIAL_BUTTON_MASK = 1
+
+
+class RecordError(ValueError):
+    """A recording request that cannot be carried out; the message says why."""
+
+
+# ---------------------------------------------------------------- trial cutting
+
+class TrialSegmenter:
+    """Cuts a stream of button samples into trials (module docstring).
+
+    Feed every arm sample, in order, to :meth:`update`; it returns one of
+
+    * ``"arm"``: a press began while idle; keep this sample and the ones after
+      it tentatively (the trial may start here);
+    * ``"cancel"``: that press was shorter than ``min_press_ns``: drop them;
+    * ``"start"``: the press lasted ``min_press_ns``: the tentative samples are a trial;
+    * ``"end"``: the ending press was released: the trial ends with the
+      *previous* sample (this one, released, is not part of it);
+    * ``None``: nothing happened (keep appending while recording).
+
+    Attributes:
+        ignored_presses: presses shorter than ``min_press_ns`` seen so far.
+        state: ``"idle"``, ``"arming"``, ``"recording"`` or ``"ending"``.
+    """
+
+    def __init__(self, min_press_ns: int = 20_000_000, mask: int = TRIAL_BUTTON_MASK) -> None:
+        if int(min_press_ns) < 0:
+            raise ValueError(f"min_press_ns must be >= 0, got {min_press_ns}")
+        self.min_press_ns = int(min_press_ns)
+        self.mask = int(mask)
+        self.state = "idle"
+        self.ignored_presses = 0
+        self._down = False
+        self._press_ns = 0
+        self._confirmed = False
+
+    def _confirm(self) -> str | None:
+        self._confirmed = True
+        if self.state == "arming":
+            self.state = "recording"
+            return "start"
+        if self.state == "recording":
+            self.state = "ending"
+        return None
+
+    def update(self, stamp_ns: int, buttons: int) -> str | None:
+        """Advance by one sample (stamp, ns; button bitmask); returns the event (class docstring)."""
+        down = bool(int(buttons) & self.mask)
+        event: str | None = None
+        if down and not self._down:
+            self._down, self._press_ns, self._confirmed = True, int(stamp_ns), False
+            if self.state == "idle":
+                self.state = "arming"
+                event = "arm"
+            if self.min_press_ns == 0:
+                event = self._confirm() or event
+            return event
+        if down:
+            if not self._confirmed and stamp_ns - self._press_ns >= self.min_press_ns:
+                return self._confirm()
+            return None
+        if self._down:  # released
+            self._down = False
+            if not self._confirmed and stamp_ns - self._press_ns >= self.min_press_ns:
+                event = self._confirm()  # exactly min_press_ns long: it counts
+            if not self._confirmed:
+                self.ignored_presses += 1
+                if self.state == "arming":
+                    self.state = "idle"
+                    return "cancel"
+                return None
+            if self.state == "ending":
+                self.state = "idle"
+                return "end"
+            return event
+        return None
+
+
+# ---------------------------------------------------------------- settings, result
+
+@dataclass(frozen=True)
+class RecordSettings:
+    """What to record and where (validated on construction).
+
+    Attributes:
+        label: the condition of every trial of the session.
+        out_dir: folder of the recordings (created if missing).
+        trials: stop after this many trials are written (>= 1), or None to
+            record until stopped (SIGINT/SIGTERM) or timed out.
+        obstacle: the obstacle of a reactive label (required for one), None for ordinary.
+        start_board_m, goal_board_m: (3,) nominal start and goal of the task, m,
+            or None for each trial's first / last tool position.
+        synthetic: mark the recordings as synthetic (simulated operator).
+        meta: extra metadata of every recording (strings).
+        clock: ``"lockstep"`` or ``"realtime"``.
+        gravity_compensation: command G(q) (True) or zero torque (False).
+        min_press_s: shortest press that counts, s.
+        emg_grace_s: wait after a trial's end for late EMG, s.
+        timeout_s: end the session after this long on the loop's clock, s, or None.
+    """
+
+    label: TrialLabel
+    out_dir: Path
+    trials: int | None = 1
+    obstacle: Obstacle | None = None
+    start_board_m: tuple[float, float, float] | None = None
+    goal_board_m: tuple[float, float, float] | None = None
+    synthetic: bool = False
+    meta: dict[str, str] = field(default_factory=dict)
+    clock: str = "realtime"
+    gravity_compensation: bool = True
+    min_press_s: float = 0.020
+    emg_grace_s: float = 0.15
+    timeout_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.label, TrialLabel):
+            raise RecordError(f"label must be a TrialLabel, got {self.label!r}")
+        object.__setattr__(self, "out_dir", Path(self.out_dir))
+        if self.trials is not None and (isinstance(self.trials, bool) or int(self.trials) < 1):
+            raise RecordError(f"--trials: need at least 1 trial, got {self.trials}")
+        if (self.label.kind == "reactive") != (self.obstacle is not None):
+            raise RecordError(f"--label {self.label.key}: a reactive label needs an obstacle "
+                              "and an ordinary one takes none")
+        for name in ("start_board_m", "goal_board_m"):
+            v = getattr(self, name)
+            if v is not None:
+                a = np.asarray(v, dtype=float)
+                if a.shape != (3,) or not np.all(np.isfinite(a)):
+                    raise RecordError(f"{name} must be 3 finite numbers, got {v!r}")
+                object.__setattr__(self, name, tuple(float(x) for x in a))
+        if self.clock not in ("lockstep", "realtime"):
+            raise RecordError(f"--clock must be lockstep or realtime, got {self.clock!r}")
+        for name in ("min_press_s", "emg_grace_s"):
+            v = float(getattr(self, name))
+            if not (np.isfinite(v) and v >= 0):
+                raise RecordError(f"{name} must be finite and >= 0, got {v!r}")
+        if self.timeout_s is not None and not (np.isfinite(self.timeout_s) and self.timeout_s > 0):
+            raise RecordError(f"--timeout-s must be > 0, got {self.timeout_s!r}")
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in self.meta.items()):
+            raise RecordError("meta must map strings to strings")
+
+
+@dataclass
+class RecordResult:
+    """How a session ended.
+
+    Attributes:
+        paths: the recordings written, in order.
+        reason: ``"trials recorded"``, ``"stopped"`` or ``"timeout"``.
+        ticks: loop ticks run; missed: deadlines missed (realtime).
+        ignored_presses: presses shorter than the minimum.
+        incomplete: a trial was started but not ended when the session ended (dropped).
+    """
+
+    paths: list[Path]
+    reason: str
+    ticks: int
+    missed: int
+    ignored_presses: int
+    incomplete: bool
+
+
+# ---------------------------------------------------------------- the loop
+
+class _Buffer:
+    """Arm samples and EMG batches of one trial, on the loop-relative time base (ns)."""
+
+    __slots__ = ("stamps", "q", "qd", "gimbal", "buttons", "p", "emg", "end_ns", "write_at_ns")
+
+    def __init__(self) -> None:
+        self.stamps: list[int] = []
+        self.q: list[np.ndarray] = []
+        self.qd: list[np.ndarray] = []
+        self.gimbal: list[np.ndarray] = []
+        self.buttons: list[int] = []
+        self.p: list[np.ndarray] = []
+        self.emg: list[EmgBatch] = []
+        self.end_ns = 0
+        self.write_at_ns = 0
+
+    def add(self, t_ns: int, s: ArmState) -> None:
+        self.stamps.append(t_ns)
+        self.q.append(np.array(s.q_rad, dtype=float))
+        self.qd.append(np.array(s.qd_rad_s, dtype=float))
+        self.gimbal.append(np.array(s.gimbal_rad, dtype=float))
+        self.buttons.append(int(s.buttons))
+        self.p.append(np.array(s.p_board_tool_m, dtype=float))
+
+    def drop_last(self) -> None:
+        for a in (self.stamps, self.q, self.qd, self.gimbal, self.buttons, self.p):
+            a.pop()
+
+
+def _condition_prefix(label: TrialLabel) -> str:
+    return label.key.replace("/", "-")
+
+
+def _next_index(out_dir: Path, prefix: str) -> int:
+    pat = re.compile(re.escape(prefix) + r"-(\d+)\.mcap$")
+    used = [int(m.group(1)) for f in out_dir.glob(f"{prefix}-*.mcap") if (m := pat.match(f.name))]
+    return max(used, default=-1) + 1
+
+
+def _make_trial(buf: _Buffer, settings: RecordSettings, trial_id: str, origin_ns: int,
+                meta: dict[str, str]) -> Trial:
+    stamps = np.array(buf.stamps, dtype=np.int64)
+    t0 = int(stamps[0])
+    t_s = (stamps - t0) / 1e9
+    p = np.array(buf.p)
+    if buf.emg:
+        e_stamps = np.concatenate([b.stamp_ns for b in buf.emg]).astype(np.int64)
+        e_samples = np.concatenate([b.samples for b in buf.emg]).astype(np.int8)
+        keep = (e_stamps >= t0) & (e_stamps <= int(stamps[-1]))
+        lost = sum(int(b.lost) for b in buf.emg if len(b) and t0 <= int(b.stamp_ns[0]) <= stamps[-1])
+        emg_t = (e_stamps[keep] - t0) / 1e9
+        emg = e_samples[keep]
+    else:
+        emg_t, emg, lost = np.zeros(0), np.zeros((0, EMG_CHANNELS), dtype=np.int8), 0
+    if lost:
+        meta = {**meta, "emg_lost_samples": str(lost)}
+    start = np.array(settings.start_board_m) if settings.start_board_m is not None else p[0].copy()
+    goal = np.array(settings.goal_board_m) if settings.goal_board_m is not None else p[-1].copy()
+    return Trial(trial_id=trial_id, label=settings.label, t_s=t_s, p_board_tool_m=p,
+                 q_rad=np.array(buf.q), qd_rad_s=np.array(buf.qd), gimbal_rad=np.array(buf.gimbal),
+                 buttons=np.array(buf.buttons, dtype=np.int64), emg_t_s=emg_t, emg=emg,
+                 start_board_m=start, goal_board_m=goal, obstacle=settings.obstacle,
+                 synthetic=bool(settings.synthetic), t0_ns=origin_ns + t0, meta=meta)
+
+
+def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock | None = None,
+           on_trial: Callable[[Path, Trial], None] | None = None) -> RecordResult:
+    """Record trials from ``arm`` (and ``emg``) until ``settings.trials`` are written.
+
+    Opens both devices (and closes them on return, also on error), runs the
+    passive loop at the arm's rate on ``clock`` (default: a
+    :class:`~reflexd.daemon.loop.clock.LockstepClock` or
+    :class:`~reflexd.daemon.loop.clock.RealtimeClock` as ``settings.clock`` says),
+    cuts trials at button 1 and writes each with
+    :func:`~reflexd.daemon.recording.trials.write_trial` as it completes
+    (``on_trial(path, trial)`` is called after each). SIGINT/SIGTERM (when
+    called on the main thread) end the session after the current tick;
+    completed trials are kept, an unfinished one is dropped.
+
+    Only the :class:`Arm` and :class:`Emg` interfaces are used: ``open``,
+    ``read``, ``write``, ``model``, ``limits``, ``period_s``, ``backend``,
+    ``poll``, ``close``.
+
+    Raises:
+        RecordError: the output folder cannot be created.
+        DeviceError and its subclasses, CommandRejected: from the devices
+            (the arm is commanded zero torque and closed first).
+        OSError: a recording cannot be written.
+    """
+    from reflexd.daemon.recording.trials import write_trial
+
+    out = settings.out_dir
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RecordError(f"--out {out}: cannot create the folder ({e.strerror or e})") from None
+    prefix = _condition_prefix(settings.label)
+    index = _next_index(out, prefix)
+    realtime = settings.clock == "realtime"
+    if clock is None:
+        clock = RealtimeClock() if realtime else LockstepClock(0)
+    period_ns = int(round(arm.period_s * 1e9))
+    pacer = Pacer(clock, period_ns)
+    seg = TrialSegmenter(int(round(settings.min_press_s * 1e9)))
+    grace_ns = int(round(settings.emg_grace_s * 1e9))
+    timeout_ns = None if settings.timeout_s is None else int(round(settings.timeout_s * 1e9))
+    # The sim arm stamps on its own time, which advances one period a write: in
+    # realtime, take its samples as taken at the tick (as the daemon's runner).
+    restamp = realtime and getattr(arm, "backend", "") == "sim"
+    base_meta = {"recorder": RECORDER_NAME, "arm": arm.name,
+                 "emg": "none" if emg is None else emg.name, "clock": settings.clock,
+                 "condition": settings.label.key,
+                 "passive": "gravity compensation" if settings.gravity_compensation else "zero torque",
+                 **settings.meta}
+    if settings.synthetic:
+        base_meta.setdefault("synthetic", "true")
+    paths: list[Path] = []
+    current: _Buffer | None = None
+    closing: list[_Buffer] = []
+    stop = {"flag": False}
+    reason = "stopped"
+    ticks = 0
+    old_handlers: list[tuple[int, Any]] = []
+
+    def _stop(signum: int, frame: Any) -> None:
+        stop["flag"] = True
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers.append((sig, signal.signal(sig, _stop)))
+
+    def _finish(buf: _Buffer, origin: int) -> None:
+        nonlocal index
+        trial_id = f"{prefix}-{index:03d}"
+        meta = {**base_meta, "session_trial_index": str(len(paths))}
+        trial = _make_trial(buf, settings, trial_id, origin, meta)
+        path = write_trial(out / f"{trial_id}.mcap", trial)
+        index += 1
+        paths.append(path)
+        log.info("recorded %s: %.3f s, %d arm and %d EMG samples", path, float(trial.t_s[-1]),
+                 trial.t_s.shape[0], trial.emg_t_s.shape[0])
+        if on_trial is not None:
+            on_trial(path, trial)
+
+    lim = np.asarray(arm.limits.tau_max_nm, dtype=float)
+    zero = np.zeros(3)
+    origin = 0
+    try:
+        arm.open()
+        if emg is not None:
+            emg.open()
+        model = arm.model
+        pacer.start()
+        origin = clock.now_ns()
+        offset: int | None = None
+        while True:
+            timing = pacer.wait()
+            now = timing.now_ns
+            rel = now - origin
+            s = arm.read()
+            if offset is None or restamp:
+                offset = now - s.stamp_ns
+            t_ns = s.stamp_ns + offset - origin
+            batch = emg.poll(rel) if emg is not None else None
+            if settings.gravity_compensation:
+                tau = np.clip(model.gravity(s.q_rad), -lim, lim)
+            else:
+                tau = zero
+            arm.write(tau)
+            ticks += 1
+
+            event = seg.update(t_ns, s.buttons)
+            if event == "arm":
+                current = _Buffer()
+            if current is not None:
+                current.add(t_ns, s)
+                if batch is not None and len(batch):
+                    current.emg.append(batch)
+            if batch is not None and len(batch):
+                for b in closing:
+                    b.emg.append(batch)
+            if event == "cancel":
+                current = None
+            elif event == "end" and current is not None:
+                current.drop_last()  # released: not part of the trial
+                current.end_ns = current.stamps[-1]
+                current.write_at_ns = rel + grace_ns
+                closing.append(current)
+                current = None
+            while closing and rel >= closing[0].write_at_ns:
+                _finish(closing.pop(0), origin)
+            if settings.trials is not None and len(paths) >= settings.trials:
+                reason = "trials recorded"
+                break
+            if stop["flag"]:
+                reason = "stopped"
+                break
+            if timeout_ns is not None and rel >= timeout_ns:
+                reason = "timeout"
+                break
+        while closing:  # ended early: write what completed, with the EMG that came
+            _finish(closing.pop(0), origin)
+    finally:
+        pacer.flush_overrun_log()
+        if emg is not None:
+            emg.close()
+        arm.close()
+        for sig, h in old_handlers:
+            signal.signal(sig, h)
+    incomplete = current is not None and seg.state in ("recording", "ending")
+    if incomplete:
+        log.warning("a trial was started but not ended when the session ended: dropped")
+    return RecordResult(paths, reason, ticks, pacer.missed_ticks, seg.ignored_presses, incomplete)

@@ -1,0 +1,369 @@
+"""Demonstration recordings: one :class:`~reflexd.drivers.types.Trial` per MCAP file.
+
+A recording holds, in log-time order after a leading ``/demo/trial`` message:
+
+* ``/demo/trial`` (``reflexd.DemoTrial``): trial id, label, task, obstacle,
+  meta; log time ``t0_ns``;
+* ``/arm/state`` (``reflexd.ArmState``): one message per arm sample;
+* ``/emg/raw`` (``reflexd.EmgBatch``): EMG samples in batches of 2, as the
+  armband delivers them; the log time is the batch's first sample.
+
+and a metadata record ``"reflexd"`` (format version, software versions) at the
+start of the file. Schemas live in :mod:`reflexd.daemon.runlog.schemas`.
+
+Times: a sample at ``t_s`` seconds is stamped with the integer
+``t0_ns + round(t_s * 1e9)`` ns (log time, publish time and the message's
+``stamp``). The message also carries ``t_s`` itself, because
+``(ns - t0_ns) / 1e9`` can differ from the original by an ulp (``k * 0.001``
+is not always ``k / 1000``); the reader checks that it rounds to the stamp and
+falls back to ``(ns - t0_ns) / 1e9`` for messages without it. Every float
+travels as a shortest-repr JSON number, so the round trip is bit-identical.
+
+Files are written directly to their final name in 64 KiB zstd chunks (the
+``/demo/trial`` message in a chunk of its own), so a recording cut off
+mid-write (power loss, kill -9) keeps every complete chunk;
+:func:`read_trial` reads such a file sequentially and returns what survives,
+with ``meta["truncated"] == "true"``.
+
+The checks that validate and decode each message (and :class:`RecordingError`)
+are in :mod:`reflexd.daemon.recording.decode`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import logging
+import os
+import platform
+import struct
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mcap
+import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from reflexd import __version__
+from reflexd.drivers.types import Trial
+from reflexd.daemon.recording.decode import (
+    _ARM_VECTORS,
+    PathLike,
+    RecordingError,
+    _ns_offsets,
+    _parse_arm,
+    _parse_demo,
+    _parse_emg,
+)
+from reflexd.daemon.runlog.schemas import (
+    ARM_STATE_TOPIC,
+    CHANNELS,
+    DEMO_TRIAL_TOPIC,
+    EMG_RAW_TOPIC,
+    MESSAGE_ENCODING,
+    SCHEMA_ENCODING,
+    known_schema_names,
+    schema_data,
+    stamp_to_json,
+)
+
+# RecordingError and PathLike live in .recording_decode (the decoders raise it) and
+# stay importable from here.
+__all__ = [
+    "METADATA_NAME",
+    "RECORDING_FORMAT",
+    "RecordingError",
+    "find_recordings",
+    "read_trial",
+    "read_trials",
+    "write_trial",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Version of the recording layout; readers refuse files with a newer one.
+RECORDING_FORMAT = 1
+#: Name of the MCAP metadata record holding the format and software versions.
+METADATA_NAME = "reflexd"
+#: Uncompressed chunk size: small enough that a truncated file loses little.
+DEFAULT_CHUNK_SIZE = 64 * 1024
+
+_MAGIC = b"\x89MCAP0\r\n"
+_TOPICS = (DEMO_TRIAL_TOPIC, ARM_STATE_TOPIC, EMG_RAW_TOPIC)
+
+
+# ---------------------------------------------------------------- writing
+
+def _finite(path: Path, name: str, a: Any, shape_tail: tuple[int, ...] = ()) -> np.ndarray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.shape[arr.ndim - len(shape_tail):] != shape_tail or not np.all(np.isfinite(arr)):
+        raise RecordingError(path, f"cannot write: {name} must be finite numbers")
+    return arr
+
+
+def _versions() -> dict[str, str]:
+    return {"reflexd": __version__, "python": platform.python_version(),
+            "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "unknown")}
+
+
+def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
+    """Write ``trial`` as one MCAP file at ``path`` (overwriting it) and return the path.
+
+    Args:
+        path: destination file (conventionally ``*.mcap``); written in place,
+            not through a temporary name, so an interrupted write leaves a
+            readable prefix.
+        trial: the trial; float arrays must be finite, ``emg`` within int8,
+            ``buttons`` non-negative integers, ``t0_ns + t_s * 1e9 >= 0``.
+        chunk_size: uncompressed bytes per zstd chunk (the most a truncation loses).
+
+    Raises:
+        RecordingError: the trial cannot be represented (checked before the file
+            is opened, so no file is left behind).
+        OSError: the file cannot be written.
+    """
+    p = Path(path)
+    t_s = _finite(p, "t_s", trial.t_s)
+    emg_t = _finite(p, "emg_t_s", trial.emg_t_s)
+    vecs = {k: _finite(p, k, getattr(trial, k), (3,)).tolist() for k in _ARM_VECTORS}
+    emg = np.asarray(trial.emg)
+    if emg.size and (emg.dtype.kind not in "iu" or emg.min() < -128 or emg.max() > 127):
+        raise RecordingError(p, "cannot write: emg must be integers in the int8 range")
+    buttons = np.asarray(trial.buttons)
+    if buttons.size and (buttons.dtype.kind not in "iub" or buttons.min() < 0):
+        raise RecordingError(p, "cannot write: buttons must be non-negative integers")
+    if np.abs(np.concatenate([t_s, emg_t])).max(initial=0.0) > 9e9:  # keep int64 ns exact
+        raise RecordingError(p, "cannot write: times beyond +-9e9 s")
+    meta = dict(trial.meta)
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in meta.items()):
+        raise RecordingError(p, "cannot write: meta must map strings to strings")
+    obstacle = None
+    if trial.obstacle is not None:
+        o = trial.obstacle
+        obstacle = {"p_board_m": _finite(p, "obstacle.p_board_m", o.p_board_m, (2,)).tolist(),
+                    "height_m": float(o.height_m), "size_m": float(o.size_m)}
+    t0 = int(trial.t0_ns)
+    arm_ns = (t0 + _ns_offsets(t_s).astype(object)).tolist()  # Python ints: no int64 overflow
+    emg_ns = (t0 + _ns_offsets(emg_t).astype(object)).tolist()
+    if min(arm_ns + emg_ns + [t0]) < 0:
+        raise RecordingError(p, "cannot write: a sample's absolute time t0_ns + t_s*1e9 is < 0")
+
+    dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+    demo = {"trial_id": str(trial.trial_id), "t0": stamp_to_json(t0),
+            "label": trial.label.to_dict(),
+            "start_board_m": _finite(p, "start_board_m", trial.start_board_m, (3,)).tolist(),
+            "goal_board_m": _finite(p, "goal_board_m", trial.goal_board_m, (3,)).tolist(),
+            "synthetic": bool(trial.synthetic), "meta": meta}
+    if obstacle is not None:  # omitted, not null, when absent (Foxglove: one type per field)
+        demo["obstacle"] = obstacle
+    # (log_time, topic, sequence, payload); stable sort keeps arm before EMG on equal times
+    msgs: list[tuple[int, str, int, bytes]] = []
+    q, qd, g, pt = (vecs[k] for k in _ARM_VECTORS)
+    # t_s travels too: the ns stamp alone would give back (ns - t0) / 1e9, which can
+    # differ by an ulp from the original (e.g. k * 0.001 vs k / 1000).
+    t_list, emg_t_list = t_s.tolist(), emg_t.tolist()
+    for i, (ns, b) in enumerate(zip(arm_ns, buttons.tolist(), strict=True)):
+        msgs.append((ns, ARM_STATE_TOPIC, i, dumps(
+            {"stamp": stamp_to_json(ns), "t_s": t_list[i], "q_rad": q[i], "qd_rad_s": qd[i],
+             "gimbal_rad": g[i], "buttons": int(b), "p_board_tool_m": pt[i]}).encode()))
+    flat = emg.astype(np.int64).reshape(-1).tolist()  # sample-major, 8 per sample
+    for j, k in enumerate(range(0, len(emg_ns), 2)):  # batches of 2, as the MYO delivers them
+        msgs.append((emg_ns[k], EMG_RAW_TOPIC, j, dumps(
+            {"stamps": [stamp_to_json(ns) for ns in emg_ns[k:k + 2]], "t_s": emg_t_list[k:k + 2],
+             "samples": flat[8 * k:8 * (k + 2)], "lost": 0}).encode()))
+    msgs.sort(key=lambda m: m[0])
+
+    with open(p, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library=f"reflexd {__version__}")
+        # Outside any chunk, right after the header: survives any truncation
+        # that leaves the trial readable.
+        w.add_metadata(METADATA_NAME, {"format": str(RECORDING_FORMAT), "kind": "demonstration",
+                                       "trial_id": str(trial.trial_id), **_versions()})
+        ids = {}
+        for topic in _TOPICS:
+            sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
+            ids[topic] = w.register_channel(topic, MESSAGE_ENCODING, sid)
+        w.add_message(ids[DEMO_TRIAL_TOPIC], t0, dumps(demo).encode(), t0, 0)
+        w.flush()  # a chunk of its own: the trial's label survives even an early cut
+        for ns, topic, seq, data in msgs:
+            w.add_message(ids[topic], ns, data, ns, seq)
+        w.finish()
+        f.flush()
+        os.fsync(f.fileno())  # a demonstration is expensive to repeat
+    return p
+
+
+# ---------------------------------------------------------------- reading
+
+@dataclass
+class _Scan:
+    """What a sequential pass over the file found."""
+
+    metadata: dict[str, str] | None = None
+    messages: dict[str, list[bytes]] = field(default_factory=lambda: {t: [] for t in _TOPICS})
+    bad_channels: dict[str, str] = field(default_factory=dict)  # topic -> why
+    complete: bool = False
+    stop_reason: str = ""
+
+
+def _scan(p: Path, data: bytes) -> _Scan:
+    """Read every record up to the footer, or up to the first unreadable byte."""
+    scan = _Scan()
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, str | None] = {}  # id -> recording topic, or None to skip
+    known = known_schema_names()
+    buf = io.BytesIO(data)
+    records = iter(StreamReader(buf, validate_crcs=True).records)
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            break
+        except Exception as e:  # noqa: BLE001 - any parser failure ends the readable data
+            # Running out of bytes mid-record is a cut-off write; anything else
+            # (CRC, zstd, garbage) is damage. Either way the rest is unusable.
+            if isinstance(e, (EndOfFile, struct.error)) or buf.tell() >= len(data):
+                scan.stop_reason = f"truncated at byte {len(data)} (no footer)"
+            else:
+                scan.stop_reason = (f"corrupt near byte {buf.tell()} "
+                                    f"({type(e).__name__}: {e})")
+            scan.complete = False
+            break
+        if isinstance(rec, Message):
+            if rec.channel_id not in channels:
+                raise RecordingError(p, f"message on undeclared channel id {rec.channel_id}")
+            topic = channels[rec.channel_id]
+            if topic is not None:
+                scan.messages[topic].append(rec.data)
+        elif isinstance(rec, Schema):
+            schemas[rec.id] = rec
+        elif isinstance(rec, Channel):
+            s = schemas.get(rec.schema_id)
+            name = s.name if s is not None else ""
+            enc = (s.encoding if s is not None else "", rec.message_encoding)
+            expected = CHANNELS.get(rec.topic, (None,))[0]
+            ok_enc = enc == (SCHEMA_ENCODING, MESSAGE_ENCODING)
+            if rec.topic in _TOPICS and (name != expected or not ok_enc):
+                scan.bad_channels[rec.topic] = (
+                    f"channel {rec.topic} has schema {name!r} ({enc[0] or 'none'}/{enc[1]}), "
+                    f"expected {expected!r} ({SCHEMA_ENCODING}/{MESSAGE_ENCODING})")
+            elif rec.topic not in _TOPICS and (name not in known or not ok_enc):
+                scan.bad_channels[rec.topic] = (
+                    f"channel {rec.topic} has unknown schema {name!r} (not a reflexd recording?)")
+            ok = rec.topic in _TOPICS and rec.topic not in scan.bad_channels
+            channels[rec.id] = rec.topic if ok else None
+        elif isinstance(rec, Metadata) and rec.name == METADATA_NAME and scan.metadata is None:
+            scan.metadata = dict(rec.metadata)
+        elif isinstance(rec, Footer):
+            scan.complete = True
+    return scan
+
+
+def _check_format(p: Path, md: dict[str, str]) -> None:
+    try:
+        fmt = int(md.get("format", ""))
+    except ValueError:
+        raise RecordingError(p, f"metadata {METADATA_NAME!r} has no valid 'format' "
+                                f"(got {md.get('format')!r})") from None
+    if fmt > RECORDING_FORMAT:
+        raise RecordingError(p, f"recording format {fmt} is newer than this reflexd supports "
+                                f"({RECORDING_FORMAT}); upgrade reflexd")
+
+
+def read_trial(path: PathLike) -> Trial:
+    """Read the recording at ``path`` written by :func:`write_trial`.
+
+    Returns a :class:`Trial` with float64 arrays (``t_s`` (T,), vectors (T, 3)),
+    ``buttons`` (T,) int64, ``emg`` (N, 8) int8 and ``emg_t_s`` (N,) float64.
+    A file cut off mid-write yields the samples of its complete chunks, with
+    ``meta["truncated"] = "true"`` and a logged warning. EMG samples reported
+    lost by the recorder are counted in ``meta["emg_lost"]`` (absent if none).
+
+    Raises:
+        RecordingError: the file is missing, not MCAP, not a reflexd recording,
+            of a newer format, malformed (the field and message are named), or
+            truncated before its ``/demo/trial`` message or second arm sample.
+    """
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise RecordingError(p, "no such file") from None
+    except OSError as e:
+        raise RecordingError(p, f"cannot read ({e.strerror or e})") from None
+    if not data:
+        raise RecordingError(p, "empty file (not an MCAP file)")
+    if data[:len(_MAGIC)] != _MAGIC:
+        raise RecordingError(p, "not an MCAP file (bad magic)")
+    scan = _scan(p, data)
+    trunc = "" if scan.complete else f"file {scan.stop_reason}; "
+    if scan.metadata is not None:
+        _check_format(p, scan.metadata)
+    for topic in _TOPICS:
+        if topic in scan.bad_channels:
+            raise RecordingError(p, scan.bad_channels[topic])
+    demos = scan.messages[DEMO_TRIAL_TOPIC]
+    if not demos:
+        raise RecordingError(p, f"{trunc}no /demo/trial message" +
+                             (" survives" if trunc else " (not a reflexd recording?)"))
+    if len(demos) > 1:
+        raise RecordingError(p, f"{len(demos)} /demo/trial messages (one trial per recording)")
+    if scan.bad_channels:
+        raise RecordingError(p, next(iter(scan.bad_channels.values())))
+    if scan.metadata is None:
+        raise RecordingError(p, f"{trunc}no {METADATA_NAME!r} metadata record "
+                                "(not a reflexd recording?)")
+    n_arm = len(scan.messages[ARM_STATE_TOPIC])
+    if n_arm < 2:
+        raise RecordingError(p, f"{trunc}{n_arm} /arm/state message(s)"
+                                f"{' survive' if trunc else ''}, need at least 2")
+
+    demo = _parse_demo(p, demos[0])
+    t0 = demo.pop("t0_ns")
+    t_s, arm = _parse_arm(p, scan.messages[ARM_STATE_TOPIC], t0)
+    emg_t_s, emg, lost = _parse_emg(p, scan.messages[EMG_RAW_TOPIC], t0)
+    meta = dict(demo.pop("meta"))
+    if lost:
+        meta["emg_lost"] = str(lost)
+    if trunc:
+        meta["truncated"] = "true"
+        logger.warning("%s: %skept %d arm and %d EMG samples from the complete chunks",
+                       p, trunc, n_arm, len(emg_t_s))
+    try:
+        return Trial(t_s=t_s, emg_t_s=emg_t_s, emg=emg, t0_ns=t0, meta=meta, **arm, **demo)
+    except (ValueError, OverflowError) as e:
+        raise RecordingError(p, f"inconsistent recording ({e})") from None
+
+
+def find_recordings(dir_or_paths: PathLike | Iterable[PathLike]) -> list[Path]:
+    """Expand directories to their ``*.mcap`` files (sorted by name); keep files as given.
+
+    Raises:
+        RecordingError: a given path does not exist.
+    """
+    items = [dir_or_paths] if isinstance(dir_or_paths, (str, os.PathLike)) else dir_or_paths
+    out: list[Path] = []
+    for item in items:
+        q = Path(item)
+        if q.is_dir():
+            out.extend(sorted(f for f in q.glob("*.mcap") if f.is_file()))
+        elif q.exists():
+            out.append(q)
+        else:
+            raise RecordingError(q, "no such file or directory")
+    return out
+
+
+def read_trials(paths: PathLike | Iterable[PathLike]) -> list[Trial]:
+    """:func:`read_trial` on every file of :func:`find_recordings` ``(paths)``, in order.
+
+    Raises:
+        RecordingError: from the first file that cannot be read.
+    """
+    return [read_trial(q) for q in find_recordings(paths)]

@@ -1,0 +1,567 @@
+"""The control side of the MCAP run log: pack numbers, hand whole batches to a writer process.
+
+Why a process: threads of one process share the GIL, and a busy encoding
+thread was measured to drag a 1 kHz Python loop down to about 160 Hz; closing a
+compressed MCAP chunk blocks its caller for milliseconds. So the control thread
+only packs each channel's numbers into a fixed binary record (``struct``
+``pack_into`` a preallocated buffer, no allocation beyond the call itself),
+and once per tick :meth:`Logger.flush_tick` hands the batch to the writer
+process (:mod:`reflexd.daemon.runlog.writer`) with one non-blocking ``os.write``
+on a pipe. JSON encoding, zstd compression, rotation and file I/O all happen
+in that process.
+
+Lifecycle::
+
+    log = Logger.start("run.mcap", config_text, {"skill_sha256": h}, {"skill.json": raw})
+    ...                       # every tick:
+    log.log_arm_state(...); log.log_command(...); log.log_reference(...)
+    log.log_stiffness(...); log.log_timing(...); log.flush_tick()
+    ...                       # now and then: if not log.writer_alive(): event + policy
+    log.close()               # end marker, writer finishes the file (footer + summary)
+
+Hand-off and drops, and the packing of records: :mod:`reflexd.daemon.runlog.pack`
+(the tick path, which Logger inherits); the record layout shared with the
+writer: :mod:`reflexd.daemon.runlog.records`. This module starts, watches and
+closes the writer process.
+
+Start method: by default (``context="exec"``) the writer is a fresh
+interpreter running only :func:`reflexd.daemon.runlog.writer.exec_main`, with
+the pipe's read end and one end of a status socket passed as file
+descriptors and its configuration sent over that socket. It never imports the
+caller's main module, so a plain script, a notebook or a test can start a
+logger without an ``if __name__ == "__main__":`` guard (multiprocessing's
+``spawn`` and ``forkserver`` contexts, still available, import it again and
+need the guard). Never ``fork``: the control process may hold PyBullet, a BLE
+event loop thread and locks that a forked child would inherit in an undefined
+state. Do not ``fork`` the control process while a logger is open: a forked
+child would hold the pipe's write end open, and the writer would not see EOF
+when the daemon dies. If the owner never calls :meth:`Logger.close`, the
+writer sees EOF when the owner's process ends and still finishes the file.
+
+Liveness: a dead writer shows as ``EPIPE`` on the next flush or as an exit
+status in :meth:`Logger.writer_alive`; from then on every record is dropped and
+counted. The daemon polls :meth:`Logger.writer_alive` (not necessarily every
+tick: it costs a ``waitpid``) and raises its event / stop policy; records
+logged after the writer died, including that event, go nowhere.
+
+Under systemd use ``KillMode=mixed``: with the default ``control-group`` the
+writer gets SIGTERM at the same time as the daemon and finishes the file before
+the daemon's last ticks (its stop ramp) reach it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import fcntl
+import logging
+import math
+import multiprocessing
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+
+from reflexd.drivers.errors import ReflexdError
+from reflexd.daemon.runlog.pack import _END_LEN, TickPath
+from reflexd.daemon.runlog.records import (
+    ARM_STATE as ARM_STATE,
+    COMMAND as COMMAND,
+    EMG_HEAD as EMG_HEAD,
+    END,
+    EVENT_HEAD as EVENT_HEAD,
+    HEADER as HEADER,
+    K_ARM_STATE as K_ARM_STATE,
+    K_COMMAND as K_COMMAND,
+    K_EMG as K_EMG,
+    K_END,
+    K_EVENT as K_EVENT,
+    K_REFERENCE as K_REFERENCE,
+    K_STIFFNESS as K_STIFFNESS,
+    K_TIMING as K_TIMING,
+    MAX_EVENT_STR as MAX_EVENT_STR,
+    REFERENCE as REFERENCE,
+    STIFFNESS as STIFFNESS,
+    STR_LEN as STR_LEN,
+    SUPERVISOR_STATE_NAMES,
+    TIMING as TIMING,
+    StiffnessSource,
+)
+from reflexd.daemon.runlog.writer import (
+    LOG_FORMAT,
+    RESERVED_METADATA_KEYS,
+    WriterConfig,
+    WriterSummary,
+    log_files,
+    run_writer,
+    software_versions,
+    stray_parts,
+)
+
+__all__ = [
+    "DEFAULT_BATCH_BYTES",
+    "DEFAULT_QUEUE_BYTES",
+    "SUPERVISOR_STATE_NAMES",
+    "LogWriterError",
+    "Logger",
+    "StiffnessSource",
+    "WriterSummary",
+    "log_files",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Default pipe capacity requested, bytes (about 2 s of 1 kHz ticks; Linux's
+#: unprivileged ceiling is /proc/sys/fs/pipe-max-size, 1 MiB by default).
+DEFAULT_QUEUE_BYTES = 1 << 20
+#: Default capacity of the per-tick batch buffer, bytes.
+DEFAULT_BATCH_BYTES = 64 * 1024
+
+_KILL_GRACE_S = 2.0
+
+
+class LogWriterError(ReflexdError):
+    """The writer process could not be started (it died or did not answer in time)."""
+
+
+def _set_pipe_size(fd: int, want: int) -> int:
+    """Ask for a pipe of ``want`` bytes; return the capacity obtained (bytes)."""
+    try:
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, want)
+    except OSError as e:
+        logger.warning("log pipe: cannot raise capacity to %d bytes (%s; see "
+                       "/proc/sys/fs/pipe-max-size); using the default", want, e)
+    return int(fcntl.fcntl(fd, fcntl.F_GETPIPE_SZ))
+
+
+def _check_str_map(what: str, d: Mapping[Any, Any]) -> dict[str, str]:
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in d.items()):
+        raise ValueError(f"{what} must map strings to strings")
+    return dict(d)
+
+
+
+class _ExecWriter:
+    """The writer interpreter of ``context="exec"`` behind the part of
+    multiprocessing's Process interface the logger uses."""
+
+    __slots__ = ("_popen",)
+
+    def __init__(self, popen: subprocess.Popen) -> None:
+        self._popen = popen
+
+    @property
+    def pid(self) -> int:
+        return self._popen.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        """None while running; the exit status, or -N after signal N (as multiprocessing)."""
+        return self._popen.poll()
+
+    def is_alive(self) -> bool:
+        return self._popen.poll() is None
+
+    def join(self, timeout: float | None = None) -> None:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self._popen.wait(timeout)
+
+    def terminate(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self._popen.terminate()
+
+    def kill(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            self._popen.kill()
+
+
+def _start_exec(rfd: int, cfg: WriterConfig) -> tuple[_ExecWriter, Connection]:
+    """Start the writer interpreter on the pipe's read end ``rfd``; returns it
+    and the parent's end of the status socket (the configuration already sent)."""
+    parent, child = socket.socketpair()
+    status = Connection(parent.detach())
+    child_fd = child.detach()
+    env = dict(os.environ)
+    # the child finds reflexd where this process did (as multiprocessing's spawn passes sys.path)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
+    try:
+        popen = subprocess.Popen(
+            [sys.executable, "-c", "from reflexd.daemon.runlog.writer import exec_main; exec_main()",
+             str(rfd), str(child_fd)],
+            pass_fds=(rfd, child_fd), stdin=subprocess.DEVNULL, env=env, close_fds=True)
+    except BaseException:
+        status.close()
+        raise
+    finally:
+        os.close(child_fd)
+    try:
+        status.send(cfg)
+    except OSError:
+        pass  # the writer died at once: start() reports it from the status socket
+    return _ExecWriter(popen), status
+
+class Logger(TickPath):
+    """The control side of one run log. Create with :meth:`start`; not thread-safe
+    (one control thread packs and flushes).
+
+    The tick path, the ``log_*`` methods and :meth:`flush_tick`, is inherited
+    from :class:`~reflexd.daemon.runlog.pack.TickPath` (documented there).
+    """
+
+    __slots__ = ("_proc", "_fd", "_status", "_path", "_queue_bytes", "_buf", "_view", "_cap",
+                 "_n", "_nrec", "_rem", "_rem_view", "_rem_off", "_rem_len", "_drops",
+                 "_bytes_sent", "_records_sent", "_partial_writes", "_emg_lost", "_dead",
+                 "_summary", "_block")
+
+    def __init__(self, proc: Any, fd: int, status: Connection,
+                 path: Path, queue_bytes: int, batch_bytes: int, block_when_full: bool) -> None:
+        """Internal: use :meth:`start`."""
+        self._proc = proc
+        self._fd = fd
+        self._status = status
+        self._path = path
+        self._queue_bytes = queue_bytes
+        self._buf = bytearray(batch_bytes)
+        self._view = memoryview(self._buf)
+        self._cap = batch_bytes
+        self._n = 0  # bytes packed in the current batch
+        self._nrec = 0  # records in the current batch
+        self._rem = bytearray(batch_bytes)  # unwritten tail of a partly written batch
+        self._rem_view = memoryview(self._rem)
+        self._rem_off = 0
+        self._rem_len = 0
+        self._drops = 0
+        self._bytes_sent = 0
+        self._records_sent = 0
+        self._partial_writes = 0
+        self._block = block_when_full
+        self._emg_lost = 0
+        self._dead = False
+        self._summary: WriterSummary | None = None
+
+    # ------------------------------------------------------------ lifecycle
+
+    @classmethod
+    def start(cls, path: str | os.PathLike[str], config_text: str, metadata: Mapping[str, str],
+              attachments: Mapping[str, bytes], *, rotate_bytes: int | None = None,
+              rotate_s: float | None = None, queue_bytes: int = DEFAULT_QUEUE_BYTES,
+              batch_bytes: int = DEFAULT_BATCH_BYTES, chunk_bytes: int = 256 * 1024,
+              flush_interval_s: float = 0.5, t0_ns: int = 0,
+              state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
+              overwrite: bool = False, block_when_full: bool = False,
+              start_timeout_s: float = 10.0,
+              context: str = "exec", writer_cpus: set[int] | None = None) -> Logger:
+        """Start the writer process on ``path`` and return the logger.
+
+        Args:
+            path: first file of the log (``*.mcap``); rotation parts get
+                ``_0001``, ``_0002`` ... before the suffix.
+            config_text: the daemon's configuration (TOML text), metadata key ``config``.
+            metadata: further metadata keys (versions of what the caller knows,
+                ``skill_sha256`` ...); may not use the keys the logger fills
+                (``format``, ``kind``, ``part``, ``config`` and the software versions).
+            attachments: name -> bytes (the skill file), in every file.
+            rotate_bytes: new file at the first chunk boundary at or past this
+                size, bytes (None: no limit).
+            rotate_s: new file when a record is stamped this long after the
+                file's first message, s of log time (None: no limit).
+            queue_bytes: pipe capacity to ask for, bytes (see :attr:`queue_bytes`).
+            batch_bytes: capacity of one tick's batch, bytes.
+            chunk_bytes: uncompressed bytes per MCAP chunk (the most a kill -9 loses).
+            flush_interval_s: a chunk open this long (wall time) is closed, s.
+            t0_ns: time stamped on the first file's attachments, ns.
+            state_names: supervisor state names, by code (a sequence: code = index).
+            overwrite: replace an existing log at ``path`` (and its parts).
+            block_when_full: for a ``lockstep`` clock only: :meth:`flush_tick`
+                waits for room instead of dropping, so a loop faster than the
+                writer loses nothing (it slows to the writer's pace). Never with
+                a ``realtime`` clock: it makes the tick path block.
+            start_timeout_s: how long to wait for the writer to open the file, s.
+            context: ``"exec"`` (default: a fresh interpreter that imports only the
+                writer), ``"spawn"`` or ``"forkserver"`` (multiprocessing's; they
+                import the main module again), never ``"fork"`` (module doc).
+            writer_cpus: CPUs to run the writer on (None: inherit this process's affinity).
+
+        Blocks until the writer has opened the first file (typically a few
+        hundred ms for the spawn).
+
+        Raises:
+            ValueError: a bad argument (named).
+            FileExistsError: a log exists at ``path`` and ``overwrite`` is False.
+            OSError: the writer cannot create the file (as the writer saw it).
+            LogWriterError: the writer died or did not answer within ``start_timeout_s``.
+        """
+        if context not in ("exec", "spawn", "forkserver"):
+            raise ValueError(f"context must be 'exec', 'spawn' or 'forkserver', got {context!r} "
+                             "(fork would copy PyBullet, threads and locks into the writer)")
+        if not isinstance(config_text, str):
+            raise ValueError("config_text must be a string")
+        md = _check_str_map("metadata", metadata)
+        versions = {**software_versions(), "numpy": np.__version__}
+        clash = (RESERVED_METADATA_KEYS | set(versions)) & set(md)
+        if clash:
+            raise ValueError(f"metadata keys {sorted(clash)} are filled by the logger")
+        atts: dict[str, bytes] = {}
+        for name, data in attachments.items():
+            if not isinstance(name, str) or not isinstance(data, (bytes, bytearray, memoryview)):
+                raise ValueError("attachments must map names (str) to bytes")
+            atts[name] = bytes(data)
+        if rotate_bytes is not None and (not isinstance(rotate_bytes, int) or rotate_bytes <= 0):
+            raise ValueError(f"rotate_bytes must be a positive int or None, got {rotate_bytes!r}")
+        if rotate_s is not None and not (math.isfinite(rotate_s) and rotate_s > 0):
+            raise ValueError(f"rotate_s must be a positive number of seconds or None, got {rotate_s!r}")
+        if batch_bytes < 4096:
+            raise ValueError(f"batch_bytes must be >= 4096, got {batch_bytes}")
+        if queue_bytes < 4096 or chunk_bytes < 1024:
+            raise ValueError("queue_bytes must be >= 4096 and chunk_bytes >= 1024")
+        if not (math.isfinite(flush_interval_s) and flush_interval_s > 0):
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+        if not isinstance(t0_ns, int) or t0_ns < 0:
+            raise ValueError(f"t0_ns must be an int >= 0, got {t0_ns!r}")
+        names = dict(enumerate(state_names)) if not isinstance(state_names, Mapping) \
+            else dict(state_names)
+        if not all(isinstance(k, int) and 0 <= k <= 255 and isinstance(v, str)
+                   for k, v in names.items()):
+            raise ValueError("state_names must map codes 0..255 to strings")
+
+        p = Path(path)
+        existing = stray_parts(p)
+        if existing and not overwrite:
+            raise FileExistsError(errno.EEXIST, "log exists (pass overwrite=True to replace it)",
+                                  str(existing[0]))
+        for q in existing:
+            q.unlink()
+
+        cfg = WriterConfig(
+            path=str(p), metadata={"format": str(LOG_FORMAT), "kind": "run",
+                                   "config": config_text, **versions, **md},
+            attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
+            rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
+            cpus=None if writer_cpus is None else frozenset(writer_cpus))
+        rfd, wfd = os.pipe()
+        try:
+            got = _set_pipe_size(wfd, queue_bytes)
+            os.set_blocking(wfd, False)
+            if context == "exec":
+                proc, status_r = _start_exec(rfd, cfg)
+            else:
+                ctx = multiprocessing.get_context(context)
+                data_r = Connection(rfd, writable=False)
+                rfd = -1  # owned by data_r now
+                status_r, status_w = ctx.Pipe(duplex=False)
+                try:
+                    proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
+                                       name="reflexd-log-writer", daemon=True)
+                    proc.start()
+                except BaseException:
+                    status_r.close()
+                    raise
+                finally:
+                    data_r.close()  # the child has its own copies now
+                    status_w.close()
+        except BaseException:
+            os.close(wfd)
+            raise
+        finally:
+            if rfd >= 0:
+                os.close(rfd)
+        try:
+            msg = status_r.recv() if status_r.poll(start_timeout_s) else None
+        except EOFError:
+            msg = ("died",)
+        if msg is None or msg[0] != "ready":
+            os.close(wfd)
+            status_r.close()
+            proc.join(_KILL_GRACE_S)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+            if msg is not None and msg[0] == "error":
+                raise OSError(msg[1], msg[2], msg[3])
+            if msg is None:
+                raise LogWriterError(f"log writer did not open {p} within {start_timeout_s} s")
+            raise LogWriterError(f"log writer died while starting (exit code {proc.exitcode}; "
+                                 "its traceback is on stderr; a main module that starts a "
+                                 "Logger must guard it with if __name__ == '__main__')")
+        logger.info("logging to %s (writer pid %d, pipe %d bytes)", p, proc.pid, got)
+        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full)
+
+    def close(self, timeout_s: float = 5.0) -> WriterSummary | None:
+        """Hand off what is left plus the end marker, and wait for the writer to finish.
+
+        Blocks up to about ``timeout_s`` (waiting for pipe room and for the
+        writer), plus a 2 s grace when the writer must be stopped: a writer
+        still running at the deadline gets SIGTERM (it finishes its file), then
+        SIGKILL. Safe to call twice (returns the first result).
+
+        Returns:
+            The writer's summary (files, counts, why it ended), or None when the
+            writer was already dead or never answered.
+        """
+        if self._fd < 0:
+            return self._summary
+        deadline = time.monotonic() + timeout_s
+        if not self._dead:
+            drops = self._drops
+            tail = (bytes(self._rem_view[self._rem_off:self._rem_len]) + bytes(self._view[:self._n])
+                    + END.pack(K_END, _END_LEN, drops))
+            if self._write_all(tail, deadline):
+                self._records_sent += self._nrec
+                self._bytes_sent += len(tail)
+            else:
+                self._drops += self._nrec
+        elif self._nrec:
+            self._drops += self._nrec
+        self._n = self._nrec = self._rem_len = self._rem_off = 0
+        os.close(self._fd)  # EOF for the writer, in case the end marker did not make it
+        self._fd = -1
+        self._read_summary(deadline)
+        self._proc.join(max(0.0, deadline - time.monotonic()))
+        if self._proc.is_alive():
+            logger.warning("log writer (pid %d) still busy after %.1f s: terminating it",
+                           self._proc.pid, timeout_s)
+            self._proc.terminate()  # it finishes its file on SIGTERM ...
+            try:
+                os.kill(self._proc.pid, signal.SIGCONT)  # ... even if someone stopped it
+            except ProcessLookupError:
+                pass
+            self._proc.join(_KILL_GRACE_S)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+            self._read_summary(time.monotonic())  # a SIGTERMed writer reports too
+        self._status.close()
+        if self._summary is not None:
+            logger.info("log closed: %d messages in %d file(s), %d records dropped",
+                        self._summary.messages, len(self._summary.files), self._drops)
+        return self._summary
+
+    def _read_summary(self, deadline: float) -> None:
+        """Take the writer's ``("done", summary)`` if it comes before ``deadline``."""
+        if self._summary is not None:
+            return
+        try:
+            if self._status.poll(max(0.0, deadline - time.monotonic())):
+                msg = self._status.recv()
+                if msg[0] == "done":
+                    self._summary = msg[1]
+        except (EOFError, OSError):
+            pass
+
+    def _write_all(self, data: bytes | memoryview, deadline: float | None) -> bool:
+        """Write ``data`` whole, waiting for room until ``deadline`` (monotonic s; None:
+        for as long as the writer lives). Used by :meth:`close` and in
+        ``block_when_full`` mode only; False if the deadline passed or the writer died."""
+        view = memoryview(data)
+        off = 0
+        poller = select.poll()
+        poller.register(self._fd, select.POLLOUT)
+        while off < len(view):
+            try:
+                off += os.write(self._fd, view[off:])
+                continue
+            except BlockingIOError:
+                pass
+            except BrokenPipeError:
+                self._mark_dead("broken pipe")
+                return False
+            if deadline is None:
+                if not self.writer_alive():
+                    return False
+                poller.poll(100)
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0:
+                logger.warning("log pipe still full at close: %d bytes not handed off",
+                               len(view) - off)
+                return False
+            poller.poll(math.ceil(left * 1000))
+        return True
+
+    def __enter__(self) -> Logger:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ state
+
+    @property
+    def path(self) -> Path:
+        """The log's first file."""
+        return self._path
+
+    @property
+    def drops(self) -> int:
+        """Records dropped so far (full pipe, full batch buffer, dead writer)."""
+        return self._drops
+
+    @property
+    def bytes_sent(self) -> int:
+        """Bytes handed to the pipe so far."""
+        return self._bytes_sent
+
+    @property
+    def records_sent(self) -> int:
+        """Records handed to the pipe so far (a partly written batch counts as sent)."""
+        return self._records_sent
+
+    @property
+    def partial_writes(self) -> int:
+        """Batches the pipe took only in part (their tail was sent on a later flush)."""
+        return self._partial_writes
+
+    @property
+    def queue_bytes(self) -> int:
+        """Capacity of the pipe obtained from the kernel, bytes."""
+        return self._queue_bytes
+
+    @property
+    def writer_pid(self) -> int | None:
+        """Process id of the writer."""
+        return self._proc.pid
+
+    @property
+    def writer_exitcode(self) -> int | None:
+        """The writer's exit status once it has exited (negative: killed by that signal)."""
+        return self._proc.exitcode
+
+    @property
+    def summary(self) -> WriterSummary | None:
+        """The writer's summary once :meth:`close` has returned it."""
+        return self._summary
+
+    def files(self) -> list[Path]:
+        """The log's files that exist now, in order."""
+        return log_files(self._path)
+
+    def writer_alive(self) -> bool:
+        """False once the writer has exited or its pipe has closed (``EPIPE``).
+
+        Non-blocking (one ``waitpid(WNOHANG)``); logs an error the first time it
+        finds the writer dead.
+        """
+        if self._dead:
+            return False
+        code = self._proc.exitcode
+        if code is not None:
+            self._mark_dead(f"exit code {code}")
+            return False
+        return True
+
+    def _mark_dead(self, why: str) -> None:
+        if not self._dead:
+            self._dead = True
+            logger.error("log writer (pid %s) is gone (%s): %s is no longer written; "
+                         "records are dropped from now on", self._proc.pid, why, self._path)

@@ -1,0 +1,313 @@
+"""The control side's tick path: pack records into a batch buffer, hand the batch to the pipe.
+
+:class:`TickPath` holds the :class:`~reflexd.daemon.runlog.logger.Logger` methods the
+control thread calls every tick: the ``log_*`` methods, each packing one
+record of :mod:`reflexd.daemon.runlog.records` into the batch buffer, and
+:meth:`~TickPath.flush_tick`, the non-blocking hand-off of the batch to the
+writer's pipe. Logger inherits them; the writer's lifecycle, liveness and the
+logger's state are in :mod:`reflexd.daemon.runlog.logger`.
+
+Hand-off and drops. The pipe is the bounded queue (``queue_bytes``, raised
+with ``F_SETPIPE_SZ``); its write end is non-blocking, so the tick path never
+waits. A batch is written whole or not at all: a write that finds no room
+(``EAGAIN``) drops the whole batch, counted in :attr:`Logger.drops` (records,
+not batches). A batch larger than ``PIPE_BUF`` (4 KiB; a normal tick is about
+450 bytes, so only ticks with EMG or events, or several ticks flushed at once)
+can be written in part: the unwritten tail is kept and written first on the
+next flush, before anything else, so the byte stream never loses a record
+boundary; while that tail cannot be completed, new batches are dropped (and
+counted) instead of queued, so the kept tail never grows beyond one batch.
+A record that does not fit in the batch buffer (``batch_bytes``) is dropped and
+counted at once.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from reflexd.drivers.types import EmgBatch
+from reflexd.daemon.runlog.records import (
+    ARM_STATE,
+    COMMAND,
+    EMG_HEAD,
+    END,
+    EVENT_HEAD,
+    HEADER,
+    K_ARM_STATE,
+    K_COMMAND,
+    K_EMG,
+    K_EVENT,
+    K_REFERENCE,
+    K_STIFFNESS,
+    K_TIMING,
+    MAX_EVENT_STR,
+    REFERENCE,
+    STIFFNESS,
+    STR_LEN,
+    TIMING,
+)
+
+__all__ = ["TickPath"]
+
+_ARM_LEN = ARM_STATE.size - HEADER.size
+_COMMAND_LEN = COMMAND.size - HEADER.size
+_REFERENCE_LEN = REFERENCE.size - HEADER.size
+_STIFFNESS_LEN = STIFFNESS.size - HEADER.size
+_TIMING_LEN = TIMING.size - HEADER.size
+_END_LEN = END.size - HEADER.size
+_MAX_U32 = 0xFFFFFFFF
+
+
+class TickPath:
+    """The tick path of :class:`~reflexd.daemon.runlog.logger.Logger` (a mixin: it has no
+    state of its own; Logger's ``__slots__`` and ``__init__`` provide the batch
+    buffer, the pipe and the counters annotated below, and Logger provides
+    ``_write_all`` and ``_mark_dead``).
+
+    Every ``log_*`` method packs one record into the batch buffer: it never
+    blocks and does no I/O; a record that does not fit is dropped and counted.
+    Vectors are (3,) sequences of floats (numpy arrays as the law produces
+    them), packed as float64, so values arrive bit-exact; stamps are integer
+    ns >= 0 (a negative stamp is skipped by the writer and counted as invalid).
+    They raise only ``struct.error`` for values that are not numbers or out of
+    range (a caller bug) -- and then pack nothing.
+
+    :meth:`flush_tick`, once per tick, hands the batch to the writer.
+    """
+
+    __slots__ = ()
+
+    _fd: int
+    _buf: bytearray
+    _view: memoryview
+    _cap: int
+    _n: int
+    _nrec: int
+    _rem_view: memoryview
+    _rem_off: int
+    _rem_len: int
+    _drops: int
+    _bytes_sent: int
+    _records_sent: int
+    _partial_writes: int
+    _emg_lost: int
+    _dead: bool
+    _block: bool
+
+    if TYPE_CHECKING:
+        def _write_all(self, data: bytes | memoryview, deadline: float | None) -> bool: ...
+        def _mark_dead(self, why: str) -> None: ...
+
+    # ------------------------------------------------------------ the tick path
+
+    def log_arm_state(self, stamp_ns: int, q_rad: Sequence[float], qd_rad_s: Sequence[float],
+                      gimbal_rad: Sequence[float], buttons: int,
+                      p_board_tool_m: Sequence[float]) -> None:
+        """``/arm/state``: sample time (ns), q (rad), qd (rad/s), gimbal (rad), button
+        bitmask, tool position in the board frame (m)."""
+        off = self._n
+        end = off + ARM_STATE.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:  # one tolist() per vector is cheaper than 3 numpy scalar reads
+            q, qd, g, p = q_rad.tolist(), qd_rad_s.tolist(), gimbal_rad.tolist(), \
+                p_board_tool_m.tolist()  # type: ignore[attr-defined]
+        except AttributeError:  # plain sequences
+            q, qd, g, p = q_rad, qd_rad_s, gimbal_rad, p_board_tool_m
+        ARM_STATE.pack_into(self._buf, off, K_ARM_STATE, _ARM_LEN, stamp_ns,
+                            q[0], q[1], q[2], qd[0], qd[1], qd[2], g[0], g[1], g[2], buttons,
+                            p[0], p[1], p[2])
+        self._n = end
+        self._nrec += 1
+
+    def log_command(self, stamp_ns: int, tau_nm: Sequence[float],
+                    tau_unclamped_nm: Sequence[float], tau_e_hat_nm: Sequence[float],
+                    k_imp_nm_s_rad: Sequence[float], r_rad_s: Sequence[float],
+                    saturated: Sequence[bool], state: int) -> None:
+        """``/arm/command``: torque sent (clamped, N m), unclamped torque (N m), TDE
+        estimate (N m), impedance gain (N m s/rad), r (rad/s), per-joint
+        saturation flags, supervisor state code (an int or IntEnum, named by
+        ``state_names``)."""
+        off = self._n
+        end = off + COMMAND.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:
+            t, u, h, k, r, s = (tau_nm.tolist(), tau_unclamped_nm.tolist(),  # type: ignore[attr-defined]
+                                tau_e_hat_nm.tolist(), k_imp_nm_s_rad.tolist(),  # type: ignore[attr-defined]
+                                r_rad_s.tolist(), saturated.tolist())  # type: ignore[attr-defined]
+        except AttributeError:
+            t, u, h, k, r, s = (tau_nm, tau_unclamped_nm, tau_e_hat_nm, k_imp_nm_s_rad, r_rad_s,
+                                saturated)
+        COMMAND.pack_into(self._buf, off, K_COMMAND, _COMMAND_LEN, stamp_ns,
+                          t[0], t[1], t[2], u[0], u[1], u[2], h[0], h[1], h[2],
+                          k[0], k[1], k[2], r[0], r[1], r[2], s[0], s[1], s[2], state)
+        self._n = end
+        self._nrec += 1
+
+    def log_reference(self, stamp_ns: int, p_board_m: Sequence[float],
+                      v_board_m_s: Sequence[float], a_board_m_s2: Sequence[float],
+                      q_rad: Sequence[float], stiffness: float) -> None:
+        """``/reference``: tool position (m), velocity (m/s), acceleration (m/s^2) in the
+        board frame, joint reference (rad), stiffness factor X^sf (dimensionless)."""
+        off = self._n
+        end = off + REFERENCE.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        try:
+            p, v, a, q = (p_board_m.tolist(), v_board_m_s.tolist(),  # type: ignore[attr-defined]
+                          a_board_m_s2.tolist(), q_rad.tolist())  # type: ignore[attr-defined]
+        except AttributeError:
+            p, v, a, q = p_board_m, v_board_m_s, a_board_m_s2, q_rad
+        REFERENCE.pack_into(self._buf, off, K_REFERENCE, _REFERENCE_LEN, stamp_ns,
+                            p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2],
+                            q[0], q[1], q[2], stiffness)
+        self._n = end
+        self._nrec += 1
+
+    def log_stiffness(self, stamp_ns: int, stiffness: float, activation: float,
+                      source: int) -> None:
+        """``/emg/stiffness``: stiffness factor X^sf and EMG activation (dimensionless),
+        ``source`` a :class:`StiffnessSource` (a code outside it is skipped by the
+        writer and counted as invalid)."""
+        off = self._n
+        end = off + STIFFNESS.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        STIFFNESS.pack_into(self._buf, off, K_STIFFNESS, _STIFFNESS_LEN, stamp_ns,
+                            stiffness, activation, source)
+        self._n = end
+        self._nrec += 1
+
+    def log_timing(self, stamp_ns: int, k: int, lateness_ns: int, tick_cost_ns: int,
+                   overruns: int) -> None:
+        """``/loop/timing``: tick index, lateness (ns), tick cost (ns), overruns so far;
+        ``log_drops`` is this logger's :attr:`drops` at the call."""
+        off = self._n
+        end = off + TIMING.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        TIMING.pack_into(self._buf, off, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns,
+                         tick_cost_ns, overruns, self._drops)
+        self._n = end
+        self._nrec += 1
+
+    def log_emg(self, batch: EmgBatch) -> None:
+        """``/emg/raw``: one batch as the armband delivered it (log time = first sample).
+
+        An empty batch writes nothing; its ``lost`` count is carried into the next
+        batch written.
+        """
+        n = len(batch)
+        if n == 0:
+            self._emg_lost += int(batch.lost)
+            return
+        length = EMG_HEAD.size - HEADER.size + 16 * n
+        off = self._n
+        end = off + HEADER.size + length
+        if end > self._cap:
+            self._drops += 1
+            return
+        stamps = np.ascontiguousarray(batch.stamp_ns, dtype="<i8")
+        lost = min(int(batch.lost) + self._emg_lost, _MAX_U32)
+        EMG_HEAD.pack_into(self._buf, off, K_EMG, length, int(stamps[0]), n, lost)
+        p = off + EMG_HEAD.size
+        self._view[p:p + 8 * n] = stamps.tobytes()
+        self._view[p + 8 * n:end] = np.ascontiguousarray(batch.samples, dtype=np.int8).tobytes()
+        self._emg_lost = 0
+        self._n = end
+        self._nrec += 1
+
+    def log_event(self, stamp_ns: int, kind: str, *, from_state: str = "", to_state: str = "",
+                  reason: str = "", detail: Mapping[str, str] | None = None) -> None:
+        """``/events``: a transition, trip or notice. Strings are sent as UTF-8, each
+        cut at ``MAX_EVENT_STR`` (8 KiB) bytes; ``detail`` keys and values are
+        converted with ``str``. An event too large for the batch buffer is dropped
+        and counted. A rare call: it encodes strings, still no I/O."""
+        parts = [kind, from_state, to_state, reason]
+        if detail:
+            for key, value in detail.items():
+                parts += (str(key), str(value))
+        enc = [str(s).encode("utf-8", "replace")[:MAX_EVENT_STR] for s in parts]
+        n_detail = (len(enc) - 4) // 2
+        length = EVENT_HEAD.size - HEADER.size + sum(STR_LEN.size + len(b) for b in enc)
+        off = self._n
+        end = off + HEADER.size + length
+        if end > self._cap or n_detail > 0xFFFF:
+            self._drops += 1
+            return
+        EVENT_HEAD.pack_into(self._buf, off, K_EVENT, length, stamp_ns, n_detail)
+        p = off + EVENT_HEAD.size
+        for b in enc:
+            STR_LEN.pack_into(self._buf, p, len(b))
+            p += STR_LEN.size
+            self._view[p:p + len(b)] = b
+            p += len(b)
+        self._n = end
+        self._nrec += 1
+
+    def flush_tick(self) -> bool:
+        """Hand the records packed since the last flush to the writer; never blocks.
+
+        One non-blocking ``os.write`` (two when the tail of a partly written batch
+        is pending). Returns True when the batch was handed off (or was empty),
+        False when it was dropped (counted in :attr:`drops`): no room in the
+        pipe, the previous batch's tail still pending, or the writer dead.
+        (With ``block_when_full``, for lockstep clocks, it waits for room instead,
+        for as long as the writer lives.)
+
+        Raises:
+            RuntimeError: the logger is closed (the descriptor may belong to
+                something else by now).
+        """
+        fd = self._fd
+        if fd < 0:
+            raise RuntimeError("flush_tick() on a closed Logger")
+        n, nrec = self._n, self._nrec
+        self._n = self._nrec = 0
+        if self._dead:
+            self._drops += nrec
+            return nrec == 0
+        if self._block:
+            if n and not self._write_all(self._view[:n], None):
+                self._drops += nrec
+                return False
+            self._bytes_sent += n
+            self._records_sent += nrec
+            return True
+        try:
+            if self._rem_len:  # the stream must continue with the tail of the last batch
+                sent = os.write(fd, self._rem_view[self._rem_off:self._rem_len])
+                self._bytes_sent += sent
+                self._rem_off += sent
+                if self._rem_off < self._rem_len:
+                    self._drops += nrec
+                    return nrec == 0
+                self._rem_off = self._rem_len = 0
+            if n == 0:
+                return True
+            sent = os.write(fd, self._view[:n])
+        except BlockingIOError:
+            self._drops += nrec
+            return False
+        except BrokenPipeError:
+            self._mark_dead("broken pipe")
+            self._drops += nrec
+            return False
+        self._bytes_sent += sent
+        self._records_sent += nrec
+        if sent < n:  # a batch > PIPE_BUF partly written: keep its tail for next time
+            k = n - sent
+            self._rem_view[:k] = self._view[sent:n]
+            self._rem_len = k
+            self._partial_writes += 1
+        return True

@@ -1,0 +1,1 @@
+"""The safety supervisor: states, checks and the stop ramp."""

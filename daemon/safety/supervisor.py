@@ -1,0 +1,500 @@
+"""The safety supervisor: the state machine and the per-tick checks between the
+impedance law and ``arm.write``.
+
+Pure logic: no I/O, no threads, no clock. Every method takes the time ``now_ns``
+(int, ns, on the loop's clock) and the supervisor never reads a clock itself, so
+``realtime``, ``lockstep`` and replayed runs behave the same.
+
+States (:class:`State`) and transitions::
+
+    IDLE --arm()--> ARMED --start()--> RUNNING --stop()--> STOPPING --ramp done--> IDLE
+    ARMED --stop()--> IDLE                        (disarm: nothing is moving yet)
+    ARMED / RUNNING / STOPPING --check fails--> FAULT
+    any state except ESTOP --on_exception()--> FAULT
+    any state --estop()--> ESTOP
+    FAULT / ESTOP --reset()--> IDLE                (refused while the arm still moves)
+
+What :meth:`Supervisor.check` returns to send, by state:
+
+* RUNNING and healthy: the law's command, unchanged;
+* STOPPING and FAULT: the stop ramp, the damping torque ``-D qd`` scaled from 1
+  down to 0 over ``stop_ramp_s`` from the moment the stop began, then exactly
+  zero (a FAULT is "stopping because of a fault, then holding zero"). Without a
+  fresh, finite joint velocity the ramp commands zero: damping on an unknown
+  velocity is not safe;
+* IDLE, ARMED, ESTOP: zero (ESTOP: plain damping ``-D qd`` instead, only when
+  ``estop_damping`` is configured).
+
+Every transition appends an :class:`Event` to a bounded queue that the logger
+drains (:meth:`Supervisor.drain_events`) and writes to ``/events``; a stale EMG
+stream in a run that does not require EMG is a ``warning`` event, not a fault:
+the daemon falls back to a safe stiffness (:meth:`Supervisor.stiffness_ok`).
+Refused requests change nothing (no event either); the :class:`Verdict` they
+return says why.
+
+Not thread-safe: call everything from the control thread (the control socket
+hands its requests to the loop, which applies them between ticks).
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from reflexd.drivers.arm import ArmLimits
+from reflexd.drivers.types import ArmState
+from reflexd.daemon.safety.types import (
+    _AXES,
+    _MONITORED,
+    _NS_PER_MS,
+    _STATE_FIELDS,
+    _TORQUE_TOLERANCE,
+    Check,
+    Event,
+    EventKind,
+    State,
+    SupervisorConfig,
+    Verdict,
+    _g,
+    _nonfinite_word,
+    _Trip,
+)
+
+__all__ = [
+    "State",
+    "EventKind",
+    "Check",
+    "Event",
+    "Verdict",
+    "SupervisorConfig",
+    "Supervisor",
+]
+
+
+class Supervisor:
+    """The safety state machine and checks (module docstring).
+
+    Construct once per run (no I/O); starts in IDLE. Call :meth:`check` on every
+    tick in every state, and the requests (:meth:`arm`, :meth:`start`,
+    :meth:`stop`, :meth:`estop`, :meth:`reset`) between ticks. Requests never
+    raise on a bad state: they return a refused :class:`Verdict`.
+
+    Args:
+        config: limits and timings.
+        limits: the arm's limits (torque; speed unless the config tightens it).
+
+    Raises:
+        TypeError: config or limits of the wrong type.
+    """
+
+    def __init__(self, config: SupervisorConfig, limits: ArmLimits) -> None:
+        if not isinstance(config, SupervisorConfig):
+            raise TypeError(f"config must be a SupervisorConfig, got {type(config).__name__}")
+        if not isinstance(limits, ArmLimits):
+            raise TypeError(f"limits must be ArmLimits, got {type(limits).__name__}")
+        self._cfg = config
+        self._limits = limits
+        self._tau_max = np.array(limits.tau_max_nm, dtype=float)
+        self._neg_tau_max = -self._tau_max
+        self._tau_trip = self._tau_max * (1.0 + _TORQUE_TOLERANCE)
+        qd = np.array(limits.qd_max_rad_s, dtype=float)
+        if config.qd_max_rad_s is not None:
+            qd = np.minimum(qd, np.asarray(config.qd_max_rad_s, dtype=float))
+        self._qd_max = qd
+        m = config.workspace_margin_m
+        self._ws_min = np.asarray(config.workspace_min_board_m, dtype=float) - m
+        self._ws_max = np.asarray(config.workspace_max_board_m, dtype=float) + m
+        self._ramp_ns = config.stop_ramp_ns
+        self._damping = config.damping_nm_s_rad
+
+        # Preallocated per-tick buffers: the healthy path allocates nothing.
+        self._out = np.zeros(3)
+        self._f3 = np.zeros(3)
+        self._b3 = np.zeros(3, dtype=bool)
+
+        self._state = State.IDLE
+        self._ramp_start_ns = 0
+        self._fault_reason: str | None = None
+        self._emg_stale = False
+
+        self._ring: list[ArmState | None] = [None] * config.history_len
+        self._ring_i = 0
+        self._ring_n = 0
+        self._latest: ArmState | None = None
+
+        self._overruns_seen: int | None = None
+        self._consecutive = 0
+        self._window: list[int] = [0] * config.overrun_window_ticks
+        self._window_i = 0
+        self._window_sum = 0
+
+        self._events: deque[Event] = deque(maxlen=config.max_events)
+        self._events_dropped = 0
+
+    # -- read-only views -----------------------------------------------------
+    @property
+    def state(self) -> State:
+        """The current state."""
+        return self._state
+
+    @property
+    def config(self) -> SupervisorConfig:
+        return self._cfg
+
+    @property
+    def fault_reason(self) -> str | None:
+        """Why the supervisor is in FAULT or ESTOP (None otherwise)."""
+        return self._fault_reason
+
+    @property
+    def emg_stale(self) -> bool:
+        """Whether the last monitored tick saw a stale EMG stream."""
+        return self._emg_stale
+
+    @property
+    def events_dropped(self) -> int:
+        """Events lost because the queue was full before it was drained."""
+        return self._events_dropped
+
+    # -- the tick ------------------------------------------------------------
+    def check(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray,
+              emg_last_ns: int | None, overruns: int) -> np.ndarray:
+        """Run every check on this tick and return the torque to send, N m (3,).
+
+        Args:
+            now_ns: the tick's time, ns (read once per tick by the loop).
+            state: this tick's arm state; kept in the post-mortem ring.
+            tau_cmd_nm: the law's clamped command (3,), N m.
+            emg_last_ns: time of the newest EMG sample, ns; None when the run has
+                no EMG. (A backend with no sample yet passes the time it opened.)
+            overruns: the loop's running count of missed deadlines (monotone);
+                the supervisor works on its increase since the previous call.
+
+        Returns:
+            The same preallocated (3,) array on every call, overwritten by the
+            next call: copy it to keep it. See the module docstring for what it
+            holds in each state.
+
+        In ARMED, RUNNING and STOPPING a failed check drives FAULT (its event
+        names the check and the numbers); the first failing check in the order
+        NaN, arm staleness, torque, speed, workspace, EMG, loop health is the
+        one reported (the workspace is not checked in STOPPING: the ramp
+        already leaves the arm to itself). Never raises on bad data: bad data
+        is a fault.
+        """
+        self._remember(state)
+        late = self._count_overruns(overruns)
+        if self._state in _MONITORED:
+            trip = self._find_trip(now_ns, state, tau_cmd_nm, emg_last_ns, late)
+            if trip is not None:
+                self._enter_fault(now_ns, trip)
+        return self._command(now_ns, state, tau_cmd_nm)
+
+    def stiffness_ok(self, now_ns: int, emg_last_ns: int | None) -> bool:
+        """Whether stiffness may come from live EMG now: False when the stream is
+        older than ``emg_stale_ns`` (use the safe stiffness then). True when the
+        run has no EMG (``emg_last_ns`` None): stiffness comes from the skill."""
+        return emg_last_ns is None or now_ns - emg_last_ns <= self._cfg.emg_stale_ns
+
+    def on_exception(self, now_ns: int, exc: BaseException) -> np.ndarray:
+        """An exception escaped the tick: drive FAULT with its text and return the
+        torque to send before the loop re-raises (libfranka's rule).
+
+        From IDLE, ARMED, RUNNING and STOPPING this is a FAULT transition (a
+        stop already under way keeps its ramp start, so the stop stays within
+        ``stop_ramp_s``). In FAULT or ESTOP the state is kept and a warning
+        event records the exception. Returns the preallocated command array
+        (the ramp's first value from the latest fresh arm state, or zero); a
+        loop that keeps ticking continues the ramp through :meth:`check`, one
+        that exits should command zero (``Arm.close`` does).
+        """
+        text = f"{type(exc).__name__}: {exc}"
+        detail = {"check": Check.EXCEPTION.value, "type": type(exc).__name__, "message": str(exc)}
+        if self._state in (State.FAULT, State.ESTOP):
+            self._push(Event(now_ns, EventKind.WARNING, self._state, self._state,
+                             f"exception in the tick while in {self._state.value}: {text}", detail))
+        else:
+            self._enter_fault(now_ns, _Trip(Check.EXCEPTION, f"exception in the tick: {text}", detail))
+        latest = self._latest
+        if latest is None:
+            self._out.fill(0.0)
+            return self._out
+        return self._command(now_ns, latest, self._out)
+
+    # -- requests ------------------------------------------------------------
+    def arm(self, now_ns: int) -> Verdict:
+        """IDLE -> ARMED: checks start to count; output stays zero. Also clears
+        the loop-health window, so stalls while idle do not trip the run."""
+        if self._state is not State.IDLE:
+            return self._refuse("arm", "IDLE")
+        self._consecutive = 0
+        self._window_sum = 0
+        for i in range(len(self._window)):
+            self._window[i] = 0
+        return self._accept(now_ns, State.ARMED, "armed", Check.REQUEST)
+
+    def start(self, now_ns: int) -> Verdict:
+        """ARMED -> RUNNING: the law's command goes to the arm."""
+        if self._state is not State.ARMED:
+            return self._refuse("start", "ARMED")
+        return self._accept(now_ns, State.RUNNING, "started", Check.REQUEST)
+
+    def stop(self, now_ns: int, reason: str = "stop requested") -> Verdict:
+        """RUNNING -> STOPPING (the stop ramp; IDLE when it is done), or ARMED ->
+        IDLE (disarm). ``reason`` goes into the event, e.g. ``"task finished"``."""
+        if self._state is State.RUNNING:
+            self._ramp_start_ns = now_ns
+            return self._accept(now_ns, State.STOPPING, reason, Check.REQUEST)
+        if self._state is State.ARMED:
+            return self._accept(now_ns, State.IDLE, reason, Check.REQUEST)
+        return self._refuse("stop", "RUNNING or ARMED")
+
+    def estop(self, now_ns: int, reason: str = "emergency stop requested") -> Verdict:
+        """Any state -> ESTOP: zero torque from the next command on (damping only
+        if ``estop_damping``). Never refused; in ESTOP already it changes nothing."""
+        if self._state is State.ESTOP:
+            return Verdict(True, State.ESTOP, "already in ESTOP")
+        self._fault_reason = reason
+        return self._accept(now_ns, State.ESTOP, reason, Check.REQUEST)
+
+    def reset(self, now_ns: int) -> Verdict:
+        """FAULT / ESTOP -> IDLE. Refused while the latest arm state (from
+        :meth:`check`) is missing, older than ``arm_stale_ns``, non-finite, or
+        shows a joint faster than ``reset_qd_max_rad_s``."""
+        if self._state not in (State.FAULT, State.ESTOP):
+            return self._refuse("reset", "FAULT or ESTOP")
+        latest = self._latest
+        why: str | None = None
+        if latest is None:
+            why = "no arm state seen yet, the arm's speed is unknown"
+        else:
+            age_ns = now_ns - int(latest.stamp_ns)
+            qd = np.asarray(latest.qd_rad_s, dtype=float)
+            if age_ns > self._cfg.arm_stale_ns:
+                why = (f"the latest arm state is {_g(age_ns / _NS_PER_MS)} ms old (limit "
+                       f"{_g(self._cfg.arm_stale_ns / _NS_PER_MS)} ms), the arm's speed is unknown")
+            elif not np.all(np.isfinite(qd)):
+                why = "the arm's joint speed is not finite"
+            else:
+                j = int(np.argmax(np.abs(qd)))
+                if abs(qd[j]) > self._cfg.reset_qd_max_rad_s:
+                    why = (f"joint {j + 1} still moving at {_g(abs(qd[j]))} rad/s "
+                           f"(reset needs at most {_g(self._cfg.reset_qd_max_rad_s)} rad/s)")
+        if why is not None:
+            return Verdict(False, self._state, f"cannot reset: {why}")
+        cleared = self._fault_reason
+        self._fault_reason = None
+        return self._accept(now_ns, State.IDLE, f"reset (was: {cleared})", Check.REQUEST)
+
+    # -- post-mortem and events ---------------------------------------------
+    def recent_states(self) -> list[ArmState]:
+        """The last ``history_len`` arm states given to :meth:`check`, oldest first."""
+        n, size = self._ring_n, len(self._ring)
+        start = (self._ring_i - n) % size
+        out: list[ArmState] = []
+        for k in range(n):
+            s = self._ring[(start + k) % size]
+            assert s is not None
+            out.append(s)
+        return out
+
+    def drain_events(self) -> list[Event]:
+        """Every event since the last drain, oldest first; empties the queue."""
+        out = list(self._events)
+        self._events.clear()
+        return out
+
+    # -- internals -----------------------------------------------------------
+    def _remember(self, state: ArmState) -> None:
+        self._ring[self._ring_i] = state
+        self._ring_i = (self._ring_i + 1) % len(self._ring)
+        if self._ring_n < len(self._ring):
+            self._ring_n += 1
+        self._latest = state
+
+    def _count_overruns(self, overruns: int) -> int:
+        """Deadlines missed since the previous call; keeps the run and the window."""
+        seen = self._overruns_seen
+        self._overruns_seen = overruns
+        late = 0 if seen is None else overruns - seen
+        if late < 0:  # the loop restarted its counter: take the new value as the baseline
+            late = 0
+        self._consecutive = self._consecutive + late if late > 0 else 0
+        i = self._window_i
+        self._window_sum += late - self._window[i]
+        self._window[i] = late
+        self._window_i = i + 1 if i + 1 < len(self._window) else 0
+        return late
+
+    def _finite(self, a: np.ndarray) -> bool:
+        """All of a (3,) array finite. The sum is the fast test (inf - inf is NaN);
+        only a non-finite sum, which an overflow could also give, looks closer."""
+        if math.isfinite(a[0] + a[1] + a[2]):
+            return True
+        np.isfinite(a, out=self._b3)
+        return bool(self._b3.all())
+
+    def _any3(self) -> bool:
+        b = self._b3
+        return bool(b[0] or b[1] or b[2])
+
+    def _find_trip(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray,
+                   emg_last_ns: int | None, late: int) -> _Trip | None:
+        """The first failing check, or None (allocation-free when all pass)."""
+        cfg = self._cfg
+        for name in _STATE_FIELDS:
+            a = getattr(state, name)
+            if not self._finite(a):
+                j = int(np.argmin(np.isfinite(a)))
+                where = f"axis {_AXES[j]}" if name == "p_board_tool_m" else f"joint {j + 1}"
+                return _Trip(Check.NAN_STATE, f"{_nonfinite_word(a[j])} in arm state {name} {where}",
+                             {"check": Check.NAN_STATE.value, "field": name, "index": j})
+        tau = np.asarray(tau_cmd_nm)
+        if tau.ndim != 1 or tau.size != 3:
+            return _Trip(Check.COMMAND_SHAPE, f"command has shape {tau.shape}, expected (3,)",
+                         {"check": Check.COMMAND_SHAPE.value, "shape": list(tau.shape)})
+        if not self._finite(tau):
+            j = int(np.argmin(np.isfinite(tau)))
+            return _Trip(Check.NAN_COMMAND, f"{_nonfinite_word(tau[j])} in command joint {j + 1}",
+                         {"check": Check.NAN_COMMAND.value, "joint": j + 1})
+        age_ns = now_ns - state.stamp_ns
+        if age_ns > cfg.arm_stale_ns:
+            return _Trip(Check.ARM_STALE, f"arm state stale for {_g(age_ns / _NS_PER_MS)} ms "
+                         f"(limit {_g(cfg.arm_stale_ns / _NS_PER_MS)} ms)",
+                         {"check": Check.ARM_STALE.value, "age_ns": int(age_ns),
+                          "limit_ns": cfg.arm_stale_ns})
+        trip = self._over(tau, self._tau_trip, self._tau_max, Check.TORQUE, "torque", "N m")
+        if trip is not None:
+            return trip
+        trip = self._over(state.qd_rad_s, self._qd_max, self._qd_max, Check.SPEED, "speed", "rad/s")
+        if trip is not None:
+            return trip
+        p = state.p_board_tool_m
+        np.less(p, self._ws_min, out=self._b3)
+        outside = self._any3()
+        # A stop already drives the safe command and leaves the arm to itself:
+        # a passive Touch sinks under gravity as the ramp ends, and that must
+        # not turn a routine stop into a FAULT. The workspace is not checked
+        # in STOPPING; everything else is.
+        if self._state is State.STOPPING:
+            outside = False
+        elif not outside:
+            np.greater(p, self._ws_max, out=self._b3)
+            outside = self._any3()
+        if outside:
+            j = int(np.argmax((p < self._ws_min) | (p > self._ws_max)))
+            lo, hi = float(self._ws_min[j]), float(self._ws_max[j])
+            return _Trip(Check.WORKSPACE, f"tool {_AXES[j]} = {float(p[j]):.4g} m outside the workspace "
+                         f"[{lo:.4g}, {hi:.4g}] m (margin included)",
+                         {"check": Check.WORKSPACE.value, "axis": _AXES[j], "value_m": float(p[j]),
+                          "min_m": lo, "max_m": hi})
+        trip = self._check_emg(now_ns, emg_last_ns)
+        if trip is not None:
+            return trip
+        if self._consecutive > cfg.max_consecutive_overruns:
+            return _Trip(Check.OVERRUNS, f"{self._consecutive} deadlines missed in a row "
+                         f"(limit {cfg.max_consecutive_overruns})",
+                         {"check": Check.OVERRUNS.value, "consecutive": self._consecutive,
+                          "limit": cfg.max_consecutive_overruns})
+        window = len(self._window)
+        if self._window_sum > cfg.max_overrun_fraction * window:
+            return _Trip(Check.OVERRUNS, f"{self._window_sum} deadlines missed over the last {window} ticks "
+                         f"({_g(100 * self._window_sum / window)} %, limit "
+                         f"{_g(100 * cfg.max_overrun_fraction)} %)",
+                         {"check": Check.OVERRUNS.value, "missed": self._window_sum, "window_ticks": window,
+                          "limit_fraction": cfg.max_overrun_fraction})
+        return None
+
+    def _over(self, a: np.ndarray, trip_at: np.ndarray, limit: np.ndarray, check: Check,
+              what: str, unit: str) -> _Trip | None:
+        np.abs(a, out=self._f3)
+        np.greater(self._f3, trip_at, out=self._b3)
+        if not self._any3():
+            return None
+        j = int(np.argmax(self._b3))
+        v, lim = float(a[j]), float(limit[j])
+        return _Trip(check, f"joint {j + 1} {what} {_g(abs(v))} {unit} above {_g(lim)} {unit}",
+                     {"check": check.value, "joint": j + 1, "value": v, "limit": lim})
+
+    def _check_emg(self, now_ns: int, emg_last_ns: int | None) -> _Trip | None:
+        """EMG staleness: a trip when required, else a warning event on each change."""
+        if emg_last_ns is None:
+            return None
+        age_ns = now_ns - emg_last_ns
+        stale = age_ns > self._cfg.emg_stale_ns
+        if stale == self._emg_stale:
+            return None
+        age = f"{_g(age_ns / _NS_PER_MS)} ms (limit {_g(self._cfg.emg_stale_ns / _NS_PER_MS)} ms)"
+        detail = {"check": Check.EMG_STALE.value, "age_ns": int(age_ns), "limit_ns": self._cfg.emg_stale_ns,
+                  "stale": stale}
+        if stale and self._cfg.emg_required:
+            self._emg_stale = True
+            return _Trip(Check.EMG_STALE, f"EMG stale for {age}, and EMG is required", detail)
+        self._emg_stale = stale
+        reason = (f"EMG stale for {age}: safe stiffness" if stale
+                  else f"EMG fresh again ({age}): stiffness from EMG")
+        self._push(Event(now_ns, EventKind.WARNING, self._state, self._state, reason, detail))
+        return None
+
+    def _command(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray) -> np.ndarray:
+        out = self._out
+        s = self._state
+        if s is State.RUNNING:
+            np.copyto(out, tau_cmd_nm)
+            return out
+        if s is State.STOPPING or s is State.FAULT:
+            elapsed = now_ns - self._ramp_start_ns
+            if elapsed >= self._ramp_ns:
+                if s is State.STOPPING:
+                    self._transition(now_ns, State.IDLE,
+                                     f"stop ramp done after {_g(elapsed / _NS_PER_MS)} ms",
+                                     {"check": Check.RAMP_DONE.value, "elapsed_ns": int(elapsed)})
+                out.fill(0.0)
+                return out
+            scale = 1.0 if elapsed <= 0 else 1.0 - elapsed / self._ramp_ns
+            return self._damp(now_ns, state, scale)
+        if s is State.ESTOP and self._cfg.estop_damping:
+            return self._damp(now_ns, state, 1.0)
+        out.fill(0.0)
+        return out
+
+    def _damp(self, now_ns: int, state: ArmState, scale: float) -> np.ndarray:
+        """``-scale D qd`` within the torque limits; zero without a fresh, finite qd."""
+        out = self._out
+        qd = state.qd_rad_s
+        if now_ns - state.stamp_ns > self._cfg.arm_stale_ns or not self._finite(qd):
+            out.fill(0.0)
+            return out
+        np.multiply(qd, -scale * self._damping, out=out)
+        np.clip(out, self._neg_tau_max, self._tau_max, out=out)
+        return out
+
+    def _enter_fault(self, now_ns: int, trip: _Trip) -> None:
+        # A stop under way keeps its ramp start: the stop stays within stop_ramp_s.
+        if self._state is not State.STOPPING:
+            self._ramp_start_ns = now_ns
+        self._fault_reason = trip.reason
+        self._transition(now_ns, State.FAULT, trip.reason, trip.detail)
+
+    def _transition(self, now_ns: int, to: State, reason: str, detail: dict[str, Any]) -> None:
+        ev = Event(now_ns, EventKind.TRANSITION, self._state, to, reason, detail)
+        self._state = to
+        self._push(ev)
+
+    def _push(self, ev: Event) -> None:
+        if len(self._events) == self._events.maxlen:
+            self._events_dropped += 1
+        self._events.append(ev)
+
+    def _accept(self, now_ns: int, to: State, reason: str, check: Check) -> Verdict:
+        self._transition(now_ns, to, reason, {"check": check.value})
+        return Verdict(True, to, reason)
+
+    def _refuse(self, request: str, needs: str) -> Verdict:
+        s = self._state
+        hint = ""
+        if s in (State.FAULT, State.ESTOP):
+            hint = f"; reset() first (in {s.value} because: {self._fault_reason})"
+        return Verdict(False, s, f"cannot {request} in {s.value}: {request} needs {needs}{hint}")

@@ -1,0 +1,340 @@
+"""The simulated Touch arm: PyBullet physics behind the :class:`~reflexd.drivers.arm.Arm` interface.
+
+``SimArm`` (backend ``"sim"``) simulates the packaged URDF of
+:mod:`reflexd.drivers.touch.model` in its own PyBullet client (``DIRECT``
+mode; every call passes ``physicsClientId``, so several instances live in one
+process without interfering). The simulation offers nothing the device does
+not: :meth:`SimArm.read` returns the *measured* state (noise and encoder
+quantisation applied to the measurement only) and :attr:`SimArm.model` is the
+*nominal* model, whatever plant error the configuration injects. The two
+sim-only diagnostics, :meth:`SimArm.contact_force_n` and
+:meth:`SimArm.true_joint_state`, exist for tests and benchmarks and must never
+feed a controller.
+
+Lifecycle: construct (validates, no I/O) → :meth:`~Arm.open` (connect, load,
+place the arm at ``q0_rad`` at rest) → alternate :meth:`~Arm.read` and
+:meth:`~Arm.write` → :meth:`~Arm.close` (disconnect; safe twice; reopening
+starts afresh at ``q0_rad``). Not thread-safe: one control loop drives one
+instance.
+
+Time: the simulation advances only in :meth:`~Arm.write`, by exactly one
+period (one ``stepSimulation`` with time step ``1 / rate_hz``): the command
+holds for one tick, as on the device. ``read`` is cheap and returns the sample
+taken at the end of the last step (or at ``open``), stamped with the sim time
+``k · period`` in ns; calling it twice between writes returns the same sample.
+
+What ``write`` does, in order:
+
+1. **Saturation.** The base class has refused non-finite and out-of-limit
+   commands (and stepped with zero torque instead); the command is also
+   clipped to the limits, as the device's amplifiers would, which cannot
+   change an accepted command.
+2. **Friction** in the device joints (the motors drive q1, q2 and the
+   absolute q3 through capstans), from the *true* joint velocity:
+   ``−s (b q̇ + F_c tanh(q̇ / w))``. The step is explicit (the torque is
+   computed at the start of the step), so the smoothing width ``w`` must
+   satisfy ``dt · λmax(M⁻¹) · s (b + F_c / w) < 1``: λmax(M⁻¹) reaches about
+   9.1e3 kg⁻¹ m⁻² on this arm (yaw, arm folded), so at 1 kHz with
+   F_c = 2e-3 N m the width must exceed about 0.02 rad/s. The default
+   0.05 rad/s keeps the factor at 0.37 (0.73 at ``friction_scale=2``); a
+   1e-3 rad/s width would turn the Coulomb term into a relay that chatters at
+   rest by about ±F_c · dt / M.
+3. **Push**: a constant force (board frame) at the tool tip, in world
+   coordinates, while the sim time is inside its window.
+   **Hand** (``config.hand``, a :class:`~reflexd.sim_backend.demonstrator.hand.SimHand`):
+   the simulated operator's finger in the handle, a force at the tool tip
+   from :meth:`SimHand.force_board_n` for the *true* tip position and
+   velocity at the start of the step and the sim time at its end (where the
+   hand aims when the next sample is taken); it adds to the push. The
+   sample's ``buttons`` are the hand's at the sample time (0 without a
+   hand). The hand is part of the plant: a controller or recorder sees it
+   only through :meth:`~Arm.read`, as a person at the device.
+4. Device torques → serial torques ``Tᵀ tau`` (touch_inertia), TORQUE_CONTROL,
+   one ``stepSimulation``, then the new sample.
+
+PyBullet conventions that matter here (each one checked by a test):
+the URDF must be loaded with ``URDF_USE_INERTIA_FROM_FILE`` (otherwise the
+inertias are recomputed from the collision shapes, about 1e-8 kg m² here);
+PyBullet's default link damping (0.04 linear and angular) is set to 0, so a
+step is exactly a semi-implicit Euler step of the model's forward dynamics;
+the default velocity motors are disabled (VELOCITY_CONTROL, force 0) before
+torque control; applied torques and forces last one step and are re-applied
+on every write. The URDF keeps its joint limits, which PyBullet enforces as
+hard stops (the device has mechanical stops; their exact angles are
+unverified).
+
+Environment: the board is a static 1 cm slab under the board frame's
+z = 0 (placed with the configured :class:`BoardPlacement`); each obstacle is
+one static 2 cm × 2 cm box from z = 0 to its height. Only the tip collides:
+a ball of :data:`~reflexd.drivers.touch.inertia.TIP_RADIUS_M` (3 mm) centred on
+the tool point, so the tool point stops 3 mm short of a surface.
+"""
+
+from __future__ import annotations
+
+import math
+from importlib.resources import as_file
+
+import numpy as np
+import pybullet as p
+from scipy.spatial.transform import Rotation
+
+from reflexd.drivers.arm import Arm, ArmLimits
+from reflexd.drivers.errors import DeviceError, NotOpen
+from reflexd.drivers.touch.inertia import urdf_resource
+from reflexd.drivers.touch.model import GRAVITY_M_S2, TouchModel
+from reflexd.drivers.types import ArmState, Obstacle
+
+from reflexd.sim_backend.arm_config import DEFAULT_START_BOARD_M, SimArmConfig, SimPush
+
+__all__ = ["SimArm", "SimArmConfig", "SimPush", "DEFAULT_START_BOARD_M"]
+
+#: Side of the paper's obstacle cubes, m.
+_CUBE_M = 0.02
+#: Thickness of the simulated board, m.
+_BOARD_THICKNESS_M = 0.01
+#: Board size (the paper's 21 cm × 13 cm), m.
+_BOARD_SIZE_M = (0.21, 0.13)
+
+# Fields of PyBullet's result tuples used here (pybullet quickstart guide).
+_JOINT_INFO_NAME = 1
+_JOINT_STATE_POSITION = 0
+_JOINT_STATE_VELOCITY = 1
+_DYNAMICS_MASS = 0
+_DYNAMICS_LOCAL_INERTIA = 2
+_CONTACT_NORMAL_FORCE = 9
+
+_ARM_JOINTS = ("yaw", "shoulder", "elbow")
+_TIP_JOINT = "tip"
+
+
+class SimArm(Arm):
+    """The simulated Touch (module docstring).
+
+    Args:
+        config: the simulation's configuration (default :class:`SimArmConfig()`).
+
+    Raises (from ``open``): :class:`~reflexd.drivers.errors.DeviceError` if
+    PyBullet cannot connect or load the URDF. ``read``/``write`` outside the
+    lifecycle raise :class:`~reflexd.drivers.errors.NotOpen`; a refused
+    command raises :class:`~reflexd.drivers.errors.CommandRejected` after a
+    step with zero torque.
+    """
+
+    backend = "sim"
+
+    def __init__(self, config: SimArmConfig | None = None) -> None:
+        super().__init__()
+        cfg = SimArmConfig() if config is None else config
+        if not isinstance(cfg, SimArmConfig):
+            raise ValueError(f"SimArm config must be a SimArmConfig, got {type(cfg).__name__}")
+        self.config = cfg
+        # The nominal model: the controller must not see the plant error.
+        self._model = TouchModel(placement=cfg.board_placement, gripper=cfg.gripper)
+        self._q0 = cfg.initial_q_rad()
+        self._period_s = 1.0 / cfg.rate_hz
+        self._tau_max = self._model.limits.tau_max_nm.tolist()
+        s = cfg.friction_scale
+        self._fric_b = [s * b for b in cfg.friction_viscous_nm_s_rad]
+        self._fric_c = [s * c for c in cfg.friction_coulomb_nm]
+        self._fric_w = cfg.friction_tanh_width_rad_s
+        self._vel_alpha = (1.0 if cfg.velocity_filter_hz is None else
+                           1.0 - math.exp(-2.0 * math.pi * cfg.velocity_filter_hz / cfg.rate_hz))
+        self._qd_meas = np.zeros(3)
+        self._ideal_sensor = cfg.sensor_noise_rad == 0.0 and cfg.encoder_resolution_rad == 0.0
+        self._push_dev_n = (None if cfg.push is None else
+                            (cfg.board_placement.R_device_board @ np.array(cfg.push.force_board_n)).tolist())
+        self._push_steps = (0, 0) if cfg.push is None else cfg.push.window_steps(cfg.rate_hz)
+        self._hand = cfg.hand
+        self._R_device_board = cfg.board_placement.R_device_board
+        self._cid: int | None = None
+        self._body = -1
+        self._joints: list[int] = []
+        self._tip = -1
+        self._step = 0
+        self._rng = np.random.default_rng(cfg.seed)
+        self._q_true = [0.0, 0.0, 0.0]
+        self._qd_true = [0.0, 0.0, 0.0]
+        self._q_meas = np.zeros(3)
+        self._state: ArmState | None = None
+
+    # -- Arm properties ------------------------------------------------------------
+    @property
+    def limits(self) -> ArmLimits:
+        return self._model.limits
+
+    @property
+    def model(self) -> TouchModel:
+        """The *nominal* model (never the perturbed plant)."""
+        return self._model
+
+    @property
+    def period_s(self) -> float:
+        return self._period_s
+
+    # -- lifecycle hooks -------------------------------------------------------
+    def _open(self) -> None:
+        cid = p.connect(p.DIRECT)
+        if cid < 0:
+            raise DeviceError(self.name, "PyBullet could not connect (DIRECT)")
+        try:
+            self._setup(cid)
+        except p.error as e:
+            p.disconnect(physicsClientId=cid)
+            raise DeviceError(self.name, f"PyBullet setup failed: {e}") from e
+        except BaseException:
+            p.disconnect(physicsClientId=cid)
+            raise
+        self._cid = cid
+
+    def _setup(self, cid: int) -> None:
+        cfg = self.config
+        p.setPhysicsEngineParameter(fixedTimeStep=self._period_s, numSubSteps=0, physicsClientId=cid)
+        p.setGravity(0.0, -GRAVITY_M_S2, 0.0, physicsClientId=cid)
+        with as_file(urdf_resource(cfg.gripper)) as path:
+            body = p.loadURDF(str(path), basePosition=(0.0, 0.0, 0.0), useFixedBase=True,
+                              flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=cid)
+        names = {p.getJointInfo(body, j, physicsClientId=cid)[_JOINT_INFO_NAME].decode(): j
+                 for j in range(p.getNumJoints(body, physicsClientId=cid))}
+        missing = [n for n in (*_ARM_JOINTS, _TIP_JOINT) if n not in names]
+        if missing:
+            raise DeviceError(self.name, f"the URDF lacks the joints {missing}")
+        joints = [names[n] for n in _ARM_JOINTS]
+        tip = names[_TIP_JOINT]
+        # No hidden damping: a step is then exactly the rigid-body model's.
+        p.changeDynamics(body, -1, linearDamping=0.0, angularDamping=0.0, physicsClientId=cid)
+        for link in range(p.getNumJoints(body, physicsClientId=cid)):
+            info = p.getDynamicsInfo(body, link, physicsClientId=cid)
+            mass = info[_DYNAMICS_MASS]
+            kw = {}
+            if mass > 0:
+                # The plant error lives here only; the reported model stays nominal.
+                kw = dict(mass=mass * cfg.mass_scale,
+                          localInertiaDiagonal=[i * cfg.inertia_scale
+                                                for i in info[_DYNAMICS_LOCAL_INERTIA]])
+            p.changeDynamics(body, link, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                             physicsClientId=cid, **kw)
+        # Free the joints from PyBullet's default velocity motors.
+        p.setJointMotorControlArray(body, joints, p.VELOCITY_CONTROL, forces=[0.0, 0.0, 0.0],
+                                    physicsClientId=cid)
+        q0s = self._q0.tolist()
+        q0s[2] -= q0s[1]  # serial elbow
+        for j, q in zip(joints, q0s, strict=True):
+            p.resetJointState(body, j, q, 0.0, physicsClientId=cid)
+        self._add_environment(cid)
+        self._body, self._joints, self._tip = body, joints, tip
+        self._step = 0
+        self._rng = np.random.default_rng(cfg.seed)
+        self._sample(cid, first=True)
+
+    def _add_environment(self, cid: int) -> None:
+        """The board slab and the obstacle boxes, static, in the device (= world) frame."""
+        pl = self.config.board_placement
+        quat = Rotation.from_matrix(pl.R_device_board).as_quat().tolist()  # (x, y, z, w) as PyBullet
+
+        def box(center_board_m: np.ndarray, half_board_m: tuple[float, float, float]) -> None:
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half_board_m, physicsClientId=cid)
+            p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                              basePosition=pl.board_to_device(center_board_m).tolist(),
+                              baseOrientation=quat, physicsClientId=cid)
+
+        w, d = _BOARD_SIZE_M
+        box(np.array([w / 2, d / 2, -_BOARD_THICKNESS_M / 2]), (w / 2, d / 2, _BOARD_THICKNESS_M / 2))
+        for x, y, h in self.config.obstacles_board_m:
+            ob = Obstacle(np.array([x, y]), h, _CUBE_M)
+            box(0.5 * (ob.box_min_m + ob.box_max_m), (_CUBE_M / 2, _CUBE_M / 2, h / 2))
+
+    def _close(self) -> None:
+        cid, self._cid = self._cid, None
+        self._state = None
+        if cid is not None and p.isConnected(physicsClientId=cid):
+            p.disconnect(physicsClientId=cid)
+
+    def _read(self) -> ArmState:
+        assert self._state is not None
+        return self._state
+
+    def _write(self, tau_nm: np.ndarray) -> None:
+        cid = self._cid
+        assert cid is not None
+        t1, t2, t3 = tau_nm.tolist()
+        m1, m2, m3 = self._tau_max
+        # The amplifiers saturate; an accepted command is already within the limits.
+        t1, t2, t3 = min(max(t1, -m1), m1), min(max(t2, -m2), m2), min(max(t3, -m3), m3)
+        w1, w2, w3 = self._qd_true
+        b, c, w = self._fric_b, self._fric_c, self._fric_w
+        t1 -= b[0] * w1 + c[0] * math.tanh(w1 / w)
+        t2 -= b[1] * w2 + c[1] * math.tanh(w2 / w)
+        t3 -= b[2] * w3 + c[2] * math.tanh(w3 / w)
+        pushing = self._push_steps[0] <= self._step < self._push_steps[1]
+        if pushing or self._hand is not None:
+            q_true = np.array(self._q_true)
+            p_board = self._model.fk(q_true)
+            p_tip = self.config.board_placement.board_to_device(p_board)
+            force = self._push_dev_n if pushing else [0.0, 0.0, 0.0]
+            if self._hand is not None:
+                v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
+                f_hand = self._R_device_board @ self._hand.force_board_n(
+                    (self._step + 1) * self._period_s, p_board, v_board)
+                force = (np.asarray(force) + f_hand).tolist()
+            p.applyExternalForce(self._body, self._tip, force, p_tip.tolist(), p.WORLD_FRAME,
+                                 physicsClientId=cid)
+        # Device torques -> serial (URDF) joint torques: tau_serial = T^T tau_dev.
+        p.setJointMotorControlArray(self._body, self._joints, p.TORQUE_CONTROL,
+                                    forces=[t1, t2 + t3, t3], physicsClientId=cid)
+        p.stepSimulation(physicsClientId=cid)
+        self._step += 1
+        self._sample(cid)
+
+    def _sample(self, cid: int, first: bool = False) -> None:
+        """Read the true joint state after a step and take the measurement."""
+        (s1, s2, s3) = p.getJointStates(self._body, self._joints, physicsClientId=cid)
+        q1, q2, e = (s1[_JOINT_STATE_POSITION], s2[_JOINT_STATE_POSITION], s3[_JOINT_STATE_POSITION])
+        v1, v2, ve = (s1[_JOINT_STATE_VELOCITY], s2[_JOINT_STATE_VELOCITY], s3[_JOINT_STATE_VELOCITY])
+        self._q_true = [q1, q2, q2 + e]
+        self._qd_true = [v1, v2, v2 + ve]
+        cfg = self.config
+        if self._ideal_sensor:
+            q = np.array(self._q_true)
+            qd = np.array(self._qd_true)
+        else:
+            q = np.array(self._q_true)
+            if cfg.sensor_noise_rad > 0:
+                q += cfg.sensor_noise_rad * self._rng.standard_normal(3)
+            if cfg.encoder_resolution_rad > 0:
+                q = np.round(q / cfg.encoder_resolution_rad) * cfg.encoder_resolution_rad
+            # The arm starts at rest; afterwards the driver differentiates its
+            # encoders, optionally through the device's velocity filter.
+            if first:
+                qd = np.zeros(3)
+            else:
+                qd = (q - self._q_meas) / self._period_s
+                if self._vel_alpha < 1.0:
+                    qd = self._qd_meas + self._vel_alpha * (qd - self._qd_meas)
+            self._q_meas = q
+            self._qd_meas = qd
+        stamp_ns = int(round(self._step * 1e9 / cfg.rate_hz))
+        buttons = 0 if self._hand is None else self._hand.buttons(self._step * self._period_s)
+        self._state = ArmState(stamp_ns=stamp_ns, q_rad=q, qd_rad_s=qd, gimbal_rad=np.zeros(3),
+                               buttons=buttons, p_board_tool_m=self._model.fk(q))
+
+    # -- sim-only diagnostics (never for a controller) ---------------------------
+    def contact_force_n(self) -> float:
+        """SIM-ONLY DIAGNOSTIC: sum of the contact normal forces on the tip in the last step, N.
+
+        Covers the board and the obstacles. Raises NotOpen outside the lifecycle.
+        """
+        cid = self._require_open()
+        points = p.getContactPoints(bodyA=self._body, linkIndexA=self._tip, physicsClientId=cid)
+        return float(sum(pt[_CONTACT_NORMAL_FORCE] for pt in points))
+
+    def true_joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """SIM-ONLY DIAGNOSTIC: the exact (q_rad, qd_rad_s) (3,) each, device convention,
+        without measurement noise or quantisation. Raises NotOpen outside the lifecycle."""
+        self._require_open()
+        return np.array(self._q_true), np.array(self._qd_true)
+
+    def _require_open(self) -> int:
+        if self._cid is None or not self.is_open:
+            raise NotOpen(self.name, "diagnostic used before open() or after close()")
+        return self._cid

@@ -1,0 +1,120 @@
+"""The command line end to end: synth -> learn -> generalize, the paper's
+scenario checked from the CSV, errors reported without tracebacks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from reflexd.daemon.cli.commands import main, parse_strategy
+from reflexd.skills.generalize import generalize
+from reflexd.skills.skillfile import load_skill, save_skill
+
+
+@pytest.fixture(scope="module")
+def skill_file(tmp_path_factory, learned_skill):
+    p = tmp_path_factory.mktemp("skill") / "skill.json"
+    save_skill(learned_skill, p)
+    return p
+
+
+def read_csv(path):
+    header = path.read_text().splitlines()[0]
+    return header, np.loadtxt(path, delimiter=",", skiprows=1)
+
+
+def test_synth_learn_generalize(tmp_path, capsys):
+    rec = tmp_path / "rec"
+    assert main(["synth", "--out", str(rec), "--trials", "1", "--seed", "3"]) == 0
+    files = sorted(rec.glob("*.mcap"))
+    assert len(files) == 13
+    skill = tmp_path / "skill.json"
+    assert main(["learn", str(rec), "-o", str(skill)]) == 0
+    out = capsys.readouterr().out
+    assert "| groups | columns |" in out and "long/tall/left" in out
+    s = load_skill(skill)
+    assert len(s.class_names) == 12 and s.provenance["synthetic"] is True
+    csv = tmp_path / "ref.csv"
+    assert main(["generalize", str(skill), "--start", "4,6,0", "--goal", "18,4,0",
+                 "--obstacle", "10,5,4", "--strategy", "left-forward", "--unit", "cm",
+                 "--out", str(csv), "--plot", str(tmp_path / "ref.png")]) == 0
+    assert csv.exists() and (tmp_path / "ref.png").stat().st_size > 10_000
+
+
+def test_paper_scenario_from_the_csv(skill_file, tmp_path, learned_skill):
+    csv = tmp_path / "ref.csv"
+    rc = main(["generalize", str(skill_file), "--start", "4,6,0", "--goal", "18,4,0",
+               "--obstacle", "10,5,4", "--strategy", "left-forward", "--unit", "cm",
+               "--out", str(csv)])
+    assert rc == 0
+    header, data = read_csv(csv)
+    assert header == "t_s,x_m,y_m,z_m,stiffness"
+    t, x, k = data[:, 0], data[:, 1:4], data[:, 4]
+    np.testing.assert_allclose(np.diff(t), 0.001, atol=1e-6)
+    np.testing.assert_allclose(x[0], [0.04, 0.06, 0.0], atol=1e-6)
+    assert np.linalg.norm(x[-1] - [0.18, 0.04, 0.0]) < 1e-3
+    inside = ((x[:, 0] > 0.09) & (x[:, 0] < 0.11) & (x[:, 1] > 0.04) & (x[:, 1] < 0.06)
+              & (x[:, 2] < 0.04))
+    assert not inside.any()
+    lf = parse_strategy("left-forward", learned_skill.strategy_map)
+    low = generalize(learned_skill, [0.04, 0.06, 0], [0.18, 0.04, 0], [0.10, 0.05, 0.02], lf)
+    tall = generalize(learned_skill, [0.04, 0.06, 0], [0.18, 0.04, 0], [0.10, 0.05, 0.08], lf)
+    assert low.stiffness.max() < k.max() < tall.stiffness.max()
+
+
+def test_strategy_names():
+    m = {"right": 0.0, "forward": 0.8, "left": 1.0}
+    assert parse_strategy("left-forward", m) == pytest.approx(0.9)
+    assert parse_strategy("right", m) == 0.0
+    assert parse_strategy("0.35", m) == 0.35
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--start", "4,6", "--goal", "18,4,0"], "--start"),
+    (["--start", "4,6,0", "--goal", "18,4,0", "--obstacle", "10,5,12", "--strategy", "left"],
+     "height"),
+    (["--start", "4,6,0", "--goal", "18,4,0", "--obstacle", "10,5,4"], "--strategy"),
+    (["--start", "4,6,0", "--goal", "18,4,0", "--obstacle", "10,5,4", "--strategy", "up"],
+     "--strategy"),
+])
+def test_generalize_errors_exit_2_with_a_message(skill_file, tmp_path, capsys, args, message):
+    rc = main(["generalize", str(skill_file), "--unit", "cm", "--out", str(tmp_path / "r.csv"),
+               *args])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reflexd: error:") and message in err
+    assert not (tmp_path / "r.csv").exists()
+
+
+def test_learn_reports_bad_recordings(tmp_path, capsys):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file at all")
+    assert main(["learn", str(bad), "-o", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert "bad.mcap" in err
+    assert not (tmp_path / "s.json").exists()
+    assert main(["learn", str(tmp_path / "empty"), "-o", str(tmp_path / "s.json")]) == 2
+
+
+def test_demo_runs_end_to_end(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--trials", "1"]) == 0
+    for name in ("skill.json", "reference.csv", "generalization.png"):
+        assert (out / name).exists(), name
+    assert len(list((out / "recordings").glob("*.mcap"))) == 13
+    text = capsys.readouterr().out
+    assert "| generalised path: clearance |" in text
+
+
+def test_run_on_a_device_arm_defaults_to_the_realtime_clock(tmp_path):
+    from reflexd.daemon.cli.commands import _run_config, build_parser
+
+    def clock(*flags):
+        return _run_config(build_parser().parse_args(["run", *flags])).run.clock.value
+
+    assert clock("--arm", "touch") == "realtime"
+    assert clock("--arm", "touch", "--clock", "device") == "device"
+    assert clock("--arm", "sim") == "lockstep" and clock() == "lockstep"
+    cfg = tmp_path / "lab.toml"
+    cfg.write_text('[run]\nclock = "realtime"\n')
+    assert clock("--config", str(cfg), "--arm", "touch") == "realtime"

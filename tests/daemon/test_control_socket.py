@@ -1,0 +1,714 @@
+"""The control socket: protocol, validation, fuzz, many clients, lifecycle.
+
+Every test talks to a real server thread over a real Unix socket. Waits are
+reads with a deadline (socket timeouts), never sleeps that hope for the best.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import shutil
+import socket
+import stat
+import tempfile
+import threading
+import time
+import tracemalloc
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from reflexd.daemon.control.server import (
+    COMMANDS,
+    ERROR_CODES,
+    BadRequest,
+    CommandRefused,
+    ControlSocketError,
+    ControlSocketServer,
+    DaemonNotRunning,
+    InvalidArguments,
+    RequestFailed,
+    SocketInUse,
+    request,
+    validate_request,
+)
+
+THREAD_NAME = "reflexd-control-socket"
+
+
+# --------------------------------------------------------------------------- helpers
+
+class Recorder:
+    """A handler that records what it is given and answers like a status snapshot."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, dict[str, Any]]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
+        with self.lock:
+            self.calls.append((command, args))
+            n = len(self.calls)
+        return {"state": "IDLE", "n": n, "command": command}
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.calls)
+
+    def assert_all_valid(self) -> None:
+        """Every call the handler saw is a known command with normalised arguments."""
+        for command, args in self.calls:
+            assert command in COMMANDS
+            if command in ("status", "stop", "estop", "reset"):
+                assert args == {}
+            elif command == "load":
+                assert set(args) == {"path"} and os.path.isabs(args["path"])
+            else:
+                assert set(args) == {"start_m", "goal_m", "obstacle_m", "strategy"}
+                for k in ("start_m", "goal_m"):
+                    assert len(args[k]) == 3 and all(math.isfinite(x) for x in args[k])
+
+
+class Conn:
+    """A raw client connection that reads replies line by line, with a deadline."""
+
+    def __init__(self, path: str, timeout_s: float = 5.0) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.sock.connect(path)  # blocking: a timed AF_UNIX connect fails on a full backlog
+        self.sock.settimeout(timeout_s)
+        self.buf = b""
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def ask(self, obj: Any) -> dict[str, Any]:
+        self.send((json.dumps(obj) + "\n").encode())
+        return self.replies(1)[0]
+
+    def replies(self, n: int) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        while len(out) < n:
+            while b"\n" not in self.buf:
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    raise EOFError(f"server closed after {len(out)} of {n} replies")
+                self.buf += chunk
+            line, self.buf = self.buf.split(b"\n", 1)
+            out.append(json.loads(line))
+        return out
+
+    def at_eof(self) -> bool:
+        """Block (up to the socket timeout) until the server closes; True if it did."""
+        try:
+            while True:
+                chunk = self.sock.recv(65536)
+                if not chunk:
+                    return True
+        except TimeoutError:
+            return False
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _ok(reply: dict[str, Any]) -> dict[str, Any]:
+    assert reply["ok"] is True, reply
+    return reply["result"]
+
+
+def _err(reply: dict[str, Any], code: str) -> str:
+    assert reply["ok"] is False, reply
+    assert reply["error"]["code"] == code, reply
+    assert isinstance(reply["error"]["message"], str) and reply["error"]["message"]
+    return reply["error"]["message"]
+
+
+@pytest.fixture
+def sock_dir() -> Iterator[str]:
+    # sun_path is 108 bytes; pytest's tmp_path can be longer than that.
+    d = tempfile.mkdtemp(prefix="rfx")
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture
+def sock_path(sock_dir: str) -> str:
+    return os.path.join(sock_dir, "ctl.sock")
+
+
+@pytest.fixture
+def handler() -> Recorder:
+    return Recorder()
+
+
+@pytest.fixture
+def server(sock_path: str, handler: Recorder) -> Iterator[ControlSocketServer]:
+    srv = ControlSocketServer(sock_path, handler)
+    srv.start()
+    yield srv
+    srv.stop()
+    assert srv.stats()["dropped_error"] == 0
+
+
+@pytest.fixture
+def make_server() -> Iterator[Any]:
+    """A factory whose servers are all stopped at teardown, even when the test fails:
+    the server thread is not a daemon thread, so a leaked one would hang pytest's exit."""
+    made: list[ControlSocketServer] = []
+
+    def make(*args: Any, **kwargs: Any) -> ControlSocketServer:
+        made.append(ControlSocketServer(*args, **kwargs))
+        return made[-1]
+
+    yield make
+    for srv in made:
+        srv.stop()
+
+
+VALID_TASK = {"start": [4, 6, 0], "goal": [18, 4, 0], "obstacle": [10, 5, 4],
+              "strategy": "left-forward", "unit": "cm"}
+
+
+# ------------------------------------------------------------------------- protocol
+
+def test_request_roundtrip_and_normalised_task(server: ControlSocketServer, sock_path: str,
+                                               handler: Recorder) -> None:
+    assert request(sock_path, "status") == {"state": "IDLE", "n": 1, "command": "status"}
+    request(sock_path, "task", VALID_TASK)
+    command, args = handler.calls[-1]
+    assert command == "task"
+    assert args["start_m"] == pytest.approx((0.04, 0.06, 0.0))
+    assert args["goal_m"] == pytest.approx((0.18, 0.04, 0.0))
+    assert args["obstacle_m"] == pytest.approx((0.10, 0.05, 0.04))
+    assert args["strategy"] == "left-forward"
+    request(sock_path, "task", {"start": [0.1, 0, 0], "goal": [0.2, 0, 0], "obstacle": None})
+    assert handler.calls[-1][1] == {"start_m": (0.1, 0.0, 0.0), "goal_m": (0.2, 0.0, 0.0),
+                                    "obstacle_m": None, "strategy": None}
+    request(sock_path, "task", {"start": [0, 0, 0], "goal": [1, 0, 0], "obstacle": [0.5, 0, 0.1],
+                                "strategy": -0.5})
+    assert handler.calls[-1][1]["strategy"] == -0.5
+    request(sock_path, "load", {"path": "/var/lib/reflexd/skill.json"})
+    assert handler.calls[-1] == ("load", {"path": "/var/lib/reflexd/skill.json"})
+    for cmd in ("stop", "estop", "reset"):
+        assert request(sock_path, cmd)["command"] == cmd
+    assert handler.count() == 8
+    handler.assert_all_valid()
+
+
+def test_ids_echoed_in_order_on_one_pipelined_connection(server: ControlSocketServer,
+                                                         sock_path: str) -> None:
+    c = Conn(sock_path)
+    lines = [{"id": i, "command": "status"} for i in range(200)]
+    lines[7] = {"id": "seven", "command": "nope"}
+    lines[9] = {"id": 9}
+    c.send(b"".join((json.dumps(x) + "\r\n").encode() for x in lines) + b"\n  \n")
+    replies = c.replies(200)
+    assert [r["id"] for r in replies] == [x["id"] for x in lines]
+    _err(replies[7], "unknown_command")
+    _err(replies[9], "bad_args")
+    assert all(r["ok"] for i, r in enumerate(replies) if i not in (7, 9))
+    # blank lines get no reply: the next reply answers the next request
+    assert c.ask({"command": "status"})["id"] is None
+    c.close()
+
+
+def test_half_closed_client_still_gets_its_replies(server: ControlSocketServer, sock_path: str) -> None:
+    c = Conn(sock_path)
+    c.send(b'{"id": 1, "command": "status"}\n{"id": 2, "command": "status"}\n')
+    c.sock.shutdown(socket.SHUT_WR)
+    assert [r["id"] for r in c.replies(2)] == [1, 2]
+    assert c.at_eof()
+    c.close()
+
+
+# ------------------------------------------------------------------------------ fuzz
+
+MALFORMED = [b"{", b"}", b'{"command": "status"', b"{'command': 'status'}", b'{"command": status}',
+             b"status", b"nul\x00l", b'{"command": "status",}', b"[" * 20000 + b"]" * 20000,
+             b'{"command": "status", "command": "stop"}', b"1" * 5000, b"NaNx", b'"\\ud800',
+             b"\xc3\x28", b"\xff\xfe{}", b'{"command": "status"}\x00']
+NON_OBJECTS = [b"[]", b'["status"]', b"1", b"-0.5", b'"status"', b"null", b"true", b"NaN", b"Infinity"]
+
+
+def test_malformed_and_non_object_json_are_bad_json(server: ControlSocketServer, sock_path: str,
+                                                    handler: Recorder) -> None:
+    c = Conn(sock_path)
+    lines = MALFORMED + NON_OBJECTS
+    c.send(b"\n".join(lines) + b"\n")
+    replies = c.replies(len(lines))
+    for line, r in zip(lines, replies, strict=True):
+        msg = _err(r, "bad_json")
+        assert r["id"] is None, line
+        if line in NON_OBJECTS:
+            assert "JSON object" in msg
+    assert "duplicate key" in _err(replies[MALFORMED.index(b'{"command": "status", "command": "stop"}')],
+                                   "bad_json")
+    assert "nested too deeply" in _err(replies[8], "bad_json")
+    assert handler.count() == 0
+    assert _ok(c.ask({"command": "status"}))["n"] == 1
+    c.close()
+
+
+def test_binary_garbage_gets_one_error_per_line_and_changes_nothing(
+        server: ControlSocketServer, sock_path: str, handler: Recorder, rng: np.random.Generator) -> None:
+    c = Conn(sock_path)
+    expected = 0
+    pending = b""
+    for _ in range(300):
+        n = int(rng.integers(1, 400))
+        chunk = rng.integers(0, 256, size=n, dtype=np.uint8).tobytes()
+        if rng.random() < 0.3:
+            chunk = chunk.replace(b"\n", b"") + b"\x00\n"  # NUL-laden lines too
+        c.send(chunk)
+        pending += chunk
+        *complete, pending = pending.split(b"\n")
+        expected += sum(1 for line in complete if line.strip())
+    c.send(b"\n")  # finish the last partial line
+    expected += 1 if pending.strip() else 0
+    assert expected > 100
+    replies = c.replies(expected)
+    assert all(r["ok"] is False and r["error"]["code"] in ("bad_json", "too_long") for r in replies)
+    assert handler.count() == 0
+    assert _ok(c.ask({"id": "after", "command": "status"}))["n"] == 1
+    assert server.stats()["internal"] == 0
+    c.close()
+
+
+def test_ten_megabyte_line_is_refused_with_bounded_memory(server: ControlSocketServer, sock_path: str,
+                                                          handler: Recorder) -> None:
+    huge = b'{"command": "status", "pad": "' + b"x" * (10 * 1024 * 1024) + b'"}'
+    c = Conn(sock_path, timeout_s=10.0)
+    tracemalloc.start()
+    try:
+        c.send(huge)
+        c.send(b'\n{"id": "next", "command": "status"}\n')
+        replies = c.replies(2)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert "65536 bytes" in _err(replies[0], "too_long")
+    assert _ok(replies[1])["n"] == 1 and replies[1]["id"] == "next"
+    assert handler.count() == 1  # the huge line reached nobody
+    assert server.stats()["peak_inbuf_bytes"] <= 64 * 1024 + 1
+    assert peak < 2 * 1024 * 1024, f"server allocated {peak} bytes for a 10 MB line"
+    c.close()
+
+
+def test_line_length_limit_is_exact(sock_path: str, handler: Recorder) -> None:
+    limit = 1024
+    with ControlSocketServer(sock_path, handler, max_line_bytes=limit) as srv:
+        c = Conn(sock_path)
+        head = b'{"command": "status"}'
+        at_limit = head + b" " * (limit - len(head))
+        assert len(at_limit) == limit
+        c.send(at_limit + b"\n" + at_limit + b" \n")
+        r = c.replies(2)
+        _ok(r[0])
+        _err(r[1], "too_long")
+        # a long line split over many sends, then a good one in the same send as its end
+        for _ in range(10):
+            c.send(b"y" * 500)
+        c.send(b'z\n{"command": "status"}\n')
+        r = c.replies(2)
+        _err(r[0], "too_long")
+        _ok(r[1])
+        assert handler.count() == 2
+        assert srv.stats()["peak_inbuf_bytes"] <= limit + 1
+        c.close()
+
+
+def test_unknown_commands(server: ControlSocketServer, sock_path: str, handler: Recorder) -> None:
+    c = Conn(sock_path)
+    for cmd in ("", "STATUS", "shutdown", "status ", "x" * 10000, "estop\x00"):
+        msg = _err(c.ask({"id": 5, "command": cmd}), "unknown_command")
+        assert "status, stop, estop, reset, load, task" in msg
+    assert handler.count() == 0
+    c.close()
+
+
+BAD_ARGS: list[tuple[bytes, str]] = [
+    (b'{"command": 5}', "command"),
+    (b'{"command": null}', "command"),
+    (b'{"args": {}}', "command: missing"),
+    (b'{"command": "status", "extra": 1}', "'extra'"),
+    (b'{"command": "status", "id": true}', "id"),
+    (b'{"command": "status", "id": 1.5}', "id"),
+    (b'{"command": "status", "id": [1]}', "id"),
+    (b'{"command": "status", "id": 9007199254740993}', "id"),
+    (b'{"command": "status", "id": "' + b"i" * 129 + b'"}', "id"),
+    (b'{"command": "status", "args": []}', "args"),
+    (b'{"command": "status", "args": "x"}', "args"),
+    (b'{"command": "stop", "args": {"now": true}}', "args.'now'"),
+    (b'{"command": "load"}', "args.path"),
+    (b'{"command": "load", "args": {"path": 3}}', "args.path"),
+    (b'{"command": "load", "args": {"path": ""}}', "args.path"),
+    (b'{"command": "load", "args": {"path": "skill.json"}}', "absolute"),
+    (b'{"command": "load", "args": {"path": "/a\\u0000b"}}', "args.path"),
+    (b'{"command": "load", "args": {"path": "/\\ud800"}}', "args.path"),
+    (b'{"command": "load", "args": {"path": "/s", "force": 1}}', "args.'force'"),
+    (b'{"command": "task", "args": {"goal": [0, 0, 0]}}', "args.start"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0]}}', "args.goal"),
+    (b'{"command": "task", "args": {"start": [0, 0], "goal": [0, 0, 0]}}', "args.start"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0, 0], "goal": [0, 0, 0]}}', "args.start"),
+    (b'{"command": "task", "args": {"start": "0,0,0", "goal": [0, 0, 0]}}', "args.start"),
+    (b'{"command": "task", "args": {"start": {"x": 0}, "goal": [0, 0, 0]}}', "args.start"),
+    (b'{"command": "task", "args": {"start": [0, NaN, 0], "goal": [0, 0, 0]}}', "args.start[1]"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [Infinity, 0, 0]}}', "args.goal[0]"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, -Infinity, 0]}}', "args.goal[1]"),
+    (b'{"command": "task", "args": {"start": [0, 0, 1e999], "goal": [0, 0, 0]}}', "args.start[2]"),
+    (b'{"command": "task", "args": {"start": [0, 0, ' + b"9" * 400 + b'], "goal": [0, 0, 0]}}',
+     "args.start[2]"),
+    (b'{"command": "task", "args": {"start": [0, true, 0], "goal": [0, 0, 0]}}', "args.start[1]"),
+    (b'{"command": "task", "args": {"start": [0, "1", 0], "goal": [0, 0, 0]}}', "args.start[1]"),
+    (b'{"command": "task", "args": {"start": [0, null, 0], "goal": [0, 0, 0]}}', "args.start[1]"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "obstacle": [1, 1]}}',
+     "args.obstacle"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "obstacle": 1}}',
+     "args.obstacle"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "obstacle": [1, 1, NaN],'
+     b' "strategy": 0}}', "args.obstacle[2]"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "obstacle": [1, 1, 1]}}',
+     "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "obstacle": [1, 1, 1],'
+     b' "strategy": true}}', "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "strategy": NaN}}',
+     "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "strategy": "  "}}',
+     "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "strategy": "' + b"l" * 65
+     + b'"}}', "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "strategy": [0]}}',
+     "args.strategy"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "unit": "mm"}}', "args.unit"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "unit": ["m"]}}',
+     "args.unit"),
+    (b'{"command": "task", "args": {"start": [0, 0, 0], "goal": [0, 0, 0], "speed": 2}}',
+     "args.'speed'"),
+]
+
+
+def test_wrong_argument_types_lengths_and_nan_name_the_field(
+        server: ControlSocketServer, sock_path: str, handler: Recorder) -> None:
+    c = Conn(sock_path)
+    c.send(b"".join(line + b"\n" for line, _ in BAD_ARGS))
+    replies = c.replies(len(BAD_ARGS))
+    for (line, fieldname), r in zip(BAD_ARGS, replies, strict=True):
+        msg = _err(r, "bad_args")
+        assert fieldname in msg, (line[:80], msg)
+    # the id is echoed when it was valid, dropped when it was the problem
+    r = c.ask({"id": "k", "command": "task", "args": {"start": [0, 0], "goal": [0, 0, 0]}})
+    _err(r, "bad_args")
+    assert r["id"] == "k"
+    assert handler.count() == 0
+    c.close()
+
+
+def test_request_raises_request_failed_with_code(server: ControlSocketServer, sock_path: str) -> None:
+    with pytest.raises(RequestFailed) as e:
+        request(sock_path, "task", {"start": [0, 0, 0], "goal": [0, math.nan, 0]})
+    assert e.value.code == "bad_args" and "args.goal[1]" in e.value.message
+    with pytest.raises(RequestFailed) as e:
+        request(sock_path, "selfdestruct")
+    assert e.value.code == "unknown_command"
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**60), 2**60)
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=8),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+    max_leaves=12)
+task_like = st.fixed_dictionaries(
+    {}, optional={"start": json_values | st.lists(st.floats(), min_size=3, max_size=3),
+                  "goal": json_values | st.lists(st.integers(), min_size=3, max_size=3),
+                  "obstacle": json_values, "strategy": json_values,
+                  "unit": st.sampled_from(["m", "cm", "km"]),
+                  "extra": json_values})
+requests_like = st.fixed_dictionaries(
+    {}, optional={"command": st.sampled_from(COMMANDS + ("nope",)) | json_values,
+                  "args": task_like | json_values | st.fixed_dictionaries({"path": json_values}),
+                  "id": json_values})
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(obj=requests_like | json_values)
+def test_validate_request_accepts_only_valid_requests(obj: Any) -> None:
+    try:
+        command, args, rid = validate_request(obj)
+    except BadRequest as e:
+        assert e.code in ERROR_CODES and e.message
+        return
+    assert command in COMMANDS
+    assert rid is None or (isinstance(rid, int | str) and not isinstance(rid, bool))
+    if command == "task":
+        for k in ("start_m", "goal_m"):
+            assert len(args[k]) == 3 and all(isinstance(x, float) and math.isfinite(x) for x in args[k])
+        if args["obstacle_m"] is not None:
+            assert all(math.isfinite(x) for x in args["obstacle_m"]) and args["strategy"] is not None
+        s = args["strategy"]
+        assert s is None or isinstance(s, str) or (isinstance(s, float) and math.isfinite(s))
+
+
+# ---------------------------------------------------------------------- many clients
+
+def test_fifty_concurrent_clients(sock_path: str, handler: Recorder) -> None:
+    n_clients, n_each = 50, 20
+    with ControlSocketServer(sock_path, handler, max_clients=64) as srv:
+        barrier = threading.Barrier(n_clients)
+        failures: list[BaseException] = []
+
+        def client(k: int) -> None:
+            try:
+                c = Conn(sock_path)
+                barrier.wait(timeout=10)
+                for i in range(n_each):
+                    r = c.ask({"id": f"{k}-{i}", "command": "status"})
+                    assert r["id"] == f"{k}-{i}" and r["ok"], r
+                    if i % 5 == 0:  # bad input mixed in from every client
+                        c.send(b"\xff{garbage\n")
+                        _err(c.replies(1)[0], "bad_json")
+                c.close()
+            except BaseException as e:  # noqa: BLE001 - reported by the main thread
+                failures.append(e)
+
+        threads = [threading.Thread(target=client, args=(k,)) for k in range(n_clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert not failures, failures[:3]
+        assert handler.count() == n_clients * n_each
+        assert srv.stats()["rejected_connections"] == 0
+        handler.assert_all_valid()
+
+
+def test_clients_beyond_the_limit_get_an_error_line_and_are_closed(sock_path: str,
+                                                                  handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, max_clients=4) as srv:
+        held = [Conn(sock_path) for _ in range(4)]
+        for c in held:
+            _ok(c.ask({"command": "status"}))
+        extra = Conn(sock_path)
+        msg = _err(extra.replies(1)[0], "refused")
+        assert "too many clients" in msg
+        assert extra.at_eof()
+        with pytest.raises(RequestFailed, match="too many clients"):
+            request(sock_path, "status")
+        held.pop().close()
+        # once a slot is free (the server saw the close), new clients are served again
+        deadline = time.monotonic() + 5
+        while True:
+            try:
+                assert request(sock_path, "status")["state"] == "IDLE"
+                break
+            except RequestFailed:
+                assert time.monotonic() < deadline
+        assert srv.stats()["rejected_connections"] >= 2
+        for c in held:
+            _ok(c.ask({"command": "status"}))
+            c.close()
+
+
+def test_clients_that_vanish_never_hurt_the_server(server: ControlSocketServer, sock_path: str,
+                                                   handler: Recorder, rng: np.random.Generator) -> None:
+    for k in range(160):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(sock_path)
+        kind = k % 4
+        if kind == 1:
+            s.sendall(b'{"command": "stop", "args"')  # mid-line
+        elif kind == 3:
+            s.sendall(b'{"command": "stop"}')  # a whole object, but no newline: not a request
+        elif kind == 2:
+            s.sendall(rng.integers(0, 256, size=int(rng.integers(1, 5000)), dtype=np.uint8).tobytes())
+        s.close()
+    # valid requests whose senders are gone before the reply: the reply fails, nothing else
+    for _ in range(20):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.connect(sock_path)
+        s.sendall(b'{"command": "status"}\n')
+        s.close()
+    c = Conn(sock_path)
+    deadline = time.monotonic() + 5
+    while handler.count() < 20:
+        assert time.monotonic() < deadline, handler.count()
+        _ok(c.ask({"command": "status"}))  # each round trip is one more loop turn
+    assert all(cmd == "status" for cmd, _ in handler.calls)  # no unterminated "stop" ran
+    assert server.running and server.stats()["dropped_error"] == 0
+    c.close()
+
+
+def test_a_client_that_never_reads_is_dropped_and_others_are_served(sock_path: str,
+                                                                    handler: Recorder) -> None:
+    max_out = 8192
+    with ControlSocketServer(sock_path, handler, max_out_bytes=max_out) as srv:
+        hog = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        hog.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        hog.settimeout(10)
+        hog.connect(sock_path)
+        line = b'{"command": "status"}\n'
+        blob = line * 100_000  # ~2 MB of requests, replies never read
+        outcome: list[str] = []
+
+        def flood() -> None:
+            try:
+                hog.sendall(blob)
+                outcome.append("sent")
+            except (BrokenPipeError, ConnectionResetError):
+                outcome.append("dropped")
+
+        t = threading.Thread(target=flood)
+        t.start()
+        other = Conn(sock_path)
+        for i in range(50):
+            assert other.ask({"id": i, "command": "status"})["id"] == i
+        t.join(15)
+        assert outcome == ["dropped"]
+        assert srv.stats()["dropped_slow"] == 1
+        assert srv.stats()["peak_outbuf_bytes"] <= max_out
+        _ok(other.ask({"command": "status"}))
+        other.close()
+        hog.close()
+
+
+def test_idle_clients_are_closed(sock_path: str, handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, idle_timeout_s=0.2, wake_interval_s=0.05) as srv:
+        c = Conn(sock_path, timeout_s=5.0)
+        t0 = time.monotonic()
+        assert c.at_eof()
+        assert time.monotonic() - t0 < 3.0
+        assert srv.stats()["dropped_idle"] == 1
+        c.close()
+
+
+# --------------------------------------------------------------------------- handler
+
+def test_refusals_and_handler_failures(sock_path: str, caplog: pytest.LogCaptureFixture) -> None:
+    def handler(command: str, args: dict[str, Any]) -> Any:
+        if command == "task":
+            raise CommandRefused("not in IDLE: the supervisor is in FAULT")
+        if command == "load":
+            raise InvalidArguments("args.path: no such file")
+        if command == "stop":
+            raise RuntimeError("boom")
+        if command == "estop":
+            return ["not", "a", "dict"]
+        if command == "reset":
+            return {"x": math.nan}
+        return {"state": "IDLE"}
+
+    with ControlSocketServer(sock_path, handler) as srv:
+        c = Conn(sock_path)
+        r = c.ask({"id": 1, "command": "task", "args": {"start": [0, 0, 0], "goal": [1, 1, 1]}})
+        assert "FAULT" in _err(r, "refused") and r["id"] == 1
+        assert "no such file" in _err(c.ask({"command": "load", "args": {"path": "/x"}}), "bad_args")
+        with caplog.at_level(logging.DEBUG, logger="reflexd.daemon.control.server"):
+            for _ in range(3):
+                r = c.ask({"id": "s", "command": "stop"})
+                assert "boom" in _err(r, "internal") and r["id"] == "s"
+        tracebacks = [rec for rec in caplog.records if rec.exc_info and rec.levelno >= logging.ERROR]
+        assert len(tracebacks) == 1  # logged once per kind
+        _err(c.ask({"command": "estop"}), "internal")
+        _err(c.ask({"command": "reset"}), "internal")
+        assert _ok(c.ask({"command": "status"})) == {"state": "IDLE"}
+        assert srv.running and srv.stats()["internal"] == 5
+        with pytest.raises(RequestFailed) as e:
+            request(sock_path, "task", {"start": [0, 0, 0], "goal": [1, 1, 1]})
+        assert e.value.code == "refused"
+        c.close()
+
+
+# ------------------------------------------------------------------------- lifecycle
+
+def test_socket_file_is_mode_0660_whatever_the_umask(sock_path: str, handler: Recorder,
+                                                    make_server: Any) -> None:
+    for umask in (0o000, 0o022, 0o077):
+        old = os.umask(umask)
+        try:
+            srv = make_server(sock_path, handler)
+            srv.start()
+        finally:
+            os.umask(old)
+        try:
+            st_ = os.stat(sock_path)
+            assert stat.S_ISSOCK(st_.st_mode)
+            assert stat.S_IMODE(st_.st_mode) == 0o660, oct(st_.st_mode)
+        finally:
+            srv.stop()
+
+
+def test_stop_joins_the_thread_and_removes_the_file(sock_path: str, handler: Recorder,
+                                                   make_server: Any) -> None:
+    srv = make_server(sock_path, handler)
+    assert not os.path.exists(sock_path)  # no I/O before start()
+    srv.start()
+    threads = [t for t in threading.enumerate() if t.name == THREAD_NAME]
+    assert len(threads) == 1 and not threads[0].daemon
+    c = Conn(sock_path)
+    _ok(c.ask({"command": "status"}))
+    srv.stop()
+    assert not os.path.exists(sock_path)
+    assert not any(t.name == THREAD_NAME for t in threading.enumerate())
+    assert c.at_eof()  # open connections are closed
+    srv.stop()  # idempotent
+    with pytest.raises(RuntimeError):
+        srv.start()
+    with pytest.raises(DaemonNotRunning, match="no reflexd is listening on .*is the service running"):
+        request(sock_path, "status")
+    c.close()
+
+
+def test_a_second_server_on_a_live_path_is_refused(server: ControlSocketServer, sock_path: str,
+                                                   handler: Recorder, make_server: Any) -> None:
+    second = make_server(sock_path, handler)
+    with pytest.raises(SocketInUse, match=f"another reflexd is running on {sock_path}"):
+        second.start()
+    second.stop()
+    assert os.path.exists(sock_path)
+    assert request(sock_path, "status")["state"] == "IDLE"  # the first one is untouched
+
+
+def test_a_stale_socket_file_is_replaced(sock_path: str, handler: Recorder) -> None:
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    dead.bind(sock_path)
+    dead.close()  # the file stays behind, as after kill -9
+    assert stat.S_ISSOCK(os.stat(sock_path).st_mode)
+    with pytest.raises(DaemonNotRunning, match="no reflexd is listening"):
+        request(sock_path, "status")
+    with ControlSocketServer(sock_path, handler):
+        assert request(sock_path, "status")["state"] == "IDLE"
+    assert not os.path.exists(sock_path)
+
+
+def test_a_file_that_is_not_a_socket_is_left_alone(sock_path: str, handler: Recorder,
+                                                   make_server: Any) -> None:
+    with open(sock_path, "w") as f:
+        f.write("precious")
+    with pytest.raises(ControlSocketError, match="not a socket"):
+        make_server(sock_path, handler).start()
+    with open(sock_path) as f:
+        assert f.read() == "precious"
+
+
+def test_request_when_nothing_listens(sock_dir: str) -> None:
+    missing = os.path.join(sock_dir, "nope.sock")
+    with pytest.raises(DaemonNotRunning) as e:
+        request(missing, "status")
+    assert str(e.value) == f"no reflexd is listening on {missing} (is the service running?)"
+
+
+def test_idle_server_stays_idle(server: ControlSocketServer, sock_path: str) -> None:
+    c = Conn(sock_path)  # a connected but silent client must not make it spin either
+    _ok(c.ask({"command": "status"}))
+    cpu0, wall0 = time.process_time(), time.monotonic()
+    time.sleep(0.5)
+    cpu_s = time.process_time() - cpu0
+    assert time.monotonic() - wall0 >= 0.5
+    assert cpu_s < 0.05, f"the idle server used {cpu_s * 1e3:.1f} ms of CPU in 0.5 s"
+    c.close()

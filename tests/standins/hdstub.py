@@ -1,0 +1,186 @@
+"""Build and drive the libHD stub (``tests/standins/stub_hd/stub_hd.c``) for the Touch tests.
+
+:func:`build_stub` compiles the stub once per process into a directory
+(tests pass one from ``tmp_path_factory``) and returns the path of the
+``libHD.so``; a missing C compiler is an error with a clear message, not a
+skip. :class:`StubHD` is a ctypes handle on the stub's ``stubhd_*`` control
+functions.
+
+One image. The stub keeps the "device" in its globals, so the TouchArm under
+test and the test's handle must talk to the same loaded image. ``ctypes.CDLL``
+calls ``dlopen``, and ``dlopen`` of a path that is already loaded returns the
+same handle (the loader matches the file, not the Python object), so every
+``CDLL`` of the one path built here shares the globals; tests check it
+(``CDLL(path)._handle`` is the same and a control call through one handle is
+seen through the other). That is also why the build happens once per process:
+a second copy at another path would be a second, independent device.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import subprocess
+from ctypes import POINTER, c_double, c_int, c_uint, c_ulonglong, c_ushort
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["SOURCE", "StubHD", "build_stub", "compile_stub"]
+
+SOURCE = Path(__file__).parent / "stub_hd" / "stub_hd.c"
+CFLAGS = ["-shared", "-fPIC", "-O2", "-pthread", "-Wall", "-Wextra"]
+
+_built: Path | None = None
+
+#: name -> (restype, argtypes) of the stub's control functions
+_CONTROL = {
+    "stubhd_reset": (None, ()),
+    "stubhd_inject_error": (None, (c_uint, c_int)),
+    "stubhd_fail_init": (None, (c_uint, c_int)),
+    "stubhd_set_buttons": (None, (c_int,)),
+    "stubhd_set_gimbal": (None, (POINTER(c_double),)),
+    "stubhd_set_state": (None, (POINTER(c_double), POINTER(c_double))),
+    "stubhd_get_state": (None, (POINTER(c_double), POINTER(c_double))),
+    "stubhd_set_dynamics": (None, (POINTER(c_double), POINTER(c_double), c_double, c_double)),
+    "stubhd_get_applied_torque": (None, (POINTER(c_double),)),
+    "stubhd_pause_servo": (None, (c_int,)),
+    "stubhd_set_calibration": (None, (c_uint,)),
+    "stubhd_set_calibration_styles": (None, (c_int,)),
+    "stubhd_last_calibration_style": (c_int, ()),
+    "stubhd_set_max_force": (None, (c_double, c_double)),
+    "stubhd_ticks": (c_ulonglong, ()),
+    "stubhd_callbacks": (c_int, (POINTER(c_ushort), c_int)),
+    "stubhd_status": (c_int, ()),
+}
+
+
+def compile_stub(out_dir: Path, extra_flags: tuple[str, ...] = ()) -> tuple[Path, str]:
+    """Compile the stub into ``out_dir/libHD.so``; returns (path, compiler stderr).
+
+    Raises RuntimeError if no C compiler is found or the build fails.
+    """
+    cc = shutil.which(os.environ.get("CC", "gcc"))
+    if cc is None:
+        raise RuntimeError("no C compiler (gcc) found: the Touch tests build a libHD stub from "
+                           f"{SOURCE}; install gcc (apt-get install gcc) or set CC")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    lib = out_dir / "libHD.so"
+    cmd = [cc, *CFLAGS, *extra_flags, "-o", str(lib), str(SOURCE), "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    if proc.returncode != 0:
+        raise RuntimeError(f"building the libHD stub failed ({' '.join(cmd)}):\n{proc.stderr}")
+    return lib, proc.stderr
+
+
+def build_stub(out_dir: Path) -> Path:
+    """The stub's path, compiled into ``out_dir`` on the first call of the process (module docstring)."""
+    global _built
+    if _built is None or not _built.exists():
+        _built, _ = compile_stub(out_dir)
+    return _built
+
+
+def _vec(values: object) -> ctypes.Array:
+    a = np.asarray(values, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"expected 3 numbers, got {values!r}")
+    return (c_double * 3)(*a.tolist())
+
+
+class StubHD:
+    """The stub's control functions, through ``ctypes.CDLL(path)`` (the same image as libHD's users)."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = str(path)
+        self.cdll = ctypes.CDLL(self.path)
+        for name, (restype, argtypes) in _CONTROL.items():
+            fn = getattr(self.cdll, name)
+            fn.restype, fn.argtypes = restype, list(argtypes)
+
+    def reset(self) -> None:
+        """Stop the scheduler and restore every default (no device initialised)."""
+        self.cdll.stubhd_reset()
+
+    def inject_error(self, code: int, internal: int = 0) -> None:
+        """The next frame reports ``code``."""
+        self.cdll.stubhd_inject_error(code, internal)
+
+    def fail_init(self, code: int, internal: int = 0) -> None:
+        """hdInitDevice fails with ``code`` until ``fail_init(0)``."""
+        self.cdll.stubhd_fail_init(code, internal)
+
+    def set_buttons(self, mask: int) -> None:
+        self.cdll.stubhd_set_buttons(mask)
+
+    def set_gimbal(self, rad: object) -> None:
+        self.cdll.stubhd_set_gimbal(_vec(rad))
+
+    def set_state(self, q_rad: object, qd_rad_s: object = (0.0, 0.0, 0.0)) -> None:
+        self.cdll.stubhd_set_state(_vec(q_rad), _vec(qd_rad_s))
+
+    def state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The true (q_rad, qd_rad_s) (3,) each."""
+        q, qd = (c_double * 3)(), (c_double * 3)()
+        self.cdll.stubhd_get_state(q, qd)
+        return np.array(q), np.array(qd)
+
+    def set_dynamics(self, inertia: object = (3e-4,) * 3, damping: object = (2e-3,) * 3,
+                     a_nm: float = 0.02, b_nm: float = 0.01) -> None:
+        self.cdll.stubhd_set_dynamics(_vec(inertia), _vec(damping), a_nm, b_nm)
+
+    def touch_like(self) -> None:
+        """The joint inertias (kg m^2) and gravity amplitudes (N m) of reflexd's
+        Touch model, so the controllers that use that model meet a plant like it."""
+        self.set_dynamics(inertia=(1.3e-3, 1.0e-3, 2.9e-4), damping=(2e-3,) * 3, a_nm=0.0854, b_nm=0.0294)
+
+    def free_motion(self) -> None:
+        """No gravity and no damping: the arm keeps its velocity until a stop."""
+        self.set_dynamics(damping=(0.0, 0.0, 0.0), a_nm=0.0, b_nm=0.0)
+
+    def applied_torque_mnm(self) -> np.ndarray:
+        """The joint torque the last frame applied (3,), mN m."""
+        out = (c_double * 3)()
+        self.cdll.stubhd_get_applied_torque(out)
+        return np.array(out)
+
+    def pause_servo(self, paused: bool) -> None:
+        self.cdll.stubhd_pause_servo(int(paused))
+
+    def set_calibration(self, status: int) -> None:
+        self.cdll.stubhd_set_calibration(status)
+
+    def set_calibration_styles(self, styles: int) -> None:
+        self.cdll.stubhd_set_calibration_styles(styles)
+
+    def last_calibration_style(self) -> int:
+        return int(self.cdll.stubhd_last_calibration_style())
+
+    def set_max_force(self, nominal_n: float, continuous_n: float = 0.88) -> None:
+        self.cdll.stubhd_set_max_force(nominal_n, continuous_n)
+
+    def ticks(self) -> int:
+        return int(self.cdll.stubhd_ticks())
+
+    def callback_priorities(self) -> list[int]:
+        """Priorities of the scheduled callbacks."""
+        buf = (c_ushort * 32)()
+        n = self.cdll.stubhd_callbacks(buf, 32)
+        return list(buf[:n])
+
+    @property
+    def initialised(self) -> bool:
+        return bool(self.cdll.stubhd_status() & 1)
+
+    @property
+    def scheduler_running(self) -> bool:
+        return bool(self.cdll.stubhd_status() & 2)
+
+    @property
+    def force_output(self) -> bool:
+        return bool(self.cdll.stubhd_status() & 4)
+
+    @property
+    def clamping(self) -> bool:
+        return bool(self.cdll.stubhd_status() & 8)
