@@ -53,8 +53,10 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
-from reflexd.daemon.config.root import Config, SupervisorConfig  # noqa: E402
-from reflexd.daemon.control.server import ControlSocketError, DaemonNotRunning, request  # noqa: E402
+from reflexd.daemon.config.root import Config
+from reflexd.daemon.config.sections import SupervisorConfig
+from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
+from reflexd.daemon.control.client import request
 from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
 from reflexd.daemon.loop.runner import Runner, RunResult  # noqa: E402
 from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402

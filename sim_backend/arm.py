@@ -85,9 +85,9 @@ from reflexd.drivers.touch.inertia import urdf_resource
 from reflexd.drivers.touch.model import GRAVITY_M_S2, TouchModel
 from reflexd.drivers.types import ArmState, Obstacle
 
-from reflexd.sim_backend.arm_config import DEFAULT_START_BOARD_M, SimArmConfig, SimPush
+from reflexd.sim_backend.arm_config import SimArmConfig
 
-__all__ = ["SimArm", "SimArmConfig", "SimPush", "DEFAULT_START_BOARD_M"]
+__all__ = ["SimArm"]
 
 #: Side of the paper's obstacle cubes, m.
 _CUBE_M = 0.02

@@ -67,7 +67,7 @@ from scipy import signal
 
 from reflexd.sim_backend.emg_config import _DEMO, SimEmgConfig
 
-__all__ = ["SimEmg", "SimEmgConfig", "SAMPLE_PERIOD_NS", "SAMPLES_PER_NOTIFICATION"]
+__all__ = ["SimEmg", "SAMPLE_PERIOD_NS", "SAMPLES_PER_NOTIFICATION"]
 
 #: Nominal sample period of the MYO raw stream, ns (200 Hz).
 SAMPLE_PERIOD_NS = round(1e9 / EMG_RATE_HZ)

@@ -53,29 +53,11 @@ from reflexd.skills._checks import (
     _as_pos_int,
     _as_positive_float,
 )
-from reflexd.skills.greville import greville_add
-from reflexd.skills.ridge import (
-    DEFAULT_PIVOT_TOL,
-    IncrementalRidge,
-    NearlyDependentColumnsError,
-    ridge_solve,
-)
 
 # Everything in __all__ stays importable from here (reactive, skillfile, tests and
 # benchmarks import it from reflexd.skills.bls); the module docstring says where
 # each re-exported name is defined.
-__all__ = [
-    "ACTIVATIONS",
-    "DEFAULT_PIVOT_TOL",
-    "EnhancementGroup",
-    "IncrementalRidge",
-    "NearlyDependentColumnsError",
-    "activate",
-    "greville_add",
-    "make_group",
-    "make_group_from_seed",
-    "ridge_solve",
-]
+__all__ = ["ACTIVATIONS", "EnhancementGroup", "activate", "make_group", "make_group_from_seed"]
 
 #: Activations that keep every enhancement value strictly positive (Hole 3).
 ACTIVATIONS: tuple[str, ...] = ("sigmoid", "softplus")

@@ -55,15 +55,7 @@ from reflexd.skills.frames import TaskFrame, task_frame
 from reflexd.skills.smoothing import smooth_derivatives
 from reflexd.skills.zoh import DMPStepper, ZohFilter
 
-__all__ = [
-    "DMP",
-    "DMPStepper",
-    "Rollout",
-    "TaskFrame",
-    "task_frame",
-    "smooth_derivatives",
-    "ZohFilter",
-]
+__all__ = ["DMP", "Rollout"]
 
 
 @dataclass(frozen=True)

@@ -76,13 +76,7 @@ from reflexd.skills.emg_calibration import N_CHANNELS, EmgCalibration, Stiffness
 # N_CHANNELS, EmgCalibration and StiffnessMap live in .emg_calibration and stay
 # importable from here (daemon.learn, tests and benchmarks import them from here).
 __all__ = [
-    "N_CHANNELS",
-    "EmgCalibration",
-    "EmgStiffnessFilter",
-    "StiffnessMap",
-    "activation_offline",
-    "envelopes_offline",
-    "estimate_calibration",
+    "EmgStiffnessFilter", "activation_offline", "envelopes_offline", "estimate_calibration",
     "stiffness_offline",
 ]
 

@@ -143,7 +143,8 @@ def _summary(g) -> None:
 
 def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
     from reflexd.daemon.cli.plots import plot_generalization
-    from reflexd.daemon.recording.trials import RecordingError, read_trials
+    from reflexd.daemon.recording.decode import RecordingError
+    from reflexd.daemon.recording.trials import read_trials
 
     demos = []
     recs = [Path(p) for p in skill.provenance.get("recordings", [])]
@@ -364,8 +365,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_client(args: argparse.Namespace) -> int:
     import json
 
-    from reflexd.daemon.config.root import default_socket_path
-    from reflexd.daemon.control.server import ControlSocketError, request
+    from reflexd.daemon.config.values import default_socket_path
+    from reflexd.daemon.control.protocol import ControlSocketError
+    from reflexd.daemon.control.client import request
 
     path = args.socket or default_socket_path()
     payload: dict[str, object] = {}
@@ -491,7 +493,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s")
     from reflexd.drivers.errors import ReflexdError
     from reflexd.skills.skillfile import SkillFileError
-    from reflexd.daemon.recording.trials import RecordingError
+    from reflexd.daemon.recording.decode import RecordingError
 
     try:
         return int(args.func(args) or 0)

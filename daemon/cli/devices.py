@@ -36,7 +36,7 @@ class DeviceCheck:
 
 
 def _probe_touch(cfg: Any) -> list[Finding]:
-    from reflexd.drivers.touch.arm import probe
+    from reflexd.drivers.touch.config import probe
 
     return probe(cfg.touch.touch_config())
 

@@ -70,7 +70,8 @@ def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
     from reflexd.sim_backend.demonstrator import hand as sim_hand
     from reflexd.sim_backend.demonstrator.config import DemoConfig
     from reflexd.sim_backend.demonstrator.trials import synthesize_condition
-    from reflexd.sim_backend.arm import SimArm, SimArmConfig
+    from reflexd.sim_backend.arm import SimArm
+    from reflexd.sim_backend.arm_config import SimArmConfig
 
     demo_cfg = DemoConfig(arm_rate_hz=rate_hz)
     try:

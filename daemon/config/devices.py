@@ -68,7 +68,7 @@ class TouchSection:
         Raises:
             ConfigError: a value the driver refuses, naming the key.
         """
-        from reflexd.drivers.touch.arm import TouchConfig
+        from reflexd.drivers.touch.config import TouchConfig
 
         try:
             return TouchConfig(library=self.library, device_name=self.device_name, rate_hz=rate_hz,

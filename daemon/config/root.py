@@ -65,40 +65,16 @@ from reflexd.daemon.config.sections import (
 from reflexd.daemon.config.values import (
     _NONE,
     NO_EMG,
-    SOCKET_NAME,
-    SYSTEM_RUNTIME_DIR,
     Clock,
     ConfigError,
-    Law,
-    Pacing,
     _got,
     _obstacle,
     _suggest,
     _toml_value,
     _vec3,
-    default_socket_path,
 )
 
-__all__ = [
-    "Clock",
-    "Config",
-    "ConfigError",
-    "ControllerConfig",
-    "Law",
-    "Pacing",
-    "RunConfig",
-    "SimConfig",
-    "SupervisorConfig",
-    "TaskConfig",
-    "TouchSection",
-    "MyoSection",
-    "default_socket_path",
-    "load_config",
-    "parse_config",
-    "NO_EMG",
-    "SOCKET_NAME",
-    "SYSTEM_RUNTIME_DIR",
-]
+__all__ = ["Config", "load_config", "parse_config"]
 
 _CM_PER_M = 100.0
 

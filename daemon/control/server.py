@@ -47,51 +47,14 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import (
-    COMMANDS,
-    ERROR_CODES,
-    MAX_ID_CHARS as MAX_ID_CHARS,
-    MAX_ID_INT as MAX_ID_INT,
-    MAX_PATH_BYTES as MAX_PATH_BYTES,
-    MAX_STRATEGY_CHARS as MAX_STRATEGY_CHARS,
     BadRequest,
-    CommandError,
-    CommandRefused,
-    ControlSocketError,
-    ControlSocketTimeout,
-    DaemonNotRunning,
-    InvalidArguments,
-    RequestFailed,
-    SocketInUse,
-    _decode,
-    _encode,
-    _error,
-    _short,
-    validate_args,
-    validate_request,
+    CommandError, ControlSocketError, SocketInUse, _decode, _encode, _error, _short, validate_request,
 )
 
 __all__ = [
-    "COMMANDS",
-    "ERROR_CODES",
-    "DEFAULT_MAX_LINE_BYTES",
-    "DEFAULT_MAX_CLIENTS",
-    "DEFAULT_MAX_OUT_BYTES",
-    "Handler",
-    "BadRequest",
-    "CommandError",
-    "CommandRefused",
-    "InvalidArguments",
-    "ControlSocketError",
-    "SocketInUse",
-    "DaemonNotRunning",
-    "ControlSocketTimeout",
-    "RequestFailed",
-    "validate_request",
-    "validate_args",
+    "DEFAULT_MAX_LINE_BYTES", "DEFAULT_MAX_CLIENTS", "DEFAULT_MAX_OUT_BYTES", "Handler",
     "ControlSocketServer",
-    "request",
 ]
 
 log = logging.getLogger(__name__)

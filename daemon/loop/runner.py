@@ -35,15 +35,16 @@ import numpy as np
 
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
-from reflexd.skills.emg import StiffnessMap
+from reflexd.skills.emg_calibration import StiffnessMap
 from reflexd.skills.generalize import generalize, reference_steppers, strategy_value
 from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skillfile import load_skill, skill_hash
 from reflexd.daemon.loop.clock import Pacer
-from reflexd.daemon.config.root import Clock as ClockKind
+from reflexd.daemon.config.values import Clock as ClockKind
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.control.server import CommandRefused, ControlSocketServer
+from reflexd.daemon.control.protocol import CommandRefused
+from reflexd.daemon.control.server import ControlSocketServer
 from reflexd.daemon.loop.realtime import RealtimePolicy, apply_realtime, undo_realtime
 from reflexd.daemon.control.sdnotify import Notifier
 from reflexd.daemon.loop.setup import (
@@ -56,7 +57,8 @@ from reflexd.daemon.loop.setup import (
     supervisor_settings,
     wait_fresh,
 )
-from reflexd.daemon.safety.supervisor import State, Supervisor
+from reflexd.daemon.safety.types import State
+from reflexd.daemon.safety.supervisor import Supervisor
 
 __all__ = ["RunResult", "Runner", "resolve_strategy"]
 

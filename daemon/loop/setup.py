@@ -19,13 +19,15 @@ import numpy as np
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.registry import arm_backend, emg_backend
-from reflexd.skills.emg import EmgCalibration, EmgStiffnessFilter, StiffnessMap
+from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
+from reflexd.skills.emg import EmgStiffnessFilter
 from reflexd.skills.skill import Skill
 from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
-from reflexd.daemon.config.root import Clock as ClockKind
-from reflexd.daemon.config.root import Config, RunConfig
+from reflexd.daemon.config.values import Clock as ClockKind
+from reflexd.daemon.config.root import Config
+from reflexd.daemon.config.sections import RunConfig
 from reflexd.daemon.config.sections import SupervisorConfig as SupervisorSection
-from reflexd.daemon.safety.supervisor import SupervisorConfig as SupervisorSettings
+from reflexd.daemon.safety.types import SupervisorConfig as SupervisorSettings
 
 __all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clock", "other_cpus",
            "supervisor_settings", "wait_fresh"]

@@ -74,15 +74,7 @@ from reflexd.daemon.runlog.schemas import (
 
 # RecordingError and PathLike live in .recording_decode (the decoders raise it) and
 # stay importable from here.
-__all__ = [
-    "METADATA_NAME",
-    "RECORDING_FORMAT",
-    "RecordingError",
-    "find_recordings",
-    "read_trial",
-    "read_trials",
-    "write_trial",
-]
+__all__ = ["METADATA_NAME", "RECORDING_FORMAT", "find_recordings", "read_trial", "read_trials", "write_trial"]
 
 logger = logging.getLogger(__name__)
 

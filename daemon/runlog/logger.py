@@ -75,27 +75,7 @@ import numpy as np
 from reflexd.drivers.errors import ReflexdError
 from reflexd.daemon.runlog.pack import _END_LEN, TickPath
 from reflexd.daemon.runlog.records import (
-    ARM_STATE as ARM_STATE,
-    COMMAND as COMMAND,
-    EMG_HEAD as EMG_HEAD,
-    END,
-    EVENT_HEAD as EVENT_HEAD,
-    HEADER as HEADER,
-    K_ARM_STATE as K_ARM_STATE,
-    K_COMMAND as K_COMMAND,
-    K_EMG as K_EMG,
-    K_END,
-    K_EVENT as K_EVENT,
-    K_REFERENCE as K_REFERENCE,
-    K_STIFFNESS as K_STIFFNESS,
-    K_TIMING as K_TIMING,
-    MAX_EVENT_STR as MAX_EVENT_STR,
-    REFERENCE as REFERENCE,
-    STIFFNESS as STIFFNESS,
-    STR_LEN as STR_LEN,
-    SUPERVISOR_STATE_NAMES,
-    TIMING as TIMING,
-    StiffnessSource,
+    END, K_END, SUPERVISOR_STATE_NAMES,
 )
 from reflexd.daemon.runlog.writer import (
     LOG_FORMAT,
@@ -108,16 +88,7 @@ from reflexd.daemon.runlog.writer import (
     stray_parts,
 )
 
-__all__ = [
-    "DEFAULT_BATCH_BYTES",
-    "DEFAULT_QUEUE_BYTES",
-    "SUPERVISOR_STATE_NAMES",
-    "LogWriterError",
-    "Logger",
-    "StiffnessSource",
-    "WriterSummary",
-    "log_files",
-]
+__all__ = ["DEFAULT_BATCH_BYTES", "DEFAULT_QUEUE_BYTES", "LogWriterError", "Logger"]
 
 logger = logging.getLogger(__name__)
 

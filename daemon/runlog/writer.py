@@ -70,25 +70,7 @@ from reflexd import __version__
 from reflexd.drivers.errors import ProtocolError
 from reflexd.daemon.runlog.decode import _NS_PER_S, TOPICS, _Encoder
 from reflexd.daemon.runlog.records import (
-    ARM_STATE as ARM_STATE,
-    COMMAND as COMMAND,
-    EMG_HEAD as EMG_HEAD,
-    END,
-    EVENT_HEAD as EVENT_HEAD,
-    HEADER,
-    K_ARM_STATE as K_ARM_STATE,
-    K_COMMAND as K_COMMAND,
-    K_EMG as K_EMG,
-    K_END,
-    K_EVENT as K_EVENT,
-    K_REFERENCE as K_REFERENCE,
-    K_STIFFNESS as K_STIFFNESS,
-    K_TIMING as K_TIMING,
-    MAX_EVENT_STR as MAX_EVENT_STR,
-    REFERENCE as REFERENCE,
-    STIFFNESS as STIFFNESS,
-    STR_LEN as STR_LEN,
-    TIMING as TIMING,
+    END, HEADER, K_END,
 )
 from reflexd.daemon.runlog.schemas import (
     MESSAGE_ENCODING,
@@ -98,17 +80,8 @@ from reflexd.daemon.runlog.schemas import (
 )
 
 __all__ = [
-    "END_METADATA_NAME",
-    "LOG_FORMAT",
-    "METADATA_NAME",
-    "RESERVED_METADATA_KEYS",
-    "WriterConfig",
-    "WriterSummary",
-    "log_files",
-    "part_path",
-    "run_writer",
-    "software_versions",
-    "stray_parts",
+    "END_METADATA_NAME", "LOG_FORMAT", "METADATA_NAME", "RESERVED_METADATA_KEYS", "WriterConfig",
+    "WriterSummary", "log_files", "part_path", "run_writer", "software_versions", "stray_parts",
 ]
 
 logger = logging.getLogger(__name__)

@@ -62,15 +62,7 @@ from reflexd.daemon.safety.types import (
     _Trip,
 )
 
-__all__ = [
-    "State",
-    "EventKind",
-    "Check",
-    "Event",
-    "Verdict",
-    "SupervisorConfig",
-    "Supervisor",
-]
+__all__ = ["Supervisor"]
 
 
 class Supervisor:

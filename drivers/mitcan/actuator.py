@@ -39,14 +39,14 @@ from reflexd.drivers.actuator import ActuatorLimits, ActuatorState, JointActuato
 from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceTimeout
 from reflexd.drivers.probe import Finding
 from reflexd.drivers.mitcan.bus import (
-    BusCounters, ClockNs, MitCanBus, MotorCounters, MotorSlot, socketcan_link_problem,
+    ClockNs, MitCanBus, MotorCounters, MotorSlot, socketcan_link_problem,
     socketcan_unavailable, up_hint,
 )
 from reflexd.drivers.mitcan.protocol import (
     ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, PRESETS, ZERO_POSITION, MotorRanges, motor_ranges, pack_command,
 )
 
-__all__ = ["MitCanConfig", "MitCanBus", "MitCanActuator", "BusCounters", "MotorCounters", "probe"]
+__all__ = ["MitCanConfig", "MitCanActuator", "probe"]
 
 _log = logging.getLogger(__name__)
 

@@ -52,7 +52,8 @@ from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
 from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, PermissionDenied, ProtocolError
 from reflexd.drivers.probe import Finding
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch
-from reflexd.drivers.myo.link import LinkStatus, MyoLink, Notification, Phase, is_myo_advertisement
+from reflexd.drivers.myo.link_status import LinkStatus, Notification, Phase, is_myo_advertisement
+from reflexd.drivers.myo.link import MyoLink
 from reflexd.drivers.myo.protocol import (
     BATTERY_LEVEL_UUID, CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_PAYLOAD, FIRMWARE_VERSION_UUID, EmgMode,
     MyoProtocolError, decode_battery, decode_firmware_version,

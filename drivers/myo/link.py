@@ -65,8 +65,7 @@ from reflexd.drivers.myo.sample_clock import SampleClock
 if TYPE_CHECKING:
     from reflexd.drivers.myo.emg import MyoConfig
 
-__all__ = ["MyoLink", "LinkStatus", "Phase", "SampleBuffer", "Notification", "backoff_s",
-           "is_myo_advertisement"]
+__all__ = ["MyoLink"]
 
 _log = logging.getLogger(__name__)
 _T = TypeVar("_T")

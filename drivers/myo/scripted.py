@@ -48,7 +48,7 @@ from reflexd.drivers.myo.protocol import (
 )
 from reflexd.drivers.myo.scripted_gatt import ScriptedMyoClient, ScriptedMyoScanner
 
-__all__ = ["ArmbandScript", "ScriptedArmband", "ScriptedMyoClient", "ScriptedMyoScanner"]
+__all__ = ["ArmbandScript", "ScriptedArmband"]
 
 _SAMPLE_PERIOD_S = 0.005
 _IMU_PERIOD_S = 0.02

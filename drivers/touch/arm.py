@@ -68,12 +68,11 @@ import numpy as np
 from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
-from reflexd.drivers.touch.config import TouchConfig, probe
+from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model import TouchModel
 from reflexd.drivers.types import ArmState
 
-__all__ = ["TouchArm", "TouchConfig", "ServoClock", "ServoCallbackError", "probe",
-           "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
+__all__ = ["TouchArm", "ServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
 
 _log = logging.getLogger(__name__)
 

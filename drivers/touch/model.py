@@ -76,32 +76,12 @@ import numpy as np
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.touch.inertia import (
     DEFAULT_INERTIA,
-    T_DEVICE_FROM_SERIAL,
-    TIP_RADIUS_M,
-    TOUCH_LIMITS,
     TouchInertia,
-    device_from_serial,
-    serial_from_device,
-    serial_torque_from_device,
     touch_limits,
-    urdf_resource,
 )
 from reflexd.drivers.touch.kinematics import DEFAULT_GEOMETRY, DEFAULT_PLACEMENT, BoardPlacement, TouchGeometry
 
-__all__ = [
-    "DEFAULT_INERTIA",
-    "GRAVITY_M_S2",
-    "T_DEVICE_FROM_SERIAL",
-    "TIP_RADIUS_M",
-    "TOUCH_LIMITS",
-    "TouchInertia",
-    "TouchModel",
-    "device_from_serial",
-    "serial_from_device",
-    "serial_torque_from_device",
-    "touch_limits",
-    "urdf_resource",
-]
+__all__ = ["GRAVITY_M_S2", "TouchModel"]
 
 #: Standard gravity, m/s² (the device frame's −y).
 GRAVITY_M_S2 = 9.81

@@ -125,17 +125,8 @@ from reflexd.sim_backend.demonstrator.path import _Clock, _min_jerk, _PathModel,
 # DemoConfig, condition_labels and obstacle_for (from .demo_config), task_frame and
 # reaction_bump (from .demo_path) stay importable from here.
 __all__ = [
-    "GENERATOR_NAME",
-    "DemoConfig",
-    "DemoMotion",
-    "condition_labels",
-    "obstacle_for",
-    "reaction_bump",
-    "synthesize",
-    "synthesize_condition",
-    "synthesize_motion",
+    "GENERATOR_NAME", "DemoMotion", "synthesize", "synthesize_condition", "synthesize_motion",
     "synthesize_trial",
-    "task_frame",
 ]
 
 #: Value of ``Trial.meta["generator"]``.

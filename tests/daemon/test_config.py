@@ -11,20 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reflexd.daemon.config.root import (
-    Clock,
-    Config,
-    ConfigError,
-    ControllerConfig,
-    Law,
-    Pacing,
-    RunConfig,
-    SimConfig,
-    SupervisorConfig,
-    TaskConfig,
-    default_socket_path,
-    load_config,
-    parse_config,
+from reflexd.daemon.config.values import Clock, ConfigError, Law, Pacing, default_socket_path
+from reflexd.daemon.config.root import Config, load_config, parse_config
+from reflexd.daemon.config.sections import (
+    ControllerConfig, RunConfig, SimConfig, SupervisorConfig, TaskConfig,
 )
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains

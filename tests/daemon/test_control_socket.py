@@ -25,20 +25,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from reflexd.daemon.control.server import (
-    COMMANDS,
-    ERROR_CODES,
-    BadRequest,
-    CommandRefused,
-    ControlSocketError,
-    ControlSocketServer,
-    DaemonNotRunning,
-    InvalidArguments,
-    RequestFailed,
-    SocketInUse,
-    request,
-    validate_request,
+from reflexd.daemon.control.protocol import (
+    COMMANDS, ERROR_CODES, BadRequest, CommandRefused, ControlSocketError, DaemonNotRunning,
+    InvalidArguments, RequestFailed, SocketInUse, validate_request,
 )
+from reflexd.daemon.control.server import ControlSocketServer
+from reflexd.daemon.control.client import request
 
 THREAD_NAME = "reflexd-control-socket"
 

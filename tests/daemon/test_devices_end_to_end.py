@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.loop.runner import Runner
-from reflexd.daemon.safety.supervisor import State
+from reflexd.daemon.safety.types import State
 from reflexd.drivers.myo.emg import MyoEmg
 from reflexd.drivers.myo.scripted import ArmbandScript, ScriptedArmband
 from reflexd.drivers.touch.model import TouchModel

@@ -29,19 +29,9 @@ from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from reflexd.daemon.runlog import schemas
-from reflexd.daemon.runlog.writer import (
-    ARM_STATE,
-    COMMAND,
-    MAX_EVENT_STR,
-    REFERENCE,
-    STIFFNESS,
-    TIMING,
-)
-from reflexd.daemon.runlog.logger import (
-    SUPERVISOR_STATE_NAMES,
-    Logger,
-    StiffnessSource,
-)
+from reflexd.daemon.runlog.records import ARM_STATE, COMMAND, MAX_EVENT_STR, REFERENCE, STIFFNESS, TIMING
+from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES, StiffnessSource
+from reflexd.daemon.runlog.logger import Logger
 from reflexd.drivers.types import EmgBatch
 
 T0_NS = 1_712_345_678_901_234_567  # beyond 2**53: a double would round it

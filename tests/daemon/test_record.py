@@ -103,7 +103,8 @@ def test_emg_comes_from_the_same_simulated_person(session: Path) -> None:
 
 def test_learning_accepts_the_recordings(tmp_path: Path, session: Path) -> None:
     from reflexd.daemon.recording.learn import learn_from_trials, trial_to_demo
-    from reflexd.skills.emg import StiffnessMap, estimate_calibration
+    from reflexd.skills.emg_calibration import StiffnessMap
+    from reflexd.skills.emg import estimate_calibration
     from reflexd.skills.skill import LearnConfig
 
     for label in ("ordinary", "distance=long,height=low,direction=right"):

@@ -18,13 +18,9 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 from reflexd.daemon.runlog import schemas
 from reflexd.daemon.recording.trials import (
-    RECORDING_FORMAT,
-    RecordingError,
-    find_recordings,
-    read_trial,
-    read_trials,
-    write_trial,
+    RECORDING_FORMAT, find_recordings, read_trial, read_trials, write_trial,
 )
+from reflexd.daemon.recording.decode import RecordingError
 from reflexd.drivers.types import Direction, Obstacle, Trial, TrialLabel
 
 import reflexd

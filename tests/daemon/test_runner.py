@@ -15,9 +15,9 @@ from mcap.reader import make_reader
 
 from reflexd.daemon.cli.commands import main
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.control.server import request
+from reflexd.daemon.control.client import request
 from reflexd.daemon.loop.runner import Runner
-from reflexd.daemon.safety.supervisor import State
+from reflexd.daemon.safety.types import State
 from reflexd.skills.skillfile import save_skill
 
 
@@ -187,7 +187,7 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
     try:
         assert wait_state("RUNNING"), last
         assert wait_state("IDLE"), last  # the first task is done, the daemon stays up
-        from reflexd.daemon.control.server import RequestFailed
+        from reflexd.daemon.control.protocol import RequestFailed
 
         # the stop ramp ended in the gravity hold: the tool stays at the goal
         # (it would sag by centimetres in the 0.2 s ramp to zero torque)

@@ -9,14 +9,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from reflexd.daemon.safety.supervisor import (
-    Check,
-    Event,
-    EventKind,
-    State,
-    Supervisor,
-    SupervisorConfig,
-)
+from reflexd.daemon.safety.types import Check, Event, EventKind, State, SupervisorConfig
+from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.types import ArmState
 

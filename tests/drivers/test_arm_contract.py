@@ -79,7 +79,7 @@ def _touch_tick(arm: Arm) -> None:
 
 def _stub_case(request: pytest.FixtureRequest) -> ArmCase:
     from standins import hdstub
-    from reflexd.drivers.touch.arm import TouchConfig
+    from reflexd.drivers.touch.config import TouchConfig
 
     tmp: Path = request.getfixturevalue("tmp_path")
     stub = hdstub.StubHD(request.getfixturevalue("stub_path"))

@@ -21,7 +21,8 @@ import pytest
 from standins.mit_motor import SimMitMotor, wait_until
 
 from reflexd.drivers.errors import CommandRejected, DeviceNotFound, DeviceTimeout, NotOpen
-from reflexd.drivers.mitcan.actuator import MitCanActuator, MitCanBus, MitCanConfig, probe
+from reflexd.drivers.mitcan.actuator import MitCanActuator, MitCanConfig, probe
+from reflexd.drivers.mitcan.bus import MitCanBus
 from reflexd.drivers.mitcan.protocol import (
     ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MotorRanges, pack_command,
 )

@@ -13,8 +13,9 @@ import pytest
 from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch import arm as touch_arm
 from reflexd.drivers.errors import CommandRejected, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
-from reflexd.drivers.touch.arm import ServoCallbackError, TouchArm, TouchConfig, probe
-from reflexd.drivers.touch.model import TOUCH_LIMITS
+from reflexd.drivers.touch.arm import ServoCallbackError, TouchArm
+from reflexd.drivers.touch.config import TouchConfig, probe
+from reflexd.drivers.touch.inertia import TOUCH_LIMITS
 
 MS = 1_000_000
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from reflexd.skills.dmp import task_frame
+from reflexd.skills.frames import task_frame
 from reflexd.skills.generalize import (
     GeneralizationError,
     box_clearance,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from reflexd.skills.ridge import ridge_solve
-from reflexd.skills.dmp import ZohFilter
+from reflexd.skills.zoh import ZohFilter
 from reflexd.skills.reactive import ReactiveBasis, fit_reactive, smoothstep
 
 H = 1.0 / 2000
