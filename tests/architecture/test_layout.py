@@ -118,7 +118,12 @@ def test_the_import_graph_has_no_cycle() -> None:
 
 
 def _layer(m: str) -> str:
-    return ".".join(m.split(".")[:2])
+    """The layer a module belongs to: ``reflexd.<folder>``, or ``reflexd`` for the top
+    package's own modules (the version and the shared value checks), which every layer may use."""
+    parts = m.split(".")
+    if len(parts) == 1 or f"{parts[0]}.{parts[1]}" not in MODULES or MODULES[".".join(parts[:2])].name != "__init__.py":
+        return "reflexd"
+    return ".".join(parts[:2])
 
 
 @pytest.mark.parametrize("name", sorted(MODULES))
@@ -128,7 +133,6 @@ def test_each_layer_imports_only_the_layers_below_it(name: str) -> None:
         return
     bad = {d for d in imports_of(name)
            if _layer(d) != layer and _layer(d) != "reflexd" and _layer(d) not in ALLOWED[layer]}
-    # the top package holds the version and the shared checks: every layer may use it
     assert not bad, f"{name} imports {sorted(bad)}"
 
 
