@@ -25,7 +25,7 @@ import numpy as np
 
 from reflexd.drivers.device import Device
 from reflexd.drivers.errors import CommandRejected
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 
 __all__ = ["Arm", "ArmLimits", "ArmModel", "check_torque"]
 
@@ -123,6 +123,8 @@ class Arm(Device):
     #: command at its next servo tick (controllers that estimate from past
     #: torques, such as TDE, pair each torque with the motion it caused).
     command_delay_ticks: int = 0
+    #: what the sample stamps are measured on
+    time_base: TimeBase = TimeBase.SIMULATED
 
     # -- interface -----------------------------------------------------------
     @property

@@ -38,6 +38,8 @@ class EmgStatus:
     lost_samples: int
     received_samples: int
     last_sample_ns: int | None
+    reconnects: int = 0
+    disconnects: int = 0
 
 
 def empty_batch() -> EmgBatch:

@@ -42,7 +42,7 @@ import numpy as np
 from reflexd.drivers.arm import Arm, ArmLimits, ArmModel
 from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
 from reflexd.drivers.errors import DeviceError
-from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch
+from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, TimeBase
 
 __all__ = ["ArmTrack", "EmgTrack", "ReplayArm", "ReplayEmg", "ReplayExhausted"]
 
@@ -181,6 +181,8 @@ class ReplayArm(Arm):
     """
 
     backend = "replay"
+
+    time_base = TimeBase.RECORDED
 
     def __init__(self, track: ArmTrack, *, model: ArmModel, limits: ArmLimits,
                  period_s: float) -> None:

@@ -14,7 +14,7 @@ read-only once a value has been handed on.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import StrEnum
+from enum import Enum, StrEnum
 
 import numpy as np
 
@@ -62,6 +62,14 @@ class ArmState:
                 raise ValueError(f"ArmState.{name} must have shape (3,), got {np.shape(arr)}")
         if not isinstance(self.stamp_ns, (int, np.integer)):
             raise ValueError(f"ArmState.stamp_ns must be an integer, got {type(self.stamp_ns)}")
+
+
+class TimeBase(Enum):
+    """What an arm's sample stamps are measured on."""
+
+    MONOTONIC = "monotonic"
+    SIMULATED = "simulated"
+    RECORDED = "recorded"
 
 
 @dataclass(frozen=True, slots=True)

@@ -178,6 +178,92 @@ def _abs_diff(new: np.ndarray, old: np.ndarray) -> np.ndarray:
     return d
 
 
+def _timing_notes(log: RunLog, cfg: Config) -> list[str]:
+    """What the log's own timing means for a lockstep replay."""
+    notes = []
+    if cfg.run.clock != Clock.LOCKSTEP:
+        notes.append(f"recorded with the {cfg.run.clock.value} clock and replayed in lockstep: "
+                     "where the recorded timing mattered the commands can differ")
+    period_ns = int(round(cfg.run.period_s * 1e9))
+    steps = np.diff(log.arm.stamp_ns)
+    if steps.size and np.any(steps != period_ns):
+        notes.append(f"the logged ticks are not all {period_ns} ns apart (missed deadlines or "
+                     "dropped records): the replay runs them one period apart")
+    return notes
+
+
+def _skill_file(log: RunLog, cfg: Config, skill: str | Path | None, tmp: Path) -> tuple[Path, str]:
+    """The skill file to replay with (the log's attachment, written to ``tmp``, or
+    ``skill``) and where it came from."""
+    if skill is not None:
+        return Path(skill), str(skill)
+    name = _pick_attachment(log, cfg)
+    path = tmp / Path(name).name
+    path.write_bytes(log.attachments[name])
+    return path, f"the log's attachment {name}"
+
+
+def _skill_note(source: str, used_hash: str, logged_hash: str | None) -> list[str]:
+    if logged_hash is None:
+        return ["the log records no skill hash: the skill cannot be checked"]
+    if logged_hash != used_hash:
+        return [f"skill mismatch: the skill used ({source}, sha256 {used_hash[:16]}) is not "
+                f"the one the log was recorded with (sha256 {logged_hash[:16]}); the "
+                "commands are expected to differ"]
+    return []
+
+
+def _rerun(log: RunLog, cfg: Config, skill_file: Path) -> tuple[ReplayArm, bool, str]:
+    """Run the logged configuration again on the log's inputs: the replay arm (holding
+    the commands it received), whether the input ran out, and how the run ended."""
+    from reflexd.daemon.loop.runner import Runner
+
+    model, limits = arm_model_for(cfg, log.path)
+    arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
+    emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
+    runner = Runner(_replay_config(cfg, skill_file), serve_socket=False, arm=arm, emg=emg)
+    try:
+        result = runner.run()
+    except ReplayExhausted:
+        return arm, True, f"the log's input ended after {len(log.arm)} ticks"
+    return arm, False, f"{result.state.value}: {result.reason}"
+
+
+@dataclass(frozen=True)
+class _Comparison:
+    compared: int
+    max_abs_diff_nm: np.ndarray
+    at_tick: tuple[int | None, int | None, int | None]
+    at_t_s: tuple[float | None, float | None, float | None]
+    notes: tuple[str, ...]
+
+
+def _compare(log: RunLog, new: np.ndarray) -> _Comparison:
+    """The replay's commands against the logged ones, each logged command at the
+    tick of the ``/arm/state`` sample with its stamp."""
+    notes = []
+    stamps = log.arm.stamp_ns
+    tick_of = np.searchsorted(stamps, log.command_stamp_ns)
+    in_range = tick_of < stamps.shape[0]
+    known = np.zeros(tick_of.shape, dtype=bool)
+    known[in_range] = stamps[tick_of[in_range]] == log.command_stamp_ns[in_range]
+    if not np.all(known):
+        notes.append(f"{int(np.sum(~known))} logged commands have no /arm/state of their tick "
+                     "and are not compared")
+    reached = known & (tick_of < new.shape[0])
+    ticks = tick_of[reached]
+    diff = _abs_diff(new[ticks], log.command_tau_nm[reached]) if ticks.size else np.zeros((0, 3))
+    max_diff = diff.max(axis=0) if ticks.size else np.zeros(3)
+    at_tick: list[int | None] = [None, None, None]
+    at_t: list[float | None] = [None, None, None]
+    for j in range(3):
+        if ticks.size and max_diff[j] > 0:
+            k = int(ticks[int(np.argmax(diff[:, j]))])
+            at_tick[j], at_t[j] = k, float(stamps[k] - stamps[0]) * 1e-9
+    return _Comparison(int(ticks.size), max_diff, (at_tick[0], at_tick[1], at_tick[2]),
+                       (at_t[0], at_t[1], at_t[2]), tuple(notes))
+
+
 def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> ReplayResult:
     """Replay the run log at ``log_path`` (module docstring) and compare its commands.
 
@@ -195,85 +281,26 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
     """
     log = load_run_log(log_path)
     cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
-    notes = list(log.notes)
-    if cfg.run.clock != Clock.LOCKSTEP:
-        notes.append(f"recorded with the {cfg.run.clock.value} clock and replayed in lockstep: "
-                     "where the recorded timing mattered the commands can differ")
-    period_ns = int(round(cfg.run.period_s * 1e9))
-    steps = np.diff(log.arm.stamp_ns)
-    if steps.size and np.any(steps != period_ns):
-        notes.append(f"the logged ticks are not all {period_ns} ns apart (missed deadlines or "
-                     "dropped records): the replay runs them one period apart")
+    notes = list(log.notes) + _timing_notes(log, cfg)
     with tempfile.TemporaryDirectory(prefix="reflexd-replay-") as tmp:
-        if skill is None:
-            name = _pick_attachment(log, cfg)
-            skill_file = Path(tmp) / Path(name).name
-            skill_file.write_bytes(log.attachments[name])
-            source = f"the log's attachment {name}"
-        else:
-            skill_file = Path(skill)
-            source = str(skill_file)
+        skill_file, source = _skill_file(log, cfg, skill, Path(tmp))
         used_hash = skill_hash(load_skill(skill_file))
-        logged_hash = log.skill_sha256
-        if logged_hash is None:
-            notes.append("the log records no skill hash: the skill cannot be checked")
-        elif logged_hash != used_hash:
-            notes.append(f"skill mismatch: the skill used ({source}, sha256 {used_hash[:16]}) is not "
-                         f"the one the log was recorded with (sha256 {logged_hash[:16]}); the "
-                         "commands are expected to differ")
-        run_cfg = _replay_config(cfg, skill_file)
-        model, limits = arm_model_for(cfg, log.path)
-        arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
-        emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
-
-        from reflexd.daemon.loop.runner import Runner
-
-        runner = Runner(run_cfg, serve_socket=False, arm=arm, emg=emg)
-        ran_out = False
-        try:
-            result = runner.run()
-            end = f"{result.state.value}: {result.reason}"
-        except ReplayExhausted:
-            ran_out = True
-            end = f"the log's input ended after {len(log.arm)} ticks"
-
+        notes += _skill_note(source, used_hash, log.skill_sha256)
+        arm, ran_out, end = _rerun(log, cfg, skill_file)
     new = arm.commands
-    n_new = new.shape[0]
-    stamps = log.arm.stamp_ns
-    # each logged command's tick: the /arm/state sample with the same stamp
-    tick_of = np.searchsorted(stamps, log.command_stamp_ns)
-    in_range = tick_of < stamps.shape[0]
-    known = np.zeros(tick_of.shape, dtype=bool)
-    known[in_range] = stamps[tick_of[in_range]] == log.command_stamp_ns[in_range]
-    if not np.all(known):
-        notes.append(f"{int(np.sum(~known))} logged commands have no /arm/state of their tick "
-                     "and are not compared")
-    reached = known & (tick_of < n_new)
-    ticks = tick_of[reached]
-    diff = _abs_diff(new[ticks], log.command_tau_nm[reached]) if ticks.size else np.zeros((0, 3))
-    max_diff = diff.max(axis=0) if ticks.size else np.zeros(3)
-    at_tick: list[int | None] = []
-    at_t: list[float | None] = []
-    for j in range(3):
-        if ticks.size and max_diff[j] > 0:
-            k = int(ticks[int(np.argmax(diff[:, j]))])
-            at_tick.append(k)
-            at_t.append(float(stamps[k] - stamps[0]) * 1e-9)
-        else:
-            at_tick.append(None)
-            at_t.append(None)
-    n_logged = len(log.arm)
+    cmp = _compare(log, new)
+    notes += cmp.notes
+    n_new, n_logged = new.shape[0], len(log.arm)
     if n_new != n_logged:
         notes.append(f"the replay ran {n_new} ticks, the log holds {n_logged}")
     elif ran_out and log.complete:
         notes.append(f"the replay wanted more ticks than the {n_logged} the log holds")
     return ReplayResult(
         files=log.files, ticks_logged=n_logged, ticks_replayed=n_new, commands_nm=new.copy(),
-        ran_out=ran_out, end=end,
-        commands_logged=int(log.command_stamp_ns.shape[0]), commands_compared=int(ticks.size),
-        max_abs_diff_nm=max_diff, max_diff_tick=(at_tick[0], at_tick[1], at_tick[2]),
-        max_diff_t_s=(at_t[0], at_t[1], at_t[2]), skill_source=source, skill_sha256=used_hash,
-        logged_skill_sha256=logged_hash, log_complete=log.complete, notes=tuple(notes))
+        ran_out=ran_out, end=end, commands_logged=int(log.command_stamp_ns.shape[0]),
+        commands_compared=cmp.compared, max_abs_diff_nm=cmp.max_abs_diff_nm, max_diff_tick=cmp.at_tick,
+        max_diff_t_s=cmp.at_t_s, skill_source=source, skill_sha256=used_hash,
+        logged_skill_sha256=log.skill_sha256, log_complete=log.complete, notes=tuple(notes))
 
 
 # ---------------------------------------------------------------------------

@@ -1,17 +1,29 @@
-"""The control daemon's run: wire the configured arm, EMG, skill, law,
-supervisor, logger, control socket and systemd notifier together and run the
-fixed-rate loop until the task ends, the duration runs out, a stop arrives or
-the supervisor faults.
+"""The control daemon's run: its lifecycle, the run/serve state machine and the
+housekeeping between ticks, around one :class:`~reflexd.daemon.loop.tick.Tick`.
 
-One tick (design.md): the pacer wakes at its absolute deadline and reads now
-once; arm.read(); emg.poll(now); reference step (online DMP with the blended
-reaction) and stiffness (live EMG when an EMG backend is present and fresh,
-the safe value while it is stale, the skill's profile without EMG); joint
-reference; TDE law; supervisor (which may replace the command by the stop
-ramp or zero); arm.write(); log hand-off; socket requests between ticks; the
-systemd watchdog while healthy. Any exception inside a tick makes the
-supervisor fault and command its safe torque before it propagates
-(libfranka's rule).
+Lifecycle (:meth:`Runner.run`):
+
+1. *Build* (no I/O): the skill and the task's plan (a bad task is refused before
+   any device opens), the arm and EMG backends, the law, the supervisor, the
+   clock and pacer, the log.
+2. *Open*, in a safe order: the armband first (a BLE scan can take seconds,
+   and an open arm would wait on zero torque), then the arm. An arm that samples
+   on its own thread (:attr:`~reflexd.drivers.types.TimeBase.MONOTONIC`: a
+   device) is held against gravity until the loop starts, the task is planned
+   again from where its tool is, and the loop starts on a fresh sample. Then
+   the control socket, the real-time settings, the first deadline.
+3. *Loop*: the pacer wakes at its absolute deadline; the tick runs; its record
+   goes to the log; requests from the socket are applied; the status snapshot,
+   the EMG link's bookkeeping and the systemd watchdog are served; the state
+   machine decides whether the task is done, the next task starts or the run ends.
+4. *Close*, the torque zeroed first: ``arm.close()`` before the socket, the
+   armband and the log are shut down (each of those may take seconds).
+
+State machine. RUNNING ends in a stop (a request, a signal, the duration, the
+task done) whose ramp leads to IDLE; a serving daemon (``serve=True``) then
+holds the arm and takes the next task or skill over the socket until a stop;
+otherwise IDLE ends the run. FAULT and ESTOP end the run once the ramp has
+reached zero torque.
 
 Threads: the loop runs on the calling thread; the control socket has its own
 (near idle); the MCAP encoder is a separate process. The socket never touches
@@ -33,20 +45,13 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.drivers.arm import Arm
-from reflexd.drivers.emg import Emg
-from reflexd.skills.emg_calibration import StiffnessMap
-from reflexd.skills.generalize import generalize, reference_steppers, strategy_value
-from reflexd.skills.impedance import TdeImpedanceLaw
-from reflexd.skills.joint_reference import JointReference
-from reflexd.skills.skillfile import load_skill, skill_hash
-from reflexd.daemon.loop.clock import Pacer
-from reflexd.daemon.config.values import Clock as ClockKind
 from reflexd.daemon.config.root import Config
+from reflexd.daemon.config.values import Clock as ClockKind
 from reflexd.daemon.control.protocol import CommandRefused
-from reflexd.daemon.control.server import ControlSocketServer
-from reflexd.daemon.loop.realtime import RealtimePolicy, apply_realtime, undo_realtime
 from reflexd.daemon.control.sdnotify import Notifier
+from reflexd.daemon.control.server import ControlSocketServer
+from reflexd.daemon.loop.clock import Pacer
+from reflexd.daemon.loop.realtime import RealtimePolicy, RealtimeReport, apply_realtime, undo_realtime
 from reflexd.daemon.loop.setup import (
     build_arm,
     build_emg,
@@ -57,17 +62,29 @@ from reflexd.daemon.loop.setup import (
     supervisor_settings,
     wait_fresh,
 )
-from reflexd.daemon.safety.types import State
+from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
+from reflexd.daemon.runlog.logger import Logger
 from reflexd.daemon.safety.supervisor import Supervisor
+from reflexd.daemon.safety.types import State
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.types import TimeBase
+from reflexd.skills.generalize import Generalized, generalize, reference_steppers, strategy_value
+from reflexd.skills.impedance import TdeImpedanceLaw
+from reflexd.skills.joint_reference import JointReference
+from reflexd.skills.skill import Skill
+from reflexd.skills.skillfile import load_skill, skill_hash
 
 __all__ = ["RunResult", "Runner", "resolve_strategy"]
 
 log = logging.getLogger(__name__)
 
-_STATE_CODE = {s: i for i, s in enumerate(State)}
-_SRC_EMG, _SRC_SKILL, _SRC_SAFE = 0, 1, 2
 # tick costs kept for RunResult.timing: the latest 2^17 ticks (about 2 min at 1 kHz), 1 MiB
 _COST_RING = 1 << 17
+# the socket's status snapshot and the EMG link are refreshed every this many ticks
+_HOUSEKEEPING_TICKS = 20
+# the log writer's liveness costs a waitpid: asked every this many ticks
+_WRITER_CHECK_TICKS = 100
 
 
 @dataclass
@@ -81,10 +98,10 @@ class RunResult:
         log_files: the MCAP files written.
         timing: the pacer's :meth:`~reflexd.daemon.loop.clock.Pacer.stats`, plus
             ``tick_cost_p50_ns``/``_p99_ns``/``_p999_ns``/``_max_ns``/``_mean_ns``
-            (wake-up to the end of the tick's work, over the latest
+            (wake-up to the end of the tick's housekeeping, over the latest
             ``tick_cost_samples`` ticks), ``loop_wall_ns`` (wall time from the
-            pacer's start to the loop's end) and ``realtime`` (step name -> ``{"status", "detail"}``, empty
-            for lockstep runs).
+            pacer's start to the loop's end) and ``realtime`` (step name ->
+            ``{"status", "detail"}``, empty for lockstep runs).
     """
 
     state: State
@@ -110,6 +127,43 @@ def resolve_strategy(value: str | float | None, strategy_map: dict[str, float]) 
         raise ValueError(f"task.strategy: {e}") from None
 
 
+@dataclass
+class _Plan:
+    """A task generalised from the current skill, ready to follow."""
+
+    generalization: Generalized
+    reference: Reference
+
+
+@dataclass
+class _Run:
+    """The parts of one run and the loop's bookkeeping (built by ``_build``)."""
+
+    arm: Arm
+    emg: Emg | None
+    tick: Tick
+    supervisor: Supervisor
+    pacer: Pacer
+    clock: Any
+    logger: Logger | None
+    notifier: Notifier
+    realtime: bool
+    device_arm: bool
+    max_ticks: int | None
+    server: ControlSocketServer | None = None
+    rt_report: RealtimeReport | None = None
+    ticks: int = 0
+    ticks_at_start: int = 0
+    reason: str | None = None
+    last_state: State | None = None
+    status_state: State | None = None
+    emg_up: bool = True
+    emg_status: dict[str, Any] | None = None
+    costs: array = field(default_factory=lambda: array("q", bytes(8 * _COST_RING)))
+    loop_t0_ns: int = 0
+    loop_t1_ns: int = 0
+
+
 class Runner:
     """One run of the daemon on a :class:`~reflexd.daemon.config.root.Config`.
 
@@ -132,17 +186,20 @@ class Runner:
             raise ValueError('Runner: an emg backend was given but run.emg is "none"')
         self.serve_socket = serve_socket
         self.serve = serve
-        self._pending_task: dict[str, Any] | None = None
-        self._last_p = np.zeros(3)
-        self._pending_emg: tuple[Any, StiffnessMap] | None = None
         self.emg_activation = emg_activation
         self._arm = arm
         self._emg = emg
+        self._pending_task: _Plan | None = None
+        self._pending_emg: tuple[Any, Any] | None = None
+        self._last_p = np.zeros(3)
         self._requests: queue.Queue = queue.Queue(maxsize=64)
         self._status_lock = threading.Lock()
         self._status: dict[str, Any] = {"state": State.IDLE.value}
         self._stop_flag = False
         self._stop_reason = ""
+        self._skill: Skill | None = None
+        self._skill_path = Path(str(self.config.run.skill))
+        self._period_s = 1.0 / self.config.run.rate_hz
 
     # -- socket side (server thread) ------------------------------------------
     def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -161,7 +218,7 @@ class Runner:
             raise CommandRefused(slot["refused"])
         return slot.get("result", {})
 
-    # -- loop side -------------------------------------------------------------
+    # -- requests, on the loop thread between ticks ----------------------------
     def _apply_requests(self, now_ns: int, sup: Supervisor) -> None:
         while True:
             try:
@@ -169,97 +226,71 @@ class Runner:
             except queue.Empty:
                 return
             try:
-                if command == "stop":
-                    self._stop_flag = True
-                    self._stop_reason = "stop requested"
-                    if self.serve and sup.state == State.IDLE:
-                        # nothing moves: a stop ends the serving daemon
-                        slot["result"] = {"state": sup.state.value, "ending": True}
-                        continue
-                    v = sup.stop(now_ns, "stop requested over the control socket")
-                elif command == "estop":
-                    v = sup.estop(now_ns, "estop requested over the control socket")
-                elif command == "reset":
-                    v = sup.reset(now_ns)
-                elif not self.serve or sup.state != State.IDLE:
-                    slot["refused"] = (f"{command!r} is accepted only between tasks of a serving "
-                                       f"daemon (reflexd run --serve); it is {sup.state.value}")
-                    continue
-                elif command == "load":
-                    try:
-                        skill = load_skill(args["path"])
-                        # the next tasks' stiffness comes from this skill's
-                        # EMG calibration: a skill without one is refused
-                        # while an armband drives the stiffness
-                        emg_parts = (None if self.config.run.emg == "none"
-                                     else emg_filter_for(skill, Path(args["path"])))
-                    except ValueError as e:
-                        slot["refused"] = str(e)
-                        continue
-                    self._skill, self._pending_emg = skill, emg_parts
-                    self._skill_path = Path(args["path"])
-                    slot["result"] = {"state": sup.state.value, "skill": str(self._skill_path),
-                                      "skill_sha256": skill_hash(self._skill)}
-                    continue
-                else:  # task: planned now so a bad one is refused with its reason
-                    # a served task starts where the tool is (between tasks the
-                    # arm is passive and may have moved): the request's start
-                    # is replaced by the measured tool position
-                    args = dict(args) | {"start_m": self._last_p.copy()}
-                    try:
-                        self._pending_task = self._plan(args)
-                    except ValueError as e:
-                        slot["refused"] = str(e)
-                        continue
-                    slot["result"] = {"state": sup.state.value, "queued": True,
-                                      "start_m": [float(v) for v in self._last_p]}
-                    continue
-                if v:
-                    slot["result"] = {"state": sup.state.value}
-                else:
-                    slot["refused"] = v.reason
+                slot.update(self._request(command, args, now_ns, sup))
+            except ValueError as e:  # a bad skill or task: refused with its reason, nothing changed
+                slot["refused"] = str(e)
             finally:
                 done.set()
 
-    def _plan(self, task: dict[str, Any]) -> dict[str, Any]:
+    def _request(self, command: str, args: dict[str, Any], now_ns: int, sup: Supervisor) -> dict[str, Any]:
+        """Apply one request; returns ``{"result": ...}`` or ``{"refused": reason}``."""
+        if command == "stop":
+            self._stop_flag, self._stop_reason = True, "stop requested"
+            if self.serve and sup.state == State.IDLE:  # nothing moves: a stop ends the serving daemon
+                return {"result": {"state": sup.state.value, "ending": True}}
+            v = sup.stop(now_ns, "stop requested over the control socket")
+        elif command == "estop":
+            v = sup.estop(now_ns, "estop requested over the control socket")
+        elif command == "reset":
+            v = sup.reset(now_ns)
+        elif not self.serve or sup.state != State.IDLE:
+            return {"refused": f"{command!r} is accepted only between tasks of a serving daemon "
+                               f"(reflexd run --serve); it is {sup.state.value}"}
+        elif command == "load":
+            return self._load(Path(args["path"]), sup)
+        else:
+            return self._queue_task(args, sup)
+        return {"result": {"state": sup.state.value}} if v else {"refused": v.reason}
+
+    def _load(self, path: Path, sup: Supervisor) -> dict[str, Any]:
+        """A skill loaded between tasks; the next tasks' stiffness comes from its EMG
+        calibration, so a skill without one is refused while an armband drives it."""
+        skill = load_skill(path)
+        emg_parts = None if self.config.run.emg == "none" else emg_filter_for(skill, path)
+        self._skill, self._pending_emg, self._skill_path = skill, emg_parts, path
+        return {"result": {"state": sup.state.value, "skill": str(path), "skill_sha256": skill_hash(skill)}}
+
+    def _queue_task(self, args: dict[str, Any], sup: Supervisor) -> dict[str, Any]:
+        """A served task, planned now so a bad one is refused with its reason. It starts
+        where the tool is (between tasks the arm is passive and may have moved)."""
+        start = self._last_p.copy()
+        self._pending_task = self._plan(dict(args) | {"start_m": start})
+        return {"result": {"state": sup.state.value, "queued": True, "start_m": [float(v) for v in start]}}
+
+    def _plan(self, task: dict[str, Any]) -> _Plan:
         """Generalise the current skill to a task (start_m, goal_m, obstacle_m, strategy)."""
         skill = self._skill
-        start = np.array(task.get("start_m") if task.get("start_m") is not None
-                         else skill.ordinary.start, dtype=float)
-        goal = np.array(task.get("goal_m") if task.get("goal_m") is not None
-                        else skill.ordinary.goal, dtype=float)
+        assert skill is not None
+        start = np.array(task["start_m"] if task.get("start_m") is not None else skill.ordinary.start,
+                         dtype=float)
+        goal = np.array(task["goal_m"] if task.get("goal_m") is not None else skill.ordinary.goal,
+                        dtype=float)
         obstacle = None if task.get("obstacle_m") is None else np.array(task["obstacle_m"], dtype=float)
         strategy = resolve_strategy(task.get("strategy"), skill.strategy_map)
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         pos, stiff = reference_steppers(skill, g)
-        return {"g": g, "pos": pos, "stiff": stiff}
+        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]))
 
-    @staticmethod
-    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Any) -> tuple[bool, dict[str, Any]]:
-        """Log a change of the EMG link (lost, back) as an /events warning; returns
-        whether it is up and the link's status for the socket."""
-        st = emg.status()
-        summary = {"connected": st.connected, "battery_pct": st.battery_pct,
-                   "received_samples": st.received_samples, "lost_samples": st.lost_samples}
-        if st.connected == was_up:
-            return was_up, summary
-        what = "back" if st.connected else "lost"
-        log.warning("EMG link %s (%s): %d samples received, %d lost", what, emg.name,
-                    st.received_samples, st.lost_samples)
-        if logger is not None:
-            detail = {"device": emg.name, "connected": str(st.connected).lower(),
-                      "received_samples": str(st.received_samples), "lost_samples": str(st.lost_samples)}
-            link = getattr(emg, "link_status", None)
-            if link is not None:
-                detail["reconnects"] = str(getattr(link, "reconnects", ""))
-                detail["disconnects"] = str(getattr(link, "disconnects", ""))
-            logger.log_event(now_ns, "warning", reason=f"EMG link {what}", detail=detail)
-        return st.connected, summary
+    def _configured_task(self, start_m: Any = None) -> _Plan:
+        task = self.config.task
+        return self._plan({"start_m": task.start_m if start_m is None else start_m, "goal_m": task.goal_m,
+                           "obstacle_m": task.obstacle_m, "strategy": task.strategy})
 
     def _request_stop(self, signum: int, _frame: object) -> None:
         self._stop_flag = True
         self._stop_reason = f"signal {signal.Signals(signum).name}"
 
+    # -- lifecycle -------------------------------------------------------------
     def run(self) -> RunResult:
         """Run until the end (module docstring)."""
         # SIGTERM / SIGINT ask for a clean stop from the very start (a stop
@@ -275,303 +306,227 @@ class Runner:
             signal.signal(signal.SIGINT, old_int)
 
     def _run(self) -> RunResult:
-        cfg = self.config
-        run = cfg.run
-        skill_path = Path(str(run.skill))
-        skill = load_skill(skill_path)
-        task = cfg.task
-        period_s = 1.0 / run.rate_hz
-        self._skill, self._skill_path, self._period_s = skill, skill_path, period_s
-        obstacle = None if task.obstacle_m is None else np.array(task.obstacle_m)
-        plan = self._plan({"start_m": task.start_m, "goal_m": task.goal_m,
-                           "obstacle_m": task.obstacle_m, "strategy": task.strategy})
-        g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
+        self._skill = load_skill(self._skill_path)
+        plan = self._configured_task()
+        r = self._build(plan.generalization)
+        try:
+            self._open(r, plan)
+            self._loop(r)
+        finally:
+            self._close(r)
+        return self._result(r)
 
+    def _build(self, g: Generalized) -> _Run:
+        """Every part of the run, constructed (no device opened)."""
+        cfg, run = self.config, self.config.run
+        assert self._skill is not None
+        obstacle = None if cfg.task.obstacle_m is None else np.array(cfg.task.obstacle_m)
         arm = self._arm if self._arm is not None else build_arm(cfg, g.x[0], obstacle)
-        emg = None
-        emg_filter = None
-        smap = StiffnessMap()
+        emg, emg_input = None, None
         if run.emg != "none":
             emg = self._emg if self._emg is not None else build_emg(cfg, self.emg_activation)
-            emg_filter, smap = emg_filter_for(skill, skill_path)
-
-        model = arm.model
-        law = TdeImpedanceLaw(model, cfg.controller.gains(), arm.limits.tau_max_nm, period_s,
+            emg_input = EmgInput(emg, *emg_filter_for(self._skill, self._skill_path))
+        law = TdeImpedanceLaw(arm.model, cfg.controller.gains(), arm.limits.tau_max_nm, self._period_s,
                               delay_ticks=int(arm.command_delay_ticks))
-        jref = JointReference(model)
         sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
         # the wall clock paces the loop, or the arm's servo loop does (both CLOCK_MONOTONIC)
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
+        tick = Tick(arm, law, sup, joint_reference=JointReference(arm.model), emg=emg_input,
+                    realtime=realtime, hold_between_tasks=self.serve)
         clock = make_clock(run, arm)
-        period_ns = int(round(period_s * 1e9))
-        pacer = Pacer(clock, period_ns)
+        r = _Run(arm=arm, emg=emg, tick=tick, supervisor=sup,
+                 pacer=Pacer(clock, int(round(self._period_s * 1e9))), clock=clock, logger=None,
+                 notifier=Notifier.from_env(), realtime=realtime,
+                 # an arm sampling on its own thread is a device: where the operator left
+                 # it, holding its last command between servo ticks
+                 device_arm=realtime and arm.time_base is TimeBase.MONOTONIC,
+                 max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)))
+        r.logger = self._start_log(realtime)  # last: nothing after it can fail and leave a writer behind
+        return r
 
-        logger = None
-        if run.log is not None:
-            from reflexd.daemon.runlog.logger import Logger
+    def _start_log(self, realtime: bool) -> Logger | None:
+        run = self.config.run
+        if run.log is None:
+            return None
+        assert self._skill is not None
+        Path(run.log).parent.mkdir(parents=True, exist_ok=True)
+        return Logger.start(
+            run.log, self.config.to_toml(),
+            {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg, "clock": run.clock.value},
+            {self._skill_path.name: self._skill_path.read_bytes()},
+            rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
+            rotate_s=run.log_rotate_s, overwrite=True,
+            # lockstep runs as fast as the writer keeps up: wait rather than drop
+            block_when_full=not realtime,
+            # a loop pinned to a CPU keeps it to itself: the writer runs on the others
+            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None)
 
-            Path(run.log).parent.mkdir(parents=True, exist_ok=True)
-            logger = Logger.start(
-                run.log, cfg.to_toml(),
-                {"skill_sha256": skill_hash(skill), "arm": run.arm,
-                 "emg": run.emg, "clock": run.clock.value},
-                {skill_path.name: skill_path.read_bytes()},
-                rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
-                rotate_s=run.log_rotate_s, overwrite=True,
-                # lockstep runs as fast as the writer keeps up: wait rather than drop
-                block_when_full=not realtime,
-                # a loop pinned to a CPU keeps it to itself: the writer runs on the others
-                writer_cpus=other_cpus(run.realtime_cpu) if realtime else None)
-        server = None
-        notifier = Notifier.from_env()
-        rt_report = None
-        n_ref = g.t_s.shape[0]
-        ticks_at_start = 0
-        status_state: State | None = None
-        hold_idle = self.serve
-        hold = np.zeros(3)
-        tmax = arm.limits.tau_max_nm * 0.999
-        max_ticks = None if run.duration_s is None else int(round(run.duration_s * run.rate_hz))
-        ticks = 0
-        reason: str | None = None
-        # The sim arm stamps its samples on its own simulated time, which
-        # advances one period a write; paced by the wall clock, a skipped tick
-        # would make it look stale although it is sampled on demand: in
-        # realtime runs its samples are taken as fresh at read.
-        restamp = realtime and run.arm == "sim"
-        # a device arm samples on its own thread and stamps on CLOCK_MONOTONIC,
-        # the loop's own timeline: its stamps are used as they are (their age is real)
-        device_arm = realtime and arm.backend not in ("sim", "replay")
-        arm_offset_ns: int | None = 0 if device_arm else None
-        emg_last_ns: int | None = None
-        x_emg = smap.safe_x
-        emg_up = True  # open() returned: the link is up
-        emg_status: dict[str, Any] | None = None  # for the socket's status
-        costs = array("q", bytes(8 * _COST_RING))
-        loop_t0_ns = loop_t1_ns = 0
+    def _open(self, r: _Run, plan: _Plan) -> None:
+        """Open the devices in a safe order and start the loop's clock (module docstring)."""
+        run = self.config.run
+        if r.emg is not None:
+            r.emg.open()
+        r.arm.open()
+        if r.device_arm:
+            hold_gravity(r.arm, r.arm.limits.tau_max_nm * 0.999)
+            # the plan was checked before any device opened; now it starts at the tool
+            p_tool = r.arm.read().p_board_tool_m.copy()
+            log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
+            plan = self._configured_task(start_m=p_tool)
+        r.tick.follow(plan.reference)
+        if self.serve_socket:
+            r.server = ControlSocketServer(run.socket, self._handle)
+            r.server.start()
+        if r.realtime:
+            r.rt_report = apply_realtime(RealtimePolicy(fifo_priority=run.realtime_fifo_priority,
+                                                        lock_memory=run.lock_memory, cpu=run.realtime_cpu))
+            r.rt_report.log(log)
+        if r.device_arm:
+            # the setup above (the GC freeze above all) may have held the GIL for tens
+            # of ms, so the device thread's latest sample is old: start on a fresh one
+            wait_fresh(r.arm, r.clock, int(round(self.config.supervisor.arm_stale_ms * 1e6)))
+        # paced by the arm's servo loop, the deadlines fall half a period before its
+        # ticks: a tick whose stamp came late (the callback waits for the GIL) still
+        # serves its own deadline, not the next one
+        period_ns = r.pacer.period_ns
+        r.pacer.start(r.arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
+        r.loop_t0_ns = time.perf_counter_ns()
+        t0 = r.clock.now_ns()
+        r.tick.start(t0)
+        r.supervisor.arm(t0)
+        r.supervisor.start(t0)
+        r.last_state = r.supervisor.state
+        r.notifier.ready(f"running {self._skill_path.name}")
+
+    def _loop(self, r: _Run) -> None:
+        pacer, tick = r.pacer, r.tick
+        while True:
+            timing = pacer.wait()
+            c0 = time.perf_counter_ns()
+            rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)
+            r.ticks += 1
+            self._last_p[:] = rec.state.p_board_tool_m
+            self._housekeeping(r, rec)
+            r.costs[(r.ticks - 1) % _COST_RING] = time.perf_counter_ns() - c0
+            if not self._advance(r, rec):
+                return
+
+    def _housekeeping(self, r: _Run, rec: TickRecord) -> None:
+        """Between ticks: the log hand-off, socket requests, status, EMG link, watchdog."""
+        now, sup = rec.stamp_ns, r.supervisor
+        if r.logger is not None:
+            r.logger.put(rec)
+            if (self.config.run.log_required and r.ticks % _WRITER_CHECK_TICKS == 0
+                    and sup.state == State.RUNNING and not r.logger.writer_alive()):
+                sup.stop(now, "the log writer died and logging is required")
+                self._stop_flag, self._stop_reason = True, "log writer died"
+        self._apply_requests(now, sup)
+        if self._pending_emg is not None and r.tick.emg is not None:  # a skill loaded between tasks
+            r.tick.emg.use(*self._pending_emg)
+            self._pending_emg = None
+        if sup.state != r.last_state:
+            r.notifier.status(sup.state.value)
+            r.last_state = sup.state
+        if r.emg is not None and r.ticks % _HOUSEKEEPING_TICKS == 0:
+            r.emg_up, r.emg_status = self._note_emg_link(now, r.emg, r.emg_up, r.logger)
+        if r.ticks % _HOUSEKEEPING_TICKS == 0 or sup.state != r.status_state:
+            r.status_state = sup.state
+            self._publish_status(r, rec)
+        if sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
+            r.notifier.watchdog_if_due(time.monotonic())
+
+    def _publish_status(self, r: _Run, rec: TickRecord) -> None:
+        """The socket's status snapshot (a dict and a lock: not every tick)."""
+        status = {"state": r.supervisor.state.value, "tick": r.ticks, "missed": r.pacer.missed_ticks,
+                  "tracking_error_mm": float(np.linalg.norm(rec.state.p_board_tool_m - rec.reference[0]) * 1e3),
+                  "stiffness": rec.stiffness, "fault": r.supervisor.fault_reason or ""}
+        if r.emg_status is not None:
+            status["emg"] = r.emg_status
+        with self._status_lock:
+            self._status = status
+
+    @staticmethod
+    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Logger | None) -> tuple[bool, dict[str, Any]]:
+        """Log a change of the EMG link (lost, back) as an /events warning; returns
+        whether it is up and the link's status for the socket."""
+        st = emg.status()
+        summary = {"connected": st.connected, "battery_pct": st.battery_pct,
+                   "received_samples": st.received_samples, "lost_samples": st.lost_samples}
+        if st.connected == was_up:
+            return was_up, summary
+        what = "back" if st.connected else "lost"
+        log.warning("EMG link %s (%s): %d samples received, %d lost", what, emg.name,
+                    st.received_samples, st.lost_samples)
+        if logger is not None:
+            logger.log_event(now_ns, "warning", reason=f"EMG link {what}", detail={
+                "device": emg.name, "connected": str(st.connected).lower(),
+                "received_samples": str(st.received_samples), "lost_samples": str(st.lost_samples),
+                "reconnects": str(st.reconnects), "disconnects": str(st.disconnects)})
+        return st.connected, summary
+
+    def _advance(self, r: _Run, rec: TickRecord) -> bool:
+        """The run/serve state machine after a tick; False ends the loop."""
+        sup, now = r.supervisor, rec.stamp_ns
+        if sup.state == State.RUNNING:
+            reference = r.tick.reference
+            if self._stop_flag:
+                r.reason = self._stop_reason
+            elif r.max_ticks is not None and r.ticks >= r.max_ticks:
+                r.reason = "duration reached"
+            elif r.max_ticks is None and reference is not None and reference.finished(r.ticks - r.ticks_at_start):
+                r.reason = "task done"
+            else:
+                return True
+            sup.stop(now, r.reason)
+        elif sup.state == State.IDLE:
+            if not self.serve or self._stop_flag:
+                return False
+            if self._pending_task is not None:  # the next task of a serving daemon
+                plan, self._pending_task = self._pending_task, None
+                r.tick.follow(plan.reference)
+                r.ticks_at_start = r.ticks
+                sup.arm(now)
+                sup.start(now)
+                r.reason = None
+        elif sup.state in (State.FAULT, State.ESTOP):
+            r.reason = sup.fault_reason or sup.state.value
+            # hold the safe command until the ramp is done, then end the run
+            if not rec.tau_nm.any() or self._stop_flag:
+                return False
+        return True
+
+    def _close(self, r: _Run) -> None:
+        """Shut down, the torque zeroed first (``arm.close`` commands zero)."""
+        r.loop_t1_ns = time.perf_counter_ns()
         try:
-            # the armband first: connecting it can take seconds (a BLE scan),
-            # and an open arm waits on zero torque, a Touch's stylus sinking
-            if emg is not None:
-                emg.open()
-            arm.open()
-            if device_arm:
-                # a device arm holds its last command between servo ticks: until
-                # the loop runs, hold it against gravity (passive, as recording
-                # does) rather than let it sink through the setup below
-                hold_gravity(arm, tmax)
-                # a device's tool is where the operator left it, not at the
-                # configured start: the task starts from there (as a served
-                # task does), so the reference begins where the tool is; the
-                # plan above checked the task before any device was opened
-                p_tool = arm.read().p_board_tool_m.copy()
-                log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm",
-                         *(p_tool * 1e3))
-                plan = self._plan({"start_m": p_tool, "goal_m": task.goal_m,
-                                   "obstacle_m": task.obstacle_m, "strategy": task.strategy})
-                g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
-                n_ref = g.t_s.shape[0]
-            if self.serve_socket:
-                server = ControlSocketServer(run.socket, self._handle)
-                server.start()
-            if realtime:
-                rt_report = apply_realtime(RealtimePolicy(
-                    fifo_priority=run.realtime_fifo_priority, lock_memory=run.lock_memory,
-                    cpu=run.realtime_cpu))
-                rt_report.log(log)
-            if device_arm:
-                # a device arm samples on its own thread: the setup above (the
-                # GC freeze above all) may have held the GIL for tens of ms, so
-                # its latest sample is old. Start on a fresh one.
-                wait_fresh(arm, clock, int(round(cfg.supervisor.arm_stale_ms * 1e6)))
-            # paced by the arm's servo loop, the deadlines fall half a period
-            # before its ticks: a tick whose stamp came late (the callback waits
-            # for the GIL) still serves its own deadline, not the next one
-            pacer.start(arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
-            loop_t0_ns = time.perf_counter_ns()
-            t0 = clock.now_ns()
-            if emg is not None:
-                emg_last_ns = t0  # "opened at": staleness counts from here until a sample comes
-            sup.arm(t0)
-            sup.start(t0)
-            notifier.ready(f"running {skill_path.name}")
-            watchdog_s = notifier.watchdog_interval_s()
-            last_wd = 0.0
-            last_state = sup.state
-            while True:
-                timing = pacer.wait()
-                now = timing.now_ns
-                c0 = time.perf_counter_ns()
-                try:
-                    s = arm.read()
-                    if arm_offset_ns is None or restamp:
-                        arm_offset_ns = now - s.stamp_ns
-                    if emg is not None:
-                        batch = emg.poll(now - t0)
-                        if len(batch):
-                            x_emg = emg_filter.process(batch.samples)
-                            emg_last_ns = now
-                            if logger is not None:
-                                logger.log_emg(batch)
-                    ref = pos.step()
-                    x_skill = float(stiff_skill.step()[0, 0])
-                    if emg is None:
-                        x_sf, src = x_skill, _SRC_SKILL
-                    elif sup.stiffness_ok(now, emg_last_ns):
-                        x_sf, src = x_emg, _SRC_EMG
-                    else:
-                        x_sf, src = smap.safe_x, _SRC_SAFE
-                    q_d, qd_d, qdd_d = jref.step(ref[0], ref[1], ref[2])
-                    terms = law.step(s.q_rad, s.qd_rad_s, q_d, qd_d, qdd_d, x_sf)
-                    # only a backend on its own time base needs its stamp moved
-                    stamped = s if arm_offset_ns == 0 else _Restamped(s, s.stamp_ns + arm_offset_ns)
-                    tau = sup.check(now, stamped, terms.tau_nm, emg_last_ns, pacer.missed_ticks)
-                    if hold_idle and sup.state in (State.IDLE, State.STOPPING):
-                        # a serving daemon holds the arm passively between tasks
-                        # (gravity only, clipped: the arm yields to any push);
-                        # its stop ramp ends in that hold rather than in zero
-                        # torque, so the arm does not sag before the next task
-                        # (FAULT and ESTOP still end in the supervisor's zero)
-                        model.gravity(s.q_rad, out=hold)
-                        hold += tau
-                        np.clip(hold, -tmax, tmax, out=hold)
-                        tau = hold
-                    arm.write(tau)
-                except Exception as exc:
-                    tau = sup.on_exception(now, exc)
-                    if arm.is_open:
-                        try:
-                            arm.write(tau)
-                        except Exception:  # the arm itself failed: nothing more to command
-                            log.exception("could not command the safe torque")
-                    raise
-                ticks += 1
-                self._last_p[:] = s.p_board_tool_m
-                if logger is not None:
-                    logger.log_arm_state(now, s.q_rad, s.qd_rad_s, s.gimbal_rad, s.buttons,
-                                         s.p_board_tool_m)
-                    logger.log_command(now, tau, terms.tau_unclamped_nm, terms.tau_e_hat_nm,
-                                       terms.k_imp_nm_s_rad, terms.r_rad_s, terms.saturated,
-                                       _STATE_CODE[sup.state])
-                    logger.log_reference(now, ref[0], ref[1], ref[2], q_d, x_sf)
-                    act = 0.0 if emg_filter is None else emg_filter.activation
-                    logger.log_stiffness(now, x_sf, act, src)
-                    for ev in sup.drain_events():
-                        d = ev.to_dict()
-                        logger.log_event(ev.stamp_ns, str(d["kind"]), from_state=str(d["from_state"]),
-                                         to_state=str(d["to_state"]), reason=str(d["reason"]),
-                                         detail={k: str(v) for k, v in dict(d["detail"]).items()})
-                    logger.log_timing(now, timing.k, timing.lateness_ns,
-                                      time.perf_counter_ns() - c0, pacer.missed_ticks)
-                    logger.flush_tick()
-                    # writer_alive() costs a waitpid: ask ten times a second
-                    if (run.log_required and ticks % 100 == 0 and not logger.writer_alive()
-                            and sup.state == State.RUNNING):
-                        sup.stop(now, "the log writer died and logging is required")
-                        self._stop_flag, self._stop_reason = True, "log writer died"
-                else:
-                    sup.drain_events()
-                self._apply_requests(now, sup)
-                if self._pending_emg is not None:  # a skill loaded between tasks
-                    (emg_filter, smap), self._pending_emg = self._pending_emg, None
-                    x_emg = smap.safe_x
-                if sup.state != last_state:
-                    notifier.status(f"{sup.state.value}")
-                    last_state = sup.state
-                # the EMG link (connected or not) is asked for every 20 ticks;
-                # each change is an /events warning with the link's counters
-                if emg is not None and ticks % 20 == 0:
-                    emg_up, emg_status = self._note_emg_link(now, emg, emg_up, logger)
-                # the socket's status snapshot: refreshed every 20 ticks and on
-                # every state change, not every tick (a dict and a lock each time)
-                if ticks % 20 == 0 or sup.state != status_state:
-                    status_state = sup.state
-                    with self._status_lock:
-                        self._status = {"state": sup.state.value, "tick": ticks,
-                                        "missed": pacer.missed_ticks,
-                                        "tracking_error_mm":
-                                            float(np.linalg.norm(s.p_board_tool_m - ref[0]) * 1e3),
-                                        "stiffness": x_sf, "fault": sup.fault_reason or ""}
-                        if emg_status is not None:
-                            self._status["emg"] = emg_status
-                if watchdog_s and sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
-                    wall = time.monotonic()
-                    if wall - last_wd >= watchdog_s / 2:
-                        notifier.watchdog()
-                        last_wd = wall
-                costs[(ticks - 1) % _COST_RING] = time.perf_counter_ns() - c0
-                # end of the run
-                if sup.state == State.RUNNING:
-                    if self._stop_flag:
-                        sup.stop(now, self._stop_reason)
-                        reason = self._stop_reason
-                    elif max_ticks is not None and ticks >= max_ticks:
-                        sup.stop(now, "duration reached")
-                        reason = "duration reached"
-                    elif max_ticks is None and pos.done and ticks - ticks_at_start >= n_ref:
-                        sup.stop(now, "task done")
-                        reason = "task done"
-                elif sup.state == State.IDLE:
-                    if not self.serve or self._stop_flag:
-                        break
-                    if self._pending_task is not None:  # the next task of a serving daemon
-                        plan, self._pending_task = self._pending_task, None
-                        g, pos, stiff_skill = plan["g"], plan["pos"], plan["stiff"]
-                        n_ref, ticks_at_start = g.t_s.shape[0], ticks
-                        law.reset()
-                        sup.arm(now)
-                        sup.start(now)
-                        reason = None
-                elif sup.state in (State.FAULT, State.ESTOP):
-                    reason = sup.fault_reason or sup.state.value
-                    # hold the safe command until the ramp is done, then end the run
-                    if np.all(tau == 0.0) or self._stop_flag:
-                        break
+            r.arm.close()
         finally:
-            loop_t1_ns = time.perf_counter_ns()
-            notifier.stopping("stopping")
-            pacer.flush_overrun_log()
-            if server is not None:
-                server.stop()
-            if emg is not None:
-                emg.close()
-            arm.close()
-            if logger is not None:
-                for ev in sup.drain_events():
-                    d = ev.to_dict()
-                    logger.log_event(ev.stamp_ns, str(d["kind"]), from_state=str(d["from_state"]),
-                                     to_state=str(d["to_state"]), reason=str(d["reason"]))
-                logger.flush_tick()
-                logger.close()
-            if rt_report is not None:
-                undo_realtime(rt_report)
-            notifier.close()
-        if reason is None:
-            reason = self._stop_reason or "stopped"
-        timing: dict[str, Any] = dict(pacer.stats())
-        n_cost = min(ticks, _COST_RING)
-        c = np.frombuffer(costs, dtype=np.int64)[:n_cost]
+            r.notifier.stopping("stopping")
+            r.pacer.flush_overrun_log()
+            if r.server is not None:
+                r.server.stop()
+            if r.emg is not None:
+                r.emg.close()
+            if r.logger is not None:
+                r.logger.log_events(r.supervisor.drain_events())
+                r.logger.flush_tick()
+                r.logger.close()
+            if r.rt_report is not None:
+                undo_realtime(r.rt_report)
+            r.notifier.close()
+
+    def _result(self, r: _Run) -> RunResult:
+        timing: dict[str, Any] = dict(r.pacer.stats())
+        n_cost = min(r.ticks, _COST_RING)
+        c = np.frombuffer(r.costs, dtype=np.int64)[:n_cost]
         timing["tick_cost_samples"] = n_cost
         timing["tick_cost_mean_ns"] = float(c.mean()) if n_cost else 0.0
-        timing["loop_wall_ns"] = loop_t1_ns - loop_t0_ns
+        timing["loop_wall_ns"] = r.loop_t1_ns - r.loop_t0_ns
         for key, q in (("p50", 50.0), ("p99", 99.0), ("p999", 99.9), ("max", 100.0)):
             timing[f"tick_cost_{key}_ns"] = int(np.percentile(c, q)) if n_cost else 0
-        timing["realtime"] = {} if rt_report is None else {
-            r.name: {"status": r.status.value, "detail": r.detail} for r in rt_report.steps}
-        return RunResult(sup.state, reason, ticks, pacer.missed_ticks,
-                         0 if logger is None else logger.drops,
-                         [] if logger is None else logger.files(), timing)
-
-
-class _Restamped:
-    """An ArmState view with its stamp moved onto the loop's clock (the sim arm
-    stamps on its own simulated time; the supervisor compares with now)."""
-
-    __slots__ = ("_s", "stamp_ns")
-
-    def __init__(self, s: Any, stamp_ns: int) -> None:
-        self._s = s
-        self.stamp_ns = stamp_ns
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._s, name)
+        timing["realtime"] = {} if r.rt_report is None else {
+            s.name: {"status": s.status.value, "detail": s.detail} for s in r.rt_report.steps}
+        reason = r.reason if r.reason is not None else (self._stop_reason or "stopped")
+        return RunResult(r.supervisor.state, reason, r.ticks, r.pacer.missed_ticks,
+                         0 if r.logger is None else r.logger.drops,
+                         [] if r.logger is None else r.logger.files(), timing)

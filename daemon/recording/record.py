@@ -29,10 +29,10 @@ simulated hand.
 
 Time. All times are on the loop's clock: ``lockstep`` (simulated time, as fast
 as the machine runs; the default with ``--arm sim``) or ``realtime``
-(CLOCK_MONOTONIC; the default otherwise). Arm samples are placed on it by the
-offset between the first sample's stamp and the tick's time (with the
-simulated arm in realtime, by the tick's time each tick, as the daemon does);
-the EMG is polled with the time since the loop's start, so its stamps share
+(CLOCK_MONOTONIC; the default otherwise). Arm samples are placed on it as the
+daemon's tick places them (:class:`~reflexd.daemon.loop.tick.SampleClock`: a
+device's monotonic stamps as they are, the simulated arm's by the offset of its
+first sample, or in realtime at the tick's time); the EMG is polled with the time since the loop's start, so its stamps share
 that origin. A trial's ``t0_ns`` is its first sample on the loop's clock.
 
 The simulated plant (``--arm sim``). :func:`build_sim_plant` builds the
@@ -66,8 +66,12 @@ from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Trial, TrialLabel
 from reflexd.daemon.loop.clock import Clock, LockstepClock, Pacer, RealtimeClock
+from reflexd.daemon.loop.tick import EmgInput, PassiveLaw, Tick
+from reflexd.daemon.safety.supervisor import Supervisor
+from reflexd.daemon.safety.types import State, SupervisorConfig
 
 __all__ = [
+    "PASSIVE_SUPERVISOR",
     "RecordError",
     "RecordResult",
     "RecordSettings",
@@ -312,151 +316,168 @@ def _make_trial(buf: _Buffer, settings: RecordSettings, trial_id: str, origin_ns
                  synthetic=bool(settings.synthetic), t0_ns=origin_ns + t0, meta=meta)
 
 
+#: The supervisor of a passive recording. The operator guides the arm, so the
+#: workspace is theirs (a box of +-10 m: no limit); a late tick repeats a gravity
+#: torque the device already holds, so missed deadlines alone end nothing; a
+#: sample older than 50 ms (a stalled device thread) or a non-finite value, a
+#: torque over the limits or a joint over its speed limit still end the session
+#: on the supervisor's stop ramp.
+PASSIVE_SUPERVISOR = SupervisorConfig(
+    workspace_min_board_m=(-10.0, -10.0, -10.0), workspace_max_board_m=(10.0, 10.0, 10.0),
+    arm_stale_ns=50_000_000, max_consecutive_overruns=1_000_000, max_overrun_fraction=1.0)
+
+
+class _Session:
+    """One recording session's trials: the segmenter's events turned into
+    buffers, and buffers into files once their EMG grace has passed."""
+
+    def __init__(self, settings: RecordSettings, base_meta: dict[str, str],
+                 on_trial: Callable[[Path, Trial], None] | None) -> None:
+        self.settings = settings
+        self.base_meta = base_meta
+        self.on_trial = on_trial
+        self.prefix = _condition_prefix(settings.label)
+        self.index = _next_index(settings.out_dir, self.prefix)
+        self.segmenter = TrialSegmenter(int(round(settings.min_press_s * 1e9)))
+        self.grace_ns = int(round(settings.emg_grace_s * 1e9))
+        self.paths: list[Path] = []
+        self.current: _Buffer | None = None
+        self.closing: list[_Buffer] = []
+
+    def add(self, t_ns: int, rel_ns: int, s: ArmState, batch: EmgBatch | None, origin_ns: int) -> None:
+        """One tick's sample (``t_ns`` on the session's time base) and EMG batch."""
+        event = self.segmenter.update(t_ns, s.buttons)
+        if event == "arm":
+            self.current = _Buffer()
+        fresh = batch is not None and len(batch)
+        if self.current is not None:
+            self.current.add(t_ns, s)
+            if fresh:
+                self.current.emg.append(batch)
+        if fresh:
+            for b in self.closing:
+                b.emg.append(batch)
+        if event == "cancel":
+            self.current = None
+        elif event == "end" and self.current is not None:
+            self.current.drop_last()  # released: not part of the trial
+            self.current.end_ns = self.current.stamps[-1]
+            self.current.write_at_ns = rel_ns + self.grace_ns
+            self.closing.append(self.current)
+            self.current = None
+        while self.closing and rel_ns >= self.closing[0].write_at_ns:
+            self.finish(self.closing.pop(0), origin_ns)
+
+    def finish(self, buf: _Buffer, origin_ns: int) -> None:
+        from reflexd.daemon.recording.trials import write_trial
+
+        trial_id = f"{self.prefix}-{self.index:03d}"
+        meta = {**self.base_meta, "session_trial_index": str(len(self.paths))}
+        trial = _make_trial(buf, self.settings, trial_id, origin_ns, meta)
+        path = write_trial(self.settings.out_dir / f"{trial_id}.mcap", trial)
+        self.index += 1
+        self.paths.append(path)
+        log.info("recorded %s: %.3f s, %d arm and %d EMG samples", path, float(trial.t_s[-1]),
+                 trial.t_s.shape[0], trial.emg_t_s.shape[0])
+        if self.on_trial is not None:
+            self.on_trial(path, trial)
+
+    @property
+    def incomplete(self) -> bool:
+        return self.current is not None and self.segmenter.state in ("recording", "ending")
+
+
+def _base_meta(arm: Arm, emg: Emg | None, settings: RecordSettings) -> dict[str, str]:
+    meta = {"recorder": RECORDER_NAME, "arm": arm.name, "emg": "none" if emg is None else emg.name,
+            "clock": settings.clock, "condition": settings.label.key,
+            "passive": "gravity compensation" if settings.gravity_compensation else "zero torque",
+            **settings.meta}
+    if settings.synthetic:
+        meta.setdefault("synthetic", "true")
+    return meta
+
+
 def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock | None = None,
            on_trial: Callable[[Path, Trial], None] | None = None) -> RecordResult:
     """Record trials from ``arm`` (and ``emg``) until ``settings.trials`` are written.
 
     Opens both devices (and closes them on return, also on error), runs the
-    passive loop at the arm's rate on ``clock`` (default: a
+    daemon's control tick at the arm's rate on ``clock`` (default: a
     :class:`~reflexd.daemon.loop.clock.LockstepClock` or
-    :class:`~reflexd.daemon.loop.clock.RealtimeClock` as ``settings.clock`` says),
-    cuts trials at button 1 and writes each with
+    :class:`~reflexd.daemon.loop.clock.RealtimeClock` as ``settings.clock`` says)
+    with a :class:`~reflexd.daemon.loop.tick.PassiveLaw` and the
+    :data:`PASSIVE_SUPERVISOR`, cuts trials at button 1 and writes each with
     :func:`~reflexd.daemon.recording.trials.write_trial` as it completes
     (``on_trial(path, trial)`` is called after each). SIGINT/SIGTERM (when
     called on the main thread) end the session after the current tick;
-    completed trials are kept, an unfinished one is dropped.
+    completed trials are kept, an unfinished one is dropped. A supervisor
+    fault ends the session the same way (reason ``"fault: ..."``).
 
-    Only the :class:`Arm` and :class:`Emg` interfaces are used: ``open``,
-    ``read``, ``write``, ``model``, ``limits``, ``period_s``, ``backend``,
-    ``poll``, ``close``.
+    Only the :class:`Arm` and :class:`Emg` interfaces are used.
 
     Raises:
         RecordError: the output folder cannot be created.
         DeviceError and its subclasses, CommandRejected: from the devices
-            (the arm is commanded zero torque and closed first).
+            (the supervisor's safe torque is commanded and the arm closed first).
         OSError: a recording cannot be written.
     """
-    from reflexd.daemon.recording.trials import write_trial
-
     out = settings.out_dir
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise RecordError(f"--out {out}: cannot create the folder ({e.strerror or e})") from None
-    prefix = _condition_prefix(settings.label)
-    index = _next_index(out, prefix)
     realtime = settings.clock == "realtime"
     if clock is None:
         clock = RealtimeClock() if realtime else LockstepClock(0)
-    period_ns = int(round(arm.period_s * 1e9))
-    pacer = Pacer(clock, period_ns)
-    seg = TrialSegmenter(int(round(settings.min_press_s * 1e9)))
-    grace_ns = int(round(settings.emg_grace_s * 1e9))
+    pacer = Pacer(clock, int(round(arm.period_s * 1e9)))
     timeout_ns = None if settings.timeout_s is None else int(round(settings.timeout_s * 1e9))
-    # The sim arm stamps on its own time, which advances one period a write: in
-    # realtime, take its samples as taken at the tick (as the daemon's runner).
-    restamp = realtime and getattr(arm, "backend", "") == "sim"
-    base_meta = {"recorder": RECORDER_NAME, "arm": arm.name,
-                 "emg": "none" if emg is None else emg.name, "clock": settings.clock,
-                 "condition": settings.label.key,
-                 "passive": "gravity compensation" if settings.gravity_compensation else "zero torque",
-                 **settings.meta}
-    if settings.synthetic:
-        base_meta.setdefault("synthetic", "true")
-    paths: list[Path] = []
-    current: _Buffer | None = None
-    closing: list[_Buffer] = []
+    session = _Session(settings, _base_meta(arm, emg, settings), on_trial)
     stop = {"flag": False}
-    reason = "stopped"
-    ticks = 0
     old_handlers: list[tuple[int, Any]] = []
-
-    def _stop(signum: int, frame: Any) -> None:
-        stop["flag"] = True
-
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers.append((sig, signal.signal(sig, _stop)))
-
-    def _finish(buf: _Buffer, origin: int) -> None:
-        nonlocal index
-        trial_id = f"{prefix}-{index:03d}"
-        meta = {**base_meta, "session_trial_index": str(len(paths))}
-        trial = _make_trial(buf, settings, trial_id, origin, meta)
-        path = write_trial(out / f"{trial_id}.mcap", trial)
-        index += 1
-        paths.append(path)
-        log.info("recorded %s: %.3f s, %d arm and %d EMG samples", path, float(trial.t_s[-1]),
-                 trial.t_s.shape[0], trial.emg_t_s.shape[0])
-        if on_trial is not None:
-            on_trial(path, trial)
-
-    lim = np.asarray(arm.limits.tau_max_nm, dtype=float)
-    zero = np.zeros(3)
-    origin = 0
+            old_handlers.append((sig, signal.signal(sig, lambda signum, frame: stop.update(flag=True))))
+    ticks, reason, origin = 0, "stopped", 0
     try:
         arm.open()
         if emg is not None:
             emg.open()
-        model = arm.model
+        sup = Supervisor(PASSIVE_SUPERVISOR, arm.limits)
+        law = PassiveLaw(arm.model, arm.limits.tau_max_nm, gravity_compensation=settings.gravity_compensation)
+        tick = Tick(arm, law, sup, emg=None if emg is None else EmgInput(emg, None), realtime=realtime)
         pacer.start()
         origin = clock.now_ns()
-        offset: int | None = None
+        tick.start(origin)
+        sup.arm(origin)
+        sup.start(origin)
         while True:
             timing = pacer.wait()
-            now = timing.now_ns
-            rel = now - origin
-            s = arm.read()
-            if offset is None or restamp:
-                offset = now - s.stamp_ns
-            t_ns = s.stamp_ns + offset - origin
-            batch = emg.poll(rel) if emg is not None else None
-            if settings.gravity_compensation:
-                tau = np.clip(model.gravity(s.q_rad), -lim, lim)
-            else:
-                tau = zero
-            arm.write(tau)
+            rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)
             ticks += 1
-
-            event = seg.update(t_ns, s.buttons)
-            if event == "arm":
-                current = _Buffer()
-            if current is not None:
-                current.add(t_ns, s)
-                if batch is not None and len(batch):
-                    current.emg.append(batch)
-            if batch is not None and len(batch):
-                for b in closing:
-                    b.emg.append(batch)
-            if event == "cancel":
-                current = None
-            elif event == "end" and current is not None:
-                current.drop_last()  # released: not part of the trial
-                current.end_ns = current.stamps[-1]
-                current.write_at_ns = rel + grace_ns
-                closing.append(current)
-                current = None
-            while closing and rel >= closing[0].write_at_ns:
-                _finish(closing.pop(0), origin)
-            if settings.trials is not None and len(paths) >= settings.trials:
+            rel = timing.now_ns - origin
+            session.add(rec.sample_ns - origin, rel, rec.state, rec.emg, origin)
+            if settings.trials is not None and len(session.paths) >= settings.trials:
                 reason = "trials recorded"
-                break
-            if stop["flag"]:
+            elif stop["flag"]:
                 reason = "stopped"
-                break
-            if timeout_ns is not None and rel >= timeout_ns:
+            elif timeout_ns is not None and rel >= timeout_ns:
                 reason = "timeout"
-                break
-        while closing:  # ended early: write what completed, with the EMG that came
-            _finish(closing.pop(0), origin)
+            elif sup.state is not State.RUNNING:
+                reason = f"fault: {sup.fault_reason}"
+                log.error("recording ended by the supervisor: %s", sup.fault_reason)
+            else:
+                continue
+            break
+        while session.closing:  # ended early: write what completed, with the EMG that came
+            session.finish(session.closing.pop(0), origin)
     finally:
         pacer.flush_overrun_log()
+        arm.close()
         if emg is not None:
             emg.close()
-        arm.close()
         for sig, h in old_handlers:
             signal.signal(sig, h)
-    incomplete = current is not None and seg.state in ("recording", "ending")
-    if incomplete:
+    if session.incomplete:
         log.warning("a trial was started but not ended when the session ended: dropped")
-    return RecordResult(paths, reason, ticks, pacer.missed_ticks, seg.ignored_presses, incomplete)
+    return RecordResult(session.paths, reason, ticks, pacer.missed_ticks, session.segmenter.ignored_presses,
+                        session.incomplete)

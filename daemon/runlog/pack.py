@@ -24,11 +24,12 @@ counted at once.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from reflexd.daemon.safety.types import Event, State
 from reflexd.drivers.types import EmgBatch
 from reflexd.daemon.runlog.records import (
     ARM_STATE,
@@ -51,7 +52,13 @@ from reflexd.daemon.runlog.records import (
     TIMING,
 )
 
+if TYPE_CHECKING:
+    from reflexd.daemon.loop.tick import TickRecord
+
 __all__ = ["TickPath"]
+
+# the supervisor state's code in /arm/command (its position in State, as SUPERVISOR_STATE_NAMES lists it)
+_STATE_CODE = {s: i for i, s in enumerate(State)}
 
 _ARM_LEN = ARM_STATE.size - HEADER.size
 _COMMAND_LEN = COMMAND.size - HEADER.size
@@ -103,6 +110,40 @@ class TickPath:
         def _mark_dead(self, why: str) -> None: ...
 
     # ------------------------------------------------------------ the tick path
+
+    def put(self, tick: TickRecord) -> bool:
+        """Pack one tick's records and hand them to the writer (:meth:`flush_tick`).
+
+        In this order: the EMG batch the tick received (when it holds samples),
+        ``/arm/state`` (stamped with the tick's time), ``/arm/command``,
+        ``/reference``, ``/emg/stiffness``, the supervisor's events, then
+        ``/loop/timing``. Never blocks (but for ``block_when_full``); returns what
+        :meth:`flush_tick` returns.
+        """
+        now = tick.stamp_ns
+        if tick.emg is not None and len(tick.emg):
+            self.log_emg(tick.emg)
+        s = tick.state
+        self.log_arm_state(now, s.q_rad, s.qd_rad_s, s.gimbal_rad, s.buttons, s.p_board_tool_m)
+        t = tick.terms
+        self.log_command(now, tick.tau_nm, t.tau_unclamped_nm, t.tau_e_hat_nm, t.k_imp_nm_s_rad, t.r_rad_s,
+                         t.saturated, _STATE_CODE[tick.supervisor_state])
+        ref = tick.reference
+        self.log_reference(now, ref[0], ref[1], ref[2], tick.q_ref_rad, tick.stiffness)
+        self.log_stiffness(now, tick.stiffness, tick.activation, tick.source)
+        if tick.events:
+            self.log_events(tick.events)
+        self.log_timing(now, tick.k, tick.lateness_ns, tick.cost_ns, tick.missed)
+        return self.flush_tick()
+
+    def log_events(self, events: Iterable[Event]) -> None:
+        """``/events``: the supervisor's events, each with its stamp, kind, states,
+        reason and detail (values as strings)."""
+        for ev in events:
+            d = ev.to_dict()
+            self.log_event(ev.stamp_ns, str(d["kind"]), from_state=str(d["from_state"]),
+                           to_state=str(d["to_state"]), reason=str(d["reason"]),
+                           detail={k: str(v) for k, v in dict(d["detail"]).items()})
 
     def log_arm_state(self, stamp_ns: int, q_rad: Sequence[float], qd_rad_s: Sequence[float],
                       gimbal_rad: Sequence[float], buttons: int,

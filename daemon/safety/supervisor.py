@@ -115,6 +115,7 @@ class Supervisor:
         self._ring_i = 0
         self._ring_n = 0
         self._latest: ArmState | None = None
+        self._sample_ns = 0  # the latest state's sample time on the loop's clock, ns
 
         self._overruns_seen: int | None = None
         self._consecutive = 0
@@ -152,12 +153,15 @@ class Supervisor:
 
     # -- the tick ------------------------------------------------------------
     def check(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray,
-              emg_last_ns: int | None, overruns: int) -> np.ndarray:
+              emg_last_ns: int | None, overruns: int, *, sample_ns: int | None = None) -> np.ndarray:
         """Run every check on this tick and return the torque to send, N m (3,).
 
         Args:
             now_ns: the tick's time, ns (read once per tick by the loop).
             state: this tick's arm state; kept in the post-mortem ring.
+            sample_ns: the state's sample time on the loop's clock, ns, when the
+                arm stamps on another time base (default: ``state.stamp_ns``);
+                the staleness checks and the stop ramp use it.
             tau_cmd_nm: the law's clamped command (3,), N m.
             emg_last_ns: time of the newest EMG sample, ns; None when the run has
                 no EMG. (A backend with no sample yet passes the time it opened.)
@@ -177,6 +181,7 @@ class Supervisor:
         is a fault.
         """
         self._remember(state)
+        self._sample_ns = state.stamp_ns if sample_ns is None else sample_ns
         late = self._count_overruns(overruns)
         if self._state in _MONITORED:
             trip = self._find_trip(now_ns, state, tau_cmd_nm, emg_last_ns, late)
@@ -294,6 +299,8 @@ class Supervisor:
 
     def drain_events(self) -> list[Event]:
         """Every event since the last drain, oldest first; empties the queue."""
+        if not self._events:
+            return []
         out = list(self._events)
         self._events.clear()
         return out
@@ -351,7 +358,7 @@ class Supervisor:
             j = int(np.argmin(np.isfinite(tau)))
             return _Trip(Check.NAN_COMMAND, f"{_nonfinite_word(tau[j])} in command joint {j + 1}",
                          {"check": Check.NAN_COMMAND.value, "joint": j + 1})
-        age_ns = now_ns - state.stamp_ns
+        age_ns = now_ns - self._sample_ns
         if age_ns > cfg.arm_stale_ns:
             return _Trip(Check.ARM_STALE, f"arm state stale for {_g(age_ns / _NS_PER_MS)} ms "
                          f"(limit {_g(cfg.arm_stale_ns / _NS_PER_MS)} ms)",
@@ -456,7 +463,7 @@ class Supervisor:
         """``-scale D qd`` within the torque limits; zero without a fresh, finite qd."""
         out = self._out
         qd = state.qd_rad_s
-        if now_ns - state.stamp_ns > self._cfg.arm_stale_ns or not self._finite(qd):
+        if now_ns - self._sample_ns > self._cfg.arm_stale_ns or not self._finite(qd):
             out.fill(0.0)
             return out
         np.multiply(qd, -scale * self._damping, out=out)

@@ -70,7 +70,7 @@ from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
 from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model import TouchModel
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 
 __all__ = ["TouchArm", "ServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
 
@@ -152,6 +152,7 @@ class TouchArm(Arm):
     #: a command written between two servo ticks is applied at the next one,
     #: whose frame has already latched the state: its effect shows one tick later
     command_delay_ticks = 1
+    time_base = TimeBase.MONOTONIC
 
     def __init__(self, config: TouchConfig | None = None) -> None:
         super().__init__()

@@ -81,7 +81,8 @@ class _RecordingArm(Arm):
 
     def _read(self) -> ArmState:
         q = TouchModel().ik(np.array([0.1, 0.05, 0.02]))
-        return ArmState(len(self.commands), q, np.zeros(3), np.zeros(3), 0, TouchModel().fk(q))
+        # stamped at its period: a sample per write, 1 ms apart
+        return ArmState(len(self.commands) * 1_000_000, q, np.zeros(3), np.zeros(3), 0, TouchModel().fk(q))
 
     def _write(self, tau_nm: np.ndarray) -> None:
         self.commands.append(np.array(tau_nm))
@@ -105,13 +106,13 @@ class _Const:
         return np.ones((3, 1))
 
 
-def test_an_error_in_the_tick_commands_zero_torque_before_it_propagates():
+def test_an_error_in_the_tick_commands_the_safe_torque_before_it_propagates():
     arm = _RecordingArm()
     model = TouchModel()
     law = TdeImpedanceLaw(model, ImpedanceGains(), TOUCH_LIMITS.tau_max_nm, 0.001)
     with arm, pytest.raises(ValueError):
         run_closed_loop(arm, law, _Ref(bad_at=20), _Const(), JointReference(model), 100)
-    assert len(arm.commands) == 20  # 19 ticks, then the stop
+    assert len(arm.commands) == 20  # 19 ticks, then the supervisor's safe torque (zero at rest)
     np.testing.assert_array_equal(arm.commands[-1], np.zeros(3))
     assert np.abs(arm.commands[-2]).max() > 0  # it was holding against gravity before
 
