@@ -1,9 +1,14 @@
 """Replay: the replay backends, the run-log reader and ``reflexd replay``.
 
-The regression suite is ``tests/data/*.mcap`` (recorded from the simulation by
-``scripts/make_test_logs.py``): replaying each with its own skill must give
-bit-identical commands. Also: a changed skill differs and is reported, a cut
-file replays up to its last chunk, a foreign file is refused by name.
+Two kinds of regression log. The logs that must replay bit-identically are
+made where they are checked: a session fixture runs ``scripts/make_test_logs.py``
+into a temporary folder, and replaying each of those with its own skill must
+give the same bits. The logs committed in ``tests/data/*.mcap`` (made by the
+same script on another machine) check compatibility: they must still load and
+replay, with the same tick counts and skill, within :data:`COMPAT_TOLERANCE_NM`.
+Also: a one-ulp change of a logged command is reported, a changed skill differs
+and is reported, a cut file replays up to its last chunk, a foreign file is
+refused by name.
 """
 
 from __future__ import annotations
@@ -12,11 +17,16 @@ import argparse
 import dataclasses
 import io
 import json
+import os
+import subprocess
+import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
@@ -24,6 +34,7 @@ from mcap.writer import Writer
 from reflexd.daemon.config.root import parse_config
 from reflexd.daemon.loop.replay import _replay_config, arm_model_for, register, replay_run
 from reflexd.daemon.runlog.read import ReplayLogError, load_run_log
+from reflexd.daemon.runlog.schemas import ARM_COMMAND_TOPIC
 from reflexd.daemon.loop.runner import Runner
 from reflexd.drivers.errors import CommandRejected, NotOpen
 from reflexd.drivers.replay import ArmTrack, EmgTrack, ReplayArm, ReplayEmg, ReplayExhausted
@@ -31,6 +42,18 @@ from reflexd.drivers.touch.model import TouchModel
 
 DATA = Path(__file__).parents[1] / "data"
 LOGS = sorted(DATA.glob("*.mcap"))
+NAMES = [p.name for p in LOGS]
+RECIPE = Path(__file__).parents[2] / "scripts" / "make_test_logs.py"
+
+#: How far a committed log's replayed commands may be from its logged ones, N m.
+#: The committed logs were recorded on an Intel CPU with AVX-512; numpy/OpenBLAS
+#: pick other kernels on other CPUs, whose results differ in the last bits and
+#: grow through the closed loop: measured on an AMD EPYC, at most 1.4e-13 N m
+#: (reactive_emg), 4.5e-14 (ordinary_noemg), 3.1e-16 (fault_emg_stale), on
+#: commands of up to 0.08 N m. 1e-9 N m leaves four orders of magnitude for other
+#: CPUs and library builds and still catches a change of the controller: a
+#: relative change of 1e-9 in a single DMP weight moves the commands by 8e-10 N m.
+COMPAT_TOLERANCE_NM = 1e-9
 
 
 def cli(argv: list[str]) -> int:
@@ -45,16 +68,47 @@ def bits(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.int64)
 
 
+@pytest.fixture(scope="session")
+def fresh_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The regression logs recorded on this machine: ``scripts/make_test_logs.py
+    --out DIR`` in a subprocess (single-threaded OpenBLAS, as the logs are
+    meant to be made); file name -> path. About 5 s."""
+    out = tmp_path_factory.mktemp("fresh-logs")
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(RECIPE), "--out", str(out)], env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{RECIPE.name} failed:\n{proc.stdout}\n{proc.stderr}"
+    return {p.name: p for p in sorted(out.glob("*.mcap"))}
+
+
 def test_the_regression_logs_are_there_and_small() -> None:
     assert len(LOGS) >= 3
     for p in LOGS:
         assert p.stat().st_size < 300_000, p
 
 
-# ------------------------------------------------------------ the regression suite
+def _recipe(log) -> object:
+    """A log's config without the paths that depend on where it was written."""
+    return parse_config(log.config_text).with_overrides(**{"run.skill": None, "run.log": None})
 
-@pytest.mark.parametrize("path", LOGS, ids=lambda p: p.name)
-def test_each_log_replays_bit_identically(path: Path, capsys) -> None:
+
+def test_the_recipe_makes_the_committed_kinds_of_log(fresh_logs: dict[str, Path]) -> None:
+    # the same three runs: an ordinary one without EMG, a reactive one with EMG,
+    # a fault from stale EMG, each as long as its committed counterpart
+    assert sorted(fresh_logs) == NAMES
+    for name in NAMES:
+        fresh, old = load_run_log(fresh_logs[name]), load_run_log(DATA / name)
+        assert fresh.ticks == old.ticks, name
+        assert (len(fresh.emg) > 0) == (len(old.emg) > 0), name
+        assert _recipe(fresh) == _recipe(old), name
+    assert len(load_run_log(fresh_logs["ordinary_noemg.mcap"]).emg) == 0
+
+
+# ------------------------------------------------------------ bit-identity, on logs made here
+
+@pytest.mark.parametrize("name", NAMES)
+def test_each_log_replays_bit_identically(name: str, fresh_logs: dict[str, Path], capsys) -> None:
+    path = fresh_logs[name]
     log = load_run_log(path)
     assert log.complete and not log.notes
     r = replay_run(path)
@@ -69,10 +123,42 @@ def test_each_log_replays_bit_identically(path: Path, capsys) -> None:
     assert "max |tau_new - tau_logged| = 0.0 N m" in out and "bit-identical" in out
 
 
-def test_the_emg_input_is_replayed_at_the_ticks_that_received_it() -> None:
+def test_a_one_ulp_change_of_one_logged_command_is_different(
+        fresh_logs: dict[str, Path], tmp_path: Path, capsys) -> None:
+    src = fresh_logs["reactive_emg.mcap"]
+    log = load_run_log(src)
+    k = int(np.argmax(np.abs(log.command_tau_nm[:, 1])))  # a tick where joint 2 works
+    tau = log.command_tau_nm[k, 1]
+    nudged = np.nextafter(tau, np.inf)
+
+    def nudge(topic: str, log_time: int, data: bytes) -> bytes:
+        if topic != ARM_COMMAND_TOPIC or log_time != log.command_stamp_ns[k]:
+            return data
+        d = json.loads(data)
+        assert d["tau_nm"][1] == tau
+        d["tau_nm"][1] = float(nudged)
+        return json.dumps(d).encode()
+
+    dst = _copy_log(src, tmp_path / "nudged.mcap", edit=nudge)
+    assert np.array_equal(bits(load_run_log(dst).arm.q_rad), bits(log.arm.q_rad))
+    r = replay_run(dst)
+    assert r.skill_matches and r.ticks_match
+    assert r.max_diff_nm == nudged - tau > 0.0 and r.max_diff_tick == (None, k, None)
+    assert not r.identical() and r.identical(COMPAT_TOLERANCE_NM)
+    # the report gives the difference and does not claim bit-identity ...
+    assert cli(["replay", str(dst), "--compare"]) == 1
+    out = capsys.readouterr().out
+    assert f"= {r.max_diff_nm!r} N m" in out and "DIFFERENT" in out and "bit-identical" not in out
+    # ... and passes a tolerance above it, saying which
+    assert cli(["replay", str(dst), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
+    out = capsys.readouterr().out
+    assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "bit-identical" not in out
+
+
+def test_the_emg_input_is_replayed_at_the_ticks_that_received_it(fresh_logs: dict[str, Path]) -> None:
     # Delivering each batch one tick late changes the torque: the EMG path is exercised,
     # and delivery by the batches' own (earlier) sample stamps would not be bit-identical.
-    path = DATA / "reactive_emg.mcap"
+    path = fresh_logs["reactive_emg.mcap"]
     log = load_run_log(path)
     assert len(log.emg) > 50 and np.all(log.emg.due_ns >= 0)
     cfg = parse_config(log.config_text)
@@ -89,6 +175,29 @@ def test_the_emg_input_is_replayed_at_the_ticks_that_received_it() -> None:
             out.append(arm.commands.copy())
     assert np.array_equal(bits(out[0]), bits(log.command_tau_nm))
     assert np.max(np.abs(out[1] - log.command_tau_nm)) > 0.0
+
+
+# ------------------------------------------------------------ compatibility, on the committed logs
+
+@pytest.mark.parametrize("path", LOGS, ids=lambda p: p.name)
+def test_each_committed_log_replays_within_the_tolerance(path: Path, capsys) -> None:
+    log = load_run_log(path)
+    assert log.complete and not log.notes
+    r = replay_run(path)
+    assert r.skill_matches and r.ticks_match and not r.ran_out
+    assert r.ticks_replayed == r.ticks_logged == log.ticks
+    assert r.commands_compared == r.commands_logged == log.ticks
+    assert r.max_diff_nm <= COMPAT_TOLERANCE_NM and r.identical(COMPAT_TOLERANCE_NM)
+    assert cli(["replay", str(path), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
+    out = capsys.readouterr().out
+    assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "bit-identical" not in out
+    # without a tolerance the verdict is bit-identity only where the bits agree
+    # (on the CPU that recorded the logs), else the difference and exit 1
+    same = r.max_diff_nm == 0.0
+    assert cli(["replay", str(path), "--compare"]) == (0 if same else 1)
+    out = capsys.readouterr().out
+    assert f"= {r.max_diff_nm!r} N m" in out
+    assert ("bit-identical" in out) == same and ("DIFFERENT" in out) == (not same)
 
 
 def test_a_changed_skill_differs_and_the_hash_mismatch_is_reported(tmp_path: Path, capsys) -> None:
@@ -129,8 +238,9 @@ def _chunk_ends(data: bytes) -> list[int]:
     return [buf.tell() for r in StreamReader(buf, emit_chunks=True).records if isinstance(r, Chunk)]
 
 
-def test_a_cut_log_replays_up_to_its_last_chunk(tmp_path: Path, capsys) -> None:
-    src = DATA / "reactive_emg.mcap"
+def test_a_cut_log_replays_up_to_its_last_chunk(fresh_logs: dict[str, Path], tmp_path: Path,
+                                               capsys) -> None:
+    src = fresh_logs["reactive_emg.mcap"]
     data = src.read_bytes()
     ends = _chunk_ends(data)
     assert len(ends) >= 2
@@ -187,25 +297,35 @@ def test_a_later_part_of_a_rotated_log_is_refused(tmp_path: Path) -> None:
         load_run_log(p)
 
 
-def test_a_log_without_its_skill_needs_skill(tmp_path: Path) -> None:
-    # copy the log's records minus the attachment through mcap's reader/writer
-    from mcap.reader import make_reader
-
-    src = DATA / "ordinary_noemg.mcap"
-    dst = tmp_path / "noskill.mcap"
+def _copy_log(src: Path, dst: Path, *, attachments: bool = True,
+              edit: Callable[[str, int, bytes], bytes] | None = None) -> Path:
+    """Copy the run log ``src`` to ``dst`` through mcap's reader and writer: its
+    metadata, its attachments (unless ``attachments`` is False) and its messages
+    in file order, each message's data passed through ``edit(topic, log_time_ns,
+    data)`` when given. Returns ``dst``."""
     with open(src, "rb") as f, open(dst, "wb") as g:
         r = make_reader(f)
         w = Writer(g)
         w.start()
         for m in r.iter_metadata():
             w.add_metadata(m.name, dict(m.metadata))
+        if attachments:
+            for a in r.iter_attachments():
+                w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
         ids: dict[int, int] = {}
         for sch, ch, msg in r.iter_messages(log_time_order=False):
             if ch.id not in ids:
                 sid = w.register_schema(sch.name, sch.encoding, sch.data)
                 ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid)
-            w.add_message(ids[ch.id], msg.log_time, msg.data, msg.publish_time, msg.sequence)
+            data = msg.data if edit is None else edit(ch.topic, msg.log_time, msg.data)
+            w.add_message(ids[ch.id], msg.log_time, data, msg.publish_time, msg.sequence)
         w.finish()
+    return dst
+
+
+def test_a_log_without_its_skill_needs_skill(fresh_logs: dict[str, Path], tmp_path: Path) -> None:
+    src = fresh_logs["ordinary_noemg.mcap"]
+    dst = _copy_log(src, tmp_path / "noskill.mcap", attachments=False)
     with pytest.raises(ReplayLogError, match=r"noskill\.mcap: the log has no skill attachment"):
         replay_run(dst)
     skill = tmp_path / "skill.json"
