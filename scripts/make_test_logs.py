@@ -8,16 +8,24 @@ Learns a skill from simulated demonstrations (fixed seeds), then runs the
 daemon's :class:`~reflexd.daemon.loop.runner.Runner` in ``lockstep`` on the
 simulated arm (and armband) for a second or so per log, with the MCAP log on.
 Each log carries its config and the skill (attachment ``skill.json``), so
-``reflexd replay LOG --compare`` needs nothing else; ``tests/daemon/test_replay.py``
-replays every ``*.mcap`` here and expects bit-identical commands.
+``reflexd replay LOG --compare`` needs nothing else.
+
+``tests/daemon/test_replay.py`` uses the logs twice. It runs this script into
+a temporary folder (``--out``) and expects every fresh log to replay
+bit-identically: numpy/OpenBLAS results differ in the last bits from one CPU
+to another, so logs compared bit for bit are made on the machine that checks
+them. And it replays the logs committed in ``tests/data/`` (made on another
+machine) as a compatibility check: they must still load and replay, with the
+same tick counts and skill, within a small stated tolerance.
 
 The logs are kept small (each under about 300 KB, the skill attachment is
 about 120 KB of that): the two task logs run at 250 Hz (a second of motion
 plus the 0.2 s stop ramp), the fault log at the daemon's default 1 kHz.
 
-Re-run it after a change that alters the controller's output on purpose
-(and say so in the commit); a change that was not meant to alter it must
-leave the committed logs replaying bit-identically.
+Re-run it with the default ``--out`` after a change that alters the
+controller's output or the log format on purpose (and say so in the commit); a
+change that was not meant to alter them must leave the committed logs
+replaying within the test's tolerance.
 
 The logger starts its writer process with ``spawn``, which imports this
 script again in the child: everything runs under ``if __name__ == "__main__"``.
