@@ -1,6 +1,6 @@
 """The writer process's decoding: binary run-log records -> JSON messages for MCAP.
 
-:class:`_Encoder` turns one record of :mod:`reflexd.daemon.runlog.records` into
+:class:`Encoder` turns one record of :mod:`reflexd.daemon.runlog.records` into
 ``(topic index, stamp_ns, JSON bytes)``; :data:`TOPICS` are the topics in
 channel order (the index of a kind's topic in every file). Used by
 :mod:`reflexd.daemon.runlog.writer`, which frames the records and writes the files.
@@ -51,7 +51,7 @@ from reflexd.daemon.runlog.schemas import (
     STIFFNESS_SOURCES,
 )
 
-__all__ = ["TOPICS"]
+__all__ = ["TOPICS", "Encoder"]
 
 _FIXED = {K_ARM_STATE: ARM_STATE, K_COMMAND: COMMAND, K_REFERENCE: REFERENCE,
           K_STIFFNESS: STIFFNESS, K_TIMING: TIMING, K_END: END}
@@ -121,7 +121,7 @@ def _read_str(buf: bytearray | memoryview, off: int, end: int) -> tuple[str, int
     return bytes(buf[off:off + n]).decode("utf-8", "replace"), off + n
 
 
-class _Encoder:
+class Encoder:
     """Binary records -> ``(topic index, stamp_ns, JSON bytes)``."""
 
     def __init__(self, state_names: dict[int, str]) -> None:

@@ -73,10 +73,8 @@ from typing import Any
 import numpy as np
 
 from reflexd.drivers.errors import ReflexdError
-from reflexd.daemon.runlog.pack import _END_LEN, TickPath
-from reflexd.daemon.runlog.records import (
-    END, K_END, SUPERVISOR_STATE_NAMES,
-)
+from reflexd.daemon.runlog.pack import TickPath
+from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES
 from reflexd.daemon.runlog.writer import (
     LOG_FORMAT,
     RESERVED_METADATA_KEYS,
@@ -181,6 +179,114 @@ def _start_exec(rfd: int, cfg: WriterConfig) -> tuple[_ExecWriter, Connection]:
         pass  # the writer died at once: start() reports it from the status socket
     return _ExecWriter(popen), status
 
+def _checked_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
+    """The caller's metadata plus the software versions (which it may not set)."""
+    md = _check_str_map("metadata", metadata)
+    versions = {**software_versions(), "numpy": np.__version__}
+    clash = (RESERVED_METADATA_KEYS | set(versions)) & set(md)
+    if clash:
+        raise ValueError(f"metadata keys {sorted(clash)} are filled by the logger")
+    return {**versions, **md}
+
+
+def _checked_attachments(attachments: Mapping[str, bytes]) -> dict[str, bytes]:
+    atts: dict[str, bytes] = {}
+    for name, data in attachments.items():
+        if not isinstance(name, str) or not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError("attachments must map names (str) to bytes")
+        atts[name] = bytes(data)
+    return atts
+
+
+def _check_sizes(rotate_bytes: int | None, rotate_s: float | None, batch_bytes: int, queue_bytes: int,
+                 chunk_bytes: int, flush_interval_s: float, t0_ns: int) -> None:
+    if rotate_bytes is not None and (not isinstance(rotate_bytes, int) or rotate_bytes <= 0):
+        raise ValueError(f"rotate_bytes must be a positive int or None, got {rotate_bytes!r}")
+    if rotate_s is not None and not (math.isfinite(rotate_s) and rotate_s > 0):
+        raise ValueError(f"rotate_s must be a positive number of seconds or None, got {rotate_s!r}")
+    if batch_bytes < 4096:
+        raise ValueError(f"batch_bytes must be >= 4096, got {batch_bytes}")
+    if queue_bytes < 4096 or chunk_bytes < 1024:
+        raise ValueError("queue_bytes must be >= 4096 and chunk_bytes >= 1024")
+    if not (math.isfinite(flush_interval_s) and flush_interval_s > 0):
+        raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
+    if not isinstance(t0_ns, int) or t0_ns < 0:
+        raise ValueError(f"t0_ns must be an int >= 0, got {t0_ns!r}")
+
+
+def _checked_state_names(state_names: Sequence[str] | Mapping[int, str]) -> dict[int, str]:
+    names = dict(enumerate(state_names)) if not isinstance(state_names, Mapping) else dict(state_names)
+    if not all(isinstance(k, int) and 0 <= k <= 255 and isinstance(v, str) for k, v in names.items()):
+        raise ValueError("state_names must map codes 0..255 to strings")
+    return names
+
+
+def _clear_existing(p: Path, overwrite: bool) -> None:
+    """Remove an earlier log at ``p`` (and its parts), or refuse without ``overwrite``."""
+    existing = stray_parts(p)
+    if existing and not overwrite:
+        raise FileExistsError(errno.EEXIST, "log exists (pass overwrite=True to replace it)",
+                              str(existing[0]))
+    for q in existing:
+        q.unlink()
+
+
+def _spawn_writer(cfg: WriterConfig, queue_bytes: int, context: str) -> tuple[Any, int, Connection, int]:
+    """Start the writer process on a new pipe: (process, the pipe's non-blocking
+    write end, the status connection, the pipe's capacity in bytes)."""
+    rfd, wfd = os.pipe()
+    try:
+        got = _set_pipe_size(wfd, queue_bytes)
+        os.set_blocking(wfd, False)
+        if context == "exec":
+            proc, status_r = _start_exec(rfd, cfg)
+        else:
+            ctx = multiprocessing.get_context(context)
+            data_r = Connection(rfd, writable=False)
+            rfd = -1  # owned by data_r now
+            status_r, status_w = ctx.Pipe(duplex=False)
+            try:
+                proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
+                                   name="reflexd-log-writer", daemon=True)
+                proc.start()
+            except BaseException:
+                status_r.close()
+                raise
+            finally:
+                data_r.close()  # the child has its own copies now
+                status_w.close()
+    except BaseException:
+        os.close(wfd)
+        raise
+    finally:
+        if rfd >= 0:
+            os.close(rfd)
+    return proc, wfd, status_r, got
+
+
+def _await_ready(proc: Any, wfd: int, status_r: Connection, p: Path, timeout_s: float) -> None:
+    """Wait for the writer to report the file open; on anything else stop it and raise."""
+    try:
+        msg = status_r.recv() if status_r.poll(timeout_s) else None
+    except EOFError:
+        msg = ("died",)
+    if msg is not None and msg[0] == "ready":
+        return
+    os.close(wfd)
+    status_r.close()
+    proc.join(_KILL_GRACE_S)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+    if msg is not None and msg[0] == "error":
+        raise OSError(msg[1], msg[2], msg[3])
+    if msg is None:
+        raise LogWriterError(f"log writer did not open {p} within {timeout_s} s")
+    raise LogWriterError(f"log writer died while starting (exit code {proc.exitcode}; "
+                         "its traceback is on stderr; a main module that starts a "
+                         "Logger must guard it with if __name__ == '__main__')")
+
+
 class Logger(TickPath):
     """The control side of one run log. Create with :meth:`start`; not thread-safe
     (one control thread packs and flushes).
@@ -277,93 +383,19 @@ class Logger(TickPath):
                              "(fork would copy PyBullet, threads and locks into the writer)")
         if not isinstance(config_text, str):
             raise ValueError("config_text must be a string")
-        md = _check_str_map("metadata", metadata)
-        versions = {**software_versions(), "numpy": np.__version__}
-        clash = (RESERVED_METADATA_KEYS | set(versions)) & set(md)
-        if clash:
-            raise ValueError(f"metadata keys {sorted(clash)} are filled by the logger")
-        atts: dict[str, bytes] = {}
-        for name, data in attachments.items():
-            if not isinstance(name, str) or not isinstance(data, (bytes, bytearray, memoryview)):
-                raise ValueError("attachments must map names (str) to bytes")
-            atts[name] = bytes(data)
-        if rotate_bytes is not None and (not isinstance(rotate_bytes, int) or rotate_bytes <= 0):
-            raise ValueError(f"rotate_bytes must be a positive int or None, got {rotate_bytes!r}")
-        if rotate_s is not None and not (math.isfinite(rotate_s) and rotate_s > 0):
-            raise ValueError(f"rotate_s must be a positive number of seconds or None, got {rotate_s!r}")
-        if batch_bytes < 4096:
-            raise ValueError(f"batch_bytes must be >= 4096, got {batch_bytes}")
-        if queue_bytes < 4096 or chunk_bytes < 1024:
-            raise ValueError("queue_bytes must be >= 4096 and chunk_bytes >= 1024")
-        if not (math.isfinite(flush_interval_s) and flush_interval_s > 0):
-            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s!r}")
-        if not isinstance(t0_ns, int) or t0_ns < 0:
-            raise ValueError(f"t0_ns must be an int >= 0, got {t0_ns!r}")
-        names = dict(enumerate(state_names)) if not isinstance(state_names, Mapping) \
-            else dict(state_names)
-        if not all(isinstance(k, int) and 0 <= k <= 255 and isinstance(v, str)
-                   for k, v in names.items()):
-            raise ValueError("state_names must map codes 0..255 to strings")
-
+        md = _checked_metadata(metadata)
+        atts = _checked_attachments(attachments)
+        _check_sizes(rotate_bytes, rotate_s, batch_bytes, queue_bytes, chunk_bytes, flush_interval_s, t0_ns)
+        names = _checked_state_names(state_names)
         p = Path(path)
-        existing = stray_parts(p)
-        if existing and not overwrite:
-            raise FileExistsError(errno.EEXIST, "log exists (pass overwrite=True to replace it)",
-                                  str(existing[0]))
-        for q in existing:
-            q.unlink()
-
+        _clear_existing(p, overwrite)
         cfg = WriterConfig(
-            path=str(p), metadata={"format": str(LOG_FORMAT), "kind": "run",
-                                   "config": config_text, **versions, **md},
+            path=str(p), metadata={"format": str(LOG_FORMAT), "kind": "run", "config": config_text, **md},
             attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
             rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
             cpus=None if writer_cpus is None else frozenset(writer_cpus))
-        rfd, wfd = os.pipe()
-        try:
-            got = _set_pipe_size(wfd, queue_bytes)
-            os.set_blocking(wfd, False)
-            if context == "exec":
-                proc, status_r = _start_exec(rfd, cfg)
-            else:
-                ctx = multiprocessing.get_context(context)
-                data_r = Connection(rfd, writable=False)
-                rfd = -1  # owned by data_r now
-                status_r, status_w = ctx.Pipe(duplex=False)
-                try:
-                    proc = ctx.Process(target=run_writer, args=(data_r, status_w, cfg),
-                                       name="reflexd-log-writer", daemon=True)
-                    proc.start()
-                except BaseException:
-                    status_r.close()
-                    raise
-                finally:
-                    data_r.close()  # the child has its own copies now
-                    status_w.close()
-        except BaseException:
-            os.close(wfd)
-            raise
-        finally:
-            if rfd >= 0:
-                os.close(rfd)
-        try:
-            msg = status_r.recv() if status_r.poll(start_timeout_s) else None
-        except EOFError:
-            msg = ("died",)
-        if msg is None or msg[0] != "ready":
-            os.close(wfd)
-            status_r.close()
-            proc.join(_KILL_GRACE_S)
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
-            if msg is not None and msg[0] == "error":
-                raise OSError(msg[1], msg[2], msg[3])
-            if msg is None:
-                raise LogWriterError(f"log writer did not open {p} within {start_timeout_s} s")
-            raise LogWriterError(f"log writer died while starting (exit code {proc.exitcode}; "
-                                 "its traceback is on stderr; a main module that starts a "
-                                 "Logger must guard it with if __name__ == '__main__')")
+        proc, wfd, status_r, got = _spawn_writer(cfg, queue_bytes, context)
+        _await_ready(proc, wfd, status_r, p, start_timeout_s)
         logger.info("logging to %s (writer pid %d, pipe %d bytes)", p, proc.pid, got)
         return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full)
 
@@ -385,7 +417,7 @@ class Logger(TickPath):
         if not self._dead:
             drops = self._drops
             tail = (bytes(self._rem_view[self._rem_off:self._rem_len]) + bytes(self._view[:self._n])
-                    + END.pack(K_END, _END_LEN, drops))
+                    + self._end_record(drops))
             if self._write_all(tail, deadline):
                 self._records_sent += self._nrec
                 self._bytes_sent += len(tail)

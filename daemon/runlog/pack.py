@@ -41,6 +41,7 @@ from reflexd.daemon.runlog.records import (
     K_ARM_STATE,
     K_COMMAND,
     K_EMG,
+    K_END,
     K_EVENT,
     K_REFERENCE,
     K_STIFFNESS,
@@ -295,6 +296,10 @@ class TickPath:
             p += len(b)
         self._n = end
         self._nrec += 1
+
+    def _end_record(self, drops: int) -> bytes:
+        """The end marker, carrying the control side's total dropped records."""
+        return END.pack(K_END, _END_LEN, drops)
 
     def flush_tick(self) -> bool:
         """Hand the records packed since the last flush to the writer; never blocks.

@@ -68,7 +68,7 @@ from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
 from reflexd.drivers.errors import ProtocolError
-from reflexd.daemon.runlog.decode import _NS_PER_S, TOPICS, _Encoder
+from reflexd.daemon.runlog.decode import TOPICS, Encoder
 from reflexd.daemon.runlog.records import (
     END, HEADER, K_END,
 )
@@ -212,7 +212,7 @@ class _Sink:
         self.invalid = 0
         self.control_drops = -1
         self._seq = [0] * len(TOPICS)
-        self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * _NS_PER_S)
+        self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
         self._f: IO[bytes] | None = None
         self._w: Writer | None = None
@@ -324,7 +324,7 @@ class _Sink:
 class _Reader:
     """Reassembles records from pipe reads and feeds them to the encoder and the sink."""
 
-    def __init__(self, encoder: _Encoder, sink: _Sink) -> None:
+    def __init__(self, encoder: Encoder, sink: _Sink) -> None:
         self.encoder = encoder
         self.sink = sink
         self.buf = bytearray()
@@ -426,7 +426,7 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
         _send(status, ("error", e.errno or errno.EIO, e.strerror or str(e), e.filename))
         return 1
     _send(status, ("ready", sink.files[0]))
-    encoder = _Encoder(cfg.state_names)
+    encoder = Encoder(cfg.state_names)
     reader = _Reader(encoder, sink)
     # Two waits: for data (or a signal) when the pipe is empty, then, after a
     # read, a pause of read_interval_s during which only a signal wakes us. The
