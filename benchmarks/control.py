@@ -8,8 +8,8 @@ Run::
 
 Prints a Markdown table with the columns
 ``plant | controller | rmse_mm | max_err_mm | tau_peak_nm | tau_rms_nm | saturated_pct | v_decreasing``
-and below it the tick costs (arm read + reference step + law + clamp, and one
-PyBullet step). ``v_decreasing`` is the share of ticks, among those
+and below it the tick costs (the daemon's tick up to the write: arm read,
+reference step, law, supervisor; and one PyBullet step). ``v_decreasing`` is the share of ticks, among those
 where V = r^T M r is above 10 % of its peak in the run, on which V decreased
 (r with the TDE law's k for every controller, so the column compares like
 with like).
@@ -191,7 +191,7 @@ def main() -> None:
         print()
         print("| cost per tick | median_us | p99_us | goal |")
         print("|---|---:|---:|---|")
-        print(f"| arm read + reference step + law + clamp | {np.median(tick):.1f} | "
+        print(f"| tick up to the write (read, reference, law, supervisor) | {np.median(tick):.1f} | "
               f"{np.percentile(tick, 99):.1f} | <= 150 median, <= 400 p99 |")
         print(f"| one PyBullet step of the arm (write) | {np.median(step):.1f} | "
               f"{np.percentile(step, 99):.1f} | <= 150 median |")
