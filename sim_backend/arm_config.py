@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from reflexd.checks import bounded, check_fields, vec3
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.touch.kinematics import DEFAULT_PLACEMENT, BoardPlacement
 
@@ -61,15 +62,7 @@ class SimPush:
 
 
 def _vec3(v: object, name: str, *, nonneg: bool = False) -> tuple[float, float, float]:
-    try:
-        a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"SimArmConfig.{name} must be 3 numbers, got {v!r}") from e
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"SimArmConfig.{name} must be 3 finite numbers, got {v!r}")
-    if nonneg and np.any(a < 0):
-        raise ValueError(f"SimArmConfig.{name} must be >= 0, got {v!r}")
-    return (float(a[0]), float(a[1]), float(a[2]))
+    return vec3(v, f"SimArmConfig.{name}", nonneg=nonneg)
 
 
 @dataclass(frozen=True)
@@ -119,41 +112,26 @@ class SimArmConfig:
     the exact joint velocity.
     """
 
-    rate_hz: float = 1000.0
+    rate_hz: float = bounded(1000.0, gt=0)
     gripper: bool = False
     board_placement: BoardPlacement = DEFAULT_PLACEMENT
     obstacles_board_m: tuple[tuple[float, float, float], ...] = ()
     friction_viscous_nm_s_rad: tuple[float, float, float] = (2e-4, 2e-4, 2e-4)
     friction_coulomb_nm: tuple[float, float, float] = (2e-3, 2e-3, 2e-3)
-    friction_tanh_width_rad_s: float = 0.05
-    sensor_noise_rad: float = 0.0
-    encoder_resolution_rad: float = 0.0
-    velocity_filter_hz: float | None = None
-    mass_scale: float = 1.0
-    inertia_scale: float = 1.0
-    friction_scale: float = 1.0
+    friction_tanh_width_rad_s: float = bounded(0.05, gt=0)
+    sensor_noise_rad: float = bounded(0.0, ge=0)
+    encoder_resolution_rad: float = bounded(0.0, ge=0)
+    velocity_filter_hz: float | None = bounded(None, gt=0)
+    mass_scale: float = bounded(1.0, gt=0)
+    inertia_scale: float = bounded(1.0, gt=0)
+    friction_scale: float = bounded(1.0, ge=0)
     push: SimPush | None = None
     q0_rad: tuple[float, float, float] | None = None
-    seed: int = 0
+    seed: int = bounded(0, ge=0)
     hand: SimHand | None = None
 
     def __post_init__(self) -> None:
-        def num(name: str, *, positive: bool) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
-                raise ValueError(f"SimArmConfig.{name} must be a number, got {v!r}")
-            v = float(v)
-            if not math.isfinite(v) or (v <= 0 if positive else v < 0):
-                raise ValueError(f"SimArmConfig.{name} must be finite and "
-                                 f"{'> 0' if positive else '>= 0'}, got {v!r}")
-            object.__setattr__(self, name, v)
-
-        for name in ("rate_hz", "friction_tanh_width_rad_s", "mass_scale", "inertia_scale"):
-            num(name, positive=True)
-        for name in ("sensor_noise_rad", "encoder_resolution_rad", "friction_scale"):
-            num(name, positive=False)
-        if self.velocity_filter_hz is not None:
-            num("velocity_filter_hz", positive=True)
+        check_fields(self)
         if not isinstance(self.gripper, (bool, np.bool_)):
             raise ValueError(f"SimArmConfig.gripper must be a bool, got {self.gripper!r}")
         object.__setattr__(self, "gripper", bool(self.gripper))
@@ -199,9 +177,6 @@ class SimArmConfig:
                 raise ValueError(f"SimArmConfig.q0_rad: the {what} start "
                                  f"{start} m is unreachable with this "
                                  f"board_placement; give q0_rad ({e})") from e
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ValueError(f"SimArmConfig.seed must be an integer >= 0, got {self.seed!r}")
-        object.__setattr__(self, "seed", int(self.seed))
 
     def initial_q_rad(self) -> np.ndarray:
         """(3,) initial joint angles, rad: ``q0_rad``, else the IK of the hand's start

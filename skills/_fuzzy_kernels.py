@@ -1,7 +1,8 @@
 """The pure-Python blend kernel of :class:`~reflexd.skills.fuzzy.RuleBase` (hot path).
 
-Private: :mod:`reflexd.skills.fuzzy` builds one kernel per rule base with
-:func:`_make_py_kernel` (and re-exports both names); the numpy kernel for larger
+Private to the skills package: :mod:`reflexd.skills.fuzzy` builds one kernel
+per rule base with :func:`make_py_kernel` when it has at most
+:data:`PY_KERNEL_MAX_CELLS` (rule, input) pairs; the numpy kernel for larger
 bases and the log-domain fallback (Hole 5) stay in ``RuleBase`` itself.
 
 Hot path. :meth:`RuleBase.blend_into` is meant for the 1 kHz control tick.
@@ -26,10 +27,10 @@ from typing import Any
 
 #: Bases with at most this many (rule, input) pairs use the Python kernel;
 #: measured crossover on the development machine is near 80.
-_PY_KERNEL_MAX_CELLS = 80
+PY_KERNEL_MAX_CELLS = 80
 
 
-def _make_py_kernel(n_in: int) -> Callable[..., float]:
+def make_py_kernel(n_in: int) -> Callable[..., float]:
     """Build the pure-Python blend kernel for ``n_in`` inputs.
 
     The generated function computes ``d_j = sum_i ((x_i - c_ij) * iw_ij)^2``

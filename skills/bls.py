@@ -46,12 +46,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit
 
-from reflexd.skills._checks import (
+from reflexd.checks import (
     FloatArray,
-    _as_matrix,
-    _as_nonneg_float,
-    _as_pos_int,
-    _as_positive_float,
+    finite_matrix,
+    nonneg_float,
+    positive_int,
+    positive_float,
 )
 
 # Everything in __all__ stays importable from here (reactive, skillfile, tests and
@@ -131,7 +131,7 @@ class EnhancementGroup:
     bias_scale: float | None = None
 
     def __post_init__(self) -> None:
-        W = _as_matrix(self.W, "W").copy()
+        W = finite_matrix(self.W, "W").copy()
         if np.iscomplexobj(self.beta):
             raise ValueError("beta must be real, got a complex array")
         try:
@@ -280,10 +280,10 @@ def make_group(
     """
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    n_in = _as_pos_int(n_in, "n_in")
-    p = _as_pos_int(p, "p")
-    ws = _as_positive_float(weight_scale, "weight_scale")
-    bs = _as_nonneg_float(bias_scale, "bias_scale")
+    n_in = positive_int(n_in, "n_in")
+    p = positive_int(p, "p")
+    ws = positive_float(weight_scale, "weight_scale")
+    bs = nonneg_float(bias_scale, "bias_scale")
     _check_activation(activation)
     W = rng.normal(0.0, ws, size=(n_in, p))
     beta = rng.uniform(-bs, bs, size=p)

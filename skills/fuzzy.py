@@ -66,8 +66,8 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.skills._checks import _check_number_matrix, _check_str_list
-from reflexd.skills._fuzzy_kernels import _PY_KERNEL_MAX_CELLS, _make_py_kernel
+from reflexd.checks import number_matrix, str_list
+from reflexd.skills._fuzzy_kernels import PY_KERNEL_MAX_CELLS, make_py_kernel
 
 __all__ = [
     "INPUT_KINDS",
@@ -233,7 +233,7 @@ class RuleBase:
         # Preallocated scratch (the hot path allocates no numpy arrays).
         self._z = np.empty((n_rules, n_in))
         self._d = np.empty(n_rules)
-        self._use_py = n_rules * n_in <= _PY_KERNEL_MAX_CELLS
+        self._use_py = n_rules * n_in <= PY_KERNEL_MAX_CELLS
         if self._use_py:
             # One flat tuple (c_0, 1/w_0, c_1, 1/w_1, ...) per rule.
             self._py_rules = tuple(
@@ -243,7 +243,7 @@ class RuleBase:
                 for j in range(n_rules)
             )
             self._py_d = [0.0] * n_rules
-            self._py_kernel = _make_py_kernel(n_in)
+            self._py_kernel = make_py_kernel(n_in)
 
     # ------------------------------------------------------------------ data
     @property
@@ -315,17 +315,17 @@ class RuleBase:
         for key in ("input_names", "centres", "widths"):
             if key not in d:
                 raise ValueError(f"missing key {key!r} in rule base")
-        input_names = _check_str_list(d["input_names"], "input_names")
-        centres = _check_number_matrix(d["centres"], "centres")
-        widths = _check_number_matrix(d["widths"], "widths")
+        input_names = str_list(d["input_names"], "input_names")
+        centres = number_matrix(d["centres"], "centres")
+        widths = number_matrix(d["widths"], "widths")
         n_in = len(input_names)
         for key, mat in (("centres", centres), ("widths", widths)):
             if len(mat) == 0 or any(len(row) != n_in for row in mat):
                 raise ValueError(f"{key!r} must be a non-empty (R, {n_in}) list of lists")
         if len(widths) != len(centres):
             raise ValueError(f"'widths' must have {len(centres)} rows like 'centres'")
-        rule_names = _check_str_list(d["rule_names"], "rule_names") if "rule_names" in d else None
-        input_kinds = (_check_str_list(d["input_kinds"], "input_kinds")
+        rule_names = str_list(d["rule_names"], "rule_names") if "rule_names" in d else None
+        input_kinds = (str_list(d["input_kinds"], "input_kinds")
                        if "input_kinds" in d else None)
         floor = d.get("fallback_floor", 1e-9)
         if isinstance(floor, bool) or not isinstance(floor, (int, float)):

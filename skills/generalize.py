@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from reflexd.checks import vec3
 from reflexd.skills.zoh import DMPStepper
 from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
 
@@ -319,10 +320,10 @@ def reference_steppers(skill: Skill, g: Generalized) -> tuple[DMPStepper, DMPSte
 
 
 def _vec3(v, name: str) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise GeneralizationError(f"{name} must be 3 finite numbers (x, y, z) in metres, got {v!r}")
-    return a
+    try:
+        return np.array(vec3(v, name, what="(x, y, z) in metres"))
+    except ValueError as e:
+        raise GeneralizationError(str(e)) from None
 
 
 def strategy_value(value: str | float, strategy_map: dict[str, float]) -> float:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from reflexd.skills._checks import _as_matrix, _as_nonneg_float
+from reflexd.checks import finite_matrix, nonneg_float
 
 __all__ = [
     "greville_add",
@@ -54,12 +54,12 @@ def greville_add(
     Returns ``(A_new, A_pinv_new, W_new)``. Raises ValueError for non-finite or
     inconsistent shapes or ``tol < 0``.
     """
-    A_ = _as_matrix(A, "A")
-    P_ = _as_matrix(A_pinv, "A_pinv")
-    W_ = _as_matrix(W, "W")
+    A_ = finite_matrix(A, "A")
+    P_ = finite_matrix(A_pinv, "A_pinv")
+    W_ = finite_matrix(W, "W")
     a_in = np.asarray(a)
-    a_ = _as_matrix(a_in[:, None] if a_in.ndim == 1 else a_in, "a")  # (N,) -> (N, 1)
-    Y_ = _as_matrix(Y, "Y")
+    a_ = finite_matrix(a_in[:, None] if a_in.ndim == 1 else a_in, "a")  # (N,) -> (N, 1)
+    Y_ = finite_matrix(Y, "Y")
     n, c = A_.shape
     if P_.shape != (c, n):
         raise ValueError(f"A_pinv must have shape {(c, n)} (transpose of A's), got {P_.shape}")
@@ -69,7 +69,7 @@ def greville_add(
         raise ValueError(f"Y must have {n} rows (as A), got {Y_.shape[0]}")
     if W_.shape != (c, Y_.shape[1]):
         raise ValueError(f"W must have shape {(c, Y_.shape[1])}, got {W_.shape}")
-    tol_ = _as_nonneg_float(tol, "tol")
+    tol_ = nonneg_float(tol, "tol")
 
     d = P_ @ a_  # (c, p)
     cres = a_ - A_ @ d  # (N, p)

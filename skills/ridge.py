@@ -45,7 +45,7 @@ import scipy.linalg as sla
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
-from reflexd.skills._checks import FloatArray, _as_matrix, _as_nonneg_float, _as_positive_float
+from reflexd.checks import FloatArray, finite_matrix, nonneg_float, positive_float
 
 __all__ = [
     "DEFAULT_PIVOT_TOL",
@@ -127,12 +127,12 @@ def ridge_solve(
     bad ``pivot_tol``; :class:`NearlyDependentColumnsError` (a ValueError) when
     the regularised system is numerically singular (see module docstring).
     """
-    A_ = _as_matrix(A, "A")
-    Y_ = _as_matrix(Y, "Y")
+    A_ = finite_matrix(A, "A")
+    Y_ = finite_matrix(Y, "Y")
     if Y_.shape[0] != A_.shape[0]:
         raise ValueError(f"Y must have as many rows as A ({A_.shape[0]}), got {Y_.shape[0]}")
-    lam = _as_positive_float(ridge, "ridge")
-    tol = _as_nonneg_float(pivot_tol, "pivot_tol")
+    lam = positive_float(ridge, "ridge")
+    tol = nonneg_float(pivot_tol, "pivot_tol")
     G = A_.T @ A_
     G[np.diag_indices_from(G)] += lam
     L = _cholesky_checked(G, np.diag(G).copy(), tol, "ridge_solve")
@@ -191,12 +191,12 @@ class IncrementalRidge:
         pivot_tol: float = DEFAULT_PIVOT_TOL,
         reserve_columns: int | None = None,
     ) -> None:
-        A0_ = _as_matrix(A0, "A0")
-        Y_ = _as_matrix(Y, "Y")
+        A0_ = finite_matrix(A0, "A0")
+        Y_ = finite_matrix(Y, "Y")
         if Y_.shape[0] != A0_.shape[0]:
             raise ValueError(f"Y must have as many rows as A0 ({A0_.shape[0]}), got {Y_.shape[0]}")
-        self._ridge = _as_positive_float(ridge, "ridge")
-        self._pivot_tol = _as_nonneg_float(pivot_tol, "pivot_tol")
+        self._ridge = positive_float(ridge, "ridge")
+        self._pivot_tol = nonneg_float(pivot_tol, "pivot_tol")
         n, c0 = A0_.shape
         if reserve_columns is None:
             extra = max(c0 // 2, 64)
@@ -242,7 +242,7 @@ class IncrementalRidge:
         span of the existing columns at a tiny ridge). On any error the solver
         is left exactly as it was.
         """
-        B_ = _as_matrix(B, "B")
+        B_ = finite_matrix(B, "B")
         n = self._A.shape[0]
         if B_.shape[0] != n:
             raise ValueError(f"B must have {n} rows (as A0), got {B_.shape[0]}")

@@ -93,7 +93,7 @@ def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | N
 def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
     """The supervisor's settings from the ``[supervisor]`` section (ms → ns)."""
     return SupervisorSettings(
-        arm_stale_ns=int(round(sc.arm_stale_ms * 1e6)), emg_stale_ns=int(round(sc.emg_stale_ms * 1e6)),
+        arm_stale_ms=sc.arm_stale_ms, emg_stale_ms=sc.emg_stale_ms,
         emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
         max_overrun_fraction=sc.max_overrun_fraction, overrun_window_ticks=sc.overrun_window_ticks,
         stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad)

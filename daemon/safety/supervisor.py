@@ -39,30 +39,45 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.types import ArmState
 from reflexd.daemon.safety.types import (
-    _AXES,
-    _MONITORED,
-    _NS_PER_MS,
-    _STATE_FIELDS,
-    _TORQUE_TOLERANCE,
+    MONITORED,
+    NS_PER_MS,
     Check,
     Event,
     EventKind,
     State,
     SupervisorConfig,
     Verdict,
-    _g,
-    _nonfinite_word,
-    _Trip,
 )
 
 __all__ = ["Supervisor"]
+
+#: Relative slack on the torque limit, as in :func:`reflexd.drivers.arm.check_torque`:
+#: a command clamped exactly to the limit must pass.
+_TORQUE_TOLERANCE = 1e-12
+_STATE_FIELDS = ("q_rad", "qd_rad_s", "gimbal_rad", "p_board_tool_m")
+_AXES = ("x", "y", "z")
+
+
+class _Trip(NamedTuple):
+    check: Check
+    reason: str
+    detail: dict[str, Any]
+
+
+def _g(x: float) -> str:
+    """A number for a reason: three significant digits, no trailing zeros."""
+    return f"{float(x):.3g}"
+
+
+def _nonfinite_word(x: float) -> str:
+    return "NaN" if math.isnan(x) else "infinity"
 
 
 class Supervisor:
@@ -100,6 +115,8 @@ class Supervisor:
         self._ws_max = np.asarray(config.workspace_max_board_m, dtype=float) + m
         self._ramp_ns = config.stop_ramp_ns
         self._damping = config.damping_nm_s_rad
+        self._arm_stale_ns = config.arm_stale_ns
+        self._emg_stale_ns = config.emg_stale_ns
 
         # Preallocated per-tick buffers: the healthy path allocates nothing.
         self._out = np.zeros(3)
@@ -178,7 +195,7 @@ class Supervisor:
         """
         self._remember(state)
         late = self._count_overruns(overruns)
-        if self._state in _MONITORED:
+        if self._state in MONITORED:
             trip = self._find_trip(now_ns, state, tau_cmd_nm, emg_last_ns, late)
             if trip is not None:
                 self._enter_fault(now_ns, trip)
@@ -188,7 +205,7 @@ class Supervisor:
         """Whether stiffness may come from live EMG now: False when the stream is
         older than ``emg_stale_ns`` (use the safe stiffness then). True when the
         run has no EMG (``emg_last_ns`` None): stiffness comes from the skill."""
-        return emg_last_ns is None or now_ns - emg_last_ns <= self._cfg.emg_stale_ns
+        return emg_last_ns is None or now_ns - emg_last_ns <= self._emg_stale_ns
 
     def on_exception(self, now_ns: int, exc: BaseException) -> np.ndarray:
         """An exception escaped the tick: drive FAULT with its text and return the
@@ -264,9 +281,9 @@ class Supervisor:
         else:
             age_ns = now_ns - int(latest.stamp_ns)
             qd = np.asarray(latest.qd_rad_s, dtype=float)
-            if age_ns > self._cfg.arm_stale_ns:
-                why = (f"the latest arm state is {_g(age_ns / _NS_PER_MS)} ms old (limit "
-                       f"{_g(self._cfg.arm_stale_ns / _NS_PER_MS)} ms), the arm's speed is unknown")
+            if age_ns > self._arm_stale_ns:
+                why = (f"the latest arm state is {_g(age_ns / NS_PER_MS)} ms old (limit "
+                       f"{_g(self._arm_stale_ns / NS_PER_MS)} ms), the arm's speed is unknown")
             elif not np.all(np.isfinite(qd)):
                 why = "the arm's joint speed is not finite"
             else:
@@ -352,11 +369,11 @@ class Supervisor:
             return _Trip(Check.NAN_COMMAND, f"{_nonfinite_word(tau[j])} in command joint {j + 1}",
                          {"check": Check.NAN_COMMAND.value, "joint": j + 1})
         age_ns = now_ns - state.stamp_ns
-        if age_ns > cfg.arm_stale_ns:
-            return _Trip(Check.ARM_STALE, f"arm state stale for {_g(age_ns / _NS_PER_MS)} ms "
-                         f"(limit {_g(cfg.arm_stale_ns / _NS_PER_MS)} ms)",
+        if age_ns > self._arm_stale_ns:
+            return _Trip(Check.ARM_STALE, f"arm state stale for {_g(age_ns / NS_PER_MS)} ms "
+                         f"(limit {_g(self._arm_stale_ns / NS_PER_MS)} ms)",
                          {"check": Check.ARM_STALE.value, "age_ns": int(age_ns),
-                          "limit_ns": cfg.arm_stale_ns})
+                          "limit_ns": self._arm_stale_ns})
         trip = self._over(tau, self._tau_trip, self._tau_max, Check.TORQUE, "torque", "N m")
         if trip is not None:
             return trip
@@ -415,11 +432,11 @@ class Supervisor:
         if emg_last_ns is None:
             return None
         age_ns = now_ns - emg_last_ns
-        stale = age_ns > self._cfg.emg_stale_ns
+        stale = age_ns > self._emg_stale_ns
         if stale == self._emg_stale:
             return None
-        age = f"{_g(age_ns / _NS_PER_MS)} ms (limit {_g(self._cfg.emg_stale_ns / _NS_PER_MS)} ms)"
-        detail = {"check": Check.EMG_STALE.value, "age_ns": int(age_ns), "limit_ns": self._cfg.emg_stale_ns,
+        age = f"{_g(age_ns / NS_PER_MS)} ms (limit {_g(self._emg_stale_ns / NS_PER_MS)} ms)"
+        detail = {"check": Check.EMG_STALE.value, "age_ns": int(age_ns), "limit_ns": self._emg_stale_ns,
                   "stale": stale}
         if stale and self._cfg.emg_required:
             self._emg_stale = True
@@ -441,7 +458,7 @@ class Supervisor:
             if elapsed >= self._ramp_ns:
                 if s is State.STOPPING:
                     self._transition(now_ns, State.IDLE,
-                                     f"stop ramp done after {_g(elapsed / _NS_PER_MS)} ms",
+                                     f"stop ramp done after {_g(elapsed / NS_PER_MS)} ms",
                                      {"check": Check.RAMP_DONE.value, "elapsed_ns": int(elapsed)})
                 out.fill(0.0)
                 return out
@@ -456,7 +473,7 @@ class Supervisor:
         """``-scale D qd`` within the torque limits; zero without a fresh, finite qd."""
         out = self._out
         qd = state.qd_rad_s
-        if now_ns - state.stamp_ns > self._cfg.arm_stale_ns or not self._finite(qd):
+        if now_ns - state.stamp_ns > self._arm_stale_ns or not self._finite(qd):
             out.fill(0.0)
             return out
         np.multiply(qd, -scale * self._damping, out=out)

@@ -1,17 +1,18 @@
 """The supervisor's value types: its states, events, checks, verdicts and settings.
 
-Split from :mod:`reflexd.daemon.safety.supervisor` (which re-exports every name here)
-so the state machine's module holds the machine only.
+:class:`SupervisorConfig` is the one definition of the supervisor's settings:
+the ``[supervisor]`` section of the configuration
+(:mod:`reflexd.daemon.config.sections`) is derived from its fields. The state
+machine is :class:`~reflexd.daemon.safety.supervisor.Supervisor`.
 """
 
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
-import numpy as np
+from reflexd.checks import bounded, check_fields, flag, vec3
 
 __all__ = [
     "State",
@@ -20,15 +21,13 @@ __all__ = [
     "Event",
     "Verdict",
     "SupervisorConfig",
+    "MONITORED",
+    "NS_PER_MS",
 ]
 
 _NS_PER_S = 1_000_000_000
-_NS_PER_MS = 1_000_000
-#: Relative slack on the torque limit, as in :func:`reflexd.drivers.arm.check_torque`:
-#: a command clamped exactly to the limit must pass.
-_TORQUE_TOLERANCE = 1e-12
-_STATE_FIELDS = ("q_rad", "qd_rad_s", "gimbal_rad", "p_board_tool_m")
-_AXES = ("x", "y", "z")
+#: Nanoseconds per millisecond: the settings are in ms, the supervisor's clock in ns.
+NS_PER_MS = 1_000_000
 
 
 class State(enum.Enum):
@@ -43,7 +42,7 @@ class State(enum.Enum):
 
 
 #: States in which a failed check drives FAULT.
-_MONITORED = frozenset({State.ARMED, State.RUNNING, State.STOPPING})
+MONITORED = frozenset({State.ARMED, State.RUNNING, State.STOPPING})
 
 
 class EventKind(enum.StrEnum):
@@ -114,46 +113,6 @@ class Verdict:
         return self.accepted
 
 
-class _Trip(NamedTuple):
-    check: Check
-    reason: str
-    detail: dict[str, Any]
-
-
-def _g(x: float) -> str:
-    """A number for a reason: three significant digits, no trailing zeros."""
-    return f"{float(x):.3g}"
-
-
-def _nonfinite_word(x: float) -> str:
-    return "NaN" if math.isnan(x) else "infinity"
-
-
-def _check_int(name: str, value: object, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"SupervisorConfig.{name} must be an integer >= {minimum}, got {value!r}")
-
-
-def _check_float(name: str, value: object, *, positive: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"SupervisorConfig.{name} must be a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v) or v < 0 or (positive and v == 0):
-        raise ValueError(f"SupervisorConfig.{name} must be a finite number "
-                         f"{'> 0' if positive else '>= 0'}, got {value!r}")
-    return v
-
-
-def _check_vec3(name: str, value: object) -> tuple[float, float, float]:
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        a = np.empty(0)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise ValueError(f"SupervisorConfig.{name} must be 3 finite numbers, got {value!r}")
-    return (float(a[0]), float(a[1]), float(a[2]))
-
-
 @dataclass(frozen=True)
 class SupervisorConfig:
     """Limits and timings of the supervisor; validated on construction.
@@ -168,15 +127,16 @@ class SupervisorConfig:
             for ``ArmState.p_board_tool_m`` in the board frame, m. Default: the
             21 cm x 13 cm board, from z = -0.005 m to 0.15 m.
         workspace_margin_m: the box is grown by this much on every side, m.
-        arm_stale_ns: largest age ``now - ArmState.stamp_ns`` of the arm state, ns.
-        emg_stale_ns: largest age of the newest EMG sample, ns.
+        arm_stale_ms: largest age ``now - ArmState.stamp_ns`` of the arm state, ms (> 0;
+            :attr:`arm_stale_ns` in ns).
+        emg_stale_ms: largest age of the newest EMG sample, ms (> 0; :attr:`emg_stale_ns` in ns).
         emg_required: stale EMG is a fault (True) or a warning with the safe
             stiffness fallback (False).
-        max_consecutive_overruns: most deadlines missed in a row before a fault.
+        max_consecutive_overruns: most deadlines missed in a row before a fault (>= 1).
         max_overrun_fraction: most missed deadlines per tick over the window, in [0, 1].
-        overrun_window_ticks: length of that window, ticks.
-        stop_ramp_s: the stop ramp's duration, s; the stop is over within it.
-        damping_nm_s_rad: damping D of the ramp's torque ``-D qd``, N m s/rad.
+        overrun_window_ticks: length of that window, ticks (>= 1).
+        stop_ramp_s: the stop ramp's duration, s (> 0); the stop is over within it.
+        damping_nm_s_rad: damping D of the ramp's torque ``-D qd``, N m s/rad (>= 0).
         estop_damping: ESTOP holds ``-D qd`` instead of zero torque.
         reset_qd_max_rad_s: reset() is refused while any joint is faster, rad/s.
         history_len: arm states kept for post-mortem (:meth:`Supervisor.recent_states`).
@@ -189,47 +149,51 @@ class SupervisorConfig:
     qd_max_rad_s: tuple[float, float, float] | None = None
     workspace_min_board_m: tuple[float, float, float] = (0.0, 0.0, -0.005)
     workspace_max_board_m: tuple[float, float, float] = (0.21, 0.13, 0.15)
-    workspace_margin_m: float = 0.02
-    arm_stale_ns: int = 5 * _NS_PER_MS
-    emg_stale_ns: int = 100 * _NS_PER_MS
+    workspace_margin_m: float = bounded(0.02, ge=0)
+    arm_stale_ms: float = bounded(5.0, gt=0)
+    emg_stale_ms: float = bounded(100.0, gt=0)
     emg_required: bool = False
-    max_consecutive_overruns: int = 10
-    max_overrun_fraction: float = 0.05
-    overrun_window_ticks: int = 1000
-    stop_ramp_s: float = 0.2
-    damping_nm_s_rad: float = 0.02
+    max_consecutive_overruns: int = bounded(10, ge=1)
+    max_overrun_fraction: float = bounded(0.05, ge=0, le=1)
+    overrun_window_ticks: int = bounded(1000, ge=1)
+    stop_ramp_s: float = bounded(0.2, ge=0)
+    damping_nm_s_rad: float = bounded(0.01, ge=0)
     estop_damping: bool = False
-    reset_qd_max_rad_s: float = 0.2
-    history_len: int = 200
-    max_events: int = 1000
+    reset_qd_max_rad_s: float = bounded(0.2, ge=0)
+    history_len: int = bounded(200, ge=1)
+    max_events: int = bounded(1000, ge=1)
 
     def __post_init__(self) -> None:
+        check_fields(self)
+        # A configuration may hold stop_ramp_s = 0 (its key's range is >= 0), but
+        # a supervisor needs a stop that takes time to ramp down.
+        if self.stop_ramp_s == 0:
+            raise ValueError("SupervisorConfig.stop_ramp_s must be a finite number > 0, "
+                             f"got {self.stop_ramp_s!r}")
         if self.qd_max_rad_s is not None:
-            qd = _check_vec3("qd_max_rad_s", self.qd_max_rad_s)
+            qd = vec3(self.qd_max_rad_s, "SupervisorConfig.qd_max_rad_s")
             if min(qd) <= 0:
                 raise ValueError(f"SupervisorConfig.qd_max_rad_s must be > 0, got {self.qd_max_rad_s!r}")
             object.__setattr__(self, "qd_max_rad_s", qd)
-        lo = _check_vec3("workspace_min_board_m", self.workspace_min_board_m)
-        hi = _check_vec3("workspace_max_board_m", self.workspace_max_board_m)
+        lo = vec3(self.workspace_min_board_m, "SupervisorConfig.workspace_min_board_m")
+        hi = vec3(self.workspace_max_board_m, "SupervisorConfig.workspace_max_board_m")
         if any(a >= b for a, b in zip(lo, hi, strict=True)):
             raise ValueError("SupervisorConfig.workspace_max_board_m must be above workspace_min_board_m "
                              f"on every axis, got {hi!r} and {lo!r}")
         object.__setattr__(self, "workspace_min_board_m", lo)
         object.__setattr__(self, "workspace_max_board_m", hi)
-        for name in ("workspace_margin_m", "damping_nm_s_rad", "reset_qd_max_rad_s"):
-            object.__setattr__(self, name, _check_float(name, getattr(self, name), positive=False))
-        object.__setattr__(self, "stop_ramp_s", _check_float("stop_ramp_s", self.stop_ramp_s, positive=True))
-        frac = _check_float("max_overrun_fraction", self.max_overrun_fraction, positive=False)
-        if frac > 1:
-            raise ValueError(f"SupervisorConfig.max_overrun_fraction must be in [0, 1], got {frac!r}")
-        object.__setattr__(self, "max_overrun_fraction", frac)
-        for name in ("arm_stale_ns", "emg_stale_ns", "overrun_window_ticks", "history_len", "max_events"):
-            _check_int(name, getattr(self, name), 1)
-        _check_int("max_consecutive_overruns", self.max_consecutive_overruns, 0)
         for name in ("emg_required", "estop_damping"):
-            flag = getattr(self, name)
-            if not isinstance(flag, bool):
-                raise ValueError(f"SupervisorConfig.{name} must be true or false, got {flag!r}")
+            object.__setattr__(self, name, flag(getattr(self, name), f"SupervisorConfig.{name}"))
+
+    @property
+    def arm_stale_ns(self) -> int:
+        """``arm_stale_ms`` in ns."""
+        return int(round(self.arm_stale_ms * NS_PER_MS))
+
+    @property
+    def emg_stale_ns(self) -> int:
+        """``emg_stale_ms`` in ns."""
+        return int(round(self.emg_stale_ms * NS_PER_MS))
 
     @property
     def stop_ramp_ns(self) -> int:

@@ -106,7 +106,7 @@ def assert_ends_safe(run: Run) -> None:
 
 # -- configuration ------------------------------------------------------------
 @pytest.mark.parametrize("field, value", [
-    ("arm_stale_ns", 0), ("arm_stale_ns", 1.5), ("arm_stale_ns", True), ("emg_stale_ns", -1),
+    ("arm_stale_ms", 0), ("arm_stale_ms", float("nan")), ("arm_stale_ms", True), ("emg_stale_ms", -1),
     ("stop_ramp_s", 0.0), ("stop_ramp_s", float("nan")), ("damping_nm_s_rad", -1.0),
     ("max_overrun_fraction", 1.5), ("max_consecutive_overruns", -1), ("overrun_window_ticks", 0),
     ("workspace_min_board_m", (0.0, 0.0)), ("workspace_max_board_m", (0.0, 0.0, 0.0)),

@@ -339,7 +339,7 @@ def test_blend_info_is_frozen() -> None:
 
 def test_kernel_generator_rejects_bad_n() -> None:
     with pytest.raises(ValueError):
-        fuzzy._make_py_kernel(0)
+        fuzzy.make_py_kernel(0)
 
 
 @st.composite
