@@ -54,7 +54,7 @@ import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.config.sections import SupervisorConfig
+from reflexd.daemon.safety.types import SupervisorConfig
 from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
 from reflexd.daemon.control.client import request
 from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402

@@ -1,19 +1,25 @@
 """The daemon's configuration: one TOML file parsed into typed, frozen dataclasses.
 
 Sections and keys (units in the names; defaults in the dataclasses of
-:mod:`reflexd.daemon.config.sections`)::
+:mod:`reflexd.daemon.config.sections` and :mod:`reflexd.daemon.config.devices`,
+or of the component a section is derived from)::
 
-    [run]         arm, emg, skill, clock, rate_hz, duration_s, pacing, log,
-                  log_required, log_rotate_mb, log_rotate_s, socket,
+    [run]         arm, emg, skill, clock, rate_hz, duration_s, pacing, spin_margin_us,
+                  log, log_required, log_rotate_mb, log_rotate_s, socket,
                   realtime_fifo_priority, realtime_cpu, lock_memory
     [task]        start_m | start_cm, goal_m | goal_cm, obstacle_m | obstacle_cm,
                   strategy
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,
                   accel_cutoff_hz      (defaults: ImpedanceGains)
-    [supervisor]  arm_stale_ms, emg_stale_ms, emg_required,
-                  max_consecutive_overruns, stop_ramp_s, damping_nm_s_rad
+    [supervisor]  arm_stale_ms, emg_stale_ms, emg_required, max_consecutive_overruns,
+                  max_overrun_fraction, overrun_window_ticks, stop_ramp_s,
+                  damping_nm_s_rad     (from: SupervisorConfig)
     [sim]         encoder_resolution_rad, velocity_filter_hz, obstacles_m,
-                  mass_scale, inertia_scale, friction_scale   (defaults: SimArmConfig)
+                  mass_scale, inertia_scale, friction_scale   (from: SimArmConfig)
+    [touch]       library, device_name, require_calibration, velocity_filter_hz,
+                  stall_timeout_s, open_timeout_s             (from: TouchConfig)
+    [myo]         address, scan_timeout_s, connect_timeout_s, reconnect_backoff_initial_s,
+                  reconnect_backoff_max_s, vibrate_on_connect (from: MyoConfig)
 
 Rules:
 
@@ -38,9 +44,9 @@ Checks that flags may still complete (a skill file, a log for
 ``log_required``) are not made at load time but by :meth:`Config.check_for_run`.
 
 This module holds :class:`Config`, its overrides and the TOML reading and
-writing; the sections are in :mod:`reflexd.daemon.config.sections`, the value
-checks, :class:`ConfigError` and the enums in :mod:`reflexd.daemon.config.values`.
-Every public name of both is importable from here.
+writing; the sections are in :mod:`reflexd.daemon.config.sections` and
+:mod:`reflexd.daemon.config.devices`, the value checks, :class:`ConfigError`
+and the enums in :mod:`reflexd.daemon.config.values`.
 """
 
 from __future__ import annotations
@@ -58,20 +64,20 @@ from reflexd.daemon.config.devices import MyoSection, TouchSection
 from reflexd.daemon.config.sections import (
     ControllerConfig,
     RunConfig,
-    SimConfig,
-    SupervisorConfig,
+    SimSection,
+    SupervisorSection,
     TaskConfig,
 )
 from reflexd.daemon.config.values import (
-    _NONE,
     NO_EMG,
-    Clock,
+    NONE,
+    ClockKind,
     ConfigError,
-    _got,
-    _obstacle,
-    _suggest,
-    _toml_value,
-    _vec3,
+    check_obstacle,
+    check_vec3,
+    spell,
+    suggestion,
+    toml_value,
 )
 
 __all__ = ["Config", "load_config", "parse_config"]
@@ -79,14 +85,14 @@ __all__ = ["Config", "load_config", "parse_config"]
 _CM_PER_M = 100.0
 
 
-_Section = (RunConfig | TaskConfig | ControllerConfig | SupervisorConfig | SimConfig | TouchSection
+_Section = (RunConfig | TaskConfig | ControllerConfig | SupervisorSection | SimSection | TouchSection
             | MyoSection)
 _SECTIONS: dict[str, type[Any]] = {
     "run": RunConfig,
     "task": TaskConfig,
     "controller": ControllerConfig,
-    "supervisor": SupervisorConfig,
-    "sim": SimConfig,
+    "supervisor": SupervisorSection,
+    "sim": SimSection,
     "touch": TouchSection,
     "myo": MyoSection,
 }
@@ -117,10 +123,10 @@ def _prepare(cls: type[Any], table: Mapping[str, Any], base_dir: Path | None) ->
         if name in given:
             raise ConfigError(f"{sec}.{key}", f"give either {sec}.{given[name]} or {sec}.{key}, not both")
         given[name] = key
-        if isinstance(value, str) and value == _NONE and name in cls.OPTIONAL_KEYS:
+        if isinstance(value, str) and value == NONE and name in cls.OPTIONAL_KEYS:
             value = None
         elif key in cm_keys:
-            check = _obstacle if name == "obstacle_m" else _vec3
+            check = check_obstacle if name == "obstacle_m" else check_vec3
             v = check(f"{sec}.{key}", value, "cm")
             value = tuple(c / _CM_PER_M for c in v)  # type: ignore[union-attr]
         elif name in cls.PATH_KEYS and base_dir is not None and isinstance(value, str) and value.strip():
@@ -131,10 +137,10 @@ def _prepare(cls: type[Any], table: Mapping[str, Any], base_dir: Path | None) ->
 
 def _unknown_keys(keys: list[str], valid: list[str]) -> ConfigError:
     """An error naming every unknown key, each with its closest valid key."""
-    msg = "unknown key" + _suggest(keys[0], valid)
+    msg = "unknown key" + suggestion(keys[0], valid)
     others = []
     for k in keys[1:]:
-        hint = _suggest(k, valid)
+        hint = suggestion(k, valid)
         others.append(f"{k} ({hint[2:]})" if hint else k)
     if others:
         msg += "; also unknown: " + ", ".join(others)
@@ -152,8 +158,8 @@ class Config:
     run: RunConfig = field(default_factory=RunConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
-    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
-    sim: SimConfig = field(default_factory=SimConfig)
+    supervisor: SupervisorSection = field(default_factory=SupervisorSection)
+    sim: SimSection = field(default_factory=SimSection)
     touch: TouchSection = field(default_factory=TouchSection)
     myo: MyoSection = field(default_factory=MyoSection)
 
@@ -161,10 +167,10 @@ class Config:
         for name, cls in _SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(name, f"expected a {cls.__name__}, got {getattr(self, name)!r}")
-        if self.run.arm not in ("sim", "replay") and self.run.clock == Clock.LOCKSTEP:
+        if self.run.arm not in ("sim", "replay") and self.run.clock == ClockKind.LOCKSTEP:
             raise ConfigError("run.clock", f'"lockstep" steps simulated time, but the {self.run.arm} arm '
                                            'runs in real time: set "realtime" or "device"')
-        if self.run.clock == Clock.DEVICE and self.run.arm != "touch":
+        if self.run.clock == ClockKind.DEVICE and self.run.arm != "touch":
             raise ConfigError("run.clock", f'"device" paces the loop by the arm\'s own servo loop, '
                                            f'which the {self.run.arm} arm does not have: '
                                            'set "realtime" or "lockstep"')
@@ -206,7 +212,7 @@ class Config:
             for key, value in (("log_required", r.log_required or None), ("log_rotate_mb", r.log_rotate_mb),
                                ("log_rotate_s", r.log_rotate_s)):
                 if value is not None:
-                    raise ConfigError(f"run.{key}", f"is {_got(value)} but run.log is none "
+                    raise ConfigError(f"run.{key}", f"is {spell(value)} but run.log is none "
                                                     "(give a log file)")
         return self
 
@@ -219,7 +225,7 @@ class Config:
             lines.append("")
             lines.append(f"[{sec}]")
             for f in dataclasses.fields(obj):
-                lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name))}")
+                lines.append(f"{f.name} = {toml_value(getattr(obj, f.name))}")
         return "\n".join(lines) + "\n"
 
 
@@ -250,13 +256,13 @@ def _from_tables(data: Mapping[str, Any], base_dir: Path | None) -> Config:
     if unknown:
         sections = list(_SECTIONS)
         noun = "unknown section" if len(unknown) == 1 else f"unknown sections {', '.join(unknown)}"
-        raise ConfigError(unknown[0], f"{noun}{_suggest(unknown[0], sections)} "
+        raise ConfigError(unknown[0], f"{noun}{suggestion(unknown[0], sections)} "
                                       f"(valid: {', '.join(f'[{s}]' for s in sections)})")
     kwargs: dict[str, _Section] = {}
     for sec, cls in _SECTIONS.items():
         table = data.get(sec, {})
         if not isinstance(table, Mapping):
-            raise ConfigError(sec, f"expected a table [{sec}], got {_got(table)}")
+            raise ConfigError(sec, f"expected a table [{sec}], got {spell(table)}")
         kwargs[sec] = cls(**_prepare(cls, table, base_dir))
     return Config(**kwargs)  # type: ignore[arg-type]
 

@@ -1,13 +1,15 @@
 """The configuration's values: how one key's value is checked and how it is spelt.
 
-Holds :class:`ConfigError`, the enums (:class:`Clock`, :class:`Pacing`,
-:class:`Law`), the constants (``NO_EMG``, the socket's name and runtime
-directory), :func:`default_socket_path`, the validators the sections of
-:mod:`reflexd.daemon.config.sections` call (each names the key and what it
-expected: ``_number``, ``_integer``, ``_bool``, ``_choice``, ``_enum``,
-``_path``, ``_vec3``, ``_obstacle``) and the TOML spelling of a value
-(``_got`` for messages, ``_toml_str`` and ``_toml_value`` for files). Every
-public name is importable from :mod:`reflexd.daemon.config.root` too.
+Holds :class:`ConfigError`, the enums (:class:`ClockKind`, :class:`LawKind`;
+the realtime clock's pacing is :class:`reflexd.daemon.loop.clock.Pacing`), the
+constants (``NO_EMG``, ``NONE``, the socket's name and runtime directory),
+:func:`default_socket_path`, the checks of one key's value (each raises a
+:class:`ConfigError` naming the dotted key and what it expected:
+:func:`check_number`, :func:`check_integer`, :func:`check_bool`,
+:func:`check_text`, :func:`check_choice`, :func:`check_enum`,
+:func:`check_path`, :func:`check_vec3`, :func:`check_obstacle`; ranges are
+:class:`reflexd.checks.Bounds`) and the TOML spelling of a value
+(:func:`spell` for messages, :func:`toml_str` and :func:`toml_value` for files).
 """
 
 from __future__ import annotations
@@ -21,17 +23,34 @@ from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Any
 
+from reflexd.checks import Bounds, vec3
 from reflexd.drivers.errors import ReflexdError
 
 __all__ = [
-    "Clock",
+    "ClockKind",
     "ConfigError",
-    "Law",
-    "Pacing",
+    "LawKind",
     "default_socket_path",
     "NO_EMG",
+    "NONE",
+    "NONNEGATIVE",
+    "POSITIVE",
     "SOCKET_NAME",
     "SYSTEM_RUNTIME_DIR",
+    "check_bool",
+    "check_choice",
+    "check_enum",
+    "check_integer",
+    "check_number",
+    "check_obstacle",
+    "check_path",
+    "check_text",
+    "check_vec3",
+    "set_field",
+    "spell",
+    "suggestion",
+    "toml_str",
+    "toml_value",
 ]
 
 #: The EMG backend name that means "no EMG": stiffness comes from the skill.
@@ -41,7 +60,11 @@ SOCKET_NAME = "reflexd.sock"
 #: The service's runtime directory (``RuntimeDirectory=reflexd``).
 SYSTEM_RUNTIME_DIR = Path("/run/reflexd")
 #: The TOML spelling of "no value".
-_NONE = "none"
+NONE = "none"
+#: The range of a number > 0 (the default of :func:`check_number`).
+POSITIVE = Bounds(gt=0)
+#: The range of a number >= 0.
+NONNEGATIVE = Bounds(ge=0)
 
 
 class ConfigError(ReflexdError, ValueError):
@@ -71,7 +94,7 @@ class ConfigError(ReflexdError, ValueError):
         return ": ".join(parts)
 
 
-class Clock(StrEnum):
+class ClockKind(StrEnum):
     """``lockstep``: simulated time, one tick per step as fast as possible
     (deterministic); ``realtime``: the loop paces the wall clock; ``device``:
     the arm's own servo loop paces it (the Touch's 1 kHz servo callback)."""
@@ -81,15 +104,7 @@ class Clock(StrEnum):
     DEVICE = "device"
 
 
-class Pacing(StrEnum):
-    """How a realtime tick waits for its deadline: ``sleep``, or ``spin``
-    (sleep until shortly before the deadline, then busy-wait)."""
-
-    SLEEP = "sleep"
-    SPIN = "spin"
-
-
-class Law(StrEnum):
+class LawKind(StrEnum):
     """K_imp switching law of :class:`~reflexd.skills.impedance.ImpedanceGains`."""
 
     BOUNDARY = "boundary"
@@ -100,33 +115,34 @@ class Law(StrEnum):
 # validators: each names the key and what it expected
 
 
-def _set(obj: object, name: str, value: object) -> None:
+def set_field(obj: object, name: str, value: object) -> None:
     """Set a field of a frozen section dataclass from its ``__post_init__`` (the checked value)."""
     object.__setattr__(obj, name, value)
 
 
-def _got(v: object) -> str:
-    """``v`` as the user wrote it (TOML-like)."""
+def spell(v: object) -> str:
+    """``v`` as the user wrote it (TOML-like), for messages."""
     if v is None:
-        return _NONE
+        return NONE
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, Enum):
-        return _got(v.value)
+        return spell(v.value)
     if isinstance(v, str):
-        return _toml_str(v)
+        return toml_str(v)
     if isinstance(v, Path):
-        return _toml_str(str(v))
+        return toml_str(str(v))
     if isinstance(v, Mapping):
         return "a table"
     if hasattr(v, "tolist") and not isinstance(v, numbers.Number):
-        return _got(v.tolist())  # numpy arrays from the CLI
+        return spell(v.tolist())  # numpy arrays from the CLI
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_got(x) for x in v) + "]"
+        return "[" + ", ".join(spell(x) for x in v) + "]"
     return repr(v) if isinstance(v, float) else str(v)
 
 
-def _suggest(word: str, candidates: Iterable[str]) -> str:
+def suggestion(word: str, candidates: Iterable[str]) -> str:
+    """``'; did you mean "<closest>"?'`` for the candidate closest to ``word``, or ``""``."""
     close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
     return f'; did you mean "{close[0]}"?' if close else ""
 
@@ -135,84 +151,108 @@ def _or_none(what: str, optional: bool) -> str:
     return f'{what} or "none"' if optional else what
 
 
-_BOUNDS = {"> 0": lambda x: x > 0, ">= 0": lambda x: x >= 0, None: lambda x: True}
+def check_number(key: str, v: object, bounds: Bounds = POSITIVE, *, optional: bool = False) -> float | None:
+    """``v`` as a finite float within ``bounds`` (None passes when ``optional``).
 
-
-def _number(key: str, v: object, bound: str | None = "> 0", *, optional: bool = False) -> float | None:
+    Raises:
+        ConfigError: ``key: expected a number > 0, got "fast"``.
+    """
     if v is None and optional:
         return None
-    what = _or_none(f"a number {bound}" if bound else "a number", optional)
+    what = _or_none(bounds.describe(), optional)
     if isinstance(v, bool) or not isinstance(v, numbers.Real):
-        raise ConfigError(key, f"expected {what}, got {_got(v)}")
+        raise ConfigError(key, f"expected {what}, got {spell(v)}")
     x = float(v)
     if not math.isfinite(x):
-        raise ConfigError(key, f"expected a finite {what[2:]}, got {_got(v)}")
-    if not _BOUNDS[bound](x):
-        raise ConfigError(key, f"expected {what}, got {_got(v)}")
+        raise ConfigError(key, f"expected a finite {what[2:]}, got {spell(v)}")
+    if not bounds.holds(x):
+        raise ConfigError(key, f"expected {what}, got {spell(v)}")
     return x
 
 
-def _integer(key: str, v: object, low: int, high: int | None = None, *,
-             optional: bool = False) -> int | None:
+def check_integer(key: str, v: object, bounds: Bounds, *, optional: bool = False) -> int | None:
+    """``v`` as an int within ``bounds`` (None passes when ``optional``).
+
+    Raises:
+        ConfigError: ``key: expected an integer from 1 to 99, got 100``.
+    """
     if v is None and optional:
         return None
-    what = f"an integer from {low} to {high}" if high is not None else f"an integer >= {low}"
-    what = _or_none(what, optional)
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-        raise ConfigError(key, f"expected {what}, got {_got(v)}")
-    n = int(v)
-    if n < low or (high is not None and n > high):
-        raise ConfigError(key, f"expected {what}, got {_got(v)}")
-    return n
+    what = _or_none(bounds.describe(integral=True), optional)
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or not bounds.holds(int(v)):
+        raise ConfigError(key, f"expected {what}, got {spell(v)}")
+    return int(v)
 
 
-def _bool(key: str, v: object) -> bool:
+def check_bool(key: str, v: object) -> bool:
+    """``v``, a bool. Raises ConfigError ``key: expected true or false, got 1``."""
     if not isinstance(v, bool):
-        raise ConfigError(key, f"expected true or false, got {_got(v)}")
+        raise ConfigError(key, f"expected true or false, got {spell(v)}")
     return v
 
 
-def _choice(key: str, v: object, valid: Iterable[str]) -> str:
+def check_text(key: str, v: object, *, optional: bool = False) -> str | None:
+    """``v``, a non-empty string (None passes when ``optional``). Raises ConfigError."""
+    if v is None and optional:
+        return None
+    if not isinstance(v, str) or not v.strip():
+        raise ConfigError(key, "expected a non-empty string" + (' or "none"' if optional else "")
+                          + f", got {spell(v)}")
+    return v
+
+
+def check_choice(key: str, v: object, valid: Iterable[str]) -> str:
+    """``v``, one of ``valid``. Raises ConfigError listing them, with the closest one."""
     valid = list(valid)
-    listed = ", ".join(_toml_str(c) for c in valid)
+    listed = ", ".join(toml_str(c) for c in valid)
     if not isinstance(v, str) or v not in valid:
-        hint = _suggest(v, valid) if isinstance(v, str) else ""
-        raise ConfigError(key, f"expected one of {listed}, got {_got(v)}{hint}")
+        hint = suggestion(v, valid) if isinstance(v, str) else ""
+        raise ConfigError(key, f"expected one of {listed}, got {spell(v)}{hint}")
     return v
 
 
-def _enum(key: str, v: object, enum_cls: type[StrEnum]) -> Any:
-    return enum_cls(_choice(key, v, [m.value for m in enum_cls]))
+def check_enum(key: str, v: object, enum_cls: type[StrEnum]) -> Any:
+    """``v`` (a member or its value) as a member of ``enum_cls``. Raises ConfigError."""
+    return enum_cls(check_choice(key, v, [m.value for m in enum_cls]))
 
 
-def _path(key: str, v: object, *, optional: bool = False) -> Path | None:
+def check_path(key: str, v: object, *, optional: bool = False) -> Path | None:
+    """``v`` (a non-empty string or path-like) as a Path (None passes when ``optional``). Raises ConfigError."""
     if v is None and optional:
         return None
     if isinstance(v, os.PathLike):
         v = os.fspath(v)
     if not isinstance(v, str) or not v.strip():
-        raise ConfigError(key, f"expected {_or_none('a path (a non-empty string)', optional)}, got {_got(v)}")
+        raise ConfigError(key, f"expected {_or_none('a path (a non-empty string)', optional)}, got {spell(v)}")
     return Path(v)
 
 
-def _vec3(key: str, v: object, unit: str, *, optional: bool = False,
-          what: str = "[x, y, z]") -> tuple[float, float, float] | None:
+def check_vec3(key: str, v: object, unit: str, *, optional: bool = False,
+               what: str = "[x, y, z]") -> tuple[float, float, float] | None:
+    """``v`` (3 numbers, a list or an array) as a tuple of 3 floats (None passes when ``optional``).
+
+    Raises:
+        ConfigError: naming ``key`` for a wrong length, ``key[i]`` for an entry that is no finite number.
+    """
     if v is None and optional:
         return None
     expected = _or_none(f"3 numbers {what} in {unit}", optional)
     if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Iterable):
-        raise ConfigError(key, f"expected {expected}, got {_got(v)}")
+        raise ConfigError(key, f"expected {expected}, got {spell(v)}")
     items = list(v)
     if len(items) != 3:
-        raise ConfigError(key, f"expected {expected}, got {len(items)} values {_got(v)}")
-    x, y, z = (_number(f"{key}[{i}]", c, None) for i, c in enumerate(items))
-    return (x, y, z)  # type: ignore[return-value]
+        raise ConfigError(key, f"expected {expected}, got {len(items)} values {spell(v)}")
+    for i, c in enumerate(items):
+        check_number(f"{key}[{i}]", c, Bounds())
+    return vec3(items, key)
 
 
-def _obstacle(key: str, v: object, unit: str, *, optional: bool = False) -> tuple[float, float, float] | None:
-    o = _vec3(key, v, unit, optional=optional, what="[x, y, height]")
+def check_obstacle(key: str, v: object, unit: str, *, optional: bool = False
+                   ) -> tuple[float, float, float] | None:
+    """``v`` as an obstacle ``(x, y, height)``, height > 0, in ``unit``. Raises ConfigError."""
+    o = check_vec3(key, v, unit, optional=optional, what="[x, y, height]")
     if o is not None and o[2] <= 0:
-        raise ConfigError(f"{key}[2]", f"expected an obstacle height > 0 {unit}, got {_got(o[2])}")
+        raise ConfigError(f"{key}[2]", f"expected an obstacle height > 0 {unit}, got {spell(o[2])}")
     return o
 
 
@@ -241,7 +281,8 @@ def default_socket_path(environ: Mapping[str, str] | None = None, *,
 # TOML spelling of values
 
 
-def _toml_str(s: str) -> str:
+def toml_str(s: str) -> str:
+    """``s`` as a TOML basic string, quoted and escaped."""
     out = ['"']
     for ch in s:
         if ch in '"\\':
@@ -258,21 +299,23 @@ def _toml_str(s: str) -> str:
     return "".join(out)
 
 
-def _toml_value(v: object) -> str:
+def toml_value(v: object) -> str:
+    """A configuration value as TOML (None as ``"none"``, enums and paths as strings,
+    tuples as arrays). Raises TypeError for anything else."""
     if v is None:
-        return _toml_str(_NONE)
+        return toml_str(NONE)
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, Enum):
-        return _toml_str(str(v.value))
+        return toml_str(str(v.value))
     if isinstance(v, str):
-        return _toml_str(v)
+        return toml_str(v)
     if isinstance(v, Path):
-        return _toml_str(str(v))
+        return toml_str(str(v))
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
         return repr(v)  # shortest repr: parses back to the same float
     if isinstance(v, tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")

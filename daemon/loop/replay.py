@@ -51,7 +51,7 @@ import numpy as np
 from reflexd.drivers.arm import ArmLimits, ArmModel
 from reflexd.drivers.replay import ReplayArm, ReplayEmg, ReplayExhausted
 from reflexd.skills.skillfile import load_skill, skill_hash
-from reflexd.daemon.config.values import NO_EMG, Clock
+from reflexd.daemon.config.values import NO_EMG, ClockKind
 from reflexd.daemon.config.root import Config, parse_config
 from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 
@@ -164,7 +164,7 @@ def _pick_attachment(log: RunLog, cfg: Config) -> str:
 def _replay_config(cfg: Config, skill_file: Path) -> Config:
     """The logged config as a replay runs it: lockstep, no log, the given skill."""
     return cfg.with_overrides(**{
-        "run.skill": str(skill_file), "run.clock": Clock.LOCKSTEP.value, "run.log": None,
+        "run.skill": str(skill_file), "run.clock": ClockKind.LOCKSTEP.value, "run.log": None,
         "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None})
 
 
@@ -196,7 +196,7 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
     log = load_run_log(log_path)
     cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
     notes = list(log.notes)
-    if cfg.run.clock != Clock.LOCKSTEP:
+    if cfg.run.clock != ClockKind.LOCKSTEP:
         notes.append(f"recorded with the {cfg.run.clock.value} clock and replayed in lockstep: "
                      "where the recorded timing mattered the commands can differ")
     period_ns = int(round(cfg.run.period_s * 1e9))

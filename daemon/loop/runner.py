@@ -41,7 +41,7 @@ from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skillfile import load_skill, skill_hash
 from reflexd.daemon.loop.clock import Pacer
-from reflexd.daemon.config.values import Clock as ClockKind
+from reflexd.daemon.config.values import ClockKind
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.control.protocol import CommandRefused
 from reflexd.daemon.control.server import ControlSocketServer

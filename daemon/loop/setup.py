@@ -23,11 +23,10 @@ from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
 from reflexd.skills.emg import EmgStiffnessFilter
 from reflexd.skills.skill import Skill
 from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
-from reflexd.daemon.config.values import Clock as ClockKind
+from reflexd.daemon.config.values import ClockKind
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.config.sections import RunConfig
-from reflexd.daemon.config.sections import SupervisorConfig as SupervisorSection
-from reflexd.daemon.safety.types import SupervisorConfig as SupervisorSettings
+from reflexd.daemon.config.sections import RunConfig, SupervisorSection
+from reflexd.daemon.safety.types import SupervisorConfig
 
 __all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clock", "other_cpus",
            "supervisor_settings", "wait_fresh"]
@@ -90,13 +89,14 @@ def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | N
     return cls()
 
 
-def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
-    """The supervisor's settings from the ``[supervisor]`` section (ms → ns)."""
-    return SupervisorSettings(
-        arm_stale_ms=sc.arm_stale_ms, emg_stale_ms=sc.emg_stale_ms,
-        emg_required=sc.emg_required, max_consecutive_overruns=sc.max_consecutive_overruns,
-        max_overrun_fraction=sc.max_overrun_fraction, overrun_window_ticks=sc.overrun_window_ticks,
-        stop_ramp_s=sc.stop_ramp_s, damping_nm_s_rad=sc.damping_nm_s_rad)
+def supervisor_settings(sc: SupervisorSection) -> SupervisorConfig:
+    """The supervisor's settings from the ``[supervisor]`` section (the supervisor's
+    own defaults for what the section has no key for).
+
+    Raises:
+        ValueError: a value the supervisor refuses (``stop_ramp_s = 0``), naming the field.
+    """
+    return SupervisorConfig(**sc.values())
 
 
 def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:

@@ -36,7 +36,6 @@ Threads: ``poll``, ``status`` and ``close`` from one (the control) thread.
 from __future__ import annotations
 
 import asyncio
-import math
 import re
 import time
 from collections import deque
@@ -48,6 +47,7 @@ from bleak.backends.client import BaseBleakClient
 from bleak.backends.scanner import BaseBleakScanner
 from bleak.exc import BleakBluetoothNotAvailableError, BleakBluetoothNotAvailableReason, BleakDBusError
 
+from reflexd.checks import bounded, check_fields
 from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
 from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, PermissionDenied, ProtocolError
 from reflexd.drivers.probe import Finding
@@ -138,10 +138,10 @@ class MyoConfig:
     """
 
     address: str | None = None
-    scan_timeout_s: float = 5.0
-    connect_timeout_s: float = 20.0
-    reconnect_backoff_initial_s: float = 0.5
-    reconnect_backoff_max_s: float = 10.0
+    scan_timeout_s: float = bounded(5.0, gt=0)
+    connect_timeout_s: float = bounded(20.0, gt=0)
+    reconnect_backoff_initial_s: float = bounded(0.5, gt=0)
+    reconnect_backoff_max_s: float = bounded(10.0, gt=0)
     vibrate_on_connect: bool = True
     emg_mode: int = int(EmgMode.RAW)
     buffer_samples: int = 2000
@@ -151,15 +151,10 @@ class MyoConfig:
         if self.address is not None and not (isinstance(self.address, str) and _ADDRESS.match(self.address)):
             raise ValueError(f"MyoConfig.address must be a MAC address like 'AA:BB:CC:DD:EE:FF' (or a "
                              f"UUID) or None, got {self.address!r}")
-        for name in ("scan_timeout_s", "connect_timeout_s", "reconnect_backoff_initial_s",
-                     "reconnect_backoff_max_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                    math.isfinite(value) and value > 0):
-                raise ValueError(f"MyoConfig.{name} must be a finite number > 0, got {value!r}")
+        check_fields(self)
         if self.reconnect_backoff_max_s < self.reconnect_backoff_initial_s:
-            raise ValueError(f"MyoConfig.reconnect_backoff_max_s ({self.reconnect_backoff_max_s}) must be >= "
-                             f"reconnect_backoff_initial_s ({self.reconnect_backoff_initial_s})")
+            raise ValueError(f"MyoConfig.reconnect_backoff_max_s must be at least reconnect_backoff_initial_s "
+                             f"({self.reconnect_backoff_initial_s:g}), got {self.reconnect_backoff_max_s:g}")
         if not isinstance(self.vibrate_on_connect, bool):
             raise ValueError(f"MyoConfig.vibrate_on_connect must be a bool, got {self.vibrate_on_connect!r}")
         if (isinstance(self.emg_mode, bool) or not isinstance(self.emg_mode, int)

@@ -7,11 +7,10 @@ Touch driver) without initialising it.
 
 from __future__ import annotations
 
-import math
 import os
-from collections.abc import Callable
 from dataclasses import dataclass
 
+from reflexd.checks import bounded, check_fields
 from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.probe import Finding
 from reflexd.drivers.touch.kinematics import DEFAULT_PLACEMENT, BoardPlacement
@@ -26,7 +25,7 @@ class TouchConfig:
     Attributes:
         library: libHD to load: a soname searched by the loader or a path.
         device_name: the HD device name (None = the default device).
-        rate_hz: servo scheduler rate, Hz (100 to 2000).
+        rate_hz: servo scheduler rate, Hz (100 to 2000); the run's rate, not a ``[touch]`` key.
         require_calibration: refuse to open a device that needs manual calibration.
         velocity_filter_hz: low-pass cut-off of the joint velocity estimate, Hz.
             Default None (the raw backward difference): the TDE law filters the
@@ -34,9 +33,9 @@ class TouchConfig:
             lag is a delay the estimate cannot tell from the plant's (on the
             stub device, 100 Hz here left 60 % of the ticks saturated and
             2 mm of tracking error against 0.2 % and 1 mm without it).
-            (None = raw backward difference); below rate_hz / 2.
-        stall_timeout_s: no servo tick for this long is a stalled device, s.
-        open_timeout_s: how long open() waits for the first servo tick, s.
+            A value is > 0 and below rate_hz / 2.
+        stall_timeout_s: no servo tick for this long is a stalled device, s (> 0 and <= 10).
+        open_timeout_s: how long open() waits for the first servo tick, s (> 0 and <= 60).
         tty_glob: where the Touch's tty appears (checked when init fails, and by probe).
         driver_library: the Touch driver libHD needs (a name or a path; probe only).
         board_placement: where the board sits in the device frame (for p_board_tool_m).
@@ -45,11 +44,11 @@ class TouchConfig:
 
     library: str = "libHD.so"
     device_name: str | None = None
-    rate_hz: float = 1000.0
+    rate_hz: float = bounded(1000.0, ge=100, le=2000)
     require_calibration: bool = True
-    velocity_filter_hz: float | None = None
-    stall_timeout_s: float = 0.05
-    open_timeout_s: float = 1.0
+    velocity_filter_hz: float | None = bounded(None, gt=0)
+    stall_timeout_s: float = bounded(0.05, gt=0, le=10)
+    open_timeout_s: float = bounded(1.0, gt=0, le=60)
     tty_glob: str = "/dev/ttyACM*"
     driver_library: str = "libPhantomIOLib42.so"
     board_placement: BoardPlacement = DEFAULT_PLACEMENT
@@ -63,20 +62,10 @@ class TouchConfig:
         if self.device_name is not None and (not isinstance(self.device_name, str) or not self.device_name):
             raise ValueError(f"TouchConfig.device_name must be None or a non-empty string, "
                              f"got {self.device_name!r}")
-
-        def number(name: str, ok: Callable[[float], bool], what: str) -> float:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok(v):
-                raise ValueError(f"TouchConfig.{name} must be {what}, got {v!r}")
-            object.__setattr__(self, name, float(v))
-            return float(v)
-
-        rate = number("rate_hz", lambda v: 100.0 <= v <= 2000.0, "a number within [100, 2000] Hz")
-        if self.velocity_filter_hz is not None:
-            number("velocity_filter_hz", lambda v: 0.0 < v < rate / 2.0,
-                   f"None or a number in (0, rate_hz / 2 = {rate / 2:g}) Hz")
-        number("stall_timeout_s", lambda v: 0.0 < v <= 10.0, "a number in (0, 10] s")
-        number("open_timeout_s", lambda v: 0.0 < v <= 60.0, "a number in (0, 60] s")
+        check_fields(self)
+        if self.velocity_filter_hz is not None and not self.velocity_filter_hz < self.rate_hz / 2.0:
+            raise ValueError(f"TouchConfig.velocity_filter_hz must be None or a number in "
+                             f"(0, rate_hz / 2 = {self.rate_hz / 2:g}) Hz, got {self.velocity_filter_hz!r}")
         for name in ("require_calibration", "gripper"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TouchConfig.{name} must be a bool, got {getattr(self, name)!r}")

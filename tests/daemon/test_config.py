@@ -11,11 +11,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reflexd.daemon.config.values import Clock, ConfigError, Law, Pacing, default_socket_path
+from reflexd.daemon.config.values import ClockKind, ConfigError, LawKind, default_socket_path
 from reflexd.daemon.config.root import Config, load_config, parse_config
 from reflexd.daemon.config.sections import (
-    ControllerConfig, RunConfig, SimConfig, SupervisorConfig, TaskConfig,
+    ControllerConfig, RunConfig, SimSection, SupervisorSection, TaskConfig,
 )
+from reflexd.daemon.loop.clock import Pacing
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains
 
@@ -35,7 +36,7 @@ def error_of(text: str, source: str = "f.toml") -> ConfigError:
 def test_example_file_loads():
     cfg = load_config(EXAMPLE)
     assert cfg.run.arm == "sim"
-    assert cfg.run.clock is Clock.REALTIME
+    assert cfg.run.clock is ClockKind.REALTIME
     assert cfg.run.skill == Path("/var/lib/reflexd/skill.json")
     assert cfg.run.duration_s is None
     assert cfg.task.start_m == (0.04, 0.06, 0.0)
@@ -49,7 +50,7 @@ def test_example_file_shows_every_key():
     data = tomllib.loads(EXAMPLE.read_text())
     cm = {"start_cm": "start_m", "goal_cm": "goal_m", "obstacle_cm": "obstacle_m"}
     for section, cls in (("run", RunConfig), ("task", TaskConfig), ("controller", ControllerConfig),
-                         ("supervisor", SupervisorConfig), ("sim", SimConfig)):
+                         ("supervisor", SupervisorSection), ("sim", SimSection)):
         written = {cm.get(k, k) for k in data[section]}
         fields = {f.name for f in dataclasses.fields(cls)}
         assert written == fields, section
@@ -60,12 +61,12 @@ def test_empty_file_gives_the_defaults():
     assert cfg == Config()
     r = cfg.run
     assert (r.arm, r.emg, r.skill, r.clock, r.rate_hz, r.duration_s, r.pacing) == (
-        "sim", "sim", None, Clock.LOCKSTEP, 1000.0, None, Pacing.SLEEP)
+        "sim", "sim", None, ClockKind.LOCKSTEP, 1000.0, None, Pacing.SLEEP)
     assert (r.log, r.log_required, r.log_rotate_mb, r.log_rotate_s) == (None, False, None, None)
     assert (r.realtime_fifo_priority, r.realtime_cpu, r.lock_memory) == (80, None, True)
     assert r.period_s == pytest.approx(1e-3)
     assert cfg.task == TaskConfig(None, None, None, None)
-    assert cfg.supervisor == SupervisorConfig(5.0, 100.0, False, 10, 0.05, 1000, 0.2, 0.01)
+    assert cfg.supervisor == SupervisorSection(5.0, 100.0, False, 10, 0.05, 1000, 0.2, 0.01)
 
 
 def test_controller_defaults_are_the_laws():
@@ -78,12 +79,12 @@ def test_controller_defaults_are_the_laws():
 
 
 def test_sim_defaults_are_the_sim_arms():
-    s, a = SimConfig(), SimArmConfig()
+    s, a = SimSection(), SimArmConfig()
     assert (s.encoder_resolution_rad, s.velocity_filter_hz, s.obstacles_m, s.mass_scale,
             s.inertia_scale, s.friction_scale) == (
         a.encoder_resolution_rad, a.velocity_filter_hz, a.obstacles_board_m, a.mass_scale,
         a.inertia_scale, a.friction_scale)
-    arm = SimConfig(obstacles_m=[[0.1, 0.05, 0.04]], mass_scale=1.2).arm_config(500.0)
+    arm = SimSection(obstacles_m=[[0.1, 0.05, 0.04]], mass_scale=1.2).arm_config(500.0)
     assert (arm.rate_hz, arm.obstacles_board_m, arm.mass_scale) == (500.0, ((0.1, 0.05, 0.04),), 1.2)
 
 
@@ -287,12 +288,12 @@ def test_overrides_replace_values_and_leave_the_original():
                                  "task.start_m": (0.05, 0.06, 0.0), "run.log": None,
                                  "run.realtime_fifo_priority": "none",
                                  "supervisor.emg_stale_ms": 50})
-    assert new.run.rate_hz == 500.0 and new.run.clock is Clock.LOCKSTEP
+    assert new.run.rate_hz == 500.0 and new.run.clock is ClockKind.LOCKSTEP
     assert new.task.start_m == (0.05, 0.06, 0.0)
     assert new.run.log is None and new.run.realtime_fifo_priority is None
     assert new.supervisor.emg_stale_ms == 50.0
     assert new.task.goal_m == base.task.goal_m and new.controller == base.controller
-    assert base.run.rate_hz == 1000.0 and base.run.clock is Clock.REALTIME
+    assert base.run.rate_hz == 1000.0 and base.run.clock is ClockKind.REALTIME
 
 
 def test_overrides_accept_cli_shapes():
@@ -350,7 +351,7 @@ def test_to_toml_round_trip_of_unusual_values():
     })
     again = parse_config(cfg.to_toml())
     assert again == cfg
-    assert again.controller.law is Law.LITERAL and again.task.strategy == -0.25
+    assert again.controller.law is LawKind.LITERAL and again.task.strategy == -0.25
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
@@ -381,8 +382,8 @@ def test_to_toml_round_trip_property(rate, start, strategy, ramp):
     (RunConfig(), "rate_hz", 1.0),
     (TaskConfig(), "start_m", (0.0, 0.0, 0.0)),
     (ControllerConfig(), "k_per_s", 1.0),
-    (SupervisorConfig(), "arm_stale_ms", 1.0),
-    (SimConfig(), "mass_scale", 2.0),
+    (SupervisorSection(), "arm_stale_ms", 1.0),
+    (SimSection(), "mass_scale", 2.0),
 ])
 def test_frozen(obj, name, value):
     with pytest.raises(dataclasses.FrozenInstanceError):

@@ -76,12 +76,12 @@ def test_a_fault_ends_the_run_non_zero_with_the_reason(skill_path, tmp_path, cap
     runner = Runner(cfg, serve_socket=False)
     from reflexd.daemon.loop import setup as run_setup
 
-    orig = run_setup.SupervisorSettings
+    orig = run_setup.SupervisorConfig
 
     def tight(**kw):
         return orig(**kw, workspace_max_board_m=(0.21, 0.13, 0.02), workspace_margin_m=0.0)
 
-    monkeypatch.setattr(run_setup, "SupervisorSettings", tight)
+    monkeypatch.setattr(run_setup, "SupervisorConfig", tight)
     result = runner.run()
     assert result.state == State.FAULT and result.failed
     assert "workspace" in result.reason
