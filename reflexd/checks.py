@@ -77,7 +77,8 @@ class Bounds:
         return " and ".join(parts)
 
     def describe(self, *, integral: bool = False) -> str:
-        """``"a number > 0"``, ``"a number"`` (no bound), ``"an integer >= 1"``, ``"an integer from 1 to 99"``."""
+        """How a message names the range with its kind of number: ``"a number > 0"``,
+        ``"a number"`` (no bound), ``"an integer >= 1"``, ``"an integer from 1 to 99"``."""
         if integral:
             if self.ge is not None and self.le is not None and self.gt is None and self.lt is None:
                 return f"an integer from {self.ge:g} to {self.le:g}"

@@ -114,7 +114,8 @@ class DerivedSection:
             self.build(**self._TRIAL)
 
     def values(self) -> dict[str, Any]:
-        """This section's values by the component's field names (``obstacles_board_m``, not ``obstacles_m``)."""
+        """This section's values by the component's field names
+        (``obstacles_board_m``, not the key ``obstacles_m``)."""
         return {f: getattr(self, k) for k, f in self.FIELDS.items()}
 
     def build(self, **extra: Any) -> Any:

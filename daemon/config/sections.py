@@ -117,7 +117,8 @@ class RunConfig:
         set_field(self, "rate_hz", check_number("run.rate_hz", self.rate_hz))
         set_field(self, "duration_s", check_number("run.duration_s", self.duration_s, optional=True))
         set_field(self, "pacing", check_enum("run.pacing", self.pacing, Pacing))
-        set_field(self, "spin_margin_us", check_number("run.spin_margin_us", self.spin_margin_us, NONNEGATIVE))
+        set_field(self, "spin_margin_us",
+                  check_number("run.spin_margin_us", self.spin_margin_us, NONNEGATIVE))
         set_field(self, "log", check_path("run.log", self.log, optional=True))
         set_field(self, "log_required", check_bool("run.log_required", self.log_required))
         set_field(self, "log_rotate_mb", check_number("run.log_rotate_mb", self.log_rotate_mb, optional=True))
@@ -126,7 +127,8 @@ class RunConfig:
         set_field(self, "realtime_fifo_priority",
              check_integer("run.realtime_fifo_priority", self.realtime_fifo_priority, Bounds(ge=1, le=99),
                            optional=True))
-        set_field(self, "realtime_cpu", check_integer("run.realtime_cpu", self.realtime_cpu, NONNEGATIVE, optional=True))
+        set_field(self, "realtime_cpu",
+                  check_integer("run.realtime_cpu", self.realtime_cpu, NONNEGATIVE, optional=True))
         set_field(self, "lock_memory", check_bool("run.lock_memory", self.lock_memory))
 
     @property

@@ -217,13 +217,15 @@ def check_enum(key: str, v: object, enum_cls: type[StrEnum]) -> Any:
 
 
 def check_path(key: str, v: object, *, optional: bool = False) -> Path | None:
-    """``v`` (a non-empty string or path-like) as a Path (None passes when ``optional``). Raises ConfigError."""
+    """``v`` (a non-empty string or path-like) as a Path (None passes when
+    ``optional``). Raises ConfigError."""
     if v is None and optional:
         return None
     if isinstance(v, os.PathLike):
         v = os.fspath(v)
     if not isinstance(v, str) or not v.strip():
-        raise ConfigError(key, f"expected {_or_none('a path (a non-empty string)', optional)}, got {spell(v)}")
+        what = _or_none("a path (a non-empty string)", optional)
+        raise ConfigError(key, f"expected {what}, got {spell(v)}")
     return Path(v)
 
 

@@ -47,6 +47,7 @@ import os
 from collections.abc import Mapping
 from typing import Any
 
+from reflexd.checks import vec3
 from reflexd.drivers.errors import ReflexdError
 
 __all__ = [
@@ -199,8 +200,9 @@ def _vec3(v: object, name: str, what: str) -> tuple[float, float, float]:
         raise _bad(f"{name}: expected {what} (an array of 3 numbers), got {_json_type(v)}")
     if len(v) != 3:
         raise _bad(f"{name}: expected {what} (an array of 3 numbers), got {len(v)} elements")
-    x, y, z = (_number(e, f"{name}[{i}]") for i, e in enumerate(v))
-    return (x, y, z)
+    for i, e in enumerate(v):
+        _number(e, f"{name}[{i}]")
+    return vec3(v, name)
 
 
 def _text(v: object, name: str) -> str:

@@ -153,8 +153,9 @@ class MyoConfig:
                              f"UUID) or None, got {self.address!r}")
         check_fields(self)
         if self.reconnect_backoff_max_s < self.reconnect_backoff_initial_s:
-            raise ValueError(f"MyoConfig.reconnect_backoff_max_s must be at least reconnect_backoff_initial_s "
-                             f"({self.reconnect_backoff_initial_s:g}), got {self.reconnect_backoff_max_s:g}")
+            raise ValueError("MyoConfig.reconnect_backoff_max_s must be at least "
+                             f"reconnect_backoff_initial_s ({self.reconnect_backoff_initial_s:g}), "
+                             f"got {self.reconnect_backoff_max_s:g}")
         if not isinstance(self.vibrate_on_connect, bool):
             raise ValueError(f"MyoConfig.vibrate_on_connect must be a bool, got {self.vibrate_on_connect!r}")
         if (isinstance(self.emg_mode, bool) or not isinstance(self.emg_mode, int)
