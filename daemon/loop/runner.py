@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.config.values import Clock as ClockKind
+from reflexd.daemon.config.values import ClockKind
 from reflexd.daemon.control.protocol import CommandRefused
 from reflexd.daemon.control.sdnotify import Notifier
 from reflexd.daemon.control.server import ControlSocketServer

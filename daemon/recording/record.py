@@ -324,7 +324,7 @@ def _make_trial(buf: _Buffer, settings: RecordSettings, trial_id: str, origin_ns
 #: on the supervisor's stop ramp.
 PASSIVE_SUPERVISOR = SupervisorConfig(
     workspace_min_board_m=(-10.0, -10.0, -10.0), workspace_max_board_m=(10.0, 10.0, 10.0),
-    arm_stale_ns=50_000_000, max_consecutive_overruns=1_000_000, max_overrun_fraction=1.0)
+    arm_stale_ms=50.0, max_consecutive_overruns=1_000_000, max_overrun_fraction=1.0)
 
 
 class _Session:
