@@ -1,6 +1,7 @@
 """Benchmark: adding one enhancement group incrementally vs a batch ridge re-solve.
 
-Spec ``skills.md`` §2, Hole 4: "incremental must also pay". Two cases, k = 4
+An incremental update is only worth its complexity if it is cheaper than
+re-solving from scratch with equal weights. Two cases, k = 4
 target columns, one group of 10 columns added:
 
 * ``paper_scale``: N = 2000 rows; 50 normalised Gaussian RBF columns

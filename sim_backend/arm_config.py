@@ -4,7 +4,7 @@ Both are frozen dataclasses, validated on construction (errors name the
 field), with their validation helper and :data:`DEFAULT_START_BOARD_M`, the
 default initial tool position. Nothing here imports PyBullet. The arm they
 configure is :class:`~reflexd.sim_backend.arm.SimArm`, whose module
-re-exports every name here and explains what the settings do.
+docstring explains what the settings do.
 """
 
 from __future__ import annotations

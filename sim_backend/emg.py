@@ -1,6 +1,6 @@
 """Simulated MYO armband: raw EMG as the host receives it over BLE (backend ``"sim"``).
 
-What is modelled (devices.md section 1), and nothing more: the armband samples
+What is modelled (the MYO's raw EMG stream as it reaches a host), and nothing more: the armband samples
 8 int8 channels at 200 Hz and sends them as notifications of two consecutive
 samples (100 notifications/s, the pair 5 ms apart). A notification is queued
 when its second sample has been measured (its *generation time*) and reaches

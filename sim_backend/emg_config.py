@@ -5,8 +5,8 @@ A frozen dataclass validated on construction (errors name the field,
 connection-interval bounds it enforces and the demonstrator defaults
 (:class:`~reflexd.sim_backend.demonstrator.config.DemoConfig`) its channel and band
 fields start from. The armband it configures is
-:class:`~reflexd.sim_backend.emg.SimEmg`, whose module re-exports
-:class:`SimEmgConfig` and explains the stream, the losses and the link window.
+:class:`~reflexd.sim_backend.emg.SimEmg`, whose module docstring explains the
+stream, the losses and the link window.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from reflexd.sim_backend.demonstrator.config import DemoConfig
 
 __all__ = ["SimEmgConfig"]
 
-# BLE allows connection intervals from 7.5 ms to 4 s (Core spec, LL connection
+# BLE allows connection intervals from 7.5 ms to 4 s (Bluetooth Core Specification, LL connection
 # parameters); a value outside cannot be negotiated with a real armband.
 _CONN_INTERVAL_MIN_S = 0.0075
 _CONN_INTERVAL_MAX_S = 4.0

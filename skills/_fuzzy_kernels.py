@@ -1,8 +1,9 @@
 """The pure-Python blend kernel of :class:`~reflexd.skills.fuzzy.RuleBase` (hot path).
 
 Private: :mod:`reflexd.skills.fuzzy` builds one kernel per rule base with
-:func:`_make_py_kernel` (and re-exports both names); the numpy kernel for larger
-bases and the log-domain fallback (Hole 5) stay in ``RuleBase`` itself.
+:func:`_make_py_kernel` when it has at most :data:`_PY_KERNEL_MAX_CELLS`
+(rule, input) pairs; the numpy kernel for larger bases and the log-domain
+fallback far outside every set are in ``RuleBase`` itself.
 
 Hot path. :meth:`RuleBase.blend_into` is meant for the 1 kHz control tick.
 For small bases (``R * n <= 80``) it runs a pure-Python float kernel,

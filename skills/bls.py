@@ -1,8 +1,8 @@
-"""Broad-learning enhancement nodes (eq. 13), and the BLS solvers re-exported.
+"""Broad-learning enhancement nodes (eq. 13).
 
 Paper: eqs. (6)-(9) (broad learning system, Greville pseudo-inverse update) and
-eq. (13) (enhancement nodes of the reactive skill). Spec: ``skills.md`` §2,
-Holes 3 and 4.
+eq. (13) (enhancement nodes of the reactive skill). ``docs/method.md`` lists
+where reflexd departs from them.
 
 What is here
 ------------
@@ -10,22 +10,23 @@ What is here
   ``eta(Phi) = zeta(Phi @ W + beta)`` (eq. 13), with ``W`` of shape ``(n_in, p)``
   and ``beta`` of shape ``(p,)``; built by :func:`make_group` or
   :func:`make_group_from_seed`, serialised by ``to_dict`` / ``from_dict``.
-* :func:`activate` -- the positive activation zeta of eq. (13) (Hole 3).
+* :func:`activate` -- the strictly positive activation zeta of eq. (13).
 
-Re-exported from the modules the rest of the broad learning system lives in
-(import them from here or from there):
+The rest of the broad learning system lives in two sibling modules (import
+its names from there):
 
 * :mod:`reflexd.skills.ridge` -- :func:`ridge_solve` (batch solution of
   ``(A^T A + ridge I) W = A^T Y``) and :class:`IncrementalRidge` (the same
   solution, kept up to date when enhancement groups are appended), with
   :class:`NearlyDependentColumnsError` and :data:`DEFAULT_PIVOT_TOL`; its module
-  docstring gives the Hole 4 decisions.
+  docstring says why learning uses a regularised, exact incremental update
+  instead of eq. (9).
 * :mod:`reflexd.skills.greville` -- :func:`greville_add`, the paper's literal,
   *unregularised* update (9), for comparison only.
 
 Decisions (and why)
 -------------------
-* **Hole 3 -- positive activations only.** In the paper-normalised design
+* **Positive activations only.** In the paper-normalised design
   (eq. 14) the denominator is ``sum(phi) + sum(eta)``; with the BLS default
   ``tanh`` it can cross zero. Only ``"sigmoid"`` and ``"softplus"`` are
   accepted. Both are evaluated on ``z`` clipped at ``|z| <= 36`` (sigmoid) or
@@ -54,12 +55,9 @@ from reflexd.skills._checks import (
     _as_positive_float,
 )
 
-# Everything in __all__ stays importable from here (reactive, skillfile, tests and
-# benchmarks import it from reflexd.skills.bls); the module docstring says where
-# each re-exported name is defined.
 __all__ = ["ACTIVATIONS", "EnhancementGroup", "activate", "make_group", "make_group_from_seed"]
 
-#: Activations that keep every enhancement value strictly positive (Hole 3).
+#: Activations that keep every enhancement value strictly positive (so eq. (14)'s normaliser cannot vanish).
 ACTIVATIONS: tuple[str, ...] = ("sigmoid", "softplus")
 
 # |z| beyond which float64 sigmoid leaves the open interval (0, 1): 1/(1+e^-36)
@@ -115,7 +113,7 @@ class EnhancementGroup:
     W : (n_in, p) float64, read-only copy.
     beta : (p,) float64, read-only copy.
     activation : ``"sigmoid"`` (default) or ``"softplus"``; anything else raises
-        ValueError (Hole 3: ``tanh`` could zero the eq. (14) normaliser).
+        ValueError (``tanh`` could zero the eq. (14) normaliser).
     seed, weight_scale, bias_scale : provenance when the group was drawn by
         :func:`make_group_from_seed` (``None`` otherwise); they let
         ``to_dict(arrays=False)`` store only the seed.

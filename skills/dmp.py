@@ -10,9 +10,9 @@ Model (normalised time t~ = t / tau, ' = d/dt~)::
 enters the same linear system, which is why a reaction can be added, blended or
 scaled in forcing space and the path follows linearly.
 
-Decisions (skills.md §1):
+Decisions (``docs/method.md`` sets them against the paper):
 
-* **Task frame (Holes 1 and 2).** With ``scaling="task"`` (the default for d = 2
+* **Task frame.** With ``scaling="task"`` (the default for d = 2
   or 3) the DMP is learned and generalised in a frame attached to the task:
   x' along start -> goal, z' up (board z), y' = z' x x' (to the left). The
   along-path axis has amplitude A = path length (it scales with the task); the
@@ -206,6 +206,9 @@ class DMP:
                         ) -> tuple[np.ndarray, np.ndarray, float, TaskFrame]:
         """Eq. (21): A f_target on the demonstration's samples, in the task frame.
 
+        The damping enters with +D v, as eq. (3) solved for f gives (the paper's
+        eq. (21) prints -D v).
+
         Returns (t_norm (T,), Af_target (T, d), tau_s, frame). Af is the forcing
         *times* the amplitude; divide by ``amplitude()`` for f.
         """
@@ -217,7 +220,7 @@ class DMP:
         w = max(5, int(round(self.sg_window_s / dt)) | 1)
         xs, xd, xdd = smooth_derivatives(xt, dt, w)
         g = fr.to_task(x[-1])
-        # eq. (21) in normalised time: v = tau x_dot, tau v_dot = tau^2 x_ddot
+        # eq. (3) solved for A f in normalised time: v = tau x_dot, tau v_dot = tau^2 x_ddot
         Af = tau**2 * xdd - self.K * (g - xs) + self.D * tau * xd
         t_norm = (t_s - t_s[0]) / tau
         return t_norm, Af, tau, fr

@@ -1,4 +1,4 @@
-"""EMG -> muscle stiffness factor X^sf (Remark 4, eq. 37; spec ``skills.md`` section 4).
+"""EMG -> muscle stiffness factor X^sf (the paper's Remark 4 and eq. 37).
 
 Input: MYO raw EMG, 8 channels of int8 at 200 Hz, delivered two samples at a
 time. Output: the dimensionless stiffness factor ``X^sf`` of eq. (37),
@@ -23,7 +23,7 @@ Pipeline, per channel ``c`` and sample ``n``:
 5. :class:`StiffnessMap`: monotone saturating ``a -> X^sf``.
 
 The calibration (step 4) and the map (step 5) are plain data defined in
-:mod:`reflexd.skills.emg_calibration` and re-exported here.
+:mod:`reflexd.skills.emg_calibration`; import them from there.
 
 Implementation note (why one scalar low-pass, and no per-channel clip).
 Steps 3 and 4 are linear and time-invariant, so
@@ -48,11 +48,11 @@ twice the stop-band attenuation in dB, so a smoother envelope), and it is not
 realisable online. The offset-removal high-pass stays the causal one in both
 modes: its phase does not move the envelope (rectification discards phase),
 while a forward-backward high-pass would square its magnitude too and remove
-a few per cent more EMG power, so calibrated levels would no longer match the
+a few per cent more EMG power, so calibrated levels would not match the
 online filter. With the same rectified signal and DC gain 1 in both
 low-passes, steady envelope levels agree between online and offline.
 
-Staleness (spec section 4): this module does not read clocks. When EMG is
+Staleness: this module does not read clocks. When EMG is
 stale or missing the caller must use :attr:`StiffnessMap.safe_x` (and log
 it), then :meth:`EmgStiffnessFilter.reset` once data returns, because the
 filter state is stale too. ``safe_x`` defaults to 1.0 = ``x_min``: the

@@ -1,7 +1,7 @@
 """EMG calibration and stiffness map: the data the EMG pipeline is configured with.
 
-Split out of :mod:`reflexd.skills.emg` (which re-exports every public name
-here, and holds the filters and :func:`~reflexd.skills.emg.estimate_calibration`).
+The filters that use them and :func:`~reflexd.skills.emg.estimate_calibration`,
+which estimates a calibration from recordings, are in :mod:`reflexd.skills.emg`.
 Both classes are plain data, stored in a skill file via ``to_dict`` /
 ``from_dict``:
 
@@ -73,7 +73,7 @@ def _check_keys(d: Any, what: str, required: Sequence[str], optional: Sequence[s
 # ------------------------------------------------------------- calibration
 @dataclass(frozen=True, eq=False)
 class EmgCalibration:
-    """Per-channel envelope levels used to normalise the EMG (section 4).
+    """Per-channel envelope levels used to normalise the EMG (pipeline step 4 of :mod:`reflexd.skills.emg`).
 
     Attributes:
         rest: (8,) envelope level at rest, raw EMG units (int8 counts).

@@ -1,6 +1,7 @@
 """Fuzzy rule base: Gaussian sets, product inference, centre-average blending.
 
-Paper equations (10)-(11) and (29)-(35); spec ``skills.md`` section 3.
+Paper equations (10)-(11) and (29)-(35); ``docs/method.md`` lists where this
+module departs from them.
 
 One rule per demonstrated class (eq. 29)::
 
@@ -15,11 +16,11 @@ product inference and centre-average defuzzification (eq. 11)::
     y(x) = sum_j y_j prod_i mu_ij(x_i) / sum_j prod_i mu_ij(x_i).
 
 Because every rule's consequent lives on one shared basis, the library blends
-*weights* (``theta_F = sum_j w_j theta_j / sum_j w_j``, section 3), not
+*weights* (``theta_F = sum_j w_j theta_j / sum_j w_j``, eq. 31), not
 trajectories: :meth:`RuleBase.blend_weights` returns the normalised weights and
 :meth:`RuleBase.blend` applies them to any per-rule array.
 
-Hole 5 (``sum_j w_j -> 0`` far outside every set). The normalised weights are
+Far outside every set ``sum_j w_j -> 0`` and eq. (11) becomes 0/0. The normalised weights are
 computed in the log domain, ``log w_j = -d_j`` with
 ``d_j = sum_i ((x_i - c_ij) / w_ij)^2``, and ``exp(d_min - d_j)`` is
 normalised. This is algebraically identical to eq. (11), equal to rounding
@@ -94,7 +95,7 @@ class BlendInfo:
         max_strength: the largest raw firing strength ``prod_i mu_ij(x_i)``
             (eq. 11 numerator factor), in [0, 1]; may be 0.0 far away.
         fallback: ``None`` inside the rule base, ``"nearest_rule"`` when
-            ``max_strength < fallback_floor`` (Hole 5): the weights are then
+            ``max_strength < fallback_floor`` (far outside every set): the weights are then
             dominated by the nearest rule and the caller must say so.
         nearest: index of the largest weight (the nearest rule in
             width-normalised distance; the lowest index among exact ties).
@@ -148,7 +149,7 @@ class RuleBase:
         input_kinds: optional (n,) kinds from :data:`INPUT_KINDS` (default
             ``"absolute"`` for every input).
         fallback_floor: max raw strength below which a blend reports
-            ``fallback="nearest_rule"`` (Hole 5), in (0, 1).
+            ``fallback="nearest_rule"`` (the inputs are far outside every set), in (0, 1).
 
     Raises:
         ValueError: wrong shapes, duplicate names, unknown kinds, non-finite
@@ -273,7 +274,7 @@ class RuleBase:
 
     @property
     def fallback_floor(self) -> float:
-        """Max raw strength below which blends report a fallback (Hole 5)."""
+        """Max raw strength below which blends report a fallback to the nearest rule."""
         return self._fallback_floor
 
     @property
@@ -467,7 +468,7 @@ class RuleBase:
 
         Returns:
             The largest raw strength ``max_j prod_i mu_ij(x_i)`` (possibly 0.0).
-            Compare it with :attr:`fallback_floor` to detect Hole 5.
+            Compare it with :attr:`fallback_floor` to detect inputs far outside every set.
 
         Raises:
             ValueError: wrong shape or a non-finite input (named).
@@ -485,7 +486,7 @@ class RuleBase:
 
     def blend_weights(self, x: np.ndarray | Sequence[float],
                       out: np.ndarray | None = None) -> BlendInfo:
-        """Normalised rule weights ``w_j / sum_k w_k`` (eq. 11), NaN-free (Hole 5).
+        """Normalised rule weights ``w_j / sum_k w_k`` (eq. 11), NaN-free far outside every set.
 
         Args:
             x: (n,) inputs in the rule base's units.
@@ -513,7 +514,7 @@ class RuleBase:
     def blend(self, x: np.ndarray | Sequence[float], values: np.ndarray) -> np.ndarray:
         """Blend per-rule values: ``sum_j w_j values[j] / sum_j w_j`` (eqs. 11, 31).
 
-        This is section 3's weight blend ``theta_F = sum_j w_j theta_j / sum_j w_j``
+        This is the weight blend ``theta_F = sum_j w_j theta_j / sum_j w_j``
         (fold the style coefficients ``lambda_j`` into ``values`` first). Use
         :meth:`blend_weights` when the fallback flag must be logged.
 

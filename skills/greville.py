@@ -1,9 +1,9 @@
 """The paper's Greville pseudo-inverse update, eq. (9) -- for comparison only.
 
-Split out of :mod:`reflexd.skills.bls` (which re-exports :func:`greville_add`);
-the regularised solvers used for learning are there
-(:func:`~reflexd.skills.bls.ridge_solve`,
-:class:`~reflexd.skills.bls.IncrementalRidge`). Spec: ``skills.md`` §2, Hole 4.
+The regularised solvers used for learning are in :mod:`reflexd.skills.ridge`
+(:func:`~reflexd.skills.ridge.ridge_solve`,
+:class:`~reflexd.skills.ridge.IncrementalRidge`); its docstring says why
+eq. (9) is not used to learn.
 
 **Greville, paper-literal.** The ``c = 0`` branch of (9) is chosen by the
 relative threshold ``||c||_F <= tol * ||a||_F``, never by exact equality
@@ -49,7 +49,8 @@ def greville_add(
     Exact (up to rounding) for a single column and for blocks whose ``c`` has
     full column rank or is zero. On ill-conditioned designs it inherits the
     instability of the pseudo-inverse and drifts from a batch ``lstsq``
-    (Hole 4); use :class:`IncrementalRidge` instead.
+    (unregularised, it amplifies the rounding of an ill-conditioned design); use
+    :class:`~reflexd.skills.ridge.IncrementalRidge` instead.
 
     Returns ``(A_new, A_pinv_new, W_new)``. Raises ValueError for non-finite or
     inconsistent shapes or ``tol < 0``.

@@ -1,12 +1,13 @@
 """Time-delay-estimation adaptive impedance control — paper eqs. (1), (37)-(44),
-with the sign, switching and unit holes of skills.md §5 closed.
+with its sign conventions made consistent, a boundary layer for the switching
+term and SI units (``docs/method.md`` sets each against the paper).
 
 Plant (eq. 1, device joint convention)::
 
     M(q) qdd + C(q, qd) qd + G(q) + tau_e = tau,    tau_e = f(qd) - J^T F_e
 
 The lumped unknown tau_e (friction, contact, model error) is estimated from the
-previous tick (Hole 6: the sign consistent with eq. 1)::
+previous tick, with the sign consistent with eq. (1)::
 
     tau_e_hat = tau(t-L) - M qdd(t-L) - C qd(t-L) - G(q(t-L))
 
@@ -30,12 +31,12 @@ Decisions:
   quantisation noise), while with ideal sensors 150 Hz tracks better. The
   filter's lag is the price; ``accel_cutoff_hz=None`` removes it. The first
   tick has no history: tau_e_hat = 0.
-* **K_imp (Hole 7).** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
+* **K_imp.** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
   per joint, makes K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of
   Gamma eps at r = 0 (chatter) and a division by zero. ``law="literal"`` keeps
   it (with sign(0) = 0); the default ``law="boundary"`` replaces sign(r) with
   sat(r / phi) over a boundary layer of width ``phi_rad_s``, continuous at 0.
-* **Units (Hole 8).** The paper's k_s = 10, eps = 1, Gamma = 100 have no units;
+* **Units.** The paper's k_s = 10, eps = 1, Gamma = 100 have no units;
   on a Touch-sized arm Gamma eps = 100 N m would saturate every tick. Defaults
   are SI for the simulated Touch: k = 25 1/s, k_s = 0.05 N m s/rad,
   Gamma eps = 0.004 N m, phi = 0.1 rad/s. The paper's numbers are reachable by

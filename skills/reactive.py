@@ -17,14 +17,15 @@ g(sigma) (quintic smoothstep over ``gate_frac`` of the window at each end)
 that plays the role of the canonical s of eq. (4): it makes every column exactly
 zero outside the window, so a reaction starts and ends with zero forcing.
 Enhancement group j (eq. 13): eta_j = zeta(Phi(sigma) W_j + beta_j), with zeta
-strictly positive (sigmoid; Hole 3) and W_j, beta_j from a stored seed.
+strictly positive (sigmoid, so eq. (14)'s normaliser cannot vanish) and W_j,
+beta_j from a stored seed.
 
-**Two normalisations (Hole 4), one interface.**
+**Two normalisations, one interface.**
 
 * ``"rbf"`` (default): columns [phi g / sum phi | eta_j g / sum phi]. Adding a
   group appends columns and leaves earlier ones unchanged, so the regularised
   normal equations are extended by a block-Cholesky update
-  (:class:`reflexd.skills.bls.IncrementalRidge`) and the incremental weights
+  (:class:`reflexd.skills.ridge.IncrementalRidge`) and the incremental weights
   equal a batch ridge fit on the same columns. Both the RBF weights and the new
   enhancement weights are updated at every addition.
 * ``"paper"``: eq. (14) literally, columns [phi, eta] g / (sum phi + sum eta).
@@ -35,7 +36,7 @@ strictly positive (sigmoid; Hole 3) and W_j, beta_j from a stored seed.
 reaction's forcing target (eq. 22) minus the ordinary skill's forcing, on the
 reaction's own normalised time (same tau), expressed in absolute units (task
 frame metres; the reaction does not scale with path length). Note that eq. (23)
-as printed has -D (v^N - v); subtracting (21) from (22) gives +D (v^N - v).
+as printed has -D (v^N - v); eq. (3) solved for the forcing gives +D (v^N - v).
 
 **Styles (eqs. 25-28).** For each output channel a the class-mean targets are
 stacked as columns, Delta F_a = U S V^T, truncated to rank r_a (by default the
@@ -85,8 +86,10 @@ def forcing_of_deviation(dev: np.ndarray, h: float, K: float, D: float, window: 
 
     With Delta = x^N - x on a normalised-time grid of step ``h``,
     Delta f = Delta'' + D Delta' + K Delta (Savitzky-Golay derivatives over
-    ``window`` samples). Subtracting eq. (21) from eq. (22) gives +D (v^N - v);
-    the paper prints -D, which would not reproduce the demonstration.
+    ``window`` samples). This is eq. (3) solved for the forcing of the
+    deviation, +D (v^N - v); the paper's eq. (23) prints -D (its eqs. (21) and
+    (22) print -D v where eq. (3) gives +D v), which would not reproduce the
+    demonstration.
 
     Args:
         dev: (N, c) deviations; h: grid step (normalised time); K, D: the DMP's

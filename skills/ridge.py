@@ -1,8 +1,9 @@
 """Exact ridge solvers: batch, and incremental over appended column blocks.
 
 Paper: eqs. (6)-(9) (broad learning system: the output weights of the
-enhanced design). Spec: ``skills.md`` §2, Hole 4. Split out of
-:mod:`reflexd.skills.bls`, which re-exports every public name here.
+enhanced design). The enhancement groups whose columns are appended are in
+:mod:`reflexd.skills.bls`; the paper's literal update (9) is in
+:mod:`reflexd.skills.greville`, for comparison.
 
 What is here
 ------------
@@ -13,7 +14,7 @@ What is here
 
 Decisions (and why)
 -------------------
-* **Hole 4 -- regularised, exact, incremental.** For ``normalise="rbf"`` adding
+* **Regularised, exact, incremental (instead of eq. 9).** For ``normalise="rbf"`` adding
   a group only appends columns, so the incremental solver must equal a batch
   fit on the same columns. Normalised-RBF design matrices are ill-conditioned
   (condition numbers 1e7-1e8 measured on a 50-kernel DMP basis; 2.9e8 for the
@@ -140,7 +141,7 @@ def ridge_solve(
 
 
 class IncrementalRidge:
-    """Exact ridge solution kept up to date while column blocks are appended (Hole 4).
+    """Exact ridge solution kept up to date while column blocks are appended.
 
     Solves ``(A^T A + ridge I) W = A^T Y`` for ``A = [A0 | B1 | B2 | ...]``.
     Adding a block ``B`` (N, p) extends the lower Cholesky factor ``L`` of
@@ -153,7 +154,7 @@ class IncrementalRidge:
 
     and the weights are recomputed from ``A'^T Y`` by two triangular solves on
     ``L'``. The result equals :func:`ridge_solve` on the concatenated matrix
-    up to rounding (this is the ``normalise="rbf"`` case of the spec, where a
+    up to rounding (this is the ``normalise="rbf"`` case of :mod:`reflexd.skills.reactive`, where a
     group only appends columns; the paper normalisation changes old columns and
     needs a refit).
 

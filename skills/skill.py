@@ -170,7 +170,7 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     # the blended reaction early.) The slowdown itself survives as the class's
     # duration ratio, a uniform time scaling that leaves the path unchanged.
     # Delta f = Delta'' + D Delta' + K Delta in normalised time: eq. (23) with the
-    # sign of D corrected (subtracting (21) from (22) gives +D (v^N - v)).
+    # sign of D that eq. (3) gives, +D (v^N - v); the paper prints -D.
     per_demo = []
     for d in reactive:
         fr = dmp.frame(d.x_m[0], d.x_m[-1])

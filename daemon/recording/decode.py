@@ -1,7 +1,7 @@
 """Validation and decoding of the JSON messages of a recording (the reader's half).
 
-Split out of :mod:`reflexd.daemon.recording.trials`, which re-exports
-:class:`RecordingError` and whose module docstring describes the layout. Every
+The writer and the public readers are in :mod:`reflexd.daemon.recording.trials`,
+whose module docstring describes the layout. Every
 check names the topic, message index and field it rejects. Also here, because
 writer and reader share them: :class:`RecordingError`, the ``PathLike`` alias,
 the field names of an arm sample and the one rounding of seconds to

@@ -83,7 +83,7 @@ STR_LEN = struct.Struct("<H")
 #: event fits a tick's batch buffer).
 MAX_EVENT_STR = 8192
 
-#: Supervisor state names by code, as in design.md (code = index).
+#: Supervisor state names by code (code = index; logs store the code, so the order is fixed).
 SUPERVISOR_STATE_NAMES = ("IDLE", "ARMED", "RUNNING", "STOPPING", "FAULT", "ESTOP")
 
 

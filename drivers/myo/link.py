@@ -7,8 +7,8 @@ sample clock run in that thread. Other threads read :attr:`MyoLink.status` (an
 immutable snapshot, replaced atomically), wait for attempts to end
 (:meth:`MyoLink.wait_attempt`) and drain :attr:`MyoLink.buffer`.
 
-Session (devices.md section 1), replayed in full on every (re)connection:
-discover (by the control-service UUID, or by MAC address) -> a new
+Session, replayed in full on every (re)connection (EMG streaming stops on a
+disconnect): discover (by the control-service UUID, or by MAC address) -> a new
 ``BleakClient`` -> connect -> read the firmware version (checks the link) ->
 read firmware info and battery (2A19) where exposed -> never-sleep ->
 subscribe to all four EMG characteristics -> set_mode -> optionally vibrate.

@@ -2,8 +2,8 @@
 bounded sample buffer between the BLE thread and the control thread, the
 reconnection back-off and the advertisement test, and a throttled logger.
 
-Split from :mod:`reflexd.drivers.myo.link` (which re-exports the public
-names) so the link module holds the BLE session only. No bleak here.
+Kept apart from :mod:`reflexd.drivers.myo.link`, which holds the BLE session
+only, so that these can be used and tested without bleak. No bleak here.
 """
 
 from __future__ import annotations

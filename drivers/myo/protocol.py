@@ -1,6 +1,8 @@
 """MYO armband GATT protocol: UUIDs, command encoders and payload decoders (pure, no I/O).
 
-Facts from devices.md section 1. Every multi-byte field is little-endian.
+The byte layouts of the vendor's public BLE header, corrected where real
+armbands differ from it. Every multi-byte field is little-endian (whatever the
+header's comments say).
 Commands are ``[command u8][payload size u8][payload]`` and go to the command
 characteristic as a write *with response*. Characteristics are addressed by
 their full 128-bit UUID strings, never by ATT handle.
@@ -93,7 +95,7 @@ _FIRMWARE_VERSION_BYTES = 8
 _FIRMWARE_INFO_BYTES = 20
 _CLASSIFIER_EVENT_MIN_BYTES = 3
 
-# Scale factors of the IMU fields (devices.md): unitless quaternion, g, deg/s.
+# Scale factors of the IMU fields: unitless quaternion, g, deg/s.
 _QUATERNION_SCALE = 16384.0
 _ACCEL_SCALE_PER_G = 2048.0
 _GYRO_SCALE_PER_DEG_S = 16.0

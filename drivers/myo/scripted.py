@@ -3,9 +3,9 @@
 ``bleak.BleakClient(device, backend=armband.client_class)`` and
 ``bleak.BleakScanner(backend=armband.scanner_class)`` run bleak's real client
 and scanner code against this armband: it advertises the control service,
-accepts one connection at a time, exposes the MYO's GATT (devices.md section
-1: firmware info/version, command, IMU, classifier, four EMG characteristics,
-battery unless hidden), answers reads, validates every command byte for byte
+accepts one connection at a time, exposes the MYO's GATT (firmware
+info/version, command, IMU, classifier, four EMG characteristics, battery
+unless hidden), answers reads, validates every command byte for byte
 and, once set_mode enables EMG, streams notifications of two samples at 200 Hz
 (round-robin over the four EMG characteristics, delivered in bursts at every
 connection event, ``conn_interval_s``), and IMU at 50 Hz when asked.

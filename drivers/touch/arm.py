@@ -39,7 +39,7 @@ gap of more than 20 periods. HD's Cartesian velocity would need J⁻¹, singular
 at the workspace boundary, so it is not used.
 
 Limits: torque limits are the Touch's {0.2, 0.35, 0.2} N m
-(:data:`~reflexd.drivers.touch.model.TOUCH_LIMITS`, the vendor example's
+(:data:`~reflexd.drivers.touch.inertia.TOUCH_LIMITS`, the vendor example's
 clamps, which go with its 3.3 N nominal force) scaled by
 ``min(1, HD_NOMINAL_MAX_FORCE / 3.3 N)``: a device reporting less force gets
 proportionally less torque, never more than TOUCH_LIMITS. Before ``open`` the
@@ -76,7 +76,7 @@ __all__ = ["TouchArm", "ServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FO
 
 _log = logging.getLogger(__name__)
 
-#: The Touch's nominal max force, N (devices.md), which TOUCH_LIMITS' torques go with.
+#: The Touch's nominal max force, N, which TOUCH_LIMITS' torques go with.
 TOUCH_NOMINAL_MAX_FORCE_N = 3.3
 _MNM_PER_NM = 1000.0
 _ZERO_MNM = (0.0, 0.0, 0.0)

@@ -1,6 +1,6 @@
 """Closed-form kinematics of the first three joints of the 3D Systems Touch.
 
-Device convention (devices.md §2): joint 1 is the base yaw, joint 2 the
+Device convention (OpenHaptics' joint angles): joint 1 is the base yaw, joint 2 the
 shoulder and joint 3 the *absolute* angle of the lower arm (the Touch drives
 it through a parallelogram), so the serial elbow angle is ``q3 - q2``. The
 device frame has +x to the right, +y up and +z toward the user; its origin is

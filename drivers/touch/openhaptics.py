@@ -1,6 +1,6 @@
 """ctypes binding of OpenHaptics' HD API (``libHD.so``) and its error mapping.
 
-The functions, types and constants of devices.md §2, with ``argtypes`` and
+The functions, types and constants of the HD API that reflexd uses, with ``argtypes`` and
 ``restype`` declared for every function (:data:`SIGNATURES`): handles, enums
 and error codes are ``unsigned int``, ``hdGetError`` returns
 :class:`HDErrorInfo` by value, scheduler handles are ``unsigned long`` and a
@@ -56,7 +56,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-# -- constants (devices.md §2) ---------------------------------------------------
+# -- constants (the HD headers' values) --------------------------------------------
 HD_CALLBACK_DONE = 0
 HD_CALLBACK_CONTINUE = 1
 HD_MAX_SCHEDULER_PRIORITY = 0xFFFF
@@ -114,8 +114,8 @@ HD_MAX_FORCE_CLAMPING = 0x4001
 HD_CALIBRATION_OK = 0x5000
 HD_CALIBRATION_NEEDS_UPDATE = 0x5001
 HD_CALIBRATION_NEEDS_MANUAL_INPUT = 0x5002
-# Calibration style bits of HD_CALIBRATION_STYLE. Not in devices.md: the values
-# of the HD header as commonly documented (unverified on a device).
+# Calibration style bits of HD_CALIBRATION_STYLE: the values of the HD header
+# as commonly documented (unverified on a device).
 HD_CALIBRATION_ENCODER_RESET = 1 << 0
 HD_CALIBRATION_AUTO = 1 << 1
 HD_CALIBRATION_INKWELL = 1 << 2

@@ -1,8 +1,8 @@
 """Parameters and conditions of the simulated demonstrator (synthetic modelling choices).
 
-Split out of :mod:`reflexd.sim_backend.demonstrator.trials`, which re-exports every
-public name here and whose module docstring explains what the parameters model
-and why the defaults are what they are (geometry, timing, clearance, EMG):
+The demonstrator that uses them is :mod:`reflexd.sim_backend.demonstrator.trials`,
+whose module docstring explains what the parameters model and why the defaults
+are what they are (geometry, timing, clearance, EMG):
 
 * :class:`DemoConfig` -- every number of the model, validated on construction;
 * :func:`condition_labels` -- the 13 conditions in generation (and seeding) order;

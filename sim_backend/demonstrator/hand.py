@@ -55,7 +55,7 @@ grip; it never binds in a normal demonstration. Measured (PyBullet at 1 kHz,
 default friction, ordinary and tall-obstacle conditions): with gravity
 compensation the tool point stays within 0.16 mm of the hand's target over
 whole scripts (RMS 0.07-0.09 mm) and a recorded trial within 0.21 mm of the
-demonstrator's recorded path plus the lift (tests/test_record.py requires
+demonstrator's recorded path plus the lift (tests/daemon/test_record.py requires
 < 1 mm); at zero torque within 0.72 mm (the spring then carries the arm's
 weight). The damper, fed the target's velocity, does much of the tracking:
 the error grows slowly as K is lowered.

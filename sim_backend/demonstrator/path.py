@@ -1,9 +1,8 @@
 """Noise-free path of a demonstration: task frame, reaction bump, path model and clock.
 
-Split out of :mod:`reflexd.sim_backend.demonstrator.trials` (which re-exports
-:func:`task_frame` and :func:`reaction_bump`, and whose module docstring
-describes the model: "Task frame", "Ordinary motion", "Reactive motion",
-"Timing"). Everything here is deterministic; the random draws of a trial and the
+The model is described in the module docstring of
+:mod:`reflexd.sim_backend.demonstrator.trials` ("Task frame", "Ordinary motion",
+"Reactive motion", "Timing"), which builds trials from the pieces here. Everything here is deterministic; the random draws of a trial and the
 noise added to its path are in the demonstrator.
 
 * :func:`task_frame` -- the frame x′ along start→goal, y′ left, z′ up.
@@ -196,7 +195,7 @@ class _PathModel:
             dτ/dt = (1 − slowdown·β) (1 + r_c κ)^(−1/3) / |dγ/dp|
 
         Without it only the along-path rate is scaled, dτ/dt = 1 − slowdown·β
-        (the brief's literal model: fast and abrupt for tall obstacles).
+        (the simpler model: fast and abrupt for tall obstacles).
         """
         beta, _, _ = self.bump(p)
         rate = 1.0 - self.slowdown * beta

@@ -1,7 +1,7 @@
 """Simulated human demonstrator: seeded, deterministic **synthetic** demonstrations.
 
 The paper ships no human data, so this module stands in for the operator of
-its experiment (skills.md §6, paper §IV, Table I): it produces recordings of
+its experiment (the paper's Section IV and Table I): it produces recordings of
 the 21 cm x 13 cm board task, start (2, 3, 0) cm → goal (20, 9, 0) cm, as
 :class:`~reflexd.drivers.types.Trial` objects with ``synthetic=True`` and
 ``meta["synthetic"] == "true"``. Nothing here is measured human behaviour;
@@ -55,7 +55,7 @@ line, h the obstacle height:
 stay apart, the right-tall pass going low beside the obstacle, because the
 stated numbers put them 3 cm apart and a tool cannot pass through the box.)
 
-Timing. Humans slow down while reacting. The brief's literal model, kept as
+Timing. Humans slow down while reacting. The simpler model,
 ``arc_length_timing=False``, runs the minimum-jerk clock τ with
 dτ/dt = 1 − 0.15 β(p), i.e. only the along-path rate is scaled; but a 10 cm
 climb within 2.5 cm of travel then needs a tool speed of up to 1.2 m/s
@@ -73,12 +73,12 @@ below about 2.6 m/s². The ordinary motion is affected only through the small
 curvature of its lift near the ends: it lasts about 3 % longer than T.
 
 Clearance. Every demonstrated reaction clears the obstacle box by at least
-15 mm (Euclidean distance from each tool sample to the box). The brief's first
-numbers did not guarantee that under the jitter: (h + 0.015) x 0.92 leaves
-7.4 mm over a tall obstacle, the right-tall offset 0.030 x 0.92 leaves 14.9 mm
-beside it before any bow, and even with the blending below and the jitter on
-the margin only, a 0.020 m plateau gave 14.1 mm over 520 trials (the tool
-meets the box's edge while still climbing). So the defaults differ:
+15 mm (Euclidean distance from each tool sample to the box). Rounder numbers
+do not guarantee that under the jitter: a forward target of (h + 0.015) x 0.92
+leaves 7.4 mm over a tall obstacle, a right-tall offset of 0.030 x 0.92 leaves
+14.9 mm beside it before any bow, and even with the blending below and the
+jitter on the margin only, a 0.020 m plateau gives 14.1 mm over 520 trials
+(the tool meets the box's edge while still climbing). So the defaults are:
 ``plateau_half_m = 0.025``, the forward target is h + 0.020 with the jitter on
 the 0.020 only (the operator sees the obstacle; its margin varies), the
 right-tall offset is 0.034 m and the reaction blends as above. With every

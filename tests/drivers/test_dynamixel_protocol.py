@@ -5,8 +5,8 @@ Each expected packet below is written out with its derivation: header
 (2), little-endian, then the instruction and parameters, then the CRC low byte
 first. The CRCs were computed with :func:`crc_bitwise` (a bit-at-a-time
 CRC-16, polynomial 0x8005, init 0, no reflection, no final xor), which is
-independent of the library's table-driven one and checked here on the spec's
-ping example.
+independent of the library's table-driven one and checked here on the ping
+example of the Protocol 2.0 documentation.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ def hx(s: str) -> bytes:
     return bytes.fromhex(s)
 
 
-# ping id 1 (devices.md): length 3 = inst + CRC
+# ping id 1 (the protocol documentation's example): length 3 = inst + CRC
 PING_1 = hx("FF FF FD 00 01 03 00 01 19 4E")
 # read id 1, address 132 (84 00), 4 bytes (04 00): length 1 + 4 + 2 = 7
 READ_1 = hx("FF FF FD 00 01 07 00 02 84 00 04 00 1D 15")

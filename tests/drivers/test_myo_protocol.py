@@ -1,4 +1,4 @@
-"""Byte-for-byte tests of the MYO codec (reflexd.drivers.myo.protocol) against devices.md section 1."""
+"""Byte-for-byte tests of the MYO codec (reflexd.drivers.myo.protocol) against the armband's documented layouts."""
 
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.errors import BackendUnavailable, DeviceNotFound, PermissionDenied
 
-#: Every function devices.md §2 lists.
+#: Every HD API function reflexd binds.
 SPEC_FUNCTIONS = [
     "hdInitDevice", "hdDisableDevice", "hdMakeCurrentDevice", "hdGetCurrentDevice", "hdBeginFrame",
     "hdEndFrame", "hdGetError", "hdGetErrorString", "hdEnable", "hdDisable", "hdGetDoublev",

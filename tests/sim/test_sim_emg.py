@@ -1,4 +1,4 @@
-"""Tests of reflexd.sim_backend.emg: the simulated MYO armband (devices.md section 1).
+"""Tests of reflexd.sim_backend.emg: the simulated MYO armband.
 
 Time is simulated throughout: every poll gets its ``now_ns`` from the test, so
 nothing here sleeps or measures wall-clock time.

@@ -124,7 +124,7 @@ def test_condition_estimate_order_of_magnitude() -> None:
     assert 0.1 <= ratio <= 1e3
 
 
-# ---------------------------------------------------------------- ill-posed (Hole 4)
+# ---------------------------------------------------------------- ill-posed normalised-RBF basis
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -146,7 +146,7 @@ def test_incremental_equals_batch_ill_posed_rbf(seed: int) -> None:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_greville_drifts_while_regularised_incremental_does_not(seed: int) -> None:
-    """Hole 4(b): on the normalised-RBF basis the unregularised update (9) drifts.
+    """On the ill-conditioned normalised-RBF basis the unregularised update (9) drifts.
 
     Over ten sigmoid groups the Greville weights move far from the batch
     minimum-norm least-squares weights (lstsq) and grow huge, and its fit
@@ -179,7 +179,7 @@ def test_greville_drifts_while_regularised_incremental_does_not(seed: int) -> No
     assert inc.residual_rms <= 1.1 * rms_lstsq
 
 
-# ---------------------------------------------------------------- many groups (Hole 3)
+# ---------------------------------------------------------------- many groups, positive activations
 
 
 def test_many_groups_stay_finite() -> None:

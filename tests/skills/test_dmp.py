@@ -1,4 +1,5 @@
-"""DMP: public API, reproduction, generalisation, the task frame (Holes 1 and 2),
+"""DMP: public API, reproduction, generalisation, the task frame (eq. (3)'s
+vanishing amplitude and lateral mirroring),
 the online stepper."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Tests of reflexd.skills.emg: EMG envelope, activation and stiffness (section 4)."""
+"""Tests of reflexd.skills.emg: EMG envelope, activation and stiffness (eq. 37)."""
 
 from __future__ import annotations
 

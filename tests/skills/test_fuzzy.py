@@ -1,4 +1,4 @@
-"""Tests of reflexd.skills.fuzzy: eqs. (11), (30), (34) and Hole 5."""
+"""Tests of reflexd.skills.fuzzy: eqs. (11), (30), (34) and inputs far outside every set."""
 
 from __future__ import annotations
 

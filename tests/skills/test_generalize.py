@@ -1,5 +1,6 @@
 """Generalisation of a skill learned from the simulated demonstrator: across the
-demonstrated range, the paper's scenario, refusals, Hole 5, the blending trap."""
+demonstrated range, the paper's scenario, refusals, inputs far outside every
+fuzzy set, the blending trap."""
 
 from __future__ import annotations
 

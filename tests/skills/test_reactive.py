@@ -1,5 +1,6 @@
 """Reactive skills on the shared basis: incremental = batch, the two
-normalisations (Holes 3 and 4), multi-style SVD, the learning curve."""
+normalisations (positive activations; exact incremental ridge vs eq. (14)'s
+refit), multi-style SVD, the learning curve."""
 
 from __future__ import annotations
 

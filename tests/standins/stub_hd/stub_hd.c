@@ -1,10 +1,10 @@
 /*
  * A stand-in for OpenHaptics' libHD.so, for reflexd's tests.
  *
- * It implements the subset of the HD API that reflexd binds (devices.md
- * section 2), with C linkage and the same types: handles, enums and error
- * codes are unsigned int, hdGetError() returns a struct by value, scheduler
- * handles are unsigned long. It is written from that description alone.
+ * It implements the subset of the HD API that reflexd binds, with C linkage
+ * and the same types: handles, enums and error codes are unsigned int,
+ * hdGetError() returns a struct by value, scheduler handles are unsigned
+ * long. It is written from the API's published signatures alone.
  *
  * The "device" is a simple 3-joint arm integrated in the scheduler thread
  * over the real time since the previous tick (semi-implicit Euler steps of
@@ -13,7 +13,8 @@
  *     I q'' = tau - b q' - G(q),   G = (0, A cos q2, B sin q3)
  * with hard stops at the joint limits (position clamped, velocity zeroed).
  * Joint 3 is the absolute lower-arm angle, as the Touch reports it. Position
- * (mm) and velocity (mm/s) come from the forward kinematics of devices.md.
+ * (mm) and velocity (mm/s) come from the Touch's forward kinematics (as in
+ * reflexd.drivers.touch.kinematics).
  *
  * Scheduler: hdStartScheduler starts one thread that wakes on absolute
  * deadlines (clock_nanosleep, CLOCK_MONOTONIC); when it wakes late it skips
