@@ -277,7 +277,7 @@ def _reaction_on_task(skill: Skill, theta: np.ndarray, length_m: float, t_obs: f
         dev[:, cols], vel[:, cols] = zf.run(Fc, np.zeros(Fc.shape[1]), np.zeros(Fc.shape[1]))
     # On a path shorter than the demonstrations an obstacle at the same
     # fraction of the path is closer to the start in metres; if the reaction's
-    # lead (where its path deviation exceeds 0.5 mm) no longer fits before it,
+    # lead (where its path deviation exceeds 0.5 mm) does not fit before it,
     # the reaction is compressed in time (a quicker reaction, as a person makes
     # when the obstacle is nearer), down to half its demonstrated duration.
     # The clearance guard then judges the result.
