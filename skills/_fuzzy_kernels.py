@@ -3,7 +3,7 @@
 Private to the skills package: :mod:`reflexd.skills.fuzzy` builds one kernel
 per rule base with :func:`make_py_kernel` when it has at most
 :data:`PY_KERNEL_MAX_CELLS` (rule, input) pairs; the numpy kernel for larger
-bases and the log-domain fallback (Hole 5) stay in ``RuleBase`` itself.
+bases and the log-domain fallback far outside every set are in ``RuleBase`` itself.
 
 Hot path. :meth:`RuleBase.blend_into` is meant for the 1 kHz control tick.
 For small bases (``R * n <= 80``) it runs a pure-Python float kernel,
