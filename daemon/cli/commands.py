@@ -399,21 +399,15 @@ def _task_flags(s: argparse.ArgumentParser, required: bool) -> None:
     s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="reflexd",
-        description="Learn ordinary and reactive motor skills from demonstrations and "
-                    "generalise them to new tasks.")
-    p.add_argument("--version", action="version", version=f"reflexd {__version__}")
-    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_synth(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("synth", help="write simulated demonstrations as recordings")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_synth)
 
+
+def _add_learn(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("learn", help="learn a skill from recordings")
     s.add_argument("recordings", nargs="+", help="recordings (*.mcap) or folders of them")
     s.add_argument("-o", "--output", required=True, help="skill file to write (JSON)")
@@ -424,6 +418,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="seed of the enhancement nodes")
     s.set_defaults(func=cmd_learn)
 
+
+def _add_generalize(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("generalize", help="generalise a skill to a new task")
     s.add_argument("skill", help="skill file (JSON)")
     s.add_argument("--start", required=True, help="X,Y,Z")
@@ -440,12 +436,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", help="figure to write (PNG)")
     s.set_defaults(func=cmd_generalize)
 
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("demo", help="synthesise, learn, generalise and plot the paper's scenario")
     s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_demo)
 
+
+def _add_run(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("run", help="run the controller on a skill (the daemon)")
     s.add_argument("--config", help="TOML configuration (flags override it)")
     s.add_argument("--arm", help="arm backend (sim)")
@@ -465,14 +465,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "over the control socket until stopped (the service's mode)")
     s.set_defaults(func=cmd_run)
 
-    from reflexd.daemon.cli.devices import register as register_devices
-    from reflexd.daemon.cli.record import register as register_record
-    from reflexd.daemon.loop.replay import register as register_replay
 
-    register_record(sub)
-    register_replay(sub)
-    register_devices(sub)
-
+def _add_client_commands(sub: argparse._SubParsersAction) -> None:
+    """The commands that talk to a running daemon over its control socket."""
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
                        ("load", "load a skill file"), ("task", "set the next task")):
@@ -483,6 +478,31 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "task":
             _task_flags(s, required=True)
         s.set_defaults(func=cmd_client, command=name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``reflexd`` parser: every command, in the order ``reflexd --help`` lists them."""
+    p = argparse.ArgumentParser(
+        prog="reflexd",
+        description="Learn ordinary and reactive motor skills from demonstrations and "
+                    "generalise them to new tasks.")
+    p.add_argument("--version", action="version", version=f"reflexd {__version__}")
+    p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_synth(sub)
+    _add_learn(sub)
+    _add_generalize(sub)
+    _add_demo(sub)
+    _add_run(sub)
+
+    from reflexd.daemon.cli.devices import register as register_devices
+    from reflexd.daemon.cli.record import register as register_record
+    from reflexd.daemon.loop.replay import register as register_replay
+
+    register_record(sub)
+    register_replay(sub)
+    register_devices(sub)
+    _add_client_commands(sub)
     return p
 
 

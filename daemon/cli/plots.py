@@ -41,21 +41,9 @@ def _box(ax, xyh: np.ndarray, size: float, **kw) -> None:
     ax.add_patch(Rectangle(((xyh[0] - h) * 100, (xyh[1] - h) * 100), size * 100, size * 100, **kw))
 
 
-def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
-                        obstacle_xyh_m: np.ndarray | None,
-                        demos: Sequence[Trial] = (),
-                        variants: Sequence[tuple[str, Generalized]] = (),
-                        low_tall: Sequence[tuple[str, Generalized]] = ()) -> Path:
-    """Draw the figure: (a) top view of the board with demonstrations, the
-    ordinary and generalised paths and the obstacle; (b) height along the path;
-    (c) stiffness; (d) the learning curve. Axes in cm as in the paper.
-
-    ``variants`` are other strategies to draw in grey (Fig. 9c); ``low_tall``
-    the same task with the low and tall obstacle for the stiffness panel (Fig. 9d).
-    """
-    plt = _mpl()
-    fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
-    ax = axs[0, 0]
+def _board_panel(ax, plt, skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarray | None,
+                 demos: Sequence[Trial], variants: Sequence[tuple[str, Generalized]]) -> None:
+    """(a) top view of the board: demonstrations, the ordinary and generalised paths, the obstacle."""
     bx, by = skill.board_size_m
     ax.set_xlim(-1, bx * 100 + 1)
     ax.set_ylim(-1, by * 100 + 1)
@@ -81,7 +69,10 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     ax.set_title("(a) paths on the board")
     ax.legend(fontsize=7, loc="upper left")
 
-    ax = axs[0, 1]
+
+def _side_panel(ax, plt, skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarray | None,
+                variants: Sequence[tuple[str, Generalized]]) -> None:
+    """(b) height along the straight line from start to goal, with the obstacle's profile."""
     ex = (g.goal - g.start)[:2]
     ex = ex / np.linalg.norm(ex)
     along = lambda x: ((x[:, :2] - g.start[:2]) @ ex) * 100  # noqa: E731
@@ -99,7 +90,9 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     ax.set_aspect("equal")
     ax.legend(fontsize=7)
 
-    ax = axs[1, 0]
+
+def _stiffness_panel(ax, g: Generalized, low_tall: Sequence[tuple[str, Generalized]]) -> None:
+    """(c) the stiffness factor over time, ordinary, generalised and the ``low_tall`` variants."""
     ax.plot(g.t_s, g.stiffness_ordinary, color="tab:blue", label="ordinary")
     for name, v in low_tall:
         ax.plot(v.t_s, v.stiffness, ls="--", label=name)
@@ -109,7 +102,9 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     ax.set_title("(c) muscle stiffness")
     ax.legend(fontsize=7)
 
-    ax = axs[1, 1]
+
+def _curve_panel(ax, skill: Skill) -> None:
+    """(d) the reactive learning curve: path and forcing error against enhancement groups."""
     if skill.curve:
         gr = [p.groups for p in skill.curve]
         ax.semilogy(gr, [p.path_rmse_m * 1e3 for p in skill.curve], "o-", label="path RMSE (mm)")
@@ -117,6 +112,26 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
         ax.set_xlabel("enhancement groups")
         ax.legend(fontsize=7)
     ax.set_title("(d) reactive learning curve")
+
+
+def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
+                        obstacle_xyh_m: np.ndarray | None,
+                        demos: Sequence[Trial] = (),
+                        variants: Sequence[tuple[str, Generalized]] = (),
+                        low_tall: Sequence[tuple[str, Generalized]] = ()) -> Path:
+    """Draw the figure: (a) top view of the board with demonstrations, the
+    ordinary and generalised paths and the obstacle; (b) height along the path;
+    (c) stiffness; (d) the learning curve. Axes in cm as in the paper.
+
+    ``variants`` are other strategies to draw in grey (Fig. 9c); ``low_tall``
+    the same task with the low and tall obstacle for the stiffness panel (Fig. 9d).
+    """
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
+    _board_panel(axs[0, 0], plt, skill, g, obstacle_xyh_m, demos, variants)
+    _side_panel(axs[0, 1], plt, skill, g, obstacle_xyh_m, variants)
+    _stiffness_panel(axs[1, 0], g, low_tall)
+    _curve_panel(axs[1, 1], skill)
     fig.suptitle("reflexd — generalised skill" + (" (synthetic demonstrations)"
                                                  if skill.provenance.get("synthetic") else ""))
     fig.tight_layout()

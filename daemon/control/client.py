@@ -3,7 +3,7 @@
 :func:`request` is the client the CLI's ``reflexd status|stop|estop|reset|load|task``
 use: one connection per request, one deadline for connect, send and reply.
 The protocol is :mod:`reflexd.daemon.control.protocol`, the server
-:mod:`reflexd.daemon.control.server` (from which :func:`request` is importable too).
+:mod:`reflexd.daemon.control.server`.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from reflexd.daemon.control.protocol import (
     ControlSocketTimeout,
     DaemonNotRunning,
     RequestFailed,
-    _short,
+    truncated_repr,
 )
 
 __all__ = ["request"]
@@ -110,7 +110,7 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
     except ValueError as e:
         raise ControlSocketError(f"reply from {p} is not JSON: {e}") from e
     if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool):
-        raise ControlSocketError(f"reply from {p} is not a reflexd reply: {_short(reply, 200)}")
+        raise ControlSocketError(f"reply from {p} is not a reflexd reply: {truncated_repr(reply, 200)}")
     if not reply["ok"]:
         err = reply.get("error")
         if not isinstance(err, dict):

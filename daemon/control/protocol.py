@@ -67,6 +67,10 @@ __all__ = [
     "RequestFailed",
     "validate_request",
     "validate_args",
+    "decode_line",
+    "encode_reply",
+    "error_reply",
+    "truncated_repr",
 ]
 
 #: The commands of the protocol.
@@ -173,7 +177,11 @@ def _json_type(v: object) -> str:
     return type(v).__name__
 
 
-def _short(v: object, n: int = 40) -> str:
+def truncated_repr(v: object, n: int = 40) -> str:
+    """``repr(v)``, cut to at most ``n`` characters (the last three ``...`` when cut).
+
+    For quoting a client's value in a message without echoing all of it.
+    """
     r = repr(v)
     return r if len(r) <= n else r[: n - 3] + "..."
 
@@ -217,7 +225,7 @@ def _check_keys(args: dict[str, Any], allowed: tuple[str, ...], command: str) ->
     for k in args:
         if k not in allowed:
             expected = ", ".join(allowed) if allowed else "no arguments"
-            raise _bad(f"args.{_short(k)}: unknown key for {command} (expected {expected})")
+            raise _bad(f"args.{truncated_repr(k)}: unknown key for {command} (expected {expected})")
 
 
 def _strategy(v: object) -> float | str | None:
@@ -227,7 +235,7 @@ def _strategy(v: object) -> float | str | None:
         s = _text(v, "args.strategy").strip()
         if not s or len(s) > MAX_STRATEGY_CHARS or not s.isprintable():
             raise _bad(f"args.strategy: expected a number or a name of 1 to {MAX_STRATEGY_CHARS} "
-                       f"printable characters, got {_short(v)}")
+                       f"printable characters, got {truncated_repr(v)}")
         return s
     if isinstance(v, bool) or not isinstance(v, int | float):
         raise _bad(f"args.strategy: expected a number or a name, got {_json_type(v)}")
@@ -245,7 +253,7 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
     """
     if command not in COMMANDS:
         raise BadRequest("unknown_command",
-                         f"unknown command {_short(command)} (expected one of {', '.join(COMMANDS)})")
+                         f"unknown command {truncated_repr(command)} (expected one of {', '.join(COMMANDS)})")
     if args is None:
         args = {}
     if not isinstance(args, dict):
@@ -263,13 +271,13 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
                        "without NUL characters")
         if not os.path.isabs(path):
             raise _bad(f"args.path: expected an absolute path (the daemon's working directory "
-                       f"is not yours), got {_short(path)}")
+                       f"is not yours), got {truncated_repr(path)}")
         return {"path": path}
     # task
     _check_keys(args, _TASK_KEYS, command)
     unit = args.get("unit", "m")
     if not isinstance(unit, str) or unit not in ("m", "cm"):
-        raise _bad(f"args.unit: expected \"m\" or \"cm\", got {_short(unit)}")
+        raise _bad(f"args.unit: expected \"m\" or \"cm\", got {truncated_repr(unit)}")
     scale = _CM_TO_M if unit == "cm" else 1.0
     out: dict[str, Any] = {}
     for key, what in (("start", "[x, y, z]"), ("goal", "[x, y, z]")):
@@ -303,7 +311,7 @@ def validate_request(obj: object) -> tuple[str, dict[str, Any], str | int | None
         if isinstance(rid, bool) or not isinstance(rid, str | int):
             raise _bad(f"id: expected a string, an integer or null, got {_json_type(rid)}")
         if isinstance(rid, int) and abs(rid) > MAX_ID_INT:
-            raise _bad(f"id: expected an integer of magnitude at most 2**53, got {_short(rid)}")
+            raise _bad(f"id: expected an integer of magnitude at most 2**53, got {truncated_repr(rid)}")
         if isinstance(rid, str):
             _text(rid, "id")
             if len(rid) > MAX_ID_CHARS:
@@ -311,7 +319,7 @@ def validate_request(obj: object) -> tuple[str, dict[str, Any], str | int | None
     try:
         for k in obj:
             if k not in _REQUEST_KEYS:
-                raise _bad(f"{_short(k)}: unknown key (expected {', '.join(_REQUEST_KEYS)})")
+                raise _bad(f"{truncated_repr(k)}: unknown key (expected {', '.join(_REQUEST_KEYS)})")
         if "command" not in obj:
             raise _bad(f"command: missing (expected one of {', '.join(COMMANDS)})")
         command = obj["command"]
@@ -323,18 +331,28 @@ def validate_request(obj: object) -> tuple[str, dict[str, Any], str | int | None
         raise
 
 
+# ------------------------------------------------------------------- lines
+
 def _pairs_no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     d = dict(pairs)
     if len(d) != len(pairs):
         seen: set[str] = set()
         for k, _ in pairs:
             if k in seen:
-                raise ValueError(f"duplicate key {_short(k)}")
+                raise ValueError(f"duplicate key {truncated_repr(k)}")
             seen.add(k)
     return d
 
 
-def _decode(line: bytes) -> object:
+def decode_line(line: bytes) -> object:
+    """Decode one request line (without its newline) to the JSON value it holds.
+
+    Pure. The value is not yet checked: :func:`validate_request` does that.
+
+    Raises:
+        BadRequest: ``bad_json``: not UTF-8, not JSON, nested too deeply, or an
+            object with a duplicate key.
+    """
     try:
         text = line.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -347,9 +365,19 @@ def _decode(line: bytes) -> object:
         raise BadRequest("bad_json", f"not valid JSON: {e}") from None
 
 
-def _error(code: str, message: str, rid: str | int | None = None) -> dict[str, Any]:
+def error_reply(code: str, message: str, rid: str | int | None = None) -> dict[str, Any]:
+    """The error reply ``{"ok": false, "id": rid, "error": {"code", "message"}}``.
+
+    ``code`` is one of :data:`ERROR_CODES`; ``rid`` the request's id to echo.
+    """
     return {"ok": False, "id": rid, "error": {"code": code, "message": message}}
 
 
-def _encode(reply: Mapping[str, Any]) -> bytes:
+def encode_reply(reply: Mapping[str, Any]) -> bytes:
+    """One reply as its line: compact JSON, ASCII, ``\\n`` terminated.
+
+    Raises:
+        ValueError: ``reply`` holds a non-finite float (not strict JSON).
+        TypeError: ``reply`` holds a value JSON cannot represent.
+    """
     return (json.dumps(reply, allow_nan=False, separators=(",", ":")) + "\n").encode("ascii")

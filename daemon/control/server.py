@@ -2,7 +2,8 @@
 
 The protocol (request and reply lines, error codes, commands and their
 arguments) is in :mod:`reflexd.daemon.control.protocol`, the client in
-:mod:`reflexd.daemon.control.client`; their names are importable from here too.
+:mod:`reflexd.daemon.control.client`; the names of all three are importable
+from :mod:`reflexd.daemon.control`.
 
 Decoupling: the server owns no daemon state. It calls
 ``handler(command, args) -> dict`` on its own thread for each valid request;
@@ -28,9 +29,6 @@ first reads its clients once, so those that already hung up free their
 slots). It handles at most ``lines_per_turn`` lines of one client per loop
 turn, so one client pipelining thousands of requests does not starve the
 others.
-
-:func:`request` is the client the CLI's ``reflexd status|stop|estop|reset|load|task``
-use: one connection per request, one deadline for connect, send and reply.
 """
 
 from __future__ import annotations
@@ -49,7 +47,14 @@ from typing import Any
 
 from reflexd.daemon.control.protocol import (
     BadRequest,
-    CommandError, ControlSocketError, SocketInUse, _decode, _encode, _error, _short, validate_request,
+    CommandError,
+    ControlSocketError,
+    SocketInUse,
+    decode_line,
+    encode_reply,
+    error_reply,
+    truncated_repr,
+    validate_request,
 )
 
 __all__ = [
@@ -333,8 +338,9 @@ class ControlSocketServer:
                 self._log_once("too_many", logging.WARNING,
                                "control socket: more than %d clients; refusing new ones", self._max_clients)
                 try:
-                    sock.send(_encode(_error("refused", f"too many clients ({self._max_clients} connected); "
-                                                        "try again later")), socket.MSG_NOSIGNAL)
+                    refusal = error_reply("refused", f"too many clients ({self._max_clients} connected); "
+                                                     "try again later")
+                    sock.send(encode_reply(refusal), socket.MSG_NOSIGNAL)
                 except OSError:
                     pass
                 sock.close()
@@ -407,7 +413,7 @@ class ControlSocketServer:
             c.inbuf.clear()
             c.discarding = True
             self._stats["too_long"] += 1
-            self._queue_reply(c, _encode(_error(
+            self._queue_reply(c, encode_reply(error_reply(
                 "too_long", f"line longer than {self._max_line} bytes; discarded up to the next newline")))
         if b"\n" in c.inbuf:
             self._backlog.add(c)
@@ -419,25 +425,25 @@ class ControlSocketServer:
         self._stats["requests"] += 1
         rid: str | int | None = None
         try:
-            command, args, rid = validate_request(_decode(line))
+            command, args, rid = validate_request(decode_line(line))
         except BadRequest as e:
             self._stats[e.code] += 1
-            return _encode(_error(e.code, e.message, e.request_id))
+            return encode_reply(error_reply(e.code, e.message, e.request_id))
         try:
             result = self._handler(command, args)
             if not isinstance(result, Mapping):
                 raise TypeError(f"the handler returned {type(result).__name__}, not a dict")
-            reply = _encode({"ok": True, "id": rid, "result": dict(result)})
+            reply = encode_reply({"ok": True, "id": rid, "result": dict(result)})
         except CommandError as e:
             code = e.code if e.code in ("refused", "bad_args") else "refused"
             self._stats[code] += 1
-            return _encode(_error(code, e.message, rid))
+            return encode_reply(error_reply(code, e.message, rid))
         except Exception as e:  # a handler bug is an "internal" reply, never a dead socket
             self._stats["internal"] += 1
             self._log_once(f"handler:{type(e).__name__}", logging.ERROR,
                            "control handler failed on %r; answering 'internal'", command, exc_info=True)
-            return _encode(_error("internal", f"{command} failed inside the daemon: "
-                                              f"{type(e).__name__}: {_short(str(e), 200)}", rid))
+            return encode_reply(error_reply("internal", f"{command} failed inside the daemon: "
+                                                    f"{type(e).__name__}: {truncated_repr(str(e), 200)}", rid))
         self._stats["handled"] += 1
         return reply
 

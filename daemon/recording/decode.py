@@ -1,18 +1,19 @@
 """Validation and decoding of the JSON messages of a recording (the reader's half).
 
-Split out of :mod:`reflexd.daemon.recording.trials`, which re-exports
-:class:`RecordingError` and whose module docstring describes the layout. Every
-check names the topic, message index and field it rejects. Also here, because
-writer and reader share them: :class:`RecordingError`, the ``PathLike`` alias,
-the field names of an arm sample and the one rounding of seconds to
-nanoseconds (``_ns_offsets``).
+The layout of a recording is described in :mod:`reflexd.daemon.recording.trials`,
+which writes and reads the files; this module turns one topic's message
+payloads into arrays. Every check names the topic, message index and field it
+rejects. Also here, because writer and reader share them:
+:class:`RecordingError`, the ``PathLike`` alias, the field names of an arm
+sample (:data:`ARM_VECTORS`) and the one rounding of seconds to nanoseconds
+(:func:`ns_offsets`).
 
+* :func:`parse_arm` / :func:`parse_emg` / :func:`parse_demo` -- a topic's
+  messages to arrays (or the trial's fields).
 * ``_load`` / ``_get`` / ``_vec`` / ``_stamp`` / ``_array`` -- one JSON object,
   one field, with exact types (a JSON bool is not a number, NaN is refused).
 * ``_rel_times`` -- sample times relative to ``t0``, from the stamps and the
   written ``t_s``.
-* ``_parse_arm`` / ``_parse_emg`` / ``_parse_demo`` -- a topic's messages to arrays
-  (or the trial's fields).
 """
 
 from __future__ import annotations
@@ -28,12 +29,20 @@ from reflexd.drivers.types import EMG_CHANNELS, Obstacle, TrialLabel
 from reflexd.daemon.runlog.schemas import ARM_STATE_TOPIC, DEMO_TRIAL_TOPIC, EMG_RAW_TOPIC, stamp_from_json
 
 __all__ = [
+    "ARM_VECTORS",
+    "PathLike",
     "RecordingError",
+    "ns_offsets",
+    "parse_arm",
+    "parse_demo",
+    "parse_emg",
 ]
 
-_ARM_VECTORS = ("q_rad", "qd_rad_s", "gimbal_rad", "p_board_tool_m")
+#: The (T, 3) float fields of an arm sample, in the order the writer emits them.
+ARM_VECTORS = ("q_rad", "qd_rad_s", "gimbal_rad", "p_board_tool_m")
 _NUMBER = (float, int)  # exact types: a JSON bool is a Python bool, not a number here
 
+#: A file path as the recording functions accept it.
 PathLike = Union[str, "os.PathLike[str]"]
 
 
@@ -54,8 +63,9 @@ class RecordingError(ValueError):
         return (type(self), (self.path, self.reason))
 
 
-def _ns_offsets(t_s: np.ndarray) -> np.ndarray:
-    """(n,) float64 s -> (n,) int64 ns; the one rounding used by writer and reader."""
+def ns_offsets(t_s: np.ndarray) -> np.ndarray:
+    """(n,) float64 s -> (n,) int64 ns, rounded to nearest; the one rounding used by
+    writer and reader (a written ``t_s`` must round to its stamp's offset)."""
     return np.rint(t_s * 1e9).astype(np.int64)
 
 
@@ -132,34 +142,52 @@ def _rel_times(p: Path, topic: str, t0: int, stamps: list[int], given: list[Any]
     if has.any():
         g = np.array([0.0 if x is None else x for x in given], dtype=np.float64)
         sane = np.isfinite(g) & (np.abs(g) < 9e9)
-        bad = has & (~sane | (_ns_offsets(np.where(sane, g, 0.0)) != rel))
+        bad = has & (~sane | (ns_offsets(np.where(sane, g, 0.0)) != rel))
         if bad.any():
             raise _fail(p, topic, owner[int(np.argmax(bad))], "t_s", "disagrees with the stamp")
         t[has] = g[has]
     return t
 
 
-def _parse_arm(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def parse_arm(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Decode the ``/arm/state`` payloads ``raws`` of the recording at ``p``.
+
+    Returns ``(t_s, fields)``: ``t_s`` (T,) float64 seconds since ``t0`` (ns), and
+    the :data:`ARM_VECTORS` as (T, 3) float64 plus ``buttons`` (T,) int64.
+
+    Raises:
+        RecordingError: a message is not JSON, lacks a field or has one of the
+            wrong type, shape or sign, or a non-finite number (names the message).
+    """
     t = ARM_STATE_TOPIC
     stamps: list[int] = []
     given: list[Any] = []
-    cols: dict[str, list[Any]] = {k: [] for k in (*_ARM_VECTORS, "buttons")}
+    cols: dict[str, list[Any]] = {k: [] for k in (*ARM_VECTORS, "buttons")}
     for i, raw in enumerate(raws):
         d = _load(p, t, i, raw)
         stamps.append(_stamp(p, t, i, _get(p, t, i, d, "stamp", (dict,)), "stamp"))
         given.append(_get(p, t, i, d, "t_s", _NUMBER) if "t_s" in d else None)
-        for k in _ARM_VECTORS:
+        for k in ARM_VECTORS:
             cols[k].append(_vec(p, t, i, d, k, 3))
         b = _get(p, t, i, d, "buttons", (int,))
         if b < 0:
             raise _fail(p, t, i, "buttons", "must be >= 0")
         cols["buttons"].append(b)
-    arrays = {k: _array(p, t, k, cols[k], np.float64) for k in _ARM_VECTORS}
+    arrays = {k: _array(p, t, k, cols[k], np.float64) for k in ARM_VECTORS}
     arrays["buttons"] = np.array(cols["buttons"], dtype=np.int64).reshape(-1)
     return _rel_times(p, t, t0, stamps, given, list(range(len(raws)))), arrays
 
 
-def _parse_emg(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, np.ndarray, int]:
+def parse_emg(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """Decode the ``/emg/raw`` payloads ``raws`` of the recording at ``p``.
+
+    Returns ``(t_s, emg, lost)``: ``t_s`` (N,) float64 seconds since ``t0`` (ns),
+    ``emg`` (N, 8) int8 counts, and the number of samples the recorder reported lost.
+
+    Raises:
+        RecordingError: a message is malformed, its samples do not match its
+            stamps, or a count is outside int8 (names the message).
+    """
     t = EMG_RAW_TOPIC
     stamps: list[int] = []
     given: list[Any] = []
@@ -200,7 +228,16 @@ def _str_map(p: Path, i: int, d: dict[str, Any], key: str) -> dict[str, str]:
     return m
 
 
-def _parse_demo(p: Path, raw: bytes) -> dict[str, Any]:
+def parse_demo(p: Path, raw: bytes) -> dict[str, Any]:
+    """Decode the ``/demo/trial`` payload ``raw`` of the recording at ``p``.
+
+    Returns the trial's fields: ``trial_id``, ``t0_ns`` (int), ``label``
+    (:class:`TrialLabel`), ``start_board_m`` / ``goal_board_m`` ((3,) float64),
+    ``obstacle`` (:class:`Obstacle` or None), ``synthetic`` and ``meta``.
+
+    Raises:
+        RecordingError: a field is missing, of the wrong type or invalid (names it).
+    """
     t = DEMO_TRIAL_TOPIC
     d = _load(p, t, 0, raw)
     out: dict[str, Any] = {"trial_id": _get(p, t, 0, d, "trial_id", (str,)),

@@ -37,7 +37,7 @@ import logging
 import os
 import platform
 import struct
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,13 +52,13 @@ from mcap.writer import CompressionType, Writer
 from reflexd import __version__
 from reflexd.drivers.types import Trial
 from reflexd.daemon.recording.decode import (
-    _ARM_VECTORS,
+    ARM_VECTORS,
     PathLike,
     RecordingError,
-    _ns_offsets,
-    _parse_arm,
-    _parse_demo,
-    _parse_emg,
+    ns_offsets,
+    parse_arm,
+    parse_demo,
+    parse_emg,
 )
 from reflexd.daemon.runlog.schemas import (
     ARM_STATE_TOPIC,
@@ -72,8 +72,6 @@ from reflexd.daemon.runlog.schemas import (
     stamp_to_json,
 )
 
-# RecordingError and PathLike live in .recording_decode (the decoders raise it) and
-# stay importable from here.
 __all__ = ["METADATA_NAME", "RECORDING_FORMAT", "find_recordings", "read_trial", "read_trials", "write_trial"]
 
 logger = logging.getLogger(__name__)
@@ -103,26 +101,30 @@ def _versions() -> dict[str, str]:
             "numpy": np.__version__, "mcap": getattr(mcap, "__version__", "unknown")}
 
 
-def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
-    """Write ``trial`` as one MCAP file at ``path`` (overwriting it) and return the path.
+@dataclass
+class _Checked:
+    """A trial's samples, checked writable and converted to what the messages carry."""
 
-    Args:
-        path: destination file (conventionally ``*.mcap``); written in place,
-            not through a temporary name, so an interrupted write leaves a
-            readable prefix.
-        trial: the trial; float arrays must be finite, ``emg`` within int8,
-            ``buttons`` non-negative integers, ``t0_ns + t_s * 1e9 >= 0``.
-        chunk_size: uncompressed bytes per zstd chunk (the most a truncation loses).
+    t_s: np.ndarray  # (T,) float64
+    emg_t: np.ndarray  # (N,) float64
+    vecs: dict[str, list[list[float]]]  # ARM_VECTORS -> T rows of 3
+    emg: np.ndarray  # (N, 8) integers
+    buttons: np.ndarray  # (T,) non-negative integers
+    meta: dict[str, str]
+    obstacle: dict[str, Any] | None
+    arm_ns: list[int]  # absolute stamps, Python ints
+    emg_ns: list[int]
+
+
+def _check(p: Path, trial: Trial) -> _Checked:
+    """Check every sample of ``trial`` before anything is written.
 
     Raises:
-        RecordingError: the trial cannot be represented (checked before the file
-            is opened, so no file is left behind).
-        OSError: the file cannot be written.
+        RecordingError: the trial cannot be represented in a recording.
     """
-    p = Path(path)
     t_s = _finite(p, "t_s", trial.t_s)
     emg_t = _finite(p, "emg_t_s", trial.emg_t_s)
-    vecs = {k: _finite(p, k, getattr(trial, k), (3,)).tolist() for k in _ARM_VECTORS}
+    vecs = {k: _finite(p, k, getattr(trial, k), (3,)).tolist() for k in ARM_VECTORS}
     emg = np.asarray(trial.emg)
     if emg.size and (emg.dtype.kind not in "iu" or emg.min() < -128 or emg.max() > 127):
         raise RecordingError(p, "cannot write: emg must be integers in the int8 range")
@@ -140,54 +142,100 @@ def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK
         obstacle = {"p_board_m": _finite(p, "obstacle.p_board_m", o.p_board_m, (2,)).tolist(),
                     "height_m": float(o.height_m), "size_m": float(o.size_m)}
     t0 = int(trial.t0_ns)
-    arm_ns = (t0 + _ns_offsets(t_s).astype(object)).tolist()  # Python ints: no int64 overflow
-    emg_ns = (t0 + _ns_offsets(emg_t).astype(object)).tolist()
+    arm_ns = (t0 + ns_offsets(t_s).astype(object)).tolist()  # Python ints: no int64 overflow
+    emg_ns = (t0 + ns_offsets(emg_t).astype(object)).tolist()
     if min(arm_ns + emg_ns + [t0]) < 0:
         raise RecordingError(p, "cannot write: a sample's absolute time t0_ns + t_s*1e9 is < 0")
+    return _Checked(t_s, emg_t, vecs, emg, buttons, meta, obstacle, arm_ns, emg_ns)
 
-    dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
-    demo = {"trial_id": str(trial.trial_id), "t0": stamp_to_json(t0),
+
+def _demo_message(p: Path, trial: Trial, c: _Checked) -> dict[str, Any]:
+    """The ``/demo/trial`` message of ``trial``.
+
+    Raises:
+        RecordingError: the task's start or goal is not 3 finite numbers.
+    """
+    demo = {"trial_id": str(trial.trial_id), "t0": stamp_to_json(int(trial.t0_ns)),
             "label": trial.label.to_dict(),
             "start_board_m": _finite(p, "start_board_m", trial.start_board_m, (3,)).tolist(),
             "goal_board_m": _finite(p, "goal_board_m", trial.goal_board_m, (3,)).tolist(),
-            "synthetic": bool(trial.synthetic), "meta": meta}
-    if obstacle is not None:  # omitted, not null, when absent (Foxglove: one type per field)
-        demo["obstacle"] = obstacle
-    # (log_time, topic, sequence, payload); stable sort keeps arm before EMG on equal times
+            "synthetic": bool(trial.synthetic), "meta": c.meta}
+    if c.obstacle is not None:  # omitted, not null, when absent (Foxglove: one type per field)
+        demo["obstacle"] = c.obstacle
+    return demo
+
+
+def _sample_messages(c: _Checked, dumps: Callable[[Any], str]) -> list[tuple[int, str, int, bytes]]:
+    """The ``/arm/state`` and ``/emg/raw`` messages as ``(log_time, topic, sequence,
+    payload)``, in log-time order (arm before EMG on equal times)."""
     msgs: list[tuple[int, str, int, bytes]] = []
-    q, qd, g, pt = (vecs[k] for k in _ARM_VECTORS)
+    q, qd, g, pt = (c.vecs[k] for k in ARM_VECTORS)
     # t_s travels too: the ns stamp alone would give back (ns - t0) / 1e9, which can
     # differ by an ulp from the original (e.g. k * 0.001 vs k / 1000).
-    t_list, emg_t_list = t_s.tolist(), emg_t.tolist()
-    for i, (ns, b) in enumerate(zip(arm_ns, buttons.tolist(), strict=True)):
+    t_list, emg_t_list = c.t_s.tolist(), c.emg_t.tolist()
+    for i, (ns, b) in enumerate(zip(c.arm_ns, c.buttons.tolist(), strict=True)):
         msgs.append((ns, ARM_STATE_TOPIC, i, dumps(
             {"stamp": stamp_to_json(ns), "t_s": t_list[i], "q_rad": q[i], "qd_rad_s": qd[i],
              "gimbal_rad": g[i], "buttons": int(b), "p_board_tool_m": pt[i]}).encode()))
-    flat = emg.astype(np.int64).reshape(-1).tolist()  # sample-major, 8 per sample
+    flat = c.emg.astype(np.int64).reshape(-1).tolist()  # sample-major, 8 per sample
+    emg_ns = c.emg_ns
     for j, k in enumerate(range(0, len(emg_ns), 2)):  # batches of 2, as the MYO delivers them
         msgs.append((emg_ns[k], EMG_RAW_TOPIC, j, dumps(
             {"stamps": [stamp_to_json(ns) for ns in emg_ns[k:k + 2]], "t_s": emg_t_list[k:k + 2],
              "samples": flat[8 * k:8 * (k + 2)], "lost": 0}).encode()))
-    msgs.sort(key=lambda m: m[0])
+    msgs.sort(key=lambda m: m[0])  # stable: arm stays before EMG on equal times
+    return msgs
 
+
+def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
+                msgs: list[tuple[int, str, int, bytes]], chunk_size: int) -> None:
+    """Write the recording's MCAP file at ``p`` and fsync it.
+
+    Raises:
+        OSError: the file cannot be written.
+    """
     with open(p, "wb") as f:
         w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         w.start(profile="", library=f"reflexd {__version__}")
         # Outside any chunk, right after the header: survives any truncation
         # that leaves the trial readable.
         w.add_metadata(METADATA_NAME, {"format": str(RECORDING_FORMAT), "kind": "demonstration",
-                                       "trial_id": str(trial.trial_id), **_versions()})
+                                       "trial_id": trial_id, **_versions()})
         ids = {}
         for topic in _TOPICS:
             sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
             ids[topic] = w.register_channel(topic, MESSAGE_ENCODING, sid)
-        w.add_message(ids[DEMO_TRIAL_TOPIC], t0, dumps(demo).encode(), t0, 0)
+        w.add_message(ids[DEMO_TRIAL_TOPIC], t0, demo, t0, 0)
         w.flush()  # a chunk of its own: the trial's label survives even an early cut
         for ns, topic, seq, data in msgs:
             w.add_message(ids[topic], ns, data, ns, seq)
         w.finish()
         f.flush()
         os.fsync(f.fileno())  # a demonstration is expensive to repeat
+
+
+def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
+    """Write ``trial`` as one MCAP file at ``path`` (overwriting it) and return the path.
+
+    Args:
+        path: destination file (conventionally ``*.mcap``); written in place,
+            not through a temporary name, so an interrupted write leaves a
+            readable prefix.
+        trial: the trial; float arrays must be finite, ``emg`` within int8,
+            ``buttons`` non-negative integers, ``t0_ns + t_s * 1e9 >= 0``.
+        chunk_size: uncompressed bytes per zstd chunk (the most a truncation loses).
+
+    Raises:
+        RecordingError: the trial cannot be represented (checked before the file
+            is opened, so no file is left behind).
+        OSError: the file cannot be written.
+    """
+    p = Path(path)
+    checked = _check(p, trial)
+    dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+    demo = dumps(_demo_message(p, trial, checked)).encode()
+    msgs = _sample_messages(checked, dumps)
+    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size)
     return p
 
 
@@ -316,10 +364,10 @@ def read_trial(path: PathLike) -> Trial:
         raise RecordingError(p, f"{trunc}{n_arm} /arm/state message(s)"
                                 f"{' survive' if trunc else ''}, need at least 2")
 
-    demo = _parse_demo(p, demos[0])
+    demo = parse_demo(p, demos[0])
     t0 = demo.pop("t0_ns")
-    t_s, arm = _parse_arm(p, scan.messages[ARM_STATE_TOPIC], t0)
-    emg_t_s, emg, lost = _parse_emg(p, scan.messages[EMG_RAW_TOPIC], t0)
+    t_s, arm = parse_arm(p, scan.messages[ARM_STATE_TOPIC], t0)
+    emg_t_s, emg, lost = parse_emg(p, scan.messages[EMG_RAW_TOPIC], t0)
     meta = dict(demo.pop("meta"))
     if lost:
         meta["emg_lost"] = str(lost)

@@ -27,7 +27,8 @@ from hypothesis import strategies as st
 
 from reflexd.daemon.control.protocol import (
     COMMANDS, ERROR_CODES, BadRequest, CommandRefused, ControlSocketError, DaemonNotRunning,
-    InvalidArguments, RequestFailed, SocketInUse, validate_request,
+    InvalidArguments, RequestFailed, SocketInUse, decode_line, encode_reply, error_reply, truncated_repr,
+    validate_request,
 )
 from reflexd.daemon.control.server import ControlSocketServer
 from reflexd.daemon.control.client import request
@@ -445,6 +446,33 @@ def test_validate_request_accepts_only_valid_requests(obj: Any) -> None:
             assert all(math.isfinite(x) for x in args["obstacle_m"]) and args["strategy"] is not None
         s = args["strategy"]
         assert s is None or isinstance(s, str) or (isinstance(s, float) and math.isfinite(s))
+
+
+@pytest.mark.parametrize("line, words", [
+    (b"\xff{}", "not UTF-8 text (byte 0)"),
+    (b'{"id": 1, "id": 2}', "duplicate key 'id'"),
+    (b"[" * 100_000, "nested too deeply"),
+    (b"{nope", "not valid JSON"),
+])
+def test_decode_line_refuses_what_is_not_one_json_value(line: bytes, words: str) -> None:
+    with pytest.raises(BadRequest, match="bad_json") as e:
+        decode_line(line)
+    assert e.value.code == "bad_json" and words in e.value.message
+    assert decode_line('{"command": "status", "id": "\u00e9"}'.encode()) == {"command": "status", "id": "\u00e9"}
+
+
+def test_replies_are_one_compact_ascii_line() -> None:
+    line = encode_reply(error_reply("bad_args", "args.start[1]: \u00e9", 7))
+    assert line == b'{"ok":false,"id":7,"error":{"code":"bad_args","message":"args.start[1]: \\u00e9"}}\n'
+    assert json.loads(line)["error"] == {"code": "bad_args", "message": "args.start[1]: \u00e9"}
+    with pytest.raises(ValueError):
+        encode_reply({"ok": True, "id": None, "result": {"x": math.nan}})
+
+
+def test_truncated_repr_keeps_short_values_and_cuts_long_ones() -> None:
+    assert truncated_repr("abc") == "'abc'"
+    cut = truncated_repr("x" * 100, 20)
+    assert len(cut) == 20 and cut == repr("x" * 100)[:17] + "..."
 
 
 # ---------------------------------------------------------------------- many clients
