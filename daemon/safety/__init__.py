@@ -1,1 +1,16 @@
-"""The safety supervisor: states, checks and the stop ramp."""
+"""The safety supervisor: states, checks and the stop ramp, between the law and the arm.
+
+Modules:
+
+* ``types`` -- the supervisor's value types: states, events, checks, verdicts
+  and settings.
+* ``supervisor`` -- the state machine and the per-tick checks between the
+  impedance law and ``arm.write`` (:class:`Supervisor`).
+"""
+
+from reflexd.surface import lazy_surface
+
+__getattr__, __dir__, __all__ = lazy_surface(__name__, {
+    "reflexd.daemon.safety.types": ("Check", "Event", "EventKind", "State", "SupervisorConfig", "Verdict"),
+    "reflexd.daemon.safety.supervisor": ("Supervisor",),
+})

@@ -41,9 +41,19 @@ def test_a_missing_library_is_backend_unavailable(monkeypatch):
     assert isinstance(e.value.__cause__, ImportError)
 
 
-def test_importing_reflexd_imports_no_device_library():
-    code = ("import sys, reflexd, reflexd.drivers.registry, reflexd.daemon.cli.commands\n"
-            "bad = [m for m in ('pybullet', 'bleak', 'can', 'serial', 'dbus_fast') if m in sys.modules]\n"
+@pytest.mark.parametrize("modules", [
+    "reflexd, reflexd.drivers.registry, reflexd.daemon.cli.commands",
+    "reflexd.drivers, reflexd.drivers.touch, reflexd.drivers.myo, reflexd.drivers.dynamixel, "
+    "reflexd.drivers.mitcan",
+    "reflexd.skills",
+    "reflexd.sim_backend, reflexd.sim_backend.demonstrator",
+    "reflexd.daemon, reflexd.daemon.cli, reflexd.daemon.runlog, reflexd.daemon.loop, "
+    "reflexd.daemon.recording, reflexd.daemon.control, reflexd.daemon.config, reflexd.daemon.safety",
+])
+def test_importing_reflexd_imports_no_device_library(modules):
+    code = (f"import sys, {modules}\n"
+            "bad = [m for m in ('pybullet', 'bleak', 'can', 'serial', 'dbus_fast', 'matplotlib')"
+            " if m in sys.modules]\n"
             "print(','.join(bad))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
