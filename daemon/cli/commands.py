@@ -1,10 +1,16 @@
 """The ``reflexd`` command line.
 
-Commands of this release: ``synth`` (simulated demonstrations to recordings),
-``learn`` (recordings to a skill file, with the learning curve),
-``generalize`` (a skill to a reference CSV and a figure) and ``demo`` (all of
-them on the paper's scenario). Errors in the user's input end the command with
-``reflexd: error: ...`` on stderr and exit status 2; nothing is half-written.
+Here: the parser of every command (:func:`build_parser`), :func:`main`, and
+the commands ``synth`` (simulated demonstrations to recordings), ``learn``
+(recordings to a skill file, with the learning curve), ``generalize`` (a skill
+to a reference CSV and a figure), ``demo`` (all of them on the paper's
+scenario), ``run`` (the controller, the daemon's mode with ``--serve``) and
+``status|stop|estop|reset|load|task`` (one request over the control socket).
+``record``, ``devices`` and ``replay`` are registered by
+:mod:`reflexd.daemon.cli.record`, :mod:`reflexd.daemon.cli.devices` and
+:mod:`reflexd.daemon.loop.replay`. Errors in the user's input end the command
+with ``reflexd: error: ...`` on stderr and exit status 2; nothing is
+half-written.
 """
 
 from __future__ import annotations

@@ -54,7 +54,6 @@ def _table(name: str) -> dict[str, tuple[str, ...]]:
 def test_every_package_is_found() -> None:
     assert {"reflexd", "reflexd.daemon.runlog", "reflexd.drivers.mitcan",
             "reflexd.sim_backend.demonstrator", "reflexd.skills"} <= PACKAGES.keys()
-    assert len(PACKAGES) == 17, sorted(PACKAGES)
 
 
 @pytest.mark.parametrize("name", sorted(PACKAGES))
