@@ -16,6 +16,9 @@ Modules of this package itself, usable from every layer:
 
 * ``surface`` -- :func:`~reflexd.surface.lazy_surface`, the lazy public names of
   every package.
+* ``checks`` -- the value checks every layer shares (finite numbers and their
+  ranges, 3-vectors, matrices, string lists), each raising ``ValueError``
+  that names the value.
 
 ``import reflexd`` imports none of the layers; each is imported on first use
 (``reflexd.skills`` after a bare ``import reflexd`` works). No layer's package

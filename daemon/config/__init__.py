@@ -6,19 +6,24 @@ or value raises :class:`ConfigError` naming it.
 Modules:
 
 * ``root`` -- the whole configuration (:class:`Config`) and its parsing.
-* ``sections`` -- one frozen, self-validating dataclass per TOML table.
-* ``devices`` -- the device sections ``[touch]`` and ``[myo]``.
+* ``sections`` -- the run's own tables (``[run]``, ``[task]``, ``[controller]``)
+  and ``[supervisor]``, ``[sim]`` derived from their components' settings.
+* ``devices`` -- the device sections ``[touch]`` and ``[myo]``, derived from
+  the Touch's and the MYO's settings.
+* ``loader`` -- builds a section from a component's settings dataclass: its
+  keys, types, defaults and ranges in one place.
 * ``values`` -- how one key's value is checked and spelt; the enumerations of
-  the configuration (clock, pacing, law) and :class:`ConfigError`.
+  the configuration (clock kind, law kind) and :class:`ConfigError`.
 """
 
 from reflexd.surface import lazy_surface
 
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.config.root": ("Config", "load_config", "parse_config"),
-    "reflexd.daemon.config.sections": ("ControllerConfig", "RunConfig", "SimConfig", "SupervisorConfig",
+    "reflexd.daemon.config.sections": ("ControllerConfig", "RunConfig", "SimSection", "SupervisorSection",
                                        "TaskConfig"),
     "reflexd.daemon.config.devices": ("MyoSection", "TouchSection"),
-    "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "Clock", "ConfigError",
-                                     "Law", "Pacing", "default_socket_path"),
+    "reflexd.daemon.config.loader": ("derived_section",),
+    "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "ClockKind", "ConfigError",
+                                     "LawKind", "default_socket_path"),
 })

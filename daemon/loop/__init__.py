@@ -5,12 +5,16 @@ Modules:
 * ``clock`` -- the clocks (real time, lockstep, fake) and the fixed-rate pacer.
 * ``realtime`` -- asks the OS for real-time treatment of the control thread
   and reports what it granted.
+* ``tick`` -- the control tick every entry point steps: read, reference,
+  stiffness, joint reference, law, supervisor, write (:class:`Tick`), and the
+  record it fills for the log (:class:`TickRecord`).
 * ``setup`` -- what a run is built from, read off the configuration: arm, EMG,
   stiffness filter, supervisor settings, clock.
-* ``runner`` -- the run: wires devices, skill, law, supervisor, logger, control
-  socket and notifier together and runs the loop (:class:`Runner`).
-* ``closed_loop`` -- a lockstep closed loop as fast as the arm steps, with
-  everything logged (:func:`run_closed_loop`).
+* ``runner`` -- the run's lifecycle (open in a safe order, close with the torque
+  zeroed first), the run/serve state machine and the housekeeping between
+  ticks (:class:`Runner`).
+* ``closed_loop`` -- the tick stepped in lockstep for benchmarks and tests, with
+  every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
   and compares the commands (:func:`replay_run`).
 """
@@ -19,6 +23,8 @@ from reflexd.surface import lazy_surface
 
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.clock": ("FakeClock", "LockstepClock", "Pacer", "RealtimeClock", "TickTiming"),
+    "reflexd.daemon.loop.tick": ("EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper",
+                                 "Tick", "TickRecord"),
     "reflexd.daemon.loop.realtime": ("RealtimePolicy", "RealtimeReport", "apply_realtime", "undo_realtime"),
     "reflexd.daemon.loop.runner": ("RunResult", "Runner"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),

@@ -397,6 +397,29 @@ def _base_meta(arm: Arm, emg: Emg | None, settings: RecordSettings) -> dict[str,
     return meta
 
 
+def _stop_on_signals(stop: threading.Event) -> list[tuple[int, Any]]:
+    """SIGINT and SIGTERM set ``stop`` (on the main thread only); returns the
+    handlers they replaced."""
+    if threading.current_thread() is not threading.main_thread():
+        return []
+    return [(sig, signal.signal(sig, lambda signum, frame: stop.set())) for sig in (signal.SIGINT, signal.SIGTERM)]
+
+
+def _end_of_session(session: _Session, settings: RecordSettings, sup: Supervisor, stopped: bool,
+                    timed_out: bool) -> str | None:
+    """Why the session ends after this tick, or None to go on."""
+    if settings.trials is not None and len(session.paths) >= settings.trials:
+        return "trials recorded"
+    if stopped:
+        return "stopped"
+    if timed_out:
+        return "timeout"
+    if sup.state is not State.RUNNING:
+        log.error("recording ended by the supervisor: %s", sup.fault_reason)
+        return f"fault: {sup.fault_reason}"
+    return None
+
+
 def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock | None = None,
            on_trial: Callable[[Path, Trial], None] | None = None) -> RecordResult:
     """Record trials from ``arm`` (and ``emg``) until ``settings.trials`` are written.
@@ -432,11 +455,8 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
     pacer = Pacer(clock, int(round(arm.period_s * 1e9)))
     timeout_ns = None if settings.timeout_s is None else int(round(settings.timeout_s * 1e9))
     session = _Session(settings, _base_meta(arm, emg, settings), on_trial)
-    stop = {"flag": False}
-    old_handlers: list[tuple[int, Any]] = []
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers.append((sig, signal.signal(sig, lambda signum, frame: stop.update(flag=True))))
+    stop = threading.Event()
+    old_handlers = _stop_on_signals(stop)
     ticks, reason, origin = 0, "stopped", 0
     try:
         arm.open()
@@ -456,18 +476,10 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
             ticks += 1
             rel = timing.now_ns - origin
             session.add(rec.sample_ns - origin, rel, rec.state, rec.emg, origin)
-            if settings.trials is not None and len(session.paths) >= settings.trials:
-                reason = "trials recorded"
-            elif stop["flag"]:
-                reason = "stopped"
-            elif timeout_ns is not None and rel >= timeout_ns:
-                reason = "timeout"
-            elif sup.state is not State.RUNNING:
-                reason = f"fault: {sup.fault_reason}"
-                log.error("recording ended by the supervisor: %s", sup.fault_reason)
-            else:
-                continue
-            break
+            reason = _end_of_session(session, settings, sup, stop.is_set(),
+                                     timeout_ns is not None and rel >= timeout_ns)
+            if reason is not None:
+                break
         while session.closing:  # ended early: write what completed, with the EMG that came
             session.finish(session.closing.pop(0), origin)
     finally:
