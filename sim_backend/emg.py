@@ -65,7 +65,7 @@ from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch
 from scipy import signal
 
-from reflexd.sim_backend.emg_config import _DEMO, SimEmgConfig
+from reflexd.sim_backend.emg_config import REST_ACTIVATION, SimEmgConfig
 
 __all__ = ["SimEmg", "SAMPLE_PERIOD_NS", "SAMPLES_PER_NOTIFICATION"]
 
@@ -185,7 +185,7 @@ class SimEmg(Emg):
         else:
             self._act_t = None
             self._act_v = None
-            self._act_level = (_DEMO.emg_rest_level if cfg.activation_level is None
+            self._act_level = (REST_ACTIVATION if cfg.activation_level is None
                                else cfg.activation_level)
         self._interval_ns = round(cfg.conn_interval_s * 1e9)
         self._jitter_ns = round(cfg.jitter_s * 1e9)

@@ -20,13 +20,16 @@ from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ
 
 from reflexd.sim_backend.demonstrator.config import DemoConfig
 
-__all__ = ["SimEmgConfig"]
+__all__ = ["REST_ACTIVATION", "SimEmgConfig"]
 
 # BLE allows connection intervals from 7.5 ms to 4 s (Core spec, LL connection
 # parameters); a value outside cannot be negotiated with a real armband.
 _CONN_INTERVAL_MIN_S = 0.0075
 _CONN_INTERVAL_MAX_S = 4.0
 _DEMO = DemoConfig()
+#: The activation of a :class:`SimEmgConfig` with neither a level nor a profile:
+#: the demonstrator's rest level (``DemoConfig.emg_rest_level``), dimensionless.
+REST_ACTIVATION: float = _DEMO.emg_rest_level
 
 
 def _is_real(v: object) -> bool:

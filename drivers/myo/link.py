@@ -40,7 +40,7 @@ import threading
 import time
 from collections.abc import Awaitable, Callable
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 from bleak import BleakClient, BleakScanner
 from bleak.exc import BleakDBusError, BleakGATTProtocolError
@@ -56,22 +56,69 @@ from reflexd.drivers.myo.link_status import (
     Notification,
     Phase,
     SampleBuffer,
-    _Throttle,
     backoff_s,
     is_myo_advertisement,
 )
 from reflexd.drivers.myo.sample_clock import SampleClock
 
-if TYPE_CHECKING:
-    from reflexd.drivers.myo.emg import MyoConfig
-
-__all__ = ["MyoLink"]
+__all__ = ["LinkSettings", "MyoLink"]
 
 _log = logging.getLogger(__name__)
 _T = TypeVar("_T")
 _BATTERY_REFRESH_S = 60.0
 _TEARDOWN_TIMEOUT_S = 2.0
 _BACKOFF_HISTORY = 32
+
+
+class LinkSettings(Protocol):
+    """What the link reads of its owner's configuration (the ``myo`` backend's config
+    satisfies it); times in s.
+
+    ``address`` (None: the first armband advertising the control service),
+    ``scan_timeout_s`` (one discovery scan), ``connect_timeout_s`` (bound of each
+    GATT step), ``reconnect_backoff_initial_s`` / ``reconnect_backoff_max_s``,
+    ``vibrate_on_connect``, ``emg_mode`` (set_mode's emg byte), ``buffer_samples``
+    (capacity of :attr:`MyoLink.buffer`) and ``ble_backend`` ((client, scanner)
+    classes for bleak's ``backend=``, or None for the platform's).
+    """
+
+    @property
+    def address(self) -> str | None: ...
+    @property
+    def scan_timeout_s(self) -> float: ...
+    @property
+    def connect_timeout_s(self) -> float: ...
+    @property
+    def reconnect_backoff_initial_s(self) -> float: ...
+    @property
+    def reconnect_backoff_max_s(self) -> float: ...
+    @property
+    def vibrate_on_connect(self) -> bool: ...
+    @property
+    def emg_mode(self) -> int: ...
+    @property
+    def buffer_samples(self) -> int: ...
+    @property
+    def ble_backend(self) -> tuple[type, type | None] | None: ...
+
+
+class _Throttle:
+    """At most one log line per key every ``period_s``; says how many were suppressed."""
+
+    def __init__(self, period_s: float = 5.0) -> None:
+        self.period_s = period_s
+        self._seen: dict[str, tuple[float, int]] = {}
+
+    def log(self, key: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
+        now = time.monotonic()
+        last, suppressed = self._seen.get(key, (None, 0))
+        if last is not None and now - last < self.period_s:
+            self._seen[key] = (last, suppressed + 1)
+            return
+        if suppressed:
+            msg, args = msg + " (%d similar suppressed)", (*args, suppressed)
+        _log.log(level, msg, *args, exc_info=exc_info)
+        self._seen[key] = (now, 0)
 
 
 class _AttemptFailed(Exception):
@@ -91,7 +138,7 @@ class MyoLink:
     read :attr:`status`, drain :attr:`buffer` -> :meth:`stop` -> :meth:`join`.
     """
 
-    def __init__(self, config: MyoConfig) -> None:
+    def __init__(self, config: LinkSettings) -> None:
         self.config = config
         client_cls, scanner_cls = config.ble_backend if config.ble_backend else (None, None)
         self._client_kw: dict[str, Any] = {} if client_cls is None else {"backend": client_cls}

@@ -1,16 +1,12 @@
 """What the MYO link hands to the control side: its status snapshot, the
 bounded sample buffer between the BLE thread and the control thread, the
-reconnection back-off and the advertisement test, and a throttled logger.
-
-Split from :mod:`reflexd.drivers.myo.link` (which re-exports the public
-names) so the link module holds the BLE session only. No bleak here.
+reconnection back-off and the advertisement test. No bleak here, so the
+backend's owner can read a status without the BLE session's module.
 """
 
 from __future__ import annotations
 
-import logging
 import threading
-import time
 from collections import deque
 from dataclasses import dataclass
 from enum import StrEnum
@@ -22,7 +18,6 @@ from reflexd.drivers.myo.protocol import CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_P
 
 __all__ = ["LinkStatus", "Notification", "Phase", "SampleBuffer", "backoff_s", "is_myo_advertisement"]
 
-_log = logging.getLogger("reflexd.drivers.myo.link")
 
 
 class Phase(StrEnum):
@@ -137,21 +132,3 @@ def is_myo_advertisement(device: Any, adv: Any) -> bool:
     """The advertisement lists the MYO control service."""
     return CONTROL_SERVICE_UUID in (u.lower() for u in (adv.service_uuids or ()))
 
-
-class _Throttle:
-    """At most one log line per key every ``period_s``; says how many were suppressed."""
-
-    def __init__(self, period_s: float = 5.0) -> None:
-        self.period_s = period_s
-        self._seen: dict[str, tuple[float, int]] = {}
-
-    def log(self, key: str, level: int, msg: str, *args: object, exc_info: bool = False) -> None:
-        now = time.monotonic()
-        last, suppressed = self._seen.get(key, (None, 0))
-        if last is not None and now - last < self.period_s:
-            self._seen[key] = (last, suppressed + 1)
-            return
-        if suppressed:
-            msg, args = msg + " (%d similar suppressed)", (*args, suppressed)
-        _log.log(level, msg, *args, exc_info=exc_info)
-        self._seen[key] = (now, 0)

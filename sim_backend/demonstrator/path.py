@@ -1,16 +1,16 @@
 """Noise-free path of a demonstration: task frame, reaction bump, path model and clock.
 
-Split out of :mod:`reflexd.sim_backend.demonstrator.trials` (which re-exports
-:func:`task_frame` and :func:`reaction_bump`, and whose module docstring
-describes the model: "Task frame", "Ordinary motion", "Reactive motion",
-"Timing"). Everything here is deterministic; the random draws of a trial and the
-noise added to its path are in the demonstrator.
+The model is described in the module docstring of
+:mod:`reflexd.sim_backend.demonstrator.trials` ("Task frame", "Ordinary
+motion", "Reactive motion", "Timing"). Everything here is deterministic; the
+random draws of a trial and the noise added to its path are in the demonstrator.
 
 * :func:`task_frame` -- the frame x′ along start→goal, y′ left, z′ up.
 * :func:`reaction_bump` -- the plateau bump β(p) of the reaction.
-* ``_PathModel`` -- lateral and vertical deviation of one trial along its path,
+* :func:`min_jerk` -- the minimum-jerk progress of the movement.
+* :class:`PathModel` -- lateral and vertical deviation of one trial along its path,
   and the rate dτ/dt of its minimum-jerk clock (arc-length timing).
-* ``_Clock`` -- real time t(τ) of that clock, and its inverse, the phase.
+* :class:`PathClock` -- real time t(τ) of that clock, and its inverse, the phase.
 """
 
 from __future__ import annotations
@@ -20,6 +20,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = [
+    "PathClock",
+    "PathModel",
+    "min_jerk",
     "reaction_bump",
     "task_frame",
 ]
@@ -69,7 +72,7 @@ def reaction_bump(p_m: np.ndarray, p_obstacle_m: float, plateau_half_m: float,
     return np.minimum(rise, fall)
 
 
-def _min_jerk(u: np.ndarray) -> np.ndarray:
+def min_jerk(u: np.ndarray) -> np.ndarray:
     """Minimum-jerk progress 10u³ − 15u⁴ + 6u⁵ on u clipped to [0, 1].
 
     (The same quintic as :func:`_smoothstep`; kept apart because it plays a
@@ -102,7 +105,7 @@ def _smoothstep_accel(v: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _PathModel:
+class PathModel:
     """Noise-free geometry and timing of one trial in its task frame (all m)."""
 
     length_m: float
@@ -208,7 +211,7 @@ class _PathModel:
 
 
 @dataclass(frozen=True)
-class _Clock:
+class PathClock:
     """Real time t(τ) of the minimum-jerk clock τ ∈ [0, T], tabulated on a 0.1 ms grid."""
 
     duration_s: float
@@ -217,11 +220,11 @@ class _Clock:
     rate: np.ndarray
 
     @classmethod
-    def build(cls, duration_s: float, model: _PathModel) -> _Clock:
+    def build(cls, duration_s: float, model: PathModel) -> PathClock:
         """Integrate dt/dτ = 1 / ``model.clock_rate(p(τ))`` (trapezoid)."""
         n = int(np.ceil(duration_s / 1e-4)) + 1
         tau = np.linspace(0.0, duration_s, n)
-        rate = model.clock_rate(model.length_m * _min_jerk(tau / duration_s))
+        rate = model.clock_rate(model.length_m * min_jerk(tau / duration_s))
         inv = 1.0 / rate
         t = np.concatenate([[0.0], np.cumsum(0.5 * (inv[1:] + inv[:-1]) * np.diff(tau))])
         return cls(duration_s, tau, t, rate)

@@ -120,10 +120,8 @@ from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.types import EMG_CHANNELS, Direction, Obstacle, Trial, TrialLabel
 
 from reflexd.sim_backend.demonstrator.config import DemoConfig, condition_labels, obstacle_for
-from reflexd.sim_backend.demonstrator.path import _Clock, _min_jerk, _PathModel, reaction_bump, task_frame
+from reflexd.sim_backend.demonstrator.path import PathClock, PathModel, min_jerk, reaction_bump, task_frame
 
-# DemoConfig, condition_labels and obstacle_for (from .demo_config), task_frame and
-# reaction_bump (from .demo_path) stay importable from here.
 __all__ = [
     "GENERATOR_NAME", "DemoMotion", "synthesize", "synthesize_condition", "synthesize_motion",
     "synthesize_trial",
@@ -247,10 +245,10 @@ def synthesize_motion(label: TrialLabel, obstacle: Obstacle | None, rng: np.rand
     emg_level = 0.0
     emg_early = 0.0
     if obstacle is None:
-        model = _PathModel(length_m=length, bow_m=bow, lift_m=lift,
-                           arc_length_timing=cfg.arc_length_timing,
-                           corner_radius_m=cfg.corner_radius_m,
-                           corner_smoothing_m=cfg.corner_smoothing_m)
+        model = PathModel(length_m=length, bow_m=bow, lift_m=lift,
+                          arc_length_timing=cfg.arc_length_timing,
+                          corner_radius_m=cfg.corner_radius_m,
+                          corner_smoothing_m=cfg.corner_smoothing_m)
     else:
         o_task = (np.r_[obstacle.p_board_m, 0.0] - start) @ rot.T
         p_o, y_o = float(o_task[0]), float(o_task[1])
@@ -274,23 +272,23 @@ def synthesize_motion(label: TrialLabel, obstacle: Obstacle | None, rng: np.rand
         if lead <= 0 or fall <= 0:
             raise ValueError(f"obstacle at {obstacle.p_board_m.tolist()} m is too close to the "
                              "start or goal for a reaction")
-        model = _PathModel(length_m=length, bow_m=bow, lift_m=lift, reactive=True,
-                           p_obstacle_m=p_o, plateau_half_m=plateau, lead_m=lead, fall_m=fall,
-                           target_y_m=target_y, target_z_m=target_z, slowdown=cfg.slowdown,
-                           arc_length_timing=cfg.arc_length_timing,
-                           corner_radius_m=cfg.corner_radius_m,
-                           corner_smoothing_m=cfg.corner_smoothing_m)
+        model = PathModel(length_m=length, bow_m=bow, lift_m=lift, reactive=True,
+                          p_obstacle_m=p_o, plateau_half_m=plateau, lead_m=lead, fall_m=fall,
+                          target_y_m=target_y, target_z_m=target_z, slowdown=cfg.slowdown,
+                          arc_length_timing=cfg.arc_length_timing,
+                          corner_radius_m=cfg.corner_radius_m,
+                          corner_smoothing_m=cfg.corner_smoothing_m)
         emg_level = (cfg.emg_level_tall if label.height == "tall" else cfg.emg_level_low)
         emg_level *= emg_level_jit
         emg_early = cfg.emg_early_short_m if label.distance == "short" else 0.0
 
     # Time base: rest, (warped) movement, rest.
-    clock = _Clock.build(duration, model)
+    clock = PathClock.build(duration, model)
     total = clock.total_s
     n = round((cfg.rest_before_s + total + cfg.rest_after_s) * cfg.arm_rate_hz) + 1
     t = np.arange(n) * dt
     u = clock.phase(t - cfg.rest_before_s)
-    p = length * _min_jerk(u)
+    p = length * min_jerk(u)
 
     # Noise-free path in the task frame, then in the board frame.
     y_dev, z_dev = model.deviation(p)[:2]
