@@ -13,6 +13,13 @@ joint 3 is the *absolute* lower-arm angle (elbow = q3 - q2).
 A simulated backend advances its physics by one period on every ``write`` (the
 command holds for one tick, as on the device), so it steps only when the
 control loop ticks it.
+
+Capabilities every backend states, so that a caller never needs its name:
+:attr:`Arm.time_base` (what a sample's stamp means, a
+:class:`~reflexd.drivers.types.TimeBase`), :meth:`Arm.servo_clock` (a clock
+paced by the arm's own servo loop, or None) and
+:attr:`Arm.command_delay_ticks` (when a written command shows in the states
+read).
 """
 
 from __future__ import annotations
@@ -25,9 +32,9 @@ import numpy as np
 
 from reflexd.drivers.device import Device
 from reflexd.drivers.errors import CommandRejected
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 
-__all__ = ["Arm", "ArmLimits", "ArmModel", "check_torque"]
+__all__ = ["Arm", "ArmLimits", "ArmModel", "ServoClock", "check_torque"]
 
 
 @dataclass(frozen=True)
@@ -91,6 +98,29 @@ class ArmModel(Protocol):
         ...
 
 
+class ServoClock(Protocol):
+    """A clock paced by an arm's own servo loop (:meth:`Arm.servo_clock`), the clock
+    a control loop runs on when the device sets the pace.
+
+    ``now_ns()``: CLOCK_MONOTONIC (``time.monotonic_ns()``), ns, never decreasing;
+    the timeline of the arm's :attr:`~reflexd.drivers.types.TimeBase.MONOTONIC`
+    stamps.
+
+    ``sleep_until_ns(deadline_ns)``: blocks the calling (control) thread until a
+    servo tick stamped at or after ``deadline_ns`` has happened, so that the next
+    ``read`` returns a sample taken at or after the deadline; returns at once if
+    the latest tick already qualifies, or when a device fault is pending (the
+    next ``read`` raises it). Raises
+    :class:`~reflexd.drivers.errors.DeviceTimeout` when the servo loop has
+    stalled (no tick for the backend's stall limit) and
+    :class:`~reflexd.drivers.errors.NotOpen` when the arm is not open.
+    """
+
+    def now_ns(self) -> int: ...
+
+    def sleep_until_ns(self, deadline_ns: int) -> None: ...
+
+
 def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarray:
     """The boundary check of :meth:`Arm.write`: shape (3,), finite, within limits.
 
@@ -121,10 +151,25 @@ class Arm(Device):
     #: on the next states read, beyond one tick: 0 for an arm that steps when
     #: written (the simulation), 1 for a device whose own servo loop applies a
     #: command at its next servo tick (controllers that estimate from past
-    #: torques, such as TDE, pair each torque with the motion it caused).
+    #: torques, such as TDE, pair each torque with the motion it caused). An int
+    #: >= 0; every backend states its own.
     command_delay_ticks: int = 0
 
     # -- interface -----------------------------------------------------------
+    @property
+    @abstractmethod
+    def time_base(self) -> TimeBase:
+        """The timeline of this arm's sample stamps (the members of
+        :class:`~reflexd.drivers.types.TimeBase` state what a stamp means). Fixed
+        for the backend: known before :meth:`open`. A backend may state it as a
+        class attribute."""
+
+    def servo_clock(self) -> ServoClock | None:
+        """A clock paced by this arm's own servo loop (:class:`ServoClock`), or None
+        for an arm without a servo loop of its own (the default). An arm that has one
+        returns a clock usable while it is open; the call itself does no I/O."""
+        return None
+
     @property
     @abstractmethod
     def limits(self) -> ArmLimits:

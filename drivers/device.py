@@ -18,7 +18,7 @@ __all__ = ["Device"]
 class Device(ABC):
     """Base of every device backend (module docstring)."""
 
-    #: the device kind ("arm", "emg", ...) and the backend name in the registry
+    #: the device kind ("arm", "emg", ...) and the backend's name (as a configuration names it)
     kind: str = "device"
     backend: str = "?"
 

@@ -11,33 +11,13 @@ simulated and replayed time drop in unchanged.
 from __future__ import annotations
 
 from abc import abstractmethod
-from dataclasses import dataclass
 
 import numpy as np
 
 from reflexd.drivers.device import Device
-from reflexd.drivers.types import EMG_CHANNELS, EmgBatch
+from reflexd.drivers.types import EMG_CHANNELS, EmgBatch, EmgStatus
 
-__all__ = ["Emg", "EmgStatus", "empty_batch"]
-
-
-@dataclass(frozen=True)
-class EmgStatus:
-    """Link status of an EMG source.
-
-    Attributes:
-        connected: the stream is up.
-        battery_pct: battery level, or None when unknown.
-        lost_samples: samples known lost since open (from the sample clock).
-        received_samples: samples delivered since open.
-        last_sample_ns: stamp of the newest sample, or None before the first.
-    """
-
-    connected: bool
-    battery_pct: int | None
-    lost_samples: int
-    received_samples: int
-    last_sample_ns: int | None
+__all__ = ["Emg", "empty_batch"]
 
 
 def empty_batch() -> EmgBatch:
@@ -57,7 +37,9 @@ class Emg(Device):
 
     @abstractmethod
     def status(self) -> EmgStatus:
-        """Current link status."""
+        """The link's status now, every field filled (0 for a count that does not
+        apply); callable before ``open`` and after ``close`` (then not connected).
+        Never raises."""
 
     @abstractmethod
     def _poll(self, now_ns: int) -> EmgBatch: ...

@@ -2,8 +2,8 @@
 :class:`~reflexd.drivers.emg.Emg` that feed recorded inputs back to a controller.
 
 Both are built from in-memory arrays (:class:`ArmTrack`, :class:`EmgTrack`)
-and know no file format: :mod:`reflexd.daemon.runlog.read` fills them from an
-MCAP run log, a test can fill them by hand. Nothing here reads a clock or does
+and know no file format: whoever reads a run log fills them, a test can fill
+them by hand. Nothing here reads a clock or does
 I/O, so a replay is as deterministic as the controller that consumes it.
 
 :class:`ReplayArm` (backend ``"replay"``) works in lockstep with the loop, the
@@ -20,17 +20,20 @@ raises :class:`ReplayExhausted` (the loop's end of input).
 without blocking, every recorded batch whose delivery time ``due_ns`` is at or
 before ``now_ns`` and that it has not returned before, as one batch (the
 batches' samples concatenated, their ``lost`` counts summed). Times are
-relative to the start of the recorded run, as the daemon's ``poll(now - t0)``
-passes them.
+relative to the start of the recorded run, as a control loop that polls with
+``poll(now - t0)`` passes them.
 
 Lifecycle of both: construct (validates the arrays, no I/O) -> ``open()``
 (rewinds to the first sample and clears the recorded commands, so a backend
 can be replayed again) -> read/write or poll -> ``close()`` (safe twice).
 Not thread-safe: one control loop drives one instance.
 
-Why these are not in :mod:`reflexd.drivers.registry`: the registry constructs
-a backend without arguments, and a replay backend needs its track (and the
-arm's model and limits); :mod:`reflexd.daemon.loop.replay` constructs them.
+Capabilities: :class:`ReplayArm` stamps on the recorded timeline
+(``time_base`` RECORDED), has no servo clock, and states the command delay the
+recorded arm had (``command_delay_ticks``, given at construction, 0 by
+default). :meth:`ReplayEmg.status` counts no reconnects or disconnects (a
+replayed link never drops). Unlike the other backends, both need their track
+(and the arm its model and limits) to be constructed.
 """
 
 from __future__ import annotations
@@ -40,9 +43,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from reflexd.drivers.arm import Arm, ArmLimits, ArmModel
-from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
+from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.errors import DeviceError
-from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch
+from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, EmgStatus, TimeBase
 
 __all__ = ["ArmTrack", "EmgTrack", "ReplayArm", "ReplayEmg", "ReplayExhausted"]
 
@@ -175,16 +178,25 @@ class ReplayArm(Arm):
             (the arm's nominal model).
         limits: the arm's limits (commands are checked against them).
         period_s: the recorded run's control period, s (> 0).
+        command_delay_ticks: the recorded arm's :attr:`~Arm.command_delay_ticks`
+            (an int >= 0; 0 when the log does not say), so a controller replays
+            with the pairing of torques and motion it had.
 
     Raises:
         ValueError: a bad argument (named).
     """
 
     backend = "replay"
+    #: the recorded stamps, unchanged, one sample per write
+    time_base = TimeBase.RECORDED
 
     def __init__(self, track: ArmTrack, *, model: ArmModel, limits: ArmLimits,
-                 period_s: float) -> None:
+                 period_s: float, command_delay_ticks: int = 0) -> None:
         super().__init__()
+        if isinstance(command_delay_ticks, bool) or not isinstance(command_delay_ticks, (int, np.integer)) \
+                or command_delay_ticks < 0:
+            raise ValueError(f"command_delay_ticks must be an int >= 0, got {command_delay_ticks!r}")
+        self.command_delay_ticks = int(command_delay_ticks)
         if not isinstance(track, ArmTrack):
             raise ValueError(f"track must be an ArmTrack, got {type(track).__name__}")
         if not isinstance(limits, ArmLimits):
@@ -325,7 +337,8 @@ class ReplayEmg(Emg):
         return EmgBatch(tr.stamp_ns[a:b], tr.samples[a:b], lost)
 
     def status(self) -> EmgStatus:
-        """Connected while open; counts since :meth:`open`. Never raises."""
+        """Connected while open; counts since :meth:`open` (no reconnects or
+        disconnects: a replayed link never drops). Never raises."""
         return EmgStatus(connected=self.is_open, battery_pct=self._battery,
-                         lost_samples=self._lost, received_samples=self._received,
-                         last_sample_ns=self._last_stamp)
+                         received_samples=self._received, lost_samples=self._lost,
+                         reconnects=0, disconnects=0, last_sample_ns=self._last_stamp)

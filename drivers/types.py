@@ -1,4 +1,5 @@
-"""Value types shared by every layer: arm state, EMG batch, trial label.
+"""Value types shared by every layer: arm state and its time base, EMG batch and
+link status, trial label.
 
 Frames and units are in the field names (``p_board_tool_m``: position of the
 tool in the board frame, metres). The board frame is the paper's: origin at a
@@ -20,7 +21,9 @@ import numpy as np
 
 __all__ = [
     "ArmState",
+    "TimeBase",
     "EmgBatch",
+    "EmgStatus",
     "Direction",
     "TrialLabel",
     "Obstacle",
@@ -64,6 +67,33 @@ class ArmState:
             raise ValueError(f"ArmState.stamp_ns must be an integer, got {type(self.stamp_ns)}")
 
 
+class TimeBase(StrEnum):
+    """The timeline an arm stamps its samples on (``Arm.time_base``), and so what a
+    control loop may conclude from a sample's ``stamp_ns``."""
+
+    MONOTONIC = "monotonic"
+    """The device samples on its own thread and stamps each sample on CLOCK_MONOTONIC
+    (``time.monotonic_ns()``) when it is taken: the timeline of a real-time loop's
+    own clock. A stamp is comparable with the loop's now, and ``now - stamp_ns`` is
+    the sample's real age (a stalled device shows as an old stamp). The latest
+    sample may be up to a servo period old when it is read."""
+
+    SIMULATED = "simulated"
+    """The backend stamps on its own simulated time, which starts at 0 on ``open``
+    and advances exactly one period per ``write``; ``read`` samples on demand, so a
+    sample is current when it is read: the sample read right after the k-th write
+    is stamped ``k * period`` (rounded to ns). The stamps are on no wall clock: a
+    loop paced in real time must take a sample as taken when it reads it, never
+    ``now - stamp_ns`` as its age (a skipped tick would make it look stale). In a
+    loop that runs in lockstep from 0 and writes once per tick, the stamps equal
+    the loop's now."""
+
+    RECORDED = "recorded"
+    """The stamps are those of a recorded run, delivered in their recorded order (one
+    sample per write, non-decreasing stamps) and unchanged: they are the recorded
+    run's timeline, neither the replaying loop's clock nor an age."""
+
+
 @dataclass(frozen=True, slots=True)
 class EmgBatch:
     """Raw EMG samples as the armband delivers them (two per notification).
@@ -92,6 +122,32 @@ class EmgBatch:
 
     def __len__(self) -> int:
         return int(self.stamp_ns.shape[0])
+
+
+@dataclass(frozen=True, slots=True)
+class EmgStatus:
+    """Link status of an EMG source (``Emg.status()``); counters since the latest ``open()``.
+
+    Every backend fills every field; a count that does not apply to a backend
+    (a source without a radio link never reconnects) is 0.
+
+    Attributes:
+        connected: the stream is up (False when closed).
+        battery_pct: battery level, 0..100, or None when unknown.
+        received_samples: samples delivered by ``poll``.
+        lost_samples: samples known lost (the sum of the delivered batches' ``lost``).
+        reconnects: times the link came back after it was lost.
+        disconnects: times the link was lost without being asked to close.
+        last_sample_ns: stamp of the newest delivered sample, or None before the first.
+    """
+
+    connected: bool
+    battery_pct: int | None
+    received_samples: int
+    lost_samples: int
+    reconnects: int
+    disconnects: int
+    last_sample_ns: int | None
 
 
 class Direction(StrEnum):

@@ -83,7 +83,7 @@ from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.touch.inertia import urdf_resource
 from reflexd.drivers.touch.model import GRAVITY_M_S2, TouchModel
-from reflexd.drivers.types import ArmState, Obstacle
+from reflexd.drivers.types import ArmState, Obstacle, TimeBase
 
 from reflexd.sim_backend.arm_config import SimArmConfig
 
@@ -122,6 +122,10 @@ class SimArm(Arm):
     """
 
     backend = "sim"
+    #: stamps on the simulated time, one period a write; read samples on demand
+    time_base = TimeBase.SIMULATED
+    #: a write steps the physics at once: its effect is in the next sample read
+    command_delay_ticks = 0
 
     def __init__(self, config: SimArmConfig | None = None) -> None:
         super().__init__()

@@ -61,8 +61,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
-from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch
+from reflexd.drivers.emg import Emg, empty_batch
+from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
 from scipy import signal
 
 from reflexd.sim_backend.emg_config import REST_ACTIVATION, SimEmgConfig
@@ -197,12 +197,15 @@ class SimEmg(Emg):
                              else -(-(self._reconn_ns - t0) // _NOTIFICATION_NS))
         self._ever_opened = False
         self._now_ns: int | None = None    # latest poll time, kept across close/open
+        self._opened_after_ns: int | None = None  # latest poll time before the latest open
         self._reset_stream()
         self._reset_session()
 
     # ------------------------------------------------------------ lifecycle
     def _open(self) -> None:
         self._reset_session()
+        # the link events status() counts are those after this open
+        self._opened_after_ns = self._now_ns
         if self._ever_opened:
             # Force the slow path once: the first poll discards the backlog.
             self._discard_backlog = True
@@ -375,16 +378,26 @@ class SimEmg(Emg):
             return True
         return self._reconn_ns is not None and t_ns >= self._reconn_ns
 
+    def _after_open(self, at_ns: int | None, t_ns: int) -> int:
+        """1 if a link event at ``at_ns`` (None: never) came after the latest open and by ``t_ns``."""
+        since = self._opened_after_ns
+        return int(at_ns is not None and at_ns <= t_ns and (since is None or at_ns > since))
+
     def status(self) -> EmgStatus:
         """Link status as of the latest :meth:`poll` (``t0_ns`` before the first).
 
         ``connected`` is False when closed or inside the disconnect window;
         ``lost_samples`` / ``received_samples`` count since the latest
-        ``open()``; ``last_sample_ns`` is the newest returned stamp. Never raises.
+        ``open()``; ``disconnects`` / ``reconnects`` are 1 once the window's
+        drop / return (``disconnect_at_s`` / ``reconnect_at_s``) has passed after
+        the latest ``open()``, else 0; ``last_sample_ns`` is the newest returned
+        stamp. Never raises.
         """
         t = self.config.t0_ns if self._now_ns is None else self._now_ns
         return EmgStatus(connected=self.is_open and self._link_up(t),
                          battery_pct=self.config.battery_pct,
-                         lost_samples=self._lost_total,
                          received_samples=self._received,
+                         lost_samples=self._lost_total,
+                         reconnects=self._after_open(self._reconn_ns, t),
+                         disconnects=self._after_open(self._disc_ns, t),
                          last_sample_ns=self._last_stamp_ns)

@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from reflexd.drivers.probe import Finding
+from reflexd.drivers.types import TimeBase
+from reflexd.daemon.loop.backends import ARM_BACKENDS, arm_backend
 
 __all__ = ["DeviceCheck", "checks_for", "cmd_devices", "register", "render"]
 
@@ -82,17 +84,28 @@ def _can_interfaces(net: Path = Path("/sys/class/net")) -> list[Finding]:
 def checks_for(cfg: Any, args: argparse.Namespace) -> list[DeviceCheck]:
     """The devices to probe for a configuration and the command's flags."""
     scan_s = float(args.scan_s)
-    checks = [
-        DeviceCheck("touch", cfg.run.arm == "touch", lambda: _probe_touch(cfg)),
-        DeviceCheck("myo", cfg.run.emg == "myo", lambda: _probe_myo(cfg, scan_s)),
-        DeviceCheck("dynamixel", args.gripper_port is not None,
-                    lambda: _probe_dynamixel(args.gripper_port)),
-    ]
+    # the arm and EMG backends that drive a device, by backend name, with its probe:
+    # the device of a configured backend is required
+    backend_probes: dict[str, Callable[[], list[Finding]]] = {
+        "touch": lambda: _probe_touch(cfg),
+        "myo": lambda: _probe_myo(cfg, scan_s),
+    }
+    configured = {cfg.run.arm, cfg.run.emg}
+    checks = [DeviceCheck(name, name in configured, probe) for name, probe in backend_probes.items()]
+    checks.append(DeviceCheck("dynamixel", args.gripper_port is not None,
+                              lambda: _probe_dynamixel(args.gripper_port)))
     if args.can:
         checks.append(DeviceCheck("can", True, lambda: _probe_can(args.can)))
     else:
         checks.append(DeviceCheck("can", False, _can_interfaces))
     return checks
+
+
+def _runs_in_real_time(arm: str) -> bool:
+    """The arm backend named ``arm`` stamps on the real clock (a device, sampling on
+    its own): False for a simulated one and for a name no backend has (the
+    configuration refuses it with the valid names)."""
+    return arm in ARM_BACKENDS and arm_backend(arm).time_base is TimeBase.MONOTONIC
 
 
 def run_checks(checks: list[DeviceCheck]) -> list[tuple[DeviceCheck, list[Finding]]]:
@@ -125,8 +138,8 @@ def cmd_devices(args: argparse.Namespace) -> int:
     over: dict[str, object] = {}
     if args.arm:
         over["run.arm"] = args.arm
-        if args.arm not in ("sim", "replay") and cfg.run.clock == "lockstep":
-            over["run.clock"] = "realtime"  # a device arm runs in real time
+        if cfg.run.clock == "lockstep" and _runs_in_real_time(args.arm):
+            over["run.clock"] = "realtime"  # lockstep cannot drive it
     if args.emg:
         over["run.emg"] = args.emg
     if args.myo_address:

@@ -2,8 +2,8 @@
 parsers, and the simulated plant that ``--arm sim`` records from.
 
 The recorder itself is :func:`reflexd.daemon.recording.record.record`; this module
-builds what it is given (the arm and the armband, from the registry or the
-simulated operator) from the command line.
+builds what it is given (the arm and the armband, from the daemon's backend
+tables or the simulated operator) from the command line.
 """
 
 from __future__ import annotations
@@ -141,7 +141,7 @@ def parse_obstacle(text: str | None, unit: str, label: TrialLabel) -> Obstacle |
 
 def cmd_record(args: argparse.Namespace) -> int:
     """``reflexd record`` (see :func:`register`)."""
-    from reflexd.drivers.registry import emg_backend
+    from reflexd.daemon.loop.backends import emg_backend
 
     label = parse_label(args.label)
     obstacle = parse_obstacle(args.obstacle, args.unit, label)
@@ -191,16 +191,20 @@ def cmd_record(args: argparse.Namespace) -> int:
 def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
     """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
     and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
-    from reflexd.drivers.registry import arm_backend, emg_backend
+    from reflexd.daemon.loop.backends import arm_backend, emg_backend
     from reflexd.daemon.config.root import Config, load_config
 
     cfg = load_config(args.config) if args.config else Config()
+    # the section each device backend is configured from, by backend name
+    # (a backend not listed takes no configuration)
+    arm_configs = {"touch": lambda: cfg.touch.touch_config()}
+    emg_configs = {"myo": lambda: cfg.myo.myo_config()}
     arm_cls = arm_backend(args.arm)
-    arm = arm_cls(cfg.touch.touch_config()) if args.arm == "touch" else arm_cls()
+    arm = arm_cls(arm_configs[args.arm]()) if args.arm in arm_configs else arm_cls()
     emg = None
     if args.emg != "none":
         emg_cls = emg_backend(args.emg)
-        emg = emg_cls(cfg.myo.myo_config()) if args.emg == "myo" else emg_cls()
+        emg = emg_cls(emg_configs[args.emg]()) if args.emg in emg_configs else emg_cls()
     return arm, emg
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from reflexd.drivers.registry import ARM_BACKENDS, EMG_BACKENDS
+from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains
 from reflexd.daemon.config.values import (
@@ -57,7 +57,7 @@ class RunConfig:
     """``[run]``: what runs, how fast, where it logs and listens.
 
     Attributes:
-        arm: arm backend name (one of the registry's, e.g. ``"sim"``).
+        arm: arm backend name (a key of the daemon's ``ARM_BACKENDS``, e.g. ``"sim"``).
         emg: EMG backend name, or ``"none"`` (stiffness from the skill).
         skill: skill file (JSON); required by ``reflexd run`` (:meth:`Config.check_for_run`).
         clock: :class:`Clock`, ``lockstep`` or ``realtime``.

@@ -12,17 +12,20 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
-from reflexd.drivers.registry import arm_backend, emg_backend
 from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
 from reflexd.skills.emg import EmgStiffnessFilter
 from reflexd.skills.skill import Skill
+from reflexd.daemon.loop.backends import arm_backend, emg_backend
 from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
+from reflexd.daemon.config.values import NO_EMG
 from reflexd.daemon.config.values import Clock as ClockKind
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.config.sections import RunConfig
@@ -33,25 +36,44 @@ __all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clo
            "supervisor_settings", "wait_fresh"]
 
 
+def _sim_arm_config(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Any:
+    """The simulated arm's configuration: it starts at the task's first reference
+    point (its joint angles by inverse kinematics) and its board carries the
+    task's obstacle unless ``[sim] obstacles_m`` places others."""
+    from reflexd.drivers.touch.model import TouchModel
+
+    obstacles = cfg.sim.obstacles_m or (() if obstacle_m is None else (tuple(obstacle_m),))
+    q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
+    return dataclasses.replace(cfg.sim.arm_config(cfg.run.rate_hz, q0_rad=q0), obstacles_board_m=obstacles)
+
+
+def _touch_arm_config(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Any:
+    """The Touch's configuration: ``[touch]`` at the run's rate."""
+    return cfg.touch.touch_config(cfg.run.rate_hz)
+
+
+#: the configuration each arm backend is constructed with, by backend name, from
+#: (config, first reference point, obstacle); a backend not listed takes none
+_ARM_CONFIGS: dict[str, Callable[[Config, np.ndarray, np.ndarray | None], Any]] = {
+    "sim": _sim_arm_config,
+    "touch": _touch_arm_config,
+}
+
+
 def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Arm:
     """The arm that ``run.arm`` names, constructed (not opened).
 
     The simulated arm starts at the task's first reference point (its joint
     angles by inverse kinematics) and its board carries the task's obstacle
-    unless ``[sim] obstacles_m`` places others.
-    """
-    run = cfg.run
-    cls = arm_backend(run.arm)
-    if run.arm == "sim":
-        from reflexd.drivers.touch.model import TouchModel
+    unless ``[sim] obstacles_m`` places others; the Touch is built from
+    ``[touch]``.
 
-        obstacles = cfg.sim.obstacles_m or (() if obstacle_m is None else (tuple(obstacle_m),))
-        q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
-        return cls(dataclasses.replace(cfg.sim.arm_config(run.rate_hz, q0_rad=q0),
-                                       obstacles_board_m=obstacles))
-    if run.arm == "touch":
-        return cls(cfg.touch.touch_config(run.rate_hz))
-    return cls()
+    Raises:
+        ValueError: an unknown backend name; BackendUnavailable: its library is missing.
+    """
+    cls = arm_backend(cfg.run.arm)
+    make_config = _ARM_CONFIGS.get(cfg.run.arm)
+    return cls() if make_config is None else cls(make_config(cfg, first_point_m, obstacle_m))
 
 
 def emg_filter_for(skill: Skill, skill_path: Path) -> tuple[EmgStiffnessFilter, StiffnessMap]:
@@ -67,27 +89,46 @@ def emg_filter_for(skill: Skill, skill_path: Path) -> tuple[EmgStiffnessFilter, 
     return EmgStiffnessFilter(EmgCalibration.from_dict(skill.emg["calibration"]), smap), smap
 
 
+def _sim_emg_config(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | None) -> Any:
+    """The simulated armband's configuration: a constant activation (0.06 when
+    None) or a profile ``(times_s, values)``."""
+    from reflexd.sim_backend.emg_config import SimEmgConfig
+
+    if isinstance(activation, tuple):
+        return SimEmgConfig(activation_times_s=tuple(map(float, activation[0])),
+                            activation_values=tuple(map(float, activation[1])))
+    return SimEmgConfig(activation_level=0.06 if activation is None else activation)
+
+
+def _myo_emg_config(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | None) -> Any:
+    """The MYO's configuration: ``[myo]`` (a real armband's activity is the wearer's)."""
+    return cfg.myo.myo_config()
+
+
+#: the configuration each EMG backend is constructed with, by backend name, from
+#: (config, simulated activation); a backend not listed takes none
+_EMG_CONFIGS: dict[str, Callable[[Config, float | tuple[np.ndarray, np.ndarray] | None], Any]] = {
+    "sim": _sim_emg_config,
+    "myo": _myo_emg_config,
+}
+
+
 def build_emg(cfg: Config, activation: float | tuple[np.ndarray, np.ndarray] | None) -> Emg | None:
     """The EMG backend ``run.emg`` names, constructed (not opened), or None for ``"none"``.
 
     ``activation`` sets the simulated armband's muscle activity: a constant or
     a profile ``(times_s, values)`` over the run (sim backend only). The
     ``myo`` backend is built from ``[myo]``.
+
+    Raises:
+        ValueError: an unknown backend name; BackendUnavailable: its library is missing.
     """
     name = cfg.run.emg
-    if name == "none":
+    if name == NO_EMG:
         return None
     cls = emg_backend(name)
-    if name == "sim":
-        from reflexd.sim_backend.emg_config import SimEmgConfig
-
-        if isinstance(activation, tuple):
-            return cls(SimEmgConfig(activation_times_s=tuple(map(float, activation[0])),
-                                    activation_values=tuple(map(float, activation[1]))))
-        return cls(SimEmgConfig(activation_level=0.06 if activation is None else activation))
-    if name == "myo":
-        return cls(cfg.myo.myo_config())
-    return cls()
+    make_config = _EMG_CONFIGS.get(name)
+    return cls() if make_config is None else cls(make_config(cfg, activation))
 
 
 def supervisor_settings(sc: SupervisorSection) -> SupervisorSettings:
@@ -109,11 +150,11 @@ def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:
     if run.clock == ClockKind.REALTIME:
         return RealtimeClock(run.pacing.value, int(round(run.spin_margin_us * 1e3)))
     if run.clock == ClockKind.DEVICE:
-        servo_clock = getattr(arm, "servo_clock", None)
+        servo_clock = None if arm is None else arm.servo_clock()
         if servo_clock is None:
             raise ValueError(f'run.clock: "device" needs an arm with a servo loop of its own '
                              f'(touch), got run.arm = "{run.arm}"')
-        return servo_clock()
+        return servo_clock
     return LockstepClock(0)
 
 

@@ -1,7 +1,7 @@
 """The shared CAN bus of MIT-mode motors: one ``can.Bus``, one reader thread, a slot per motor.
 
 :class:`MitCanBus` owns one python-can bus and one reader thread (started in
-``open()``, joined in ``close()``; not a daemon). The thread stamps every
+``open()``, joined in ``close()``; the interpreter waits for it at exit). The thread stamps every
 frame on arrival with the bus's clock and demultiplexes replies by the motor
 id in byte 0 into a latest-value slot per registered motor
 (:class:`MotorSlot`). It counts replies, unexpected frames (an arbitration id

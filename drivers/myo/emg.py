@@ -14,7 +14,7 @@ reads ``time.monotonic_ns()`` too and maps the stamps with the offset
 ``now_ns - monotonic`` (:class:`~reflexd.drivers.myo.sample_clock.TimelineMap`:
 the least-delayed recent measurement, so a thread switch between the caller's
 clock read and ours does not jitter the stamps). Any caller clock that runs at
-the rate of real time works (the daemon's realtime clock is CLOCK_MONOTONIC,
+the rate of real time works (a real-time loop's clock on CLOCK_MONOTONIC has
 offset 0); a simulated clock that does not follow real time makes no sense for
 a real armband. A poll returns only samples stamped at or before ``now_ns``;
 later ones (the grid can run up to a few ms ahead of an arrival) wait for the
@@ -48,10 +48,10 @@ from bleak.backends.client import BaseBleakClient
 from bleak.backends.scanner import BaseBleakScanner
 from bleak.exc import BleakBluetoothNotAvailableError, BleakBluetoothNotAvailableReason, BleakDBusError
 
-from reflexd.drivers.emg import Emg, EmgStatus, empty_batch
+from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, PermissionDenied, ProtocolError
 from reflexd.drivers.probe import Finding
-from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch
+from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
 from reflexd.drivers.myo.link_status import LinkStatus, Notification, Phase, is_myo_advertisement
 from reflexd.drivers.myo.link import MyoLink
 from reflexd.drivers.myo.protocol import (
@@ -307,11 +307,16 @@ class MyoEmg(Emg):
         return EmgBatch(stamps, samples, lost)
 
     def status(self) -> EmgStatus:
-        """Link status now; counters since the latest open(), as returned by poll(). Never raises."""
+        """Link status now; counters since the latest open(): samples as returned by
+        poll(), ``reconnects`` and ``disconnects`` (unexpected ones) of the link
+        (:attr:`link_status`; 0 before the first open). Never raises."""
         st = self._link.status if self._link is not None else None
+        counts = self.link_status
         return EmgStatus(connected=self.is_open and st is not None and st.connected,
                          battery_pct=st.battery_pct if st is not None else None,
-                         lost_samples=self._lost, received_samples=self._received,
+                         received_samples=self._received, lost_samples=self._lost,
+                         reconnects=counts.reconnects if counts is not None else 0,
+                         disconnects=counts.disconnects if counts is not None else 0,
                          last_sample_ns=self._last_stamp_ns)
 
 

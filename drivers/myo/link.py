@@ -1,7 +1,7 @@
 """BLE link to one MYO armband over bleak: discovery, session setup, notifications, reconnect.
 
-Thread. :meth:`MyoLink.start` starts one non-daemon thread (``myo-link``)
-running its own asyncio event loop; :meth:`MyoLink.stop` asks it to finish and
+Thread. :meth:`MyoLink.start` starts one thread (``myo-link``; the interpreter
+waits for it at exit) running its own asyncio event loop; :meth:`MyoLink.stop` asks it to finish and
 :meth:`MyoLink.join` joins it. Everything bleak does, every callback and the
 sample clock run in that thread. Other threads read :attr:`MyoLink.status` (an
 immutable snapshot, replaced atomically), wait for attempts to end

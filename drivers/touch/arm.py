@@ -25,8 +25,8 @@ Units: SI at the interface, mN m only at the HD boundary
 (``HD_CURRENT_JOINT_TORQUE``). Joint angles are HD's own: joint 3 is the
 absolute lower-arm angle, which is reflexd's convention, so they pass
 unchanged. ``stamp_ns`` is ``time.monotonic_ns()`` taken in the servo tick
-(the device is the producer of this sample time; same timeline as the
-daemon's real-time clock). ``p_board_tool_m`` is ``TouchModel.fk`` of the
+(the device is the producer of this sample time; the timeline of a
+real-time control loop's clock: ``time_base`` is MONOTONIC). ``p_board_tool_m`` is ``TouchModel.fk`` of the
 read angles.
 
 Joint velocity: a backward difference of the joint angles over the device's
@@ -70,9 +70,9 @@ from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
 from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model import TouchModel
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 
-__all__ = ["TouchArm", "ServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
+__all__ = ["TouchArm", "TouchServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
 
 _log = logging.getLogger(__name__)
 
@@ -100,7 +100,7 @@ def torque_limits_nm(base_nm: np.ndarray, nominal_max_force_n: float) -> np.ndar
     return base * min(1.0, nominal_max_force_n / TOUCH_NOMINAL_MAX_FORCE_N)
 
 
-class ServoClock:
+class TouchServoClock:
     """The servo callback as a clock: ``now_ns`` is CLOCK_MONOTONIC, ns; ``sleep_until_ns``
     blocks until a servo tick stamped at or after the deadline has happened.
 
@@ -149,6 +149,8 @@ class TouchArm(Arm):
     """
 
     backend = "touch"
+    #: the servo thread samples and stamps on CLOCK_MONOTONIC at every tick
+    time_base = TimeBase.MONOTONIC
     #: a command written between two servo ticks is applied at the next one,
     #: whose frame has already latched the state: its effect shows one tick later
     command_delay_ticks = 1
@@ -202,9 +204,10 @@ class TouchArm(Arm):
     def period_s(self) -> float:
         return self._period_s
 
-    def servo_clock(self) -> ServoClock:
-        """A clock paced by this arm's servo ticks (:class:`ServoClock`)."""
-        return ServoClock(self)
+    def servo_clock(self) -> TouchServoClock:
+        """A clock paced by this arm's servo ticks (:class:`TouchServoClock`, a
+        :class:`~reflexd.drivers.arm.ServoClock`)."""
+        return TouchServoClock(self)
 
     # -- lifecycle -----------------------------------------------------------------
     def _open(self) -> None:

@@ -13,7 +13,7 @@ from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import CommandRejected
 from reflexd.drivers.touch.inertia import TOUCH_LIMITS
 from reflexd.drivers.touch.model import TouchModel
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 from reflexd.sim_backend.arm import SimArm
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.generalize import generalize, reference_steppers
@@ -65,6 +65,7 @@ class _RecordingArm(Arm):
     """An arm that records the commands it gets (for the stop-on-error rule)."""
 
     backend = "recording"
+    time_base = TimeBase.SIMULATED
 
     def __init__(self) -> None:
         super().__init__()

@@ -15,7 +15,7 @@ from reflexd.daemon.cli.record import build_sim_plant, parse_label, register
 from reflexd.daemon.recording.trials import read_trial, read_trials
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.touch.model import TouchModel
-from reflexd.drivers.types import ArmState, TrialLabel
+from reflexd.drivers.types import ArmState, TimeBase, TrialLabel
 from reflexd.sim_backend.demonstrator.config import DemoConfig, obstacle_for
 from reflexd.sim_backend.demonstrator.trials import synthesize, synthesize_condition
 
@@ -181,6 +181,7 @@ class ScriptedArm(Arm):
     """An arm whose buttons follow a script and whose tool drifts along x (no physics)."""
 
     backend = "scripted"
+    time_base = TimeBase.SIMULATED
 
     def __init__(self, buttons: np.ndarray) -> None:
         super().__init__()

@@ -21,8 +21,11 @@ Cases:
   written are at most 0.02 N m.
 
 Each case is an :class:`ArmCase`; the tests use only the Arm interface, the
-registry and the case's hooks. To add a backend, add a case to
-:func:`_cases` and an entry to ``_FACTORIES``.
+daemon's backend table and the case's hooks. To add a backend, add a case to
+:func:`_cases` and an entry to ``_FACTORIES``. The capabilities each backend
+states (time base, servo clock, command delay) are checked against what the
+case expects; the replay arm, built from a track rather than by name, has its
+own test at the end.
 """
 
 from __future__ import annotations
@@ -34,10 +37,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from reflexd.daemon.loop.backends import arm_backend
 from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import CommandRejected, DeviceError, NotOpen
-from reflexd.drivers.registry import arm_backend
-from reflexd.drivers.types import ArmState
+from reflexd.drivers.types import ArmState, TimeBase
 
 MS = 1_000_000
 SMALL_TORQUE_NM = np.array([0.02, -0.01, 0.01])
@@ -48,8 +51,9 @@ class ArmCase:
     """One backend under the contract.
 
     Attributes:
-        name: the case id; registry: its registry name.
+        name: the case id; table_name: its name in the daemon's backend table.
         make: a fresh, unopened backend.
+        time_base / has_servo_clock / command_delay_ticks: the capabilities it states.
         tick: advance by (at least) one servo period and return.
         stall / unstall: stop and restart the servo (None: cannot be done).
         applied_torque_nm: what the device applies now (None: not observable).
@@ -57,9 +61,12 @@ class ArmCase:
     """
 
     name: str
-    registry: str
+    table_name: str
     make: Callable[[], Arm]
     tick: Callable[[Arm], None]
+    time_base: TimeBase
+    has_servo_clock: bool
+    command_delay_ticks: int
     stall: Callable[[Arm], None] | None = None
     unstall: Callable[[Arm], None] | None = None
     applied_torque_nm: Callable[[], np.ndarray] | None = None
@@ -70,7 +77,8 @@ def _sim_case(request: pytest.FixtureRequest) -> ArmCase:
     def tick(arm: Arm) -> None:
         arm.write(np.zeros(3))
 
-    return ArmCase("sim", "sim", arm_backend("sim"), tick, stall=lambda arm: None, unstall=lambda arm: None)
+    return ArmCase("sim", "sim", arm_backend("sim"), tick, TimeBase.SIMULATED, False, 0,
+                   stall=lambda arm: None, unstall=lambda arm: None)
 
 
 def _touch_tick(arm: Arm) -> None:
@@ -95,19 +103,22 @@ def _stub_case(request: pytest.FixtureRequest) -> ArmCase:
             arm.servo_clock().sleep_until_ns(time.monotonic_ns() + 10_000 * MS)
 
     return ArmCase("touch-stub", "touch", lambda: arm_backend("touch")(cfg), _touch_tick,
-                   stall=stall, unstall=lambda arm: stub.pause_servo(False),
+                   TimeBase.MONOTONIC, True, 1, stall=stall, unstall=lambda arm: stub.pause_servo(False),
                    applied_torque_nm=lambda: stub.applied_torque_mnm() / 1000.0,
                    disconnect=lambda arm: stub.inject_error(0x0302, 0))
 
 
 def _hil_case(request: pytest.FixtureRequest) -> ArmCase:
-    return ArmCase("touch-hil", "touch", lambda: arm_backend("touch")(), _touch_tick)
+    return ArmCase("touch-hil", "touch", lambda: arm_backend("touch")(), _touch_tick,
+                   TimeBase.MONOTONIC, True, 1)
 
 
 _FACTORIES = {"sim": _sim_case, "touch-stub": _stub_case, "touch-hil": _hil_case}
 #: the hooks each fixture needs beyond the basics
-_NEEDS = {"backend": (), "stallable": ("stall",), "disconnectable": ("disconnect",)}
-_CAPS = {"sim": {"stall"}, "touch-stub": {"stall", "disconnect"}, "touch-hil": set()}
+_NEEDS = {"backend": (), "stallable": ("stall",), "disconnectable": ("disconnect",),
+          "simulated": ("simulated",), "monotonic": ("monotonic",)}
+_CAPS = {"sim": {"stall", "simulated"}, "touch-stub": {"stall", "disconnect", "monotonic"},
+         "touch-hil": {"monotonic"}}
 
 
 def _cases(config: pytest.Config) -> list[str]:
@@ -143,6 +154,16 @@ def disconnectable(request: pytest.FixtureRequest) -> ArmCase:
     return _case(request)
 
 
+@pytest.fixture
+def simulated(request: pytest.FixtureRequest) -> ArmCase:
+    return _case(request)
+
+
+@pytest.fixture
+def monotonic(request: pytest.FixtureRequest) -> ArmCase:
+    return _case(request)
+
+
 def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while not cond():
@@ -167,8 +188,8 @@ def read_until_raises(case: ArmCase, arm: Arm, timeout_s: float = 2.0) -> Except
 
 def test_registry_gives_the_class(backend: ArmCase) -> None:
     arm = backend.make()
-    assert isinstance(arm, arm_backend(backend.registry)) and isinstance(arm, Arm)
-    assert arm.backend == backend.registry and not arm.is_open
+    assert isinstance(arm, arm_backend(backend.table_name)) and isinstance(arm, Arm)
+    assert arm.backend == backend.table_name and not arm.is_open
 
 
 def test_open_and_close_twice(backend: ArmCase) -> None:
@@ -297,3 +318,87 @@ def test_disconnect_is_reported_and_reopening_recovers(disconnectable: ArmCase) 
         s0 = arm.read().stamp_ns
         disconnectable.tick(arm)
         assert arm.read().stamp_ns > s0
+
+
+# -- capabilities ------------------------------------------------------------------------
+
+def test_every_backend_states_its_capabilities(backend: ArmCase) -> None:
+    arm = backend.make()
+    # stated by the class, so known before open() (and from the class alone)
+    assert isinstance(arm.time_base, TimeBase) and arm.time_base is backend.time_base
+    assert type(arm).time_base is arm.time_base
+    assert isinstance(arm.command_delay_ticks, int) and arm.command_delay_ticks == backend.command_delay_ticks
+    with arm:
+        clock = arm.servo_clock()
+        assert (clock is not None) == backend.has_servo_clock
+
+
+def test_a_simulated_sample_read_right_after_a_write_carries_the_writes_time(simulated: ArmCase) -> None:
+    assert simulated.time_base is TimeBase.SIMULATED
+    with simulated.make() as arm:
+        period_ns = arm.period_s * 1e9
+        assert arm.read().stamp_ns == 0  # simulated time starts at open
+        for k in range(1, 6):
+            arm.write(np.zeros(3))
+            s = arm.read()
+            assert s.stamp_ns == round(k * period_ns)
+            assert arm.read().stamp_ns == s.stamp_ns  # sampled once per write, not per read
+
+
+def test_monotonic_stamps_are_on_clock_monotonic(monotonic: ArmCase) -> None:
+    assert monotonic.time_base is TimeBase.MONOTONIC
+    with monotonic.make() as arm:
+        for _ in range(5):
+            before = time.monotonic_ns()
+            # the second tick began after the first was published, i.e. after `before`
+            monotonic.tick(arm)
+            monotonic.tick(arm)
+            s = arm.read()
+            after = time.monotonic_ns()
+            assert before < s.stamp_ns <= after
+
+
+def test_a_servo_clock_is_clock_monotonic_paced_by_the_servo_ticks(backend: ArmCase) -> None:
+    if not backend.has_servo_clock:
+        with backend.make() as arm:
+            assert arm.servo_clock() is None
+        return
+    with backend.make() as arm:
+        clock = arm.servo_clock()
+        assert clock is not None
+        t0 = time.monotonic_ns()
+        now = clock.now_ns()
+        assert t0 <= now <= time.monotonic_ns()
+        deadline = now + int(2 * arm.period_s * 1e9)
+        clock.sleep_until_ns(deadline)
+        assert clock.now_ns() >= deadline
+        assert arm.read().stamp_ns >= deadline  # a tick stamped at or after the deadline came
+
+
+def test_the_replay_arm_states_its_capabilities() -> None:
+    from reflexd.drivers.replay import ArmTrack, ReplayArm
+    from reflexd.drivers.touch.model import TouchModel
+
+    model = TouchModel()
+    q = np.tile(model.ik(np.array([0.1, 0.05, 0.02])), (3, 1))
+    stamps = np.array([5_000_000, 6_000_000, 8_000_000])
+    track = ArmTrack(stamps, q, np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3, np.int64),
+                     np.array([model.fk(r) for r in q]))
+
+    def make(**kw: object) -> ReplayArm:
+        return ReplayArm(track, model=model, limits=model.limits, period_s=1e-3, **kw)
+
+    arm = make()
+    assert arm.time_base is TimeBase.RECORDED and type(arm).time_base is TimeBase.RECORDED
+    assert arm.command_delay_ticks == 0 and arm.servo_clock() is None
+    assert make(command_delay_ticks=1).command_delay_ticks == 1
+    assert make(command_delay_ticks=np.int64(2)).command_delay_ticks == 2
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="command_delay_ticks"):
+            make(command_delay_ticks=bad)
+    with arm:
+        seen = []
+        for _ in range(3):
+            seen.append(arm.read().stamp_ns)
+            arm.write(np.zeros(3))
+    assert seen == stamps.tolist()  # the recorded stamps, in order, unchanged

@@ -2,7 +2,7 @@
 
 Each backend enters through an :class:`EmgCase`: a factory of a fresh,
 unopened backend and the clock its ``poll(now_ns)`` is driven with, and the
-registry name the backend reports. For ``"sim"`` the clock is simulated
+name the backend reports (its name in the daemon's backend table). For ``"sim"`` the clock is simulated
 (advancing it costs nothing); the other cases use the real clock
 (:class:`RealClock`), whose ``advance`` waits. To add a backend, add one
 entry to ``CASES``. The cases:
@@ -16,7 +16,9 @@ entry to ``CASES``. The cases:
   advertising), e.g. ``python -m pytest tests/drivers/test_emg_contract.py
   --hil-myo C8:2F:6E:12:34:56``; wear or tap the armband so it is awake.
 
-The tests only use the :class:`Emg` interface and the registry.
+The tests only use the :class:`Emg` interface and the daemon's backend table;
+the replay armband, built from a track rather than by name, has its own test
+at the end.
 """
 
 from __future__ import annotations
@@ -28,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from reflexd.drivers.emg import Emg, EmgStatus
+from reflexd.daemon.loop.backends import emg_backend
+from reflexd.drivers.emg import Emg
 from reflexd.drivers.errors import NotOpen
-from reflexd.drivers.registry import emg_backend
-from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch
+from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -76,7 +78,7 @@ class RealClock:
 @dataclass(frozen=True)
 class EmgCase:
     """One backend under the contract: ``make()`` -> (unopened backend, its clock); ``backend``
-    is its registry name."""
+    is its name in the daemon's backend table."""
 
     name: str
     make: Callable[[], tuple[Emg, SimulatedClock | RealClock]]
@@ -237,9 +239,13 @@ def test_status_fields(case: EmgCase) -> None:
     st = emg.status()
     assert isinstance(st, EmgStatus)
     assert st.received_samples == 0 and st.lost_samples == 0 and st.last_sample_ns is None
+    assert st.reconnects == 0 and st.disconnects == 0
     batches = stream(emg, clock, 1 * S)
     st = emg.status()
     assert st.connected is True
+    for count in (st.received_samples, st.lost_samples, st.reconnects, st.disconnects):
+        assert isinstance(count, int) and count >= 0
+    assert st.reconnects == 0 and st.disconnects == 0  # the link held
     assert st.battery_pct is None or (isinstance(st.battery_pct, int) and 0 <= st.battery_pct <= 100)
     assert st.received_samples == sum(len(b) for b in batches) > 0
     assert st.lost_samples == sum(b.lost for b in batches)
@@ -262,6 +268,8 @@ def test_a_lost_link_goes_stale_and_recovers(case: EmgCase) -> None:
             st = emg.status()
             polls.append((now, len(b), st.connected, st.last_sample_ns))
             stamps.append(b.stamp_ns)
+        st = emg.status()
+    assert st.disconnects >= 1 and st.reconnects >= 1, "the outage is counted"
     s = np.concatenate(stamps)
     assert np.all(np.diff(s) > 0), "samples repeated or out of order across the outage"
     down = [i for i, p in enumerate(polls) if not p[2]]
@@ -275,3 +283,19 @@ def test_a_lost_link_goes_stale_and_recovers(case: EmgCase) -> None:
     after = sum(n for now, n, _, _ in polls[last_down + 1:])
     span_s = (polls[-1][0] - polls[last_down][0]) / S
     assert span_s > 0.3 and after / span_s == pytest.approx(EMG_RATE_HZ, rel=0.25)
+
+
+def test_the_replay_armband_reports_every_status_field() -> None:
+    from reflexd.drivers.replay import EmgTrack, ReplayEmg
+
+    samples = np.ones((4, EMG_CHANNELS), np.int8)
+    track = EmgTrack(np.array([1 * MS, 3 * MS]), np.array([0, 2, 4]), np.array([10, 15, 20, 25]) * MS,
+                     samples, np.array([0, 1]))
+    emg = ReplayEmg(track, battery_pct=50)
+    st = emg.status()
+    assert isinstance(st, EmgStatus) and st.connected is False
+    with emg:
+        emg.poll(5 * MS)
+        st = emg.status()
+    assert st == EmgStatus(connected=True, battery_pct=50, received_samples=4, lost_samples=1,
+                           reconnects=0, disconnects=0, last_sample_ns=25 * MS)

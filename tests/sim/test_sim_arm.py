@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 from reflexd.drivers.errors import CommandRejected, NotOpen
-from reflexd.drivers.registry import arm_backend
+from reflexd.daemon.loop.backends import arm_backend
 from reflexd.drivers.touch.kinematics import BoardPlacement
 from reflexd.drivers.touch.inertia import TIP_RADIUS_M
 from reflexd.drivers.touch.model import TouchModel
@@ -396,10 +396,10 @@ def test_construction_does_no_io() -> None:
 # -- imports ------------------------------------------------------------------------
 
 def test_importing_the_package_does_not_import_pybullet() -> None:
-    code = ("import sys, reflexd, reflexd.drivers, reflexd.drivers.registry, "
+    code = ("import sys, reflexd, reflexd.drivers, reflexd.daemon.loop.backends, "
             "reflexd.drivers.touch.model, reflexd.sim_backend\n"
             "assert 'pybullet' not in sys.modules, 'pybullet imported'\n"
-            "from reflexd.drivers.registry import arm_backend\n"
+            "from reflexd.daemon.loop.backends import arm_backend\n"
             "arm_backend('sim')\n"
             "assert 'pybullet' in sys.modules\n")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

@@ -1,0 +1,82 @@
+"""The daemon's backend tables: every name loads a class of its kind, unknown names
+list the valid ones, a missing library is BackendUnavailable, importing reflexd
+pulls in no device library, and the drivers know nothing of what composes them."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from reflexd.daemon.loop import backends
+from reflexd.drivers.actuator import JointActuator
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.errors import BackendUnavailable
+from reflexd.drivers.gripper import Gripper
+
+ROOT = Path(__file__).resolve().parents[2]
+
+TABLES = [
+    (backends.ARM_BACKENDS, backends.arm_backend, Arm),
+    (backends.EMG_BACKENDS, backends.emg_backend, Emg),
+    (backends.GRIPPER_BACKENDS, backends.gripper_backend, Gripper),
+    (backends.ACTUATOR_BACKENDS, backends.actuator_backend, JointActuator),
+]
+
+
+@pytest.mark.parametrize("table, load, base", TABLES, ids=["arm", "emg", "gripper", "actuator"])
+def test_every_registered_name_is_a_backend_of_its_kind(table, load, base):
+    for name in table:
+        cls = load(name)
+        assert issubclass(cls, base) and cls.backend == name, name
+
+
+@pytest.mark.parametrize("table, load, base", TABLES, ids=["arm", "emg", "gripper", "actuator"])
+def test_an_unknown_name_lists_the_valid_ones(table, load, base):
+    with pytest.raises(ValueError, match="valid: " + ", ".join(sorted(table))):
+        load("nonesuch")
+
+
+def test_a_missing_library_is_backend_unavailable(monkeypatch):
+    monkeypatch.setitem(backends.ARM_BACKENDS, "ghost", "reflexd.drivers.no_such_module:Ghost")
+    with pytest.raises(BackendUnavailable, match="arm backend 'ghost' is unavailable") as e:
+        backends.arm_backend("ghost")
+    assert isinstance(e.value.__cause__, ImportError)
+
+
+def test_an_entry_of_the_wrong_kind_is_refused(monkeypatch):
+    monkeypatch.setitem(backends.ARM_BACKENDS, "armband", backends.EMG_BACKENDS["sim"])
+    with pytest.raises(TypeError, match="arm backend 'armband'.* is not a subclass of Arm"):
+        backends.arm_backend("armband")
+
+
+def test_the_configuration_accepts_exactly_the_table_names():
+    from reflexd.daemon.config.values import ConfigError
+    from reflexd.daemon.config.sections import RunConfig
+
+    for arm in backends.ARM_BACKENDS:
+        assert RunConfig(arm=arm).arm == arm
+    for emg in [*backends.EMG_BACKENDS, "none"]:
+        assert RunConfig(emg=emg).emg == emg
+    with pytest.raises(ConfigError, match="run.arm"):
+        RunConfig(arm="nonesuch")
+
+
+def test_importing_reflexd_imports_no_device_library():
+    code = ("import sys, reflexd, reflexd.daemon.loop.backends, reflexd.daemon.cli.commands\n"
+            "bad = [m for m in ('pybullet', 'bleak', 'can', 'serial', 'dbus_fast') if m in sys.modules]\n"
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_the_drivers_name_neither_the_simulation_nor_the_daemon():
+    # a thread's ``daemon=`` flag is threading's word, not the package
+    word = re.compile(r"sim_backend|\bdaemon\b(?!=)")
+    found = [f"{p.relative_to(ROOT)}:{i}: {line.strip()}"
+             for p in sorted((ROOT / "drivers").rglob("*.py"))
+             for i, line in enumerate(p.read_text().splitlines(), 1) if word.search(line)]
+    assert not found, found
