@@ -9,7 +9,7 @@ URDF's serial one (:data:`T_DEVICE_FROM_SERIAL`, :func:`device_from_serial`,
 :func:`serial_from_device`, :func:`serial_torque_from_device`), and the
 arm's limits (:func:`touch_limits`, :data:`TOUCH_LIMITS`). The arm's
 geometry and the derivation of M, C and G are in
-:mod:`~reflexd.drivers.touch.model`, which re-exports every name here.
+:mod:`~reflexd.drivers.touch.model`, which builds on the names here.
 
 Masses (:class:`TouchInertia`). No trustworthy masses of the Touch are
 published (devices.md §2), so these are plausible values for its size, not

@@ -51,9 +51,9 @@ d = m2 l1 c2 cos(q3 − q2)::
 so that Ṁ − 2C is skew-symmetric. The gripper is folded into the lower arm
 as one composite body (mass m2 + mg, centre of mass shifted toward the tip,
 I2b and I2p by the parallel-axis theorem, I2a plus the gripper's own), so
-the formulas are unchanged. The sketch in the brief was right; the tests
-check it against PyBullet's mass matrix and inverse dynamics of the same
-URDF, against finite differences of M and V, and the skew symmetry.
+the formulas are unchanged. The tests check them against PyBullet's mass
+matrix and inverse dynamics of the same URDF, against finite differences of M
+and V, and the skew symmetry.
 
 Serial coordinates. PyBullet needs a tree, so the URDF's third joint is the
 *serial* elbow e = q3 − q2; the conversions to and from the device
