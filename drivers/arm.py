@@ -160,9 +160,11 @@ class Arm(Device):
     @abstractmethod
     def time_base(self) -> TimeBase:
         """The timeline of this arm's sample stamps (the members of
-        :class:`~reflexd.drivers.types.TimeBase` state what a stamp means). Fixed
-        for the backend: known before :meth:`open`. A backend may state it as a
-        class attribute."""
+        :class:`~reflexd.drivers.types.TimeBase` state what a stamp means).
+
+        Fixed for the backend: every backend states it as a class attribute
+        (``time_base = TimeBase.SIMULATED``), so it can be read off the class,
+        before construction, as well as off an instance."""
 
     def servo_clock(self) -> ServoClock | None:
         """A clock paced by this arm's own servo loop (:class:`ServoClock`), or None

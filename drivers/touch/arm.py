@@ -72,7 +72,8 @@ from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model import TouchModel
 from reflexd.drivers.types import ArmState, TimeBase
 
-__all__ = ["TouchArm", "TouchServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N", "torque_limits_nm"]
+__all__ = ["TouchArm", "TouchServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N",
+           "torque_limits_nm"]
 
 _log = logging.getLogger(__name__)
 
