@@ -80,3 +80,66 @@ def test_the_drivers_name_neither_the_simulation_nor_the_daemon():
              for p in sorted((ROOT / "drivers").rglob("*.py"))
              for i, line in enumerate(p.read_text().splitlines(), 1) if word.search(line)]
     assert not found, found
+
+
+# -- composition: what the daemon builds from a name, and what it asks of the backend ----------
+
+def test_each_arm_backend_states_its_time_base_on_the_class():
+    from reflexd.daemon.cli.devices import _runs_in_real_time
+    from reflexd.drivers.types import TimeBase
+
+    bases = {name: backends.arm_backend(name).time_base for name in backends.ARM_BACKENDS}
+    assert bases == {"sim": TimeBase.SIMULATED, "touch": TimeBase.MONOTONIC}
+    # `reflexd devices --arm X` moves a lockstep clock to realtime for a device arm only
+    assert _runs_in_real_time("touch") and not _runs_in_real_time("sim")
+    assert not _runs_in_real_time("nonesuch")  # left for the configuration to refuse
+
+
+def test_the_device_clock_is_the_arms_servo_clock():
+    import numpy as np
+    from reflexd.daemon.config.sections import RunConfig
+    from reflexd.daemon.loop.setup import make_clock
+    from reflexd.drivers.touch.model import TouchModel
+    from reflexd.drivers.types import TimeBase
+
+    class ServoArm(Arm):
+        backend = "servo"
+        time_base = TimeBase.MONOTONIC
+        clock = object()
+        limits = property(lambda self: TouchModel().limits)
+        model = property(lambda self: TouchModel())
+        period_s = property(lambda self: 1e-3)
+
+        def servo_clock(self):
+            return self.clock
+
+        def _open(self): ...
+        def _close(self): ...
+        def _read(self): ...
+        def _write(self, tau_nm: np.ndarray): ...
+
+    run = RunConfig(arm="touch", clock="device")
+    arm = ServoArm()
+    assert make_clock(run, arm) is ServoArm.clock
+    sim = backends.arm_backend("sim")()
+    assert sim.servo_clock() is None
+    with pytest.raises(ValueError, match='"device" needs an arm with a servo loop of its own'):
+        make_clock(run, sim)
+    with pytest.raises(ValueError, match='"device" needs an arm with a servo loop of its own'):
+        make_clock(run, None)
+
+
+def test_build_arm_configures_each_backend_from_its_section():
+    import numpy as np
+    from reflexd.daemon.config.root import Config
+    from reflexd.daemon.loop.setup import build_arm
+    from reflexd.drivers.touch.model import TouchModel
+
+    p0 = np.array([0.05, 0.06, 0.005])
+    cfg = Config().with_overrides(**{"run.rate_hz": 500.0})
+    sim = build_arm(cfg, p0, np.array([0.1, 0.05, 0.02]))
+    assert sim.backend == "sim" and sim.period_s == pytest.approx(2e-3)
+    np.testing.assert_allclose(sim.config.initial_q_rad(), TouchModel().ik(p0))
+    assert sim.config.obstacles_board_m == ((0.1, 0.05, 0.02),)
+    touch = build_arm(cfg.with_overrides(**{"run.arm": "touch", "run.clock": "realtime"}), p0, None)
+    assert touch.backend == "touch" and touch.config.rate_hz == 500.0 and not touch.is_open
