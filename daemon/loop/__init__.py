@@ -8,6 +8,8 @@ Modules:
 * ``tick`` -- the control tick every entry point steps: read, reference,
   stiffness, joint reference, law, supervisor, write (:class:`Tick`), and the
   record it fills for the log (:class:`TickRecord`).
+* ``backends`` -- the device backends by name (arm, EMG, gripper, joint
+  actuator), imported lazily: where the parts of a run are composed.
 * ``setup`` -- what a run is built from, read off the configuration: arm, EMG,
   stiffness filter, supervisor settings, clock.
 * ``runner`` -- the run's lifecycle (open in a safe order, close with the torque
@@ -25,6 +27,8 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.clock": ("FakeClock", "LockstepClock", "Pacer", "RealtimeClock", "TickTiming"),
     "reflexd.daemon.loop.tick": ("EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper",
                                  "Tick", "TickRecord"),
+    "reflexd.daemon.loop.backends": ("ACTUATOR_BACKENDS", "ARM_BACKENDS", "EMG_BACKENDS", "GRIPPER_BACKENDS",
+                                     "actuator_backend", "arm_backend", "emg_backend", "gripper_backend"),
     "reflexd.daemon.loop.realtime": ("RealtimePolicy", "RealtimeReport", "apply_realtime", "undo_realtime"),
     "reflexd.daemon.loop.runner": ("RunResult", "Runner"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),

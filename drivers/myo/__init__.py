@@ -14,10 +14,8 @@ Modules:
   (:class:`MyoLink`).
 * ``emg`` -- the armband as an :class:`~reflexd.drivers.emg.Emg` (backend
   ``"myo"``), its configuration and its probe.
-* ``scripted`` -- a scripted armband behind bleak's backend interface, for
-  tests and demos.
-* ``scripted_gatt`` -- the bleak client and scanner classes of the scripted
-  armband.
+* ``scripted`` -- a scripted armband and the bleak client and scanner classes
+  that serve it behind bleak's backend interface, for tests and demos.
 """
 
 from reflexd.surface import lazy_surface
@@ -29,6 +27,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.drivers.myo.link_status": ("LinkStatus", "Phase"),
     "reflexd.drivers.myo.link": ("MyoLink",),
     "reflexd.drivers.myo.emg": ("MyoConfig", "MyoEmg", "probe"),
-    "reflexd.drivers.myo.scripted": ("ArmbandScript", "ScriptedArmband"),
-    "reflexd.drivers.myo.scripted_gatt": ("ScriptedMyoClient", "ScriptedMyoScanner"),
+    "reflexd.drivers.myo.scripted": ("ArmbandScript", "ScriptedArmband", "ScriptedMyoClient", "ScriptedMyoScanner"),
 })

@@ -2,7 +2,7 @@
 
 Which libraries importing a package may load (none of pybullet, bleak,
 python-can, pyserial, matplotlib) is checked in
-``tests/drivers/test_registry.py::test_importing_reflexd_imports_no_device_library``.
+``tests/daemon/test_backends.py::test_importing_reflexd_imports_no_device_library``.
 """
 
 from __future__ import annotations
