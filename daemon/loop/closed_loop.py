@@ -96,8 +96,6 @@ def run_closed_loop(arm: Arm, law: Law, position: Stepper, stiffness: Stepper,
     pacer.start()
     t0 = clock.now_ns()
     tick.start(t0)
-    sup.arm(t0)
-    sup.start(t0)
     for i in range(n):
         timing = pacer.wait()
         rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)

@@ -393,8 +393,6 @@ class Runner:
         r.loop_t0_ns = time.perf_counter_ns()
         t0 = r.clock.now_ns()
         r.tick.start(t0)
-        r.supervisor.arm(t0)
-        r.supervisor.start(t0)
         r.last_state = r.supervisor.state
         r.notifier.ready(f"running {self._skill_path.name}")
 

@@ -252,12 +252,8 @@ class Tick:
                  hold_between_tasks: bool = False) -> None:
         if reference is not None and joint_reference is None:
             raise ValueError("Tick: a reference needs a joint_reference")
-        self.arm = arm
-        self.law = law
-        self.supervisor = supervisor
-        self.joint_reference = joint_reference
-        self.reference = reference
-        self.emg = emg
+        self.arm, self.law, self.supervisor = arm, law, supervisor
+        self.joint_reference, self.reference, self.emg = joint_reference, reference, emg
         self.hold_between_tasks = bool(hold_between_tasks)
         self.record = TickRecord()
         self._samples = SampleClock(arm.time_base, realtime=realtime)
@@ -268,9 +264,19 @@ class Tick:
         self._zero3 = np.zeros(3)
 
     def start(self, now_ns: int) -> None:
-        """The loop's first deadline is now: EMG staleness counts from here."""
+        """The loop's first deadline is now: EMG staleness counts from here, and the
+        supervisor is armed and started (RUNNING) so the first tick is checked.
+
+        Raises:
+            RuntimeError: the supervisor refused (it is latched in FAULT or ESTOP,
+                or not IDLE); its reason is the message.
+        """
         if self.emg is not None:
             self.emg.start(now_ns)
+        for request in (self.supervisor.arm, self.supervisor.start):
+            verdict = request(now_ns)
+            if not verdict:
+                raise RuntimeError(verdict.reason)
 
     def follow(self, reference: Reference) -> None:
         """Follow another task from the next tick on (the law's memory is reset)."""

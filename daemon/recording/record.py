@@ -468,8 +468,6 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
         pacer.start()
         origin = clock.now_ns()
         tick.start(origin)
-        sup.arm(origin)
-        sup.start(origin)
         while True:
             timing = pacer.wait()
             rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)

@@ -36,7 +36,6 @@ import json
 import logging
 import os
 import platform
-import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,9 +43,7 @@ from typing import Any
 
 import mcap
 import numpy as np
-from mcap.exceptions import EndOfFile
 from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
@@ -60,6 +57,7 @@ from reflexd.daemon.recording.decode import (
     parse_demo,
     parse_emg,
 )
+from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.daemon.runlog.schemas import (
     ARM_STATE_TOPIC,
     CHANNELS,
@@ -258,23 +256,8 @@ def _scan(p: Path, data: bytes) -> _Scan:
     schemas: dict[int, Schema] = {}
     channels: dict[int, str | None] = {}  # id -> recording topic, or None to skip
     known = known_schema_names()
-    buf = io.BytesIO(data)
-    records = iter(StreamReader(buf, validate_crcs=True).records)
-    while True:
-        try:
-            rec = next(records)
-        except StopIteration:
-            break
-        except Exception as e:  # noqa: BLE001 - any parser failure ends the readable data
-            # Running out of bytes mid-record is a cut-off write; anything else
-            # (CRC, zstd, garbage) is damage. Either way the rest is unusable.
-            if isinstance(e, (EndOfFile, struct.error)) or buf.tell() >= len(data):
-                scan.stop_reason = f"truncated at byte {len(data)} (no footer)"
-            else:
-                scan.stop_reason = (f"corrupt near byte {buf.tell()} "
-                                    f"({type(e).__name__}: {e})")
-            scan.complete = False
-            break
+    readable = ReadableRecords(io.BytesIO(data), len(data))
+    for rec in readable:
         if isinstance(rec, Message):
             if rec.channel_id not in channels:
                 raise RecordingError(p, f"message on undeclared channel id {rec.channel_id}")
@@ -302,6 +285,11 @@ def _scan(p: Path, data: bytes) -> _Scan:
             scan.metadata = dict(rec.metadata)
         elif isinstance(rec, Footer):
             scan.complete = True
+    if readable.error is not None:  # the rest is unusable, cut off or damaged
+        scan.complete = False
+        e = readable.error
+        scan.stop_reason = (f"truncated at byte {len(data)} (no footer)" if readable.cut_off
+                            else f"corrupt near byte {readable.stopped_at} ({type(e).__name__}: {e})")
     return scan
 
 

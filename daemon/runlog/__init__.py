@@ -16,6 +16,8 @@ Modules:
 * ``writer`` -- the writer process and its files (:func:`run_writer`).
 * ``schemas`` -- the message schemas of reflexd's MCAP files (run logs and
   recordings): topics, JSON Schema, stamps.
+* ``readable`` -- an MCAP stream's records up to the first unreadable byte (a
+  file cut off by kill -9 or power loss, or damaged).
 * ``read`` -- a run log read back into its loop's inputs and outputs
   (:func:`load_run_log`).
 """
@@ -24,6 +26,7 @@ from reflexd.surface import lazy_surface
 
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.runlog.logger": ("Logger", "LogWriterError"),
+    "reflexd.daemon.runlog.readable": ("ReadableRecords",),
     "reflexd.daemon.runlog.writer": ("LOG_FORMAT", "WriterConfig", "WriterSummary", "log_files",
                                      "run_writer"),
     "reflexd.daemon.runlog.schemas": ("ARM_COMMAND_TOPIC", "ARM_STATE_TOPIC", "DEMO_TRIAL_TOPIC",

@@ -34,20 +34,18 @@ from __future__ import annotations
 import json
 import math
 import os
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import EndOfFile
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 
 from reflexd.drivers.errors import ReflexdError
 from reflexd.drivers.replay import ArmTrack, EmgTrack
 from reflexd.drivers.types import EMG_CHANNELS
 from reflexd.daemon.runlog.writer import END_METADATA_NAME, LOG_FORMAT, METADATA_NAME
+from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.daemon.runlog.schemas import (
     ARM_COMMAND_TOPIC,
     ARM_STATE_TOPIC,
@@ -242,19 +240,8 @@ def _read_file(path: Path, b: _Builder, attachments: dict[str, bytes], part: int
         res = _FileResult(None, None, False, "")
         schemas: dict[int, Schema] = {}
         topic_of: dict[int, str | None] = {}
-        records = iter(StreamReader(f, validate_crcs=True).records)
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                break
-            except Exception as e:  # noqa: BLE001 - any parser failure ends the readable part
-                if isinstance(e, (EndOfFile, struct.error)) or f.tell() >= size:
-                    res.stop_reason = (f"cut off at byte {size} (no footer: the writer did not "
-                                       "finish it, e.g. kill -9 or power loss)")
-                else:
-                    res.stop_reason = f"damaged near byte {f.tell()} ({type(e).__name__}: {e})"
-                break
+        readable = ReadableRecords(f, size)
+        for rec in readable:
             if isinstance(rec, Metadata):
                 if rec.name == METADATA_NAME and res.metadata is None:
                     res.metadata = _check_metadata(path, dict(rec.metadata), part)
@@ -284,6 +271,11 @@ def _read_file(path: Path, b: _Builder, attachments: dict[str, bytes], part: int
                 except (ValueError, KeyError, TypeError) as e:
                     raise ReplayLogError(path, f"{topic} message at log time {rec.log_time} ns "
                                                f"does not decode: {e}") from None
+        if readable.error is not None:
+            e = readable.error
+            res.stop_reason = (f"cut off at byte {size} (no footer: the writer did not finish it, e.g. "
+                               "kill -9 or power loss)" if readable.cut_off
+                               else f"damaged near byte {readable.stopped_at} ({type(e).__name__}: {e})")
         if res.metadata is None:
             if res.stop_reason:
                 raise ReplayLogError(path, f"{res.stop_reason}, before its {METADATA_NAME!r} "

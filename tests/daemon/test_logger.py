@@ -27,11 +27,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from reflexd.daemon.runlog import schemas
 from reflexd.daemon.runlog.records import ARM_STATE, COMMAND, MAX_EVENT_STR, REFERENCE, STIFFNESS, TIMING
 from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES, StiffnessSource
 from reflexd.daemon.runlog.logger import Logger
+from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.drivers.types import EmgBatch
 
 T0_NS = 1_712_345_678_901_234_567  # beyond 2**53: a double would round it
@@ -172,14 +172,7 @@ def read_log(path: Path) -> Read:
     schema_of: dict[int, Schema] = {}
     topic_of: dict[int, str] = {}
     with open(path, "rb") as f:
-        records = iter(StreamReader(f, validate_crcs=True).records)
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                break
-            except Exception:  # noqa: BLE001 - a cut-off file ends anywhere
-                break
+        for rec in ReadableRecords(f, os.fstat(f.fileno()).st_size):  # a cut-off file ends anywhere
             if isinstance(rec, Schema):
                 schema_of[rec.id] = rec
             elif isinstance(rec, Channel):

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.loop.clock import LockstepClock, Pacer
 from reflexd.daemon.loop.closed_loop import run_closed_loop
 from reflexd.daemon.loop.replay import replay_run
 from reflexd.daemon.loop.runner import Runner, resolve_strategy
@@ -72,19 +71,13 @@ def scripted_arm(track: ArmTrack) -> ReplayArm:
 
 
 def by_hand(arm: ReplayArm, law, supervisor: Supervisor, n: int, reference: Reference | None = None) -> np.ndarray:
-    """The tick stepped by hand on a lockstep clock: the commands of ``n`` ticks."""
+    """The tick stepped by hand, ``n`` ticks one period apart from 0: their commands."""
     tick = Tick(arm, law, supervisor, joint_reference=JointReference(arm.model), reference=reference)
-    clock = LockstepClock(0)
-    pacer = Pacer(clock, int(PERIOD_S * 1e9))
+    period_ns = int(PERIOD_S * 1e9)
     with arm:
-        pacer.start()
-        t0 = clock.now_ns()
-        tick.start(t0)
-        supervisor.arm(t0)
-        supervisor.start(t0)
-        for _ in range(n):
-            timing = pacer.wait()
-            tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)
+        tick.start(0)
+        for k in range(n):
+            tick.step(k * period_ns, k)
         return arm.commands.copy()
 
 
