@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from reflexd.daemon.config.devices import MyoSection, TouchSection
+from reflexd.drivers.types import TimeBase
 from reflexd.daemon.config.sections import (
     ControllerConfig,
     RunConfig,
@@ -167,13 +168,6 @@ class Config:
         for name, cls in _SECTIONS.items():
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(name, f"expected a {cls.__name__}, got {getattr(self, name)!r}")
-        if self.run.arm not in ("sim", "replay") and self.run.clock == ClockKind.LOCKSTEP:
-            raise ConfigError("run.clock", f'"lockstep" steps simulated time, but the {self.run.arm} arm '
-                                           'runs in real time: set "realtime" or "device"')
-        if self.run.clock == ClockKind.DEVICE and self.run.arm != "touch":
-            raise ConfigError("run.clock", f'"device" paces the loop by the arm\'s own servo loop, '
-                                           f'which the {self.run.arm} arm does not have: '
-                                           'set "realtime" or "lockstep"')
         if self.supervisor.emg_required and self.run.emg == NO_EMG:
             raise ConfigError("supervisor.emg_required",
                               'true needs an EMG backend, but run.emg = "none"')
@@ -206,6 +200,7 @@ class Config:
         """Raise :class:`ConfigError` unless ``reflexd run`` can start with this
         configuration (a skill file; a log when it is required or rotated). Returns self."""
         r = self.run
+        self._check_clock_suits_the_arm()
         if r.skill is None:
             raise ConfigError("run.skill", "required to run: the skill file (JSON) to execute")
         if r.log is None:
@@ -215,6 +210,24 @@ class Config:
                     raise ConfigError(f"run.{key}", f"is {spell(value)} but run.log is none "
                                                     "(give a log file)")
         return self
+
+    def _check_clock_suits_the_arm(self) -> None:
+        """``run.clock`` against what the ``run.arm`` backend states of its time base:
+        lockstep steps simulated time, which an arm sampling on its own thread (a
+        device) does not follow; the device clock needs such an arm (whether it
+        really has a servo loop is checked when the clock is made from it)."""
+        from reflexd.daemon.loop.backends import ARM_BACKENDS, arm_backend
+
+        r = self.run
+        if r.arm not in ARM_BACKENDS or r.clock == ClockKind.REALTIME:
+            return
+        device = arm_backend(r.arm).time_base is TimeBase.MONOTONIC
+        if device and r.clock == ClockKind.LOCKSTEP:
+            raise ConfigError("run.clock", f'"lockstep" steps simulated time, but the {r.arm} arm '
+                                           'runs in real time: set "realtime" or "device"')
+        if not device and r.clock == ClockKind.DEVICE:
+            raise ConfigError("run.clock", f'"device" paces the loop by the arm\'s own servo loop, '
+                                           f'which the {r.arm} arm does not have: set "realtime" or "lockstep"')
 
     def to_toml(self) -> str:
         """This configuration as TOML, every key written (None as ``"none"``,

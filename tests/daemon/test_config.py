@@ -140,8 +140,6 @@ def test_the_briefs_message():
     ('[touch]\nlibrary = ""', "touch.library", "a non-empty string"),
     ("[touch]\nstall_timeout_s = 0", "touch.stall_timeout_s", "> 0"),
     ("[myo]\nreconnect_backoff_max_s = 0.1", "myo.reconnect_backoff_max_s", "at least"),
-    ('[run]\narm = "touch"', "run.clock", 'set "realtime" or "device"'),
-    ('[run]\nclock = "device"', "run.clock", "servo loop"),
     ("[controller]\ngamma = -1", "controller.gamma", ">= 0"),
     ("[controller]\nks_nm_s_rad = [0.1, 0.0, 0.1]", "controller.ks_nm_s_rad[1]", "> 0"),
     ("[controller]\nphi_rad_s = 0", "controller.phi_rad_s", 'law = "boundary"'),
@@ -276,6 +274,20 @@ def test_check_for_run():
     with pytest.raises(ConfigError, match=r"^run\.log_rotate_s: "):
         ok.with_overrides(**{"run.log_rotate_s": 60}).check_for_run()
     assert ok.with_overrides(**{"run.log_required": True, "run.log": "a.mcap"}).check_for_run()
+
+
+@pytest.mark.parametrize(("arm", "clock", "message"), [
+    ("touch", "lockstep", 'the touch arm runs in real time: set "realtime" or "device"'),
+    ("sim", "device", 'which the sim arm does not have: set "realtime" or "lockstep"'),
+])
+def test_a_run_needs_a_clock_the_arm_can_follow(arm, clock, message):
+    # the arm backend's own time base decides (a device samples on its own thread)
+    cfg = Config().with_overrides(**{"run.skill": "s.json", "run.arm": arm, "run.clock": clock})
+    with pytest.raises(ConfigError, match=r"^run\.clock: ") as e:
+        cfg.check_for_run()
+    assert message in str(e.value)
+    for fine in {"touch": ("realtime", "device"), "sim": ("realtime", "lockstep")}[arm]:
+        assert cfg.with_overrides(**{"run.clock": fine}).check_for_run()
 
 
 # ---------------------------------------------------------------------------
