@@ -12,6 +12,8 @@ Modules:
 * ``record`` -- ``reflexd record``: its arguments, the label and obstacle
   parsers, the simulated plant ``--arm sim`` records from.
 * ``devices`` -- ``reflexd devices``: what is attached and what is missing.
+* ``replay`` -- ``reflexd replay``: a run log's inputs through the controller
+  again, its commands compared with the logged ones.
 * ``plots`` -- paper-like figures of a generalised skill (matplotlib, imported
   when drawing).
 """
@@ -22,5 +24,6 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.cli.commands": ("CliError", "build_parser", "main"),
     "reflexd.daemon.cli.record": ("SimPlant", "build_sim_plant", "parse_label", "parse_obstacle"),
     "reflexd.daemon.cli.devices": ("DeviceCheck", "checks_for", "render"),
+    "reflexd.daemon.cli.replay": ("cmd_replay", "register"),
     "reflexd.daemon.cli.plots": ("PlotUnavailable", "plot_generalization"),
 })

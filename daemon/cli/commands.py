@@ -503,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     from reflexd.daemon.cli.devices import register as register_devices
     from reflexd.daemon.cli.record import register as register_record
-    from reflexd.daemon.loop.replay import register as register_replay
+    from reflexd.daemon.cli.replay import register as register_replay
 
     register_record(sub)
     register_replay(sub)

@@ -5,7 +5,8 @@ independently and never raises for a refusal: where the process may, it gets
 SCHED_FIFO, locked memory, a pinned CPU, a frozen garbage collector and a
 1 ns timer slack; where it may not, the :class:`RealtimeReport` records the
 reason (the errno text and a hint) and the caller logs it once with
-:meth:`RealtimeReport.log`, then runs anyway (design.md, Timing).
+:meth:`RealtimeReport.log`, then runs anyway: without those privileges the loop
+still runs, with worse timing, and says once why.
 
 Which steps act on what (Linux):
 

@@ -32,7 +32,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from reflexd.daemon.config.root import parse_config
-from reflexd.daemon.loop.replay import _replay_config, arm_model_for, register, replay_run
+from reflexd.daemon.cli.replay import register
+from reflexd.daemon.loop.replay import _replay_config, arm_model_for, replay_run
 from reflexd.daemon.runlog.read import ReplayLogError, load_run_log
 from reflexd.daemon.runlog.schemas import ARM_COMMAND_TOPIC
 from reflexd.daemon.loop.runner import Runner
