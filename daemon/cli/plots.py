@@ -8,7 +8,8 @@ clear error when it is missing.
 from __future__ import annotations
 
 from pathlib import Path
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -148,31 +149,26 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
 
     from mcap.reader import make_reader
 
-    cols: dict[str, list] = {k: [] for k in ("t_arm", "p", "t_ref", "p_ref", "t_cmd", "tau",
-                                             "t_k", "k", "src", "t_tm", "cost", "late")}
     src_code = {"emg": 0, "skill": 1, "safe": 2}
+    # topic -> its time column, then (column, value from the message) pairs
+    wanted: dict[str, tuple[str, tuple[tuple[str, Callable[[dict], Any]], ...]]] = {
+        "/arm/state": ("t_arm", (("p", lambda d: d["p_board_tool_m"]),)),
+        "/reference": ("t_ref", (("p_ref", lambda d: d["p_board_m"]),)),
+        "/arm/command": ("t_cmd", (("tau", lambda d: d["tau_nm"]),)),
+        "/emg/stiffness": ("t_k", (("k", lambda d: d["stiffness"]),
+                                   ("src", lambda d: src_code.get(d["source"], -1)))),
+        "/loop/timing": ("t_tm", (("cost", lambda d: d["tick_cost_ns"] / 1e3),
+                                  ("late", lambda d: d["lateness_ns"] / 1e3))),
+    }
+    cols: dict[str, list] = {name: [] for t_col, fields in wanted.values()
+                             for name in (t_col, *(f for f, _ in fields))}
     with open(path, "rb") as f:
-        for _, ch, m in make_reader(f).iter_messages(
-                topics=["/arm/state", "/reference", "/arm/command", "/emg/stiffness", "/loop/timing"]):
+        for _, ch, m in make_reader(f).iter_messages(topics=list(wanted)):
             d = json.loads(m.data)
-            t = m.log_time * 1e-9
-            if ch.topic == "/arm/state":
-                cols["t_arm"].append(t)
-                cols["p"].append(d["p_board_tool_m"])
-            elif ch.topic == "/reference":
-                cols["t_ref"].append(t)
-                cols["p_ref"].append(d["p_board_m"])
-            elif ch.topic == "/arm/command":
-                cols["t_cmd"].append(t)
-                cols["tau"].append(d["tau_nm"])
-            elif ch.topic == "/emg/stiffness":
-                cols["t_k"].append(t)
-                cols["k"].append(d["stiffness"])
-                cols["src"].append(src_code.get(d["source"], -1))
-            else:
-                cols["t_tm"].append(t)
-                cols["cost"].append(d["tick_cost_ns"] / 1e3)
-                cols["late"].append(d["lateness_ns"] / 1e3)
+            t_col, fields = wanted[ch.topic]
+            cols[t_col].append(m.log_time * 1e-9)
+            for name, value in fields:
+                cols[name].append(value(d))
     return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
 
 

@@ -24,6 +24,6 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
                                        "TaskConfig"),
     "reflexd.daemon.config.devices": ("MyoSection", "TouchSection"),
     "reflexd.daemon.config.loader": ("derived_section",),
-    "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "ClockKind", "ConfigError",
-                                     "LawKind", "default_socket_path"),
+    "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "ClockKind",
+                                     "ConfigError", "LawKind", "default_socket_path"),
 })

@@ -227,7 +227,8 @@ class Config:
                                            'runs in real time: set "realtime" or "device"')
         if not device and r.clock == ClockKind.DEVICE:
             raise ConfigError("run.clock", f'"device" paces the loop by the arm\'s own servo loop, '
-                                           f'which the {r.arm} arm does not have: set "realtime" or "lockstep"')
+                                           f'which the {r.arm} arm does not have: '
+                                           'set "realtime" or "lockstep"')
 
     def to_toml(self) -> str:
         """This configuration as TOML, every key written (None as ``"none"``,

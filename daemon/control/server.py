@@ -442,8 +442,8 @@ class ControlSocketServer:
             self._stats["internal"] += 1
             self._log_once(f"handler:{type(e).__name__}", logging.ERROR,
                            "control handler failed on %r; answering 'internal'", command, exc_info=True)
-            return encode_reply(error_reply("internal", f"{command} failed inside the daemon: "
-                                                    f"{type(e).__name__}: {truncated_repr(str(e), 200)}", rid))
+            why = f"{command} failed inside the daemon: {type(e).__name__}: {truncated_repr(str(e), 200)}"
+            return encode_reply(error_reply("internal", why, rid))
         self._stats["handled"] += 1
         return reply
 

@@ -345,22 +345,14 @@ class Pacer:
         self._reset_counters()
 
     def _reset_counters(self) -> None:
-        self._prev_now_ns = 0
-        self._ticks = 0
-        self._overruns = 0
-        self._missed = 0
-        self._streak = 0
-        self._max_streak = 0
-        self._late_sum_ns = 0
-        self._late_max_ns = 0
-        self._late_min_ns = 0
+        self._prev_now_ns = self._ticks = self._overruns = self._missed = 0
+        self._streak = self._max_streak = 0
+        self._late_sum_ns = self._late_max_ns = self._late_min_ns = 0
         self._stall_max_ns = 0
         for i in range(_N_BUCKETS):
             self._hist[i] = 0
         # Overruns not yet reported by the throttled log line.
-        self._pending_overruns = 0
-        self._pending_missed = 0
-        self._pending_worst_ns = 0
+        self._pending_overruns = self._pending_missed = self._pending_worst_ns = 0
         self._last_log_ns = 0
 
     # -- lifecycle --------------------------------------------------------

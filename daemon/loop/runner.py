@@ -352,7 +352,8 @@ class Runner:
         Path(run.log).parent.mkdir(parents=True, exist_ok=True)
         return Logger.start(
             run.log, self.config.to_toml(),
-            {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg, "clock": run.clock.value},
+            {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg,
+             "clock": run.clock.value},
             {self._skill_path.name: self._skill_path.read_bytes()},
             rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
             rotate_s=run.log_rotate_s, overwrite=True,
@@ -436,7 +437,8 @@ class Runner:
     def _publish_status(self, r: _Run, rec: TickRecord) -> None:
         """The socket's status snapshot (a dict and a lock: not every tick)."""
         status = {"state": r.supervisor.state.value, "tick": r.ticks, "missed": r.pacer.missed_ticks,
-                  "tracking_error_mm": float(np.linalg.norm(rec.state.p_board_tool_m - rec.reference[0]) * 1e3),
+                  "tracking_error_mm":
+                      float(np.linalg.norm(rec.state.p_board_tool_m - rec.reference[0]) * 1e3),
                   "stiffness": rec.stiffness, "fault": r.supervisor.fault_reason or ""}
         if r.emg_status is not None:
             status["emg"] = r.emg_status
@@ -444,7 +446,8 @@ class Runner:
             self._status = status
 
     @staticmethod
-    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool, logger: Logger | None) -> tuple[bool, dict[str, Any]]:
+    def _note_emg_link(now_ns: int, emg: Emg, was_up: bool,
+                       logger: Logger | None) -> tuple[bool, dict[str, Any]]:
         """Log a change of the EMG link (lost, back) as an /events warning; returns
         whether it is up and the link's status for the socket."""
         st = emg.status()
@@ -471,7 +474,8 @@ class Runner:
                 r.reason = self._stop_reason
             elif r.max_ticks is not None and r.ticks >= r.max_ticks:
                 r.reason = "duration reached"
-            elif r.max_ticks is None and reference is not None and reference.finished(r.ticks - r.ticks_at_start):
+            elif (r.max_ticks is None and reference is not None
+                  and reference.finished(r.ticks - r.ticks_at_start)):
                 r.reason = "task done"
             else:
                 return True

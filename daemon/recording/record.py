@@ -32,8 +32,9 @@ as the machine runs; the default with ``--arm sim``) or ``realtime``
 (CLOCK_MONOTONIC; the default otherwise). Arm samples are placed on it as the
 daemon's tick places them (:class:`~reflexd.daemon.loop.tick.SampleClock`: a
 device's monotonic stamps as they are, the simulated arm's by the offset of its
-first sample, or in realtime at the tick's time); the EMG is polled with the time since the loop's start, so its stamps share
-that origin. A trial's ``t0_ns`` is its first sample on the loop's clock.
+first sample, or in realtime at the tick's time); the EMG is polled with the
+time since the loop's start, so its stamps share that origin. A trial's
+``t0_ns`` is its first sample on the loop's clock.
 
 The simulated plant (``--arm sim``). :func:`build_sim_plant` builds the
 simulated arm with a :class:`~reflexd.sim_backend.demonstrator.hand.SimHand` in its
@@ -402,7 +403,8 @@ def _stop_on_signals(stop: threading.Event) -> list[tuple[int, Any]]:
     handlers they replaced."""
     if threading.current_thread() is not threading.main_thread():
         return []
-    return [(sig, signal.signal(sig, lambda signum, frame: stop.set())) for sig in (signal.SIGINT, signal.SIGTERM)]
+    return [(sig, signal.signal(sig, lambda signum, frame: stop.set()))
+            for sig in (signal.SIGINT, signal.SIGTERM)]
 
 
 def _end_of_session(session: _Session, settings: RecordSettings, sup: Supervisor, stopped: bool,

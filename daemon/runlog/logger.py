@@ -315,14 +315,9 @@ class Logger(TickPath):
         self._nrec = 0  # records in the current batch
         self._rem = bytearray(batch_bytes)  # unwritten tail of a partly written batch
         self._rem_view = memoryview(self._rem)
-        self._rem_off = 0
-        self._rem_len = 0
-        self._drops = 0
-        self._bytes_sent = 0
-        self._records_sent = 0
-        self._partial_writes = 0
+        self._rem_off = self._rem_len = 0
+        self._drops = self._bytes_sent = self._records_sent = self._partial_writes = self._emg_lost = 0
         self._block = block_when_full
-        self._emg_lost = 0
         self._dead = False
         self._summary: WriterSummary | None = None
 

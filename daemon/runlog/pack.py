@@ -24,6 +24,7 @@ counted at once.
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -68,6 +69,15 @@ _STIFFNESS_LEN = STIFFNESS.size - HEADER.size
 _TIMING_LEN = TIMING.size - HEADER.size
 _END_LEN = END.size - HEADER.size
 _MAX_U32 = 0xFFFFFFFF
+
+
+def _floats(*vectors: Sequence[float] | Sequence[bool]) -> list:
+    """The vectors' elements in one flat list (one ``tolist()`` per numpy array is
+    cheaper than reading its elements one by one)."""
+    out: list = []
+    for v in vectors:
+        out += v.tolist() if hasattr(v, "tolist") else v
+    return out
 
 
 class TickPath:
@@ -146,26 +156,24 @@ class TickPath:
                            to_state=str(d["to_state"]), reason=str(d["reason"]),
                            detail={k: str(v) for k, v in dict(d["detail"]).items()})
 
+    def _pack(self, record: struct.Struct, kind: int, length: int, stamp_ns: int, *values: object) -> None:
+        """Pack one fixed-size record, or drop and count it when the batch is full."""
+        off = self._n
+        end = off + record.size
+        if end > self._cap:
+            self._drops += 1
+            return
+        record.pack_into(self._buf, off, kind, length, stamp_ns, *values)
+        self._n = end
+        self._nrec += 1
+
     def log_arm_state(self, stamp_ns: int, q_rad: Sequence[float], qd_rad_s: Sequence[float],
                       gimbal_rad: Sequence[float], buttons: int,
                       p_board_tool_m: Sequence[float]) -> None:
         """``/arm/state``: sample time (ns), q (rad), qd (rad/s), gimbal (rad), button
         bitmask, tool position in the board frame (m)."""
-        off = self._n
-        end = off + ARM_STATE.size
-        if end > self._cap:
-            self._drops += 1
-            return
-        try:  # one tolist() per vector is cheaper than 3 numpy scalar reads
-            q, qd, g, p = q_rad.tolist(), qd_rad_s.tolist(), gimbal_rad.tolist(), \
-                p_board_tool_m.tolist()  # type: ignore[attr-defined]
-        except AttributeError:  # plain sequences
-            q, qd, g, p = q_rad, qd_rad_s, gimbal_rad, p_board_tool_m
-        ARM_STATE.pack_into(self._buf, off, K_ARM_STATE, _ARM_LEN, stamp_ns,
-                            q[0], q[1], q[2], qd[0], qd[1], qd[2], g[0], g[1], g[2], buttons,
-                            p[0], p[1], p[2])
-        self._n = end
-        self._nrec += 1
+        self._pack(ARM_STATE, K_ARM_STATE, _ARM_LEN, stamp_ns, *_floats(q_rad, qd_rad_s, gimbal_rad),
+                   buttons, *_floats(p_board_tool_m))
 
     def log_command(self, stamp_ns: int, tau_nm: Sequence[float],
                     tau_unclamped_nm: Sequence[float], tau_e_hat_nm: Sequence[float],
@@ -175,73 +183,31 @@ class TickPath:
         estimate (N m), impedance gain (N m s/rad), r (rad/s), per-joint
         saturation flags, supervisor state code (an int or IntEnum, named by
         ``state_names``)."""
-        off = self._n
-        end = off + COMMAND.size
-        if end > self._cap:
-            self._drops += 1
-            return
-        try:
-            t, u, h, k, r, s = (tau_nm.tolist(), tau_unclamped_nm.tolist(),  # type: ignore[attr-defined]
-                                tau_e_hat_nm.tolist(), k_imp_nm_s_rad.tolist(),  # type: ignore[attr-defined]
-                                r_rad_s.tolist(), saturated.tolist())  # type: ignore[attr-defined]
-        except AttributeError:
-            t, u, h, k, r, s = (tau_nm, tau_unclamped_nm, tau_e_hat_nm, k_imp_nm_s_rad, r_rad_s,
-                                saturated)
-        COMMAND.pack_into(self._buf, off, K_COMMAND, _COMMAND_LEN, stamp_ns,
-                          t[0], t[1], t[2], u[0], u[1], u[2], h[0], h[1], h[2],
-                          k[0], k[1], k[2], r[0], r[1], r[2], s[0], s[1], s[2], state)
-        self._n = end
-        self._nrec += 1
+        self._pack(COMMAND, K_COMMAND, _COMMAND_LEN, stamp_ns,
+                   *_floats(tau_nm, tau_unclamped_nm, tau_e_hat_nm, k_imp_nm_s_rad, r_rad_s, saturated),
+                   state)
 
     def log_reference(self, stamp_ns: int, p_board_m: Sequence[float],
                       v_board_m_s: Sequence[float], a_board_m_s2: Sequence[float],
                       q_rad: Sequence[float], stiffness: float) -> None:
         """``/reference``: tool position (m), velocity (m/s), acceleration (m/s^2) in the
         board frame, joint reference (rad), stiffness factor X^sf (dimensionless)."""
-        off = self._n
-        end = off + REFERENCE.size
-        if end > self._cap:
-            self._drops += 1
-            return
-        try:
-            p, v, a, q = (p_board_m.tolist(), v_board_m_s.tolist(),  # type: ignore[attr-defined]
-                          a_board_m_s2.tolist(), q_rad.tolist())  # type: ignore[attr-defined]
-        except AttributeError:
-            p, v, a, q = p_board_m, v_board_m_s, a_board_m_s2, q_rad
-        REFERENCE.pack_into(self._buf, off, K_REFERENCE, _REFERENCE_LEN, stamp_ns,
-                            p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2],
-                            q[0], q[1], q[2], stiffness)
-        self._n = end
-        self._nrec += 1
+        self._pack(REFERENCE, K_REFERENCE, _REFERENCE_LEN, stamp_ns,
+                   *_floats(p_board_m, v_board_m_s, a_board_m_s2, q_rad), stiffness)
 
     def log_stiffness(self, stamp_ns: int, stiffness: float, activation: float,
                       source: int) -> None:
         """``/emg/stiffness``: stiffness factor X^sf and EMG activation (dimensionless),
         ``source`` a :class:`StiffnessSource` (a code outside it is skipped by the
         writer and counted as invalid)."""
-        off = self._n
-        end = off + STIFFNESS.size
-        if end > self._cap:
-            self._drops += 1
-            return
-        STIFFNESS.pack_into(self._buf, off, K_STIFFNESS, _STIFFNESS_LEN, stamp_ns,
-                            stiffness, activation, source)
-        self._n = end
-        self._nrec += 1
+        self._pack(STIFFNESS, K_STIFFNESS, _STIFFNESS_LEN, stamp_ns, stiffness, activation, source)
 
     def log_timing(self, stamp_ns: int, k: int, lateness_ns: int, tick_cost_ns: int,
                    overruns: int) -> None:
         """``/loop/timing``: tick index, lateness (ns), tick cost (ns), overruns so far;
         ``log_drops`` is this logger's :attr:`drops` at the call."""
-        off = self._n
-        end = off + TIMING.size
-        if end > self._cap:
-            self._drops += 1
-            return
-        TIMING.pack_into(self._buf, off, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns,
-                         tick_cost_ns, overruns, self._drops)
-        self._n = end
-        self._nrec += 1
+        self._pack(TIMING, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns, tick_cost_ns, overruns,
+                   self._drops)
 
     def log_emg(self, batch: EmgBatch) -> None:
         """``/emg/raw``: one batch as the armband delivered it (log time = first sample).

@@ -96,46 +96,40 @@ def _vector(n: int, description: str) -> dict[str, Any]:
 _STRING_MAP: dict[str, Any] = {"type": "object", "properties": {},
                                "additionalProperties": {"type": "string"}}
 
-ARM_STATE_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.ArmState",
-    "description": "One sample of the arm (1 kHz).",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "sample time"},
-        "t_s": {"type": "number", "description": "time since the recording's t0, s: the "
-                "exact float64 that rounds to stamp (optional; stamp is authoritative)"},
-        "q_rad": _vector(3, "joint angles, rad (device convention, joint 3 absolute)"),
-        "qd_rad_s": _vector(3, "joint velocities, rad/s"),
-        "gimbal_rad": _vector(3, "gimbal angles, rad"),
-        "buttons": {"type": "integer", "minimum": 0,
-                    "description": "stylus button bitmask (button 1 = bit 0)"},
-        "p_board_tool_m": _vector(3, "tool position in the board frame, m"),
-    },
-    "required": ["stamp", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "p_board_tool_m"],
-}
+def _message(title: str, description: str, properties: dict[str, Any],
+             optional: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The JSON Schema of one topic's messages: an object with ``properties``, each
+    of them required but the ``optional`` ones."""
+    return {"$schema": _DRAFT, "title": title, "description": description, "type": "object",
+            "properties": properties, "required": [k for k in properties if k not in optional]}
 
-EMG_BATCH_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.EmgBatch",
-    "description": "Raw EMG samples as the armband delivers them (usually 2 per message).",
-    "type": "object",
-    "properties": {
-        "stamps": {"type": "array", "items": TIME_SCHEMA,
-                   "description": "nominal time of each sample"},
-        "t_s": {"type": "array", "items": {"type": "number"},
-                "description": "time of each sample since the recording's t0, s (optional)"},
-        "samples": {
-            "type": "array",
-            "items": {"type": "integer", "minimum": -128, "maximum": 127},
-            "description": "raw ADC counts (int8), 8 per sample, sample-major: "
-                           "len(samples) == 8 * len(stamps)",
-        },
-        "lost": {"type": "integer", "minimum": 0,
-                 "description": "samples known lost before this batch"},
-    },
-    "required": ["stamps", "samples", "lost"],
-}
+
+def _field(kind: str, description: str, **extra: Any) -> dict[str, Any]:
+    """A scalar field: ``kind`` is the JSON type; ``extra`` holds bounds or an enum."""
+    return {"type": kind, **extra, "description": description}
+
+
+ARM_STATE_SCHEMA = _message("reflexd.ArmState", "One sample of the arm (1 kHz).", {
+    "stamp": {**TIME_SCHEMA, "description": "sample time"},
+    "t_s": _field("number", "time since the recording's t0, s: the exact float64 that rounds to stamp "
+                            "(optional; stamp is authoritative)"),
+    "q_rad": _vector(3, "joint angles, rad (device convention, joint 3 absolute)"),
+    "qd_rad_s": _vector(3, "joint velocities, rad/s"),
+    "gimbal_rad": _vector(3, "gimbal angles, rad"),
+    "buttons": _field("integer", "stylus button bitmask (button 1 = bit 0)", minimum=0),
+    "p_board_tool_m": _vector(3, "tool position in the board frame, m"),
+}, optional=("t_s",))
+
+EMG_BATCH_SCHEMA = _message("reflexd.EmgBatch", "Raw EMG samples as the armband delivers them (usually 2 per "
+                            "message).", {
+    "stamps": _field("array", "nominal time of each sample", items=TIME_SCHEMA),
+    "t_s": _field("array", "time of each sample since the recording's t0, s (optional)",
+                  items={"type": "number"}),
+    "samples": _field("array", "raw ADC counts (int8), 8 per sample, sample-major: "
+                               "len(samples) == 8 * len(stamps)",
+                      items={"type": "integer", "minimum": -128, "maximum": 127}),
+    "lost": _field("integer", "samples known lost before this batch", minimum=0),
+}, optional=("t_s",))
 
 _OBSTACLE_SCHEMA: dict[str, Any] = {
     "type": "object",
@@ -252,90 +246,56 @@ def _bools(n: int, description: str) -> dict[str, Any]:
             "description": description}
 
 
-ARM_COMMAND_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.ArmCommand",
-    "description": "What the control law computed and the arm was sent, once per tick.",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "tick time (the arm sample it acted on)"},
-        "tau_nm": _vector(3, "joint torque sent to the arm after the clamp, N m"),
-        "tau_unclamped_nm": _vector(3, "the law's torque before the clamp, N m"),
-        "tau_e_hat_nm": _vector(3, "time-delay estimate of the unknown dynamics, N m"),
-        "k_imp_nm_s_rad": _vector(3, "effective impedance gain per joint, N m s/rad"),
-        "r_rad_s": _vector(3, "sliding variable r = e_dot + k e, rad/s"),
-        "saturated": _bools(3, "joint torque at the clamp"),
-        "supervisor_state": {"type": "string", "description": "safety supervisor state"},
-    },
-    "required": ["stamp", "tau_nm", "tau_unclamped_nm", "tau_e_hat_nm", "k_imp_nm_s_rad",
-                 "r_rad_s", "saturated", "supervisor_state"],
-}
+ARM_COMMAND_SCHEMA = _message("reflexd.ArmCommand",
+                              "What the control law computed and the arm was sent, once per tick.", {
+    "stamp": {**TIME_SCHEMA, "description": "tick time (the arm sample it acted on)"},
+    "tau_nm": _vector(3, "joint torque sent to the arm after the clamp, N m"),
+    "tau_unclamped_nm": _vector(3, "the law's torque before the clamp, N m"),
+    "tau_e_hat_nm": _vector(3, "time-delay estimate of the unknown dynamics, N m"),
+    "k_imp_nm_s_rad": _vector(3, "effective impedance gain per joint, N m s/rad"),
+    "r_rad_s": _vector(3, "sliding variable r = e_dot + k e, rad/s"),
+    "saturated": _bools(3, "joint torque at the clamp"),
+    "supervisor_state": _field("string", "safety supervisor state"),
+})
 
-REFERENCE_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.Reference",
-    "description": "The reference of one tick: tool path (board frame), joint reference, stiffness.",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "tick time"},
-        "p_board_m": _vector(3, "reference tool position, board frame, m"),
-        "v_board_m_s": _vector(3, "reference tool velocity, board frame, m/s"),
-        "a_board_m_s2": _vector(3, "reference tool acceleration, board frame, m/s^2"),
-        "q_rad": _vector(3, "joint reference, rad"),
-        "stiffness": {"type": "number", "description": "stiffness factor X^sf (dimensionless)"},
-    },
-    "required": ["stamp", "p_board_m", "v_board_m_s", "a_board_m_s2", "q_rad", "stiffness"],
-}
+REFERENCE_SCHEMA = _message("reflexd.Reference", "The reference of one tick: tool path (board frame), "
+                            "joint reference, stiffness.", {
+    "stamp": {**TIME_SCHEMA, "description": "tick time"},
+    "p_board_m": _vector(3, "reference tool position, board frame, m"),
+    "v_board_m_s": _vector(3, "reference tool velocity, board frame, m/s"),
+    "a_board_m_s2": _vector(3, "reference tool acceleration, board frame, m/s^2"),
+    "q_rad": _vector(3, "joint reference, rad"),
+    "stiffness": _field("number", "stiffness factor X^sf (dimensionless)"),
+})
 
-EMG_STIFFNESS_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.Stiffness",
-    "description": "The stiffness factor used this tick and where it came from.",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "tick time"},
-        "stiffness": {"type": "number", "description": "stiffness factor X^sf (dimensionless)"},
-        "activation": {"type": "number", "description": "EMG activation a in [0, 1] "
-                       "(dimensionless; the last value when the source is not emg)"},
-        "source": {"type": "string", "enum": list(STIFFNESS_SOURCES),
-                   "description": "live EMG, the skill's stiffness profile, or the safe value"},
-    },
-    "required": ["stamp", "stiffness", "activation", "source"],
-}
+EMG_STIFFNESS_SCHEMA = _message("reflexd.Stiffness",
+                                "The stiffness factor used this tick and where it came from.", {
+    "stamp": {**TIME_SCHEMA, "description": "tick time"},
+    "stiffness": _field("number", "stiffness factor X^sf (dimensionless)"),
+    "activation": _field("number", "EMG activation a in [0, 1] (dimensionless; the last value when the "
+                                   "source is not emg)"),
+    "source": _field("string", "live EMG, the skill's stiffness profile, or the safe value",
+                     enum=list(STIFFNESS_SOURCES)),
+})
 
-LOOP_TIMING_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.LoopTiming",
-    "description": "Timing of one control tick.",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "the tick's deadline"},
-        "k": {"type": "integer", "minimum": 0, "description": "tick index since start"},
-        "lateness_ns": {"type": "integer", "description": "wake-up time minus deadline, ns"},
-        "tick_cost_ns": {"type": "integer", "minimum": 0,
-                         "description": "time spent in the tick's work, ns"},
-        "overruns": {"type": "integer", "minimum": 0, "description": "missed deadlines so far"},
-        "log_drops": {"type": "integer", "minimum": 0,
-                      "description": "log records dropped so far (full hand-off)"},
-    },
-    "required": ["stamp", "k", "lateness_ns", "tick_cost_ns", "overruns", "log_drops"],
-}
+LOOP_TIMING_SCHEMA = _message("reflexd.LoopTiming", "Timing of one control tick.", {
+    "stamp": {**TIME_SCHEMA, "description": "the tick's deadline"},
+    "k": _field("integer", "tick index since start", minimum=0),
+    "lateness_ns": _field("integer", "wake-up time minus deadline, ns"),
+    "tick_cost_ns": _field("integer", "time spent in the tick's work, ns", minimum=0),
+    "overruns": _field("integer", "missed deadlines so far", minimum=0),
+    "log_drops": _field("integer", "log records dropped so far (full hand-off)", minimum=0),
+})
 
-EVENT_SCHEMA: dict[str, Any] = {
-    "$schema": _DRAFT,
-    "title": "reflexd.Event",
-    "description": "A discrete event: a supervisor transition, a trip, a command, a warning.",
-    "type": "object",
-    "properties": {
-        "stamp": {**TIME_SCHEMA, "description": "time of the event"},
-        "kind": {"type": "string", "description": "what happened, e.g. transition, trip"},
-        "from_state": {"type": "string", "description": "supervisor state before ('' if n/a)"},
-        "to_state": {"type": "string", "description": "supervisor state after ('' if n/a)"},
-        "reason": {"type": "string", "description": "why, in words"},
-        "detail": {**_STRING_MAP, "description": "further fields, as strings"},
-    },
-    "required": ["stamp", "kind", "from_state", "to_state", "reason", "detail"],
-}
+EVENT_SCHEMA = _message("reflexd.Event",
+                        "A discrete event: a supervisor transition, a trip, a command, a warning.", {
+    "stamp": {**TIME_SCHEMA, "description": "time of the event"},
+    "kind": _field("string", "what happened, e.g. transition, trip"),
+    "from_state": _field("string", "supervisor state before ('' if n/a)"),
+    "to_state": _field("string", "supervisor state after ('' if n/a)"),
+    "reason": _field("string", "why, in words"),
+    "detail": {**_STRING_MAP, "description": "further fields, as strings"},
+})
 
 register(ARM_COMMAND_TOPIC, "reflexd.ArmCommand", ARM_COMMAND_SCHEMA)
 register(REFERENCE_TOPIC, "reflexd.Reference", REFERENCE_SCHEMA)
