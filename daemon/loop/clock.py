@@ -42,6 +42,13 @@ _log = logging.getLogger(__name__)
 _NS_PER_S = 1_000_000_000
 
 
+
+def _forward(dt_ns: int) -> int:
+    """``dt_ns`` when it moves a clock forward (>= 0); ValueError otherwise."""
+    if dt_ns < 0:
+        raise ValueError(f"dt_ns must be >= 0, got {dt_ns}")
+    return dt_ns
+
 class Clock(Protocol):
     """A monotonic time source the loop paces itself against.
 
@@ -158,14 +165,9 @@ class LockstepClock:
             self._now_ns = deadline_ns
 
     def advance_ns(self, dt_ns: int) -> None:
-        """Move simulated time forward by ``dt_ns`` >= 0 (e.g. to model a slow tick).
-
-        Raises:
-            ValueError: ``dt_ns`` < 0.
-        """
-        if dt_ns < 0:
-            raise ValueError(f"dt_ns must be >= 0, got {dt_ns}")
-        self._now_ns += dt_ns
+        """Move simulated time forward by ``dt_ns`` >= 0 (e.g. to model a slow tick);
+        ValueError for ``dt_ns`` < 0."""
+        self._now_ns += _forward(dt_ns)
 
     def __repr__(self) -> str:
         return f"LockstepClock(now_ns={self._now_ns})"
@@ -206,14 +208,8 @@ class FakeClock:
         self.t_ns = int(t_ns)
 
     def advance_ns(self, dt_ns: int) -> None:
-        """Move now forward by ``dt_ns`` >= 0.
-
-        Raises:
-            ValueError: ``dt_ns`` < 0.
-        """
-        if dt_ns < 0:
-            raise ValueError(f"dt_ns must be >= 0, got {dt_ns}")
-        self.t_ns += dt_ns
+        """Move now forward by ``dt_ns`` >= 0; ValueError for ``dt_ns`` < 0."""
+        self.t_ns += _forward(dt_ns)
 
     def push_lateness(self, *lateness_ns: int) -> None:
         """Queue oversleeps for the next ``sleep_until_ns`` calls, ns (each >= 0).
