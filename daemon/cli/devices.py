@@ -22,8 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from reflexd.drivers.probe import Finding
-from reflexd.drivers.types import TimeBase
-from reflexd.daemon.loop.backends import ARM_BACKENDS, arm_backend
+from reflexd.daemon.loop.backends import arm_runs_in_real_time
 
 __all__ = ["DeviceCheck", "checks_for", "cmd_devices", "register", "render"]
 
@@ -101,13 +100,6 @@ def checks_for(cfg: Any, args: argparse.Namespace) -> list[DeviceCheck]:
     return checks
 
 
-def _runs_in_real_time(arm: str) -> bool:
-    """The arm backend named ``arm`` stamps on the real clock (a device, sampling on
-    its own): False for a simulated one and for a name no backend has (the
-    configuration refuses it with the valid names)."""
-    return arm in ARM_BACKENDS and arm_backend(arm).time_base is TimeBase.MONOTONIC
-
-
 def run_checks(checks: list[DeviceCheck]) -> list[tuple[DeviceCheck, list[Finding]]]:
     """Each probe's findings; a probe that raises becomes a failed finding naming the error."""
     out = []
@@ -138,7 +130,7 @@ def cmd_devices(args: argparse.Namespace) -> int:
     over: dict[str, object] = {}
     if args.arm:
         over["run.arm"] = args.arm
-        if cfg.run.clock == "lockstep" and _runs_in_real_time(args.arm):
+        if cfg.run.clock == "lockstep" and arm_runs_in_real_time(args.arm):
             over["run.clock"] = "realtime"  # lockstep cannot drive it
     if args.emg:
         over["run.emg"] = args.emg

@@ -141,7 +141,7 @@ def parse_obstacle(text: str | None, unit: str, label: TrialLabel) -> Obstacle |
 
 def cmd_record(args: argparse.Namespace) -> int:
     """``reflexd record`` (see :func:`register`)."""
-    from reflexd.daemon.loop.backends import emg_backend
+    from reflexd.daemon.loop.backends import arm_runs_in_real_time, emg_backend
 
     label = parse_label(args.label)
     obstacle = parse_obstacle(args.obstacle, args.unit, label)
@@ -149,7 +149,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise RecordError(f"--trials: need at least 1 trial, got {args.trials}")
     if args.seed < 0:
         raise RecordError(f"--seed must be >= 0, got {args.seed}")
-    clock = args.clock or ("lockstep" if args.arm == "sim" else "realtime")
+    clock = args.clock or ("realtime" if arm_runs_in_real_time(args.arm) else "lockstep")
     meta: dict[str, str] = {}
     start = goal = None
     timeout = args.timeout_s

@@ -61,7 +61,6 @@ from pathlib import Path
 from typing import Any
 
 from reflexd.daemon.config.devices import MyoSection, TouchSection
-from reflexd.drivers.types import TimeBase
 from reflexd.daemon.config.sections import (
     ControllerConfig,
     RunConfig,
@@ -216,12 +215,12 @@ class Config:
         lockstep steps simulated time, which an arm sampling on its own thread (a
         device) does not follow; the device clock needs such an arm (whether it
         really has a servo loop is checked when the clock is made from it)."""
-        from reflexd.daemon.loop.backends import ARM_BACKENDS, arm_backend
+        from reflexd.daemon.loop.backends import arm_runs_in_real_time
 
         r = self.run
-        if r.arm not in ARM_BACKENDS or r.clock == ClockKind.REALTIME:
+        if r.clock == ClockKind.REALTIME:
             return
-        device = arm_backend(r.arm).time_base is TimeBase.MONOTONIC
+        device = arm_runs_in_real_time(r.arm)
         if device and r.clock == ClockKind.LOCKSTEP:
             raise ConfigError("run.clock", f'"lockstep" steps simulated time, but the {r.arm} arm '
                                            'runs in real time: set "realtime" or "device"')

@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from reflexd.drivers.actuator import JointActuator
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
+from reflexd.drivers.types import TimeBase
 from reflexd.drivers.errors import BackendUnavailable
 from reflexd.drivers.gripper import Gripper
 
@@ -34,6 +35,7 @@ __all__ = [
     "GRIPPER_BACKENDS",
     "actuator_backend",
     "arm_backend",
+    "arm_runs_in_real_time",
     "emg_backend",
     "gripper_backend",
 ]
@@ -81,6 +83,14 @@ def _load(kind: str, table: Mapping[str, str], name: str, base: type) -> type:
 def arm_backend(name: str) -> type[Arm]:
     """The Arm class named ``name`` in :data:`ARM_BACKENDS` (errors: module docstring)."""
     return _load("arm", ARM_BACKENDS, name, Arm)
+
+
+def arm_runs_in_real_time(name: str) -> bool:
+    """Whether the arm backend ``name`` samples on its own thread and stamps on the
+    real clock (a device: :attr:`TimeBase.MONOTONIC`), so lockstep cannot drive it;
+    False for a simulated arm and for a name no backend has (the configuration
+    refuses that one with the valid names). Imports the backend's module."""
+    return name in ARM_BACKENDS and arm_backend(name).time_base is TimeBase.MONOTONIC
 
 
 def emg_backend(name: str) -> type[Emg]:

@@ -54,6 +54,9 @@ class Law(Protocol):
     def step(self, q: np.ndarray, qd: np.ndarray, q_des: np.ndarray, qd_des: np.ndarray,
              qdd_des: np.ndarray, stiffness: float) -> LawTerms: ...
 
+    def reset(self) -> None:
+        """Forget the previous ticks (a new task starts)."""
+
 
 class Stepper(Protocol):
     """An online reference: one call per tick, rows (value, rate, acceleration)."""
@@ -281,9 +284,7 @@ class Tick:
     def follow(self, reference: Reference) -> None:
         """Follow another task from the next tick on (the law's memory is reset)."""
         self.reference = reference
-        reset = getattr(self.law, "reset", None)
-        if reset is not None:
-            reset()
+        self.law.reset()
 
     def step(self, now_ns: int, k: int = 0, lateness_ns: int = 0, missed: int = 0) -> TickRecord:
         """Run one tick at ``now_ns`` and return its record.

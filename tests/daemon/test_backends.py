@@ -95,14 +95,14 @@ def test_the_drivers_name_neither_the_simulation_nor_the_daemon():
 # -- composition: what the daemon builds from a name, and what it asks of the backend ----------
 
 def test_each_arm_backend_states_its_time_base_on_the_class():
-    from reflexd.daemon.cli.devices import _runs_in_real_time
+    from reflexd.daemon.loop.backends import arm_runs_in_real_time
     from reflexd.drivers.types import TimeBase
 
     bases = {name: backends.arm_backend(name).time_base for name in backends.ARM_BACKENDS}
     assert bases == {"sim": TimeBase.SIMULATED, "touch": TimeBase.MONOTONIC}
     # `reflexd devices --arm X` moves a lockstep clock to realtime for a device arm only
-    assert _runs_in_real_time("touch") and not _runs_in_real_time("sim")
-    assert not _runs_in_real_time("nonesuch")  # left for the configuration to refuse
+    assert arm_runs_in_real_time("touch") and not arm_runs_in_real_time("sim")
+    assert not arm_runs_in_real_time("nonesuch")  # left for the configuration to refuse
 
 
 def test_the_device_clock_is_the_arms_servo_clock():
