@@ -466,16 +466,23 @@ def test_missing_file_and_directory_raise(tmp_path: Path) -> None:
         read_trial(tmp_path)
 
 
-def test_foreign_mcap_raises(tmp_path: Path) -> None:
-    p = tmp_path / "foreign.mcap"
+@pytest.mark.parametrize("name,schema,topic,match", [
+    ("foreign", "foo.Bar", "/camera/info", r"foreign\.mcap: no /demo/trial message \(not a"),
+    ("wrong", "x.Y", "/demo/trial",
+     r"wrong\.mcap: channel /demo/trial .*'x\.Y'.*expected 'reflexd\.DemoTrial'"),
+])
+def test_an_mcap_without_a_demo_trial_of_its_schema_raises(tmp_path: Path, name: str, schema: str,
+                                                           topic: str, match: str) -> None:
+    """One JSON message on ``topic`` under the schema ``schema``: not a recording."""
+    p = tmp_path / f"{name}.mcap"
     with open(p, "wb") as f:
         w = Writer(f)
         w.start()
-        sid = w.register_schema("foo.Bar", "jsonschema", b'{"type":"object"}')
-        cid = w.register_channel("/camera/info", "json", sid)
+        sid = w.register_schema(schema, "jsonschema", b'{"type":"object"}')
+        cid = w.register_channel(topic, "json", sid)
         w.add_message(cid, 1, b'{"a":1}', 1)
         w.finish()
-    with pytest.raises(RecordingError, match=r"foreign\.mcap: no /demo/trial message \(not a"):
+    with pytest.raises(RecordingError, match=match):
         read_trial(p)
 
 
@@ -498,20 +505,6 @@ def test_unknown_channel_in_a_recording_raises(tmp_path: Path, rec: Path) -> Non
         w.add_message(cid, T0_NS, b"{}", T0_NS)
         w.finish()
     with pytest.raises(RecordingError, match=r"extra\.mcap: .*/lidar.*unknown schema 'acme\.Scan'"):
-        read_trial(p)
-
-
-def test_wrong_schema_on_a_recording_topic_raises(tmp_path: Path) -> None:
-    p = tmp_path / "wrong.mcap"
-    with open(p, "wb") as f:
-        w = Writer(f)
-        w.start()
-        sid = w.register_schema("x.Y", "jsonschema", b"{}")
-        cid = w.register_channel("/demo/trial", "json", sid)
-        w.add_message(cid, 0, b"{}", 0)
-        w.finish()
-    with pytest.raises(RecordingError, match=r"wrong\.mcap: channel /demo/trial .*'x\.Y'.*"
-                                             r"expected 'reflexd\.DemoTrial'"):
         read_trial(p)
 
 

@@ -20,8 +20,11 @@ Cases:
   on the hardware from a test, so those tests do not run on it. The torques
   written are at most 0.02 N m.
 
-Each case is an :class:`ArmCase`; the tests use only the Arm interface, the
-daemon's backend table and the case's hooks. To add a backend, add a case to
+Each case is an :class:`ArmCase`, given to a test as the fixture ``backend``;
+the tests use only the Arm interface, the daemon's backend table and the case's
+hooks. A test that needs a hook not every case has says so with
+``@pytest.mark.needs("stall")`` (names as in ``_CAPS``) and runs only on the
+cases that have it. To add a backend, add a case to
 :func:`_cases` and an entry to ``_FACTORIES``. The capabilities each backend
 states (time base, servo clock, command delay) are checked against what the
 case expects; the replay arm, built from a track rather than by name, has its
@@ -41,6 +44,7 @@ from reflexd.daemon.loop.backends import arm_backend
 from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import CommandRejected, DeviceError, NotOpen
 from reflexd.drivers.types import ArmState, TimeBase
+from standins.hdstub import wait_until
 
 MS = 1_000_000
 SMALL_TORQUE_NM = np.array([0.02, -0.01, 0.01])
@@ -114,9 +118,7 @@ def _hil_case(request: pytest.FixtureRequest) -> ArmCase:
 
 
 _FACTORIES = {"sim": _sim_case, "touch-stub": _stub_case, "touch-hil": _hil_case}
-#: the hooks each fixture needs beyond the basics
-_NEEDS = {"backend": (), "stallable": ("stall",), "disconnectable": ("disconnect",),
-          "simulated": ("simulated",), "monotonic": ("monotonic",)}
+#: what each case offers beyond the basics, for ``@pytest.mark.needs``
 _CAPS = {"sim": {"stall", "simulated"}, "touch-stub": {"stall", "disconnect", "monotonic"},
          "touch-hil": {"monotonic"}}
 
@@ -129,48 +131,16 @@ def _cases(config: pytest.Config) -> list[str]:
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
-    for fixture, needs in _NEEDS.items():
-        if fixture in metafunc.fixturenames:
-            names = [n for n in _cases(metafunc.config) if set(needs) <= _CAPS[n]]
-            metafunc.parametrize(fixture, names, indirect=True, ids=names)
-
-
-def _case(request: pytest.FixtureRequest) -> ArmCase:
-    return _FACTORIES[request.param](request)
+    if "backend" in metafunc.fixturenames:
+        mark = metafunc.definition.get_closest_marker("needs")
+        needs = set(mark.args) if mark is not None else set()
+        names = [n for n in _cases(metafunc.config) if needs <= _CAPS[n]]
+        metafunc.parametrize("backend", names, indirect=True, ids=names)
 
 
 @pytest.fixture
 def backend(request: pytest.FixtureRequest) -> ArmCase:
-    return _case(request)
-
-
-@pytest.fixture
-def stallable(request: pytest.FixtureRequest) -> ArmCase:
-    return _case(request)
-
-
-@pytest.fixture
-def disconnectable(request: pytest.FixtureRequest) -> ArmCase:
-    return _case(request)
-
-
-@pytest.fixture
-def simulated(request: pytest.FixtureRequest) -> ArmCase:
-    return _case(request)
-
-
-@pytest.fixture
-def monotonic(request: pytest.FixtureRequest) -> ArmCase:
-    return _case(request)
-
-
-def wait_until(cond: Callable[[], bool], timeout_s: float = 2.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return bool(cond())
-        time.sleep(0.001)
-    return True
+    return _FACTORIES[request.param](request)
 
 
 def read_until_raises(case: ArmCase, arm: Arm, timeout_s: float = 2.0) -> Exception:
@@ -270,15 +240,16 @@ def test_state_is_well_formed_and_consistent_with_the_model(backend: ArmCase) ->
             assert arm.model.mass_matrix(s.q_rad).shape == (3, 3)
 
 
-def test_a_stalled_servo_leaves_the_state_stale(stallable: ArmCase) -> None:
-    with stallable.make() as arm:
-        stallable.tick(arm)
-        stallable.stall(arm)
+@pytest.mark.needs("stall")
+def test_a_stalled_servo_leaves_the_state_stale(backend: ArmCase) -> None:
+    with backend.make() as arm:
+        backend.tick(arm)
+        backend.stall(arm)
         s0 = arm.read().stamp_ns
-        stallable.stall(arm)  # and still stalled
+        backend.stall(arm)  # and still stalled
         assert arm.read().stamp_ns == s0
-        stallable.unstall(arm)
-        stallable.tick(arm)
+        backend.unstall(arm)
+        backend.tick(arm)
         assert arm.read().stamp_ns > s0
 
 
@@ -304,19 +275,20 @@ def test_a_refused_command_writes_zero_torque(backend: ArmCase, bad: list[float]
         backend.tick(arm)
 
 
-def test_disconnect_is_reported_and_reopening_recovers(disconnectable: ArmCase) -> None:
-    arm = disconnectable.make()
+@pytest.mark.needs("disconnect")
+def test_disconnect_is_reported_and_reopening_recovers(backend: ArmCase) -> None:
+    arm = backend.make()
     with arm:
         arm.write(SMALL_TORQUE_NM)
-        disconnectable.tick(arm)
-        disconnectable.disconnect(arm)
-        err = read_until_raises(disconnectable, arm)
+        backend.tick(arm)
+        backend.disconnect(arm)
+        err = read_until_raises(backend, arm)
         assert isinstance(err, DeviceError)
-        if disconnectable.applied_torque_nm is not None:
-            np.testing.assert_array_equal(disconnectable.applied_torque_nm(), 0.0)
+        if backend.applied_torque_nm is not None:
+            np.testing.assert_array_equal(backend.applied_torque_nm(), 0.0)
     with arm:
         s0 = arm.read().stamp_ns
-        disconnectable.tick(arm)
+        backend.tick(arm)
         assert arm.read().stamp_ns > s0
 
 
@@ -333,9 +305,10 @@ def test_every_backend_states_its_capabilities(backend: ArmCase) -> None:
         assert (clock is not None) == backend.has_servo_clock
 
 
-def test_a_simulated_sample_read_right_after_a_write_carries_the_writes_time(simulated: ArmCase) -> None:
-    assert simulated.time_base is TimeBase.SIMULATED
-    with simulated.make() as arm:
+@pytest.mark.needs("simulated")
+def test_a_simulated_sample_read_right_after_a_write_carries_the_writes_time(backend: ArmCase) -> None:
+    assert backend.time_base is TimeBase.SIMULATED
+    with backend.make() as arm:
         period_ns = arm.period_s * 1e9
         assert arm.read().stamp_ns == 0  # simulated time starts at open
         for k in range(1, 6):
@@ -345,14 +318,15 @@ def test_a_simulated_sample_read_right_after_a_write_carries_the_writes_time(sim
             assert arm.read().stamp_ns == s.stamp_ns  # sampled once per write, not per read
 
 
-def test_monotonic_stamps_are_on_clock_monotonic(monotonic: ArmCase) -> None:
-    assert monotonic.time_base is TimeBase.MONOTONIC
-    with monotonic.make() as arm:
+@pytest.mark.needs("monotonic")
+def test_monotonic_stamps_are_on_clock_monotonic(backend: ArmCase) -> None:
+    assert backend.time_base is TimeBase.MONOTONIC
+    with backend.make() as arm:
         for _ in range(5):
             before = time.monotonic_ns()
             # the second tick began after the first was published, i.e. after `before`
-            monotonic.tick(arm)
-            monotonic.tick(arm)
+            backend.tick(arm)
+            backend.tick(arm)
             s = arm.read()
             after = time.monotonic_ns()
             assert before < s.stamp_ns <= after

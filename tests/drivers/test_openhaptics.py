@@ -5,7 +5,6 @@ from __future__ import annotations
 import ctypes
 import subprocess
 import threading
-import time
 from ctypes import c_double, c_uint, c_ulong, c_void_p
 from pathlib import Path
 
@@ -29,16 +28,6 @@ SPEC_FUNCTIONS = [
 @pytest.fixture
 def lib(stub_path: Path, stub: hdstub.StubHD) -> hd.HDLibrary:
     return hd.load_library(str(stub_path))
-
-
-def wait_until(cond, timeout_s: float = 2.0) -> bool:
-    """Poll ``cond()`` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return bool(cond())
-        time.sleep(0.001)
-    return True
 
 
 def frame_with_torque(lib: hd.HDLibrary, h: int, tau_mnm: list[float]) -> list[hd.HDErrorInfo]:

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from standins import hdstub
+from standins.hdstub import wait_until
 import numpy as np
 import pytest
 from reflexd.drivers.touch import openhaptics as hd
@@ -42,16 +43,6 @@ def make_arm(stub_path: Path, stub: hdstub.StubHD, tmp_path: Path):
 def lib_strings(stub_path: Path):
     """code -> the stub library's own hdGetErrorString."""
     return hd.load_library(str(stub_path)).error_string
-
-
-def wait_until(cond, timeout_s: float = 2.0) -> bool:
-    """Poll ``cond()`` until true or the deadline; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            return bool(cond())
-        time.sleep(0.001)
-    return True
 
 
 def next_ticks(arm: TouchArm, n: int = 1) -> None:

@@ -22,12 +22,14 @@ import ctypes
 import os
 import shutil
 import subprocess
+import time
+from collections.abc import Callable
 from ctypes import POINTER, c_double, c_int, c_uint, c_ulonglong, c_ushort
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SOURCE", "StubHD", "build_stub", "compile_stub"]
+__all__ = ["SOURCE", "StubHD", "build_stub", "compile_stub", "wait_until"]
 
 SOURCE = Path(__file__).parent / "stub_hd" / "stub_hd.c"
 CFLAGS = ["-shared", "-fPIC", "-O2", "-pthread", "-Wall", "-Wextra"]
@@ -87,6 +89,25 @@ def _vec(values: object) -> ctypes.Array:
     if a.shape != (3,):
         raise ValueError(f"expected 3 numbers, got {values!r}")
     return (c_double * 3)(*a.tolist())
+
+
+def _status_flag(bit: int, doc: str) -> property:
+    """A read-only bool property: bit ``bit`` of the stub's ``stubhd_status()``."""
+    return property(lambda self: bool(self.cdll.stubhd_status() & bit), doc=doc)
+
+
+def wait_until(cond: Callable[[], object], timeout_s: float = 2.0) -> bool:
+    """Poll ``cond()`` every millisecond until true or ``timeout_s`` has passed; returns its last value.
+
+    For what the stub's servo thread does at its next ticks (the applied torque,
+    the scheduled callbacks), which a test cannot wait for otherwise.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return bool(cond())
+        time.sleep(0.001)
+    return True
 
 
 class StubHD:
@@ -169,18 +190,7 @@ class StubHD:
         n = self.cdll.stubhd_callbacks(buf, 32)
         return list(buf[:n])
 
-    @property
-    def initialised(self) -> bool:
-        return bool(self.cdll.stubhd_status() & 1)
-
-    @property
-    def scheduler_running(self) -> bool:
-        return bool(self.cdll.stubhd_status() & 2)
-
-    @property
-    def force_output(self) -> bool:
-        return bool(self.cdll.stubhd_status() & 4)
-
-    @property
-    def clamping(self) -> bool:
-        return bool(self.cdll.stubhd_status() & 8)
+    initialised = _status_flag(1, "A device is initialised (hdInitDevice succeeded, not disabled since).")
+    scheduler_running = _status_flag(2, "The servo scheduler runs.")
+    force_output = _status_flag(4, "HD_FORCE_OUTPUT is enabled.")
+    clamping = _status_flag(8, "HD_MAX_FORCE_CLAMPING is enabled.")
