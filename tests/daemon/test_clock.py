@@ -32,6 +32,16 @@ def _counts(record: logging.LogRecord) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
+def paced(late: list[int], period_ns: int = P) -> Pacer:
+    """A started pacer on a fake clock (not recording its sleeps) that has served
+    one tick per entry of ``late``, waking that many ns after each deadline."""
+    pacer = Pacer(FakeClock(lateness_ns=late, record=False), period_ns)
+    pacer.start()
+    for _ in late:
+        pacer.wait()
+    return pacer
+
+
 # -- deadlines and lateness ------------------------------------------------------
 
 
@@ -172,11 +182,7 @@ def test_no_overrun_no_log_line(caplog) -> None:
 def test_stats_percentiles_are_exact_for_small_lateness() -> None:
     late = [(v * 37) % 200 for v in range(200)]  # 0..199 ns, each once, shuffled
     assert sorted(late) == list(range(200))
-    clk = FakeClock(lateness_ns=late, record=False)
-    pacer = Pacer(clk, P)
-    pacer.start()
-    for _ in late:
-        pacer.wait()
+    pacer = paced(late)
     s = pacer.stats()
     assert s["ticks"] == 200
     assert s["lateness_p50_ns"] == 99  # the 100th of 200
@@ -191,12 +197,7 @@ def test_stats_percentiles_on_a_known_microsecond_sequence() -> None:
     period = 10_000_000  # 10 ms, so no lateness below reaches a period
     late = [((v * 7919) % 1000 + 1) * 1_000 for v in range(1000)]  # 1..1000 us, each once
     assert sorted(late) == [i * 1_000 for i in range(1, 1001)]
-    clk = FakeClock(lateness_ns=late, record=False)
-    pacer = Pacer(clk, period)
-    pacer.start()
-    for _ in late:
-        pacer.wait()
-    s = pacer.stats()
+    s = paced(late, period).stats()
     assert s["lateness_p50_ns"] == pytest.approx(500_000, rel=0.008)
     assert s["lateness_p99_ns"] == pytest.approx(990_000, rel=0.008)
     assert s["lateness_p999_ns"] == pytest.approx(999_000, rel=0.008)

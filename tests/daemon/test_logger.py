@@ -207,6 +207,18 @@ def summary_of(path: Path) -> Any:
             return None
 
 
+def read_finished_log(path: Path, ticks: list[Tick]) -> Read:
+    """Read ``path``, asserting that it is finished (footer and summary) and holds
+    exactly ``ticks``, every one bit for bit; returns what was read."""
+    rd = read_log(path)
+    assert rd.complete and summary_of(path) is not None
+    got = rd.ticks()
+    assert sorted(got) == [t.stamp for t in ticks]
+    for t in ticks:
+        check_tick(t, got[t.stamp])
+    return rd
+
+
 def wait_until(cond: Callable[[], bool], what: str, timeout_s: float = 15.0) -> None:
     """Poll ``cond`` until it holds; fail (naming ``what``) if it never does."""
     deadline = time.monotonic() + timeout_s
@@ -244,12 +256,7 @@ def test_ticks_round_trip_exactly_with_metadata_and_attachment(tmp_path: Path) -
     assert summary.control_drops == 0 and summary.invalid_records == 0
     assert log.drops == 0 and log.records_sent == 5 * len(ticks)
 
-    rd = read_log(path)
-    assert rd.complete
-    got = rd.ticks()
-    assert sorted(got) == [t.stamp for t in ticks]
-    for t in ticks:
-        check_tick(t, got[t.stamp])
+    rd = read_finished_log(path, ticks)
     for topic in TICK_TOPICS:
         msgs = [m for m, _ in rd.messages[topic]]
         assert [m.log_time for m in msgs] == [t.stamp for t in ticks]  # exact, in order
@@ -567,15 +574,9 @@ def test_kill9_of_the_daemon_side_lets_the_writer_finish_the_file(tmp_path: Path
             child.kill()
         if writer_pid is not None and not pid_gone(writer_pid):
             os.kill(writer_pid, signal.SIGKILL)
-    rd = read_log(path)
-    assert rd.complete and summary_of(path) is not None  # footer and summary: finished
+    rd = read_finished_log(path, make_ticks(n))  # everything that was in the pipe
     end = rd.metadata["reflexd.end"]
     assert end["reason"] == "eof" and "control_drops" not in end
-    got = rd.ticks()
-    ticks = make_ticks(n)
-    assert sorted(got) == [t.stamp for t in ticks]  # everything that was in the pipe
-    for t in ticks:
-        check_tick(t, got[t.stamp])
 
 
 def test_sigterm_to_the_writer_finishes_the_file_cleanly(tmp_path: Path) -> None:
@@ -595,13 +596,8 @@ def test_sigterm_to_the_writer_finishes_the_file_cleanly(tmp_path: Path) -> None
     assert log.writer_exitcode == 0
     summary = log.close()
     assert summary is not None and summary.end_reason == "sigterm"
-    rd = read_log(path)
-    assert rd.complete and summary_of(path) is not None
+    rd = read_finished_log(path, ticks)  # the pipe was read before finishing
     assert rd.metadata["reflexd.end"]["reason"] == "sigterm"
-    got = rd.ticks()
-    assert sorted(got) == [t.stamp for t in ticks]  # the pipe was read before finishing
-    for t in ticks:
-        check_tick(t, got[t.stamp])
 
 
 def test_sigint_does_not_stop_the_writer(tmp_path: Path) -> None:

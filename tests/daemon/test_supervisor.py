@@ -46,6 +46,12 @@ class Run:
         out = self.sup.check(self.t, state, tau, self.emg_last, self.overruns)
         return out.copy()
 
+    def late_ticks(self, n: int) -> None:
+        """``n`` ticks, each of which missed one more deadline."""
+        for _ in range(n):
+            self.overruns += 1
+            self.tick()
+
     def running(self) -> Run:
         assert self.sup.arm(self.t)
         self.tick()
@@ -360,12 +366,9 @@ def test_checks_trip_in_armed_too():
 
 def test_consecutive_overruns_trip():
     run = Run().running()
-    for _ in range(10):
-        run.overruns += 1
-        run.tick()
+    run.late_ticks(10)
     assert run.sup.state is State.RUNNING
-    run.overruns += 1
-    run.tick()
+    run.late_ticks(1)
     assert_trip(run, Check.OVERRUNS, "11 deadlines missed in a row (limit 10)")
     assert_ends_safe(run)
 
@@ -380,9 +383,7 @@ def test_a_single_long_stall_counts_as_a_run():
 def test_an_on_time_tick_breaks_the_run():
     run = Run().running()
     for _ in range(3):
-        for _ in range(10):
-            run.overruns += 1
-            run.tick()
+        run.late_ticks(10)
         run.tick()
     assert run.sup.state is State.RUNNING
 
@@ -410,9 +411,7 @@ def test_overrun_window_slides():
 
 def test_overruns_while_idle_do_not_trip_the_next_run():
     run = Run()
-    for _ in range(50):
-        run.overruns += 1
-        run.tick()
+    run.late_ticks(50)
     run.running()
     for _ in range(10):
         run.tick()
@@ -421,12 +420,9 @@ def test_overruns_while_idle_do_not_trip_the_next_run():
 
 def test_arming_starts_a_fresh_overrun_run():
     run = Run()
-    for _ in range(50):
-        run.overruns += 1
-        run.tick()
+    run.late_ticks(50)
     run.sup.arm(run.t)
-    run.overruns += 1  # the first armed tick is late too: a run of 1, not 51
-    run.tick()
+    run.late_ticks(1)  # the first armed tick is late too: a run of 1, not 51
     assert run.sup.state is State.ARMED
 
 
