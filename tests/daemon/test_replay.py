@@ -32,8 +32,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from reflexd.daemon.config.root import parse_config
-from reflexd.daemon.loop.replay import _replay_config, arm_model_for, register, replay_run
-from reflexd.daemon.runlog.read import ReplayLogError, load_run_log
+from reflexd.daemon.loop.replay import ReplayResult, _replay_config, arm_model_for, register, replay_run
+from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.daemon.runlog.schemas import ARM_COMMAND_TOPIC
 from reflexd.daemon.loop.runner import Runner
 from reflexd.drivers.errors import CommandRejected, NotOpen
@@ -104,17 +104,25 @@ def test_the_recipe_makes_the_committed_kinds_of_log(fresh_logs: dict[str, Path]
     assert len(load_run_log(fresh_logs["ordinary_noemg.mcap"]).emg) == 0
 
 
-# ------------------------------------------------------------ bit-identity, on logs made here
-
-@pytest.mark.parametrize("name", NAMES)
-def test_each_log_replays_bit_identically(name: str, fresh_logs: dict[str, Path], capsys) -> None:
-    path = fresh_logs[name]
+def _replayed_in_full(path: Path) -> tuple[RunLog, ReplayResult]:
+    """The log at ``path`` and its replay, asserting that the log is complete and
+    without notes and that the replay ran and compared every logged tick with
+    the logged skill."""
     log = load_run_log(path)
     assert log.complete and not log.notes
     r = replay_run(path)
     assert r.skill_matches and r.ticks_match and not r.ran_out
     assert r.ticks_replayed == r.ticks_logged == log.ticks
     assert r.commands_compared == r.commands_logged == log.ticks
+    return log, r
+
+
+# ------------------------------------------------------------ bit-identity, on logs made here
+
+@pytest.mark.parametrize("name", NAMES)
+def test_each_log_replays_bit_identically(name: str, fresh_logs: dict[str, Path], capsys) -> None:
+    path = fresh_logs[name]
+    log, r = _replayed_in_full(path)
     # equality of the bits, not closeness
     assert np.array_equal(bits(r.commands_nm), bits(log.command_tau_nm))
     assert r.max_diff_nm == 0.0 and r.max_diff_tick == (None, None, None)
@@ -181,12 +189,7 @@ def test_the_emg_input_is_replayed_at_the_ticks_that_received_it(fresh_logs: dic
 
 @pytest.mark.parametrize("path", LOGS, ids=lambda p: p.name)
 def test_each_committed_log_replays_within_the_tolerance(path: Path, capsys) -> None:
-    log = load_run_log(path)
-    assert log.complete and not log.notes
-    r = replay_run(path)
-    assert r.skill_matches and r.ticks_match and not r.ran_out
-    assert r.ticks_replayed == r.ticks_logged == log.ticks
-    assert r.commands_compared == r.commands_logged == log.ticks
+    log, r = _replayed_in_full(path)
     assert r.max_diff_nm <= COMPAT_TOLERANCE_NM and r.identical(COMPAT_TOLERANCE_NM)
     assert cli(["replay", str(path), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
     out = capsys.readouterr().out

@@ -240,15 +240,21 @@ def test_the_tip_stops_at_an_obstacle_face() -> None:
     assert p_free[0] > face_x + 5e-3 and np.all(f_free == 0.0)
 
 
+def press_down(arm: SimArm, ticks: int = 400) -> None:
+    """Push the tool point down (board -z) with 0.5 N for ``ticks`` periods, with
+    1 N s/m of damping and the model's gravity compensated, within the torque limits."""
+    for _ in range(ticks):
+        s = arm.read()
+        jac = arm.model.jacobian(s.q_rad)
+        f = np.array([0.0, 0.0, -0.5]) - 1.0 * (jac @ s.qd_rad_s)
+        arm.write(np.clip(jac.T @ f + arm.model.gravity(s.q_rad), -arm.limits.tau_max_nm,
+                          arm.limits.tau_max_nm))
+
+
 def test_the_board_carries_the_tip() -> None:
     """Pressed down onto the board, the tool point stays one tip radius above it."""
     with SimArm() as arm:
-        for _ in range(400):
-            s = arm.read()
-            jac = arm.model.jacobian(s.q_rad)
-            f = np.array([0.0, 0.0, -0.5]) - 1.0 * (jac @ s.qd_rad_s)
-            arm.write(np.clip(jac.T @ f + arm.model.gravity(s.q_rad), -arm.limits.tau_max_nm,
-                              arm.limits.tau_max_nm))
+        press_down(arm)
         assert arm.read().p_board_tool_m[2] == pytest.approx(TIP_RADIUS_M, abs=5e-4)
         assert arm.contact_force_n() == pytest.approx(0.5, rel=0.1)
 
@@ -258,12 +264,7 @@ def test_the_board_follows_its_placement() -> None:
     def landed_y(placement: BoardPlacement) -> float:
         cfg = SimArmConfig(board_placement=placement)
         with SimArm(cfg) as arm:
-            for _ in range(400):
-                s = arm.read()
-                jac = arm.model.jacobian(s.q_rad)
-                f = np.array([0.0, 0.0, -0.5]) - 1.0 * (jac @ s.qd_rad_s)
-                arm.write(np.clip(jac.T @ f + arm.model.gravity(s.q_rad), -arm.limits.tau_max_nm,
-                                  arm.limits.tau_max_nm))
+            press_down(arm)
             q, _ = arm.true_joint_state()
         return float(placement.board_to_device(arm.model.fk(q))[1])
 
