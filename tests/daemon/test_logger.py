@@ -108,6 +108,19 @@ def log_tick(log: Logger, t: Tick) -> bool:
     return log.flush_tick()
 
 
+def log_all(log: Logger, ticks: list[Tick]) -> None:
+    """Log every tick of ``ticks``; each hand-off must succeed."""
+    for t in ticks:
+        assert log_tick(log, t), t.stamp
+
+
+def writer_pid(log: Logger) -> int:
+    """The pid of the logger's writer process (which it must have)."""
+    pid = log.writer_pid
+    assert pid is not None
+    return pid
+
+
 def bits(x: Any) -> bytes:
     """Exact float64 bits (so -0.0 != 0.0 and every ulp counts)."""
     return np.asarray(x, dtype=np.float64).tobytes()
@@ -248,8 +261,7 @@ def test_ticks_round_trip_exactly_with_metadata_and_attachment(tmp_path: Path) -
     ticks = make_ticks(300)
     log = start(path)
     assert log.writer_alive()
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     summary = log.close()
     assert summary is not None and summary.end_reason == "close"
     assert summary.files == (str(path),) and summary.messages == 5 * len(ticks)
@@ -376,8 +388,7 @@ def test_an_open_chunk_is_closed_after_flush_interval(tmp_path: Path) -> None:
     path = tmp_path / "slow.mcap"
     ticks = make_ticks(20)
     log = start(path, chunk_bytes=1 << 20, flush_interval_s=0.2)
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     wait_until(lambda: len(read_log(path).ticks()) == len(ticks), "the chunk on disk")
     assert not read_log(path).complete  # still open, and readable
     log.close()
@@ -387,8 +398,7 @@ def test_forkserver_context(tmp_path: Path) -> None:
     path = tmp_path / "fs.mcap"
     ticks = make_ticks(5)
     log = start(path, context="forkserver")
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     summary = log.close()
     assert summary is not None and summary.messages == 25 and read_log(path).complete
 
@@ -399,8 +409,7 @@ def test_full_pipe_drops_whole_ticks_and_counts_them(tmp_path: Path) -> None:
     path = tmp_path / "drops.mcap"
     ticks = make_ticks(1000)
     log = start(path, queue_bytes=16384)
-    pid = log.writer_pid
-    assert pid is not None
+    pid = writer_pid(log)
     results = []
     os.kill(pid, signal.SIGSTOP)
     try:
@@ -434,8 +443,7 @@ def test_partial_writes_keep_record_boundaries(tmp_path: Path) -> None:
     path = tmp_path / "partial.mcap"
     ticks = make_ticks(1200)
     log = start(path, queue_bytes=16384)
-    pid = log.writer_pid
-    assert pid is not None
+    pid = writer_pid(log)
 
     def pack(t: Tick) -> None:
         log.log_arm_state(t.stamp, t.q, t.qd, t.g, t.buttons, t.p)
@@ -496,8 +504,7 @@ def test_block_when_full_loses_nothing(tmp_path: Path) -> None:
     path = tmp_path / "lockstep.mcap"
     ticks = make_ticks(3000)
     log = start(path, queue_bytes=16384, block_when_full=True)
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     summary = log.close(timeout_s=30)
     assert log.drops == 0 and summary is not None and summary.messages == 5 * len(ticks)
     got = read_log(path).ticks()
@@ -514,8 +521,7 @@ def test_kill9_of_the_writer_leaves_a_readable_prefix(tmp_path: Path) -> None:
     sent = [t for t in ticks if log_tick(log, t)]  # a full pipe may drop some
     wait_until(lambda: path.stat().st_size > 200_000, "a few chunks on disk")
     drops = log.drops
-    pid = log.writer_pid
-    assert pid is not None
+    pid = writer_pid(log)
     os.kill(pid, signal.SIGKILL)
     wait_until(lambda: pid_gone(pid), "the writer to die")
     assert not log_tick(log, ticks[0])  # EPIPE: dropped, not raised, not blocked
@@ -583,12 +589,10 @@ def test_sigterm_to_the_writer_finishes_the_file_cleanly(tmp_path: Path) -> None
     path = tmp_path / "term.mcap"
     ticks = make_ticks(400)
     log = start(path)
-    pid = log.writer_pid
-    assert pid is not None
+    pid = writer_pid(log)
     os.kill(pid, signal.SIGSTOP)  # so that the ticks are still in the pipe at SIGTERM
     try:
-        for t in ticks:
-            assert log_tick(log, t)
+        log_all(log, ticks)
         os.kill(pid, signal.SIGTERM)
     finally:
         os.kill(pid, signal.SIGCONT)
@@ -605,11 +609,9 @@ def test_sigint_does_not_stop_the_writer(tmp_path: Path) -> None:
     path = tmp_path / "int.mcap"
     ticks = make_ticks(10)
     log = start(path)
-    pid = log.writer_pid
-    assert pid is not None
+    pid = writer_pid(log)
     os.kill(pid, signal.SIGINT)
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     summary = log.close()
     assert summary is not None and summary.end_reason == "close" and summary.messages == 50
 
@@ -620,8 +622,7 @@ def test_rotation_by_size_makes_complete_files_that_add_up(tmp_path: Path) -> No
     path = tmp_path / "rot.mcap"
     ticks = make_ticks(2000)
     log = start(path, rotate_bytes=60_000, chunk_bytes=8 * 1024)
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     summary = log.close()
     assert summary is not None
     files = log.files()
@@ -655,8 +656,7 @@ def test_rotation_by_duration_splits_on_log_time(tmp_path: Path) -> None:
     path = tmp_path / "dur.mcap"
     ticks = make_ticks(350)
     log = start(path, rotate_s=0.1)
-    for t in ticks:
-        assert log_tick(log, t)
+    log_all(log, ticks)
     log.close()
     files = log.files()
     assert len(files) == 4
