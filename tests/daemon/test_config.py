@@ -166,6 +166,13 @@ def test_the_briefs_message():
     ('[run]\nemg = "none"\n[supervisor]\nemg_required = true', "supervisor.emg_required", 'run.emg = "none"'),
     # "none" only where a value is optional
     ('[run]\nrate_hz = "none"', "run.rate_hz", 'got "none"'),
+    # unknown keys and sections, with a suggestion
+    ("[run]\nrate = 500", "run.rate", 'unknown key; did you mean "run.rate_hz"?'),
+    ("[supervisor]\narm_stale_s = 5", "supervisor.arm_stale_s",
+     'unknown key; did you mean "supervisor.arm_stale_ms"?'),
+    ("[task]\nstart = [1, 2, 3]", "task.start", 'unknown key; did you mean "task.start_m"?'),
+    ("[sim]\nobstacles = []", "sim.obstacles", 'unknown key; did you mean "sim.obstacles_m"?'),
+    ("[runn]\nrate_hz = 5", "runn", 'unknown section; did you mean "run"?'),
 ])
 def test_every_error_names_the_key(text, key, fragment):
     e = error_of(text)
@@ -173,19 +180,6 @@ def test_every_error_names_the_key(text, key, fragment):
     assert e.source == "f.toml"
     assert str(e).startswith(f"f.toml: {key}: ")
     assert fragment in str(e)
-
-
-@pytest.mark.parametrize("text, key, suggestion", [
-    ("[run]\nrate = 500", "run.rate", '"run.rate_hz"'),
-    ("[supervisor]\narm_stale_s = 5", "supervisor.arm_stale_s", '"supervisor.arm_stale_ms"'),
-    ("[task]\nstart = [1, 2, 3]", "task.start", '"task.start_m"'),
-    ("[sim]\nobstacles = []", "sim.obstacles", '"sim.obstacles_m"'),
-    ("[runn]\nrate_hz = 5", "runn", '"run"'),
-])
-def test_unknown_keys_are_named_with_a_suggestion(text, key, suggestion):
-    e = error_of(text)
-    assert e.key == key
-    assert "unknown" in str(e) and f"did you mean {suggestion}?" in str(e)
 
 
 def test_all_unknown_keys_are_named():
