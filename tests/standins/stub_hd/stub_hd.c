@@ -578,26 +578,32 @@ static int get_int_param(HDenum p, long *v)
     }
 }
 
-EXPORT void hdGetIntegerv(HDenum p, int *out)
+/* Under the lock: HD_INVALID_VALUE for a NULL out, else get_int_param. Returns 1
+ * with *v set when the caller is to store *v into out, 0 when an error was pushed. */
+static int read_int_param(HDenum p, const void *out, long *v)
 {
-    long v;
+    int ok = 0;
     pthread_mutex_lock(&g.mu);
     if (out == NULL)
         push_error(HD_INVALID_VALUE, 0);
-    else if (get_int_param(p, &v))
-        *out = (int)v;
+    else
+        ok = get_int_param(p, v);
     pthread_mutex_unlock(&g.mu);
+    return ok;
+}
+
+EXPORT void hdGetIntegerv(HDenum p, int *out)
+{
+    long v;
+    if (read_int_param(p, out, &v))
+        *out = (int)v;
 }
 
 EXPORT void hdGetLongv(HDenum p, long *out)
 {
     long v;
-    pthread_mutex_lock(&g.mu);
-    if (out == NULL)
-        push_error(HD_INVALID_VALUE, 0);
-    else if (get_int_param(p, &v))
+    if (read_int_param(p, out, &v))
         *out = v;
-    pthread_mutex_unlock(&g.mu);
 }
 
 EXPORT void hdSetDoublev(HDenum p, const double *in)
