@@ -108,7 +108,7 @@ def test_socket_default_follows_the_environment(monkeypatch, tmp_path):
 # errors name the key
 
 
-def test_the_briefs_message():
+def test_an_error_names_the_file_the_key_and_the_value():
     e = error_of('[run]\nrate_hz = "fast"')
     assert str(e) == 'f.toml: run.rate_hz: expected a number > 0, got "fast"'
 

@@ -16,7 +16,7 @@ from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.errors import BackendUnavailable, DeviceNotFound, PermissionDenied
 
 #: Every HD API function reflexd binds.
-SPEC_FUNCTIONS = [
+HD_FUNCTIONS = [
     "hdInitDevice", "hdDisableDevice", "hdMakeCurrentDevice", "hdGetCurrentDevice", "hdBeginFrame",
     "hdEndFrame", "hdGetError", "hdGetErrorString", "hdEnable", "hdDisable", "hdGetDoublev",
     "hdGetIntegerv", "hdGetLongv", "hdSetDoublev", "hdSetLongv", "hdGetString", "hdCheckCalibration",
@@ -40,8 +40,8 @@ def frame_with_torque(lib: hd.HDLibrary, h: int, tau_mnm: list[float]) -> list[h
 # -- declarations --------------------------------------------------------------------
 
 def test_every_spec_function_is_declared(lib: hd.HDLibrary) -> None:
-    assert sorted(hd.SIGNATURES) == sorted(SPEC_FUNCTIONS)
-    for name in SPEC_FUNCTIONS:
+    assert sorted(hd.SIGNATURES) == sorted(HD_FUNCTIONS)
+    for name in HD_FUNCTIONS:
         fn = getattr(lib, name)
         restype, argtypes = hd.SIGNATURES[name]
         assert fn.argtypes == list(argtypes), name
@@ -53,7 +53,7 @@ def test_every_spec_function_is_declared(lib: hd.HDLibrary) -> None:
     assert [f[0] for f in hd.HDErrorInfo._fields_] == ["errorCode", "internalErrorCode", "hHD"]
 
 
-def test_constants_match_the_spec() -> None:
+def test_constants_match_the_hd_headers() -> None:
     assert (hd.HD_CALLBACK_DONE, hd.HD_CALLBACK_CONTINUE) == (0, 1)
     assert (hd.HD_MAX_SCHEDULER_PRIORITY, hd.HD_DEFAULT_SCHEDULER_PRIORITY) == (0xFFFF, 0x7FFF)
     assert (hd.HD_INVALID_HANDLE, hd.HD_SUCCESS) == (0xFFFFFFFF, 0)

@@ -92,7 +92,7 @@ def test_stable_at_coarse_and_fine_steps():
         assert np.linalg.norm(r.x[-1] - x[-1]) < 2e-3
 
 
-def test_hole1_elementwise_scaling_loses_vertical_motion():
+def test_elementwise_scaling_loses_vertical_motion():
     """Start and goal share z: eq. (3)'s A = g - x0 deletes the lift."""
     t, x = reach(lift=0.04)
     lit = DMP(50, scaling="elementwise").fit(t, x).rollout()
@@ -103,7 +103,7 @@ def test_hole1_elementwise_scaling_loses_vertical_motion():
     assert np.abs(lit.x[:, 2]).max() < 1e-9
 
 
-def test_hole2_task_frame_keeps_a_left_detour_on_the_left():
+def test_task_frame_keeps_a_left_detour_on_the_left():
     """The paper's Fig. 9 task flips the sign of the y displacement."""
     t, x = reach(bow=0.02, lift=0.0)
     new_start, new_goal = np.array([0.04, 0.06, 0.0]), np.array([0.18, 0.04, 0.0])

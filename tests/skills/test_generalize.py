@@ -177,7 +177,7 @@ def test_extrapolation_on_request_never_gives_nan(learned_skill):
     assert np.all(np.isfinite(g.x)) and any("extrapolating" in n for n in g.notes)
 
 
-def test_hole5_far_outside_every_set_falls_back_to_the_nearest_rule(learned_skill):
+def test_far_outside_every_set_falls_back_to_the_nearest_rule(learned_skill):
     g = generalize(learned_skill, START, GOAL, np.r_[OBST[:2], 5.0], 40.0, extrapolate=True,
                    guard=False)
     assert g.fallback == "nearest_rule"

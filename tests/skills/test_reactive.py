@@ -66,7 +66,7 @@ def test_rbf_normalisation_appends_columns_paper_one_changes_them(problem):
         assert np.allclose(after[:, :8], before) == same
 
 
-def test_hole3_paper_normaliser_never_vanishes_with_many_groups():
+def test_paper_normaliser_never_vanishes_with_many_groups():
     from reflexd.skills.bls import make_group_from_seed
 
     b = ReactiveBasis(-0.3, 0.3, 8, normalise="paper")
