@@ -2,9 +2,9 @@
 backends, the EMG stiffness filter of a skill, the supervisor's settings and
 the clock.
 
-Kept apart from :mod:`reflexd.daemon.loop.runner` so each piece can be checked on
-its own (a config key reaches the part it configures) and so the loop module
-holds only the loop.
+Each function builds one part with no I/O, so a test can check that a
+configuration key reaches the part it configures; the
+:class:`~reflexd.daemon.loop.runner.Runner` composes them.
 """
 
 from __future__ import annotations
