@@ -20,9 +20,14 @@ from reflexd.drivers.types import EMG_CHANNELS, EmgBatch, EmgStatus
 __all__ = ["Emg", "empty_batch"]
 
 
-def empty_batch() -> EmgBatch:
-    """A batch with no samples."""
-    return EmgBatch(np.zeros(0, dtype=np.int64), np.zeros((0, EMG_CHANNELS), dtype=np.int8))
+def empty_batch(*, readonly: bool = False) -> EmgBatch:
+    """A batch with no samples; with ``readonly`` its arrays are frozen, so one
+    batch can be returned again and again without a caller changing it."""
+    batch = EmgBatch(np.zeros(0, dtype=np.int64), np.zeros((0, EMG_CHANNELS), dtype=np.int8))
+    if readonly:
+        batch.stamp_ns.setflags(write=False)
+        batch.samples.setflags(write=False)
+    return batch
 
 
 class Emg(Device):

@@ -272,14 +272,7 @@ class ReplayArm(Arm):
         self._k = k + 1
 
 
-def _frozen_empty() -> EmgBatch:
-    batch = empty_batch()
-    batch.stamp_ns.setflags(write=False)
-    batch.samples.setflags(write=False)
-    return batch
-
-
-_EMPTY = _frozen_empty()
+_EMPTY = empty_batch(readonly=True)
 
 
 class ReplayEmg(Emg):

@@ -19,7 +19,7 @@ import dataclasses
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,6 +31,7 @@ __all__ = [
     "bounded",
     "bounds_of",
     "check_fields",
+    "config_or_default",
     "finite_matrix",
     "finite_number",
     "flag",
@@ -45,6 +46,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+_Config = TypeVar("_Config")
 
 #: The ``dataclasses.field`` metadata key that holds a field's :class:`Bounds`.
 BOUNDS = "reflexd.bounds"
@@ -166,6 +168,19 @@ def check_fields(obj: Any) -> None:
         name = f"{cls}.{f.name}"
         checked = integer(v, name, b) if isinstance(f.default, int) else finite_number(v, name, b)
         object.__setattr__(obj, f.name, checked)
+
+
+def config_or_default(config: _Config | None, cls: type[_Config], owner: str) -> _Config:
+    """``config``, or ``cls()`` when it is None: how a device takes its optional configuration.
+
+    Raises:
+        ValueError: ``"<owner> config must be a <cls>, got <type>"`` for anything
+            but None or a ``cls`` instance.
+    """
+    cfg = cls() if config is None else config
+    if not isinstance(cfg, cls):
+        raise ValueError(f"{owner} config must be a {cls.__name__}, got {type(cfg).__name__}")
+    return cfg
 
 
 # ---------------------------------------------------------------------------

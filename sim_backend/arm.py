@@ -79,10 +79,11 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from reflexd.drivers.arm import Arm, ArmLimits
+from reflexd.checks import config_or_default
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.touch.inertia import urdf_resource
-from reflexd.drivers.touch.model import GRAVITY_M_S2, TouchModel
+from reflexd.drivers.touch.model import GRAVITY_M_S2
+from reflexd.drivers.touch.model_arm import TouchModelArm
 from reflexd.drivers.types import ArmState, Obstacle, TimeBase
 
 from reflexd.sim_backend.arm_config import SimArmConfig
@@ -108,7 +109,7 @@ _ARM_JOINTS = ("yaw", "shoulder", "elbow")
 _TIP_JOINT = "tip"
 
 
-class SimArm(Arm):
+class SimArm(TouchModelArm):
     """The simulated Touch (module docstring).
 
     Args:
@@ -128,15 +129,11 @@ class SimArm(Arm):
     command_delay_ticks = 0
 
     def __init__(self, config: SimArmConfig | None = None) -> None:
-        super().__init__()
-        cfg = SimArmConfig() if config is None else config
-        if not isinstance(cfg, SimArmConfig):
-            raise ValueError(f"SimArm config must be a SimArmConfig, got {type(cfg).__name__}")
+        cfg = config_or_default(config, SimArmConfig, "SimArm")
+        # The model is the nominal one: the controller must not see the plant error.
+        super().__init__(cfg.board_placement, cfg.gripper, cfg.rate_hz)
         self.config = cfg
-        # The nominal model: the controller must not see the plant error.
-        self._model = TouchModel(placement=cfg.board_placement, gripper=cfg.gripper)
         self._q0 = cfg.initial_q_rad()
-        self._period_s = 1.0 / cfg.rate_hz
         self._tau_max = self._model.limits.tau_max_nm.tolist()
         s = cfg.friction_scale
         self._fric_b = [s * b for b in cfg.friction_viscous_nm_s_rad]
@@ -161,20 +158,6 @@ class SimArm(Arm):
         self._qd_true = [0.0, 0.0, 0.0]
         self._q_meas = np.zeros(3)
         self._state: ArmState | None = None
-
-    # -- Arm properties ------------------------------------------------------------
-    @property
-    def limits(self) -> ArmLimits:
-        return self._model.limits
-
-    @property
-    def model(self) -> TouchModel:
-        """The *nominal* model (never the perturbed plant)."""
-        return self._model
-
-    @property
-    def period_s(self) -> float:
-        return self._period_s
 
     # -- lifecycle hooks -------------------------------------------------------
     def _open(self) -> None:

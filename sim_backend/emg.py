@@ -61,6 +61,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from reflexd.checks import config_or_default
 from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
 from scipy import signal
@@ -85,14 +86,7 @@ _NOTIFICATION_NS = SAMPLES_PER_NOTIFICATION * SAMPLE_PERIOD_NS
 _NEVER_NS = np.iinfo(np.int64).max
 
 
-def _empty_readonly() -> EmgBatch:
-    batch = empty_batch()
-    batch.stamp_ns.setflags(write=False)
-    batch.samples.setflags(write=False)
-    return batch
-
-
-_EMPTY = _empty_readonly()
+_EMPTY = empty_batch(readonly=True)
 
 
 def _band_response(f_hz: np.ndarray, band_hz: tuple[float, float], taper_hz: float) -> np.ndarray:
@@ -170,9 +164,7 @@ class SimEmg(Emg):
 
     def __init__(self, config: SimEmgConfig | None = None) -> None:
         super().__init__()
-        cfg = SimEmgConfig() if config is None else config
-        if not isinstance(cfg, SimEmgConfig):
-            raise ValueError(f"config must be a SimEmgConfig, got {type(cfg).__name__}")
+        cfg = config_or_default(config, SimEmgConfig, "SimEmg")
         self.config = cfg
         lo_hz, hi_hz = cfg.band_hz
         self._fir_matrix = _block_fir_matrix(_band_fir((lo_hz, hi_hz), cfg.band_taper_hz))

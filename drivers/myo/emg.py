@@ -47,7 +47,7 @@ from bleak.backends.client import BaseBleakClient
 from bleak.backends.scanner import BaseBleakScanner
 from bleak.exc import BleakBluetoothNotAvailableError, BleakBluetoothNotAvailableReason, BleakDBusError
 
-from reflexd.checks import bounded, check_fields
+from reflexd.checks import bounded, check_fields, config_or_default
 from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, PermissionDenied, ProtocolError
 from reflexd.drivers.probe import Finding
@@ -108,14 +108,7 @@ def classify_error(exc: BaseException) -> tuple[str | None, str, str]:
     return None, text, ""
 
 
-def _empty_readonly() -> EmgBatch:
-    batch = empty_batch()
-    batch.stamp_ns.setflags(write=False)
-    batch.samples.setflags(write=False)
-    return batch
-
-
-_EMPTY = _empty_readonly()
+_EMPTY = empty_batch(readonly=True)
 
 
 @dataclass(frozen=True)
@@ -189,9 +182,7 @@ class MyoEmg(Emg):
 
     def __init__(self, config: MyoConfig | None = None) -> None:
         super().__init__()
-        cfg = MyoConfig() if config is None else config
-        if not isinstance(cfg, MyoConfig):
-            raise ValueError(f"config must be a MyoConfig, got {type(cfg).__name__}")
+        cfg = config_or_default(config, MyoConfig, "MyoEmg")
         self.config = cfg
         self._link: MyoLink | None = None
         self._last_link_status: LinkStatus | None = None

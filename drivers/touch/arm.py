@@ -65,11 +65,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from reflexd.checks import config_or_default
 from reflexd.drivers.touch import openhaptics as hd
-from reflexd.drivers.arm import Arm, ArmLimits
+from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
 from reflexd.drivers.touch.config import TouchConfig
-from reflexd.drivers.touch.model import TouchModel
+from reflexd.drivers.touch.model_arm import TouchModelArm
 from reflexd.drivers.types import ArmState, TimeBase
 
 __all__ = ["TouchArm", "TouchServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N",
@@ -138,7 +139,7 @@ class TouchServoClock:
                 arm._cond.wait((limit_ns - since_ns) / 1e9 + 1e-4)
 
 
-class TouchArm(Arm):
+class TouchArm(TouchModelArm):
     """The Touch behind the Arm interface (module docstring).
 
     Args:
@@ -157,14 +158,10 @@ class TouchArm(Arm):
     command_delay_ticks = 1
 
     def __init__(self, config: TouchConfig | None = None) -> None:
-        super().__init__()
-        cfg = TouchConfig() if config is None else config
-        if not isinstance(cfg, TouchConfig):
-            raise ValueError(f"TouchArm config must be a TouchConfig, got {type(cfg).__name__}")
+        cfg = config_or_default(config, TouchConfig, "TouchArm")
+        super().__init__(cfg.board_placement, cfg.gripper, cfg.rate_hz)
         self.config = cfg
-        self._model = TouchModel(placement=cfg.board_placement, gripper=cfg.gripper)
         self._limits = self._model.limits
-        self._period_s = 1.0 / cfg.rate_hz
         self._stall_ns = int(cfg.stall_timeout_s * 1e9)
         self._cond = threading.Condition(threading.Lock())
         self._servo_done = threading.Event()
@@ -196,14 +193,6 @@ class TouchArm(Arm):
     def limits(self) -> ArmLimits:
         """The limits (TOUCH_LIMITS before open, then as read from the device)."""
         return self._limits
-
-    @property
-    def model(self) -> TouchModel:
-        return self._model
-
-    @property
-    def period_s(self) -> float:
-        return self._period_s
 
     def servo_clock(self) -> TouchServoClock:
         """A clock paced by this arm's servo ticks (:class:`TouchServoClock`, a
