@@ -252,12 +252,8 @@ class TouchModel:
 
     def jacobian(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad)."""
-        q1, q2, q3 = _floats3(q_rad, "q_rad")
         l1, l2 = self._l1, self._l2
-        s1, c1 = math.sin(q1), math.cos(q1)
-        s2, c2 = math.sin(q2), math.cos(q2)
-        s3, c3 = math.sin(q3), math.cos(q3)
-        r = l1 * c2 + l2 * s3
+        s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
         # Device-frame Jacobian (touch_kinematics.jacobian), rows x, y, z.
         j = ((-r * c1, l1 * s2 * s1, -l2 * c3 * s1),
              (0.0, l1 * c2, l2 * s3),
@@ -270,13 +266,9 @@ class TouchModel:
 
         For the joint reference ``qdd = J⁻¹ (a − J̇ q̇)``.
         """
-        q1, q2, q3 = _floats3(q_rad, "q_rad")
+        s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
         w1, w2, w3 = _floats3(qd_rad_s, "qd_rad_s")
         l1, l2 = self._l1, self._l2
-        s1, c1 = math.sin(q1), math.cos(q1)
-        s2, c2 = math.sin(q2), math.cos(q2)
-        s3, c3 = math.sin(q3), math.cos(q3)
-        r = l1 * c2 + l2 * s3
         rd = -l1 * s2 * w2 + l2 * c3 * w3
         j = ((-rd * c1 + r * s1 * w1, l1 * (c2 * s1 * w2 + s2 * c1 * w1),
               l2 * (s3 * s1 * w3 - c3 * c1 * w1)),
@@ -284,6 +276,13 @@ class TouchModel:
              (-rd * s1 - r * c1 * w1, -l1 * (c2 * c1 * w2 - s2 * s1 * w1),
               -l2 * (s3 * c1 * w3 + c3 * s1 * w1)))
         return self._rotate_rows(j, out)
+
+    def _trig(self, q_rad: np.ndarray) -> tuple[float, float, float, float, float, float, float]:
+        """(sin q1, cos q1, sin q2, cos q2, sin q3, cos q3, r) of ``q_rad`` (3,), where
+        ``r = l1 cos q2 + l2 sin q3`` (m) is the tip's distance from the yaw axis."""
+        q1, q2, q3 = _floats3(q_rad, "q_rad")
+        c2, s3 = math.cos(q2), math.sin(q3)
+        return (math.sin(q1), math.cos(q1), math.sin(q2), c2, s3, math.cos(q3), self._l1 * c2 + self._l2 * s3)
 
     def _rotate_rows(self, j: tuple[tuple[float, float, float], ...],
                      out: np.ndarray | None) -> np.ndarray:
