@@ -86,6 +86,16 @@ _F64 = np.dtype(np.float64)
 _MIN_WIDTH = float(np.finfo(np.float64).tiny)
 
 
+def _strings(value: Sequence[str], name: str, n: int) -> list[str]:
+    """``value`` (a sequence, not a string) as ``n`` strings; ValueError naming ``name`` otherwise."""
+    if isinstance(value, str):
+        raise ValueError(f"{name} must be a sequence of strings")
+    out = [str(s) for s in value]
+    if len(out) != n:
+        raise ValueError(f"{name} must have {n} entries, got {len(out)}")
+    return out
+
+
 @dataclass(frozen=True, slots=True, eq=False)
 class BlendInfo:
     """Result of :meth:`RuleBase.blend_weights`.
@@ -194,21 +204,13 @@ class RuleBase:
         if rule_names is None:
             rnames = [f"rule{j}" for j in range(n_rules)]
         else:
-            if isinstance(rule_names, str):
-                raise ValueError("rule_names must be a sequence of strings")
-            rnames = [str(s) for s in rule_names]
-            if len(rnames) != n_rules:
-                raise ValueError(f"rule_names must have {n_rules} entries, got {len(rnames)}")
+            rnames = _strings(rule_names, "rule_names", n_rules)
             if len(set(rnames)) != n_rules:
                 raise ValueError(f"rule_names must be unique, got {rnames}")
         if input_kinds is None:
             kinds = ["absolute"] * n_in
         else:
-            if isinstance(input_kinds, str):
-                raise ValueError("input_kinds must be a sequence of strings")
-            kinds = [str(s) for s in input_kinds]
-            if len(kinds) != n_in:
-                raise ValueError(f"input_kinds must have {n_in} entries, got {len(kinds)}")
+            kinds = _strings(input_kinds, "input_kinds", n_in)
             for name, kind in zip(names, kinds, strict=True):
                 if kind not in INPUT_KINDS:
                     raise ValueError(
