@@ -35,6 +35,7 @@ __all__ = [
     "finite_matrix",
     "finite_number",
     "flag",
+    "float_array",
     "integer",
     "nonneg_float",
     "number_matrix",
@@ -185,6 +186,21 @@ def config_or_default(config: _Config | None, cls: type[_Config], owner: str) ->
 
 # ---------------------------------------------------------------------------
 # arrays and plain data
+
+
+def float_array(x: object, name: str, what: str) -> FloatArray:
+    """``x`` as a new float64 array of any shape (no check of its values).
+
+    Raises:
+        ValueError: ``"<name> must be <what>, got <x>"`` for a string or bytes
+            (numpy would read their digits) or anything numpy cannot turn into floats.
+    """
+    if isinstance(x, (str, bytes)):
+        raise ValueError(f"{name} must be {what}, got {x!r}")
+    try:
+        return np.array(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {what}, got {x!r}") from exc
 
 
 def finite_matrix(x: ArrayLike, name: str) -> FloatArray:

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from reflexd.checks import float_array
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ
 
 from reflexd.sim_backend.demonstrator.config import DemoConfig
@@ -41,12 +42,7 @@ def _is_int(v: object) -> bool:
 
 
 def _float_tuple(value: object, name: str) -> tuple[float, ...]:
-    if isinstance(value, (str, bytes)):
-        raise ValueError(f"SimEmgConfig.{name} must be a sequence of numbers, got {value!r}")
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"SimEmgConfig.{name} must be a sequence of numbers, got {value!r}") from exc
+    arr = float_array(value, f"SimEmgConfig.{name}", "a sequence of numbers")
     if arr.ndim != 1:
         raise ValueError(f"SimEmgConfig.{name} must be 1-D, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):

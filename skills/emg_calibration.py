@@ -21,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from reflexd.checks import float_array
+
 __all__ = [
     "N_CHANNELS",
     "EmgCalibration",
@@ -34,12 +36,7 @@ N_CHANNELS = 8
 # ---------------------------------------------------------------- helpers
 def _channel_vector(value: Any, name: str) -> np.ndarray:
     """(8,) finite float64 read-only copy, or ValueError naming the field/channel."""
-    if isinstance(value, (str, bytes)):
-        raise ValueError(f"{name} must be {N_CHANNELS} numbers")
-    try:
-        arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be {N_CHANNELS} numbers") from exc
+    arr = float_array(value, name, f"{N_CHANNELS} numbers")
     if arr.shape != (N_CHANNELS,):
         raise ValueError(f"{name} must have shape ({N_CHANNELS},), got {arr.shape}")
     for c in range(N_CHANNELS):
