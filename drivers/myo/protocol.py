@@ -102,6 +102,8 @@ _GYRO_SCALE_PER_DEG_S = 16.0
 
 
 class Command(IntEnum):
+    """The first byte of a write to the command characteristic."""
+
     SET_MODE = 0x01
     VIBRATE = 0x03
     DEEP_SLEEP = 0x04
@@ -111,12 +113,17 @@ class Command(IntEnum):
 
 
 class EmgMode(IntEnum):
+    """The EMG byte of SET_MODE: no stream, the filtered stream, or raw int8 counts."""
+
     NONE = 0
     FILTERED = 2
     RAW = 3
 
 
 class ImuMode(IntEnum):
+    """The IMU byte of SET_MODE: nothing, motion data, motion events (taps, syncs),
+    both, or raw motion data."""
+
     NONE = 0
     DATA = 1
     EVENTS = 2
@@ -125,11 +132,15 @@ class ImuMode(IntEnum):
 
 
 class ClassifierMode(IntEnum):
+    """The classifier byte of SET_MODE: whether the armband reports poses and arm syncs."""
+
     DISABLED = 0
     ENABLED = 1
 
 
 class VibrationType(IntEnum):
+    """The argument of VIBRATE: no vibration, or a short, medium or long one."""
+
     NONE = 0
     SHORT = 1
     MEDIUM = 2
@@ -137,11 +148,17 @@ class VibrationType(IntEnum):
 
 
 class SleepMode(IntEnum):
+    """The argument of SET_SLEEP_MODE: NORMAL sleeps after a while without use, NEVER
+    keeps the link up (what a recording needs)."""
+
     NORMAL = 0
     NEVER = 1
 
 
 class UnlockType(IntEnum):
+    """The argument of UNLOCK: lock now, unlock for a while (TIMED), or until told
+    otherwise (HOLD)."""
+
     LOCK = 0
     TIMED = 1
     HOLD = 2
