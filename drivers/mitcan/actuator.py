@@ -31,10 +31,10 @@ motor, a dead bus, or a host that stopped commanding.
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from reflexd.checks import bounded, check_fields, text
 from reflexd.drivers.actuator import ActuatorLimits, ActuatorState, JointActuator, JointCommand
 from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceTimeout
 from reflexd.drivers.probe import Finding
@@ -73,28 +73,18 @@ class MitCanConfig:
     ranges: str | MotorRanges
     interface: str = "socketcan"
     channel: str = "can0"
-    bitrate: int = 1_000_000
-    motor_id: int = 1
-    host_id: int = 0
-    reply_timeout_s: float = 0.1
-    stale_after_s: float = 0.1
+    bitrate: int = bounded(1_000_000, ge=1, le=10_000_000)
+    motor_id: int = bounded(1, ge=0, le=0xFF)
+    host_id: int = bounded(0, ge=0, le=0x7FF)
+    reply_timeout_s: float = bounded(0.1, gt=0)
+    stale_after_s: float = bounded(0.1, gt=0)
 
     def __post_init__(self) -> None:
-        for name in ("interface", "channel"):
-            value = getattr(self, name)
-            if not isinstance(value, str) or not value:
-                raise ValueError(f"MitCanConfig.{name} must be a non-empty string, got {value!r}")
-        for name, lo, hi in (("bitrate", 1, 10_000_000), ("motor_id", 0, 0xFF), ("host_id", 0, 0x7FF)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-                raise ValueError(f"MitCanConfig.{name} must be an int in {lo}..{hi}, got {value!r}")
+        text(self.interface, "MitCanConfig.interface")
+        text(self.channel, "MitCanConfig.channel")
+        check_fields(self)
         if self.host_id == self.motor_id:
             raise ValueError(f"MitCanConfig.host_id must differ from motor_id ({self.motor_id})")
-        for name in ("reply_timeout_s", "stale_after_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float) \
-                    or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"MitCanConfig.{name} must be a finite number > 0, got {value!r}")
         try:
             motor_ranges(self.ranges)
         except ValueError as e:
