@@ -16,7 +16,7 @@ Modules:
   mapping.
 * ``arm`` -- the Touch as an :class:`~reflexd.drivers.arm.Arm` (backend ``"touch"``).
 * ``model_arm`` -- the base of every arm with the Touch's nominal model (the
-  device's and the simulation's).
+  device's and its simulations').
 * ``config`` -- the backend's configuration and the probe of ``reflexd devices``.
 * ``data/`` -- the URDFs (see :func:`urdf_resource`).
 """

@@ -1,9 +1,9 @@
 """What every arm with the Touch's mechanics shares: :class:`TouchModelArm`.
 
-The device (:class:`~reflexd.drivers.touch.arm.TouchArm`) and its simulation
-(:class:`~reflexd.sim_backend.arm.SimArm`) both present the *nominal*
-:class:`~reflexd.drivers.touch.model.TouchModel` of their configuration's
-board placement and gripper, and a servo period of ``1 / rate_hz``.
+The device (:class:`~reflexd.drivers.touch.arm.TouchArm`) and any simulation of
+it present the *nominal* :class:`~reflexd.drivers.touch.model.TouchModel` of
+their configuration's board placement and gripper, and a servo period of
+``1 / rate_hz``.
 """
 
 from __future__ import annotations
