@@ -19,7 +19,7 @@ import dataclasses
 import math
 import numbers
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -31,9 +31,11 @@ __all__ = [
     "bounded",
     "bounds_of",
     "check_fields",
+    "config_or_default",
     "finite_matrix",
     "finite_number",
     "flag",
+    "float_array",
     "integer",
     "nonneg_float",
     "number_matrix",
@@ -45,6 +47,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
+_Config = TypeVar("_Config")
 
 #: The ``dataclasses.field`` metadata key that holds a field's :class:`Bounds`.
 BOUNDS = "reflexd.bounds"
@@ -168,8 +171,36 @@ def check_fields(obj: Any) -> None:
         object.__setattr__(obj, f.name, checked)
 
 
+def config_or_default(config: _Config | None, cls: type[_Config], owner: str) -> _Config:
+    """``config``, or ``cls()`` when it is None: how a device takes its optional configuration.
+
+    Raises:
+        ValueError: ``"<owner> config must be a <cls>, got <type>"`` for anything
+            but None or a ``cls`` instance.
+    """
+    cfg = cls() if config is None else config
+    if not isinstance(cfg, cls):
+        raise ValueError(f"{owner} config must be a {cls.__name__}, got {type(cfg).__name__}")
+    return cfg
+
+
 # ---------------------------------------------------------------------------
 # arrays and plain data
+
+
+def float_array(x: object, name: str, what: str) -> FloatArray:
+    """``x`` as a new float64 array of any shape (no check of its values).
+
+    Raises:
+        ValueError: ``"<name> must be <what>, got <x>"`` for a string or bytes
+            (numpy would read their digits) or anything numpy cannot turn into floats.
+    """
+    if isinstance(x, (str, bytes)):
+        raise ValueError(f"{name} must be {what}, got {x!r}")
+    try:
+        return np.array(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be {what}, got {x!r}") from exc
 
 
 def finite_matrix(x: ArrayLike, name: str) -> FloatArray:
