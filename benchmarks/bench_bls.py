@@ -27,6 +27,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import time
 
 import numpy as np
+
 from reflexd.skills.bls import make_group
 from reflexd.skills.ridge import IncrementalRidge, ridge_solve
 

@@ -22,10 +22,11 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from scipy import signal
+
 from reflexd.skills.emg import EmgStiffnessFilter
 from reflexd.skills.emg_calibration import EmgCalibration
 from reflexd.skills.fuzzy import RuleBase
-from scipy import signal
 
 # The paper's conditions: distance as a fraction of path length, height in m,
 # direction (dimensionless strategy, the paper's centres 0, 0.8, 1).

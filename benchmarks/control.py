@@ -35,9 +35,9 @@ from reflexd.daemon.loop.closed_loop import run_closed_loop  # noqa: E402
 from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
 from reflexd.drivers.touch.inertia import TOUCH_LIMITS  # noqa: E402
 from reflexd.drivers.touch.model import TouchModel  # noqa: E402
-from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
 from reflexd.sim_backend.arm import SimArm  # noqa: E402
 from reflexd.sim_backend.arm_config import SimArmConfig  # noqa: E402
+from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
 from reflexd.skills.generalize import generalize, reference_steppers  # noqa: E402
 from reflexd.skills.impedance import ImpedanceGains, JointPD, TdeImpedanceLaw  # noqa: E402
 from reflexd.skills.joint_reference import JointReference  # noqa: E402

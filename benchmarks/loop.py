@@ -54,11 +54,11 @@ import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
 from reflexd.daemon.config.root import Config
-from reflexd.daemon.safety.types import SupervisorConfig
-from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
 from reflexd.daemon.control.client import request
-from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
+from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
 from reflexd.daemon.loop.runner import Runner, RunResult  # noqa: E402
+from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
+from reflexd.daemon.safety.types import SupervisorConfig
 from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
 from reflexd.skills.skillfile import save_skill  # noqa: E402
 

@@ -59,10 +59,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_bls  # from the benchmarks folder, put on sys.path above
 import bench_fuzzy_emg
+
 from reflexd.daemon.recording.learn import learn_from_trials
 from reflexd.sim_backend.demonstrator.trials import synthesize
 from reflexd.skills.dmp import DMP
-
 from reflexd.skills.generalize import generalize
 
 N_SAMPLES = 1000

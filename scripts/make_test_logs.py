@@ -63,8 +63,8 @@ LOGS: dict[str, tuple[dict[str, Any], str]] = {
 
 def main(argv: list[str] | None = None) -> int:
     from reflexd.daemon.config.root import Config
-    from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.loop.runner import Runner
+    from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.sim_backend.demonstrator.trials import synthesize
     from reflexd.skills.skillfile import save_skill, skill_hash
 

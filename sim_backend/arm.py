@@ -85,7 +85,6 @@ from reflexd.drivers.touch.inertia import urdf_resource
 from reflexd.drivers.touch.model import GRAVITY_M_S2
 from reflexd.drivers.touch.model_arm import TouchModelArm
 from reflexd.drivers.types import ArmState, Obstacle, TimeBase
-
 from reflexd.sim_backend.arm_config import SimArmConfig
 
 __all__ = ["SimArm"]

@@ -17,7 +17,6 @@ import numpy as np
 from reflexd.checks import bounded, check_fields, vec3
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.touch.kinematics import DEFAULT_PLACEMENT, BoardPlacement
-
 from reflexd.sim_backend.demonstrator.hand import SimHand
 
 __all__ = ["SimArmConfig", "SimPush", "DEFAULT_START_BOARD_M"]

@@ -61,11 +61,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import signal
+
 from reflexd.checks import config_or_default
 from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
-from scipy import signal
-
 from reflexd.sim_backend.emg_config import REST_ACTIVATION, SimEmgConfig
 
 __all__ = ["SimEmg", "SAMPLE_PERIOD_NS", "SAMPLES_PER_NOTIFICATION"]

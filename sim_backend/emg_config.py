@@ -16,9 +16,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
 from reflexd.checks import float_array
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ
-
 from reflexd.sim_backend.demonstrator.config import DemoConfig
 
 __all__ = ["REST_ACTIVATION", "SimEmgConfig"]

@@ -47,13 +47,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit
 
-from reflexd.checks import (
-    FloatArray,
-    finite_matrix,
-    nonneg_float,
-    positive_int,
-    positive_float,
-)
+from reflexd.checks import FloatArray, finite_matrix, nonneg_float, positive_float, positive_int
 
 __all__ = ["ACTIVATIONS", "EnhancementGroup", "activate", "make_group", "make_group_from_seed"]
 

@@ -46,8 +46,8 @@ Decisions (``docs/method.md`` sets them against the paper):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -24,8 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from reflexd.checks import vec3
-from reflexd.skills.zoh import DMPStepper
 from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
+from reflexd.skills.zoh import DMPStepper
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
            "box_clearance", "strategy_value"]

@@ -53,8 +53,8 @@ below ``tol_m``, stops improving (less than ``min_gain`` over three groups) or
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 

@@ -16,8 +16,8 @@ Generalisation lives in :mod:`reflexd.skills.generalize`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 

@@ -19,8 +19,8 @@ import argparse
 import logging
 import sys
 import time
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -80,8 +80,8 @@ def _check_trials(n: int) -> None:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from reflexd.sim_backend.demonstrator.trials import synthesize
     from reflexd.daemon.recording.trials import write_trial
+    from reflexd.sim_backend.demonstrator.trials import synthesize
 
     _check_trials(args.trials)
     out = Path(args.out)
@@ -102,10 +102,10 @@ def _print_curve(skill) -> None:
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
-    from reflexd.skills.skill import LearnConfig
-    from reflexd.skills.skillfile import save_skill, skill_hash
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.skills.skill import LearnConfig
+    from reflexd.skills.skillfile import save_skill, skill_hash
 
     paths = find_recordings(args.recordings)
     if not paths:
@@ -202,10 +202,10 @@ def cmd_generalize(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from reflexd.skills.skill import LearnConfig
-    from reflexd.skills.skillfile import save_skill, skill_hash
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import read_trials
+    from reflexd.skills.skill import LearnConfig
+    from reflexd.skills.skillfile import save_skill, skill_hash
 
     _check_trials(args.trials)
     out = Path(args.out)
@@ -279,9 +279,9 @@ def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
     """Record ``trials`` demonstrations of each Table I condition (and ordinary
     ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator."""
-    from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
-    from reflexd.daemon.recording.record import RecordSettings, record
     from reflexd.daemon.cli.record import build_sim_plant
+    from reflexd.daemon.recording.record import RecordSettings, record
+    from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
 
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
@@ -372,8 +372,8 @@ def cmd_client(args: argparse.Namespace) -> int:
     import json
 
     from reflexd.daemon.config.values import default_socket_path
-    from reflexd.daemon.control.protocol import ControlSocketError
     from reflexd.daemon.control.client import request
+    from reflexd.daemon.control.protocol import ControlSocketError
 
     path = args.socket or default_socket_path()
     payload: dict[str, object] = {}
@@ -517,9 +517,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
+    from reflexd.daemon.recording.decode import RecordingError
     from reflexd.drivers.errors import ReflexdError
     from reflexd.skills.skillfile import SkillFileError
-    from reflexd.daemon.recording.decode import RecordingError
 
     try:
         return int(args.func(args) or 0)

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from reflexd.drivers.probe import Finding
 from reflexd.daemon.loop.backends import arm_runs_in_real_time
+from reflexd.drivers.probe import Finding
 
 __all__ = ["DeviceCheck", "checks_for", "cmd_devices", "register", "render"]
 

@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from reflexd.daemon.recording.record import RecordError, RecordSettings, record
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import Obstacle, TrialLabel
-from reflexd.daemon.recording.record import RecordError, RecordSettings, record
 
 __all__ = ["SimPlant", "build_sim_plant", "cmd_record", "parse_label", "parse_obstacle", "register"]
 
@@ -67,11 +67,11 @@ def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
         RecordError: the demonstrator cannot produce the condition (e.g. an
             obstacle too close to the start or goal, or out of reach).
     """
+    from reflexd.sim_backend.arm import SimArm
+    from reflexd.sim_backend.arm_config import SimArmConfig
     from reflexd.sim_backend.demonstrator import hand as sim_hand
     from reflexd.sim_backend.demonstrator.config import DemoConfig
     from reflexd.sim_backend.demonstrator.trials import synthesize_condition
-    from reflexd.sim_backend.arm import SimArm
-    from reflexd.sim_backend.arm_config import SimArmConfig
 
     demo_cfg = DemoConfig(arm_rate_hz=rate_hz)
     try:
@@ -191,8 +191,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
     """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
     and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
-    from reflexd.daemon.loop.backends import arm_backend, emg_backend
     from reflexd.daemon.config.root import Config, load_config
+    from reflexd.daemon.loop.backends import arm_backend, emg_backend
 
     cfg = load_config(args.config) if args.config else Config()
     # the section each device backend is configured from, by backend name

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from reflexd.daemon.config.loader import derived_section
 from reflexd.drivers.myo.emg import MyoConfig
 from reflexd.drivers.touch.config import TouchConfig
-from reflexd.daemon.config.loader import derived_section
 
 __all__ = ["MyoSection", "TouchSection"]
 

@@ -20,9 +20,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
-from reflexd.sim_backend.arm_config import SimArmConfig
-from reflexd.skills.impedance import ImpedanceGains
 from reflexd.checks import Bounds
 from reflexd.daemon.config.loader import Key, derived_section
 from reflexd.daemon.config.values import (
@@ -43,8 +40,11 @@ from reflexd.daemon.config.values import (
     set_field,
     spell,
 )
+from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
 from reflexd.daemon.loop.clock import Pacing
 from reflexd.daemon.safety.types import SupervisorConfig
+from reflexd.sim_backend.arm_config import SimArmConfig
+from reflexd.skills.impedance import ImpedanceGains
 
 __all__ = [
     "ControllerConfig",

@@ -24,9 +24,9 @@ from collections.abc import Mapping
 from reflexd.drivers.actuator import JointActuator
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
-from reflexd.drivers.types import TimeBase
 from reflexd.drivers.errors import BackendUnavailable
 from reflexd.drivers.gripper import Gripper
+from reflexd.drivers.types import TimeBase
 
 __all__ = [
     "ACTUATOR_BACKENDS",

@@ -42,12 +42,12 @@ from pathlib import Path
 
 import numpy as np
 
+from reflexd.daemon.config.root import Config, parse_config
+from reflexd.daemon.config.values import NO_EMG, ClockKind
+from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.drivers.arm import ArmLimits, ArmModel
 from reflexd.drivers.replay import ReplayArm, ReplayEmg, ReplayExhausted
 from reflexd.skills.skillfile import load_skill, skill_hash
-from reflexd.daemon.config.values import NO_EMG, ClockKind
-from reflexd.daemon.config.root import Config, parse_config
-from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 
 __all__ = ["ReplayResult", "arm_model_for", "replay_run"]
 

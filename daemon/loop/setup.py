@@ -18,17 +18,17 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.drivers.arm import Arm
-from reflexd.drivers.emg import Emg
-from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
-from reflexd.skills.emg import EmgStiffnessFilter
-from reflexd.skills.skill import Skill
-from reflexd.daemon.loop.backends import arm_backend, emg_backend
-from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
-from reflexd.daemon.config.values import NO_EMG, ClockKind
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.config.sections import RunConfig, SupervisorSection
+from reflexd.daemon.config.values import NO_EMG, ClockKind
+from reflexd.daemon.loop.backends import arm_backend, emg_backend
+from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
 from reflexd.daemon.safety.types import SupervisorConfig
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.skills.emg import EmgStiffnessFilter
+from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
+from reflexd.skills.skill import Skill
 
 __all__ = ["build_arm", "build_emg", "emg_filter_for", "hold_gravity", "make_clock", "other_cpus",
            "supervisor_settings", "wait_fresh"]

@@ -25,8 +25,8 @@ from typing import Any, Union
 
 import numpy as np
 
-from reflexd.drivers.types import EMG_CHANNELS, Obstacle, TrialLabel
 from reflexd.daemon.runlog.schemas import ARM_STATE_TOPIC, DEMO_TRIAL_TOPIC, EMG_RAW_TOPIC, stamp_from_json
+from reflexd.drivers.types import EMG_CHANNELS, Obstacle, TrialLabel
 
 __all__ = [
     "ARM_VECTORS",

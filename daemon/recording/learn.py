@@ -22,8 +22,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from reflexd.drivers.types import EMG_RATE_HZ, Trial
-from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
 from reflexd.skills.emg import estimate_calibration, stiffness_offline
+from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
 from reflexd.skills.skill import DEFAULT_STRATEGY_MAP, Demo, LearnConfig, Skill, learn_skill
 
 __all__ = ["movement_span", "trial_to_demo", "learn_from_trials"]

@@ -63,13 +63,13 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.drivers.arm import Arm
-from reflexd.drivers.emg import Emg
-from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Trial, TrialLabel
 from reflexd.daemon.loop.clock import Clock, LockstepClock, Pacer, RealtimeClock
 from reflexd.daemon.loop.tick import EmgInput, PassiveLaw, Tick
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State, SupervisorConfig
+from reflexd.drivers.arm import Arm
+from reflexd.drivers.emg import Emg
+from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Trial, TrialLabel
 
 __all__ = [
     "PASSIVE_SUPERVISOR",

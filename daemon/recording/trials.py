@@ -47,7 +47,6 @@ from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
-from reflexd.drivers.types import Trial
 from reflexd.daemon.recording.decode import (
     ARM_VECTORS,
     PathLike,
@@ -69,6 +68,7 @@ from reflexd.daemon.runlog.schemas import (
     schema_data,
     stamp_to_json,
 )
+from reflexd.drivers.types import Trial
 
 __all__ = ["METADATA_NAME", "RECORDING_FORMAT", "find_recordings", "read_trial", "read_trials", "write_trial"]
 

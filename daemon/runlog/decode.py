@@ -19,7 +19,6 @@ import math
 import struct
 from typing import Any
 
-from reflexd.drivers.errors import ProtocolError
 from reflexd.daemon.runlog.records import (
     ARM_STATE,
     COMMAND,
@@ -50,6 +49,7 @@ from reflexd.daemon.runlog.schemas import (
     REFERENCE_TOPIC,
     STIFFNESS_SOURCES,
 )
+from reflexd.drivers.errors import ProtocolError
 
 __all__ = ["TOPICS", "Encoder"]
 

@@ -72,7 +72,6 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.drivers.errors import ReflexdError
 from reflexd.daemon.runlog.pack import TickPath
 from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES
 from reflexd.daemon.runlog.writer import (
@@ -85,6 +84,7 @@ from reflexd.daemon.runlog.writer import (
     software_versions,
     stray_parts,
 )
+from reflexd.drivers.errors import ReflexdError
 
 __all__ = ["DEFAULT_BATCH_BYTES", "DEFAULT_QUEUE_BYTES", "LogWriterError", "Logger"]
 

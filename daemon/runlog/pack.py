@@ -30,8 +30,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from reflexd.daemon.safety.types import Event, State
-from reflexd.drivers.types import EmgBatch
 from reflexd.daemon.runlog.records import (
     ARM_STATE,
     COMMAND,
@@ -53,6 +51,8 @@ from reflexd.daemon.runlog.records import (
     STR_LEN,
     TIMING,
 )
+from reflexd.daemon.safety.types import Event, State
+from reflexd.drivers.types import EmgBatch
 
 if TYPE_CHECKING:
     from reflexd.daemon.loop.tick import TickRecord

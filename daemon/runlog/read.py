@@ -41,10 +41,6 @@ from typing import Any
 import numpy as np
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 
-from reflexd.drivers.errors import ReflexdError
-from reflexd.drivers.replay import ArmTrack, EmgTrack
-from reflexd.drivers.types import EMG_CHANNELS
-from reflexd.daemon.runlog.writer import END_METADATA_NAME, LOG_FORMAT, METADATA_NAME
 from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.daemon.runlog.schemas import (
     ARM_COMMAND_TOPIC,
@@ -55,6 +51,10 @@ from reflexd.daemon.runlog.schemas import (
     SCHEMA_ENCODING,
     stamp_from_json,
 )
+from reflexd.daemon.runlog.writer import END_METADATA_NAME, LOG_FORMAT, METADATA_NAME
+from reflexd.drivers.errors import ReflexdError
+from reflexd.drivers.replay import ArmTrack, EmgTrack
+from reflexd.drivers.types import EMG_CHANNELS
 
 __all__ = ["ReplayLogError", "RunLog", "load_run_log"]
 

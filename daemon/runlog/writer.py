@@ -67,17 +67,10 @@ import zstandard
 from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
-from reflexd.drivers.errors import ProtocolError
 from reflexd.daemon.runlog.decode import TOPICS, Encoder
-from reflexd.daemon.runlog.records import (
-    END, HEADER, K_END,
-)
-from reflexd.daemon.runlog.schemas import (
-    MESSAGE_ENCODING,
-    SCHEMA_ENCODING,
-    CHANNELS,
-    schema_data,
-)
+from reflexd.daemon.runlog.records import END, HEADER, K_END
+from reflexd.daemon.runlog.schemas import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING, schema_data
+from reflexd.drivers.errors import ProtocolError
 
 __all__ = [
     "END_METADATA_NAME", "LOG_FORMAT", "METADATA_NAME", "RESERVED_METADATA_KEYS", "WriterConfig",

@@ -43,8 +43,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from reflexd.drivers.arm import ArmLimits
-from reflexd.drivers.types import ArmState
 from reflexd.daemon.safety.types import (
     MONITORED,
     NS_PER_MS,
@@ -55,6 +53,8 @@ from reflexd.daemon.safety.types import (
     SupervisorConfig,
     Verdict,
 )
+from reflexd.drivers.arm import ArmLimits
+from reflexd.drivers.types import ArmState
 
 __all__ = ["Supervisor"]
 

@@ -35,8 +35,8 @@ from collections.abc import Mapping, Sequence
 import serial
 
 from reflexd.drivers.device import Device
-from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
 from reflexd.drivers.dynamixel import protocol as p
+from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
 
 __all__ = ["DynamixelBus", "DynamixelError", "latency_timer_ms", "USB_SERIAL_SYSFS", "DIALOUT_HINT"]
 

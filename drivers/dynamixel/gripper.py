@@ -30,11 +30,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
+from reflexd.drivers.dynamixel.bus import DIALOUT_HINT, DynamixelBus, DynamixelError, latency_timer_ms
+from reflexd.drivers.dynamixel.protocol import DynamixelProtocolError
 from reflexd.drivers.errors import DeviceError, DeviceTimeout
 from reflexd.drivers.gripper import Gripper, GripperLimits, GripperState
 from reflexd.drivers.probe import Finding
-from reflexd.drivers.dynamixel.bus import DIALOUT_HINT, DynamixelBus, DynamixelError, latency_timer_ms
-from reflexd.drivers.dynamixel.protocol import DynamixelProtocolError
 
 __all__ = ["DynamixelGripper", "DynamixelGripperConfig", "HARDWARE_ERROR_BITS", "SERIAL_PORT_PATTERNS",
            "probe"]

@@ -37,14 +37,25 @@ from dataclasses import dataclass
 from reflexd.checks import bounded, check_fields, text
 from reflexd.drivers.actuator import ActuatorLimits, ActuatorState, JointActuator, JointCommand
 from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceTimeout
-from reflexd.drivers.probe import Finding
 from reflexd.drivers.mitcan.bus import (
-    ClockNs, MitCanBus, MotorCounters, MotorSlot, socketcan_link_problem,
-    socketcan_unavailable, up_hint,
+    ClockNs,
+    MitCanBus,
+    MotorCounters,
+    MotorSlot,
+    socketcan_link_problem,
+    socketcan_unavailable,
+    up_hint,
 )
 from reflexd.drivers.mitcan.protocol import (
-    ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, PRESETS, ZERO_POSITION, MotorRanges, motor_ranges, pack_command,
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    PRESETS,
+    ZERO_POSITION,
+    MotorRanges,
+    motor_ranges,
+    pack_command,
 )
+from reflexd.drivers.probe import Finding
 
 __all__ = ["MitCanConfig", "MitCanActuator", "probe"]
 

@@ -27,7 +27,13 @@ from pathlib import Path
 import can
 
 from reflexd.drivers.actuator import ActuatorState
-from reflexd.drivers.errors import BackendUnavailable, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
+from reflexd.drivers.errors import (
+    BackendUnavailable,
+    DeviceNotFound,
+    DeviceTimeout,
+    NotOpen,
+    PermissionDenied,
+)
 from reflexd.drivers.mitcan.protocol import REPLY_LENGTHS, MitProtocolError, MotorRanges, unpack_reply
 
 __all__ = [

@@ -50,15 +50,21 @@ from bleak.exc import BleakBluetoothNotAvailableError, BleakBluetoothNotAvailabl
 from reflexd.checks import bounded, check_fields, config_or_default
 from reflexd.drivers.emg import Emg, empty_batch
 from reflexd.drivers.errors import DeviceError, DeviceNotFound, DeviceTimeout, PermissionDenied, ProtocolError
-from reflexd.drivers.probe import Finding
-from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
-from reflexd.drivers.myo.link_status import LinkStatus, Notification, Phase, is_myo_advertisement
 from reflexd.drivers.myo.link import MyoLink
+from reflexd.drivers.myo.link_status import LinkStatus, Notification, Phase, is_myo_advertisement
 from reflexd.drivers.myo.protocol import (
-    BATTERY_LEVEL_UUID, CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_PAYLOAD, FIRMWARE_VERSION_UUID, EmgMode,
-    MyoProtocolError, decode_battery, decode_firmware_version,
+    BATTERY_LEVEL_UUID,
+    CONTROL_SERVICE_UUID,
+    EMG_SAMPLES_PER_PAYLOAD,
+    FIRMWARE_VERSION_UUID,
+    EmgMode,
+    MyoProtocolError,
+    decode_battery,
+    decode_firmware_version,
 )
 from reflexd.drivers.myo.sample_clock import TimelineMap
+from reflexd.drivers.probe import Finding
+from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ, EmgBatch, EmgStatus
 
 __all__ = ["MyoConfig", "MyoEmg", "probe", "classify_error", "PERMISSION", "NO_ADAPTER"]
 

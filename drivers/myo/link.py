@@ -45,12 +45,6 @@ from typing import Any, Protocol, TypeVar
 from bleak import BleakClient, BleakScanner
 from bleak.exc import BleakDBusError, BleakGATTProtocolError
 
-from reflexd.drivers.myo.protocol import (
-    BATTERY_LEVEL_UUID, COMMAND_UUID, CONTROL_SERVICE_UUID, EMG_DATA_UUIDS, EMG_SAMPLES_PER_PAYLOAD,
-    FIRMWARE_INFO_UUID, FIRMWARE_VERSION_UUID, ClassifierMode, ImuMode,
-    MyoProtocolError, SleepMode, VibrationType, decode_battery, decode_emg, decode_firmware_info,
-    decode_firmware_version, set_mode, set_sleep_mode, vibrate,
-)
 from reflexd.drivers.myo.link_status import (
     LinkStatus,
     Notification,
@@ -58,6 +52,27 @@ from reflexd.drivers.myo.link_status import (
     SampleBuffer,
     backoff_s,
     is_myo_advertisement,
+)
+from reflexd.drivers.myo.protocol import (
+    BATTERY_LEVEL_UUID,
+    COMMAND_UUID,
+    CONTROL_SERVICE_UUID,
+    EMG_DATA_UUIDS,
+    EMG_SAMPLES_PER_PAYLOAD,
+    FIRMWARE_INFO_UUID,
+    FIRMWARE_VERSION_UUID,
+    ClassifierMode,
+    ImuMode,
+    MyoProtocolError,
+    SleepMode,
+    VibrationType,
+    decode_battery,
+    decode_emg,
+    decode_firmware_info,
+    decode_firmware_version,
+    set_mode,
+    set_sleep_mode,
+    vibrate,
 )
 from reflexd.drivers.myo.sample_clock import SampleClock
 

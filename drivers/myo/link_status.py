@@ -14,7 +14,12 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.drivers.myo.protocol import CONTROL_SERVICE_UUID, EMG_SAMPLES_PER_PAYLOAD, FirmwareInfo, FirmwareVersion
+from reflexd.drivers.myo.protocol import (
+    CONTROL_SERVICE_UUID,
+    EMG_SAMPLES_PER_PAYLOAD,
+    FirmwareInfo,
+    FirmwareVersion,
+)
 
 __all__ = ["LinkStatus", "Notification", "Phase", "SampleBuffer", "backoff_s", "is_myo_advertisement"]
 

@@ -66,9 +66,9 @@ from dataclasses import replace
 import numpy as np
 
 from reflexd.checks import config_or_default
-from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
+from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model_arm import TouchModelArm
 from reflexd.drivers.types import ArmState, TimeBase

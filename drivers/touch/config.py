@@ -11,8 +11,8 @@ import os
 from dataclasses import dataclass
 
 from reflexd.checks import bounded, check_fields
-from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.probe import Finding
+from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch.kinematics import DEFAULT_PLACEMENT, BoardPlacement
 
 __all__ = ["TouchConfig", "probe"]

@@ -74,12 +74,13 @@ import math
 import numpy as np
 
 from reflexd.drivers.touch import kinematics as tk
-from reflexd.drivers.touch.inertia import (
-    DEFAULT_INERTIA,
-    TouchInertia,
-    touch_limits,
+from reflexd.drivers.touch.inertia import DEFAULT_INERTIA, TouchInertia, touch_limits
+from reflexd.drivers.touch.kinematics import (
+    DEFAULT_GEOMETRY,
+    DEFAULT_PLACEMENT,
+    BoardPlacement,
+    TouchGeometry,
 )
-from reflexd.drivers.touch.kinematics import DEFAULT_GEOMETRY, DEFAULT_PLACEMENT, BoardPlacement, TouchGeometry
 
 __all__ = ["GRAVITY_M_S2", "TouchModel"]
 

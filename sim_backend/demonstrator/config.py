@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.types import EMG_CHANNELS, Direction, Obstacle, TrialLabel
 

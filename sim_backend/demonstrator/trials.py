@@ -116,9 +116,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.types import EMG_CHANNELS, Direction, Obstacle, Trial, TrialLabel
-
 from reflexd.sim_backend.demonstrator.config import DemoConfig, condition_labels, obstacle_for
 from reflexd.sim_backend.demonstrator.path import PathClock, PathModel, min_jerk, reaction_bump, task_frame
 

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from reflexd.daemon.loop import backends
 from reflexd.drivers.actuator import JointActuator
 from reflexd.drivers.arm import Arm
@@ -54,8 +55,8 @@ def test_an_entry_of_the_wrong_kind_is_refused(monkeypatch):
 
 
 def test_the_configuration_accepts_exactly_the_table_names():
-    from reflexd.daemon.config.values import ConfigError
     from reflexd.daemon.config.sections import RunConfig
+    from reflexd.daemon.config.values import ConfigError
 
     for arm in backends.ARM_BACKENDS:
         assert RunConfig(arm=arm).arm == arm
@@ -107,6 +108,7 @@ def test_each_arm_backend_states_its_time_base_on_the_class():
 
 def test_the_device_clock_is_the_arms_servo_clock():
     import numpy as np
+
     from reflexd.daemon.config.sections import RunConfig
     from reflexd.daemon.loop.setup import make_clock
     from reflexd.drivers.touch.model import TouchModel
@@ -141,6 +143,7 @@ def test_the_device_clock_is_the_arms_servo_clock():
 
 def test_build_arm_configures_each_backend_from_its_section():
     import numpy as np
+
     from reflexd.daemon.config.root import Config
     from reflexd.daemon.loop.setup import build_arm
     from reflexd.drivers.touch.model import TouchModel

@@ -11,11 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from reflexd.daemon.config.values import ClockKind, ConfigError, LawKind, default_socket_path
 from reflexd.daemon.config.root import Config, load_config, parse_config
 from reflexd.daemon.config.sections import (
-    ControllerConfig, RunConfig, SimSection, SupervisorSection, TaskConfig,
+    ControllerConfig,
+    RunConfig,
+    SimSection,
+    SupervisorSection,
+    TaskConfig,
 )
+from reflexd.daemon.config.values import ClockKind, ConfigError, LawKind, default_socket_path
 from reflexd.daemon.loop.clock import Pacing
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains

@@ -25,13 +25,24 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import (
-    COMMANDS, ERROR_CODES, BadRequest, CommandRefused, ControlSocketError, DaemonNotRunning,
-    InvalidArguments, RequestFailed, SocketInUse, decode_line, encode_reply, error_reply, truncated_repr,
+    COMMANDS,
+    ERROR_CODES,
+    BadRequest,
+    CommandRefused,
+    ControlSocketError,
+    DaemonNotRunning,
+    InvalidArguments,
+    RequestFailed,
+    SocketInUse,
+    decode_line,
+    encode_reply,
+    error_reply,
+    truncated_repr,
     validate_request,
 )
 from reflexd.daemon.control.server import ControlSocketServer
-from reflexd.daemon.control.client import request
 
 THREAD_NAME = "reflexd-control-socket"
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 
 from reflexd.daemon.cli.commands import main
-from reflexd.daemon.config.root import Config
 from reflexd.daemon.cli.devices import DeviceCheck, _can_interfaces, checks_for, render, run_checks
+from reflexd.daemon.config.root import Config
 from reflexd.drivers.probe import Finding
 
 

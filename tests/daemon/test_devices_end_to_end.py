@@ -14,6 +14,7 @@ import json
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.loop.runner import Runner
 from reflexd.daemon.safety.types import State

@@ -27,11 +27,20 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
+
 from reflexd.daemon.runlog import schemas
-from reflexd.daemon.runlog.records import ARM_STATE, COMMAND, MAX_EVENT_STR, REFERENCE, STIFFNESS, TIMING
-from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES, StiffnessSource
 from reflexd.daemon.runlog.logger import Logger
 from reflexd.daemon.runlog.readable import ReadableRecords
+from reflexd.daemon.runlog.records import (
+    ARM_STATE,
+    COMMAND,
+    MAX_EVENT_STR,
+    REFERENCE,
+    STIFFNESS,
+    SUPERVISOR_STATE_NAMES,
+    TIMING,
+    StiffnessSource,
+)
 from reflexd.drivers.types import EmgBatch
 
 T0_NS = 1_712_345_678_901_234_567  # beyond 2**53: a double would round it

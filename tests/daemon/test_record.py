@@ -10,15 +10,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reflexd.daemon.recording.record import RecordError, RecordSettings, TrialSegmenter, record
 from reflexd.daemon.cli.record import build_sim_plant, parse_label, register
+from reflexd.daemon.recording.record import RecordError, RecordSettings, TrialSegmenter, record
 from reflexd.daemon.recording.trials import read_trial, read_trials
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.touch.model import TouchModel
 from reflexd.drivers.types import ArmState, TimeBase, TrialLabel
 from reflexd.sim_backend.demonstrator.config import DemoConfig, obstacle_for
 from reflexd.sim_backend.demonstrator.trials import synthesize, synthesize_condition
-
 
 LABEL = "distance=short,height=tall,direction=left"
 SEED = 4
@@ -103,8 +102,8 @@ def test_emg_comes_from_the_same_simulated_person(session: Path) -> None:
 
 def test_learning_accepts_the_recordings(tmp_path: Path, session: Path) -> None:
     from reflexd.daemon.recording.learn import learn_from_trials, trial_to_demo
-    from reflexd.skills.emg_calibration import StiffnessMap
     from reflexd.skills.emg import estimate_calibration
+    from reflexd.skills.emg_calibration import StiffnessMap
     from reflexd.skills.skill import LearnConfig
 
     for label in ("ordinary", "distance=long,height=low,direction=right"):

@@ -8,6 +8,7 @@ import threading
 
 import numpy as np
 from standins.hdstub import StubHD
+
 from reflexd.daemon.cli.commands import main
 from reflexd.daemon.recording.trials import read_trial
 

@@ -16,14 +16,18 @@ import pytest
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
-from reflexd.daemon.runlog import schemas
-from reflexd.daemon.recording.trials import (
-    RECORDING_FORMAT, find_recordings, read_trial, read_trials, write_trial,
-)
-from reflexd.daemon.recording.decode import RecordingError
-from reflexd.drivers.types import Direction, Obstacle, Trial, TrialLabel
 
 import reflexd
+from reflexd.daemon.recording.decode import RecordingError
+from reflexd.daemon.recording.trials import (
+    RECORDING_FORMAT,
+    find_recordings,
+    read_trial,
+    read_trials,
+    write_trial,
+)
+from reflexd.daemon.runlog import schemas
+from reflexd.drivers.types import Direction, Obstacle, Trial, TrialLabel
 
 ARRAYS = ("t_s", "p_board_tool_m", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "emg_t_s", "emg",
           "start_board_m", "goal_board_m")

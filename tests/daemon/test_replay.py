@@ -31,12 +31,12 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from reflexd.daemon.config.root import parse_config
 from reflexd.daemon.cli.replay import register
+from reflexd.daemon.config.root import parse_config
 from reflexd.daemon.loop.replay import ReplayResult, _replay_config, arm_model_for, replay_run
+from reflexd.daemon.loop.runner import Runner
 from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.daemon.runlog.schemas import ARM_COMMAND_TOPIC
-from reflexd.daemon.loop.runner import Runner
 from reflexd.drivers.errors import CommandRejected, NotOpen
 from reflexd.drivers.replay import ArmTrack, EmgTrack, ReplayArm, ReplayEmg, ReplayExhausted
 from reflexd.drivers.touch.model import TouchModel

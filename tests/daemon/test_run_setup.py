@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import pytest
-from reflexd.daemon.loop.clock import LockstepClock, Pacing, RealtimeClock
+
 from reflexd.daemon.config.root import Config
+from reflexd.daemon.loop.clock import LockstepClock, Pacing, RealtimeClock
 from reflexd.daemon.loop.setup import build_emg, make_clock, supervisor_settings
 
 

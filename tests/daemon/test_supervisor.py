@@ -9,8 +9,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from reflexd.daemon.safety.types import Check, Event, EventKind, State, SupervisorConfig
 from reflexd.daemon.safety.supervisor import Supervisor
+from reflexd.daemon.safety.types import Check, Event, EventKind, State, SupervisorConfig
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.types import ArmState
 

@@ -40,11 +40,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from standins.hdstub import wait_until
+
 from reflexd.daemon.loop.backends import arm_backend
 from reflexd.drivers.arm import Arm, ArmLimits
 from reflexd.drivers.errors import CommandRejected, DeviceError, NotOpen
 from reflexd.drivers.types import ArmState, TimeBase
-from standins.hdstub import wait_until
 
 MS = 1_000_000
 SMALL_TORQUE_NM = np.array([0.02, -0.01, 0.01])
@@ -91,6 +92,7 @@ def _touch_tick(arm: Arm) -> None:
 
 def _stub_case(request: pytest.FixtureRequest) -> ArmCase:
     from standins import hdstub
+
     from reflexd.drivers.touch.config import TouchConfig
 
     tmp: Path = request.getfixturevalue("tmp_path")

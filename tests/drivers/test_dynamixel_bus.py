@@ -15,13 +15,12 @@ import threading
 
 import pytest
 import serial
+from standins.dxl_servo import ServoLine, SimServo
 
 from reflexd.drivers.dynamixel import bus as bus_mod
 from reflexd.drivers.dynamixel import protocol as p
 from reflexd.drivers.dynamixel.bus import DynamixelBus, DynamixelError, latency_timer_ms
 from reflexd.drivers.errors import DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied, ProtocolError
-
-from standins.dxl_servo import ServoLine, SimServo
 
 LED = 65
 GOAL_POSITION = 116

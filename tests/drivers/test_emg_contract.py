@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+
 from reflexd.daemon.loop.backends import emg_backend
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.errors import NotOpen

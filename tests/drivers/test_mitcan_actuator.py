@@ -24,7 +24,11 @@ from reflexd.drivers.errors import CommandRejected, DeviceNotFound, DeviceTimeou
 from reflexd.drivers.mitcan.actuator import MitCanActuator, MitCanConfig, probe
 from reflexd.drivers.mitcan.bus import MitCanBus
 from reflexd.drivers.mitcan.protocol import (
-    ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, ZERO_POSITION, MotorRanges, pack_command,
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    ZERO_POSITION,
+    MotorRanges,
+    pack_command,
 )
 
 R = MotorRanges(-12.5, 12.5, -65.0, 65.0, 0.0, 500.0, 0.0, 5.0, -18.0, 18.0)

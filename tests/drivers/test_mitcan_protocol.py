@@ -15,9 +15,22 @@ from hypothesis import strategies as st
 
 from reflexd.drivers.errors import ProtocolError
 from reflexd.drivers.mitcan.protocol import (
-    ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, PRESETS, ZERO_POSITION, MitCommand, MitProtocolError, MitReply,
-    MotorRanges, float_to_uint, motor_ranges, pack_command, pack_reply, special_frame_name,
-    uint_to_float, unpack_command, unpack_reply,
+    ENTER_MOTOR_MODE,
+    EXIT_MOTOR_MODE,
+    PRESETS,
+    ZERO_POSITION,
+    MitCommand,
+    MitProtocolError,
+    MitReply,
+    MotorRanges,
+    float_to_uint,
+    motor_ranges,
+    pack_command,
+    pack_reply,
+    special_frame_name,
+    uint_to_float,
+    unpack_command,
+    unpack_reply,
 )
 
 R = MotorRanges(-12.5, 12.5, -65.0, 65.0, 0.0, 500.0, 0.0, 5.0, -18.0, 18.0)

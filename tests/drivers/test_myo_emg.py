@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from bleak.backends.scanner import BaseBleakScanner
 from bleak.exc import BleakBluetoothNotAvailableError, BleakBluetoothNotAvailableReason
+
 from reflexd.drivers.errors import DeviceNotFound, PermissionDenied
 from reflexd.drivers.myo import protocol as p
 from reflexd.drivers.myo.emg import MyoConfig, MyoEmg, probe

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from reflexd.drivers.errors import ProtocolError
 from reflexd.drivers.myo import protocol as p
 from reflexd.drivers.myo.protocol import MyoProtocolError

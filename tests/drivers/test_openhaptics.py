@@ -8,12 +8,13 @@ import threading
 from ctypes import c_double, c_uint, c_ulong, c_void_p
 from pathlib import Path
 
-from standins import hdstub
 import numpy as np
 import pytest
-from reflexd.drivers.touch import openhaptics as hd
-from reflexd.drivers.touch import kinematics as tk
+from standins import hdstub
+
 from reflexd.drivers.errors import BackendUnavailable, DeviceNotFound, PermissionDenied
+from reflexd.drivers.touch import kinematics as tk
+from reflexd.drivers.touch import openhaptics as hd
 
 #: Every HD API function reflexd binds.
 HD_FUNCTIONS = [

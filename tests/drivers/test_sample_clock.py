@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from reflexd.drivers.myo.sample_clock import SampleClock, TimelineMap
 
 T = 5_000_000

@@ -7,13 +7,14 @@ import sys
 import time
 from pathlib import Path
 
-from standins import hdstub
-from standins.hdstub import wait_until
 import numpy as np
 import pytest
-from reflexd.drivers.touch import openhaptics as hd
-from reflexd.drivers.touch import arm as touch_arm
+from standins import hdstub
+from standins.hdstub import wait_until
+
 from reflexd.drivers.errors import CommandRejected, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
+from reflexd.drivers.touch import arm as touch_arm
+from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch.arm import ServoCallbackError, TouchArm
 from reflexd.drivers.touch.config import TouchConfig, probe
 from reflexd.drivers.touch.inertia import TOUCH_LIMITS

@@ -6,6 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
+
 from reflexd.drivers.touch import kinematics as tk
 
 GEOM = tk.DEFAULT_GEOMETRY

@@ -7,6 +7,7 @@ from importlib.resources import as_file
 
 import numpy as np
 import pytest
+
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.touch.inertia import (
     DEFAULT_INERTIA,

@@ -6,10 +6,11 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from scipy.signal import savgol_filter
+
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.types import Direction, Trial, TrialLabel
 from reflexd.sim_backend.demonstrator import trials as dm
-from scipy.signal import savgol_filter
 
 CFG = dm.DemoConfig()
 START = np.array(CFG.start_board_m)

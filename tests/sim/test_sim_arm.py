@@ -8,10 +8,11 @@ import sys
 
 import numpy as np
 import pytest
-from reflexd.drivers.errors import CommandRejected, NotOpen
+
 from reflexd.daemon.loop.backends import arm_backend
-from reflexd.drivers.touch.kinematics import BoardPlacement
+from reflexd.drivers.errors import CommandRejected, NotOpen
 from reflexd.drivers.touch.inertia import TIP_RADIUS_M
+from reflexd.drivers.touch.kinematics import BoardPlacement
 from reflexd.drivers.touch.model import TouchModel
 from reflexd.sim_backend.arm import SimArm
 from reflexd.sim_backend.arm_config import DEFAULT_START_BOARD_M, SimArmConfig, SimPush

@@ -10,12 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from scipy import signal
+
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.types import EMG_CHANNELS, EmgBatch
 from reflexd.sim_backend.emg import SAMPLE_PERIOD_NS, SimEmg
 from reflexd.sim_backend.emg_config import SimEmgConfig
 from reflexd.skills.emg import EmgStiffnessFilter, estimate_calibration
-from scipy import signal
 
 MS = 1_000_000
 S = 1_000_000_000

@@ -8,13 +8,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reflexd.skills.bls import (
-    ACTIVATIONS,
-    EnhancementGroup,
-    activate,
-    make_group,
-    make_group_from_seed,
-)
+
+from reflexd.skills.bls import ACTIVATIONS, EnhancementGroup, activate, make_group, make_group_from_seed
 from reflexd.skills.greville import greville_add
 from reflexd.skills.ridge import IncrementalRidge, NearlyDependentColumnsError, ridge_solve
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from reflexd.skills.dmp import DMP
-from reflexd.skills.smoothing import smooth_derivatives
 from reflexd.skills.frames import task_frame
+from reflexd.skills.smoothing import smooth_derivatives
 
 
 def reach(n: int = 1000, duration: float = 2.0, start=(0.02, 0.03, 0.0), goal=(0.20, 0.09, 0.0),

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from reflexd.skills import fuzzy
 from reflexd.skills.fuzzy import BlendInfo, RuleBase, rescale_metric
 

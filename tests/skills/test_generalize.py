@@ -8,12 +8,7 @@ import numpy as np
 import pytest
 
 from reflexd.skills.frames import task_frame
-from reflexd.skills.generalize import (
-    GeneralizationError,
-    box_clearance,
-    generalize,
-    reference_steppers,
-)
+from reflexd.skills.generalize import GeneralizationError, box_clearance, generalize, reference_steppers
 
 START = np.array([0.04, 0.06, 0.0])
 GOAL = np.array([0.18, 0.04, 0.0])

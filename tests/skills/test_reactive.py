@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from reflexd.skills.reactive import ReactiveBasis, fit_reactive, smoothstep
 from reflexd.skills.ridge import ridge_solve
 from reflexd.skills.zoh import ZohFilter
-from reflexd.skills.reactive import ReactiveBasis, fit_reactive, smoothstep
 
 H = 1.0 / 2000
 
