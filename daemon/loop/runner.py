@@ -399,16 +399,28 @@ class Runner:
 
     def _loop(self, r: _Run) -> None:
         pacer, tick = r.pacer, r.tick
+        now = r.clock.now_ns()
         while True:
-            timing = pacer.wait()
-            c0 = time.perf_counter_ns()
-            rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)
-            r.ticks += 1
-            self._last_p[:] = rec.state.p_board_tool_m
-            self._housekeeping(r, rec)
-            r.costs[(r.ticks - 1) % _COST_RING] = time.perf_counter_ns() - c0
-            if not self._advance(r, rec):
-                return
+            in_tick = False
+            try:
+                timing = pacer.wait()
+                now = timing.now_ns
+                c0 = time.perf_counter_ns()
+                in_tick = True
+                rec = tick.step(now, timing.k, timing.lateness_ns, pacer.missed_ticks)
+                in_tick = False
+                r.ticks += 1
+                self._last_p[:] = rec.state.p_board_tool_m
+                self._housekeeping(r, rec)
+                r.costs[(r.ticks - 1) % _COST_RING] = time.perf_counter_ns() - c0
+                if not self._advance(r, rec):
+                    return
+            except Exception as exc:
+                # outside the tick too (a stalled servo clock, the log, a request): the
+                # safe torque first, then the exception (the tick commands its own)
+                if not in_tick:
+                    tick.fail(now, exc)
+                raise
 
     def _housekeeping(self, r: _Run, rec: TickRecord) -> None:
         """Between ticks: the log hand-off, socket requests, status, EMG link, watchdog."""

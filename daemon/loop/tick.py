@@ -11,7 +11,9 @@ so every one of them has the same safety behaviour:
   (finite, within the torque limits, speed, workspace, staleness, loop
   health), which replaces it by its stop ramp or zero when it must;
 * any exception inside the tick first drives the supervisor to FAULT and
-  commands its safe torque (when the arm is still open), then propagates.
+  commands its safe torque (when the arm is still open), then propagates;
+  :meth:`Tick.fail` does the same for an exception in the loop around the tick
+  (pacing, logging, requests).
 
 Time. The tick is given ``now_ns`` (the loop's clock, read once by the pacer).
 Arm samples are placed on that clock as the arm's
@@ -26,6 +28,7 @@ events are held by reference.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -43,6 +46,8 @@ from reflexd.skills.impedance import LawTerms
 from reflexd.skills.joint_reference import JointReference
 
 __all__ = ["EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper", "Tick", "TickRecord"]
+
+log = logging.getLogger(__name__)
 
 _NO_EVENTS: list[Event] = []
 
@@ -286,6 +291,18 @@ class Tick:
         self.reference = reference
         self.law.reset()
 
+    def fail(self, now_ns: int, exc: BaseException) -> None:
+        """An exception ended the tick or the loop around it: drive the supervisor to
+        FAULT and command its safe torque while the arm is open (libfranka's rule:
+        stop the motion, then let the exception propagate). Never raises; an arm
+        that cannot take the command is logged (closing it commands zero)."""
+        safe = self.supervisor.on_exception(now_ns, exc)
+        if self.arm.is_open:
+            try:
+                self.arm.write(safe)
+            except Exception:  # the arm itself failed: nothing more can be commanded from here
+                log.exception("could not command the safe torque")
+
     def step(self, now_ns: int, k: int = 0, lateness_ns: int = 0, missed: int = 0) -> TickRecord:
         """Run one tick at ``now_ns`` and return its record.
 
@@ -332,12 +349,7 @@ class Tick:
             c1 = time.perf_counter_ns()
             self.arm.write(tau)
         except Exception as exc:
-            safe = sup.on_exception(now_ns, exc)
-            if self.arm.is_open:
-                try:
-                    self.arm.write(safe)
-                except Exception:  # the arm itself failed: nothing more can be commanded
-                    pass
+            self.fail(now_ns, exc)
             raise
         c2 = time.perf_counter_ns()
         rec.k, rec.stamp_ns, rec.lateness_ns, rec.missed = k, now_ns, lateness_ns, missed

@@ -161,3 +161,30 @@ def test_an_exception_in_the_tick_is_the_same_safe_stop_everywhere(setup):
     np.testing.assert_array_equal(run.view(np.int64), loop.view(np.int64))
     damping = supervisor_settings(cfg.supervisor).damping_nm_s_rad
     np.testing.assert_allclose(run[500], -damping * track.qd_rad_s[499], rtol=1e-12)
+
+
+def test_an_exception_around_the_tick_commands_the_safe_torque_first(setup, monkeypatch):
+    """A failure outside the tick (here the housekeeping after tick 300: the log, the
+    socket's requests) still drives the supervisor to FAULT and commands its safe
+    torque before the exception leaves the run; then the arm is closed."""
+    cfg, _, g = setup
+    track = scripted_track(g, RAMP_TICKS)
+    arm = scripted_arm(track)
+    runner = Runner(cfg.with_overrides(**{"run.log": None}), serve_socket=False, arm=arm)
+    calls = {"n": 0}
+    housekeeping = Runner._housekeeping
+
+    def failing(self, r, rec):
+        calls["n"] += 1
+        if calls["n"] == 300:
+            raise RuntimeError("the log hand-off broke")
+        housekeeping(self, r, rec)
+
+    monkeypatch.setattr(Runner, "_housekeeping", failing)
+    with pytest.raises(RuntimeError, match="the log hand-off broke"):
+        runner.run()
+    commands = arm.commands
+    assert commands.shape[0] == 301 and not arm.is_open  # 300 ticks, the safe torque, then closed
+    damping = supervisor_settings(cfg.supervisor).damping_nm_s_rad
+    np.testing.assert_allclose(commands[300], -damping * track.qd_rad_s[299], rtol=1e-12)
+    assert np.abs(commands[299] - commands[300]).max() > 1e-3  # not the law's command repeated
