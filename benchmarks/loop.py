@@ -114,8 +114,9 @@ def learn_skill(folder: Path) -> Path:
 
 
 def config(skill_path: Path, **over: object) -> Config:
+    # the benchmark's stops latch next to its skill, never in the user's state directory
     base = {"run.skill": str(skill_path), "run.arm": "sim", "run.emg": "sim",
-            "run.rate_hz": RATE_HZ, **TASK}
+            "run.rate_hz": RATE_HZ, "run.state_dir": str(skill_path.parent / "state"), **TASK}
     return Config().with_overrides(**(base | over))
 
 

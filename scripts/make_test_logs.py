@@ -80,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skill sha256 {skill_hash(skill)[:12]} ({skill_path.stat().st_size} bytes)")
         for name, (over, what) in LOGS.items():
             path = out / name
+            # each run latches its own stop (the fault log ends in FAULT) in a scratch folder
             cfg = Config().with_overrides(**{"run.skill": str(skill_path), "run.log": str(path),
-                                             "run.clock": "lockstep", **over})
+                                             "run.clock": "lockstep",
+                                             "run.state_dir": str(Path(tmp) / name / "state"), **over})
             result = Runner(cfg, serve_socket=False).run()
             size = path.stat().st_size
             print(f"{name}: {what}\n  {result.ticks} ticks, ended {result.state.value} "

@@ -309,8 +309,10 @@ def _demo_run(skill, skill_path: Path, run_log: Path, g):
     from reflexd.daemon.loop.runner import Runner
 
     lift_cm = 0.5  # the tool tip is a 3 mm ball: keep it off the board
+    # a simulated demo latches its stops in its own folder, never a real arm's state directory
     cfg = Config().with_overrides(**{
         "run.skill": str(skill_path), "run.log": str(run_log), "run.clock": "lockstep",
+        "run.state_dir": str(run_log.parent / "state"),
         "task.start_cm": (PAPER_START_CM[0], PAPER_START_CM[1], lift_cm),
         "task.goal_cm": (PAPER_GOAL_CM[0], PAPER_GOAL_CM[1], lift_cm),
         "task.obstacle_cm": PAPER_OBSTACLE_CM, "task.strategy": PAPER_STRATEGY})
@@ -334,14 +336,17 @@ def _run_config(args: argparse.Namespace):
     for flag, key in (("arm", "run.arm"), ("emg", "run.emg"), ("skill", "run.skill"),
                       ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
                       ("duration_s", "run.duration_s"), ("log", "run.log"),
-                      ("socket", "run.socket"), ("strategy", "task.strategy")):
+                      ("socket", "run.socket"), ("state_dir", "run.state_dir"),
+                      ("strategy", "task.strategy")):
         v = getattr(args, flag, None)
         if v is not None:
             over[key] = v
-    if (args.arm not in (None, "sim", "replay") and args.clock is None
-            and cfg.run.clock == "lockstep"):
-        # --arm names a device and nothing chose the clock: a device runs in real time
-        over["run.clock"] = "realtime"
+    if args.arm is not None and args.clock is None and cfg.run.clock == "lockstep":
+        from reflexd.daemon.loop.backends import arm_runs_in_real_time
+
+        if arm_runs_in_real_time(args.arm):
+            # --arm names a device and nothing chose the clock: a device runs in real time
+            over["run.clock"] = "realtime"
     unit = "cm" if args.unit == "cm" else "m"
     for flag, key, n in (("start", "start", 3), ("goal", "goal", 3), ("obstacle", "obstacle", 3)):
         v = getattr(args, flag, None)
@@ -373,7 +378,7 @@ def cmd_client(args: argparse.Namespace) -> int:
 
     from reflexd.daemon.config.values import default_socket_path
     from reflexd.daemon.control.client import request
-    from reflexd.daemon.control.protocol import ControlSocketError
+    from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
 
     path = args.socket or default_socket_path()
     payload: dict[str, object] = {}
@@ -388,9 +393,27 @@ def cmd_client(args: argparse.Namespace) -> int:
                    "strategy": args.strategy, "unit": "m"}
     try:
         result = request(path, args.command, payload)
+    except DaemonNotRunning as e:
+        if args.command != "reset":
+            raise CliError(str(e)) from None
+        return _reset_latch(args.state_dir)
     except ControlSocketError as e:
         raise CliError(str(e)) from None
     print(json.dumps(result, indent=1, sort_keys=True))
+    return 0
+
+
+def _reset_latch(state_dir: str | None) -> int:
+    """``reflexd reset`` with no daemon listening: clear the stop latched in the state
+    directory, so the next run may move."""
+    from reflexd.daemon.safety.latch import StopLatch, default_state_dir
+
+    latch = StopLatch(default_state_dir() if state_dir is None else state_dir)
+    cleared = latch.clear()
+    if cleared is None:
+        print(f"no daemon is listening and no stop is latched in {latch.state_dir}")
+    else:
+        print(f"cleared the stop latched in {latch.state_dir}: {cleared.describe()}")
     return 0
 
 
@@ -466,6 +489,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--log", help="MCAP log file")
     s.add_argument("--socket", help="control socket path")
     s.add_argument("--no-socket", action="store_true", help="run without the control socket")
+    s.add_argument("--state-dir", help="where a FAULT or ESTOP stays latched until `reflexd reset` "
+                                       "(default: $STATE_DIRECTORY, else $XDG_STATE_HOME/reflexd, "
+                                       "else ~/.local/state/reflexd)")
     s.add_argument("--serve", action="store_true",
                    help="after the task, stay up (arm passive) and take the next task or skill "
                         "over the control socket until stopped (the service's mode)")
@@ -479,6 +505,9 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
                        ("load", "load a skill file"), ("task", "set the next task")):
         s = sub.add_parser(name, help=text + " (over the control socket)")
         s.add_argument("--socket", help="control socket path")
+        if name == "reset":
+            s.add_argument("--state-dir", help="with no daemon listening, clear the stop latched in "
+                                               "this state directory (default: the run's default)")
         if name == "load":
             s.add_argument("path", help="skill file (JSON)")
         if name == "task":

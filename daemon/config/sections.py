@@ -81,6 +81,9 @@ class RunConfig:
         log_rotate_mb: start a new log file after this size, MB (10^6 bytes), or None.
         log_rotate_s: start a new log file after this duration, s, or None.
         socket: control socket path (default :func:`default_socket_path`).
+        state_dir: where a FAULT or ESTOP is latched across restarts
+            (:class:`~reflexd.daemon.safety.latch.StopLatch`), or None for
+            :func:`~reflexd.daemon.safety.latch.default_state_dir`.
         realtime_fifo_priority: SCHED_FIFO priority 1-99 asked for, or None (default scheduling).
         realtime_cpu: CPU to pin the control thread to, or None.
         lock_memory: ask for mlockall.
@@ -89,8 +92,8 @@ class RunConfig:
     SECTION: ClassVar[str] = "run"
     OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset(
         {"skill", "duration_s", "log", "log_rotate_mb", "log_rotate_s",
-         "realtime_fifo_priority", "realtime_cpu"})
-    PATH_KEYS: ClassVar[frozenset[str]] = frozenset({"skill", "log", "socket"})
+         "realtime_fifo_priority", "realtime_cpu", "state_dir"})
+    PATH_KEYS: ClassVar[frozenset[str]] = frozenset({"skill", "log", "socket", "state_dir"})
 
     arm: str = "sim"
     emg: str = "sim"
@@ -105,6 +108,7 @@ class RunConfig:
     log_rotate_mb: float | None = None
     log_rotate_s: float | None = None
     socket: Path = field(default_factory=default_socket_path)
+    state_dir: Path | None = None
     realtime_fifo_priority: int | None = 80
     realtime_cpu: int | None = None
     lock_memory: bool = True
@@ -124,6 +128,7 @@ class RunConfig:
         set_field(self, "log_rotate_mb", check_number("run.log_rotate_mb", self.log_rotate_mb, optional=True))
         set_field(self, "log_rotate_s", check_number("run.log_rotate_s", self.log_rotate_s, optional=True))
         set_field(self, "socket", check_path("run.socket", self.socket))
+        set_field(self, "state_dir", check_path("run.state_dir", self.state_dir, optional=True))
         set_field(self, "realtime_fifo_priority",
              check_integer("run.realtime_fifo_priority", self.realtime_fifo_priority, Bounds(ge=1, le=99),
                            optional=True))

@@ -155,11 +155,13 @@ def _pick_attachment(log: RunLog, cfg: Config) -> str:
                                    f"none is named {wanted!r}; give the skill with --skill")
 
 
-def _replay_config(cfg: Config, skill_file: Path) -> Config:
-    """The logged config as a replay runs it: lockstep, no log, the given skill."""
+def _replay_config(cfg: Config, skill_file: Path, state_dir: Path) -> Config:
+    """The logged config as a replay runs it: lockstep, no log, the given skill, and
+    its own state directory (a replayed FAULT must not latch a real arm's runs)."""
     return cfg.with_overrides(**{
         "run.skill": str(skill_file), "run.clock": ClockKind.LOCKSTEP.value, "run.log": None,
-        "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None})
+        "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None,
+        "run.state_dir": str(state_dir)})
 
 
 def _abs_diff(new: np.ndarray, old: np.ndarray) -> np.ndarray:
@@ -207,15 +209,16 @@ def _skill_note(source: str, used_hash: str, logged_hash: str | None) -> list[st
     return []
 
 
-def _rerun(log: RunLog, cfg: Config, skill_file: Path) -> tuple[ReplayArm, bool, str]:
-    """Run the logged configuration again on the log's inputs: the replay arm (holding
-    the commands it received), whether the input ran out, and how the run ended."""
+def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path) -> tuple[ReplayArm, bool, str]:
+    """Run the logged configuration again on the log's inputs (``tmp``: a scratch
+    folder): the replay arm (holding the commands it received), whether the input
+    ran out, and how the run ended."""
     from reflexd.daemon.loop.runner import Runner
 
     model, limits = arm_model_for(cfg, log.path)
     arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
     emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
-    runner = Runner(_replay_config(cfg, skill_file), serve_socket=False, arm=arm, emg=emg)
+    runner = Runner(_replay_config(cfg, skill_file, tmp / "state"), serve_socket=False, arm=arm, emg=emg)
     try:
         result = runner.run()
     except ReplayExhausted:
@@ -280,7 +283,7 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         skill_file, source = _skill_file(log, cfg, skill, Path(tmp))
         used_hash = skill_hash(load_skill(skill_file))
         notes += _skill_note(source, used_hash, log.skill_sha256)
-        arm, ran_out, end = _rerun(log, cfg, skill_file)
+        arm, ran_out, end = _rerun(log, cfg, skill_file, Path(tmp))
     new = arm.commands
     cmp = _compare(log, new)
     notes += cmp.notes

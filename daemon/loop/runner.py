@@ -22,8 +22,11 @@ Lifecycle (:meth:`Runner.run`):
 State machine. RUNNING ends in a stop (a request, a signal, the duration, the
 task done) whose ramp leads to IDLE; a serving daemon (``serve=True``) then
 holds the arm and takes the next task or skill over the socket until a stop;
-otherwise IDLE ends the run. FAULT and ESTOP end the run once the ramp has
-reached zero torque.
+otherwise IDLE ends the run. FAULT and ESTOP are latched in the state directory
+(:mod:`reflexd.daemon.safety.latch`): a run ends on them once the ramp has
+reached zero torque, a serving daemon stays up in them, commanding the
+supervisor's safe torque, until ``reset`` (which also clears the latch) or a
+stop; a run that finds a stop latched refuses to start.
 
 Threads: the loop runs on the calling thread; the control socket has its own
 (near idle); the MCAP encoder is a separate process. The socket never touches
@@ -64,6 +67,7 @@ from reflexd.daemon.loop.setup import (
 )
 from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
 from reflexd.daemon.runlog.logger import Logger
+from reflexd.daemon.safety.latch import StopLatch, StopLatched, default_state_dir
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State
 from reflexd.drivers.arm import Arm
@@ -200,6 +204,8 @@ class Runner:
         self._skill: Skill | None = None
         self._skill_path = Path(str(self.config.run.skill))
         self._period_s = 1.0 / self.config.run.rate_hz
+        run = self.config.run
+        self._latch = StopLatch(default_state_dir() if run.state_dir is None else run.state_dir)
 
     # -- socket side (server thread) ------------------------------------------
     def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -243,6 +249,8 @@ class Runner:
             v = sup.estop(now_ns, "estop requested over the control socket")
         elif command == "reset":
             v = sup.reset(now_ns)
+            if v:
+                self._latch.clear()
         elif not self.serve or sup.state != State.IDLE:
             return {"refused": f"{command!r} is accepted only between tasks of a serving daemon "
                                f"(reflexd run --serve); it is {sup.state.value}"}
@@ -306,6 +314,9 @@ class Runner:
             signal.signal(signal.SIGINT, old_int)
 
     def _run(self) -> RunResult:
+        held = self._latch.read()
+        if held is not None:  # before anything is built, let alone opened
+            raise StopLatched(held, self._latch.state_dir)
         self._skill = load_skill(self._skill_path)
         plan = self._configured_task()
         r = self._build(plan.generalization)
@@ -315,6 +326,15 @@ class Runner:
         finally:
             self._close(r)
         return self._result(r)
+
+    def _latch_stop(self, sup: Supervisor) -> None:
+        """Record the supervisor's FAULT or ESTOP in the state directory. A failure to
+        write it is logged, never raised: the stop itself holds in this process."""
+        try:
+            self._latch.record(sup.state.value, sup.fault_reason or sup.state.value)
+        except OSError as e:
+            log.error("could not latch the %s in %s (%s): a restart would not know of it",
+                      sup.state.value, self._latch.path, e.strerror or e)
 
     def _build(self, g: Generalized) -> _Run:
         """Every part of the run, constructed (no device opened)."""
@@ -438,6 +458,8 @@ class Runner:
         if sup.state != r.last_state:
             r.notifier.status(sup.state.value)
             r.last_state = sup.state
+            if sup.state in (State.FAULT, State.ESTOP):
+                self._latch_stop(sup)
         if r.emg is not None and r.ticks % _HOUSEKEEPING_TICKS == 0:
             r.emg_up, r.emg_status = self._note_emg_link(now, r.emg, r.emg_up, r.logger)
         if r.ticks % _HOUSEKEEPING_TICKS == 0 or sup.state != r.status_state:
@@ -504,8 +526,9 @@ class Runner:
                 r.reason = None
         elif sup.state in (State.FAULT, State.ESTOP):
             r.reason = sup.fault_reason or sup.state.value
-            # hold the safe command until the ramp is done, then end the run
-            if not rec.tau_nm.any() or self._stop_flag:
+            # hold the safe command until the ramp is done, then end the run; a serving
+            # daemon stays up on it (zero torque, latched) until a reset or a stop
+            if self._stop_flag or (not self.serve and not rec.tau_nm.any()):
                 return False
         return True
 
@@ -515,6 +538,8 @@ class Runner:
         try:
             r.arm.close()
         finally:
+            if r.supervisor.state in (State.FAULT, State.ESTOP):
+                self._latch_stop(r.supervisor)
             r.notifier.stopping("stopping")
             r.pacer.flush_overrun_log()
             if r.server is not None:

@@ -6,6 +6,8 @@ Modules:
   and settings.
 * ``supervisor`` -- the state machine and the per-tick checks between the
   impedance law and ``arm.write`` (:class:`Supervisor`).
+* ``latch`` -- a FAULT or ESTOP recorded in the state directory, so that it
+  outlives the process until ``reflexd reset`` (:class:`StopLatch`).
 """
 
 from reflexd.surface import lazy_surface
@@ -13,4 +15,5 @@ from reflexd.surface import lazy_surface
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.safety.types": ("Check", "Event", "EventKind", "State", "SupervisorConfig", "Verdict"),
     "reflexd.daemon.safety.supervisor": ("Supervisor",),
+    "reflexd.daemon.safety.latch": ("LatchedStop", "StopLatch", "StopLatched", "default_state_dir"),
 })

@@ -284,7 +284,7 @@ class Supervisor:
         if latest is None:
             why = "no arm state seen yet, the arm's speed is unknown"
         else:
-            age_ns = now_ns - int(latest.stamp_ns)
+            age_ns = now_ns - self._sample_ns  # the sample on the loop's clock
             qd = np.asarray(latest.qd_rad_s, dtype=float)
             if age_ns > self._arm_stale_ns:
                 why = (f"the latest arm state is {_g(age_ns / NS_PER_MS)} ms old (limit "

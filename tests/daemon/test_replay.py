@@ -90,7 +90,8 @@ def test_the_regression_logs_are_there_and_small() -> None:
 
 def _recipe(log) -> object:
     """A log's config without the paths that depend on where it was written."""
-    return parse_config(log.config_text).with_overrides(**{"run.skill": None, "run.log": None})
+    return parse_config(log.config_text).with_overrides(**{"run.skill": None, "run.log": None,
+                                                           "run.state_dir": None})
 
 
 def test_the_recipe_makes_the_committed_kinds_of_log(fresh_logs: dict[str, Path]) -> None:
@@ -175,7 +176,7 @@ def test_the_emg_input_is_replayed_at_the_ticks_that_received_it(fresh_logs: dic
     with tempfile.TemporaryDirectory() as tmp:
         skill = Path(tmp) / "skill.json"
         skill.write_bytes(log.attachments["skill.json"])
-        run_cfg = _replay_config(cfg, skill)
+        run_cfg = _replay_config(cfg, skill, Path(tmp) / "state")
         out = []
         for shift_ns in (0, int(cfg.run.period_s * 1e9)):
             arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
@@ -431,4 +432,5 @@ def test_runner_refuses_an_emg_backend_for_a_run_without_emg(tmp_path: Path) -> 
     skill = tmp_path / "skill.json"
     skill.write_bytes(log.attachments["skill.json"])
     with pytest.raises(ValueError, match='run.emg is "none"'):
-        Runner(_replay_config(cfg, skill), serve_socket=False, emg=ReplayEmg(EmgTrack.empty()))
+        Runner(_replay_config(cfg, skill, tmp_path / "state"), serve_socket=False,
+               emg=ReplayEmg(EmgTrack.empty()))
