@@ -60,7 +60,7 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, s
         # stall of a few tens of ms (measured on a 2-core VM during the full suite)
         # is not what this test is about, the link loss is
         "supervisor.arm_stale_ms": 25.0, "supervisor.max_consecutive_overruns": 200,
-        "supervisor.max_overrun_fraction": 0.3,
+        "supervisor.max_overrun_fraction": 0.6,
         "myo.scan_timeout_s": 0.5, "myo.connect_timeout_s": 10.0,
         "myo.reconnect_backoff_initial_s": 0.02, "myo.reconnect_backoff_max_s": 0.1})
     emg = MyoEmg(cfg.myo.myo_config(ble_backend=armband.backends))
