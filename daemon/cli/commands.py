@@ -176,6 +176,41 @@ def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
     plot_generalization(path, skill, g, obstacle, demos, variants, low_tall)
 
 
+#: ``generalize --dt-s``, s: the sample periods of ``run.rate_hz`` (10 kHz .. 1 Hz)
+GENERALIZE_DT_S = (1e-4, 1.0)
+#: ``generalize --duration-s``, s: a movement of up to ten minutes (demonstrations last seconds)
+GENERALIZE_DURATION_S = (1e-3, 600.0)
+
+
+def _check_sampling(args: argparse.Namespace) -> None:
+    """``--dt-s`` and ``--duration-s`` within their ranges: together they set the
+    reference's length (duration / dt samples), so a tiny period or a huge duration
+    would allocate without end."""
+    for flag, v, (lo, hi) in (("--dt-s", args.dt_s, GENERALIZE_DT_S),
+                              ("--duration-s", args.duration_s, GENERALIZE_DURATION_S)):
+        if v is not None and not lo <= v <= hi:  # NaN fails too
+            raise CliError(f"{flag}: expected a number in [{lo:g}, {hi:g}] s, got {v:g}")
+
+
+def _check_workspace(g, extrapolate: bool) -> None:
+    """The whole reference inside the supervisor's default workspace
+    (:func:`~reflexd.daemon.safety.workspace.check_reference_inside`), or with
+    ``--extrapolate`` a warning on stderr.
+
+    Raises:
+        CliError: the first point outside, without ``--extrapolate``.
+    """
+    from reflexd.daemon.safety.types import SupervisorConfig
+    from reflexd.daemon.safety.workspace import OutsideWorkspace, check_reference_inside
+
+    try:
+        check_reference_inside(g.t_s, g.x, SupervisorConfig())
+    except OutsideWorkspace as e:
+        if not extrapolate:
+            raise CliError(f"{e}; reflexd run would refuse it (--extrapolate writes it anyway)") from None
+        print(f"reflexd: warning: {e} (written anyway: --extrapolate)", file=sys.stderr)
+
+
 def cmd_generalize(args: argparse.Namespace) -> int:
     from reflexd.skills.skillfile import load_skill
 
@@ -191,7 +226,9 @@ def cmd_generalize(args: argparse.Namespace) -> int:
             raise CliError("--obstacle needs --strategy "
                            "(a number or left, forward, right, left-forward, ...)")
         strategy = parse_strategy(args.strategy, skill.strategy_map)
+    _check_sampling(args)
     g = _generalize(skill, start, goal, obstacle, strategy, args)
+    _check_workspace(g, args.extrapolate)
     write_reference_csv(Path(args.out), g)
     _summary(g)
     print(f"reference written to {args.out}")
@@ -437,7 +474,8 @@ def _add_generalize(sub: argparse._SubParsersAction) -> None:
                    help="movement duration, s (default: the demonstrated speed)")
     s.add_argument("--dt-s", type=float, default=0.001, help="sample period, s (default 0.001)")
     s.add_argument("--extrapolate", action="store_true",
-                   help="allow inputs outside the demonstrated range")
+                   help="allow inputs outside the demonstrated range and a reference that "
+                        "leaves the workspace (with a warning)")
     s.add_argument("--out", required=True, help="reference CSV to write")
     s.add_argument("--plot", help="figure to write (PNG)")
     s.set_defaults(func=cmd_generalize)

@@ -47,12 +47,34 @@ from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains
 
 __all__ = [
+    "DURATION_S",
+    "OVERRUN_WINDOW_TICKS",
+    "RATE_HZ",
     "ControllerConfig",
     "RunConfig",
     "SimSection",
     "SupervisorSection",
     "TaskConfig",
 ]
+
+
+#: ``run.rate_hz``, Hz. The Touch's servo loop runs at 1 kHz and the simulated arm
+#: is stepped at the control rate: 10 kHz leaves ten times that (a tick costs tens
+#: of us); below 1 Hz nothing is controlled. The planned reference has one sample
+#: per tick, so its length follows from this bound.
+RATE_HZ = Bounds(ge=1.0, le=10_000.0)
+#: ``run.duration_s``, s: up to a day; a daemon that runs longer serves its tasks
+#: (``--serve``) and is ended by a stop, not by a duration.
+DURATION_S = Bounds(gt=0.0, le=86_400.0)
+
+
+def _in_range(key: str, v: float | None, bounds: Bounds) -> float | None:
+    """``v`` (already a finite number > 0, or None) within ``bounds``.
+
+    Raises:
+        ConfigError: ``key: expected a number in [1, 10000], got 1e+09``.
+    """
+    return v if v is None else check_number(key, v, bounds)
 
 
 # ---------------------------------------------------------------------------
@@ -68,8 +90,8 @@ class RunConfig:
         emg: EMG backend name, or ``"none"`` (stiffness from the skill).
         skill: skill file (JSON); required by ``reflexd run`` (:meth:`Config.check_for_run`).
         clock: :class:`ClockKind`, ``lockstep`` or ``realtime``.
-        rate_hz: control rate, Hz (> 0).
-        duration_s: run length, s (> 0), or None: until the task ends.
+        rate_hz: control rate, Hz, in [1, 10000] (:data:`RATE_HZ` says why).
+        duration_s: run length, s, in (0, 86400] (:data:`DURATION_S`), or None: until the task ends.
         pacing: :class:`~reflexd.daemon.loop.clock.Pacing` of a realtime tick, ``sleep`` or ``spin``.
         spin_margin_us: with ``spin`` pacing, how long before each deadline the
             sleep ends and the busy-wait begins, us (>= 0). A wider margin
@@ -114,8 +136,10 @@ class RunConfig:
         set_field(self, "emg", check_choice("run.emg", self.emg, [*sorted(EMG_BACKENDS), NO_EMG]))
         set_field(self, "skill", check_path("run.skill", self.skill, optional=True))
         set_field(self, "clock", check_enum("run.clock", self.clock, ClockKind))
-        set_field(self, "rate_hz", check_number("run.rate_hz", self.rate_hz))
-        set_field(self, "duration_s", check_number("run.duration_s", self.duration_s, optional=True))
+        # the type and the sign first (their message says "> 0"), then the stated range
+        set_field(self, "rate_hz", _in_range("run.rate_hz", check_number("run.rate_hz", self.rate_hz), RATE_HZ))
+        set_field(self, "duration_s", _in_range(
+            "run.duration_s", check_number("run.duration_s", self.duration_s, optional=True), DURATION_S))
         set_field(self, "pacing", check_enum("run.pacing", self.pacing, Pacing))
         set_field(self, "spin_margin_us",
                   check_number("run.spin_margin_us", self.spin_margin_us, NONNEGATIVE))
@@ -248,9 +272,22 @@ class ControllerConfig:
                               accel_cutoff_hz=self.accel_cutoff_hz, tde=tde)
 
 
+#: ``supervisor.overrun_window_ticks``: the supervisor keeps one entry per tick of
+#: the window, so it is bounded; 10^6 ticks is over 16 min at 1 kHz.
+OVERRUN_WINDOW_TICKS = Bounds(ge=1, le=1_000_000)
+
+
+def _window_ticks(key: str, v: object) -> int:
+    """The overrun window, an integer >= 1 (that message first), then within
+    :data:`OVERRUN_WINDOW_TICKS`. Raises ConfigError naming ``key`` and the range."""
+    n = check_integer(key, v, Bounds(ge=1))
+    return int(check_integer(key, n, OVERRUN_WINDOW_TICKS))  # type: ignore[arg-type]
+
+
 class SupervisorSection(derived_section("supervisor", SupervisorConfig, [
         "arm_stale_ms", "emg_stale_ms", "emg_required", "max_consecutive_overruns", "max_overrun_fraction",
-        "overrun_window_ticks", "stop_ramp_s", "damping_nm_s_rad"])):
+        ("overrun_window_ticks", Key("overrun_window_ticks", _window_ticks)), "stop_ramp_s",
+        "damping_nm_s_rad"])):
     """``[supervisor]``: the safety supervisor's limits, keys of
     :class:`~reflexd.daemon.safety.types.SupervisorConfig` (meaning, units,
     defaults and ranges there): ``arm_stale_ms``, ``emg_stale_ms``,

@@ -66,6 +66,7 @@ from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
 from reflexd.daemon.runlog.logger import Logger
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State
+from reflexd.daemon.safety.workspace import check_reference_inside
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import TimeBase
@@ -200,6 +201,8 @@ class Runner:
         self._skill: Skill | None = None
         self._skill_path = Path(str(self.config.run.skill))
         self._period_s = 1.0 / self.config.run.rate_hz
+        # one set of settings for the supervisor and for the planning's workspace check
+        self._supervisor_settings = supervisor_settings(self.config.supervisor)
 
     # -- socket side (server thread) ------------------------------------------
     def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -268,7 +271,14 @@ class Runner:
         return {"result": {"state": sup.state.value, "queued": True, "start_m": [float(v) for v in start]}}
 
     def _plan(self, task: dict[str, Any]) -> _Plan:
-        """Generalise the current skill to a task (start_m, goal_m, obstacle_m, strategy)."""
+        """Generalise the current skill to a task (start_m, goal_m, obstacle_m, strategy).
+
+        Raises:
+            ValueError: the task cannot be generalised, or its whole reference does not stay
+                inside the supervisor's workspace
+                (:class:`~reflexd.daemon.safety.workspace.OutsideWorkspace`, naming the first
+                point out); nothing has changed.
+        """
         skill = self._skill
         assert skill is not None
         start = np.array(task["start_m"] if task.get("start_m") is not None else skill.ordinary.start,
@@ -278,6 +288,7 @@ class Runner:
         obstacle = None if task.get("obstacle_m") is None else np.array(task["obstacle_m"], dtype=float)
         strategy = resolve_strategy(task.get("strategy"), skill.strategy_map)
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
         return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]))
 
@@ -328,7 +339,7 @@ class Runner:
             emg_input = EmgInput(emg, *emg_filter_for(self._skill, self._skill_path))
         law = TdeImpedanceLaw(arm.model, cfg.controller.gains(), arm.limits.tau_max_nm, self._period_s,
                               delay_ticks=int(arm.command_delay_ticks))
-        sup = Supervisor(supervisor_settings(cfg.supervisor), arm.limits)
+        sup = Supervisor(self._supervisor_settings, arm.limits)
         # the wall clock paces the loop, or the arm's servo loop does (both CLOCK_MONOTONIC)
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
         tick = Tick(arm, law, sup, joint_reference=JointReference(arm.model), emg=emg_input,

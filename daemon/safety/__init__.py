@@ -6,6 +6,9 @@ Modules:
   and settings.
 * ``supervisor`` -- the state machine and the per-tick checks between the
   impedance law and ``arm.write`` (:class:`Supervisor`).
+* ``workspace`` -- whether a whole planned reference stays inside the
+  supervisor's workspace, checked before a task is accepted
+  (:func:`check_reference_inside`).
 """
 
 from reflexd.surface import lazy_surface
@@ -13,4 +16,5 @@ from reflexd.surface import lazy_surface
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.safety.types": ("Check", "Event", "EventKind", "State", "SupervisorConfig", "Verdict"),
     "reflexd.daemon.safety.supervisor": ("Supervisor",),
+    "reflexd.daemon.safety.workspace": ("OutsideWorkspace", "check_reference_inside"),
 })

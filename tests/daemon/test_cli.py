@@ -118,3 +118,29 @@ def test_run_on_a_device_arm_defaults_to_the_realtime_clock(tmp_path):
     cfg = tmp_path / "lab.toml"
     cfg.write_text('[run]\nclock = "realtime"\n')
     assert clock("--config", str(cfg), "--arm", "touch") == "realtime"
+
+
+def test_generalize_refuses_a_reference_that_leaves_the_workspace(skill_file, tmp_path, capsys):
+    csv = tmp_path / "up.csv"
+    # a goal 50 cm above the board: the reference climbs far out of the workspace (z <= 150 mm)
+    args = ["generalize", str(skill_file), "--start", "4,6,0", "--goal", "18,4,50", "--unit", "cm",
+            "--out", str(csv)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reflexd: error:") and "leaves the workspace at tick" in err
+    assert "z = " in err and "upper limit 150.0 mm" in err
+    assert not csv.exists()
+    # --extrapolate writes it, with a warning naming the same point
+    assert main([*args, "--extrapolate"]) == 0
+    assert "reflexd: warning:" in capsys.readouterr().err and csv.exists()
+    _, data = read_csv(csv)
+    assert data[:, 3].max() > 0.15
+
+
+@pytest.mark.parametrize("flag, value", [("--dt-s", "1e-9"), ("--duration-s", "1e9"), ("--dt-s", "nan")])
+def test_generalize_refuses_a_sampling_outside_its_range(skill_file, tmp_path, capsys, flag, value):
+    csv = tmp_path / "r.csv"
+    assert main(["generalize", str(skill_file), "--start", "4,6,0", "--goal", "18,4,0", "--unit", "cm",
+                 "--out", str(csv), flag, value]) == 2
+    assert f"{flag}: expected a number in [" in capsys.readouterr().err
+    assert not csv.exists()

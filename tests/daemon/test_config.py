@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from reflexd.daemon.config.root import Config, load_config, parse_config
 from reflexd.daemon.config.sections import (
+    RATE_HZ,
     ControllerConfig,
     RunConfig,
     SimSection,
@@ -365,11 +366,10 @@ def test_to_toml_round_trip_of_unusual_values():
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
-positive = st.floats(min_value=1e-300, max_value=1e300, allow_nan=False)
 
 
 @settings(max_examples=60, deadline=None)
-@given(rate=positive, start=st.tuples(finite, finite, finite),
+@given(rate=st.floats(min_value=RATE_HZ.ge, max_value=RATE_HZ.le), start=st.tuples(finite, finite, finite),
        strategy=st.one_of(finite, st.text(min_size=1)), ramp=st.floats(min_value=0.0, max_value=1e6))
 def test_to_toml_round_trip_property(rate, start, strategy, ramp):
     if isinstance(strategy, str) and not strategy.strip():
@@ -424,3 +424,26 @@ def test_a_malformed_myo_address_is_named_when_the_driver_config_is_built():
     with pytest.raises(ConfigError) as e:
         cfg.myo.myo_config()
     assert e.value.key == "myo.address" and "not-a-mac" in str(e.value)
+
+
+# ---------------------------------------------------------------------------
+# stated bounds
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("run.rate_hz", 1e9, "expected a number in [1, 10000], got 1000000000.0"),
+    ("run.rate_hz", 0.5, "expected a number in [1, 10000], got 0.5"),
+    ("run.duration_s", 1e7, "expected a number > 0 and <= 86400, got 10000000.0"),
+    ("supervisor.overrun_window_ticks", 10**9, "expected an integer from 1 to 1e+06, got 1000000000"),
+])
+def test_values_outside_their_stated_range_are_refused_naming_key_and_range(key, value, message):
+    with pytest.raises(ConfigError) as e:
+        Config().with_overrides(**{key: value})
+    assert e.value.key == key and str(e.value) == f"{key}: {message}"
+
+
+def test_the_ends_of_the_stated_ranges_are_accepted():
+    cfg = Config().with_overrides(**{"run.rate_hz": 10_000.0, "run.duration_s": 86_400.0,
+                                     "supervisor.overrun_window_ticks": 1_000_000})
+    assert (cfg.run.rate_hz, cfg.run.duration_s) == (10_000.0, 86_400.0)
+    assert Config().with_overrides(**{"run.rate_hz": 1.0}).run.rate_hz == 1.0

@@ -73,7 +73,7 @@ def test_lockstep_run_to_the_end_of_the_task(skill_path, tmp_path):
 def test_a_fault_ends_the_run_non_zero_with_the_reason(skill_path, tmp_path, capsys, monkeypatch):
     # a workspace the task leaves: the supervisor trips, ramps, and the run ends in FAULT
     cfg = config(skill_path, **{"supervisor.max_consecutive_overruns": 10})
-    runner = Runner(cfg, serve_socket=False)
+    from reflexd.daemon.loop import runner as run_module
     from reflexd.daemon.loop import setup as run_setup
 
     orig = run_setup.SupervisorConfig
@@ -82,6 +82,9 @@ def test_a_fault_ends_the_run_non_zero_with_the_reason(skill_path, tmp_path, cap
         return orig(**kw, workspace_max_board_m=(0.21, 0.13, 0.02), workspace_margin_m=0.0)
 
     monkeypatch.setattr(run_setup, "SupervisorConfig", tight)
+    # the planning would refuse this task up front: without that check the supervisor trips
+    monkeypatch.setattr(run_module, "check_reference_inside", lambda *a: None)
+    runner = Runner(cfg, serve_socket=False)
     result = runner.run()
     assert result.state == State.FAULT and result.failed
     assert "workspace" in result.reason
