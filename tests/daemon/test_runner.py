@@ -105,6 +105,36 @@ def test_cli_run_refuses_a_bad_configuration(skill_path, capsys):
     assert "run.skill" in capsys.readouterr().err
 
 
+def test_cli_run_refuses_a_task_that_leaves_the_workspace_before_anything_opens(skill_path, tmp_path,
+                                                                                 capsys, monkeypatch):
+    from reflexd.daemon.loop import runner as run_module
+
+    def no_arm(*a, **k):
+        raise AssertionError("an arm was built for a refused task")
+
+    monkeypatch.setattr(run_module, "build_arm", no_arm)
+    log = tmp_path / "logs" / "up.mcap"
+    # a goal 50 cm above the board
+    rc = main(["run", "--skill", str(skill_path), "--start", "4,6,0.5", "--goal", "18,4,50", "--unit", "cm",
+               "--no-socket", "--log", str(log)])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reflexd: error: the task's reference leaves the workspace at tick ")
+    assert "z = " in err and "upper limit 150.0 mm" in err
+    assert not log.exists() and not log.parent.exists()
+    # the same refusal from a configured [task], through the Runner
+    with pytest.raises(ValueError, match="leaves the workspace"):
+        Runner(Config().with_overrides(**{"run.skill": str(skill_path), "task.start_cm": (4.0, 6.0, 0.5),
+                                          "task.goal_cm": (18.0, 4.0, 50.0)}), serve_socket=False).run()
+
+
+def test_cli_run_refuses_a_rate_out_of_range_at_once(skill_path, capsys):
+    t0 = time.monotonic()
+    assert main(["run", "--skill", str(skill_path), "--rate-hz", "1e9", "--no-socket"]) == 2
+    assert time.monotonic() - t0 < 5.0
+    assert "run.rate_hz: expected a number in [1, 10000], got 1000000000.0" in capsys.readouterr().err
+
+
 def test_control_socket_during_a_realtime_run(skill_path, tmp_path):
     sock = tmp_path / "reflexd.sock"
     cfg = config(skill_path, **{"run.clock": "realtime", "run.socket": str(sock),
@@ -214,6 +244,14 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         with pytest.raises(RequestFailed, match="strategy"):
             request(sock, "task", {"start": [0.05, 0.05, 0.006], "goal": [0.15, 0.08, 0.006],
                                    "obstacle": [0.10, 0.06, 0.04], "strategy": "sideways"})
+        assert request(sock, "status")["state"] == "IDLE"
+        # a goal 50 cm above the board: refused with the first point out, before it is queued;
+        # the daemon stays IDLE and keeps ticking
+        with pytest.raises(RequestFailed, match=r"leaves the workspace at tick \d+ .*z = .*upper limit 150.0 mm"):
+            request(sock, "task", {"start": [0.05, 0.05, 0.006], "goal": [0.15, 0.08, 0.5]})
+        tick = request(sock, "status")["tick"]
+        while request(sock, "status")["tick"] < tick + 100:
+            time.sleep(0.02)
         assert request(sock, "status")["state"] == "IDLE"
         request(sock, "stop")
     finally:
