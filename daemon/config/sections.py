@@ -58,10 +58,10 @@ __all__ = [
 ]
 
 
-#: ``run.rate_hz``, Hz. The Touch's servo loop runs at 1 kHz and the simulated arm
-#: is stepped at the control rate: 10 kHz leaves ten times that (a tick costs tens
-#: of us); below 1 Hz nothing is controlled. The planned reference has one sample
-#: per tick, so its length follows from this bound.
+#: ``run.rate_hz``, Hz. The Touch's servo loop runs at 1 kHz; 10 kHz is ten times
+#: that and still leaves a 100 us period for a tick that costs tens of us (the
+#: simulated arm is stepped at the control rate); below 1 Hz nothing is controlled.
+#: The planned reference has one sample per tick, so its length follows from this bound.
 RATE_HZ = Bounds(ge=1.0, le=10_000.0)
 #: ``run.duration_s``, s: up to a day; a daemon that runs longer serves its tasks
 #: (``--serve``) and is ended by a stop, not by a duration.
@@ -137,7 +137,8 @@ class RunConfig:
         set_field(self, "skill", check_path("run.skill", self.skill, optional=True))
         set_field(self, "clock", check_enum("run.clock", self.clock, ClockKind))
         # the type and the sign first (their message says "> 0"), then the stated range
-        set_field(self, "rate_hz", _in_range("run.rate_hz", check_number("run.rate_hz", self.rate_hz), RATE_HZ))
+        set_field(self, "rate_hz",
+                  _in_range("run.rate_hz", check_number("run.rate_hz", self.rate_hz), RATE_HZ))
         set_field(self, "duration_s", _in_range(
             "run.duration_s", check_number("run.duration_s", self.duration_s, optional=True), DURATION_S))
         set_field(self, "pacing", check_enum("run.pacing", self.pacing, Pacing))

@@ -247,7 +247,8 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         assert request(sock, "status")["state"] == "IDLE"
         # a goal 50 cm above the board: refused with the first point out, before it is queued;
         # the daemon stays IDLE and keeps ticking
-        with pytest.raises(RequestFailed, match=r"leaves the workspace at tick \d+ .*z = .*upper limit 150.0 mm"):
+        with pytest.raises(RequestFailed,
+                           match=r"leaves the workspace at tick \d+ .*z = .*upper limit 150.0 mm"):
             request(sock, "task", {"start": [0.05, 0.05, 0.006], "goal": [0.15, 0.08, 0.5]})
         tick = request(sock, "status")["tick"]
         while request(sock, "status")["tick"] < tick + 100:
