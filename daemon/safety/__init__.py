@@ -8,6 +8,9 @@ Modules:
   impedance law and ``arm.write`` (:class:`Supervisor`).
 * ``latch`` -- a FAULT or ESTOP recorded in the state directory, so that it
   outlives the process until ``reflexd reset`` (:class:`StopLatch`).
+* ``workspace`` -- whether a whole planned reference stays inside the
+  supervisor's workspace, checked before a task is accepted
+  (:func:`check_reference_inside`).
 """
 
 from reflexd.surface import lazy_surface
@@ -16,4 +19,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.safety.types": ("Check", "Event", "EventKind", "State", "SupervisorConfig", "Verdict"),
     "reflexd.daemon.safety.supervisor": ("Supervisor",),
     "reflexd.daemon.safety.latch": ("LatchedStop", "StopLatch", "StopLatched", "default_state_dir"),
+    "reflexd.daemon.safety.workspace": ("OutsideWorkspace", "check_reference_inside"),
 })
