@@ -371,11 +371,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_client(args: argparse.Namespace) -> int:
     import json
 
-    from reflexd.daemon.config.values import default_socket_path
+    from reflexd.daemon.config.values import client_socket_path
     from reflexd.daemon.control.client import request
     from reflexd.daemon.control.protocol import ControlSocketError
 
-    path = args.socket or default_socket_path()
+    path = args.socket or client_socket_path()
     payload: dict[str, object] = {}
     if args.command == "load":
         payload = {"path": str(Path(args.path).resolve())}
@@ -464,8 +464,11 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--rate-hz", type=float)
     s.add_argument("--duration-s", type=float)
     s.add_argument("--log", help="MCAP log file")
-    s.add_argument("--socket", help="control socket path")
-    s.add_argument("--no-socket", action="store_true", help="run without the control socket")
+    s.add_argument("--socket", help="control socket path (default $RUNTIME_DIRECTORY/reflexd.sock "
+                                    "under systemd, else $XDG_RUNTIME_DIR/reflexd/reflexd.sock "
+                                    "or /tmp/reflexd-$UID/reflexd.sock)")
+    s.add_argument("--no-socket", action="store_true",
+                   help="run without the control socket (no status, stop or task from outside)")
     s.add_argument("--serve", action="store_true",
                    help="after the task, stay up (arm passive) and take the next task or skill "
                         "over the control socket until stopped (the service's mode)")
@@ -478,7 +481,8 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
                        ("load", "load a skill file"), ("task", "set the next task")):
         s = sub.add_parser(name, help=text + " (over the control socket)")
-        s.add_argument("--socket", help="control socket path")
+        s.add_argument("--socket", help="the daemon's control socket (default: where reflexd run "
+                                        "puts it, else the service's /run/reflexd/reflexd.sock)")
         if name == "load":
             s.add_argument("path", help="skill file (JSON)")
         if name == "task":

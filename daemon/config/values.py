@@ -2,9 +2,10 @@
 
 Holds :class:`ConfigError`, the enums (:class:`ClockKind`, :class:`LawKind`;
 the realtime clock's pacing is :class:`reflexd.daemon.loop.clock.Pacing`), the
-constants (``NO_EMG``, ``NONE``, the socket's name and runtime directory),
-:func:`default_socket_path`, the checks of one key's value (each raises a
-:class:`ConfigError` naming the dotted key and what it expected:
+constants (``NO_EMG``, ``NONE``, the socket's name and runtime directories),
+where the control socket is when not told (:func:`default_socket_path`,
+:func:`user_runtime_dir`, :func:`client_socket_path`), the checks of one key's
+value (each raises a :class:`ConfigError` naming the dotted key and what it expected:
 :func:`check_number`, :func:`check_integer`, :func:`check_bool`,
 :func:`check_text`, :func:`check_choice`, :func:`check_enum`,
 :func:`check_path`, :func:`check_vec3`, :func:`check_obstacle`; ranges are
@@ -30,11 +31,15 @@ __all__ = [
     "ClockKind",
     "ConfigError",
     "LawKind",
+    "client_socket_path",
     "default_socket_path",
+    "user_runtime_dir",
     "NO_EMG",
     "NONE",
     "NONNEGATIVE",
     "POSITIVE",
+    "FALLBACK_RUNTIME_BASE",
+    "RUNTIME_DIR_NAME",
     "SOCKET_NAME",
     "SYSTEM_RUNTIME_DIR",
     "check_bool",
@@ -59,6 +64,10 @@ NO_EMG = "none"
 SOCKET_NAME = "reflexd.sock"
 #: The service's runtime directory (``RuntimeDirectory=reflexd``).
 SYSTEM_RUNTIME_DIR = Path("/run/reflexd")
+#: Name of the per-user runtime folder (``$XDG_RUNTIME_DIR/reflexd``, ``/tmp/reflexd-<uid>``).
+RUNTIME_DIR_NAME = "reflexd"
+#: Where the per-user runtime folder goes when ``$XDG_RUNTIME_DIR`` is unset or unusable.
+FALLBACK_RUNTIME_BASE = Path("/tmp")
 #: The TOML spelling of "no value".
 NONE = "none"
 #: The range of a number > 0 (the default of :func:`check_number`).
@@ -258,25 +267,55 @@ def check_obstacle(key: str, v: object, unit: str, *, optional: bool = False
     return o
 
 
+def user_runtime_dir(environ: Mapping[str, str] | None = None, *,
+                     fallback_base: Path | None = None) -> Path:
+    """The runtime folder of a daemon run by hand (no service manager).
+
+    ``$XDG_RUNTIME_DIR/reflexd`` when ``$XDG_RUNTIME_DIR`` is an absolute path
+    to a directory this user may write, else ``<fallback_base>/reflexd-<uid>``
+    (``fallback_base`` defaults to :data:`FALLBACK_RUNTIME_BASE`, read at call
+    time). Only computes the path: the control socket's server creates the
+    folder and checks it. Reads ``environ`` (default ``os.environ``).
+    """
+    env = os.environ if environ is None else environ
+    xdg = env.get("XDG_RUNTIME_DIR", "")
+    if xdg and os.path.isabs(xdg) and os.path.isdir(xdg) and os.access(xdg, os.W_OK | os.X_OK):
+        return Path(xdg) / RUNTIME_DIR_NAME
+    base = FALLBACK_RUNTIME_BASE if fallback_base is None else fallback_base
+    return base / f"{RUNTIME_DIR_NAME}-{os.geteuid()}"
+
+
 def default_socket_path(environ: Mapping[str, str] | None = None, *,
-                        system_dir: Path = SYSTEM_RUNTIME_DIR) -> Path:
+                        fallback_base: Path | None = None) -> Path:
     """Where the control socket is when the config does not say.
 
-    In order: ``$RUNTIME_DIRECTORY`` (set by systemd for ``RuntimeDirectory=``;
-    its first entry), the service's ``/run/reflexd`` if that folder exists (so
-    a client finds a running service), ``$XDG_RUNTIME_DIR`` (a user's own
-    daemon), else ``/run/reflexd``. Reads ``environ`` (default ``os.environ``).
+    Under the service manager (``$RUNTIME_DIRECTORY`` set by systemd for
+    ``RuntimeDirectory=``) its first entry; else :func:`user_runtime_dir`
+    (``$XDG_RUNTIME_DIR/reflexd`` or ``/tmp/reflexd-<uid>``). The daemon and
+    every client compute it by this one rule. Reads ``environ`` (default
+    ``os.environ``); creates nothing.
     """
     env = os.environ if environ is None else environ
     runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0]
     if runtime:
         return Path(runtime) / SOCKET_NAME
-    if system_dir.is_dir():
-        return system_dir / SOCKET_NAME
-    xdg = env.get("XDG_RUNTIME_DIR", "")
-    if xdg:
-        return Path(xdg) / SOCKET_NAME
-    return system_dir / SOCKET_NAME
+    return user_runtime_dir(env, fallback_base=fallback_base) / SOCKET_NAME
+
+
+def client_socket_path(environ: Mapping[str, str] | None = None, *,
+                       fallback_base: Path | None = None,
+                       system_dir: Path = SYSTEM_RUNTIME_DIR) -> Path:
+    """The socket a client talks to when not told: :func:`default_socket_path`,
+    unless ``$RUNTIME_DIRECTORY`` is unset, nothing is at that path and the
+    service's socket (``system_dir/reflexd.sock``) exists, so that a user's
+    ``reflexd status`` reaches the system service too. Creates nothing."""
+    env = os.environ if environ is None else environ
+    own = default_socket_path(env, fallback_base=fallback_base)
+    service = system_dir / SOCKET_NAME
+    if (not env.get("RUNTIME_DIRECTORY") and not os.path.lexists(own)
+            and os.path.lexists(service)):
+        return service
+    return own
 
 
 # ---------------------------------------------------------------------------

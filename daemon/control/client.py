@@ -23,7 +23,10 @@ from reflexd.daemon.control.protocol import (
     truncated_repr,
 )
 
-__all__ = ["request"]
+__all__ = ["CLIENT_HINT", "request"]
+
+#: What errors about reaching the daemon end with: the way to point the client elsewhere.
+CLIENT_HINT = "give --socket PATH if the daemon listens elsewhere"
 
 
 def _connect(sock: socket.socket, path: str, deadline_s: float) -> None:
@@ -51,6 +54,8 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
     Opens a connection, sends one line, reads one line, closes. Blocks for at
     most about ``timeout_s`` in total.
 
+    Errors about reaching the daemon end with :data:`CLIENT_HINT`.
+
     Raises:
         DaemonNotRunning: no file at ``path``, or nothing listens on it.
         ControlSocketTimeout: no complete reply within ``timeout_s``.
@@ -71,14 +76,15 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
         try:
             _connect(sock, p, deadline)
         except (FileNotFoundError, ConnectionRefusedError) as e:
-            raise DaemonNotRunning(f"no reflexd is listening on {p} (is the service running?)") from e
+            raise DaemonNotRunning(f"no reflexd is listening on {p} (is it running?); "
+                                   f"{CLIENT_HINT}") from e
         except PermissionError as e:
             raise ControlSocketError(f"permission denied on {p} (the socket is mode 0660: "
-                                     "add your user to its group)") from e
+                                     f"add your user to its group, or {CLIENT_HINT})") from e
         except TimeoutError as e:
             raise ControlSocketTimeout(f"reflexd on {p} did not accept within {timeout_s} s") from e
         except OSError as e:
-            raise ControlSocketError(f"cannot connect to {p}: {e}") from e
+            raise ControlSocketError(f"cannot connect to {p}: {e}; {CLIENT_HINT}") from e
         buf = bytearray()
         try:
             try:

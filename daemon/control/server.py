@@ -45,6 +45,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from reflexd.daemon.config.values import user_runtime_dir
 from reflexd.daemon.control.protocol import (
     BadRequest,
     CommandError,
@@ -59,7 +60,7 @@ from reflexd.daemon.control.protocol import (
 
 __all__ = [
     "DEFAULT_MAX_LINE_BYTES", "DEFAULT_MAX_CLIENTS", "DEFAULT_MAX_OUT_BYTES", "Handler",
-    "ControlSocketServer",
+    "ControlSocketServer", "RUN_HINT", "ensure_private_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,9 @@ DEFAULT_MAX_CLIENTS = 32
 DEFAULT_MAX_OUT_BYTES = 1024 * 1024
 DEFAULT_IDLE_TIMEOUT_S = 60.0
 SOCKET_MODE = 0o660
+#: What every error about binding the socket ends with: the ways round it.
+RUN_HINT = ("reflexd run takes --socket PATH to use another path, "
+            "or --no-socket to run without the control socket")
 
 #: ``handler(command, args) -> result``; see the module docstring.
 Handler = Callable[[str, dict[str, Any]], Mapping[str, Any]]
@@ -169,17 +173,25 @@ class ControlSocketServer:
     def start(self) -> None:
         """Bind the socket (mode 0660), listen and start the server thread.
 
-        A stale socket file (nothing answers on it) is replaced; a live one is left
-        alone. Blocks for at most about a second (the probe of an existing file).
+        A socket in the per-user runtime folder
+        (:func:`~reflexd.daemon.config.values.user_runtime_dir`) gets that folder
+        made private first (:func:`ensure_private_dir`). A stale socket file
+        (nothing answers on it) is replaced; a live one is left alone. Blocks for
+        at most about a second (the probe of an existing file). Every error's
+        message ends with :data:`RUN_HINT`.
 
         Raises:
             SocketInUse: another server answers on the path.
             ControlSocketError: the path exists and is not a socket, is too long,
-                or cannot be bound (the cause chained).
+                or cannot be bound (the cause chained); the per-user runtime
+                folder cannot be made or is not this user's private folder.
             RuntimeError: already started, or stopped.
         """
         if self._thread is not None or self._stopped:
             raise RuntimeError("the control socket server was already started; make a new one")
+        folder = os.path.dirname(os.path.abspath(self.path))
+        if folder == os.fspath(user_runtime_dir()):
+            ensure_private_dir(folder)
         _clear_stale(self.path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         bound = False
@@ -188,8 +200,9 @@ class ControlSocketServer:
                 sock.bind(self.path)
             except OSError as e:
                 if e.errno == errno.EADDRINUSE:  # someone bound it since the probe
-                    raise SocketInUse(f"another reflexd is running on {self.path}") from e
-                raise ControlSocketError(f"cannot bind the control socket {self.path}: {e}") from e
+                    raise SocketInUse(f"another reflexd is running on {self.path}; {RUN_HINT}") from e
+                raise ControlSocketError(f"cannot bind the control socket {self.path}: "
+                                         f"{e.strerror or e}; {RUN_HINT}") from e
             bound = True
             # Nobody can connect before listen(), so chmod here closes the window
             # without touching the process-wide umask.
@@ -529,6 +542,40 @@ def _unlink_quietly(path: str) -> None:
         pass
 
 
+def ensure_private_dir(path: str | os.PathLike[str]) -> None:
+    """Create the folder ``path`` (mode 0700; its parent must exist), or accept
+    it when it is a directory, not a symlink, owned by this user, with mode 0700.
+
+    Another local user could have made the folder first, to catch the socket
+    or swap it, so anything else is refused rather than repaired.
+
+    Raises:
+        ControlSocketError: the folder cannot be created, or is not this user's
+            private folder (the message says which and ends with :data:`RUN_HINT`).
+    """
+    p = os.fspath(path)
+    try:
+        os.mkdir(p, 0o700)
+        os.chmod(p, 0o700)  # mkdir's mode passes through the umask
+    except FileExistsError:
+        pass
+    except OSError as e:
+        raise ControlSocketError(f"cannot create the control socket's folder {p}: "
+                                 f"{e.strerror or e}; {RUN_HINT}") from e
+    st = os.lstat(p)
+    uid = os.geteuid()
+    if not stat.S_ISDIR(st.st_mode):  # lstat: a symlink is not a directory here
+        fault = "is not a directory"
+    elif st.st_uid != uid:
+        fault = f"belongs to uid {st.st_uid}, not to this user (uid {uid})"
+    elif stat.S_IMODE(st.st_mode) != 0o700:
+        fault = f"has mode {stat.S_IMODE(st.st_mode):04o}, not 0700"
+    else:
+        return
+    raise ControlSocketError(f"refusing the control socket's folder {p}: it {fault}, so another "
+                             f"user could reach or replace the socket; remove it; {RUN_HINT}")
+
+
 def _clear_stale(path: str) -> None:
     """Remove ``path`` if it is a socket nobody answers on; refuse anything else."""
     try:
@@ -536,7 +583,7 @@ def _clear_stale(path: str) -> None:
     except FileNotFoundError:
         return
     if not stat.S_ISSOCK(st.st_mode):
-        raise ControlSocketError(f"{path} exists and is not a socket; not replacing it")
+        raise ControlSocketError(f"{path} exists and is not a socket; not replacing it; {RUN_HINT}")
     probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     probe.settimeout(1.0)
     try:
@@ -548,9 +595,9 @@ def _clear_stale(path: str) -> None:
     except FileNotFoundError:
         return
     except (TimeoutError, BlockingIOError) as e:  # a full listen backlog: alive and busy
-        raise SocketInUse(f"another reflexd is running on {path}") from e
+        raise SocketInUse(f"another reflexd is running on {path}; {RUN_HINT}") from e
     except OSError as e:
-        raise ControlSocketError(f"cannot check whether {path} is in use: {e}") from e
+        raise ControlSocketError(f"cannot check whether {path} is in use: {e}; {RUN_HINT}") from e
     finally:
         probe.close()
-    raise SocketInUse(f"another reflexd is running on {path}")
+    raise SocketInUse(f"another reflexd is running on {path}; {RUN_HINT}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import tomllib
 from pathlib import Path
 
@@ -19,7 +20,13 @@ from reflexd.daemon.config.sections import (
     SupervisorSection,
     TaskConfig,
 )
-from reflexd.daemon.config.values import ClockKind, ConfigError, LawKind, default_socket_path
+from reflexd.daemon.config.values import (
+    ClockKind,
+    ConfigError,
+    LawKind,
+    client_socket_path,
+    default_socket_path,
+)
 from reflexd.daemon.loop.clock import Pacing
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains
@@ -93,14 +100,35 @@ def test_sim_defaults_are_the_sim_arms():
 
 
 def test_default_socket_path(tmp_path):
-    missing = tmp_path / "no-such-dir"
-    assert default_socket_path({"RUNTIME_DIRECTORY": "/run/a:/run/b", "XDG_RUNTIME_DIR": "/x"},
-                               system_dir=tmp_path) == Path("/run/a/reflexd.sock")
-    assert default_socket_path({"XDG_RUNTIME_DIR": "/run/user/7"}, system_dir=tmp_path) == (
-        tmp_path / "reflexd.sock")
-    assert default_socket_path({"XDG_RUNTIME_DIR": "/run/user/7"}, system_dir=missing) == (
-        Path("/run/user/7/reflexd.sock"))
-    assert default_socket_path({}, system_dir=missing) == missing / "reflexd.sock"
+    xdg = tmp_path / "xdg"
+    xdg.mkdir()
+    assert default_socket_path({"RUNTIME_DIRECTORY": "/run/a:/run/b", "XDG_RUNTIME_DIR": str(xdg)},
+                               fallback_base=tmp_path) == Path("/run/a/reflexd.sock")
+    assert default_socket_path({"XDG_RUNTIME_DIR": str(xdg)}, fallback_base=tmp_path) == (
+        xdg / "reflexd" / "reflexd.sock")
+    # unset, empty, relative, missing or not a folder: the private fallback
+    own = tmp_path / f"reflexd-{os.geteuid()}" / "reflexd.sock"
+    (tmp_path / "file").write_text("")
+    for xdg_value in (None, "", "run/user/7", str(tmp_path / "missing"), str(tmp_path / "file")):
+        env = {} if xdg_value is None else {"XDG_RUNTIME_DIR": xdg_value}
+        assert default_socket_path(env, fallback_base=tmp_path) == own, xdg_value
+    assert default_socket_path({}) == Path(f"/tmp/reflexd-{os.geteuid()}/reflexd.sock")
+    assert not own.parent.exists()  # only a path: nothing is created
+
+
+def test_a_client_finds_the_service_when_nothing_runs_by_hand(tmp_path):
+    service = tmp_path / "run-reflexd"
+    env = {"XDG_RUNTIME_DIR": str(tmp_path)}
+    own = tmp_path / "reflexd" / "reflexd.sock"
+    assert client_socket_path(env, system_dir=service) == own  # neither: the own path, for the error
+    service.mkdir()
+    (service / "reflexd.sock").write_text("")
+    assert client_socket_path(env, system_dir=service) == service / "reflexd.sock"
+    own.parent.mkdir()
+    own.write_text("")
+    assert client_socket_path(env, system_dir=service) == own  # a run by hand comes first
+    assert client_socket_path({"RUNTIME_DIRECTORY": "/run/x"}, system_dir=service) == (
+        Path("/run/x/reflexd.sock"))
 
 
 def test_socket_default_follows_the_environment(monkeypatch, tmp_path):

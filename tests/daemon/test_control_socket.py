@@ -42,6 +42,8 @@ from reflexd.daemon.control.protocol import (
     truncated_repr,
     validate_request,
 )
+from reflexd.daemon.config import values
+from reflexd.daemon.config.values import default_socket_path
 from reflexd.daemon.control.server import ControlSocketServer
 
 THREAD_NAME = "reflexd-control-socket"
@@ -690,7 +692,7 @@ def test_stop_joins_the_thread_and_removes_the_file(sock_path: str, handler: Rec
     srv.stop()  # idempotent
     with pytest.raises(RuntimeError):
         srv.start()
-    with pytest.raises(DaemonNotRunning, match="no reflexd is listening on .*is the service running"):
+    with pytest.raises(DaemonNotRunning, match="no reflexd is listening on .*is it running"):
         request(sock_path, "status")
     c.close()
 
@@ -698,9 +700,10 @@ def test_stop_joins_the_thread_and_removes_the_file(sock_path: str, handler: Rec
 def test_a_second_server_on_a_live_path_is_refused(server: ControlSocketServer, sock_path: str,
                                                    handler: Recorder, make_server: Any) -> None:
     second = make_server(sock_path, handler)
-    with pytest.raises(SocketInUse, match=f"another reflexd is running on {sock_path}"):
+    with pytest.raises(SocketInUse, match=f"another reflexd is running on {sock_path}") as e:
         second.start()
     second.stop()
+    assert "--socket PATH" in str(e.value) and "--no-socket" in str(e.value)
     assert os.path.exists(sock_path)
     assert request(sock_path, "status")["state"] == "IDLE"  # the first one is untouched
 
@@ -721,17 +724,20 @@ def test_a_file_that_is_not_a_socket_is_left_alone(sock_path: str, handler: Reco
                                                    make_server: Any) -> None:
     with open(sock_path, "w") as f:
         f.write("precious")
-    with pytest.raises(ControlSocketError, match="not a socket"):
+    with pytest.raises(ControlSocketError, match="not a socket") as e:
         make_server(sock_path, handler).start()
     with open(sock_path) as f:
         assert f.read() == "precious"
+    assert "--socket PATH" in str(e.value) and "--no-socket" in str(e.value)
 
 
 def test_request_when_nothing_listens(sock_dir: str) -> None:
     missing = os.path.join(sock_dir, "nope.sock")
     with pytest.raises(DaemonNotRunning) as e:
         request(missing, "status")
-    assert str(e.value) == f"no reflexd is listening on {missing} (is the service running?)"
+    assert str(e.value) == (f"no reflexd is listening on {missing} (is it running?); "
+                            "give --socket PATH if the daemon listens elsewhere")
+    assert "--no-socket" not in str(e.value)  # a client has no such flag
 
 
 def test_idle_server_stays_idle(server: ControlSocketServer, sock_path: str) -> None:
@@ -743,3 +749,108 @@ def test_idle_server_stays_idle(server: ControlSocketServer, sock_path: str) -> 
     assert time.monotonic() - wall0 >= 0.5
     assert cpu_s < 0.05, f"the idle server used {cpu_s * 1e3:.1f} ms of CPU in 0.5 s"
     c.close()
+
+
+# ------------------------------------------------------------------------- where the socket lives
+
+@pytest.fixture
+def off_systemd(monkeypatch: pytest.MonkeyPatch, sock_dir: str) -> str:
+    """No service manager and no ``$XDG_RUNTIME_DIR``; the ``/tmp`` fallback moved to
+    ``sock_dir`` so the test never touches the real ``/tmp/reflexd-$UID``. Returns the
+    folder the socket is expected in."""
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    monkeypatch.setattr(values, "FALLBACK_RUNTIME_BASE", values.Path(sock_dir))
+    return os.path.join(sock_dir, f"reflexd-{os.geteuid()}")
+
+
+def test_off_systemd_the_socket_gets_a_private_folder(off_systemd: str, handler: Recorder,
+                                                      make_server: Any) -> None:
+    path = default_socket_path()
+    assert os.fspath(path) == os.path.join(off_systemd, "reflexd.sock")
+    assert not os.path.exists(off_systemd)  # computing the default creates nothing
+    old = os.umask(0o022)  # the folder is 0700 whatever the umask
+    try:
+        make_server(path, handler).start()
+    finally:
+        os.umask(old)
+    st = os.lstat(off_systemd)
+    assert stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700
+    assert st.st_uid == os.geteuid()
+    assert request(path, "status")["state"] == "IDLE"
+
+
+def test_an_existing_private_folder_is_reused(off_systemd: str, handler: Recorder,
+                                              make_server: Any) -> None:
+    os.mkdir(off_systemd, 0o700)
+    os.chmod(off_systemd, 0o700)
+    path = default_socket_path()
+    make_server(path, handler).start()
+    assert request(path, "status")["state"] == "IDLE"
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o755, 0o1777])
+def test_a_folder_others_may_enter_is_refused(off_systemd: str, handler: Recorder,
+                                              make_server: Any, mode: int) -> None:
+    os.mkdir(off_systemd)
+    os.chmod(off_systemd, mode)
+    with pytest.raises(ControlSocketError) as e:
+        make_server(default_socket_path(), handler).start()
+    msg = str(e.value)
+    assert f"refusing the control socket's folder {off_systemd}" in msg
+    assert f"mode {mode:04o}, not 0700" in msg
+    assert "--socket PATH" in msg and "--no-socket" in msg
+    assert stat.S_IMODE(os.stat(off_systemd).st_mode) == mode  # refused, not repaired
+    assert os.listdir(off_systemd) == []
+
+
+def test_a_folder_of_another_user_is_refused(off_systemd: str, handler: Recorder,
+                                             make_server: Any, monkeypatch: pytest.MonkeyPatch
+                                             ) -> None:
+    me = os.geteuid()
+    os.mkdir(off_systemd, 0o700)
+    os.chmod(off_systemd, 0o700)
+    # the same folder seen by another uid (the folder's name follows the uid)
+    monkeypatch.setattr(os, "geteuid", lambda: me + 4242)
+    other = os.path.join(os.path.dirname(off_systemd), f"reflexd-{me + 4242}")
+    os.rename(off_systemd, other)
+    with pytest.raises(ControlSocketError, match=f"belongs to uid {me}, not to this user") as e:
+        make_server(default_socket_path(), handler).start()
+    assert "--socket PATH" in str(e.value) and "--no-socket" in str(e.value)
+    assert os.listdir(other) == []
+
+
+def test_a_symlink_in_place_of_the_folder_is_refused(off_systemd: str, sock_dir: str,
+                                                     handler: Recorder, make_server: Any) -> None:
+    target = os.path.join(sock_dir, "elsewhere")
+    os.mkdir(target, 0o700)
+    os.symlink(target, off_systemd)
+    with pytest.raises(ControlSocketError, match="is not a directory"):
+        make_server(default_socket_path(), handler).start()
+    assert os.listdir(target) == []
+
+
+def test_a_folder_that_cannot_be_made_names_the_flags(off_systemd: str, sock_dir: str,
+                                                      handler: Recorder, make_server: Any,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(values, "FALLBACK_RUNTIME_BASE", values.Path(sock_dir, "missing"))
+    with pytest.raises(ControlSocketError, match="cannot create the control socket's folder") as e:
+        make_server(default_socket_path(), handler).start()
+    assert "--socket PATH" in str(e.value) and "--no-socket" in str(e.value)
+
+
+def test_an_explicit_path_elsewhere_keeps_its_folder_as_it_is(sock_dir: str, handler: Recorder,
+                                                              make_server: Any) -> None:
+    os.chmod(sock_dir, 0o755)  # not the per-user folder: its mode is the owner's business
+    path = os.path.join(sock_dir, "ctl.sock")
+    make_server(path, handler).start()
+    assert request(path, "status")["state"] == "IDLE"
+    assert stat.S_IMODE(os.stat(sock_dir).st_mode) == 0o755
+
+
+def test_binding_in_a_missing_folder_names_the_flags(sock_dir: str, handler: Recorder,
+                                                     make_server: Any) -> None:
+    path = os.path.join(sock_dir, "no-such-dir", "ctl.sock")
+    with pytest.raises(ControlSocketError, match="cannot bind the control socket") as e:
+        make_server(path, handler).start()
+    assert "--socket PATH" in str(e.value) and "--no-socket" in str(e.value)
