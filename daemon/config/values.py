@@ -304,14 +304,15 @@ def default_socket_path(environ: Mapping[str, str] | None = None, *,
 
 def client_socket_path(environ: Mapping[str, str] | None = None, *,
                        fallback_base: Path | None = None,
-                       system_dir: Path = SYSTEM_RUNTIME_DIR) -> Path:
+                       system_dir: Path | None = None) -> Path:
     """The socket a client talks to when not told: :func:`default_socket_path`,
     unless ``$RUNTIME_DIRECTORY`` is unset, nothing is at that path and the
-    service's socket (``system_dir/reflexd.sock``) exists, so that a user's
+    service's socket (``system_dir/reflexd.sock``, by default in
+    :data:`SYSTEM_RUNTIME_DIR`, read at call time) exists, so that a user's
     ``reflexd status`` reaches the system service too. Creates nothing."""
     env = os.environ if environ is None else environ
     own = default_socket_path(env, fallback_base=fallback_base)
-    service = system_dir / SOCKET_NAME
+    service = (SYSTEM_RUNTIME_DIR if system_dir is None else system_dir) / SOCKET_NAME
     if (not env.get("RUNTIME_DIRECTORY") and not os.path.lexists(own)
             and os.path.lexists(service)):
         return service

@@ -3,10 +3,22 @@ scenario checked from the CSV, errors reported without tracebacks."""
 
 from __future__ import annotations
 
+import os
+import re
+import shlex
+import shutil
+import stat
+import tempfile
+import threading
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from reflexd.daemon.cli.commands import main, parse_strategy
+from reflexd.daemon.config import values
+from reflexd.daemon.control.server import ControlSocketServer
 from reflexd.skills.generalize import generalize
 from reflexd.skills.skillfile import load_skill, save_skill
 
@@ -118,3 +130,120 @@ def test_run_on_a_device_arm_defaults_to_the_realtime_clock(tmp_path):
     cfg = tmp_path / "lab.toml"
     cfg.write_text('[run]\nclock = "realtime"\n')
     assert clock("--config", str(cfg), "--arm", "touch") == "realtime"
+
+
+# ---------------------------------------------------------------------------
+# the control socket off systemd
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
+@pytest.fixture
+def short_dir():
+    """A folder with a short path: a socket path is at most 107 bytes."""
+    d = tempfile.mkdtemp(prefix="rfx")
+    yield Path(d)
+    shutil.rmtree(d, ignore_errors=True)
+
+
+@pytest.fixture
+def no_systemd(monkeypatch, short_dir):
+    """No ``$RUNTIME_DIRECTORY``, ``$XDG_RUNTIME_DIR`` at ``short_dir/xdg``; the
+    ``/tmp`` fallback and the service's folder moved under ``short_dir``."""
+    xdg = short_dir / "xdg"
+    xdg.mkdir(mode=0o700)
+    (short_dir / "tmp").mkdir()
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(xdg))
+    monkeypatch.setattr(values, "FALLBACK_RUNTIME_BASE", short_dir / "tmp")
+    monkeypatch.setattr(values, "SYSTEM_RUNTIME_DIR", short_dir / "run-reflexd")
+    return xdg
+
+
+def test_a_run_serves_under_xdg_runtime_dir_and_status_finds_it(no_systemd, skill_file, short_dir,
+                                                                 capsys):
+    conf = short_dir / "desk.toml"
+    conf.write_text('[run]\nrealtime_fifo_priority = "none"\nlock_memory = false\n')
+    sock = no_systemd / "reflexd" / "reflexd.sock"
+    out = {}
+    run = threading.Thread(target=lambda: out.setdefault("rc", main([
+        "run", "--config", str(conf), "--skill", str(skill_file), "--start", "4,6,0.5",
+        "--goal", "18,4,0.5", "--unit", "cm", "--clock", "realtime", "--serve"])))
+    run.start()
+    try:
+        deadline = time.monotonic() + 60.0
+        while not sock.exists() and time.monotonic() < deadline and run.is_alive():
+            time.sleep(0.02)
+        assert sock.exists(), capsys.readouterr().err
+        folder = os.lstat(sock.parent)
+        assert stat.S_IMODE(folder.st_mode) == 0o700 and folder.st_uid == os.geteuid()
+        capsys.readouterr()
+        assert main(["status"]) == 0  # no --socket: the same rule finds it
+        assert '"state"' in capsys.readouterr().out
+    finally:
+        if sock.exists():
+            main(["stop"])
+        run.join(60.0)
+    assert not run.is_alive() and out["rc"] == 0
+    assert not sock.exists()
+
+
+def test_without_xdg_runtime_dir_the_socket_folder_is_private_in_tmp(no_systemd, skill_file,
+                                                                     short_dir, monkeypatch):
+    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    folder = short_dir / "tmp" / f"reflexd-{os.geteuid()}"
+    assert values.default_socket_path() == folder / "reflexd.sock"
+    assert main(["run", "--skill", str(skill_file), "--start", "4,6,0.5", "--goal", "18,4,0.5",
+                 "--unit", "cm", "--duration-s", "0.2"]) == 0
+    st = os.lstat(folder)
+    assert stat.S_ISDIR(st.st_mode) and stat.S_IMODE(st.st_mode) == 0o700
+    assert st.st_uid == os.geteuid()
+
+
+def test_a_shared_socket_folder_is_refused_naming_the_flags(no_systemd, skill_file, capsys):
+    folder = no_systemd / "reflexd"
+    folder.mkdir()
+    folder.chmod(0o777)
+    assert main(["run", "--skill", str(skill_file), "--duration-s", "0.2"]) == 2
+    err = capsys.readouterr().err
+    assert f"refusing the control socket's folder {folder}" in err and "mode 0777" in err
+    assert "--socket PATH" in err and "--no-socket" in err
+    assert main(["run", "--skill", str(skill_file), "--duration-s", "0.2", "--no-socket"]) == 0
+
+
+def test_socket_errors_name_the_flags(no_systemd, skill_file, capsys):
+    for command in ("status", "stop", "estop", "reset"):
+        assert main([command]) == 2
+        err = capsys.readouterr().err
+        assert f"no reflexd is listening on {no_systemd / 'reflexd' / 'reflexd.sock'}" in err
+        assert "--socket PATH" in err and "--no-socket" not in err
+    (no_systemd / "reflexd").mkdir(mode=0o700)
+    with ControlSocketServer(no_systemd / "reflexd" / "reflexd.sock", lambda c, a: {"state": "IDLE"}):
+        assert main(["run", "--skill", str(skill_file), "--duration-s", "0.2"]) == 2
+        err = capsys.readouterr().err
+        assert "another reflexd is running" in err
+        assert "--socket PATH" in err and "--no-socket" in err
+        assert main(["status"]) == 0
+
+
+def test_a_client_reaches_the_service_when_nothing_runs_by_hand(no_systemd, short_dir, capsys):
+    service = short_dir / "run-reflexd"
+    service.mkdir()
+    with ControlSocketServer(service / "reflexd.sock", lambda c, a: {"state": "SERVICE"}):
+        assert main(["status"]) == 0
+    assert '"SERVICE"' in capsys.readouterr().out
+
+
+def test_the_readme_run_example_exits_zero(no_systemd, skill_file, short_dir, monkeypatch, capsys):
+    section = README.read_text().split("## Running the controller", 1)[1]
+    block = re.search(r"```sh\n(.*?)```", section, re.S).group(1)
+    words = shlex.split(block.replace("\\\n", " "))
+    assert words[:2] == ["reflexd", "run"]
+    skill = Path(words[words.index("--skill") + 1])
+    work = short_dir / "work"
+    (work / skill.parent).mkdir(parents=True)
+    shutil.copy(skill_file, work / skill)  # where ``reflexd demo`` puts its skill
+    monkeypatch.chdir(work)
+    monkeypatch.delenv("XDG_RUNTIME_DIR")
+    assert main(words[1:]) == 0, capsys.readouterr().err
+    assert "run ended in IDLE" in capsys.readouterr().out
