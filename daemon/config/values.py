@@ -4,9 +4,9 @@ Holds :class:`ConfigError`, the enums (:class:`ClockKind`, :class:`LawKind`;
 the realtime clock's pacing is :class:`reflexd.daemon.loop.clock.Pacing`), the
 constants (``NO_EMG``, ``NONE``, the socket's name and runtime directories),
 where the control socket is when not told (:func:`default_socket_path`,
-:func:`user_runtime_dir`, :func:`client_socket_path`), the checks of one key's
-value (each raises a :class:`ConfigError` naming the dotted key and what it expected:
-:func:`check_number`, :func:`check_integer`, :func:`check_bool`,
+:func:`user_runtime_dir`, :func:`client_socket_path`), the checks of one
+key's value (each raises a :class:`ConfigError` naming the dotted key and
+what it expected: :func:`check_number`, :func:`check_integer`, :func:`check_bool`,
 :func:`check_text`, :func:`check_choice`, :func:`check_enum`,
 :func:`check_path`, :func:`check_vec3`, :func:`check_obstacle`; ranges are
 :class:`reflexd.checks.Bounds`) and the TOML spelling of a value
