@@ -177,8 +177,8 @@ class ControlSocketServer:
         (:func:`~reflexd.daemon.config.values.user_runtime_dir`) gets that folder
         made private first (:func:`ensure_private_dir`). A stale socket file
         (nothing answers on it) is replaced; a live one is left alone. Blocks for
-        at most about a second (the probe of an existing file). Every error's
-        message ends with :data:`RUN_HINT`.
+        at most about a second (the probe of an existing file). The message of
+        every :class:`ControlSocketError` it raises ends with :data:`RUN_HINT`.
 
         Raises:
             SocketInUse: another server answers on the path.
