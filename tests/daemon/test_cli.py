@@ -181,9 +181,12 @@ def test_a_run_serves_under_xdg_runtime_dir_and_status_finds_it(no_systemd, skil
         assert main(["status"]) == 0  # no --socket: the same rule finds it
         assert '"state"' in capsys.readouterr().out
     finally:
-        if sock.exists():
-            main(["stop"])
-        run.join(60.0)
+        # stop the run wherever it serves (a non-daemon thread left running hangs pytest)
+        deadline = time.monotonic() + 60.0
+        while run.is_alive() and time.monotonic() < deadline:
+            for p in no_systemd.rglob("*.sock"):
+                main(["stop", "--socket", str(p)])
+            run.join(0.5)
     assert not run.is_alive() and out["rc"] == 0
     assert not sock.exists()
 
