@@ -89,9 +89,11 @@ def test_the_regression_logs_are_there_and_small() -> None:
 
 
 def _recipe(log) -> object:
-    """A log's config without the paths that depend on where it was written."""
+    """A log's config without the paths that depend on where and by whom it was written
+    (the skill, the log, the state directory, the socket's default folder)."""
     return parse_config(log.config_text).with_overrides(**{"run.skill": None, "run.log": None,
-                                                           "run.state_dir": None})
+                                                           "run.state_dir": None,
+                                                           "run.socket": "reflexd.sock"})
 
 
 def test_the_recipe_makes_the_committed_kinds_of_log(fresh_logs: dict[str, Path]) -> None:
