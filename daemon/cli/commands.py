@@ -443,9 +443,9 @@ def cmd_client(args: argparse.Namespace) -> int:
 def _reset_latch(state_dir: str | None) -> int:
     """``reflexd reset`` with no daemon listening: clear the stop latched in the state
     directory, so the next run may move."""
-    from reflexd.daemon.safety.latch import StopLatch, default_state_dir
+    from reflexd.daemon.safety.latch import StopLatch
 
-    latch = StopLatch(default_state_dir() if state_dir is None else state_dir)
+    latch = StopLatch(state_dir)
     cleared = latch.clear()
     if cleared is None:
         print(f"no daemon is listening and no stop is latched in {latch.state_dir}")

@@ -67,7 +67,7 @@ from reflexd.daemon.loop.setup import (
 )
 from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
 from reflexd.daemon.runlog.logger import Logger
-from reflexd.daemon.safety.latch import StopLatch, StopLatched, default_state_dir
+from reflexd.daemon.safety.latch import StopLatch, StopLatched
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State
 from reflexd.daemon.safety.workspace import check_reference_inside
@@ -205,8 +205,7 @@ class Runner:
         self._skill: Skill | None = None
         self._skill_path = Path(str(self.config.run.skill))
         self._period_s = 1.0 / self.config.run.rate_hz
-        run = self.config.run
-        self._latch = StopLatch(default_state_dir() if run.state_dir is None else run.state_dir)
+        self._latch = StopLatch(self.config.run.state_dir)
         # one set of settings for the supervisor and for the planning's workspace check
         self._supervisor_settings = supervisor_settings(self.config.supervisor)
 
@@ -229,6 +228,8 @@ class Runner:
 
     # -- requests, on the loop thread between ticks ----------------------------
     def _apply_requests(self, now_ns: int, sup: Supervisor) -> None:
+        if self._requests.empty():  # the usual tick: no exception raised and caught for nothing
+            return
         while True:
             try:
                 command, args, done, slot = self._requests.get_nowait()

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -49,7 +50,7 @@ __all__ = ["EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper
 
 log = logging.getLogger(__name__)
 
-_NO_EVENTS: list[Event] = []
+_NO_EVENTS: tuple[Event, ...] = ()
 
 
 class Law(Protocol):
@@ -209,7 +210,7 @@ class TickRecord:
         terms: the law's terms (the law's own object).
         tau_nm: (3,) the torque written, N m.
         supervisor_state: the supervisor's state after the check.
-        events: the supervisor's events of this tick (often the shared empty list).
+        events: the supervisor's events of this tick (the shared empty tuple on most ticks).
     """
 
     __slots__ = ("k", "stamp_ns", "lateness_ns", "missed", "cost_ns", "write_ns", "state", "sample_ns",
@@ -231,7 +232,7 @@ class TickRecord:
         self.terms = LawTerms()
         self.tau_nm = np.zeros(3)
         self.supervisor_state = State.IDLE
-        self.events: list[Event] = _NO_EVENTS
+        self.events: Sequence[Event] = _NO_EVENTS
 
 
 class Tick:
@@ -368,6 +369,6 @@ class Tick:
         rec.terms = terms
         np.copyto(rec.tau_nm, tau)
         rec.supervisor_state = sup.state
-        events = sup.drain_events()
-        rec.events = events if events else _NO_EVENTS
+        # most ticks have no event: no list is made for them
+        rec.events = sup.drain_events() if sup.has_events else _NO_EVENTS
         return rec

@@ -76,10 +76,11 @@ class StopLatched(ReflexdError, ValueError):
 
 
 class StopLatch:
-    """The latch file in ``state_dir`` (module docstring). No I/O in the constructor."""
+    """The latch file in ``state_dir``, or in :func:`default_state_dir` when it is None
+    (module docstring). No I/O in the constructor."""
 
-    def __init__(self, state_dir: str | os.PathLike[str]) -> None:
-        self.state_dir = Path(state_dir)
+    def __init__(self, state_dir: str | os.PathLike[str] | None = None) -> None:
+        self.state_dir = default_state_dir() if state_dir is None else Path(state_dir)
 
     @property
     def path(self) -> Path:

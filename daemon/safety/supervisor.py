@@ -164,6 +164,11 @@ class Supervisor:
         return self._emg_stale
 
     @property
+    def has_events(self) -> bool:
+        """Whether events wait to be drained (a check that allocates nothing)."""
+        return bool(self._events)
+
+    @property
     def events_dropped(self) -> int:
         """Events lost because the queue was full before it was drained."""
         return self._events_dropped
@@ -316,8 +321,6 @@ class Supervisor:
 
     def drain_events(self) -> list[Event]:
         """Every event since the last drain, oldest first; empties the queue."""
-        if not self._events:
-            return []
         out = list(self._events)
         self._events.clear()
         return out
