@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             path = out / name
             # each run latches its own stop (the fault log ends in FAULT) in a scratch folder
             cfg = Config().with_overrides(**{"run.skill": str(skill_path), "run.log": str(path),
-                                             "run.clock": "lockstep",
+                                             "run.clock": "lockstep", "run.log_overwrite": True,
                                              "run.state_dir": str(Path(tmp) / name / "state"), **over})
             result = Runner(cfg, serve_socket=False).run()
             size = path.stat().st_size

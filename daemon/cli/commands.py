@@ -350,6 +350,7 @@ def _demo_run(skill, skill_path: Path, run_log: Path, g):
     cfg = Config().with_overrides(**{
         "run.skill": str(skill_path), "run.log": str(run_log), "run.clock": "lockstep",
         "run.state_dir": str(run_log.parent / "state"),
+        "run.log_overwrite": True,  # the demo's folder is its own: each demo writes it afresh
         "task.start_cm": (PAPER_START_CM[0], PAPER_START_CM[1], lift_cm),
         "task.goal_cm": (PAPER_GOAL_CM[0], PAPER_GOAL_CM[1], lift_cm),
         "task.obstacle_cm": PAPER_OBSTACLE_CM, "task.strategy": PAPER_STRATEGY})
@@ -378,6 +379,8 @@ def _run_config(args: argparse.Namespace):
         v = getattr(args, flag, None)
         if v is not None:
             over[key] = v
+    if getattr(args, "overwrite", False):
+        over["run.log_overwrite"] = True
     if args.arm is not None and args.clock is None and cfg.run.clock == "lockstep":
         from reflexd.daemon.loop.backends import arm_runs_in_real_time
 
@@ -392,12 +395,32 @@ def _run_config(args: argparse.Namespace):
     return cfg.with_overrides(**over) if over else cfg
 
 
+#: ``reflexd run`` exit status: the run ended in FAULT or ESTOP.
+EXIT_STOPPED = 1
+#: ``reflexd run`` exit status: refused before anything moved (bad input, a latched stop,
+#: another run on the state directory, an existing log without --overwrite ...).
+EXIT_REFUSED = 2
+#: ``reflexd run`` exit status: the run itself ended well but its log stopped early (a
+#: full disk, the free-space floor, the writer gone): what was asked for is not all there.
+EXIT_LOG_INCOMPLETE = 3
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    """``reflexd run``. Exit status 0: the run ended well, its log (if any) whole;
+    :data:`EXIT_STOPPED` (1): it ended in FAULT or ESTOP (this wins over a log's
+    trouble); :data:`EXIT_REFUSED` (2): refused, nothing moved and no log written;
+    :data:`EXIT_LOG_INCOMPLETE` (3): the log stopped before the run's end (with
+    ``run.log_required`` the task was stopped for it), its files finished with what
+    they had. A code of its own, so a service manager or a script can tell a lost log
+    from a stopped arm."""
     from reflexd.daemon.loop.runner import Runner
+    from reflexd.daemon.runlog.logger import check_log_target
 
     cfg = _run_config(args)
     if args.serve and args.no_socket:
         raise CliError("--serve takes its tasks over the control socket: drop --no-socket")
+    if args.config and cfg.run.log is not None:  # the skill is checked by the run itself
+        check_log_target(cfg.run.log, overwrite=True, inputs=(args.config,))
     result = Runner(cfg, serve_socket=not args.no_socket, serve=args.serve).run()
     files = ", ".join(str(p) for p in result.log_files) or "no log"
     print(f"run ended in {result.state.value}: {result.reason} "
@@ -406,7 +429,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.failed:
         print(f"reflexd: error: the run ended in {result.state.value}: {result.reason}",
               file=sys.stderr)
-        return 1
+        return EXIT_STOPPED
+    if result.log_error:
+        print(f"reflexd: error: the log stopped before the run's end: {result.log_error}",
+              file=sys.stderr)
+        return EXIT_LOG_INCOMPLETE
     return 0
 
 
@@ -524,7 +551,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                         "device: the arm's servo loop (touch)")
     s.add_argument("--rate-hz", type=float)
     s.add_argument("--duration-s", type=float)
-    s.add_argument("--log", help="MCAP log file")
+    s.add_argument("--log", help="MCAP log file (an existing one is refused without --overwrite)")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace an existing log and its rotated parts (run.log_overwrite); "
+                        "never the skill or the configuration file")
     s.add_argument("--socket", help="control socket path (default $RUNTIME_DIRECTORY/reflexd.sock "
                                     "under systemd, else $XDG_RUNTIME_DIR/reflexd/reflexd.sock "
                                     "or /tmp/reflexd-$UID/reflexd.sock)")

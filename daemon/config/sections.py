@@ -49,8 +49,10 @@ from reflexd.skills.impedance import ImpedanceGains
 __all__ = [
     "DURATION_S",
     "OVERRUN_WINDOW_TICKS",
+    "SERVED_LOG_LIMITS",
     "RATE_HZ",
     "ControllerConfig",
+    "LogLimits",
     "RunConfig",
     "SimSection",
     "SupervisorSection",
@@ -77,6 +79,33 @@ def _in_range(key: str, v: float | None, bounds: Bounds) -> float | None:
     return v if v is None else check_number(key, v, bounds)
 
 
+@dataclass(frozen=True)
+class LogLimits:
+    """Where a run's log rotates, how much of it is kept and how much free space it
+    leaves (:meth:`RunConfig.log_limits`); None: no limit.
+
+    Attributes:
+        rotate_bytes: a new part at the first chunk boundary past this size, bytes.
+        rotate_s: a new part this long after the part's first message, s of log time.
+        retain_bytes: the oldest parts are deleted while all parts exceed this, bytes.
+        min_free_bytes: logging stops (the file finished) below this free space, bytes.
+    """
+
+    rotate_bytes: int | None = None
+    rotate_s: float | None = None
+    retain_bytes: int | None = None
+    min_free_bytes: int | None = None
+
+
+#: A serving daemon's log limits when the keys leave them unset. A 1 kHz run logs about
+#: 0.57 MB/s (about 570 bytes of zstd-compressed JSON per tick), 49 GB a day: a part
+#: of 256 MB every 7 to 8 minutes (or every hour when less is logged), 10 GB of them
+#: kept (about 5 hours at the full rate, the newest 40 parts), and logging stops,
+#: finishing a valid file, before the filesystem has less than 500 MB free.
+SERVED_LOG_LIMITS = LogLimits(rotate_bytes=256_000_000, rotate_s=3600.0,
+                              retain_bytes=10_000_000_000, min_free_bytes=500_000_000)
+
+
 # ---------------------------------------------------------------------------
 # sections
 
@@ -99,9 +128,20 @@ class RunConfig:
             for that share of the period (benchmarks/loop.py shows both); a
             margin of a period or more busy-waits the whole period.
         log: MCAP log file, or None (no log).
-        log_required: stop the run if the log writer dies.
-        log_rotate_mb: start a new log file after this size, MB (10^6 bytes), or None.
-        log_rotate_s: start a new log file after this duration, s, or None.
+        log_required: stop the task if the log stops (the writer dies, the disk is
+            full, the free space falls below ``log_min_free_mb``).
+        log_overwrite: replace an existing log (and its rotated parts); without it
+            a run whose log exists is refused (``reflexd run --overwrite``).
+        log_rotate_mb: start a new log file after this size, MB (10^6 bytes).
+        log_rotate_s: start a new log file after this duration, s.
+        log_retain_mb: delete the log's oldest parts (never the live one) while all
+            of its parts together exceed this, MB.
+        log_min_free_mb: stop logging (and finish a valid file) when the log's
+            filesystem has less free space than this, MB.
+
+        For the four limits, None (unset, ``"none"``) takes the default of
+        :meth:`log_limits` (set for a serving daemon, off otherwise) and 0 turns the
+        limit off even when serving.
         socket: control socket path (default :func:`default_socket_path`).
         state_dir: where a FAULT or ESTOP is latched across restarts
             (:class:`~reflexd.daemon.safety.latch.StopLatch`), or None for
@@ -113,8 +153,8 @@ class RunConfig:
 
     SECTION: ClassVar[str] = "run"
     OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset(
-        {"skill", "duration_s", "log", "log_rotate_mb", "log_rotate_s",
-         "realtime_fifo_priority", "realtime_cpu", "state_dir"})
+        {"skill", "duration_s", "log", "log_rotate_mb", "log_rotate_s", "log_retain_mb",
+         "log_min_free_mb", "realtime_fifo_priority", "realtime_cpu", "state_dir"})
     PATH_KEYS: ClassVar[frozenset[str]] = frozenset({"skill", "log", "socket", "state_dir"})
 
     arm: str = "sim"
@@ -127,8 +167,11 @@ class RunConfig:
     spin_margin_us: float = 200.0
     log: Path | None = None
     log_required: bool = False
+    log_overwrite: bool = False
     log_rotate_mb: float | None = None
     log_rotate_s: float | None = None
+    log_retain_mb: float | None = None
+    log_min_free_mb: float | None = None
     socket: Path = field(default_factory=default_socket_path)
     state_dir: Path | None = None
     realtime_fifo_priority: int | None = 80
@@ -150,8 +193,9 @@ class RunConfig:
                   check_number("run.spin_margin_us", self.spin_margin_us, NONNEGATIVE))
         set_field(self, "log", check_path("run.log", self.log, optional=True))
         set_field(self, "log_required", check_bool("run.log_required", self.log_required))
-        set_field(self, "log_rotate_mb", check_number("run.log_rotate_mb", self.log_rotate_mb, optional=True))
-        set_field(self, "log_rotate_s", check_number("run.log_rotate_s", self.log_rotate_s, optional=True))
+        set_field(self, "log_overwrite", check_bool("run.log_overwrite", self.log_overwrite))
+        for key in ("log_rotate_mb", "log_rotate_s", "log_retain_mb", "log_min_free_mb"):
+            set_field(self, key, check_number(f"run.{key}", getattr(self, key), NONNEGATIVE, optional=True))
         set_field(self, "socket", check_path("run.socket", self.socket))
         set_field(self, "state_dir", check_path("run.state_dir", self.state_dir, optional=True))
         set_field(self, "realtime_fifo_priority",
@@ -165,6 +209,25 @@ class RunConfig:
     def period_s(self) -> float:
         """The control period 1 / rate_hz, s."""
         return 1.0 / self.rate_hz
+
+    def log_limits(self, serving: bool) -> LogLimits:
+        """The log's rotation, retention and free-space floor for this run, in bytes
+        and seconds (None: no limit): the keys where set, else :data:`SERVED_LOG_LIMITS`
+        for a serving daemon (``serving``) and no limit for a run of one task."""
+        base = SERVED_LOG_LIMITS if serving else LogLimits()
+
+        def pick(v: float | None, default: float | None, scale: float) -> float | None:
+            if v is None:
+                return default
+            return None if v == 0 else v * scale
+
+        rot_b = pick(self.log_rotate_mb, base.rotate_bytes, 1e6)
+        ret_b = pick(self.log_retain_mb, base.retain_bytes, 1e6)
+        free_b = pick(self.log_min_free_mb, base.min_free_bytes, 1e6)
+        return LogLimits(rotate_bytes=None if rot_b is None else max(1, int(rot_b)),
+                         rotate_s=pick(self.log_rotate_s, base.rotate_s, 1.0),
+                         retain_bytes=None if ret_b is None else int(ret_b),
+                         min_free_bytes=None if free_b is None else int(free_b))
 
 
 @dataclass(frozen=True)

@@ -66,7 +66,8 @@ from reflexd.daemon.loop.setup import (
     wait_fresh,
 )
 from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
-from reflexd.daemon.runlog.logger import Logger
+from reflexd.daemon.runlog.logger import Logger, check_log_target
+from reflexd.daemon.safety.instance import InstanceLock
 from reflexd.daemon.safety.latch import StopLatch, StopLatched
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State
@@ -101,6 +102,8 @@ class RunResult:
         reason: why it ended (task done, duration, stop request, the fault's reason).
         ticks: ticks run; missed: deadlines missed; log_drops: log records dropped.
         log_files: the MCAP files written.
+        log_error: why the log stopped before the run's end (the writer died, the disk
+            was full, the free space fell below ``run.log_min_free_mb``), else ``""``.
         timing: the pacer's :meth:`~reflexd.daemon.loop.clock.Pacer.stats`, plus
             ``tick_cost_p50_ns``/``_p99_ns``/``_p999_ns``/``_max_ns``/``_mean_ns``
             (wake-up to the end of the tick's housekeeping, over the latest
@@ -116,6 +119,7 @@ class RunResult:
     log_drops: int
     log_files: list[Path]
     timing: dict[str, Any] = field(default_factory=dict)
+    log_error: str = ""
 
     @property
     def failed(self) -> bool:
@@ -167,6 +171,7 @@ class _Run:
     costs: array = field(default_factory=lambda: array("q", bytes(8 * _COST_RING)))
     loop_t0_ns: int = 0
     loop_t1_ns: int = 0
+    log_stopped: bool = False
 
 
 class Runner:
@@ -326,6 +331,11 @@ class Runner:
             signal.signal(signal.SIGINT, old_int)
 
     def _run(self) -> RunResult:
+        # first of all: a second run on this state directory stops here, having touched no file
+        with InstanceLock(self._latch.state_dir):
+            return self._run_locked()
+
+    def _run_locked(self) -> RunResult:
         held = self._latch.read()
         if held is not None:  # before anything is built, let alone opened
             raise StopLatched(held, self._latch.state_dir)
@@ -349,9 +359,12 @@ class Runner:
                       sup.state.value, self._latch.path, e.strerror or e)
 
     def _build(self, g: Generalized) -> _Run:
-        """Every part of the run, constructed (no device opened)."""
+        """Every part of the run, constructed (no device opened). The log's target is
+        checked first (refused before anything is built) and the log started last."""
         cfg, run = self.config, self.config.run
         assert self._skill is not None
+        if run.log is not None:
+            check_log_target(run.log, overwrite=run.log_overwrite, inputs=(self._skill_path,))
         obstacle = None if cfg.task.obstacle_m is None else np.array(cfg.task.obstacle_m)
         arm = self._arm if self._arm is not None else build_arm(cfg, g.x[0], obstacle)
         emg, emg_input = None, None
@@ -377,18 +390,23 @@ class Runner:
         return r
 
     def _start_log(self, realtime: bool) -> Logger | None:
+        """The log (None without ``run.log``): its limits per
+        :meth:`~reflexd.daemon.config.sections.RunConfig.log_limits` (a serving daemon
+        rotates, keeps a bounded history and a free-space floor by default); an existing
+        log is replaced only with ``run.log_overwrite`` (checked before, in ``_build``)."""
         run = self.config.run
         if run.log is None:
             return None
         assert self._skill is not None
-        Path(run.log).parent.mkdir(parents=True, exist_ok=True)
+        limits = run.log_limits(self.serve)
         return Logger.start(
             run.log, self.config.to_toml(),
             {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg,
              "clock": run.clock.value},
             {self._skill_path.name: self._skill_path.read_bytes()},
-            rotate_bytes=None if run.log_rotate_mb is None else int(run.log_rotate_mb * 1e6),
-            rotate_s=run.log_rotate_s, overwrite=True,
+            rotate_bytes=limits.rotate_bytes, rotate_s=limits.rotate_s,
+            retain_bytes=limits.retain_bytes, min_free_bytes=limits.min_free_bytes,
+            overwrite=run.log_overwrite, make_parents=True,
             # lockstep runs as fast as the writer keeps up: wait rather than drop
             block_when_full=not realtime,
             # a loop pinned to a CPU keeps it to itself: the writer runs on the others
@@ -459,10 +477,13 @@ class Runner:
         now, sup = rec.stamp_ns, r.supervisor
         if r.logger is not None:
             r.logger.put(rec)
-            if (self.config.run.log_required and r.ticks % _WRITER_CHECK_TICKS == 0
-                    and sup.state == State.RUNNING and not r.logger.writer_alive()):
-                sup.stop(now, "the log writer died and logging is required")
-                self._stop_flag, self._stop_reason = True, "log writer died"
+            if (self.config.run.log_required and r.ticks % _WRITER_CHECK_TICKS == 0 and not r.log_stopped
+                    and (why := r.logger.problem()) is not None):
+                # the task stops (a serving daemon ends at IDLE too): what moves must be logged
+                r.log_stopped = True
+                if sup.state == State.RUNNING:
+                    sup.stop(now, f"logging is required and the log stopped: {why}")
+                self._stop_flag, self._stop_reason = True, f"the log stopped: {why}"
         self._apply_requests(now, sup)
         if self._pending_emg is not None and r.tick.emg is not None:  # a skill loaded between tasks
             r.tick.emg.use(*self._pending_emg)
@@ -561,7 +582,10 @@ class Runner:
             if r.logger is not None:
                 r.logger.log_events(r.supervisor.drain_events())
                 r.logger.flush_tick()
-                r.logger.close()
+                if r.loop_t0_ns == 0:  # refused or failed before the loop started: nothing to keep
+                    r.logger.discard()
+                else:
+                    r.logger.close()
             if r.rt_report is not None:
                 undo_realtime(r.rt_report)
             r.notifier.close()
@@ -580,4 +604,5 @@ class Runner:
         reason = r.reason if r.reason is not None else (self._stop_reason or "stopped")
         return RunResult(r.supervisor.state, reason, r.ticks, r.pacer.missed_ticks,
                          0 if r.logger is None else r.logger.drops,
-                         [] if r.logger is None else r.logger.files(), timing)
+                         [] if r.logger is None else r.logger.files(), timing,
+                         "" if r.logger is None else (r.logger.problem() or ""))

@@ -40,9 +40,16 @@ writer sees EOF when the owner's process ends and still finishes the file.
 
 Liveness: a dead writer shows as ``EPIPE`` on the next flush or as an exit
 status in :meth:`Logger.writer_alive`; from then on every record is dropped and
-counted. The daemon polls :meth:`Logger.writer_alive` (not necessarily every
-tick: it costs a ``waitpid``) and raises its event / stop policy; records
-logged after the writer died, including that event, go nowhere.
+counted. A writer that stopped for want of space (a full disk, the free-space
+floor; :mod:`reflexd.daemon.runlog.writer`) says so at once on the status
+connection. The daemon polls :meth:`Logger.problem` (not necessarily every
+tick: it costs a ``waitpid`` and a ``poll``), which covers both, and raises its
+stop policy; records logged after the writer stopped go nowhere.
+
+Where a log may go: :func:`check_log_target` refuses an existing log (or any of
+its parts) unless it may be overwritten, and a log that would replace one of
+the run's inputs (the skill file, the configuration file) always. The writer
+creates every file exclusively, so nothing is replaced behind that check.
 
 Under systemd use ``KillMode=mixed``: with the default ``control-group`` the
 writer gets SIGTERM at the same time as the daemon and finishes the file before
@@ -53,6 +60,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+from collections import deque
 import fcntl
 import logging
 import math
@@ -72,7 +80,7 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.daemon.runlog.pack import TickPath
+from reflexd.daemon.runlog.pack import RELIABLE_QUEUE_BYTES, TickPath
 from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES
 from reflexd.daemon.runlog.writer import (
     LOG_FORMAT,
@@ -80,13 +88,15 @@ from reflexd.daemon.runlog.writer import (
     WriterConfig,
     WriterSummary,
     log_files,
+    reserve_path,
     run_writer,
     software_versions,
     stray_parts,
 )
 from reflexd.drivers.errors import ReflexdError
 
-__all__ = ["DEFAULT_BATCH_BYTES", "DEFAULT_QUEUE_BYTES", "LogWriterError", "Logger"]
+__all__ = ["DEFAULT_BATCH_BYTES", "DEFAULT_QUEUE_BYTES", "LogExists", "LogWriterError", "Logger",
+           "check_log_target"]
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +111,49 @@ _KILL_GRACE_S = 2.0
 
 class LogWriterError(ReflexdError):
     """The writer process could not be started (it died or did not answer in time)."""
+
+
+class LogExists(ReflexdError, ValueError):
+    """A log target refused: an existing log without overwrite, or one of the run's inputs."""
+
+    def __init__(self, path: Path, message: str) -> None:
+        self.path = path
+        super().__init__(message)
+
+
+def _same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    try:
+        return os.path.samefile(a, b)  # hard links and symlinks too
+    except OSError:  # one of them does not exist: compare where they would be
+        return Path(a).resolve() == Path(b).resolve()
+
+
+def check_log_target(path: str | os.PathLike[str], *, overwrite: bool,
+                     inputs: Sequence[str | os.PathLike[str]] = ()) -> None:
+    """Refuse a log at ``path`` that would replace what must stay; no I/O beyond ``stat``.
+
+    Args:
+        path: the log's first file (its parts are ``<stem>_NNNN<suffix>``).
+        overwrite: an existing log (and its parts) may be replaced.
+        inputs: files the run reads (the skill, the configuration): never replaced,
+            whatever ``overwrite`` says.
+
+    Raises:
+        LogExists: ``path`` or one of its parts is an input, or exists without ``overwrite``
+            (the message names the file and ``--overwrite``).
+    """
+    p = Path(path)
+    existing = stray_parts(p)
+    for inp in inputs:
+        for q in [p, *existing]:
+            if _same_file(inp, q):
+                raise LogExists(q, f"run.log: {q} is this run's input {inp}; choose another --log "
+                                   "(--overwrite never replaces an input)")
+    if existing and not overwrite:
+        more = f" and {len(existing) - 1} more of its parts" if len(existing) > 1 else ""
+        raise LogExists(existing[0], f"run.log: {existing[0]}{more} already exists (the log of an "
+                                     "earlier run?); choose another --log, or pass --overwrite "
+                                     "(run.log_overwrite = true) to replace it")
 
 
 def _set_pipe_size(fd: int, want: int) -> int:
@@ -214,6 +267,18 @@ def _check_sizes(rotate_bytes: int | None, rotate_s: float | None, batch_bytes: 
         raise ValueError(f"t0_ns must be an int >= 0, got {t0_ns!r}")
 
 
+def _check_limits(retain_bytes: int | None, min_free_bytes: int | None) -> None:
+    for name, v in (("retain_bytes", retain_bytes), ("min_free_bytes", min_free_bytes)):
+        if v is not None and (not isinstance(v, int) or v < 0):
+            raise ValueError(f"{name} must be an int >= 0 or None, got {v!r}")
+
+
+def _check_context(context: str) -> None:
+    if context not in ("exec", "spawn", "forkserver"):
+        raise ValueError(f"context must be 'exec', 'spawn' or 'forkserver', got {context!r} "
+                         "(fork would copy PyBullet, threads and locks into the writer)")
+
+
 def _checked_state_names(state_names: Sequence[str] | Mapping[int, str]) -> dict[int, str]:
     names = dict(enumerate(state_names)) if not isinstance(state_names, Mapping) else dict(state_names)
     if not all(isinstance(k, int) and 0 <= k <= 255 and isinstance(v, str) for k, v in names.items()):
@@ -229,6 +294,30 @@ def _clear_existing(p: Path, overwrite: bool) -> None:
                               str(existing[0]))
     for q in existing:
         q.unlink()
+
+
+def _make_parents(p: Path) -> Path | None:
+    """Create ``p``'s missing folders; returns the topmost one created (None: none was)."""
+    top, q = None, p.parent
+    while not q.exists():
+        top, q = q, q.parent
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return top
+
+
+def _remove_made(p: Path, top: Path | None) -> None:
+    """Remove the folders :func:`_make_parents` created for ``p``, where empty."""
+    if top is None:
+        return
+    q = p.parent
+    while True:
+        try:
+            q.rmdir()
+        except OSError:
+            return
+        if q == top:
+            return
+        q = q.parent
 
 
 def _spawn_writer(cfg: WriterConfig, queue_bytes: int, context: str) -> tuple[Any, int, Connection, int]:
@@ -298,10 +387,11 @@ class Logger(TickPath):
     __slots__ = ("_proc", "_fd", "_status", "_path", "_queue_bytes", "_buf", "_view", "_cap",
                  "_n", "_nrec", "_rem", "_rem_view", "_rem_off", "_rem_len", "_drops",
                  "_bytes_sent", "_records_sent", "_partial_writes", "_emg_lost", "_dead",
-                 "_summary", "_block")
+                 "_summary", "_block", "_rem_own", "_reliable", "_reliable_bytes", "_reliable_cap",
+                 "_stamp", "_problem", "_made")
 
-    def __init__(self, proc: Any, fd: int, status: Connection,
-                 path: Path, queue_bytes: int, batch_bytes: int, block_when_full: bool) -> None:
+    def __init__(self, proc: Any, fd: int, status: Connection, path: Path, queue_bytes: int,
+                 batch_bytes: int, block_when_full: bool, made: Path | None = None) -> None:
         """Internal: use :meth:`start`."""
         self._proc = proc
         self._fd = fd
@@ -314,8 +404,15 @@ class Logger(TickPath):
         self._n = 0  # bytes packed in the current batch
         self._nrec = 0  # records in the current batch
         self._rem = bytearray(batch_bytes)  # unwritten tail of a partly written batch
-        self._rem_view = memoryview(self._rem)
+        self._rem_own = self._rem_view = memoryview(self._rem)
         self._rem_off = self._rem_len = 0
+        self._reliable: deque[bytes | bytearray] = deque()  # events and attachments not yet written
+        self._reliable_bytes = 0
+        self._reliable_cap = RELIABLE_QUEUE_BYTES
+        self._stamp = 0  # the latest tick's stamp (log_timing), for attach
+        self._problem: str | None = None
+        self._made = made  # the topmost folder start() created
+        logger.info("logging to %s (writer pid %d, pipe %d bytes)", path, proc.pid, queue_bytes)
         self._drops = self._bytes_sent = self._records_sent = self._partial_writes = self._emg_lost = 0
         self._block = block_when_full
         self._dead = False
@@ -330,9 +427,9 @@ class Logger(TickPath):
               batch_bytes: int = DEFAULT_BATCH_BYTES, chunk_bytes: int = 256 * 1024,
               flush_interval_s: float = 0.5, t0_ns: int = 0,
               state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
-              overwrite: bool = False, block_when_full: bool = False,
-              start_timeout_s: float = 10.0,
-              context: str = "exec", writer_cpus: set[int] | None = None) -> Logger:
+              overwrite: bool = False, block_when_full: bool = False, start_timeout_s: float = 10.0,
+              context: str = "exec", writer_cpus: set[int] | None = None, retain_bytes: int | None = None,
+              min_free_bytes: int | None = None, make_parents: bool = False) -> Logger:
         """Start the writer process on ``path`` and return the logger.
 
         Args:
@@ -363,36 +460,47 @@ class Logger(TickPath):
                 writer), ``"spawn"`` or ``"forkserver"`` (multiprocessing's; they
                 import the main module again), never ``"fork"`` (module doc).
             writer_cpus: CPUs to run the writer on (None: inherit this process's affinity).
+            retain_bytes: after a rotation, delete the oldest parts (never the live
+                one) while all parts exceed this, bytes (None: keep every part).
+            min_free_bytes: stop writing and finish the file below this much free space,
+                bytes (None: no floor; a full disk is still handled by the writer's reserve).
+            make_parents: create ``path``'s missing folders (removed again by
+                :meth:`discard`, or when the writer cannot start).
 
         Blocks until the writer has opened the first file (typically a few
-        hundred ms for the spawn).
+        hundred ms for the spawn). When it cannot, nothing is left behind.
 
         Raises:
             ValueError: a bad argument (named).
             FileExistsError: a log exists at ``path`` and ``overwrite`` is False.
-            OSError: the writer cannot create the file (as the writer saw it).
+            OSError: the writer cannot create the file (as the writer saw it), or there
+                is not room for its reserve or above ``min_free_bytes`` (``ENOSPC``).
             LogWriterError: the writer died or did not answer within ``start_timeout_s``.
         """
-        if context not in ("exec", "spawn", "forkserver"):
-            raise ValueError(f"context must be 'exec', 'spawn' or 'forkserver', got {context!r} "
-                             "(fork would copy PyBullet, threads and locks into the writer)")
+        _check_context(context)
         if not isinstance(config_text, str):
             raise ValueError("config_text must be a string")
         md = _checked_metadata(metadata)
         atts = _checked_attachments(attachments)
         _check_sizes(rotate_bytes, rotate_s, batch_bytes, queue_bytes, chunk_bytes, flush_interval_s, t0_ns)
         names = _checked_state_names(state_names)
+        _check_limits(retain_bytes, min_free_bytes)
         p = Path(path)
         _clear_existing(p, overwrite)
         cfg = WriterConfig(
             path=str(p), metadata={"format": str(LOG_FORMAT), "kind": "run", "config": config_text, **md},
             attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
             rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
-            cpus=None if writer_cpus is None else frozenset(writer_cpus))
-        proc, wfd, status_r, got = _spawn_writer(cfg, queue_bytes, context)
-        _await_ready(proc, wfd, status_r, p, start_timeout_s)
-        logger.info("logging to %s (writer pid %d, pipe %d bytes)", p, proc.pid, got)
-        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full)
+            cpus=None if writer_cpus is None else frozenset(writer_cpus),
+            retain_bytes=retain_bytes, min_free_bytes=min_free_bytes)
+        made = _make_parents(p) if make_parents else None
+        try:
+            proc, wfd, status_r, got = _spawn_writer(cfg, queue_bytes, context)
+            _await_ready(proc, wfd, status_r, p, start_timeout_s)
+        except BaseException:
+            _remove_made(p, made)
+            raise
+        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full, made)
 
     def close(self, timeout_s: float = 5.0) -> WriterSummary | None:
         """Hand off what is left plus the end marker, and wait for the writer to finish.
@@ -409,17 +517,20 @@ class Logger(TickPath):
         if self._fd < 0:
             return self._summary
         deadline = time.monotonic() + timeout_s
+        n_reliable = len(self._reliable)
         if not self._dead:
             drops = self._drops
-            tail = (bytes(self._rem_view[self._rem_off:self._rem_len]) + bytes(self._view[:self._n])
-                    + self._end_record(drops))
+            tail = (bytes(self._rem_view[self._rem_off:self._rem_len]) + b"".join(self._reliable)
+                    + bytes(self._view[:self._n]) + self._end_record(drops))
             if self._write_all(tail, deadline):
-                self._records_sent += self._nrec
+                self._records_sent += self._nrec + n_reliable
                 self._bytes_sent += len(tail)
             else:
-                self._drops += self._nrec
-        elif self._nrec:
-            self._drops += self._nrec
+                self._drops += self._nrec + n_reliable
+        else:
+            self._drops += self._nrec + n_reliable
+        self._reliable.clear()
+        self._reliable_bytes = 0
         self._n = self._nrec = self._rem_len = self._rem_off = 0
         os.close(self._fd)  # EOF for the writer, in case the end marker did not make it
         self._fd = -1
@@ -439,20 +550,36 @@ class Logger(TickPath):
                 self._proc.join()
             self._read_summary(time.monotonic())  # a SIGTERMed writer reports too
         self._status.close()
-        if self._summary is not None:
+        s = self._summary
+        if s is not None:
             logger.info("log closed: %d messages in %d file(s), %d records dropped",
-                        self._summary.messages, len(self._summary.files), self._drops)
-        return self._summary
+                        s.messages, len(s.files), self._drops)
+            if s.error:
+                logger.error("the log stopped before the run's end: %s (%s is finished; "
+                             "%d records after it were not written)", s.error, s.files[-1], s.discarded)
+        return s
+
+    def discard(self) -> None:
+        """Close, then delete every file of this log and the folders :meth:`start`
+        created: for a run that ends before its first tick, whose log would hold
+        nothing (its files were created by this logger's writer, never an earlier log's)."""
+        self.close()
+        for q in log_files(self._path):
+            q.unlink(missing_ok=True)
+        reserve_path(self._path).unlink(missing_ok=True)
+        _remove_made(self._path, self._made)
+
+    def _take_status(self, msg: tuple[Any, ...]) -> None:
+        if msg[0] == "stopped" and self._problem is None:
+            self._problem = str(msg[1])
+        elif msg[0] == "done":
+            self._summary = msg[1]
 
     def _read_summary(self, deadline: float) -> None:
-        """Take the writer's ``("done", summary)`` if it comes before ``deadline``."""
-        if self._summary is not None:
-            return
+        """Take the writer's messages until its ``("done", summary)``, or until ``deadline``."""
         try:
-            if self._status.poll(max(0.0, deadline - time.monotonic())):
-                msg = self._status.recv()
-                if msg[0] == "done":
-                    self._summary = msg[1]
+            while self._summary is None and self._status.poll(max(0.0, deadline - time.monotonic())):
+                self._take_status(self._status.recv())
         except (EOFError, OSError):
             pass
 
@@ -543,6 +670,53 @@ class Logger(TickPath):
     def files(self) -> list[Path]:
         """The log's files that exist now, in order."""
         return log_files(self._path)
+
+    def problem(self) -> str | None:
+        """Why the log stopped before the run's end, or None while it is written (and after
+        a clean :meth:`close`): the disk full or the free-space floor reached (the
+        writer's words), the writer gone, or (after close) no summary from it.
+        Non-blocking: a ``waitpid`` and a ``poll`` of the status connection."""
+        if self._problem is not None:
+            return self._problem
+        if self._fd < 0:
+            s = self._summary
+            if s is None:
+                self._problem = "the log writer did not report how it ended (its last file may be unfinished)"
+            elif s.error:
+                self._problem = s.error
+            return self._problem
+        try:
+            while self._summary is None and self._status.poll(0):
+                self._take_status(self._status.recv())
+        except (EOFError, OSError):
+            pass
+        if self._problem is None and not self.writer_alive():
+            self._problem = f"the log writer is gone (exit code {self._proc.exitcode})"
+        return self._problem
+
+    def attach(self, name: str, data: bytes | bytearray | memoryview, stamp_ns: int | None = None) -> bool:
+        """Attach a file to the log now: an MCAP attachment in the current part (log
+        and create time ``stamp_ns``, default the latest tick's stamp).
+
+        It takes the reliable path of events (never dropped for a full pipe: queued
+        and retried at every flush, handed off at the latest by :meth:`close`). Call
+        it on the control thread, like the tick path. Returns False when it was
+        dropped and counted: the writer is gone, or the queue of waiting events and
+        attachments holds ``RELIABLE_QUEUE_BYTES`` already.
+
+        Raises:
+            ValueError: ``name`` is not a string or longer than 65535 bytes (UTF-8), or
+                ``data`` not bytes.
+            RuntimeError: the logger is closed.
+        """
+        if self._fd < 0:
+            raise RuntimeError("attach() on a closed Logger")
+        if not isinstance(name, str) or not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError("attach(name, data): a str and bytes")
+        enc = name.encode("utf-8")
+        if len(enc) > 0xFFFF:
+            raise ValueError(f"attachment name of {len(enc)} bytes (at most 65535)")
+        return self._queue_attachment(self._stamp if stamp_ns is None else stamp_ns, enc, bytes(data))
 
     def writer_alive(self) -> bool:
         """False once the writer has exited or its pipe has closed (``EPIPE``).

@@ -19,12 +19,23 @@ boundary; while that tail cannot be completed, new batches are dropped (and
 counted) instead of queued, so the kept tail never grows beyond one batch.
 A record that does not fit in the batch buffer (``batch_bytes``) is dropped and
 counted at once.
+
+Events and attachments never take that drop path. :meth:`TickPath.log_event`
+(the supervisor's transitions and trips among them) and ``Logger.attach`` queue
+their record on its own; every flush writes the queue first, oldest first, and
+keeps what the pipe does not take for the next flush (a record taken in part
+leaves its tail to be completed first, as a batch's). While the queue waits,
+the tick's batch is dropped instead, so the pipe's room goes to the events
+first. Only a queue grown past :data:`RELIABLE_QUEUE_BYTES` (a writer stalled
+for a very long time) drops a new event, counted; :meth:`Logger.close` hands
+off what is still queued.
 """
 
 from __future__ import annotations
 
 import os
 import struct
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -32,12 +43,14 @@ import numpy as np
 
 from reflexd.daemon.runlog.records import (
     ARM_STATE,
+    ATTACHMENT_HEAD,
     COMMAND,
     EMG_HEAD,
     END,
     EVENT_HEAD,
     HEADER,
     K_ARM_STATE,
+    K_ATTACHMENT,
     K_COMMAND,
     K_EMG,
     K_END,
@@ -57,7 +70,10 @@ from reflexd.drivers.types import EmgBatch
 if TYPE_CHECKING:
     from reflexd.daemon.loop.tick import TickRecord
 
-__all__ = ["TickPath"]
+__all__ = ["RELIABLE_QUEUE_BYTES", "TickPath"]
+
+#: Most bytes of events and attachments queued for the writer at once (module docstring).
+RELIABLE_QUEUE_BYTES = 32 << 20
 
 # the supervisor state's code in /arm/command (its position in State, as SUPERVISOR_STATE_NAMES lists it)
 _STATE_CODE = {s: i for i, s in enumerate(State)}
@@ -106,8 +122,13 @@ class TickPath:
     _n: int
     _nrec: int
     _rem_view: memoryview
+    _rem_own: memoryview
     _rem_off: int
     _rem_len: int
+    _reliable: deque[bytes | bytearray]
+    _reliable_bytes: int
+    _reliable_cap: int
+    _stamp: int
     _drops: int
     _bytes_sent: int
     _records_sent: int
@@ -206,6 +227,7 @@ class TickPath:
                    overruns: int) -> None:
         """``/loop/timing``: tick index, lateness (ns), tick cost (ns), overruns so far;
         ``log_drops`` is this logger's :attr:`drops` at the call."""
+        self._stamp = stamp_ns
         self._pack(TIMING, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns, tick_cost_ns, overruns,
                    self._drops)
 
@@ -237,31 +259,81 @@ class TickPath:
 
     def log_event(self, stamp_ns: int, kind: str, *, from_state: str = "", to_state: str = "",
                   reason: str = "", detail: Mapping[str, str] | None = None) -> None:
-        """``/events``: a transition, trip or notice. Strings are sent as UTF-8, each
+        """``/events``: a transition, trip or notice, on the reliable path (module
+        docstring: never dropped for a full pipe). Strings are sent as UTF-8, each
         cut at ``MAX_EVENT_STR`` (8 KiB) bytes; ``detail`` keys and values are
-        converted with ``str``. An event too large for the batch buffer is dropped
-        and counted. A rare call: it encodes strings, still no I/O."""
+        converted with ``str``; more than 65535 detail pairs drop the event
+        (counted). A rare call: it encodes strings and allocates, still no I/O."""
         parts = [kind, from_state, to_state, reason]
         if detail:
             for key, value in detail.items():
                 parts += (str(key), str(value))
         enc = [str(s).encode("utf-8", "replace")[:MAX_EVENT_STR] for s in parts]
         n_detail = (len(enc) - 4) // 2
-        length = EVENT_HEAD.size - HEADER.size + sum(STR_LEN.size + len(b) for b in enc)
-        off = self._n
-        end = off + HEADER.size + length
-        if end > self._cap or n_detail > 0xFFFF:
+        if n_detail > 0xFFFF:
             self._drops += 1
             return
-        EVENT_HEAD.pack_into(self._buf, off, K_EVENT, length, stamp_ns, n_detail)
-        p = off + EVENT_HEAD.size
+        length = EVENT_HEAD.size - HEADER.size + sum(STR_LEN.size + len(b) for b in enc)
+        rec = bytearray(HEADER.size + length)
+        EVENT_HEAD.pack_into(rec, 0, K_EVENT, length, stamp_ns, n_detail)
+        p = EVENT_HEAD.size
         for b in enc:
-            STR_LEN.pack_into(self._buf, p, len(b))
+            STR_LEN.pack_into(rec, p, len(b))
             p += STR_LEN.size
-            self._view[p:p + len(b)] = b
+            rec[p:p + len(b)] = b
             p += len(b)
-        self._n = end
-        self._nrec += 1
+        self._queue_reliable(rec)
+
+    def _queue_attachment(self, stamp_ns: int, name: bytes, data: bytes) -> bool:
+        """Queue an attachment record (``Logger.attach`` checks the arguments)."""
+        length = ATTACHMENT_HEAD.size - HEADER.size + len(name) + len(data)
+        if length > 0xFFFFFFFF:
+            self._drops += 1
+            return False
+        head = ATTACHMENT_HEAD.pack(K_ATTACHMENT, length, stamp_ns, len(name))
+        return self._queue_reliable(head + name + data)
+
+    def _queue_reliable(self, rec: bytes | bytearray) -> bool:
+        """Queue one record for the reliable path; False (dropped, counted) when the
+        writer is gone or the queue is full."""
+        if self._dead or self._reliable_bytes + len(rec) > self._reliable_cap:
+            self._drops += 1
+            return False
+        self._reliable.append(rec)
+        self._reliable_bytes += len(rec)
+        return True
+
+    def _send_reliable(self, fd: int) -> bool:
+        """Write the queued records, oldest first; True when none is left. A record the
+        pipe takes in part becomes the stream's pending tail. Raises BlockingIOError
+        (no room: the record stays queued) and BrokenPipeError as ``os.write``."""
+        q = self._reliable
+        while q:
+            rec = q[0]
+            sent = os.write(fd, rec)
+            q.popleft()
+            self._reliable_bytes -= len(rec)
+            self._bytes_sent += sent
+            self._records_sent += 1
+            if sent < len(rec):
+                self._rem_view, self._rem_off, self._rem_len = memoryview(rec), sent, len(rec)
+                self._partial_writes += 1
+                return False
+        return True
+
+    def _send_reliable_blocking(self) -> bool:
+        """``block_when_full``: write the whole queue, waiting; False if the writer died."""
+        while self._reliable:
+            rec = self._reliable.popleft()
+            self._reliable_bytes -= len(rec)
+            if not self._write_all(rec, None):
+                self._drops += 1 + len(self._reliable)
+                self._reliable.clear()
+                self._reliable_bytes = 0
+                return False
+            self._bytes_sent += len(rec)
+            self._records_sent += 1
+        return True
 
     def _end_record(self, drops: int) -> bytes:
         """The end marker, carrying the control side's total dropped records."""
@@ -271,9 +343,11 @@ class TickPath:
         """Hand the records packed since the last flush to the writer; never blocks.
 
         One non-blocking ``os.write`` (two when the tail of a partly written batch
-        is pending). Returns True when the batch was handed off (or was empty),
-        False when it was dropped (counted in :attr:`drops`): no room in the
-        pipe, the previous batch's tail still pending, or the writer dead.
+        is pending, more when events wait). Queued events and attachments go first
+        (module docstring). Returns True when the batch was handed off (or was
+        empty), False when it was dropped (counted in :attr:`drops`): no room in
+        the pipe, the previous batch's tail or queued events still pending, or
+        the writer dead.
         (With ``block_when_full``, for lockstep clocks, it waits for room instead,
         for as long as the writer lives.)
 
@@ -290,6 +364,9 @@ class TickPath:
             self._drops += nrec
             return nrec == 0
         if self._block:
+            if self._reliable and not self._send_reliable_blocking():
+                self._drops += nrec
+                return False
             if n and not self._write_all(self._view[:n], None):
                 self._drops += nrec
                 return False
@@ -305,6 +382,10 @@ class TickPath:
                     self._drops += nrec
                     return nrec == 0
                 self._rem_off = self._rem_len = 0
+                self._rem_view = self._rem_own
+            if self._reliable and not self._send_reliable(fd):
+                self._drops += nrec
+                return nrec == 0
             if n == 0:
                 return True
             sent = os.write(fd, self._view[:n])

@@ -25,8 +25,13 @@ kind                  payload after the stamp
 ``K_EMG``             n: u32, lost: u32; n x i64 sample stamps; n x 8 i8
 ``K_EVENT``           n_detail: u16; kind, from_state, to_state, reason, then
                       n_detail key/value pairs: each ``u16 length + UTF-8``
+``K_ATTACHMENT``      name length: u16; name (UTF-8); the file's bytes (the rest)
 ``K_END``             the control side's total dropped records: i64
 ====================  =====================================================
+
+Events and attachments travel on the same pipe but never through the batch that a
+full pipe drops: the control side queues them and retries until they are written
+(:mod:`reflexd.daemon.runlog.pack`).
 """
 
 from __future__ import annotations
@@ -36,12 +41,14 @@ from enum import IntEnum
 
 __all__ = [
     "ARM_STATE",
+    "ATTACHMENT_HEAD",
     "COMMAND",
     "EMG_HEAD",
     "END",
     "EVENT_HEAD",
     "HEADER",
     "K_ARM_STATE",
+    "K_ATTACHMENT",
     "K_COMMAND",
     "K_EMG",
     "K_END",
@@ -65,6 +72,7 @@ K_STIFFNESS = 4
 K_TIMING = 5
 K_EMG = 6
 K_EVENT = 7
+K_ATTACHMENT = 8
 K_END = 255
 
 HEADER = struct.Struct("<BI")
@@ -78,6 +86,7 @@ END = struct.Struct("<BIq")
 #: Fixed part of the variable-size kinds (header included).
 EMG_HEAD = struct.Struct("<BIqII")
 EVENT_HEAD = struct.Struct("<BIqH")
+ATTACHMENT_HEAD = struct.Struct("<BIqH")
 STR_LEN = struct.Struct("<H")
 #: Longest string of an event, UTF-8 bytes (longer ones are cut, so that an
 #: event fits a tick's batch buffer).

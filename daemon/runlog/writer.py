@@ -36,12 +36,36 @@ boundary, by duration when a record's stamp is ``rotate_s`` or more after the
 file's first message. A rotation happens only where the stamp changes, so the
 records of one tick stay in one file.
 
+Retention (``retain_bytes``): after each rotation the oldest parts are deleted,
+``path`` itself first, while all parts together exceed the limit; the live part
+never is. Files are created exclusively (``O_EXCL``): the writer never replaces
+a file; the control side refuses or removes an earlier log before it starts.
+
+A full disk. Before the first file is created the writer reserves space in a
+hidden file next to the log (``.<name>.reserve``, ``posix_fallocate``): the
+largest chunk it may write (``chunk_bytes`` plus an eighth, for zstd's worst case
+and the message indexes) plus 64 KiB for the end metadata, the summary and the
+footer, plus 192 bytes per chunk written (its index in the summary), grown as
+chunks are written: about 350 KiB with the default 256 KiB chunks. A write that
+fails with ``ENOSPC`` (or ``EDQUOT``) releases the reserve and is retried, so the
+file stays consistent with what the MCAP writer recorded; then the writer stops
+writing data and finishes the file (end metadata with reason ``"disk_full"``,
+summary, footer): a valid, indexed file of what it had. The same happens when
+the reserve cannot grow, and when the filesystem's free space falls below
+``min_free_bytes`` (checked at every chunk boundary and before the first file).
+The writer says so on stderr, sends ``("stopped", why)`` on the status
+connection at once and reports ``disk_full`` and ``error`` in its
+:class:`WriterSummary`; records that arrive afterwards are read and discarded.
+On a filesystem that cannot preallocate (copy-on-write ones such as btrfs or
+ZFS) the reserve is best effort.
+
 How a file ends: an end marker from :meth:`Logger.close` (``"close"``); the
 pipe's write end closing without one, i.e. the control process died
-(``"eof"``); SIGTERM (``"sigterm"``: what is in the pipe is read first); a
-protocol error or an I/O error (``"error"``, exit status 1). SIGINT is ignored:
-a Ctrl-C in a terminal reaches the whole process group, and the daemon closes
-the logger itself.
+(``"eof"``); SIGTERM (``"sigterm"``: what is in the pipe is read first); the
+disk full or the free-space floor reached (``"disk_full"``, exit status 0: the
+file is finished); a protocol error or another I/O error (``"error"``, exit
+status 1). SIGINT is ignored: a Ctrl-C in a terminal reaches the whole process
+group, and the daemon closes the logger itself.
 """
 
 from __future__ import annotations
@@ -56,11 +80,11 @@ import select
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import mcap
 import zstandard
@@ -68,13 +92,14 @@ from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
 from reflexd.daemon.runlog.decode import TOPICS, Encoder
-from reflexd.daemon.runlog.records import END, HEADER, K_END
+from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ATTACHMENT, K_END
 from reflexd.daemon.runlog.schemas import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING, schema_data
 from reflexd.drivers.errors import ProtocolError
 
 __all__ = [
-    "END_METADATA_NAME", "LOG_FORMAT", "METADATA_NAME", "RESERVED_METADATA_KEYS", "WriterConfig",
-    "WriterSummary", "log_files", "part_path", "run_writer", "software_versions", "stray_parts",
+    "END_METADATA_NAME", "LOG_FORMAT", "METADATA_NAME", "RESERVED_METADATA_KEYS", "RESERVE_BASE_BYTES",
+    "RESERVE_PER_CHUNK_BYTES", "WriterConfig", "WriterSummary", "free_bytes", "log_files", "part_path",
+    "reserve_path", "run_writer", "software_versions", "stray_parts",
 ]
 
 logger = logging.getLogger(__name__)
@@ -90,6 +115,13 @@ RESERVED_METADATA_KEYS = frozenset({"format", "kind", "part", "config"})
 
 _READ_BYTES = 1 << 20
 _MESSAGE_OVERHEAD = 31  # bytes of an MCAP Message record around its data
+#: Reserve for the end of a file: end metadata, summary (schemas, channels,
+#: statistics, indexes) and footer, bytes, beyond the chunk in flight.
+RESERVE_BASE_BYTES = 64 * 1024
+#: Reserve per chunk written (its chunk index in the summary), bytes.
+RESERVE_PER_CHUNK_BYTES = 192
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+_EVENTS = TOPICS.index("/events")
 
 
 # ---------------------------------------------------------------- configuration
@@ -114,6 +146,11 @@ class WriterConfig:
         read_interval_s: pause between reads of a busy pipe, s of wall time
             (bounds the writer's wake-ups; the pipe must hold this long's records).
         cpus: CPUs the writer runs on (None: inherit the parent's affinity).
+        retain_bytes: delete the oldest parts while all parts exceed this, bytes
+            (None: keep all).
+        min_free_bytes: stop writing and finish the file when the filesystem has
+            less free space than this, bytes (None: no floor; the reserve still
+            covers ``ENOSPC``).
     """
 
     path: str
@@ -127,6 +164,8 @@ class WriterConfig:
     flush_interval_s: float = 0.5
     read_interval_s: float = 0.02
     cpus: frozenset[int] | None = None
+    retain_bytes: int | None = None
+    min_free_bytes: int | None = None
 
 
 @dataclass(frozen=True)
@@ -139,7 +178,13 @@ class WriterSummary:
         invalid_records: records skipped (negative stamp, unknown code).
         control_drops: records the control side reported dropped (end marker), or -1
             when the writer ended without one.
-        end_reason: ``"close"``, ``"eof"``, ``"sigterm"`` or ``"error"``.
+        end_reason: ``"close"``, ``"eof"``, ``"sigterm"``, ``"disk_full"`` or ``"error"``.
+        disk_full: the writer stopped early for want of space (``ENOSPC``, the
+            reserve could not grow, or below ``min_free_bytes``); its last file is
+            finished and holds what came before.
+        error: why the writer stopped early (disk full, an I/O error), else ``""``.
+        discarded: records read after the writer stopped writing (disk full).
+        deleted: parts deleted by retention, in order.
     """
 
     files: tuple[str, ...]
@@ -147,6 +192,10 @@ class WriterSummary:
     invalid_records: int
     control_drops: int
     end_reason: str
+    disk_full: bool = False
+    error: str = ""
+    discarded: int = 0
+    deleted: tuple[str, ...] = ()
 
 
 def part_path(path: str | os.PathLike[str], part: int) -> Path:
@@ -156,24 +205,31 @@ def part_path(path: str | os.PathLike[str], part: int) -> Path:
 
 
 def log_files(path: str | os.PathLike[str]) -> list[Path]:
-    """The existing files of the log at ``path``: ``path`` and its rotation parts, in order.
-
-    Parts are collected from ``_0001`` on while they exist (a gap ends the list).
-    """
-    out = [Path(path)] if Path(path).exists() else []
-    part = 1
-    while (q := part_path(path, part)).exists():
-        out.append(q)
-        part += 1
-    return out
+    """The existing files of the log at ``path``: ``path`` and its rotation parts, in
+    part order (retention may have deleted the oldest, ``path`` itself included)."""
+    return stray_parts(path)
 
 
 def stray_parts(path: str | os.PathLike[str]) -> list[Path]:
-    """Every existing file that a log at ``path`` would write (``path`` and any ``_NNNN`` part)."""
+    """Every existing file that a log at ``path`` would write (``path`` and any
+    ``_NNNN`` part), in part order."""
     p = Path(path)
-    pat = re.compile(re.escape(p.stem) + r"_\d{4}" + re.escape(p.suffix) + "$")
-    parts = sorted(q for q in p.parent.glob(f"{p.stem}_*{p.suffix}") if pat.match(q.name))
-    return ([p] if p.exists() else []) + parts
+    pat = re.compile(re.escape(p.stem) + r"_(\d{4,})" + re.escape(p.suffix) + "$")
+    parts = sorted((int(m.group(1)), q) for q in p.parent.glob(f"{p.stem}_*{p.suffix}")
+                   if (m := pat.match(q.name)))
+    return ([p] if p.exists() else []) + [q for _, q in parts]
+
+
+def reserve_path(path: str | os.PathLike[str]) -> Path:
+    """The hidden file next to the log that holds the writer's space reserve."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.reserve")
+
+
+def free_bytes(folder: str | os.PathLike[str]) -> int:
+    """Space an unprivileged process may still write on ``folder``'s filesystem, bytes."""
+    st = os.statvfs(folder)
+    return st.f_bavail * st.f_frsize
 
 
 def software_versions() -> dict[str, str]:
@@ -190,31 +246,134 @@ def _media_type(name: str) -> str:
 
 # ---------------------------------------------------------------- MCAP files
 
+class _Reserve:
+    """Space held in a file of its own, released when the disk fills so that the log
+    can still be finished (module docstring)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.size = 0
+        self._fd: int | None = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o600)
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def grow(self, size: int) -> None:
+        """Hold at least ``size`` bytes. Raises OSError (``ENOSPC``: not that much left)."""
+        if self._fd is not None and size > self.size:
+            os.posix_fallocate(self._fd, 0, size)
+            self.size = size
+
+    def release(self) -> None:
+        """Give the space back (delete the file); safe to call twice."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+        try:
+            self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+class _GuardedFile:
+    """The file object the MCAP writer writes to: unbuffered, and on ``ENOSPC`` it
+    releases the reserve once and goes on writing where the failed write stopped, so
+    that the file always holds exactly what the MCAP writer believes it wrote."""
+
+    def __init__(self, path: Path, reserve: _Reserve) -> None:
+        self._f = open(path, "xb", buffering=0)  # never replaces a file (module docstring)
+        self._reserve = reserve
+        self._pos = 0
+        self.disk_full: str | None = None
+
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        view = memoryview(data)
+        off, n = 0, len(view)
+        while off < n:
+            try:
+                off += self._f.write(view[off:]) or 0
+            except OSError as e:
+                if e.errno not in _DISK_FULL or not self._reserve.held:
+                    raise
+                self.disk_full = f"{e.strerror} writing {self._f.name}"
+                self._reserve.release()
+        self._pos += n
+        return n
+
+    def tell(self) -> int:
+        return self._pos
+
+    @property
+    def name(self) -> str:
+        return str(self._f.name)
+
+    def flush(self) -> None:
+        pass  # unbuffered: every write is already the kernel's
+
+    def fileno(self) -> int:
+        return self._f.fileno()
+
+    def close(self) -> None:
+        self._f.close()
+
+
 class _Sink:
     """The MCAP file being written, its chunks and its rotations.
 
-    Lifecycle: the constructor opens the first file (raises OSError);
-    :meth:`add` per message (may close a chunk, may rotate); :meth:`tick` for
-    the time-based chunk close; :meth:`close` finishes the last file.
+    Lifecycle: the constructor reserves space and opens the first file (raises
+    OSError, having created nothing); :meth:`add` per message (may close a chunk,
+    may rotate); :meth:`tick` for the time-based chunk close; :meth:`close`
+    finishes the last file. After a stop for want of space (:attr:`stopped`) the
+    last file is finished and :meth:`add` discards.
     """
 
     def __init__(self, cfg: WriterConfig) -> None:
         self.cfg = cfg
         self.files: list[str] = []
+        self.deleted: list[str] = []
         self.messages = 0
         self.invalid = 0
+        self.discarded = 0
         self.control_drops = -1
+        self.stopped: str | None = None  # why the writer stopped early (disk full)
+        self._chunks = 0
         self._seq = [0] * len(TOPICS)
         self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
-        self._f: IO[bytes] | None = None
+        self._f: _GuardedFile | None = None
         self._w: Writer | None = None
-        self._open(cfg.t0_ns)
+        self._folder = Path(cfg.path).parent
+        below = self._below_floor()
+        if below:
+            raise OSError(errno.ENOSPC, below, str(self._folder))
+        self._reserve = _Reserve(reserve_path(cfg.path))
+        try:
+            self._reserve.grow(self._reserve_wanted())
+            self._open(cfg.t0_ns)
+        except BaseException:
+            self._reserve.release()
+            raise
+
+    def _reserve_wanted(self) -> int:
+        return (self.cfg.chunk_bytes + self.cfg.chunk_bytes // 8 + RESERVE_BASE_BYTES
+                + RESERVE_PER_CHUNK_BYTES * self._chunks)
+
+    def _below_floor(self) -> str:
+        """Why the free space is below ``min_free_bytes`` (``""`` when it is not)."""
+        floor = self.cfg.min_free_bytes
+        if floor is None:
+            return ""
+        free = free_bytes(self._folder)
+        if free >= floor:
+            return ""
+        return (f"the free space on {self._folder} is {free / 1e6:.1f} MB, below the log's floor of "
+                f"{floor / 1e6:.1f} MB (run.log_min_free_mb)")
 
     def _open(self, t_ns: int) -> None:
         self._part += 1
         path = part_path(self.cfg.path, self._part)
-        f = open(path, "wb")  # closed by _finish or abandon
+        f = _GuardedFile(path, self._reserve)  # closed by _finish or abandon
         # The writer closes chunks itself (chunk_bytes / flush_interval_s), so it
         # knows where the chunk boundaries are and can rotate there.
         w = Writer(f, chunk_size=1 << 62, compression=CompressionType.ZSTD)
@@ -227,9 +386,10 @@ class _Sink:
         for topic in TOPICS:
             sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
             self._ids.append(w.register_channel(topic, MESSAGE_ENCODING, sid))
-        f.flush()
         self._f, self._w = f, w
         self.files.append(str(path))
+        self._chunks = len(self.cfg.attachments)
+        self._retain()
         self._file_messages = 0
         self._first_ns: int | None = None
         self._last_ns: int | None = None
@@ -237,12 +397,38 @@ class _Sink:
         self._chunk_opened = 0.0
         self._rotate_due = False
 
-    def add(self, topic: int, stamp_ns: int, data: bytes) -> None:
-        """Append one message (log time = publish time = ``stamp_ns``, exact)."""
-        if stamp_ns != self._last_ns and (self._rotate_due or (
+    def _retain(self) -> None:
+        """Delete the oldest parts, never the live one, while all exceed ``retain_bytes``."""
+        if self.cfg.retain_bytes is None:
+            return
+        parts = stray_parts(self.cfg.path)
+        live = Path(self.files[-1])
+        sizes = {q: q.stat().st_size for q in parts}
+        total = sum(sizes.values())
+        for q in parts:
+            if total <= self.cfg.retain_bytes or q == live:
+                return
+            q.unlink()
+            total -= sizes[q]
+            self.deleted.append(str(q))
+            logger.info("log writer: deleted %s (the log's parts exceed %d bytes)", q, self.cfg.retain_bytes)
+
+    def add(self, topic: int, stamp_ns: int, data: bytes, *, tick: bool = True) -> None:
+        """Append one message (log time = publish time = ``stamp_ns``, exact).
+
+        ``tick=False`` (events): the message neither rotates the file nor counts
+        for the rotation's timing, since it may arrive between the records of a tick.
+        """
+        if self.stopped is not None:
+            self.discarded += 1
+            return
+        if tick and stamp_ns != self._last_ns and (self._rotate_due or (
                 self._rotate_ns is not None and self._first_ns is not None
                 and stamp_ns - self._first_ns >= self._rotate_ns)):
             self._finish("rotated")
+            if self.stopped is not None:  # the disk filled while the part was finished
+                self.discarded += 1
+                return
             self._open(stamp_ns)
         assert self._w is not None
         seq = self._seq[topic]
@@ -250,21 +436,58 @@ class _Sink:
         self._seq[topic] = (seq + 1) & 0xFFFFFFFF
         self.messages += 1
         self._file_messages += 1
-        if self._first_ns is None:
-            self._first_ns = stamp_ns
-        self._last_ns = stamp_ns
+        if tick:
+            if self._first_ns is None:
+                self._first_ns = stamp_ns
+            self._last_ns = stamp_ns
         if self._chunk_bytes == 0:
             self._chunk_opened = time.monotonic()
         self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
         if self._chunk_bytes >= self.cfg.chunk_bytes:
             self._close_chunk()
 
+    def attach(self, stamp_ns: int, name: str, data: bytes) -> None:
+        """An attachment in the current file (after the chunk open now)."""
+        if self.stopped is not None:
+            self.discarded += 1
+            return
+        assert self._w is not None
+        # written at once, outside the open chunk (which the MCAP writer keeps in memory)
+        self._w.add_attachment(stamp_ns, stamp_ns, name, _media_type(name), data)
+        self._chunks += 1  # its index in the summary, as a chunk's
+        self._after_write()
+
     def _close_chunk(self) -> None:
         assert self._w is not None and self._f is not None
-        self._w.flush()  # finishes the chunk and flushes the file object to the OS
+        self._w.flush()  # finishes the chunk and hands it to the OS
         self._chunk_bytes = 0
+        self._chunks += 1
         if self.cfg.rotate_bytes is not None and self._f.tell() >= self.cfg.rotate_bytes:
             self._rotate_due = True
+        self._after_write()
+
+    def _after_write(self) -> None:
+        """At a chunk boundary: stop if the disk filled or the floor is reached, else
+        grow the reserve for the summary's next chunk index."""
+        assert self._f is not None
+        why = self._f.disk_full or self._below_floor()
+        if not why:
+            try:
+                self._reserve.grow(self._reserve_wanted())
+            except OSError as e:
+                if e.errno not in _DISK_FULL:
+                    raise
+                why = f"{e.strerror}: the log's reserve cannot grow on {self._folder}"
+        if why:
+            self._stop(why)
+
+    def _stop(self, why: str) -> None:
+        """Stop writing for want of space: finish the current file with what it has."""
+        self.stopped = why
+        logger.error("log writer: %s; finishing %s (a valid file of what came before) and "
+                     "writing nothing more", why, self.files[-1])
+        self._reserve.release()
+        self._finish("disk_full")
 
     def seconds_to_flush(self, now_s: float) -> float | None:
         """Wall seconds until the open chunk must be closed (None: no open chunk)."""
@@ -291,20 +514,29 @@ class _Sink:
                 end["control_drops"] = str(self.control_drops)
             if reason == "rotated":
                 end["next_file"] = part_path(self.cfg.path, self._part + 1).name
+            if self.stopped is not None:
+                end["error"] = self.stopped
             w.add_metadata(END_METADATA_NAME, end)
             w.finish()
-            f.flush()
             os.fsync(f.fileno())
         finally:
             f.close()
+        if f.disk_full and self.stopped is None:  # finished on the reserve: nothing more fits
+            self.stopped = f.disk_full
+            logger.error("log writer: %s; %s is finished, nothing more is written", f.disk_full, f.name)
 
     def close(self, reason: str) -> None:
-        """Finish the current file (chunk, end metadata, summary, footer, fsync)."""
-        self._finish(reason)
+        """Finish the current file (chunk, end metadata, summary, footer, fsync) and
+        release the reserve."""
+        try:
+            self._finish(reason)
+        finally:
+            self._reserve.release()
 
     def abandon(self) -> None:
         """Close the file without finishing it (after an I/O error)."""
         f, self._f, self._w = self._f, None, None
+        self._reserve.release()
         if f is not None:
             try:
                 f.close()
@@ -317,11 +549,13 @@ class _Sink:
 class _Reader:
     """Reassembles records from pipe reads and feeds them to the encoder and the sink."""
 
-    def __init__(self, encoder: Encoder, sink: _Sink) -> None:
+    def __init__(self, encoder: Encoder, sink: _Sink,
+                 on_stop: Callable[[str], None] | None = None) -> None:
         self.encoder = encoder
         self.sink = sink
         self.buf = bytearray()
         self.ended = False
+        self.on_stop = on_stop  # told once, at once, when the sink stops for want of space
 
     def feed(self, data: bytes) -> None:
         """Consume bytes; sets :attr:`ended` at the end marker.
@@ -346,13 +580,33 @@ class _Reader:
                 self.ended = True
                 off += hs + length
                 break
-            msg = enc.encode(kind, buf, off, length)
-            if msg is None:
-                sink.invalid += 1
+            if kind == K_ATTACHMENT:
+                self._attachment(buf, off, length)
             else:
-                sink.add(*msg)
+                msg = enc.encode(kind, buf, off, length)
+                if msg is None:
+                    sink.invalid += 1
+                else:
+                    sink.add(*msg, tick=msg[0] != _EVENTS)
             off += hs + length
+            if sink.stopped is not None and self.on_stop is not None:
+                self.on_stop(sink.stopped)
+                self.on_stop = None
         del buf[:off]
+
+    def _attachment(self, buf: bytearray, off: int, length: int) -> None:
+        hs = ATTACHMENT_HEAD.size
+        if HEADER.size + length < hs:
+            raise ProtocolError("log pipe", f"attachment record with length {length}")
+        _, _, stamp, n_name = ATTACHMENT_HEAD.unpack_from(buf, off)
+        end = off + HEADER.size + length
+        if off + hs + n_name > end:
+            raise ProtocolError("log pipe", f"attachment name of {n_name} bytes in a record of {length}")
+        name = bytes(buf[off + hs:off + hs + n_name]).decode("utf-8", "replace")
+        if stamp < 0:
+            self.sink.invalid += 1
+            return
+        self.sink.attach(stamp, name, bytes(buf[off + hs + n_name:end]))
 
 
 def _send(status: Connection, msg: tuple[Any, ...]) -> None:
@@ -420,7 +674,7 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
         return 1
     _send(status, ("ready", sink.files[0]))
     encoder = Encoder(cfg.state_names)
-    reader = _Reader(encoder, sink)
+    reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)))
     # Two waits: for data (or a signal) when the pipe is empty, then, after a
     # read, a pause of read_interval_s during which only a signal wakes us. The
     # control thread's writes then mostly find no reader waiting, so they wake
@@ -450,17 +704,26 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
     except (ProtocolError, OSError) as e:
         logger.error("log writer: %s; finishing %s", e, sink.files[-1])
         reason, code = "error", 1
-    except Exception:  # a bug here must still leave a finished file behind
+        error = str(e)
+    except Exception as e:  # a bug here must still leave a finished file behind
         logger.exception("log writer: unexpected error; finishing %s", sink.files[-1])
         reason, code = "error", 1
+        error = f"{type(e).__name__}: {e}"
+    else:
+        error = ""
     try:
         sink.close(reason)
     except OSError as e:
         logger.error("log writer: cannot finish %s (%s)", sink.files[-1], e)
         sink.abandon()
         code = 1
+        error = error or f"cannot finish {sink.files[-1]}: {e}"
+    if sink.stopped is not None:
+        reason, error = "disk_full", sink.stopped
     _send(status, ("done", WriterSummary(tuple(sink.files), sink.messages, sink.invalid,
-                                         sink.control_drops, reason)))
+                                         sink.control_drops, reason, disk_full=sink.stopped is not None,
+                                         error=error, discarded=sink.discarded,
+                                         deleted=tuple(sink.deleted))))
     signal.set_wakeup_fd(-1)
     os.close(wake_r)
     os.close(wake_w)

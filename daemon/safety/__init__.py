@@ -11,6 +11,8 @@ Modules:
 * ``workspace`` -- whether a whole planned reference stays inside the
   supervisor's workspace, checked before a task is accepted
   (:func:`check_reference_inside`).
+* ``instance`` -- one run per state directory: an exclusive lock taken before
+  any file is touched (:class:`InstanceLock`).
 """
 
 from reflexd.surface import lazy_surface
@@ -20,4 +22,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.safety.supervisor": ("Supervisor",),
     "reflexd.daemon.safety.latch": ("LatchedStop", "StopLatch", "StopLatched", "default_state_dir"),
     "reflexd.daemon.safety.workspace": ("OutsideWorkspace", "check_reference_inside"),
+    "reflexd.daemon.safety.instance": ("AlreadyRunning", "InstanceLock"),
 })
