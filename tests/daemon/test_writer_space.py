@@ -11,6 +11,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -191,3 +192,71 @@ def test_a_served_run_rotates_retains_and_keeps_a_floor_by_default() -> None:
     cfg = Config().with_overrides(**{"run.log_rotate_mb": 0, "run.log_retain_mb": 50.0})
     got = cfg.run.log_limits(True)
     assert got.rotate_bytes is None and got.retain_bytes == 50_000_000 and got.rotate_s == 3600.0
+
+
+@pytest.fixture
+def small_fs(tmp_path: Path) -> Iterator[Path]:
+    """A 1 MiB tmpfs (a run's log also carries its skill file), unmounted afterwards."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    out = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here ({out.stderr.strip() or out.returncode}); "
+                    "test_a_required_log_that_stops_* covers the run's policy")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+@pytest.fixture(scope="module")
+def skill_file(tmp_path_factory, learned_skill) -> Path:
+    from reflexd.skills.skillfile import save_skill
+
+    return save_skill(learned_skill, tmp_path_factory.mktemp("space") / "skill.json")
+
+
+RUN = ["--start", "4,6,0.5", "--goal", "18,4,0.5", "--unit", "cm", "--emg", "none", "--no-socket"]
+
+
+def test_a_run_whose_disk_fills_stops_its_task_and_exits_3(small_fs, skill_file, tmp_path, capsys):
+    from reflexd.daemon.cli.commands import EXIT_LOG_INCOMPLETE, main
+
+    conf = tmp_path / "req.toml"
+    conf.write_text("[run]\nlog_required = true\n")
+    log = small_fs / "run.mcap"
+    rc = main(["run", "--config", str(conf), "--skill", str(skill_file), *RUN, "--log", str(log),
+               "--duration-s", "60"])
+    captured = capsys.readouterr()
+    assert rc == EXIT_LOG_INCOMPLETE == 3, captured.err
+    assert "the log stopped" in captured.out and "No space left" in captured.out
+    assert "reflexd: error: the log stopped before the run's end" in captured.err
+    topics, meta = read_whole(log)
+    assert meta["reflexd.end"]["reason"] == "disk_full" and "/arm/state" in topics
+    m = re.search(r"\((\d+) ticks", captured.out)
+    assert m is not None and int(m.group(1)) < 60_000  # stopped long before the duration
+
+
+def test_a_required_log_that_stops_stops_the_task(skill_file, tmp_path, monkeypatch, capsys):
+    """The run's policy, without a full disk: the logger reports a problem mid-run."""
+    from reflexd.daemon.cli.commands import main
+
+    calls = [0]
+    real = Logger.problem
+
+    def problem(self):
+        calls[0] += 1
+        return "No space left on device (injected)" if calls[0] > 3 else real(self)
+
+    monkeypatch.setattr(Logger, "problem", problem)
+    conf = tmp_path / "req.toml"
+    conf.write_text("[run]\nlog_required = true\n")
+    log = tmp_path / "run.mcap"
+    rc = main(["run", "--config", str(conf), "--skill", str(skill_file), *RUN, "--log", str(log)])
+    out = capsys.readouterr().out
+    assert rc == 3
+    # stopped within the check interval (100 ticks) of the 4th check, long before the task's end
+    assert "run ended in IDLE: the log stopped: No space left on device (injected)" in out
+    m = re.search(r"\((\d+) ticks", out)
+    assert m is not None and int(m.group(1)) < 1000
