@@ -65,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     from reflexd.daemon.config.root import Config
     from reflexd.daemon.loop.runner import Runner
     from reflexd.daemon.recording.learn import learn_from_trials
+    from reflexd.daemon.runlog.writer import log_files
     from reflexd.sim_backend.demonstrator.trials import synthesize
     from reflexd.skills.skillfile import save_skill, skill_hash
 
@@ -82,8 +83,10 @@ def main(argv: list[str] | None = None) -> int:
             path = out / name
             # each run latches its own stop (the fault log ends in FAULT) in a scratch folder
             cfg = Config().with_overrides(**{"run.skill": str(skill_path), "run.log": str(path),
-                                             "run.clock": "lockstep", "run.log_overwrite": True,
+                                             "run.clock": "lockstep",
                                              "run.state_dir": str(Path(tmp) / name / "state"), **over})
+            for old in log_files(path):  # regenerated: the earlier file goes first
+                old.unlink()
             result = Runner(cfg, serve_socket=False).run()
             size = path.stat().st_size
             print(f"{name}: {what}\n  {result.ticks} ticks, ended {result.state.value} "
