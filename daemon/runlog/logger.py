@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import contextlib
 import errno
-from collections import deque
 import fcntl
 import logging
 import math
@@ -72,6 +71,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import deque
 from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
