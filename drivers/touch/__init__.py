@@ -15,6 +15,8 @@ Modules:
 * ``openhaptics`` -- the ctypes binding of OpenHaptics' HD API and its error
   mapping.
 * ``arm`` -- the Touch as an :class:`~reflexd.drivers.arm.Arm` (backend ``"touch"``).
+* ``servo`` -- the ctypes side of the servo tick in C (``servo_shim.c``, built with
+  the package as the extension ``_servo``).
 * ``model_arm`` -- the base of every arm with the Touch's nominal model (the
   device's and its simulations').
 * ``config`` -- the backend's configuration and the probe of ``reflexd devices``.

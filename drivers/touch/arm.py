@@ -6,57 +6,74 @@ output and the device's max-force clamping, reads its nominal limits, sets the
 scheduler rate, starts the scheduler, checks the calibration (through
 synchronous scheduler calls, so the device is queried from its servo thread),
 schedules ONE asynchronous servo callback at ``HD_MAX_SCHEDULER_PRIORITY`` and
-waits for its first tick. :meth:`~Arm.close` commands zero torque (a last
-zero-torque frame), unschedules, stops the scheduler, disables force output
-and the device; it is safe twice and after a fatal error.
+waits for its first tick. :meth:`~Arm.close` zeroes the torque first (a zero
+command and the servo's stop flag: the callback sends one zero frame and
+returns DONE), unschedules the callback if it did not finish, stops the
+scheduler, disables force output and the device; it is safe twice and after a
+fatal error.
 
-Threads. The servo callback runs in the HD scheduler thread at ``rate_hz``:
-begin frame, read joint angles, gimbal angles and buttons, set the joint
-torque of the latest command, end frame, check ``hdGetError``. It catches
-everything (nothing may propagate into C), zeroes the torque on any error,
-records the fault and returns an explicit code: CONTINUE, or DONE after a
-fatal error (communication, device fault) or an exception in our own code.
-State and command cross threads through latest-value slots: immutable
-tuples replaced whole under one lock held for a few assignments (the callback
-reads the command with one reference load); ``read``/``write`` are for one
-control thread.
+The servo tick is C (:mod:`~reflexd.drivers.touch.servo`, ``servo_shim.c``): it
+takes no GIL, so neither a busy control loop nor a stalled interpreter can keep
+it from running. Every tick, in one frame, it reads joint angles, gimbal
+angles, buttons and the update rate, stamps CLOCK_MONOTONIC, sets the joint
+torque and ends the frame, then pops every error of the tick. The torque is
+the latest command if it is no older than ``TouchConfig.command_timeout_ms``
+(three servo periods by default) and no fault is latched; otherwise zero. An
+expired command is a recorded, non-fatal condition (:meth:`TouchArm.servo_counters`):
+the loop may simply be late once, and the next fresh command applies again.
+
+Errors (OpenHaptics 3.x, HD/hdDevice.h included by HD/hd.h): ``hdGetError``
+returns the most recent error first; the tick pops them all and the worst acts
+(fatal over force errors over the rest). Any error latches a fault and brings
+zero torque to the motors: an error raised by a read is seen before the torque
+is set, so the same frame carries zero; an error raised by ``hdEndFrame`` comes
+after the torque was sent, and the library refuses a second frame in the same
+tick (HD_ILLEGAL_BEGIN), so the next tick's frame carries zero, and after a
+fatal one the servo thread also disables force output at once (the device may
+take no further frame) and returns DONE after that zero tick.
+
+Threads. Command and state cross threads through seqlocks in the shim's shared
+context (no lock the callback could wait on); ``read``/``write`` are for one
+control thread, each a ctypes call that releases the GIL.
 
 Units: SI at the interface, mN m only at the HD boundary
 (``HD_CURRENT_JOINT_TORQUE``). Joint angles are HD's own: joint 3 is the
 absolute lower-arm angle, which is reflexd's convention, so they pass
-unchanged. ``stamp_ns`` is ``time.monotonic_ns()`` taken in the servo tick
-(the device is the producer of this sample time; the timeline of a
-real-time control loop's clock: ``time_base`` is MONOTONIC). ``p_board_tool_m`` is ``TouchModel.fk`` of the
-read angles.
+unchanged. ``stamp_ns`` is CLOCK_MONOTONIC (``time.monotonic_ns()``'s clock)
+taken in the servo tick (the device is the producer of this sample time; the
+timeline of a real-time control loop's clock: ``time_base`` is MONOTONIC).
+``p_board_tool_m`` is ``TouchModel.fk`` of the read angles.
 
-Joint velocity: a backward difference of the joint angles over the device's
-own tick interval, ``1 / HD_INSTANTANEOUS_UPDATE_RATE`` (measured by the servo
-loop, so independent of when the callback got the GIL; that the Touch reports
-it per tick is unverified), falling back to the stamp difference rounded to
-whole periods when the device reports no plausible rate; then a first-order
-low-pass of cut-off ``velocity_filter_hz`` (None = raw), which restarts after a
-gap of more than 20 periods. HD's Cartesian velocity would need J⁻¹, singular
-at the workspace boundary, so it is not used.
+Joint velocity (computed in the tick, every tick): a backward difference of
+the joint angles over the device's own tick interval,
+``1 / HD_INSTANTANEOUS_UPDATE_RATE`` (measured by the servo loop; that the
+Touch reports it per tick is unverified), falling back to the stamp difference
+rounded to whole periods when the device reports no plausible rate; then a
+first-order low-pass of cut-off ``velocity_filter_hz`` (None = raw), which
+restarts after a gap of more than 20 periods. HD's Cartesian velocity would
+need J⁻¹, singular at the workspace boundary, so it is not used.
 
 Limits: torque limits are the Touch's {0.2, 0.35, 0.2} N m
 (:data:`~reflexd.drivers.touch.inertia.TOUCH_LIMITS`, the vendor example's
 clamps, which go with its 3.3 N nominal force) scaled by
 ``min(1, HD_NOMINAL_MAX_FORCE / 3.3 N)``: a device reporting less force gets
 proportionally less torque, never more than TOUCH_LIMITS. Before ``open`` the
-limits are TOUCH_LIMITS. The device clamp (``HD_MAX_FORCE_CLAMPING``) stays
-on as a second line behind the command check, as an amplifier saturates.
+limits are TOUCH_LIMITS. The command check of :meth:`~Arm.write` is the ONLY
+limit on joint torques: ``HD_MAX_FORCE_CLAMPING`` clamps Cartesian forces, and
+the library forwards joint torques unclamped (5000 mN m, no error) whatever it
+says. It is enabled anyway, for any Cartesian force the device might be given.
 
-Faults: :meth:`~Arm.read` raises a recorded fault once (an
+Faults: :meth:`~Arm.read` raises a latched fault once (an
 :class:`~reflexd.drivers.touch.openhaptics.HDError` with the HD code and string, or
-:class:`ServoCallbackError`); until then every command is replaced by zero.
-After a fatal one the servo has stopped: the state goes stale and
-:meth:`TouchArm.servo_clock` raises DeviceTimeout; close and open again to
-recover.
+:class:`ServoCallbackError` for the shim itself); until then the torque is zero
+and every command is stored as zero, and a command written before the fault is
+never applied after it. After a fatal one the servo has stopped: the state goes
+stale and :meth:`TouchArm.servo_clock` raises DeviceTimeout; close and open
+again to recover.
 """
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import math
 import threading
@@ -71,6 +88,7 @@ from reflexd.drivers.errors import DeviceError, DeviceTimeout, NotOpen
 from reflexd.drivers.touch import openhaptics as hd
 from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.model_arm import TouchModelArm
+from reflexd.drivers.touch.servo import FAULT_HD, ServoCounters, ServoFault, ServoShim
 from reflexd.drivers.types import ArmState, TimeBase
 
 __all__ = ["TouchArm", "TouchServoClock", "ServoCallbackError", "TOUCH_NOMINAL_MAX_FORCE_N",
@@ -81,13 +99,11 @@ _log = logging.getLogger(__name__)
 #: The Touch's nominal max force, N, which TOUCH_LIMITS' torques go with.
 TOUCH_NOMINAL_MAX_FORCE_N = 3.3
 _MNM_PER_NM = 1000.0
-_ZERO_MNM = (0.0, 0.0, 0.0)
-#: A gap longer than this many periods restarts the velocity filter.
-_VELOCITY_RESET_TICKS = 20
+_NO_COUNTERS = ServoCounters(0, 0, 0, 0, 0, 0, 0, 0)
 
 
 class ServoCallbackError(DeviceError):
-    """Our own code failed inside the servo callback (chained to the exception); the servo stopped."""
+    """The servo shim itself refused to run a tick (its set-up was incomplete); the servo stopped."""
 
 
 def torque_limits_nm(base_nm: np.ndarray, nominal_max_force_n: float) -> np.ndarray:
@@ -110,6 +126,7 @@ class TouchServoClock:
     a fault is waiting for :meth:`~Arm.read` to raise it; raises DeviceTimeout
     when no tick has come for ``stall_timeout_s`` (counted from the last tick,
     or from the call if it came later) and NotOpen when the arm is not open.
+    It waits in C (a futex the servo tick wakes), the GIL released.
     Call from the control thread.
     """
 
@@ -123,20 +140,22 @@ class TouchServoClock:
         arm = self._arm
         limit_ns = arm._stall_ns
         start_ns = time.monotonic_ns()
-        with arm._cond:
-            while True:
-                if not arm.is_open or arm._latest is None:
-                    raise NotOpen(arm.name, "servo clock used before open() or after close()")
-                last_ns = arm._latest[0]
-                if last_ns >= deadline_ns or arm._fault is not None:
-                    return  # a pending fault: the caller's next read() raises it
-                # Silence counts from the last tick, or from this call if it came later.
-                since_ns = time.monotonic_ns() - max(last_ns, start_ns)
-                if since_ns > limit_ns:
-                    why = " (the servo stopped after a fault)" if arm._servo_done.is_set() else ""
-                    raise DeviceTimeout(arm.name, f"no servo tick for {since_ns / 1e6:.1f} ms, limit "
-                                                  f"{limit_ns / 1e6:.1f} ms{why}")
-                arm._cond.wait((limit_ns - since_ns) / 1e9 + 1e-4)
+        while True:
+            shim = arm._shim
+            if not arm.is_open or shim is None or not arm._running:
+                raise NotOpen(arm.name, "servo clock used before open() or after close()")
+            seq = shim.tick_seq()  # before the state: a tick after this wakes the wait below
+            raw = shim.read_state()
+            last_ns = 0 if raw is None else raw.stamp_ns
+            if last_ns >= deadline_ns or shim.fault_pending():
+                return  # a pending fault: the caller's next read() raises it
+            # Silence counts from the last tick, or from this call if it came later.
+            since_ns = time.monotonic_ns() - max(last_ns, start_ns)
+            if since_ns > limit_ns:
+                why = " (the servo stopped after a fault)" if shim.done() else ""
+                raise DeviceTimeout(arm.name, f"no servo tick for {since_ns / 1e6:.1f} ms, limit "
+                                              f"{limit_ns / 1e6:.1f} ms{why}")
+            shim.wait(seq, limit_ns - since_ns + 100_000)
 
 
 class TouchArm(TouchModelArm):
@@ -147,7 +166,8 @@ class TouchArm(TouchModelArm):
 
     Raises from ``open``: HDLibraryError (library missing), DeviceNotFound /
     HDInitError, PermissionDenied (tty), CalibrationRequired, HDError,
-    DeviceTimeout (no first tick within ``open_timeout_s``).
+    DeviceTimeout (no first tick within ``open_timeout_s``), ImportError (the
+    servo extension was not built: install the package with pip).
     """
 
     backend = "touch"
@@ -163,14 +183,11 @@ class TouchArm(TouchModelArm):
         self.config = cfg
         self._limits = self._model.limits
         self._stall_ns = int(cfg.stall_timeout_s * 1e9)
-        self._cond = threading.Condition(threading.Lock())
-        self._servo_done = threading.Event()
-        # Buffers of the servo callback, allocated once.
-        self._q_buf = (ctypes.c_double * 3)()
-        self._g_buf = (ctypes.c_double * 3)()
-        self._tau_buf = (ctypes.c_double * 3)()
-        self._b_buf = ctypes.c_int(0)
-        self._rate_buf = (ctypes.c_double * 1)()
+        self._write_lock = threading.Lock()
+        # One servo context for the arm's life: it is reset at each open and freed
+        # only when no callback can run on it any more.
+        self._shim: ServoShim | None = None
+        self._shim_in_use = False
         self._reset_runtime()
 
     def _reset_runtime(self) -> None:
@@ -179,14 +196,13 @@ class TouchArm(TouchModelArm):
         self._scheduler_started = False
         self._servo_handle: int | None = None
         self._callback: object | None = None  # the CFUNCTYPE object, referenced while scheduled
-        self._latest: tuple | None = None      # (stamp_ns, q, qd, gimbal, buttons)
-        self._cmd_mnm = _ZERO_MNM
-        self._fault: DeviceError | None = None
-        self._stopping = False
-        self._prev: tuple[int, float, float, float] | None = None
-        self._qd = (0.0, 0.0, 0.0)
-        self._cached: tuple[tuple | None, ArmState | None] = (None, None)
-        self._servo_done.clear()
+        self._running = False
+        self._cached: tuple[int, ArmState | None] = (0, None)
+
+    def __del__(self) -> None:
+        shim = getattr(self, "_shim", None)
+        if shim is not None and not self._shim_in_use:
+            shim.free()
 
     # -- Arm properties --------------------------------------------------------------
     @property
@@ -199,17 +215,25 @@ class TouchArm(TouchModelArm):
         :class:`~reflexd.drivers.arm.ServoClock`)."""
         return TouchServoClock(self)
 
+    def servo_counters(self) -> ServoCounters:
+        """What the servo tick has counted since the last open (expired ticks among
+        them, :class:`~reflexd.drivers.touch.servo.ServoCounters`); zeros before
+        the first open, the last run's after close. No I/O; any thread."""
+        return _NO_COUNTERS if self._shim is None else self._shim.counters()
+
     # -- lifecycle -----------------------------------------------------------------
     def _open(self) -> None:
         cfg = self.config
         self._reset_runtime()
         self._period_s = 1.0 / cfg.rate_hz
         lib = hd.load_library(cfg.library, self.name)
+        if self._shim is None:
+            self._shim = ServoShim()
         name = cfg.device_name.encode() if cfg.device_name is not None else None
         handle = lib.hdInitDevice(name)
         errors = lib.pop_errors()
         if handle == hd.HD_INVALID_HANDLE or errors:
-            info = errors[0] if errors else hd.HDErrorInfo(hd.HD_DEVICE_FAULT, 0, 0)
+            info = hd.worst_error(errors) if errors else hd.HDErrorInfo(hd.HD_DEVICE_FAULT, 0, 0)
             err = hd.hd_error(self.name, info, lib.error_string(info.errorCode), "hdInitDevice")
             if handle != hd.HD_INVALID_HANDLE:
                 lib.hdDisableDevice(handle)
@@ -236,6 +260,7 @@ class TouchArm(TouchModelArm):
         _log.info("%s: %s serial %s, nominal max force %.3g N (continuous %.3g N), torque limits %s N m",
                   self.name, model, serial, force_n, cont_n, np.round(tau, 4).tolist())
         lib.hdEnable(hd.HD_FORCE_OUTPUT)
+        # Clamps Cartesian forces only; joint torques are limited by write()'s check alone.
         lib.hdEnable(hd.HD_MAX_FORCE_CLAMPING)
         lib.raise_pending("enabling force output")
         lib.hdSetSchedulerRate(int(round(cfg.rate_hz)))
@@ -248,19 +273,32 @@ class TouchArm(TouchModelArm):
         self._scheduler_started = True
         lib.raise_pending("hdStartScheduler")
         self._calibrate(lib, handle)
-        self._callback = hd.HDCallback(self._servo)
-        sh = lib.hdScheduleAsynchronous(self._callback, None, hd.HD_MAX_SCHEDULER_PRIORITY)
+        self._schedule(lib, handle)
+
+    def _schedule(self, lib: hd.HDLibrary, handle: int) -> None:
+        """Set the shim up, schedule its callback and wait for the first tick."""
+        cfg, shim = self.config, self._shim
+        assert shim is not None
+        shim.setup(lib, handle, cfg.command_timeout_ns, self._period_s, cfg.velocity_filter_hz)
+        self._callback = hd.HDCallback(shim.callback_address)
+        self._shim_in_use = True
+        sh = lib.hdScheduleAsynchronous(self._callback, shim.context, hd.HD_MAX_SCHEDULER_PRIORITY)
         lib.raise_pending("hdScheduleAsynchronous")
         if sh == hd.HD_INVALID_HANDLE:
             raise DeviceError(self.name, "hdScheduleAsynchronous returned an invalid handle")
         self._servo_handle = sh
-        with self._cond:
-            if not self._cond.wait_for(lambda: self._latest is not None or self._fault is not None,
-                                       cfg.open_timeout_s):
+        self._running = True
+        deadline = time.monotonic_ns() + int(cfg.open_timeout_s * 1e9)
+        while shim.read_state() is None and not shim.fault_pending():
+            seq = shim.tick_seq()
+            left = deadline - time.monotonic_ns()
+            if left <= 0:
                 raise DeviceTimeout(self.name, f"no servo tick within {cfg.open_timeout_s:g} s of starting")
-            fault, self._fault = self._fault, None
+            if shim.read_state() is None and not shim.fault_pending():
+                shim.wait(seq, left)
+        fault = shim.take_fault()
         if fault is not None:
-            raise fault
+            raise self._fault_error(fault)
 
     def _calibrate(self, lib: hd.HDLibrary, handle: int) -> None:
         def check() -> int:
@@ -294,151 +332,101 @@ class TouchArm(TouchModelArm):
         _log.warning("%s: %s; going on uncalibrated (require_calibration=False)", self.name, msg)
 
     def _close(self) -> None:
-        with self._cond:
-            fault = self._fault
+        shim = self._shim
+        fault = shim.take_fault() if shim is not None and self._running else None
         if fault is not None:
-            _log.warning("%s: closing with an unreported fault: %s", self.name, fault)
+            _log.warning("%s: closing with an unreported fault: %s", self.name, self._fault_error(fault))
         self._shutdown()
 
     def _shutdown(self) -> None:
-        """Zero torque, unschedule, stop the scheduler, disable; each step runs even if one fails."""
-        lib, handle = self._lib, self._handle
+        """Zero torque and stop the callback, unschedule it if it did not finish, stop
+        the scheduler, disable; each step runs even if one fails."""
+        lib, handle, shim = self._lib, self._handle, self._shim
         if lib is None:
             return
-        with self._cond:
-            self._cmd_mnm = _ZERO_MNM
-            self._stopping = True
+        if shim is not None and self._running:
+            with self._write_lock:
+                shim.command(0.0, 0.0, 0.0)
+            shim.stop()
         steps = []
-        if self._servo_handle is not None and not self._servo_done.wait(self.config.stall_timeout_s * 2):
+        if self._servo_handle is not None and not self._wait_done(self.config.stall_timeout_s * 2):
             steps.append(("hdUnschedule", lambda: lib.hdUnschedule(self._servo_handle)))
         if self._scheduler_started:
             steps.append(("hdStopScheduler", lib.hdStopScheduler))
         if handle is not None:
             steps += [("hdDisable(HD_FORCE_OUTPUT)", lambda: lib.hdDisable(hd.HD_FORCE_OUTPUT)),
                       ("hdDisableDevice", lambda: lib.hdDisableDevice(handle))]
+        stopped = True
         for what, step in steps:
             try:
                 step()
             except Exception:  # a failing step must not keep the others from running
                 _log.exception("%s: %s failed while closing", self.name, what)
+                stopped = stopped and what != "hdStopScheduler"
         for info in lib.pop_errors():
             _log.debug("%s: HD error 0x%04x while closing: %s", self.name, info.errorCode,
                        lib.error_string(info.errorCode))
-        with self._cond:
-            self._lib = self._handle = self._servo_handle = self._callback = None
-            self._scheduler_started = False
-            self._cond.notify_all()
+        if shim is not None and self._running:
+            c = shim.counters()
+            if c.expired_ticks or c.torn_commands or c.dropped_faults:
+                _log.info("%s: servo counters: %d ticks, %d with an expired command (%d expiries), "
+                          "%d torn command reads, %d further faults", self.name, c.ticks, c.expired_ticks,
+                          c.expiries, c.torn_commands, c.dropped_faults)
+            shim.wake()
+        # The callback can run no more once the scheduler has stopped (or was never started).
+        self._shim_in_use = self._shim_in_use and not (stopped or not self._scheduler_started)
+        self._lib = self._handle = self._servo_handle = self._callback = None
+        self._scheduler_started = False
+        self._running = False
+
+    def _wait_done(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the callback to return DONE; whether it did."""
+        shim = self._shim
+        if shim is None:
+            return True
+        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
+        while not shim.done():
+            seq = shim.tick_seq()
+            left = deadline - time.monotonic_ns()
+            if left <= 0:
+                return False
+            if not shim.done():
+                shim.wait(seq, left)
+        return True
+
+    def _fault_error(self, fault: ServoFault) -> DeviceError:
+        """The exception for a fault the shim latched."""
+        if fault.kind == FAULT_HD:
+            lib = self._lib
+            hd_string = lib.error_string(fault.code) if lib is not None else ""
+            info = hd.HDErrorInfo(fault.code, fault.internal_code, self._handle or 0)
+            return hd.hd_error(self.name, info, hd_string, "the servo tick")
+        return ServoCallbackError(self.name, f"the servo shim stopped (internal code {fault.code}: "
+                                             "its set-up was incomplete)")
 
     # -- read / write (control thread) ---------------------------------------------------
     def _read(self) -> ArmState:
-        with self._cond:
-            fault, self._fault = self._fault, None
-            raw = self._latest
+        shim = self._shim
+        assert shim is not None
+        fault = shim.take_fault()
         if fault is not None:
-            raise fault
-        cached_raw, cached = self._cached
-        if raw is cached_raw and cached is not None:
+            raise self._fault_error(fault)
+        raw = shim.read_state()
+        assert raw is not None  # open() waited for the first tick
+        tick, cached = self._cached
+        if raw.tick == tick and cached is not None:
             return cached
-        assert raw is not None
-        stamp, q, qd, g, buttons = raw
-        qa = np.array(q)
-        state = ArmState(stamp_ns=stamp, q_rad=qa, qd_rad_s=np.array(qd), gimbal_rad=np.array(g),
-                         buttons=buttons, p_board_tool_m=self._model.fk(qa))
-        self._cached = (raw, state)
+        q = np.array(raw.q)
+        state = ArmState(stamp_ns=int(raw.stamp_ns), q_rad=q, qd_rad_s=np.array(raw.qd),
+                         gimbal_rad=np.array(raw.gimbal), buttons=int(raw.buttons),
+                         p_board_tool_m=self._model.fk(q))
+        self._cached = (int(raw.tick), state)
         return state
 
     def _write(self, tau_nm: np.ndarray) -> None:
         t1, t2, t3 = tau_nm.tolist()
-        cmd = (t1 * _MNM_PER_NM, t2 * _MNM_PER_NM, t3 * _MNM_PER_NM)
-        with self._cond:
-            # Until the loop has seen a fault, the device gets zero torque.
-            self._cmd_mnm = cmd if self._fault is None else _ZERO_MNM
-
-    # -- the servo callback (scheduler thread) ---------------------------------------------
-    def _servo(self, _user: object) -> int:
-        """The servo callback: never raises, returns CONTINUE or DONE."""
-        try:
-            return self._tick()
-        except BaseException as e:  # noqa: BLE001 - nothing may propagate into C
-            try:
-                self._zero_frame()
-            except BaseException:  # noqa: BLE001 - close() disables force output anyway
-                pass
-            try:
-                err = ServoCallbackError(self.name, f"servo callback failed: {type(e).__name__}: {e}")
-                err.__cause__ = e
-                self._record(err, fatal=True)
-            except BaseException:  # noqa: BLE001 - still nothing into C
-                self._servo_done.set()
-            return hd.HD_CALLBACK_DONE
-
-    def _tick(self) -> int:
-        lib, h = self._lib, self._handle
-        if lib is None or self._stopping:
-            self._zero_frame()
-            self._servo_done.set()
-            return hd.HD_CALLBACK_DONE
-        q, g, b, tau, r = self._q_buf, self._g_buf, self._b_buf, self._tau_buf, self._rate_buf
-        lib.hdBeginFrame(h)
-        lib.hdGetDoublev(hd.HD_CURRENT_JOINT_ANGLES, q)
-        lib.hdGetDoublev(hd.HD_CURRENT_GIMBAL_ANGLES, g)
-        lib.hdGetIntegerv(hd.HD_CURRENT_BUTTONS, b)
-        lib.hdGetDoublev(hd.HD_INSTANTANEOUS_UPDATE_RATE, r)
-        stamp = time.monotonic_ns()
-        tau[0], tau[1], tau[2] = self._cmd_mnm
-        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, tau)
-        lib.hdEndFrame(h)
-        info = lib.hdGetError()
-        self._publish(stamp, q[0], q[1], q[2], (g[0], g[1], g[2]), b.value, r[0])
-        if info.errorCode == hd.HD_SUCCESS:
-            return hd.HD_CALLBACK_CONTINUE
-        # Any error: a zero-torque frame now, then the fault (so whoever sees
-        # the fault also sees zero torque applied) with the command zeroed.
-        err = hd.hd_error(self.name, info, lib.error_string(info.errorCode), "the servo tick")
-        self._zero_frame()
-        lib.pop_errors()
-        self._record(err, fatal=err.fatal)
-        return hd.HD_CALLBACK_DONE if err.fatal else hd.HD_CALLBACK_CONTINUE
-
-    def _publish(self, stamp: int, q1: float, q2: float, q3: float, g: tuple, buttons: int,
-                 rate_hz: float) -> None:
-        prev = self._prev
-        if prev is None:
-            qd = (0.0, 0.0, 0.0)
-        else:
-            period = self._period_s
-            dt = 1.0 / rate_hz if rate_hz > 0.0 else 0.0  # NaN and 0 fail the test
-            if not (0.25 * period <= dt < math.inf):
-                dt = max(1, round((stamp - prev[0]) * 1e-9 / period)) * period
-            raw = ((q1 - prev[1]) / dt, (q2 - prev[2]) / dt, (q3 - prev[3]) / dt)
-            f = self.config.velocity_filter_hz
-            a = (1.0 if f is None or dt > _VELOCITY_RESET_TICKS * period
-                 else 1.0 - math.exp(-2.0 * math.pi * f * dt))
-            w = self._qd
-            qd = (w[0] + a * (raw[0] - w[0]), w[1] + a * (raw[1] - w[1]), w[2] + a * (raw[2] - w[2]))
-        self._prev = (stamp, q1, q2, q3)
-        self._qd = qd
-        with self._cond:
-            self._latest = (stamp, (q1, q2, q3), qd, g, buttons)
-            self._cond.notify_all()
-
-    def _record(self, err: DeviceError, fatal: bool) -> None:
-        with self._cond:
-            self._cmd_mnm = _ZERO_MNM
-            if self._fault is None:
-                self._fault = err
-            else:
-                _log.warning("%s: a further fault before the first was read: %s", self.name, err)
-            self._cond.notify_all()
-        if fatal:
-            self._servo_done.set()
-
-    def _zero_frame(self) -> None:
-        """One frame with zero torque (from the scheduler thread)."""
-        lib, h = self._lib, self._handle
-        if lib is None or h is None:
-            return
-        self._tau_buf[0] = self._tau_buf[1] = self._tau_buf[2] = 0.0
-        lib.hdBeginFrame(h)
-        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, self._tau_buf)
-        lib.hdEndFrame(h)
+        shim = self._shim
+        assert shim is not None
+        with self._write_lock:
+            # While a fault waits to be read, the shim stores zero.
+            shim.command(t1 * _MNM_PER_NM, t2 * _MNM_PER_NM, t3 * _MNM_PER_NM)

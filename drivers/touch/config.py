@@ -35,6 +35,16 @@ class TouchConfig:
             2 mm of tracking error against 0.2 % and 1 mm without it).
             A value is > 0 and below rate_hz / 2.
         stall_timeout_s: no servo tick for this long is a stalled device, s (> 0 and <= 10).
+        command_timeout_ms: a command older than this is not applied: the servo tick
+            commands zero torque until a fresh one is written, ms. Default None =
+            three servo periods (3 ms at the default 1 kHz): a loop that is late
+            by up to two ticks keeps its torque, a loop (or an interpreter) that
+            stops leaves the arm unpowered within ``timeout + 1 period``. The
+            default follows the rate so that a slower servo is not left always
+            expired; a value is at least two servo periods (a command is at most
+            one period old at the tick that applies it, plus jitter) and at most
+            1000 ms. Each expired tick is counted (``TouchArm.servo_counters``),
+            not raised: a loop may be late once.
         open_timeout_s: how long open() waits for the first servo tick, s (> 0 and <= 60).
         tty_glob: where the Touch's tty appears (checked when init fails, and by probe).
         driver_library: the Touch driver libHD needs (a name or a path; probe only).
@@ -48,11 +58,18 @@ class TouchConfig:
     require_calibration: bool = True
     velocity_filter_hz: float | None = bounded(None, gt=0)
     stall_timeout_s: float = bounded(0.05, gt=0, le=10)
+    command_timeout_ms: float | None = bounded(None, gt=0, le=1000)
     open_timeout_s: float = bounded(1.0, gt=0, le=60)
     tty_glob: str = "/dev/ttyACM*"
     driver_library: str = "libPhantomIOLib42.so"
     board_placement: BoardPlacement = DEFAULT_PLACEMENT
     gripper: bool = False
+
+    @property
+    def command_timeout_ns(self) -> int:
+        """The command timeout in force, ns (``command_timeout_ms``, or three servo periods)."""
+        ms = 3000.0 / self.rate_hz if self.command_timeout_ms is None else self.command_timeout_ms
+        return int(round(ms * 1e6))
 
     def __post_init__(self) -> None:
         for name in ("library", "tty_glob", "driver_library"):
@@ -66,6 +83,10 @@ class TouchConfig:
         if self.velocity_filter_hz is not None and not self.velocity_filter_hz < self.rate_hz / 2.0:
             raise ValueError(f"TouchConfig.velocity_filter_hz must be None or a number in "
                              f"(0, rate_hz / 2 = {self.rate_hz / 2:g}) Hz, got {self.velocity_filter_hz!r}")
+        min_ms = 2000.0 / self.rate_hz
+        if self.command_timeout_ms is not None and not self.command_timeout_ms >= min_ms:
+            raise ValueError(f"TouchConfig.command_timeout_ms must be None (three servo periods) or a number "
+                             f"in [2 servo periods = {min_ms:g}, 1000] ms, got {self.command_timeout_ms!r}")
         for name in ("require_calibration", "gripper"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TouchConfig.{name} must be a bool, got {getattr(self, name)!r}")

@@ -8,7 +8,9 @@ scheduler callback is :data:`HDCallback` = ``CFUNCTYPE(c_uint, c_void_p)``.
 Nothing is loaded at import: :func:`load_library` opens the library the
 caller names (a soname searched by the dynamic loader, or a path).
 
-Errors. An HD error code becomes an :class:`HDError` (a
+Errors. ``hdGetError`` pops the MOST RECENT error first (HD/hdDevice.h, included
+by HD/hd.h, OpenHaptics 3.x); :meth:`HDLibrary.pop_errors` keeps that order and
+:func:`worst_error` picks the one that acts. An HD error code becomes an :class:`HDError` (a
 :class:`~reflexd.drivers.errors.DeviceError`) carrying ``code``,
 ``internal_code`` and the library's own string; :func:`hd_error` picks the
 subclass: :class:`HDCommError` (0x0302-0x0304) and :class:`HDDeviceFault`
@@ -30,6 +32,16 @@ loaded (libHD itself, or its Touch driver ``libPhantomIOLib42.so``) raises
 :class:`HDLibraryError`, a :class:`~reflexd.drivers.errors.BackendUnavailable`
 chained to the OSError, naming ``GTDD_HOME``.
 
+Frames (the library's rules, HD/hd.h and HD/hdDefines.h, OpenHaptics 3.x): one
+frame per servo tick (``HD_ONE_FRAME_LIMIT``, on by default): an
+``hdBeginFrame`` after the tick's frame has ended gives HD_ILLEGAL_BEGIN, and
+the calls of that refused frame then give HD_FRAME_ERROR and HD_ILLEGAL_END;
+frames may nest inside the open one. Setting a torque outside a frame gives
+HD_FRAME_ERROR. ``HD_MAX_FORCE_CLAMPING`` does not clamp joint torques
+(``HD_CURRENT_JOINT_TORQUE`` is forwarded as given, without
+HD_EXCEEDED_MAX_FORCE): the caller's own check is the only limit.
+``hdUnschedule`` of a callback that has finished gives HD_INVALID_OPERATION.
+
 Threads: the functions are as thread-safe as libHD (the scheduler calls
 callbacks in its own thread). ctypes releases the GIL during every call.
 """
@@ -50,7 +62,7 @@ from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceNotFou
 __all__ = [
     "HDCallback", "HDErrorInfo", "HDLibrary", "SIGNATURES", "ERROR_NAMES",
     "HDError", "HDCommError", "HDDeviceFault", "HDForceError", "HDInitError", "HDLibraryError",
-    "CalibrationRequired", "hd_error", "init_failure", "load_library", "find_ttys", "find_library_file",
+    "CalibrationRequired", "hd_error", "severity", "worst_error", "init_failure", "load_library", "find_ttys", "find_library_file",
     "PERMISSION_HINT",
 ]
 
@@ -223,6 +235,27 @@ class CalibrationRequired(DeviceError):
         super().__init__(device, message)
 
 
+def severity(code: int) -> int:
+    """How bad an HD error is: 3 fatal (:data:`FATAL_ERRORS`), 2 a force error
+    (0x0200-0x02ff), 1 any other, 0 HD_SUCCESS."""
+    if code == HD_SUCCESS:
+        return 0
+    if code in FATAL_ERRORS:
+        return 3
+    return 2 if 0x0200 <= code <= 0x02FF else 1
+
+
+def worst_error(errors: list[HDErrorInfo]) -> HDErrorInfo:
+    """The error that acts among ``errors`` (as :meth:`HDLibrary.pop_errors` returns
+    them, most recent first): the most severe; between equals the oldest, the
+    likely cause. The servo tick in C applies the same rule. ``errors`` is not empty."""
+    worst = errors[0]
+    for info in errors[1:]:
+        if severity(info.errorCode) >= severity(worst.errorCode):
+            worst = info
+    return worst
+
+
 def hd_error(device: str, info: HDErrorInfo, hd_string: str, context: str = "") -> HDError:
     """The :class:`HDError` subclass for an error (module docstring)."""
     code = int(info.errorCode)
@@ -311,7 +344,8 @@ class HDLibrary:
         return raw.decode(errors="replace") if raw else ""
 
     def pop_errors(self, limit: int = 32) -> list[HDErrorInfo]:
-        """Pop every pending error (at most ``limit``), oldest first as libHD returns them."""
+        """Pop every pending error (at most ``limit``), MOST RECENT FIRST as libHD
+        returns them (HD/hdDevice.h, included by HD/hd.h, OpenHaptics 3.x)."""
         out = []
         for _ in range(limit):
             info = self.hdGetError()
@@ -321,14 +355,16 @@ class HDLibrary:
         return out
 
     def raise_pending(self, context: str) -> None:
-        """Raise the first pending error as an :class:`HDError` (the rest are logged); else return."""
+        """Raise the worst pending error (:func:`worst_error`) as an :class:`HDError`;
+        the others are logged. Returns if none is pending."""
         errors = self.pop_errors()
         if not errors:
             return
-        for extra in errors[1:]:
-            _log.warning("%s: further HD error 0x%04x during %s", self.device, extra.errorCode, context)
-        first = errors[0]
-        raise hd_error(self.device, first, self.error_string(first.errorCode), context)
+        worst = worst_error(errors)
+        for extra in errors:
+            if extra is not worst:
+                _log.warning("%s: further HD error 0x%04x during %s", self.device, extra.errorCode, context)
+        raise hd_error(self.device, worst, self.error_string(worst.errorCode), context)
 
     def get_doubles(self, param: int, n: int) -> tuple[float, ...]:
         buf = (c_double * n)()

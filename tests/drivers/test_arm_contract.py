@@ -100,7 +100,9 @@ def _stub_case(request: pytest.FixtureRequest) -> ArmCase:
     stub.reset()
     request.addfinalizer(stub.reset)
     (tmp / "ttyACM0").touch()
-    cfg = TouchConfig(library=stub.path, tty_glob=str(tmp / "ttyACM*"))
+    # A command lasts 1 s, so a check of the applied torque does not race the expiry
+    # on a loaded machine (the expiry is tested in test_touch_servo.py).
+    cfg = TouchConfig(library=stub.path, tty_glob=str(tmp / "ttyACM*"), command_timeout_ms=1000.0)
 
     def stall(arm: Arm) -> None:
         stub.pause_servo(True)

@@ -99,14 +99,28 @@ def test_get_error_returns_the_struct_by_value(lib: hd.HDLibrary, stub: hdstub.S
     assert lib.error_string(0x0302) == "lost communication with the device"
 
 
-def test_errors_pop_oldest_first_and_raise_pending(lib: hd.HDLibrary) -> None:
+def test_errors_pop_most_recent_first_and_the_worst_is_raised(lib: hd.HDLibrary) -> None:
     h = lib.hdInitDevice(None)
     lib.hdEndFrame(h)       # no frame: illegal end
     lib.hdEnable(0x1234)    # unknown capability
+    assert [e.errorCode for e in lib.pop_errors()] == [hd.HD_INVALID_ENUM, hd.HD_ILLEGAL_END]
+    lib.hdEndFrame(h)
+    lib.hdEnable(0x1234)
     with pytest.raises(hd.HDError) as e:
         lib.raise_pending("testing")
-    assert e.value.code == hd.HD_ILLEGAL_END and "testing" in str(e.value)
-    assert lib.pop_errors() == []  # the second one was logged and consumed
+    assert e.value.code == hd.HD_ILLEGAL_END and "testing" in str(e.value)  # equals: the oldest
+    assert lib.pop_errors() == []  # the other one was logged and consumed
+
+
+def test_the_worst_error_acts_whatever_its_place() -> None:
+    def infos(*codes: int) -> list[hd.HDErrorInfo]:
+        return [hd.HDErrorInfo(c, i, 1) for i, c in enumerate(codes)]
+
+    # most recent first: a fatal error pushed before a non-fatal one comes last
+    assert hd.worst_error(infos(hd.HD_EXCEEDED_MAX_VELOCITY, hd.HD_COMM_ERROR)).errorCode == hd.HD_COMM_ERROR
+    assert hd.worst_error(infos(hd.HD_INVALID_ENUM, hd.HD_WARM_MOTORS)).errorCode == hd.HD_WARM_MOTORS
+    assert hd.worst_error(infos(hd.HD_INVALID_ENUM, hd.HD_ILLEGAL_END)).internalErrorCode == 1  # the oldest
+    assert [hd.severity(c) for c in (0, 0x0100, 0x0203, 0x0300)] == [0, 1, 2, 3]
 
 
 @pytest.mark.parametrize("code, cls, fatal", [
@@ -195,20 +209,68 @@ def test_init_twice_and_bad_handles(lib: hd.HDLibrary, stub: hdstub.StubHD) -> N
     assert (info.errorCode, info.internalErrorCode) == (0x0300, 9)
 
 
-def test_torque_above_the_clamp_is_an_error_unless_clamping(lib: hd.HDLibrary, stub: hdstub.StubHD) -> None:
+def test_joint_torques_are_not_clamped_whatever_max_force_clamping_says(lib: hd.HDLibrary,
+                                                                         stub: hdstub.StubHD) -> None:
     h = lib.hdInitDevice(None)
     lib.hdEnable(hd.HD_FORCE_OUTPUT)
     assert frame_with_torque(lib, h, [10.0, -20.0, 30.0]) == []
     np.testing.assert_array_equal(stub.applied_torque_mnm(), [10.0, -20.0, 30.0])
     np.testing.assert_array_equal(lib.get_doubles(hd.HD_LAST_JOINT_TORQUE, 3), [10.0, -20.0, 30.0])
-    errors = frame_with_torque(lib, h, [500.0, 0.0, 0.0])
-    assert [e.errorCode for e in errors] == [hd.HD_EXCEEDED_MAX_FORCE]
-    np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)
-    lib.hdEnable(hd.HD_MAX_FORCE_CLAMPING)
-    assert frame_with_torque(lib, h, [500.0, -400.0, 10.0]) == []
-    np.testing.assert_array_equal(stub.applied_torque_mnm(), [200.0, -350.0, 10.0])
+    for clamping in (False, True):
+        (lib.hdEnable if clamping else lib.hdDisable)(hd.HD_MAX_FORCE_CLAMPING)
+        assert stub.clamping is clamping
+        # forwarded as given, no HD_EXCEEDED_MAX_FORCE: the caller's check is the only limit
+        assert frame_with_torque(lib, h, [5000.0, -400.0, 10.0]) == []
+        np.testing.assert_array_equal(stub.applied_torque_mnm(), [5000.0, -400.0, 10.0])
+        assert frame_with_torque(lib, h, [0.0, 0.0, 0.0]) == []
     lib.hdDisable(hd.HD_FORCE_OUTPUT)
     np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)
+
+
+def test_torque_outside_a_frame_is_a_frame_error(lib: hd.HDLibrary, stub: hdstub.StubHD) -> None:
+    h = lib.hdInitDevice(None)
+    lib.hdEnable(hd.HD_FORCE_OUTPUT)
+    lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, (c_double * 3)(1.0, 2.0, 3.0))
+    assert [e.errorCode for e in lib.pop_errors()] == [hd.HD_FRAME_ERROR]
+    np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)
+    lib.hdBeginFrame(h)
+    lib.hdEndFrame(h)
+    np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)  # the refused torque never applies
+
+
+def test_one_frame_per_servo_tick_and_nesting(lib: hd.HDLibrary, stub: hdstub.StubHD) -> None:
+    h = lib.hdInitDevice(None)
+    lib.hdEnable(hd.HD_FORCE_OUTPUT)
+    seen: dict[str, list[int]] = {}
+    done = threading.Event()
+
+    def cb(_user: object) -> int:
+        lib.pop_errors()
+        # nested frames inside the open one: fine, the outermost end applies
+        lib.hdBeginFrame(h)
+        lib.hdBeginFrame(h)
+        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, (c_double * 3)(10.0, 0.0, 0.0))
+        lib.hdEndFrame(h)
+        lib.hdEndFrame(h)
+        seen["nested"] = [e.errorCode for e in lib.pop_errors()]
+        # a second frame in the same tick, as a zero-torque frame after an error would be
+        lib.hdBeginFrame(h)
+        lib.hdSetDoublev(hd.HD_CURRENT_JOINT_TORQUE, (c_double * 3)(0.0, 0.0, 0.0))
+        lib.hdEndFrame(h)
+        seen["second"] = [e.errorCode for e in lib.pop_errors()]
+        done.set()
+        return hd.HD_CALLBACK_DONE
+
+    fn = hd.HDCallback(cb)
+    lib.hdStartScheduler()
+    try:
+        lib.hdScheduleAsynchronous(fn, None, hd.HD_MAX_SCHEDULER_PRIORITY)
+        assert done.wait(2.0)
+    finally:
+        lib.hdStopScheduler()
+    assert seen["nested"] == []
+    assert seen["second"] == [hd.HD_ILLEGAL_END, hd.HD_FRAME_ERROR, hd.HD_ILLEGAL_BEGIN]  # most recent first
+    np.testing.assert_array_equal(stub.applied_torque_mnm(), [10.0, 0.0, 0.0])  # the zero never applied
 
 
 def test_state_queries_follow_the_device_convention(lib: hd.HDLibrary, stub: hdstub.StubHD) -> None:
@@ -247,8 +309,8 @@ def test_async_callback_runs_until_done(lib: hd.HDLibrary) -> None:
     finally:
         lib.hdStopScheduler()
     assert len(calls) == 10 and threading.get_ident() not in calls
-    lib.hdUnschedule(handle)  # already finished: a bad handle
-    assert lib.pop_errors()[0].errorCode == hd.HD_BAD_HANDLE
+    lib.hdUnschedule(handle)  # already finished: the library says invalid operation
+    assert [e.errorCode for e in lib.pop_errors()] == [hd.HD_INVALID_OPERATION]
 
 
 def test_callbacks_run_highest_priority_first(lib: hd.HDLibrary) -> None:

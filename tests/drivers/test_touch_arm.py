@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -15,7 +14,7 @@ from standins.hdstub import wait_until
 from reflexd.drivers.errors import CommandRejected, DeviceNotFound, DeviceTimeout, NotOpen, PermissionDenied
 from reflexd.drivers.touch import arm as touch_arm
 from reflexd.drivers.touch import openhaptics as hd
-from reflexd.drivers.touch.arm import ServoCallbackError, TouchArm
+from reflexd.drivers.touch.arm import TouchArm
 from reflexd.drivers.touch.config import TouchConfig, probe
 from reflexd.drivers.touch.inertia import TOUCH_LIMITS
 
@@ -24,13 +23,19 @@ MS = 1_000_000
 
 @pytest.fixture
 def make_arm(stub_path: Path, stub: hdstub.StubHD, tmp_path: Path):
-    """TouchArm factory on the stub (a fake, usable tty); every arm is closed at teardown."""
+    """TouchArm factory on the stub (a fake, usable tty); every arm is closed at teardown.
+
+    A command lasts 1 s unless a test says otherwise, so a test that writes once
+    and then watches the device is not at the mercy of a loaded machine (the
+    expiry has its own tests, in test_touch_servo.py, at the default timeout).
+    """
     (tmp_path / "ttyACM0").touch()
     arms: list[TouchArm] = []
 
     def make(**kw: object) -> TouchArm:
         kw.setdefault("library", str(stub_path))
         kw.setdefault("tty_glob", str(tmp_path / "ttyACM*"))
+        kw.setdefault("command_timeout_ms", 1000.0)
         arm = TouchArm(TouchConfig(**kw))
         arms.append(arm)
         return arm
@@ -71,6 +76,8 @@ def read_fault(arm: TouchArm, timeout_s: float = 2.0) -> Exception:
     ("library", ""), ("device_name", ""), ("rate_hz", 0.0), ("rate_hz", 5000.0), ("rate_hz", float("nan")),
     ("velocity_filter_hz", 600.0), ("velocity_filter_hz", -1.0), ("stall_timeout_s", 0.0),
     ("open_timeout_s", "1"), ("require_calibration", 1), ("tty_glob", None), ("board_placement", None),
+    ("command_timeout_ms", 0.0), ("command_timeout_ms", 1.5), ("command_timeout_ms", 1001.0),
+    ("command_timeout_ms", float("nan")),
 ])
 def test_config_rejects_bad_values_naming_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"TouchConfig.{field}"):
@@ -279,26 +286,6 @@ def test_close_of_a_stalled_device_still_zeroes_the_torque(make_arm, stub: hdstu
     arm.close()
     np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)
     assert not stub.initialised and not stub.scheduler_running and stub.callback_priorities() == []
-
-
-def test_an_exception_inside_the_callback_is_caught(make_arm, stub: hdstub.StubHD,
-                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    unraisable: list[object] = []
-    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
-    with make_arm() as arm:
-        arm.write(np.array([0.05, 0.0, 0.0]))
-        assert wait_until(lambda: np.any(stub.applied_torque_mnm() != 0.0))
-
-        def boom(*_: object) -> None:
-            raise RuntimeError("injected")
-
-        monkeypatch.setattr(arm, "_publish", boom)
-        err = read_fault(arm)
-        assert isinstance(err, ServoCallbackError) and isinstance(err.__cause__, RuntimeError)
-        np.testing.assert_array_equal(stub.applied_torque_mnm(), 0.0)
-        assert wait_until(lambda: stub.callback_priorities() == [])
-    assert unraisable == []
-    assert not stub.initialised
 
 
 def test_open_fails_cleanly_when_the_first_tick_reports_an_error(make_arm, stub: hdstub.StubHD) -> None:

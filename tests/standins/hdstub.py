@@ -14,6 +14,12 @@ same handle (the loader matches the file, not the Python object), so every
 (``CDLL(path)._handle`` is the same and a control call through one handle is
 seen through the other). That is also why the build happens once per process:
 a second copy at another path would be a second, independent device.
+
+A stalled interpreter. :meth:`StubHD.busy_wait_ms` calls the stub's spin
+through ``ctypes.PyDLL`` of the same path, which keeps the GIL for the whole
+call (``CDLL`` would release it): nothing written in Python runs meanwhile,
+while the stub's servo thread and any callback in C go on. What reached the
+motors is read afterwards from :meth:`StubHD.torque_history`, stamped in C.
 """
 
 from __future__ import annotations
@@ -24,22 +30,56 @@ import shutil
 import subprocess
 import time
 from collections.abc import Callable
-from ctypes import POINTER, c_double, c_int, c_uint, c_ulonglong, c_ushort
+from ctypes import POINTER, c_double, c_int, c_longlong, c_uint, c_ulonglong, c_ushort
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["SOURCE", "StubHD", "build_stub", "compile_stub", "wait_until"]
+__all__ = ["SOURCE", "StubHD", "TorqueChange", "build_stub", "compile_stub", "wait_until"]
 
 SOURCE = Path(__file__).parent / "stub_hd" / "stub_hd.c"
 CFLAGS = ["-shared", "-fPIC", "-O2", "-pthread", "-Wall", "-Wextra"]
 
 _built: Path | None = None
 
+
+class _Change(ctypes.Structure):
+    _fields_ = [("frame", c_ulonglong), ("tick", c_ulonglong), ("begin_ns", c_longlong),
+                ("end_ns", c_longlong), ("prev_begin_ns", c_longlong), ("prev_end_ns", c_longlong),
+                ("tau", c_double * 3)]
+
+
+@dataclass(frozen=True)
+class TorqueChange:
+    """One change of the applied torque (the stub's history), times CLOCK_MONOTONIC ns.
+
+    Attributes:
+        frame: the frame that applied it (count of ended frames, 1-based; an
+            ``hdDisable(HD_FORCE_OUTPUT)`` carries the last frame's number).
+        tick: the servo tick it happened in.
+        begin_ns, end_ns: that frame's hdBeginFrame and hdEndFrame.
+        prev_begin_ns, prev_end_ns: the frame before it (0: none).
+        tau_mnm: the torque applied from then on (3,), mN m.
+    """
+
+    frame: int
+    tick: int
+    begin_ns: int
+    end_ns: int
+    prev_begin_ns: int
+    prev_end_ns: int
+    tau_mnm: tuple[float, float, float]
+
 #: name -> (restype, argtypes) of the stub's control functions
 _CONTROL = {
     "stubhd_reset": (None, ()),
     "stubhd_inject_error": (None, (c_uint, c_int)),
+    "stubhd_inject_read_error": (None, (c_uint, c_int)),
+    "stubhd_injected_frame": (c_ulonglong, ()),
+    "stubhd_frames": (c_ulonglong, ()),
+    "stubhd_torque_history": (c_int, (POINTER(_Change), c_int)),
+    "stubhd_busy_span": (None, (POINTER(c_longlong), POINTER(c_longlong))),
     "stubhd_fail_init": (None, (c_uint, c_int)),
     "stubhd_set_buttons": (None, (c_int,)),
     "stubhd_set_gimbal": (None, (POINTER(c_double),)),
@@ -119,14 +159,46 @@ class StubHD:
         for name, (restype, argtypes) in _CONTROL.items():
             fn = getattr(self.cdll, name)
             fn.restype, fn.argtypes = restype, list(argtypes)
+        # The same image again, its calls holding the GIL (a stalled interpreter).
+        self._gil_holder = ctypes.PyDLL(self.path)
+        self._gil_holder.stubhd_busy_wait_ms.restype = None
+        self._gil_holder.stubhd_busy_wait_ms.argtypes = [c_int]
 
     def reset(self) -> None:
         """Stop the scheduler and restore every default (no device initialised)."""
         self.cdll.stubhd_reset()
 
     def inject_error(self, code: int, internal: int = 0) -> None:
-        """The next frame reports ``code``."""
+        """The next hdEndFrame pushes ``code`` (several calls before it: pushed in order,
+        so ``hdGetError`` pops the last one given first)."""
         self.cdll.stubhd_inject_error(code, internal)
+
+    def inject_read_error(self, code: int, internal: int = 0) -> None:
+        """The next state read inside a frame pushes ``code`` (before the torque is set)."""
+        self.cdll.stubhd_inject_read_error(code, internal)
+
+    def injected_frame(self) -> int:
+        """The frame in which the last injected error was pushed (0: none yet)."""
+        return int(self.cdll.stubhd_injected_frame())
+
+    def frames(self) -> int:
+        """Frames ended so far."""
+        return int(self.cdll.stubhd_frames())
+
+    def torque_history(self) -> list[TorqueChange]:
+        """The changes of the applied torque since the reset, oldest first (the last 1024)."""
+        buf = (_Change * 1024)()
+        n = self.cdll.stubhd_torque_history(buf, 1024)
+        return [TorqueChange(c.frame, c.tick, c.begin_ns, c.end_ns, c.prev_begin_ns, c.prev_end_ns,
+                             (c.tau[0], c.tau[1], c.tau[2])) for c in buf[:n]]
+
+    def busy_wait_ms(self, ms: int) -> tuple[int, int]:
+        """Spin ``ms`` milliseconds in this thread HOLDING THE GIL (ctypes.PyDLL);
+        returns the span (start_ns, end_ns) on CLOCK_MONOTONIC."""
+        self._gil_holder.stubhd_busy_wait_ms(ms)
+        start, end = c_longlong(0), c_longlong(0)
+        self.cdll.stubhd_busy_span(ctypes.byref(start), ctypes.byref(end))
+        return int(start.value), int(end.value)
 
     def fail_init(self, code: int, internal: int = 0) -> None:
         """hdInitDevice fails with ``code`` until ``fail_init(0)``."""

@@ -27,18 +27,33 @@
  * in the calling thread, until it returns DONE. hdUnschedule does not wait:
  * a callback whose tick is in progress may run once more.
  *
- * Frames: hdBeginFrame latches the state and zeroes the frame's torque;
- * hdSetDoublev(HD_CURRENT_JOINT_TORQUE) sets it (mN m, only inside a
- * frame); hdEndFrame applies it (when HD_FORCE_OUTPUT is enabled). A joint
- * torque above the device's limit is clamped when HD_MAX_FORCE_CLAMPING is
- * enabled; otherwise the frame applies zero torque and reports
- * HD_EXCEEDED_MAX_FORCE. The limits are {200, 350, 200} mN m scaled by the
- * nominal max force / 3.3 N. Both capabilities start disabled at init.
- * State queries outside a frame return the live state.
+ * Frames, as the library has them (OpenHaptics 3.x, HD/hd.h and
+ * HD/hdDefines.h): hdBeginFrame latches the state and zeroes the frame's
+ * torque; hdSetDoublev(HD_CURRENT_JOINT_TORQUE) sets it (mN m); hdEndFrame
+ * applies it (when HD_FORCE_OUTPUT is enabled). Frames nest: a begin inside
+ * the open frame only deepens it and the outermost end applies. ONE frame per
+ * servo tick (the library's HD_ONE_FRAME_LIMIT, on by default): in the
+ * scheduler thread, an hdBeginFrame after this tick's frame has ended is
+ * refused with HD_ILLEGAL_BEGIN, and the calls of the refused frame then give
+ * HD_FRAME_ERROR (torque set outside a frame) and HD_ILLEGAL_END. Outside the
+ * scheduler thread every frame counts as its own tick. A joint torque is
+ * applied as given: HD_MAX_FORCE_CLAMPING clamps Cartesian forces only, and
+ * the library forwards joint torques unclamped (5000 mN m included) without
+ * HD_EXCEEDED_MAX_FORCE. Both capabilities start disabled at init. State
+ * queries outside a frame return the live state.
  *
- * Errors go on a FIFO stack (32 deep); hdGetError pops the oldest and
- * returns {HD_SUCCESS, 0, 0} when it is empty. An unknown device name makes
- * hdInitDevice fail with HD_COMM_CONFIG_ERROR.
+ * Errors go on a stack (32 deep); hdGetError pops the MOST RECENT first, as
+ * the header says, and returns {HD_SUCCESS, 0, 0} when it is empty. An
+ * unknown device name makes hdInitDevice fail with HD_COMM_CONFIG_ERROR;
+ * hdUnschedule of a handle that is not scheduled (a finished callback) gives
+ * HD_INVALID_OPERATION. Error names and values are the header's.
+ *
+ * Test hooks: errors injected at the next hdEndFrame (several, pushed in
+ * order) or at the next read inside a frame; a history of the applied torque
+ * (every change, with the frame's begin and end times on CLOCK_MONOTONIC and
+ * the frame number), so a test checks in C time when a torque reached the
+ * motors; stubhd_busy_wait_ms, which spins in the calling thread (called
+ * through ctypes.PyDLL it holds the GIL: a stalled interpreter).
  *
  * Test control functions start with stubhd_. Every entry point takes one
  * mutex; callbacks are called without it held.
@@ -71,13 +86,13 @@ typedef struct {
 #define HD_INVALID_ENUM 0x0100u
 #define HD_INVALID_VALUE 0x0101u
 #define HD_INVALID_OPERATION 0x0102u
-#define HD_INVALID_HANDLE_ERROR 0x0104u
-#define HD_EXCEEDED_MAX_FORCE 0x0201u
-#define HD_ALREADY_INITIATED 0x0301u
+#define HD_BAD_HANDLE 0x0104u
+#define HD_DEVICE_ALREADY_INITIATED 0x0301u
 #define HD_COMM_CONFIG_ERROR 0x0303u
 #define HD_TIMER_ERROR 0x0304u
 #define HD_ILLEGAL_BEGIN 0x0400u
 #define HD_ILLEGAL_END 0x0401u
+#define HD_FRAME_ERROR 0x0402u
 #define HD_SCHEDULER_FULL 0x0501u
 
 #define HD_INVALID_HANDLE 0xFFFFFFFFu
@@ -110,13 +125,22 @@ typedef struct {
 
 #define MAX_ERRORS 32
 #define MAX_CALLBACKS 32
+#define MAX_PENDING 8
+#define HISTORY 1024
 #define STUB_DEVICE_NAME "Stub Touch"
 
 static const double L1_MM = 134.0, L2_MM = 132.5;
 static const double Q_MIN[3] = {-0.98, 0.0, -0.81};
 static const double Q_MAX[3] = {0.98, 1.75, 3.0};
-static const double TAU_REF_MNM[3] = {200.0, 350.0, 200.0};
 static const double REF_FORCE_N = 3.3;
+
+/* One change of the applied torque. */
+struct change {
+    unsigned long long frame, tick;     /* the frame (hdEndFrame count) and servo tick that applied it */
+    long long begin_ns, end_ns;         /* that frame's begin and end, CLOCK_MONOTONIC */
+    long long prev_begin_ns, prev_end_ns; /* the frame before it (0: none) */
+    double tau[3];                      /* the torque applied from then on, mN m */
+};
 
 struct entry {
     HDSchedulerHandle id;
@@ -130,10 +154,23 @@ static struct {
     pthread_mutex_t mu;
     pthread_cond_t cv;
     /* device */
-    int initialised, force_output, clamping, in_frame, buttons;
+    int initialised, force_output, clamping, depth, buttons;
     HHD handle, next_handle;
-    unsigned int fail_init_code, pending_error;
-    int fail_init_internal, pending_internal;
+    unsigned int fail_init_code;
+    int fail_init_internal;
+    /* errors pushed at the next hdEndFrame, in order; one pushed at the next read in a frame */
+    unsigned int pending_code[MAX_PENDING];
+    int pending_internal[MAX_PENDING], npending;
+    unsigned int read_error;
+    int read_internal;
+    unsigned long long injected_frame; /* the frame in which the last injected error was pushed */
+    /* frames */
+    int framed_this_tick;              /* the scheduler thread has ended a frame in this tick */
+    unsigned long long frames;
+    long long frame_begin_ns, last_begin_ns, last_end_ns;
+    struct change history[HISTORY];
+    unsigned long long nchanges;
+    long long busy_start_ns, busy_end_ns;
     double q[3], qd[3], gimbal[3];
     double fq[3], fqd[3], fg[3];
     int fbuttons;
@@ -167,7 +204,7 @@ static void push_error(unsigned int code, int internal)
 static int bad_handle(HHD h)
 {
     if (!g.initialised || h != g.handle) {
-        push_error(HD_INVALID_HANDLE_ERROR, 0);
+        push_error(HD_BAD_HANDLE, 0);
         return 1;
     }
     return 0;
@@ -178,11 +215,20 @@ static void set_defaults(void)
     static const double q0[3] = {0.0, 0.3, 0.4};
     static const double g0[3] = {0.1, -0.2, 0.3};
     int j;
-    g.initialised = g.force_output = g.clamping = g.in_frame = 0;
+    g.initialised = g.force_output = g.clamping = g.depth = 0;
     g.buttons = 0;
     g.handle = 0;
-    g.fail_init_code = g.pending_error = 0;
-    g.fail_init_internal = g.pending_internal = 0;
+    g.fail_init_code = 0;
+    g.fail_init_internal = 0;
+    g.npending = 0;
+    g.read_error = 0;
+    g.read_internal = 0;
+    g.injected_frame = 0;
+    g.framed_this_tick = 0;
+    g.frames = 0;
+    g.frame_begin_ns = g.last_begin_ns = g.last_end_ns = 0;
+    g.nchanges = 0;
+    g.busy_start_ns = g.busy_end_ns = 0;
     for (j = 0; j < 3; j++) {
         g.q[j] = q0[j];
         g.qd[j] = 0.0;
@@ -221,6 +267,16 @@ static void latch(void)
     g.fbuttons = g.buttons;
 }
 
+/* A read inside a frame pushes the injected read error (once). */
+static void read_hook(void)
+{
+    if (g.depth > 0 && g.read_error) {
+        push_error(g.read_error, g.read_internal);
+        g.read_error = 0;
+        g.injected_frame = g.frames + 1; /* the frame in progress */
+    }
+}
+
 static void fk_mm(const double *q, const double *qd, double *pos, double *vel)
 {
     double s1 = sin(q[0]), c1 = cos(q[0]), s2 = sin(q[1]), c2 = cos(q[1]);
@@ -235,9 +291,28 @@ static void fk_mm(const double *q, const double *qd, double *pos, double *vel)
     vel[2] = rd * c1 - r * s1 * qd[0];
 }
 
-static double torque_limit_mnm(int j)
+static long long mono_ns(void)
 {
-    return TAU_REF_MNM[j] * g.max_force_n / REF_FORCE_N;
+    struct timespec t;
+    clock_gettime(CLOCK_MONOTONIC, &t);
+    return (long long)t.tv_sec * 1000000000LL + t.tv_nsec;
+}
+
+/* Set the applied torque, recording it in the history when it changes. */
+static void apply_torque(const double tau[3], long long begin_ns, long long end_ns)
+{
+    if (memcmp(tau, g.tau_applied, sizeof g.tau_applied) != 0) {
+        struct change *c = &g.history[g.nchanges % HISTORY];
+        c->frame = g.frames;
+        c->tick = g.ticks;
+        c->begin_ns = begin_ns;
+        c->end_ns = end_ns;
+        c->prev_begin_ns = g.last_begin_ns;
+        c->prev_end_ns = g.last_end_ns;
+        memcpy(c->tau, tau, sizeof c->tau);
+        g.nchanges++;
+        memcpy(g.tau_applied, tau, sizeof g.tau_applied);
+    }
 }
 
 static void step_physics(double dt)
@@ -328,6 +403,7 @@ static void *scheduler_main(void *arg)
         g.inst_rate_hz = last_ns ? 1e9 / (double)(ts_ns(&now) - last_ns) : 0.0;
         last_ns = ts_ns(&now);
         g.ticks++;
+        g.framed_this_tick = 0;
         for (i = 0; i < MAX_CALLBACKS; i++)
             if (g.cbs[i].active)
                 snap[n++] = g.cbs[i];
@@ -376,12 +452,13 @@ EXPORT HHD hdInitDevice(const char *name)
     } else if (name != NULL && strcmp(name, "Default Device") != 0 && strcmp(name, STUB_DEVICE_NAME) != 0) {
         push_error(HD_COMM_CONFIG_ERROR, -1);
     } else if (g.initialised) {
-        push_error(HD_ALREADY_INITIATED, 0);
+        push_error(HD_DEVICE_ALREADY_INITIATED, 0);
     } else {
+        static const double zero[3] = {0.0, 0.0, 0.0};
         g.initialised = 1;
         g.handle = h = ++g.next_handle;
-        g.force_output = g.clamping = g.in_frame = 0;
-        memset(g.tau_applied, 0, sizeof g.tau_applied);
+        g.force_output = g.clamping = g.depth = 0;
+        apply_torque(zero, 0, 0);
     }
     pthread_mutex_unlock(&g.mu);
     return h;
@@ -391,8 +468,9 @@ EXPORT void hdDisableDevice(HHD h)
 {
     pthread_mutex_lock(&g.mu);
     if (!bad_handle(h)) {
-        g.initialised = g.force_output = g.in_frame = 0;
-        memset(g.tau_applied, 0, sizeof g.tau_applied);
+        static const double zero[3] = {0.0, 0.0, 0.0};
+        g.initialised = g.force_output = g.depth = 0;
+        apply_torque(zero, 0, 0);
     }
     pthread_mutex_unlock(&g.mu);
 }
@@ -417,10 +495,13 @@ EXPORT void hdBeginFrame(HHD h)
 {
     pthread_mutex_lock(&g.mu);
     if (!bad_handle(h)) {
-        if (g.in_frame) {
-            push_error(HD_ILLEGAL_BEGIN, 0);
+        if (g.depth > 0) {
+            g.depth++; /* nested: the outermost end applies */
+        } else if (in_scheduler_thread() && g.framed_this_tick) {
+            push_error(HD_ILLEGAL_BEGIN, 0); /* one frame per servo tick */
         } else {
-            g.in_frame = 1;
+            g.depth = 1;
+            g.frame_begin_ns = mono_ns();
             latch();
             memset(g.tau_frame, 0, sizeof g.tau_frame);
         }
@@ -430,35 +511,35 @@ EXPORT void hdBeginFrame(HHD h)
 
 EXPORT void hdEndFrame(HHD h)
 {
-    int j, over = 0;
+    static const double zero[3] = {0.0, 0.0, 0.0};
+    long long end_ns;
+    int i;
     pthread_mutex_lock(&g.mu);
     if (bad_handle(h)) {
         pthread_mutex_unlock(&g.mu);
         return;
     }
-    if (!g.in_frame) {
+    if (g.depth == 0) {
         push_error(HD_ILLEGAL_END, 0);
         pthread_mutex_unlock(&g.mu);
         return;
     }
-    g.in_frame = 0;
-    for (j = 0; j < 3; j++) {
-        double lim = torque_limit_mnm(j);
-        if (fabs(g.tau_frame[j]) > lim * (1.0 + 1e-9)) {
-            if (g.clamping)
-                g.tau_frame[j] = g.tau_frame[j] > 0 ? lim : -lim;
-            else
-                over = 1;
-        }
+    if (--g.depth > 0) {
+        pthread_mutex_unlock(&g.mu);
+        return;
     }
-    for (j = 0; j < 3; j++)
-        g.tau_applied[j] = (g.force_output && !over) ? g.tau_frame[j] : 0.0;
-    if (over)
-        push_error(HD_EXCEEDED_MAX_FORCE, 0);
-    if (g.pending_error) {
-        push_error(g.pending_error, g.pending_internal);
-        g.pending_error = 0;
-    }
+    g.frames++;
+    if (in_scheduler_thread())
+        g.framed_this_tick = 1;
+    end_ns = mono_ns();
+    apply_torque(g.force_output ? g.tau_frame : zero, g.frame_begin_ns, end_ns);
+    g.last_begin_ns = g.frame_begin_ns;
+    g.last_end_ns = end_ns;
+    for (i = 0; i < g.npending; i++)
+        push_error(g.pending_code[i], g.pending_internal[i]);
+    if (g.npending)
+        g.injected_frame = g.frames;
+    g.npending = 0;
     pthread_mutex_unlock(&g.mu);
 }
 
@@ -466,11 +547,8 @@ EXPORT HDErrorInfo hdGetError(void)
 {
     HDErrorInfo e = {HD_SUCCESS, 0, 0u};
     pthread_mutex_lock(&g.mu);
-    if (g.nerrors > 0) {
-        e = g.errors[0];
-        memmove(g.errors, g.errors + 1, (size_t)(g.nerrors - 1) * sizeof g.errors[0]);
-        g.nerrors--;
-    }
+    if (g.nerrors > 0)
+        e = g.errors[--g.nerrors]; /* the most recent first */
     pthread_mutex_unlock(&g.mu);
     return e;
 }
@@ -520,8 +598,10 @@ EXPORT void hdDisable(HDenum cap)
 {
     pthread_mutex_lock(&g.mu);
     if (cap == HD_FORCE_OUTPUT) {
+        static const double zero[3] = {0.0, 0.0, 0.0};
+        long long t = mono_ns();
         g.force_output = 0;
-        memset(g.tau_applied, 0, sizeof g.tau_applied);
+        apply_torque(zero, t, t);
     } else if (cap == HD_MAX_FORCE_CLAMPING) {
         g.clamping = 0;
     } else {
@@ -541,9 +621,10 @@ EXPORT void hdGetDoublev(HDenum p, double *out)
         pthread_mutex_unlock(&g.mu);
         return;
     }
-    q = g.in_frame ? g.fq : g.q;
-    qd = g.in_frame ? g.fqd : g.qd;
-    gim = g.in_frame ? g.fg : g.gimbal;
+    read_hook();
+    q = g.depth ? g.fq : g.q;
+    qd = g.depth ? g.fqd : g.qd;
+    gim = g.depth ? g.fg : g.gimbal;
     fk_mm(q, qd, pos, vel);
     switch (p) {
     case HD_CURRENT_POSITION: memcpy(out, pos, sizeof pos); break;
@@ -570,7 +651,7 @@ EXPORT void hdGetDoublev(HDenum p, double *out)
 static int get_int_param(HDenum p, long *v)
 {
     switch (p) {
-    case HD_CURRENT_BUTTONS: *v = g.in_frame ? g.fbuttons : g.buttons; return 1;
+    case HD_CURRENT_BUTTONS: *v = g.depth ? g.fbuttons : g.buttons; return 1;
     case HD_CALIBRATION_STYLE: *v = g.styles; return 1;
     case HD_UPDATE_RATE: *v = (long)g.rate_hz; return 1;
     case HD_INSTANTANEOUS_UPDATE_RATE: *v = (long)lround(g.inst_rate_hz); return 1;
@@ -584,6 +665,7 @@ static int read_int_param(HDenum p, const void *out, long *v)
 {
     int ok = 0;
     pthread_mutex_lock(&g.mu);
+    read_hook();
     if (out == NULL)
         push_error(HD_INVALID_VALUE, 0);
     else
@@ -613,8 +695,8 @@ EXPORT void hdSetDoublev(HDenum p, const double *in)
         push_error(HD_INVALID_VALUE, 0);
     else if (p != HD_CURRENT_JOINT_TORQUE)
         push_error(HD_INVALID_ENUM, 0);
-    else if (!g.in_frame)
-        push_error(HD_INVALID_OPERATION, 0);
+    else if (g.depth == 0)
+        push_error(HD_FRAME_ERROR, 0);
     else
         memcpy(g.tau_frame, in, sizeof g.tau_frame);
     pthread_mutex_unlock(&g.mu);
@@ -766,7 +848,7 @@ EXPORT void hdUnschedule(HDSchedulerHandle id)
     pthread_mutex_lock(&g.mu);
     e = find_entry(id);
     if (e == NULL) {
-        push_error(HD_INVALID_HANDLE_ERROR, 0);
+        push_error(HD_INVALID_OPERATION, 0); /* not scheduled: finished, or never was */
     } else {
         e->active = 0;
         pthread_cond_broadcast(&g.cv);
@@ -797,12 +879,85 @@ EXPORT void stubhd_reset(void)
     pthread_mutex_unlock(&g.mu);
 }
 
-/* The next hdEndFrame reports this error (once). */
+/* The next hdEndFrame pushes this error (once); called again before that frame,
+ * the errors are pushed in the order given (up to 8). */
 EXPORT void stubhd_inject_error(unsigned int code, int internal)
 {
     pthread_mutex_lock(&g.mu);
-    g.pending_error = code;
-    g.pending_internal = internal;
+    if (g.npending < MAX_PENDING) {
+        g.pending_code[g.npending] = code;
+        g.pending_internal[g.npending] = internal;
+        g.npending++;
+    }
+    pthread_mutex_unlock(&g.mu);
+}
+
+/* The next state read inside a frame (hdGetDoublev, hdGetIntegerv) pushes this error (once). */
+EXPORT void stubhd_inject_read_error(unsigned int code, int internal)
+{
+    pthread_mutex_lock(&g.mu);
+    g.read_error = code;
+    g.read_internal = internal;
+    pthread_mutex_unlock(&g.mu);
+}
+
+/* The frame number (1-based count of ended frames) in which the last injected error was pushed (0: none). */
+EXPORT unsigned long long stubhd_injected_frame(void)
+{
+    unsigned long long f;
+    pthread_mutex_lock(&g.mu);
+    f = g.injected_frame;
+    pthread_mutex_unlock(&g.mu);
+    return f;
+}
+
+/* Frames ended so far. */
+EXPORT unsigned long long stubhd_frames(void)
+{
+    unsigned long long f;
+    pthread_mutex_lock(&g.mu);
+    f = g.frames;
+    pthread_mutex_unlock(&g.mu);
+    return f;
+}
+
+/* The last changes of the applied torque, oldest first (up to n, at most 1024 kept);
+ * returns how many were copied. */
+EXPORT int stubhd_torque_history(struct change *out, int n)
+{
+    unsigned long long first, i;
+    int k = 0;
+    pthread_mutex_lock(&g.mu);
+    first = g.nchanges > HISTORY ? g.nchanges - HISTORY : 0;
+    if (g.nchanges - first > (unsigned long long)n)
+        first = g.nchanges - (unsigned long long)n;
+    for (i = first; i < g.nchanges; i++)
+        out[k++] = g.history[i % HISTORY];
+    pthread_mutex_unlock(&g.mu);
+    return k;
+}
+
+/* Spin for ms milliseconds in the calling thread without the stub's lock (the
+ * servo thread goes on); records the span. Through ctypes.PyDLL the caller
+ * holds the GIL all along. */
+EXPORT void stubhd_busy_wait_ms(int ms)
+{
+    long long start = mono_ns(), end = start + (long long)ms * 1000000LL, t;
+    do {
+        t = mono_ns();
+    } while (t < end);
+    pthread_mutex_lock(&g.mu);
+    g.busy_start_ns = start;
+    g.busy_end_ns = t;
+    pthread_mutex_unlock(&g.mu);
+}
+
+/* The span of the last stubhd_busy_wait_ms, CLOCK_MONOTONIC ns. */
+EXPORT void stubhd_busy_span(long long *start_ns, long long *end_ns)
+{
+    pthread_mutex_lock(&g.mu);
+    *start_ns = g.busy_start_ns;
+    *end_ns = g.busy_end_ns;
     pthread_mutex_unlock(&g.mu);
 }
 
