@@ -31,7 +31,8 @@
  * (HD_DEVICE_FAULT, HD_COMM_ERROR, HD_COMM_CONFIG_ERROR, HD_TIMER_ERROR)
  * over a force error (0x02xx) over any other; between equals the oldest, the
  * likely cause. Any error latches a fault (the first one until Python takes
- * it; later ones are counted) and zero torque reaches the motors:
+ * it; later ones are counted), zero torque reaches the motors, and only then
+ * is the fault handed to Python (whoever sees a fault sees zero applied):
  *   - an error raised by a read is seen before the torque is set, so this
  *     tick's own open frame carries zero;
  *   - an error raised by hdSetDoublev or hdEndFrame comes after the torque
@@ -40,6 +41,8 @@
  *     hdDisable(HD_FORCE_OUTPUT) at once, because the device may no longer
  *     take frames, and the callback returns DONE only after that zero tick.
  *   A fatal error from a read returns DONE at once (zero was in the frame).
+ * While a fault waits for Python the torque stays zero, and a command
+ * written before the fault was handed over is never applied.
  * A stop (rxservo_stop) sends one zero frame and returns DONE.
  *
  * Threads. Command and state cross threads through seqlocks: the command's
