@@ -151,8 +151,6 @@ class ServoShim:
         self._ctx = self._c.rxservo_new()
         if not self._ctx:
             raise MemoryError("rxservo_new failed")
-        self._state = RawState()
-        self._counters = _RawCounters()
 
     @property
     def context(self) -> int:
@@ -208,9 +206,9 @@ class ServoShim:
         self._c.rxservo_wake(self._ctx)
 
     def read_state(self) -> RawState | None:
-        """The latest published state (one buffer, overwritten by the next call), or
-        None before the first tick. Retries until a consistent copy is made."""
-        st = self._state
+        """A copy of the latest published state, or None before the first tick.
+        Retries until a consistent copy is made. Any thread."""
+        st = RawState()
         while not self._c.rxservo_read_state(self._ctx, ctypes.byref(st)):
             pass
         return st if st.tick > 0 else None
@@ -228,7 +226,8 @@ class ServoShim:
         return ServoFault(int(kind), int(code.value), int(internal.value), bool(fatal.value))
 
     def counters(self) -> ServoCounters:
-        c = self._counters
+        """The callback's counters (:class:`ServoCounters`). Any thread."""
+        c = _RawCounters()
         self._c.rxservo_counters(self._ctx, ctypes.byref(c))
         return ServoCounters(int(c.ticks), int(c.expired_ticks), int(c.expiries), int(c.torn_commands),
                              int(c.errors), int(c.dropped_faults), int(c.command_stamp_ns),
