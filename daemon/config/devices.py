@@ -21,12 +21,14 @@ __all__ = ["MyoSection", "TouchSection"]
 
 class TouchSection(derived_section("touch", TouchConfig, [
         "library", "device_name", "require_calibration", "velocity_filter_hz", "stall_timeout_s",
-        "open_timeout_s"])):
+        "open_timeout_s", "command_timeout_ms"])):
     """``[touch]``: the 3D Systems Touch through OpenHaptics (``run.arm = "touch"``),
     keys of :class:`~reflexd.drivers.touch.config.TouchConfig` (meaning, units,
     defaults and ranges there): ``library``, ``device_name``,
     ``require_calibration``, ``velocity_filter_hz``, ``stall_timeout_s``,
-    ``open_timeout_s``. The velocity filter's bound that depends on the rate is
+    ``open_timeout_s``, ``command_timeout_ms`` (the age after which the servo
+    tick applies zero torque; unset: three servo periods). The bounds that
+    depend on the rate (the velocity filter's, the command timeout's) are
     checked when :meth:`touch_config` builds the driver's configuration.
     """
 

@@ -17,7 +17,8 @@ or of the component a section is derived from)::
     [sim]         encoder_resolution_rad, velocity_filter_hz, obstacles_m,
                   mass_scale, inertia_scale, friction_scale   (from: SimArmConfig)
     [touch]       library, device_name, require_calibration, velocity_filter_hz,
-                  stall_timeout_s, open_timeout_s             (from: TouchConfig)
+                  stall_timeout_s, open_timeout_s, command_timeout_ms
+                                                              (from: TouchConfig)
     [myo]         address, scan_timeout_s, connect_timeout_s, reconnect_backoff_initial_s,
                   reconnect_backoff_max_s, vibrate_on_connect (from: MyoConfig)
 

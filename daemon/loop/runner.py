@@ -435,10 +435,11 @@ class Runner:
         if r.device_arm:
             # the setup above (the GC freeze above all) may have held the GIL for tens
             # of ms, so the device thread's latest sample is old: start on a fresh one
-            wait_fresh(r.arm, r.clock, int(round(self.config.supervisor.arm_stale_ms * 1e6)))
+            wait_fresh(r.arm, r.clock, int(round(self.config.supervisor.arm_stale_ms * 1e6)),
+                       hold_nm=r.arm.limits.tau_max_nm * 0.999)
         # paced by the arm's servo loop, the deadlines fall half a period before its
-        # ticks: a tick whose stamp came late (the callback waits for the GIL) still
-        # serves its own deadline, not the next one
+        # ticks: a tick whose sample reached the loop late still serves its own
+        # deadline, not the next one
         period_ns = r.pacer.period_ns
         r.pacer.start(r.arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
         r.loop_t0_ns = time.perf_counter_ns()

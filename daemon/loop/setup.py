@@ -167,16 +167,28 @@ def other_cpus(cpu: int | None) -> set[int] | None:
 
 
 def hold_gravity(arm: Arm, tau_max_nm: np.ndarray) -> None:
-    """Command the gravity torque of the arm's current pose, clipped to ``±tau_max_nm``
-    (a device arm holds it until the next command)."""
+    """Command the gravity torque of the arm's current pose, clipped to ``±tau_max_nm``.
+
+    A device arm applies it until the next command, or until its command
+    expires (the Touch's servo tick applies zero torque to a command older than
+    ``touch.command_timeout_ms``): a caller that holds the arm across a longer
+    set-up repeats the call (:func:`wait_fresh` does)."""
     s = arm.read()
     arm.write(np.clip(arm.model.gravity(s.q_rad), -tau_max_nm, tau_max_nm))
 
 
-def wait_fresh(arm: Arm, clock: Clock, max_age_ns: int, timeout_s: float = 1.0) -> None:
+def wait_fresh(arm: Arm, clock: Clock, max_age_ns: int, timeout_s: float = 1.0,
+               hold_nm: np.ndarray | None = None) -> None:
     """Wait (polling, up to ``timeout_s``) until the arm's latest state is younger
     than half of ``max_age_ns`` on ``clock``: a device arm whose servo thread was
-    held off by the setup starts the loop on a fresh sample. Blocks the caller."""
+    held off by the setup starts the loop on a fresh sample. With ``hold_nm``
+    (the torque bound) the arm is held against gravity (:func:`hold_gravity`)
+    on every poll, and once more at the end, so no command expires while the
+    loop is not yet running. Blocks the caller."""
     deadline = time.monotonic() + timeout_s
-    while arm.read().stamp_ns < clock.now_ns() - max_age_ns // 2 and time.monotonic() < deadline:
+    while True:
+        if hold_nm is not None:
+            hold_gravity(arm, hold_nm)
+        if arm.read().stamp_ns >= clock.now_ns() - max_age_ns // 2 or time.monotonic() >= deadline:
+            return
         time.sleep(0.0005)
