@@ -18,9 +18,17 @@ integer or null) is echoed; a reply always carries ``"id"`` (null when the
 request gave none or gave an invalid one). Error codes: ``bad_json`` (not
 UTF-8, not JSON, not an object, duplicate keys), ``too_long`` (a line over the
 limit; the rest of it up to the next newline is discarded), ``unknown_command``,
-``bad_args``, ``refused`` (the daemon will not do it now, or too many clients),
-``internal`` (a bug in the handler; logged). Blank lines are ignored. A partial
-line at end of file is not a request and is dropped.
+``bad_args``, ``refused`` (the daemon will not do it now, the peer is not
+allowed, a slot kept for stops, planning over its time limit),
+``rate_limited`` (more requests than the connection's token bucket allows;
+``stop`` and ``estop`` are never limited), ``internal`` (a bug in the handler;
+logged). Blank lines are ignored. A partial line at end of file is not a
+request and is dropped.
+
+Who asks: the server reads every connection's peer credentials
+(``SO_PEERCRED``) into a :class:`Peer` and hands it to the handler with each
+request; the state-changing commands (:data:`STATE_COMMANDS`) are audited with
+it.
 
 Commands and their arguments (:func:`validate_request` checks them all; the
 handler receives the normalised form on the right, so it never parses):
@@ -45,6 +53,7 @@ import json
 import math
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 from reflexd.checks import vec3
@@ -53,6 +62,10 @@ from reflexd.drivers.errors import ReflexdError
 __all__ = [
     "COMMANDS",
     "ERROR_CODES",
+    "PLAN_TIME_LIMIT_S",
+    "STATE_COMMANDS",
+    "URGENT_COMMANDS",
+    "Peer",
     "MAX_ID_CHARS",
     "MAX_ID_INT",
     "MAX_PATH_BYTES",
@@ -77,7 +90,17 @@ __all__ = [
 #: The commands of the protocol.
 COMMANDS = ("status", "stop", "estop", "reset", "load", "task")
 #: The error codes a reply can carry.
-ERROR_CODES = ("bad_json", "too_long", "unknown_command", "bad_args", "refused", "internal")
+ERROR_CODES = ("bad_json", "too_long", "unknown_command", "bad_args", "refused", "rate_limited",
+               "internal")
+#: The commands that change the daemon's state: each one is audited (who, what, the outcome).
+STATE_COMMANDS = ("stop", "estop", "reset", "load", "task")
+#: The commands that always get through: never rate limited, served on the slots kept
+#: for them when the socket is full, and applied by the control loop ahead of the others.
+URGENT_COMMANDS = ("stop", "estop")
+#: ``load`` and ``task`` are read, checked and planned off the control loop within this
+#: many seconds, or refused (the late result is discarded). The client waits a little
+#: longer than this for their replies.
+PLAN_TIME_LIMIT_S = 5.0
 
 MAX_ID_CHARS = 128
 MAX_ID_INT = 2**53  # what a JavaScript client can echo exactly
@@ -87,6 +110,16 @@ _CM_TO_M = 0.01
 
 _REQUEST_KEYS = ("command", "args", "id")
 _TASK_KEYS = ("start", "goal", "obstacle", "strategy", "unit")
+
+
+@dataclass(frozen=True)
+class Peer:
+    """Who is at the other end of a connection: the kernel's ``SO_PEERCRED`` of the
+    process that connected (its pid, effective uid and gid at ``connect`` time)."""
+
+    pid: int
+    uid: int
+    gid: int
 
 
 # --------------------------------------------------------------------------- errors

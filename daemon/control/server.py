@@ -6,29 +6,58 @@ arguments) is in :mod:`reflexd.daemon.control.protocol`, the client in
 from :mod:`reflexd.daemon.control`.
 
 Decoupling: the server owns no daemon state. It calls
-``handler(command, args) -> dict`` on its own thread for each valid request;
-the daemon's handler enqueues into a bounded queue that the control loop
-drains between ticks and answers from a latest-value status snapshot, so it
-returns in microseconds. It must not block: while it runs, no other client is
-served. It raises :class:`CommandRefused` to refuse (-> ``refused``) or
-:class:`InvalidArguments` (-> ``bad_args``); any other exception becomes an
-``internal`` reply, logged with its traceback once per exception type, and the
-server keeps running. So does a result that is not a dict or not strict JSON
-(NaN included): the handler must map non-finite values to null itself.
+``handler(command, args, peer) -> dict | Deferred`` on its own thread for each
+valid request (``peer``: the connection's
+:class:`~reflexd.daemon.control.protocol.Peer`). The handler must not block:
+while it runs, no other client is served. It answers at once (a dict, e.g.
+from a status snapshot), or returns a :class:`Deferred` that any thread settles
+later (the daemon's loop, its planner); the server keeps serving every other
+client meanwhile, holds that client's further lines until the reply (replies
+stay in order) and answers the Deferred's timeout message itself when it is
+not settled in time. It raises :class:`CommandRefused` to refuse (->
+``refused``) or :class:`InvalidArguments` (-> ``bad_args``); any other
+exception becomes an ``internal`` reply, logged with its traceback once per
+exception type, and the server keeps running. So does a result that is not a
+dict or not strict JSON (NaN included): the handler must map non-finite values
+to null itself.
+
+Access and audit: every accepted connection's ``SO_PEERCRED`` is checked
+against a :class:`~reflexd.daemon.control.access.PeerAccess`; a peer it does
+not allow gets one ``refused`` line naming its uid and the configuration keys,
+and is closed (counted as ``refused_peers``). The final outcome of every
+request of :data:`~reflexd.daemon.control.protocol.STATE_COMMANDS` (accepted,
+or the error code and message, also when the server itself refused it) goes to
+the ``audit`` callback as an :class:`AuditRecord`, on the server thread.
 
 Threads: :class:`ControlSocketServer` runs one non-daemon thread with a
 ``selectors`` event loop over non-blocking sockets (no thread per client). It
-wakes on socket activity, on :meth:`~ControlSocketServer.stop` (a self-pipe)
-and once per ``wake_interval_s`` (1 s) to close idle clients, so it stays near
-idle next to the 1 kHz control loop it shares the GIL with. Per client it
-buffers at most ``max_line_bytes + 1`` incoming and ``max_out_bytes`` outgoing
-bytes; a client that exceeds the outgoing bound (it sends without reading) is
-dropped, as is one idle for ``idle_timeout_s``. At most ``max_clients`` are
-connected; the next one gets a ``refused`` line and is closed (a full server
-first reads its clients once, so those that already hung up free their
-slots). It handles at most ``lines_per_turn`` lines of one client per loop
-turn, so one client pipelining thousands of requests does not starve the
-others.
+wakes on socket activity, on :meth:`~ControlSocketServer.stop` and on a
+settled :class:`Deferred` (a self-pipe), at a Deferred's deadline and once per
+``wake_interval_s`` (1 s) to close idle clients, so it stays near idle next to
+the 1 kHz control loop it shares the GIL with. Per client it buffers at most
+``max_line_bytes + 1`` incoming and ``max_out_bytes`` outgoing bytes; a client
+that exceeds the outgoing bound (it sends without reading) is dropped.
+
+Idle clients: only a complete, non-blank request line restarts a client's idle
+timer, so a client sending no request for ``idle_timeout_s`` is closed however
+many bytes it trickles; a partial line older than ``line_timeout_s`` (5 s) also
+closes it. A client waiting for a deferred reply is neither.
+
+Capacity: at most ``max_clients`` are connected, of which
+``reserved_clients`` slots are kept for the stops: when the ordinary slots are
+taken, a newcomer gets a reserved slot, where only
+:data:`~reflexd.daemon.control.protocol.URGENT_COMMANDS` and ``status`` are
+served (it is promoted to an ordinary slot when one is free). When every slot is
+taken, the client idle the longest (no request for the longest time; ordinary
+slots first) is told why and closed to make room, so ``reflexd estop`` always
+finds a slot; only when every client waits for a reply is the newcomer
+refused. A full server first reads its clients once, so those that already hung
+up free their slots.
+
+Fairness: each client has a token bucket of ``requests_per_s`` with ``burst``;
+a request beyond it gets ``rate_limited`` (``stop`` and ``estop`` never do).
+At most ``lines_per_turn`` lines of one client are handled per loop turn, so
+one client pipelining thousands of requests does not starve the others.
 """
 
 from __future__ import annotations
@@ -46,10 +75,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from reflexd.daemon.config.values import user_runtime_dir
+from reflexd.daemon.control.access import PeerAccess, TokenBucket, peer_of
 from reflexd.daemon.control.protocol import (
+    STATE_COMMANDS,
+    URGENT_COMMANDS,
     BadRequest,
     CommandError,
     ControlSocketError,
+    Peer,
     SocketInUse,
     decode_line,
     encode_reply,
@@ -59,8 +92,9 @@ from reflexd.daemon.control.protocol import (
 )
 
 __all__ = [
-    "DEFAULT_MAX_LINE_BYTES", "DEFAULT_MAX_CLIENTS", "DEFAULT_MAX_OUT_BYTES", "Handler",
-    "ControlSocketServer", "RUN_HINT", "ensure_private_dir",
+    "DEFAULT_MAX_LINE_BYTES", "DEFAULT_MAX_CLIENTS", "DEFAULT_MAX_OUT_BYTES", "DEFAULT_IDLE_TIMEOUT_S",
+    "DEFAULT_LINE_TIMEOUT_S", "DEFAULT_RESERVED_CLIENTS", "DEFAULT_REQUESTS_PER_S", "DEFAULT_BURST",
+    "AuditRecord", "Deferred", "Handler", "ControlSocketServer", "RUN_HINT", "ensure_private_dir",
 ]
 
 log = logging.getLogger(__name__)
@@ -69,21 +103,120 @@ DEFAULT_MAX_LINE_BYTES = 64 * 1024
 DEFAULT_MAX_CLIENTS = 32
 DEFAULT_MAX_OUT_BYTES = 1024 * 1024
 DEFAULT_IDLE_TIMEOUT_S = 60.0
+DEFAULT_LINE_TIMEOUT_S = 5.0
+DEFAULT_RESERVED_CLIENTS = 4
+DEFAULT_REQUESTS_PER_S = 20.0
+DEFAULT_BURST = 40
 SOCKET_MODE = 0o660
 #: What every error about binding the socket ends with: the ways round it.
 RUN_HINT = ("reflexd run takes --socket PATH to use another path, "
             "or --no-socket to run without the control socket")
 
-#: ``handler(command, args) -> result``; see the module docstring.
-Handler = Callable[[str, dict[str, Any]], Mapping[str, Any]]
+#: what only a reserved slot serves
+_RESERVED_COMMANDS = (*URGENT_COMMANDS, "status")
+
+
+class Deferred:
+    """A reply the handler gives later: returned by the handler, settled once from any
+    thread with :meth:`resolve` or :meth:`refuse`.
+
+    Unsettled ``timeout_s`` after the handler returned it, the server settles it
+    itself with ``refused`` and ``timeout_message``. Only the first settlement
+    counts: the later ones return False, so whoever settles second (a late
+    planner, a loop applying a result that timed out) knows its result was not
+    delivered and must discard it.
+    """
+
+    def __init__(self, timeout_s: float, timeout_message: str) -> None:
+        if not timeout_s > 0:
+            raise ValueError("Deferred: timeout_s must be > 0")
+        self.timeout_s = float(timeout_s)
+        self.timeout_message = timeout_message
+        self._lock = threading.Lock()
+        self._reply: dict[str, Any] | None = None
+        self._notify: Callable[[], None] | None = None
+
+    @property
+    def settled(self) -> bool:
+        """True once resolved, refused or timed out."""
+        return self._reply is not None
+
+    def resolve(self, result: Mapping[str, Any]) -> bool:
+        """Answer ``{"ok": true, "result": result}``; False if already settled."""
+        return self._settle({"ok": True, "result": dict(result)})
+
+    def refuse(self, message: str, code: str = "refused") -> bool:
+        """Answer an error reply (``refused`` or ``bad_args``); False if already settled."""
+        return self._settle({"ok": False, "error": {"code": code, "message": message}})
+
+    def _settle(self, reply: dict[str, Any]) -> bool:
+        with self._lock:
+            if self._reply is not None:
+                return False
+            self._reply = reply
+            notify = self._notify
+        if notify is not None:
+            notify()
+        return True
+
+    def _bind(self, notify: Callable[[], None]) -> None:
+        """The server's wake-up, called once settled (at once if it already is)."""
+        with self._lock:
+            self._notify = notify
+            settled = self._reply is not None
+        if settled:
+            notify()
+
+
+@dataclass(frozen=True)
+class AuditRecord:
+    """The outcome of one state-changing request.
+
+    Attributes:
+        command: one of :data:`~reflexd.daemon.control.protocol.STATE_COMMANDS`.
+        args: its normalised arguments.
+        peer: who sent it.
+        outcome: ``"accepted"``, or the reply's error code.
+        message: the refusal's message (empty when accepted).
+    """
+
+    command: str
+    args: Mapping[str, Any]
+    peer: Peer
+    outcome: str
+    message: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome == "accepted"
+
+
+#: ``handler(command, args, peer) -> result | Deferred``; see the module docstring.
+Handler = Callable[[str, dict[str, Any], Peer], "Mapping[str, Any] | Deferred"]
+#: ``audit(record)``, on the server thread; must not block.
+Audit = Callable[[AuditRecord], None]
 
 
 # --------------------------------------------------------------------------- server
 
 @dataclass(eq=False)
+class _Pending:
+    command: str
+    args: dict[str, Any]
+    rid: str | int | None
+    deferred: Deferred
+    deadline_s: float
+
+
+@dataclass(eq=False)
 class _Client:
     sock: socket.socket
-    last_active_s: float
+    peer: Peer
+    bucket: TokenBucket
+    last_request_s: float
+    reserved: bool = False
+    partial_since_s: float | None = None
+    pending: _Pending | None = None
     inbuf: bytearray = field(default_factory=bytearray)
     outbuf: bytearray = field(default_factory=bytearray)
     discarding: bool = False
@@ -95,8 +228,9 @@ class _Client:
 _LISTENER = object()
 _WAKE = object()
 _STAT_KEYS = ("connections", "requests", "handled", "bad_json", "too_long", "unknown_command",
-              "bad_args", "refused", "internal", "rejected_connections", "dropped_slow",
-              "dropped_idle", "dropped_error", "peak_inbuf_bytes", "peak_outbuf_bytes")
+              "bad_args", "refused", "rate_limited", "internal", "timed_out", "rejected_connections",
+              "refused_peers", "evicted", "dropped_slow", "dropped_idle", "dropped_partial",
+              "dropped_error", "peak_inbuf_bytes", "peak_outbuf_bytes")
 
 
 class ControlSocketServer:
@@ -110,37 +244,60 @@ class ControlSocketServer:
         path: the socket's file system path (at most 107 bytes, the sun_path limit).
         handler: called on the server thread for each valid request; see the module docstring.
         max_line_bytes: the longest request line accepted, without its newline.
-        max_clients: connections served at once; more are answered ``refused`` and closed.
+        max_clients: connections served at once, the reserved slots included.
+        reserved_clients: slots kept for stop, estop and status (< ``max_clients``;
+            at most ``min(DEFAULT_RESERVED_CLIENTS, max_clients - 1)`` by default).
         max_out_bytes: replies buffered for a client that does not read; beyond, it is dropped.
-        idle_timeout_s: a client silent for this long is closed.
+        idle_timeout_s: a client that sends no complete request for this long is closed.
+        line_timeout_s: a client whose partial line is older than this is closed.
         wake_interval_s: the loop's longest sleep (idle-client sweep period).
         lines_per_turn: lines of one client handled per loop turn (fairness).
+        requests_per_s, burst: each client's token bucket (rate, saved-up requests).
+        access: who may connect (default: root and this process's user and group).
+        audit: called with the outcome of each state-changing request (module docstring).
     """
 
     def __init__(self, path: str | os.PathLike[str], handler: Handler, *,
                  max_line_bytes: int = DEFAULT_MAX_LINE_BYTES,
                  max_clients: int = DEFAULT_MAX_CLIENTS,
+                 reserved_clients: int | None = None,
                  max_out_bytes: int = DEFAULT_MAX_OUT_BYTES,
                  idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+                 line_timeout_s: float = DEFAULT_LINE_TIMEOUT_S,
                  wake_interval_s: float = 1.0,
-                 lines_per_turn: int = 64) -> None:
+                 lines_per_turn: int = 64,
+                 requests_per_s: float = DEFAULT_REQUESTS_PER_S,
+                 burst: int = DEFAULT_BURST,
+                 access: PeerAccess | None = None,
+                 audit: Audit | None = None) -> None:
         if max_line_bytes < 64 or max_clients < 1 or max_out_bytes < 1024 or lines_per_turn < 1:
             raise ValueError("max_line_bytes >= 64, max_clients >= 1, max_out_bytes >= 1024 and "
                              "lines_per_turn >= 1 are required")
-        if not (idle_timeout_s > 0 and wake_interval_s > 0):
-            raise ValueError("idle_timeout_s and wake_interval_s must be > 0")
+        if reserved_clients is None:
+            reserved_clients = min(DEFAULT_RESERVED_CLIENTS, max_clients - 1)
+        if not 0 <= reserved_clients < max_clients:
+            raise ValueError("reserved_clients must be >= 0 and < max_clients")
+        if not (idle_timeout_s > 0 and line_timeout_s > 0 and wake_interval_s > 0):
+            raise ValueError("idle_timeout_s, line_timeout_s and wake_interval_s must be > 0")
+        TokenBucket(requests_per_s, burst, 0.0)  # raises ValueError for a bad rate or burst
         self.path = os.fspath(path)
         self._handler = handler
+        self._audit = audit
+        self._access = access if access is not None else PeerAccess.resolve((), ())
         self._max_line = int(max_line_bytes)
         self._max_clients = int(max_clients)
+        self._max_ordinary = self._max_clients - int(reserved_clients)
         self._max_out = int(max_out_bytes)
         self._idle_timeout_s = float(idle_timeout_s)
+        self._line_timeout_s = float(line_timeout_s)
         self._wake_interval_s = float(wake_interval_s)
         self._lines_per_turn = int(lines_per_turn)
+        self._rate = (float(requests_per_s), float(burst))
         self._stats = dict.fromkeys(_STAT_KEYS, 0)
         self._logged: set[str] = set()
         self._clients: dict[int, _Client] = {}
         self._backlog: set[_Client] = set()
+        self._pending: set[_Client] = set()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._listener: socket.socket | None = None
@@ -249,6 +406,11 @@ class ControlSocketServer:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 raise ControlSocketError(f"the control socket thread did not stop within {timeout_s} s")
+        for c in list(self._pending):  # the last word of each request whose answer is due
+            assert c.pending is not None
+            c.pending.deferred.refuse("the daemon is stopping; the request was not applied")
+            self._deliver(c)
+            self._flush(c)
         for c in list(self._clients.values()):
             self._close(c, None)
         for s in (self._listener, self._wake_r, self._wake_w):
@@ -266,11 +428,15 @@ class ControlSocketServer:
         log.info("control socket on %s closed", self.path)
 
     def _wake(self) -> None:
-        assert self._wake_w is not None
+        """Wake the server thread; callable from any thread (a Deferred's settlement)."""
+        if self._wake_w is None:
+            return
         try:
             self._wake_w.send(b"x")
         except BlockingIOError:
             pass  # a wake-up is already pending
+        except OSError:
+            pass  # stopped: the socket pair is closed
 
     # ------------------------------------------------------------ event loop
 
@@ -279,8 +445,7 @@ class ControlSocketServer:
         next_sweep_s = time.monotonic() + self._wake_interval_s
         try:
             while not self._stopping.is_set():
-                timeout = 0.0 if self._backlog else self._wake_interval_s
-                events = self._sel.select(timeout)
+                events = self._sel.select(self._select_timeout())
                 serviced: set[_Client] = set()
                 listener_ready = False
                 for key, mask in events:
@@ -296,6 +461,8 @@ class ControlSocketServer:
                 for c in list(self._backlog - serviced):
                     self._guarded(c, 0)
                 now = time.monotonic()
+                if self._pending:
+                    self._settle_pending(now)
                 if self._accept_paused_until_s and now >= self._accept_paused_until_s:
                     self._accept_paused_until_s = 0.0
                     assert self._listener is not None
@@ -305,6 +472,39 @@ class ControlSocketServer:
                     self._sweep_idle(now)
         except Exception:  # the server thread must end with a word, not a silent traceback
             log.critical("the control socket loop failed; the socket no longer answers", exc_info=True)
+
+    def _select_timeout(self) -> float:
+        if self._backlog:
+            return 0.0
+        timeout = self._wake_interval_s
+        for c in self._pending:
+            assert c.pending is not None
+            timeout = min(timeout, c.pending.deadline_s - time.monotonic())
+        return max(timeout, 0.0)
+
+    def _settle_pending(self, now_s: float) -> None:
+        """Deliver the deferred replies that are settled; time out those past their deadline."""
+        for c in list(self._pending):
+            p = c.pending
+            assert p is not None
+            if not p.deferred.settled and now_s >= p.deadline_s and p.deferred.refuse(
+                    p.deferred.timeout_message):
+                self._stats["timed_out"] += 1
+            if p.deferred.settled:
+                self._deliver(c)
+                self._guarded(c, 0)  # the lines it sent meanwhile
+
+    def _deliver(self, c: _Client) -> None:
+        """Queue the reply of ``c``'s settled Deferred; its next lines may then be handled."""
+        p = c.pending
+        assert p is not None and p.deferred._reply is not None
+        c.pending = None
+        self._pending.discard(c)
+        settled = p.deferred._reply
+        reply = {"ok": settled["ok"], "id": p.rid, **{k: v for k, v in settled.items() if k != "ok"}}
+        data = self._encode(c, p.command, p.args, reply)  # counted and audited, also for a client gone
+        if not c.closed:
+            self._queue_reply(c, data)
 
     def _drain_wake(self) -> None:
         assert self._wake_r is not None
@@ -341,28 +541,76 @@ class ControlSocketServer:
                 self._accept_paused_until_s = time.monotonic() + 0.1
                 return
             sock.setblocking(False)
+            peer = self._admit(sock)
+            if peer is None:
+                continue
             if len(self._clients) >= self._max_clients and not reaped:
                 # Clients that hung up may not have been read yet: read them once
                 # (non-blocking) so their slots are not held against a newcomer.
                 reaped = True
                 self._reap()
-            if len(self._clients) >= self._max_clients:
+            if len(self._clients) >= self._max_clients and not self._evict_idlest():
                 self._stats["rejected_connections"] += 1
-                self._log_once("too_many", logging.WARNING,
-                               "control socket: more than %d clients; refusing new ones", self._max_clients)
-                try:
-                    refusal = error_reply("refused", f"too many clients ({self._max_clients} connected); "
-                                                     "try again later")
-                    sock.send(encode_reply(refusal), socket.MSG_NOSIGNAL)
-                except OSError:
-                    pass
-                sock.close()
+                self._log_once("too_many", logging.WARNING, "control socket: %d clients, each waiting "
+                               "for a reply; refusing new ones", self._max_clients)
+                self._refuse_socket(sock, f"too many clients ({self._max_clients} connected, each "
+                                          "waiting for a reply); try again later")
                 continue
             reaped = False  # a reap per admitted client at most: bounded work
-            c = _Client(sock=sock, last_active_s=time.monotonic())
-            self._clients[sock.fileno()] = c
-            self._stats["connections"] += 1
-            self._update_events(c)
+            self._add_client(sock, peer)
+
+    def _admit(self, sock: socket.socket) -> Peer | None:
+        """The peer, if its credentials are allowed; a refused one is told why and closed."""
+        try:
+            peer = peer_of(sock)
+            allowed = self._access.allows(peer)
+        except OSError as e:
+            self._log_once("peercred", logging.WARNING, "control socket: no peer credentials (%s); "
+                           "refusing the connection", e)
+            sock.close()
+            self._stats["refused_peers"] += 1
+            return None
+        if allowed:
+            return peer
+        self._stats["refused_peers"] += 1
+        self._log_once(f"peer:{peer.uid}", logging.WARNING, "control socket: refused uid %d "
+                       "(pid %d, gid %d): not in control.allowed_users or control.allowed_groups",
+                       peer.uid, peer.pid, peer.gid)
+        self._refuse_socket(sock, f"uid {peer.uid} may not use this control socket: add the user to "
+                                  "control.allowed_users or one of its groups to control.allowed_groups "
+                                  "in the daemon's configuration")
+        return None
+
+    def _refuse_socket(self, sock: socket.socket, message: str) -> None:
+        try:
+            sock.send(encode_reply(error_reply("refused", message)), socket.MSG_NOSIGNAL)
+        except OSError:
+            pass
+        sock.close()
+
+    def _add_client(self, sock: socket.socket, peer: Peer) -> None:
+        now = time.monotonic()
+        ordinary = sum(1 for c in self._clients.values() if not c.reserved)
+        c = _Client(sock=sock, peer=peer, bucket=TokenBucket(*self._rate, now),
+                    last_request_s=now, reserved=ordinary >= self._max_ordinary)
+        self._clients[sock.fileno()] = c
+        self._stats["connections"] += 1
+        self._update_events(c)
+
+    def _evict_idlest(self) -> bool:
+        """Make room: close the client whose last request is the oldest (ordinary slots
+        first), telling it why. False when every client waits for a reply."""
+        idle = [c for c in self._clients.values() if c.pending is None]
+        if not idle:
+            return False
+        c = min(idle, key=lambda c: (c.reserved, c.last_request_s))
+        self._log_once("evict", logging.WARNING, "control socket full (%d clients): closing the one "
+                       "idle the longest to make room", self._max_clients)
+        self._queue_reply(c, encode_reply(error_reply(
+            "refused", f"closed to make room: the control socket is full ({self._max_clients} clients) "
+                       "and this connection sent no request for the longest time")))
+        self._close(c, "evicted")
+        return True
 
     def _reap(self) -> None:
         """Read every client a few times (non-blocking): data and then end of file."""
@@ -393,7 +641,6 @@ class ControlSocketServer:
         except OSError:
             self._close(c, None)
             return
-        c.last_active_s = time.monotonic()
         if not data:
             c.read_closed = True
             if c.inbuf and b"\n" not in c.inbuf:
@@ -412,6 +659,9 @@ class ControlSocketServer:
 
     def _process_lines(self, c: _Client) -> None:
         for _ in range(self._lines_per_turn):
+            if c.pending is not None:  # replies stay in order: the next line waits for this one
+                self._backlog.discard(c)
+                return
             i = c.inbuf.find(b"\n")
             if i < 0:
                 break
@@ -419,7 +669,9 @@ class ControlSocketServer:
             del c.inbuf[: i + 1]
             if not line.strip():
                 continue
-            self._queue_reply(c, self._answer(line))
+            reply = self._answer(c, line)
+            if reply is not None:
+                self._queue_reply(c, reply)
             if c.closed:
                 return
         if len(c.inbuf) > self._max_line and b"\n" not in c.inbuf:
@@ -433,32 +685,83 @@ class ControlSocketServer:
         else:
             self._backlog.discard(c)
 
-    def _answer(self, line: bytes) -> bytes:
-        """One reply line for one request line; calls the handler for valid ones."""
+    def _answer(self, c: _Client, line: bytes) -> bytes | None:
+        """One reply line for one request line, or None when the reply is deferred;
+        calls the handler for valid ones."""
         self._stats["requests"] += 1
-        rid: str | int | None = None
+        now = time.monotonic()
+        c.last_request_s = now
         try:
             command, args, rid = validate_request(decode_line(line))
         except BadRequest as e:
             self._stats[e.code] += 1
+            c.bucket.take(now)  # bad lines cost the sender too
             return encode_reply(error_reply(e.code, e.message, e.request_id))
+        refusal = self._gate(c, command, now)
+        if refusal is not None:
+            return self._encode(c, command, args, error_reply(*refusal, rid))
         try:
-            result = self._handler(command, args)
+            result = self._handler(command, args, c.peer)
+            if isinstance(result, Deferred):
+                c.pending = _Pending(command, args, rid, result, now + result.timeout_s)
+                self._pending.add(c)
+                result._bind(self._wake)
+                return None
             if not isinstance(result, Mapping):
                 raise TypeError(f"the handler returned {type(result).__name__}, not a dict")
-            reply = encode_reply({"ok": True, "id": rid, "result": dict(result)})
+            reply = {"ok": True, "id": rid, "result": dict(result)}
         except CommandError as e:
             code = e.code if e.code in ("refused", "bad_args") else "refused"
-            self._stats[code] += 1
-            return encode_reply(error_reply(code, e.message, rid))
+            reply = error_reply(code, e.message, rid)
         except Exception as e:  # a handler bug is an "internal" reply, never a dead socket
-            self._stats["internal"] += 1
             self._log_once(f"handler:{type(e).__name__}", logging.ERROR,
                            "control handler failed on %r; answering 'internal'", command, exc_info=True)
             why = f"{command} failed inside the daemon: {type(e).__name__}: {truncated_repr(str(e), 200)}"
-            return encode_reply(error_reply("internal", why, rid))
-        self._stats["handled"] += 1
-        return reply
+            reply = error_reply("internal", why, rid)
+        return self._encode(c, command, args, reply)
+
+    def _gate(self, c: _Client, command: str, now_s: float) -> tuple[str, str] | None:
+        """``(code, message)`` when the server itself refuses the request: over the
+        client's rate, or an ordinary command on a reserved slot."""
+        if command in URGENT_COMMANDS:
+            return None  # never limited: a stop must get through
+        if not c.bucket.take(now_s):
+            return ("rate_limited", f"more than {self._rate[0]:g} requests a second (burst "
+                                    f"{self._rate[1]:g}) on this connection; slow down "
+                                    "(stop and estop are never limited)")
+        if c.reserved and command not in _RESERVED_COMMANDS:
+            ordinary = sum(1 for o in self._clients.values() if not o.reserved)
+            if ordinary >= self._max_ordinary:
+                return ("refused", f"the control socket is busy ({self._max_ordinary} clients): this "
+                                   "connection holds a slot kept for status, stop and estop only; "
+                                   "try again later")
+            c.reserved = False  # an ordinary slot is free again
+        return None
+
+    def _encode(self, c: _Client, command: str, args: dict[str, Any], reply: dict[str, Any]) -> bytes:
+        """The reply's line, counted and audited; a reply that is not strict JSON is
+        an ``internal`` error."""
+        try:
+            data = encode_reply(reply)
+        except (TypeError, ValueError) as e:
+            self._log_once(f"result:{type(e).__name__}", logging.ERROR,
+                           "control handler gave a result that is not JSON for %r", command, exc_info=True)
+            reply = error_reply("internal", f"{command} failed inside the daemon: {type(e).__name__}: "
+                                            f"{truncated_repr(str(e), 200)}", reply.get("id"))
+            data = encode_reply(reply)
+        if reply["ok"]:
+            self._stats["handled"] += 1
+        else:
+            self._stats[reply["error"]["code"]] += 1
+        if command in STATE_COMMANDS and self._audit is not None:
+            err = reply.get("error") or {}
+            record = AuditRecord(command, args, c.peer, err.get("code", "accepted"), err.get("message", ""))
+            try:
+                self._audit(record)
+            except Exception:  # the audit must never cost the reply
+                self._log_once("audit", logging.ERROR, "the control socket's audit hook failed",
+                               exc_info=True)
+        return data
 
     def _queue_reply(self, c: _Client, data: bytes) -> None:
         if len(c.outbuf) + len(data) > self._max_out:
@@ -482,17 +785,24 @@ class ControlSocketServer:
                 self._close(c, None)  # the peer is gone; nothing to answer
                 return
             del c.outbuf[:n]
-            c.last_active_s = time.monotonic()
 
     def _settle(self, c: _Client) -> None:
-        if c.read_closed and not c.outbuf and c not in self._backlog:
+        if c.read_closed and not c.outbuf and c not in self._backlog and c.pending is None:
             self._close(c, None)
-        else:
-            self._update_events(c)
+            return
+        # a partial line's age counts from its first byte; not while the server holds the client
+        partial = c.pending is None and (c.discarding or (bool(c.inbuf) and b"\n" not in c.inbuf))
+        if not partial:
+            c.partial_since_s = None
+        elif c.partial_since_s is None:
+            c.partial_since_s = time.monotonic()
+        self._update_events(c)
 
     def _update_events(self, c: _Client) -> None:
         assert self._sel is not None
-        want = (0 if c.read_closed else selectors.EVENT_READ) | (selectors.EVENT_WRITE if c.outbuf else 0)
+        # no reading while a reply is due or the buffer is full: the kernel's buffer waits
+        reading = not c.read_closed and c.pending is None and len(c.inbuf) <= self._max_line
+        want = (selectors.EVENT_READ if reading else 0) | (selectors.EVENT_WRITE if c.outbuf else 0)
         if want == c.events:
             return
         if c.events == 0:
@@ -505,11 +815,18 @@ class ControlSocketServer:
 
     def _sweep_idle(self, now_s: float) -> None:
         for c in list(self._clients.values()):
-            if now_s - c.last_active_s > self._idle_timeout_s:
-                log.debug("closing a control client idle for %.0f s", now_s - c.last_active_s)
+            if c.pending is not None:
+                continue  # the server holds it, not the client
+            if now_s - c.last_request_s > self._idle_timeout_s:
+                log.debug("closing a control client without a request for %.0f s", now_s - c.last_request_s)
                 self._close(c, "dropped_idle")
+            elif c.partial_since_s is not None and now_s - c.partial_since_s > self._line_timeout_s:
+                log.debug("closing a control client whose partial line is %.1f s old",
+                          now_s - c.partial_since_s)
+                self._close(c, "dropped_partial")
 
     def _close(self, c: _Client, reason: str | None) -> None:
+        """Close ``c``; a reply it still waits for stays in ``_pending``, to be audited."""
         if c.closed:
             return
         c.closed = True

@@ -36,6 +36,7 @@ from reflexd.daemon.control.protocol import (
     ControlSocketError,
     DaemonNotRunning,
     InvalidArguments,
+    Peer,
     RequestFailed,
     SocketInUse,
     decode_line,
@@ -44,7 +45,9 @@ from reflexd.daemon.control.protocol import (
     truncated_repr,
     validate_request,
 )
-from reflexd.daemon.control.server import ControlSocketServer
+from reflexd.daemon.config.values import ConfigError
+from reflexd.daemon.control.access import PeerAccess
+from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
 
 THREAD_NAME = "reflexd-control-socket"
 
@@ -58,7 +61,7 @@ class Recorder:
         self.calls: list[tuple[str, dict[str, Any]]] = []
         self.lock = threading.Lock()
 
-    def __call__(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
+    def __call__(self, command: str, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
         with self.lock:
             self.calls.append((command, args))
             n = len(self.calls)
@@ -154,9 +157,13 @@ def handler() -> Recorder:
     return Recorder()
 
 
+#: a rate no protocol test reaches (the rate limit has tests of its own)
+UNLIMITED = {"requests_per_s": 1e9, "burst": 1_000_000}
+
+
 @pytest.fixture
 def server(sock_path: str, handler: Recorder) -> Iterator[ControlSocketServer]:
-    srv = ControlSocketServer(sock_path, handler)
+    srv = ControlSocketServer(sock_path, handler, **UNLIMITED)
     srv.start()
     yield srv
     srv.stop()
@@ -521,30 +528,45 @@ def test_fifty_concurrent_clients(sock_path: str, handler: Recorder) -> None:
         handler.assert_all_valid()
 
 
-def test_clients_beyond_the_limit_get_an_error_line_and_are_closed(sock_path: str,
-                                                                  handler: Recorder) -> None:
-    with ControlSocketServer(sock_path, handler, max_clients=4) as srv:
-        held = [Conn(sock_path) for _ in range(4)]
+def test_a_full_socket_keeps_slots_for_the_stops_and_makes_room(sock_path: str,
+                                                               handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, max_clients=4, reserved_clients=1) as srv:
+        held = [Conn(sock_path) for _ in range(3)]
         for c in held:
             _ok(c.ask({"command": "status"}))
-        extra = Conn(sock_path)
-        msg = _err(extra.replies(1)[0], "refused")
-        assert "too many clients" in msg
-        assert extra.at_eof()
-        with pytest.raises(RequestFailed, match="too many clients"):
-            request(sock_path, "status")
-        held.pop().close()
-        # once a slot is free (the server saw the close), new clients are served again
+        # the ordinary slots are taken: the next client gets the slot kept for the stops
+        spare = Conn(sock_path)
+        msg = _err(spare.ask({"command": "task", "args": {"start": [0, 0, 0], "goal": [1, 1, 1]}}),
+                   "refused")
+        assert "status, stop and estop only" in msg
+        _ok(spare.ask({"command": "status"}))
+        assert _ok(spare.ask({"command": "estop"}))["command"] == "estop"
+        # every slot is taken: the client idle the longest is told why and closed, the newcomer served
+        late = Conn(sock_path)
+        assert _ok(late.ask({"command": "stop"}))["command"] == "stop"
+        assert "make room" in _err(held[0].replies(1)[0], "refused")
+        assert held[0].at_eof()
+        assert srv.stats()["evicted"] == 1 and srv.stats()["rejected_connections"] == 0
+        # an ordinary slot freed: the reserved client is promoted on its next ordinary request
+        late.close()
         deadline = time.monotonic() + 5
         while True:
-            try:
-                assert request(sock_path, "status")["state"] == "IDLE"
+            r = spare.ask({"command": "reset"})
+            if r["ok"]:
                 break
-            except RequestFailed:
-                assert time.monotonic() < deadline
-        assert srv.stats()["rejected_connections"] >= 2
-        for c in held:
+            assert time.monotonic() < deadline, r
+        for c in (*held[1:], spare):
             _ok(c.ask({"command": "status"}))
+            c.close()
+
+
+def test_forty_idle_clients_cannot_keep_out_an_estop(sock_path: str, handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler) as srv:
+        idle = [Conn(sock_path) for _ in range(40)]
+        assert request(sock_path, "estop")["command"] == "estop"
+        assert handler.calls[-1][0] == "estop"
+        assert srv.stats()["evicted"] >= 8
+        for c in idle:
             c.close()
 
 
@@ -580,7 +602,7 @@ def test_clients_that_vanish_never_hurt_the_server(server: ControlSocketServer, 
 def test_a_client_that_never_reads_is_dropped_and_others_are_served(sock_path: str,
                                                                     handler: Recorder) -> None:
     max_out = 8192
-    with ControlSocketServer(sock_path, handler, max_out_bytes=max_out) as srv:
+    with ControlSocketServer(sock_path, handler, max_out_bytes=max_out, **UNLIMITED) as srv:
         hog = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         hog.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         hog.settimeout(10)
@@ -620,10 +642,193 @@ def test_idle_clients_are_closed(sock_path: str, handler: Recorder) -> None:
         c.close()
 
 
+def _trickle(c: Conn, byte: bytes, limit_s: float = 10.0) -> bool:
+    """Send ``byte`` every 0.2 s (the trickle's own pace) until the server closes; True if it did."""
+    c.sock.settimeout(0.2)
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        try:
+            c.send(byte)
+        except (BrokenPipeError, ConnectionResetError):
+            return True
+        try:
+            while True:
+                chunk = c.sock.recv(65536)
+                if not chunk:
+                    return True
+        except TimeoutError:
+            pass
+        except ConnectionResetError:
+            return True
+    return False
+
+
+def test_blank_lines_do_not_keep_an_idle_client(sock_path: str, handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, idle_timeout_s=0.5, wake_interval_s=0.05) as srv:
+        c = Conn(sock_path)
+        assert _trickle(c, b"\n")
+        assert srv.stats()["dropped_idle"] == 1
+        c.close()
+
+
+def test_a_trickled_partial_line_closes_the_client(sock_path: str, handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, line_timeout_s=0.5, wake_interval_s=0.05) as srv:
+        c = Conn(sock_path)
+        c.send(b'{"command": ')
+        assert _trickle(c, b" ")
+        assert srv.stats()["dropped_partial"] == 1 and srv.stats()["dropped_idle"] == 0
+        c.close()
+
+
+def test_a_flood_is_rate_limited_and_an_estop_still_gets_through(sock_path: str,
+                                                                 handler: Recorder) -> None:
+    with ControlSocketServer(sock_path, handler, requests_per_s=5, burst=10) as srv:
+        flood = Conn(sock_path)
+        lines = [{"id": i, "command": "status"} for i in range(200)]
+        lines[150] = {"id": "e", "command": "estop"}
+        flood.send(b"".join((json.dumps(x) + "\n").encode() for x in lines))
+        replies = flood.replies(200)
+        assert [r["id"] for r in replies] == [x["id"] for x in lines]
+        limited = [r for r in replies if not r["ok"]]
+        assert limited and all(r["error"]["code"] == "rate_limited" for r in limited)
+        assert "stop and estop are never limited" in limited[0]["error"]["message"]
+        assert replies[150]["ok"]  # its own estop too
+        assert request(sock_path, "estop")["command"] == "estop"  # and another client's
+        assert srv.stats()["rate_limited"] == len(limited)
+        with pytest.raises(RequestFailed) as e:
+            while True:  # the flooding connection stays limited for what it still sends
+                flood.send(b'{"command": "reset"}\n')
+                r = flood.replies(1)[0]
+                if not r["ok"]:
+                    raise RequestFailed(r["error"]["code"], r["error"]["message"])
+        assert e.value.code == "rate_limited"
+        flood.close()
+
+
+def test_deferred_replies_leave_the_server_free_and_time_out(sock_path: str) -> None:
+    release = threading.Event()
+    made: list[Deferred] = []
+
+    def handler(command: str, args: dict[str, Any], peer: Peer) -> Any:
+        if command == "status":
+            return {"state": "IDLE"}
+        d = Deferred(0.5 if command == "task" else 30.0, f"{command} took too long")
+        made.append(d)
+        if command == "load":
+            threading.Thread(target=lambda: release.wait(10) and d.resolve({"loaded": True})).start()
+        return d
+
+    with ControlSocketServer(sock_path, handler) as srv:
+        slow = Conn(sock_path)
+        slow.send(b'{"id": 1, "command": "load", "args": {"path": "/s.json"}}\n{"id": 2, "command": "status"}\n')
+        for _ in range(20):  # the server keeps serving the others meanwhile
+            assert request(sock_path, "status") == {"state": "IDLE"}
+        release.set()
+        first, second = slow.replies(2)  # in order: the deferred reply, then the next line's
+        assert first == {"ok": True, "id": 1, "result": {"loaded": True}} and second["id"] == 2
+        r = slow.ask({"id": 3, "command": "task", "args": {"start": [0, 0, 0], "goal": [1, 1, 1]}})
+        assert "task took too long" in _err(r, "refused") and r["id"] == 3
+        assert made[-1].resolve({"late": True}) is False  # the late result is not delivered
+        assert srv.stats()["timed_out"] == 1
+        slow.close()
+
+
+def _ask_as(uid: int, path: str, line: bytes) -> str:
+    """Send ``line`` from a child process running as ``uid`` (when root) and return
+    what the server answered before closing."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: no Python-level machinery beyond plain system calls
+        try:
+            os.close(r)
+            if os.geteuid() == 0:
+                os.setgid(uid)
+                os.setuid(uid)
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.settimeout(10)
+            s.connect(path)
+            try:
+                s.sendall(line)
+            except OSError:
+                pass
+            data = b""
+            try:
+                while chunk := s.recv(4096):
+                    data += chunk
+            except OSError as e:
+                data += f"recv: {e}".encode()
+            os.write(w, data)
+        finally:
+            os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        data = f.read()
+    os.waitpid(pid, 0)
+    return data.decode()
+
+
+def test_a_peer_not_allowed_is_refused_naming_its_uid_and_the_keys(sock_path: str, sock_dir: str,
+                                                                   handler: Recorder) -> None:
+    if os.geteuid() == 0:  # root is always allowed: ask as nobody
+        access, uid = PeerAccess(), 65534
+    else:  # a rule that leaves this user out
+        access, uid = PeerAccess(own_uid=os.geteuid() + 1, gids=()), os.geteuid()
+    with ControlSocketServer(sock_path, handler, access=access) as srv:
+        os.chmod(sock_dir, 0o755)
+        os.chmod(sock_path, 0o666)  # the file's mode lets anyone connect: the credentials decide
+        out = _ask_as(uid, sock_path, b'{"command": "estop"}\n')
+        reply = json.loads(out.split("\n", 1)[0])  # the connection is reset after it
+        assert f"uid {uid} may not use this control socket" in _err(reply, "refused")
+        assert "control.allowed_users" in out and "control.allowed_groups" in out
+        assert srv.stats()["refused_peers"] == 1 and handler.count() == 0
+        assert request(sock_path, "status")["state"] == "IDLE" or os.geteuid() != 0
+
+
+def test_peer_access_users_groups_and_supplementary_groups() -> None:
+    me = os.geteuid()
+    rule = PeerAccess(uids=(1001,), gids=(2002,), own_uid=me)
+    assert rule.allows(Peer(1, 0, 0)) and rule.allows(Peer(1, me, 99999))  # root, the daemon's user
+    assert rule.allows(Peer(1, 1001, 5)) and rule.allows(Peer(1, 7, 2002))
+    assert not rule.allows(Peer(1, 7, 5))
+    import grp
+    import pwd
+    for g in grp.getgrall():  # a supplementary group of some user, if the system has one
+        for name in g.gr_mem:
+            try:
+                user = pwd.getpwnam(name)
+            except KeyError:
+                continue
+            if user.pw_gid != g.gr_gid and user.pw_uid not in (0, me):
+                assert PeerAccess(gids=(g.gr_gid,), own_uid=me).allows(Peer(1, user.pw_uid, user.pw_gid))
+                break
+    with pytest.raises(ConfigError, match="control.allowed_users: no user named 'no-such-user'"):
+        PeerAccess.resolve(["no-such-user"], [])
+    with pytest.raises(ConfigError, match="control.allowed_groups: no group named 'nogrp-x'"):
+        PeerAccess.resolve([], ["nogrp-x"])
+    assert PeerAccess.resolve(["root", 4242], []).uids >= {0, 4242}
+    assert PeerAccess.resolve([], []).gids == {os.getegid()}
+
+
+def test_state_changing_requests_are_audited_with_the_peer(sock_path: str, handler: Recorder) -> None:
+    records: list[AuditRecord] = []
+    with ControlSocketServer(sock_path, handler, audit=records.append, requests_per_s=1, burst=1):
+        request(sock_path, "status")
+        c = Conn(sock_path)
+        _ok(c.ask({"command": "load", "args": {"path": "/skills/a.json"}}))
+        _err(c.ask({"command": "reset"}), "rate_limited")
+        _ok(c.ask({"command": "estop"}))
+        c.close()
+    assert [(r.command, r.outcome) for r in records] == [
+        ("load", "accepted"), ("reset", "rate_limited"), ("estop", "accepted")]
+    me = Peer(os.getpid(), os.geteuid(), os.getegid())
+    assert all(r.peer == me for r in records)
+    assert records[0].args == {"path": "/skills/a.json"} and "slow down" in records[1].message
+
+
 # --------------------------------------------------------------------------- handler
 
 def test_refusals_and_handler_failures(sock_path: str, caplog: pytest.LogCaptureFixture) -> None:
-    def handler(command: str, args: dict[str, Any]) -> Any:
+    def handler(command: str, args: dict[str, Any], peer: Peer) -> Any:
         if command == "task":
             raise CommandRefused("not in IDLE: the supervisor is in FAULT")
         if command == "load":
