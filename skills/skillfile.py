@@ -18,7 +18,10 @@ Floats are written with Python's shortest round-trip repr, so save -> load ->
 save is byte-identical and every array comes back bit for bit. Loading checks
 the format, the version, every field's type and every array's shape, and
 raises :class:`SkillFileError` naming the field (``reactive.classes[3].weights:
-expected shape (132, 4), got (131, 4)``).
+expected shape (132, 4), got (131, 4)``). The text is decoded with a bounded
+nesting depth (:data:`MAX_JSON_DEPTH`, far above a skill's own, 5): a file
+nested deeper is refused naming the depth before the decoder could recurse
+into a RecursionError.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -37,11 +41,18 @@ from reflexd.skills.fuzzy import RuleBase
 from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis
 from reflexd.skills.skill import Skill
 
-__all__ = ["SkillFileError", "FORMAT", "VERSION", "skill_to_dict", "skill_from_dict",
-           "save_skill", "load_skill", "dumps_skill", "skill_hash"]
+__all__ = ["SkillFileError", "FORMAT", "VERSION", "MAX_JSON_DEPTH", "skill_to_dict", "skill_from_dict",
+           "save_skill", "load_skill", "loads_skill", "dumps_skill", "skill_hash"]
 
 FORMAT = "reflexd.skill"
 VERSION = 1
+#: The deepest nesting of arrays and objects a skill file may have.
+MAX_JSON_DEPTH = 64
+# a JSON string, escapes included (unrolled: linear, no backtracking)
+_JSON_STRING = re.compile(r'"[^"\\]*(?:\\.[^"\\]*)*"', re.DOTALL)
+_OPEN = np.zeros(256, dtype=np.int8)
+_OPEN[[ord("["), ord("{")]] = 1
+_OPEN[[ord("]"), ord("}")]] = -1
 
 
 class SkillFileError(ValueError):
@@ -290,8 +301,45 @@ def skill_from_dict(d: Any, path: str | None = None) -> Skill:
                  r.number(d, "obstacle_size_m", "", positive=True), prov, emg)
 
 
+def _json_depth(text: str) -> int:
+    """The deepest nesting of brackets outside strings (vectorised: a 16 MiB file in
+    well under a second). Text that is not JSON may be over-counted; it fails to
+    decode anyway."""
+    bare = _JSON_STRING.sub("", text).encode("utf-8", "replace")
+    if not bare:
+        return 0
+    steps = _OPEN[np.frombuffer(bare, dtype=np.uint8)]
+    return int(np.cumsum(steps, dtype=np.int64).max(initial=0))
+
+
+def loads_skill(text: str | bytes, path: str | None = None) -> Skill:
+    """A skill from the text of a skill file; ``path`` names it in errors.
+
+    Raises:
+        SkillFileError: not UTF-8, not JSON, nested deeper than
+            :data:`MAX_JSON_DEPTH`, or not a valid skill (naming the field).
+    """
+    if isinstance(text, bytes):
+        try:
+            text = text.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise SkillFileError("<file>", f"not UTF-8 text (byte {e.start})", path) from None
+    depth = _json_depth(text)
+    if depth > MAX_JSON_DEPTH:
+        raise SkillFileError("<file>", f"nested {depth} deep, more than the {MAX_JSON_DEPTH} levels "
+                                       "a skill file may have", path)
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SkillFileError("<file>", f"not valid JSON ({e.msg} at line {e.lineno})", path) from None
+    except RecursionError:  # the depth check above should make this unreachable
+        raise SkillFileError("<file>", f"nested more than {MAX_JSON_DEPTH} levels deep", path) from None
+    return skill_from_dict(d, path)
+
+
 def load_skill(path: str | Path) -> Skill:
-    """Read a skill file; raises :class:`SkillFileError` naming the file and field."""
+    """Read a skill file; raises :class:`SkillFileError` naming the file and field
+    (also for a file nested too deeply, :func:`loads_skill`)."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -299,8 +347,4 @@ def load_skill(path: str | Path) -> Skill:
         raise SkillFileError("<file>", "no such file", str(path)) from None
     except (OSError, UnicodeDecodeError) as e:
         raise SkillFileError("<file>", f"cannot read: {e}", str(path)) from None
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise SkillFileError("<file>", f"not valid JSON ({e.msg} at line {e.lineno})", str(path)) from None
-    return skill_from_dict(d, str(path))
+    return loads_skill(text, str(path))

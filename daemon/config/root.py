@@ -11,6 +11,8 @@ or of the component a section is derived from)::
                   strategy
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,
                   accel_cutoff_hz      (defaults: ImpedanceGains)
+    [control]     allowed_users, allowed_groups, idle_timeout_s, requests_per_s, burst,
+                  max_clients
     [supervisor]  arm_stale_ms, emg_stale_ms, emg_required, max_consecutive_overruns,
                   max_overrun_fraction, overrun_window_ticks, stop_ramp_s,
                   damping_nm_s_rad     (from: SupervisorConfig)
@@ -62,6 +64,7 @@ from typing import Any
 
 from reflexd.daemon.config.devices import MyoSection, TouchSection
 from reflexd.daemon.config.sections import (
+    ControlConfig,
     ControllerConfig,
     RunConfig,
     SimSection,
@@ -85,12 +88,13 @@ __all__ = ["Config", "load_config", "parse_config"]
 _CM_PER_M = 100.0
 
 
-_Section = (RunConfig | TaskConfig | ControllerConfig | SupervisorSection | SimSection | TouchSection
-            | MyoSection)
+_Section = (RunConfig | TaskConfig | ControllerConfig | ControlConfig | SupervisorSection | SimSection
+            | TouchSection | MyoSection)
 _SECTIONS: dict[str, type[Any]] = {
     "run": RunConfig,
     "task": TaskConfig,
     "controller": ControllerConfig,
+    "control": ControlConfig,
     "supervisor": SupervisorSection,
     "sim": SimSection,
     "touch": TouchSection,
@@ -152,12 +156,13 @@ class Config:
     """The whole configuration (:func:`load_config`, :func:`parse_config`).
 
     Attributes:
-        run, task, controller, supervisor, sim, touch, myo: one frozen dataclass per section.
+        run, task, controller, control, supervisor, sim, touch, myo: one frozen dataclass per section.
     """
 
     run: RunConfig = field(default_factory=RunConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
     supervisor: SupervisorSection = field(default_factory=SupervisorSection)
     sim: SimSection = field(default_factory=SimSection)
     touch: TouchSection = field(default_factory=TouchSection)

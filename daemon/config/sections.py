@@ -1,7 +1,8 @@
 """The configuration's sections: one frozen, self-validating dataclass per TOML table.
 
 :class:`RunConfig` (``[run]``), :class:`TaskConfig` (``[task]``) and
-:class:`ControllerConfig` (``[controller]``) hold what belongs to a run; their
+:class:`ControllerConfig` (``[controller]``) hold what belongs to a run, and
+:class:`ControlConfig` (``[control]``) the control socket's access and limits; their
 fields are the keys, their defaults the defaults, and each checks its values on
 construction with the checks of :mod:`reflexd.daemon.config.values`.
 :class:`SupervisorSection` (``[supervisor]``) and :class:`SimSection`
@@ -15,6 +16,7 @@ construction with the checks of :mod:`reflexd.daemon.config.values`.
 from __future__ import annotations
 
 import numbers
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +52,7 @@ __all__ = [
     "DURATION_S",
     "OVERRUN_WINDOW_TICKS",
     "RATE_HZ",
+    "ControlConfig",
     "ControllerConfig",
     "RunConfig",
     "SimSection",
@@ -276,6 +279,66 @@ class ControllerConfig:
         return ImpedanceGains(k_per_s=self.k_per_s, ks_nm_s_rad=self.ks_nm_s_rad, gamma=self.gamma,
                               eps_nm=self.eps_nm, phi_rad_s=self.phi_rad_s, law=str(self.law),
                               accel_cutoff_hz=self.accel_cutoff_hz, tde=tde)
+
+
+#: ``control.max_clients``: the slots kept for stop, estop and status
+#: (:data:`~reflexd.daemon.control.server.DEFAULT_RESERVED_CLIENTS`, 4) leave at least 4 ordinary ones.
+MAX_CLIENTS = Bounds(ge=8, le=1024)
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*\$?")
+
+
+def _principals(key: str, v: object, what: str) -> tuple[str | int, ...]:
+    """A list of user or group names (strings) or numeric ids (integers >= 0)."""
+    if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Iterable):
+        raise ConfigError(key, f"expected a list of {what} names or numeric ids, got {spell(v)}")
+    out: list[str | int] = []
+    for i, e in enumerate(v):
+        if isinstance(e, str) and _NAME.fullmatch(e):
+            out.append(e)
+        elif isinstance(e, numbers.Integral) and not isinstance(e, bool) and int(e) >= 0:
+            out.append(int(e))
+        else:
+            raise ConfigError(f"{key}[{i}]", f"expected a {what} name or a numeric id >= 0, got {spell(e)}")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """``[control]``: who may use the control socket, and how much.
+
+    Attributes:
+        allowed_users: users (names or uids) allowed besides root and the
+            daemon's own user, who always are.
+        allowed_groups: groups (names or gids) whose members are allowed (primary
+            or supplementary group); empty: the daemon's own group. Names are
+            resolved when the daemon starts, and an unknown one fails the start.
+        idle_timeout_s: a client that sends no request for this long is closed, s (> 0).
+        requests_per_s: each connection's sustained request rate, 1/s (> 0);
+            stop and estop are never limited.
+        burst: requests a connection may send at once beyond that rate (>= 1).
+        max_clients: connections at once, in [8, 1024] (:data:`MAX_CLIENTS`),
+            4 of them kept for stop, estop and status.
+    """
+
+    SECTION: ClassVar[str] = "control"
+    OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset()
+    PATH_KEYS: ClassVar[frozenset[str]] = frozenset()
+
+    allowed_users: tuple[str | int, ...] = ()
+    allowed_groups: tuple[str | int, ...] = ()
+    idle_timeout_s: float = 60.0
+    requests_per_s: float = 20.0
+    burst: int = 40
+    max_clients: int = 32
+
+    def __post_init__(self) -> None:
+        set_field(self, "allowed_users", _principals("control.allowed_users", self.allowed_users, "user"))
+        set_field(self, "allowed_groups",
+                  _principals("control.allowed_groups", self.allowed_groups, "group"))
+        set_field(self, "idle_timeout_s", check_number("control.idle_timeout_s", self.idle_timeout_s))
+        set_field(self, "requests_per_s", check_number("control.requests_per_s", self.requests_per_s))
+        set_field(self, "burst", check_integer("control.burst", self.burst, Bounds(ge=1)))
+        set_field(self, "max_clients", check_integer("control.max_clients", self.max_clients, MAX_CLIENTS))
 
 
 #: ``supervisor.overrun_window_ticks``: the supervisor keeps one entry per tick of

@@ -29,9 +29,19 @@ supervisor's safe torque, until ``reset`` (which also clears the latch) or a
 stop; a run that finds a stop latched refuses to start.
 
 Threads: the loop runs on the calling thread; the control socket has its own
-(near idle); the MCAP encoder is a separate process. The socket never touches
-loop state: requests go through a bounded queue the loop drains, status comes
-from a snapshot the loop refreshes.
+(near idle); ``load`` and ``task`` are read, checked and planned on the
+planner's worker thread (:mod:`reflexd.daemon.loop.planner`); the MCAP encoder
+is a separate process. The socket never touches loop state and never waits for
+the loop: its replies are deferred (:class:`~reflexd.daemon.control.server.Deferred`)
+and settled by the loop. ``stop`` and ``estop`` go into a list the loop checks
+every tick, ahead of everything else and never refused as busy; ``reset`` goes
+through a bounded queue; the loop swaps a planned skill or task in from the
+planner's ready slot, only between tasks; status comes from a snapshot the loop
+refreshes. Every state-changing request is audited (who, what, the outcome):
+in the journal (Python logging, on the server thread) and as an ``/events``
+``info`` (accepted) or ``warning`` (refused) event, logged by the loop thread
+from a queue; a loaded skill adds an ``info`` event ``skill loaded`` with its
+path, sha256 and who loaded it.
 """
 
 from __future__ import annotations
@@ -42,6 +52,7 @@ import signal
 import threading
 import time
 from array import array
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,10 +61,12 @@ import numpy as np
 
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.config.values import ClockKind
-from reflexd.daemon.control.protocol import CommandRefused
+from reflexd.daemon.control.access import PeerAccess
+from reflexd.daemon.control.protocol import CommandRefused, Peer
 from reflexd.daemon.control.sdnotify import Notifier
-from reflexd.daemon.control.server import ControlSocketServer
+from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
 from reflexd.daemon.loop.clock import Pacer
+from reflexd.daemon.loop.planner import Job, Planner, read_skill_file
 from reflexd.daemon.loop.realtime import RealtimePolicy, RealtimeReport, apply_realtime, undo_realtime
 from reflexd.daemon.loop.setup import (
     build_arm,
@@ -78,7 +91,7 @@ from reflexd.skills.generalize import Generalized, generalize, reference_stepper
 from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skill import Skill
-from reflexd.skills.skillfile import load_skill, skill_hash
+from reflexd.skills.skillfile import load_skill, loads_skill, skill_hash
 
 __all__ = ["RunResult", "Runner", "resolve_strategy"]
 
@@ -90,6 +103,10 @@ _COST_RING = 1 << 17
 _HOUSEKEEPING_TICKS = 20
 # the log writer's liveness costs a waitpid: asked every this many ticks
 _WRITER_CHECK_TICKS = 100
+# how long a stop, estop or reset waits for the loop before the socket answers for it, s
+_LOOP_ANSWER_S = 2.0
+# audit records waiting for the loop to log them (a flood beyond this drops the oldest)
+_AUDIT_QUEUE = 1024
 
 
 @dataclass
@@ -130,6 +147,11 @@ def resolve_strategy(value: str | float | None, strategy_map: dict[str, float]) 
         return strategy_value(value, strategy_map)
     except ValueError as e:
         raise ValueError(f"task.strategy: {e}") from None
+
+
+def _audit_args(args: Any) -> str:
+    """A request's key arguments for the journal: `` {'path': '/s.json'}``, or nothing."""
+    return f" {dict(args)}" if args else ""
 
 
 @dataclass
@@ -208,39 +230,148 @@ class Runner:
         self._latch = StopLatch(self.config.run.state_dir)
         # one set of settings for the supervisor and for the planning's workspace check
         self._supervisor_settings = supervisor_settings(self.config.supervisor)
+        # the control socket's side (names resolved now: a typo fails before anything opens)
+        ctl = self.config.control
+        self._access = PeerAccess.resolve(ctl.allowed_users, ctl.allowed_groups) if serve_socket else None
+        self._urgent: list[tuple[str, Peer, Deferred]] = []  # stop/estop, checked every tick
+        self._urgent_lock = threading.Lock()
+        self._audit: deque[AuditRecord] = deque(maxlen=_AUDIT_QUEUE)
+        self._planner = Planner()
+        self._skill_bytes: bytes | None = None  # the file of the skill loaded over the socket
 
     # -- socket side (server thread) ------------------------------------------
-    def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
+    def _control_server(self) -> ControlSocketServer:
+        ctl = self.config.control
+        return ControlSocketServer(self.config.run.socket, self._handle, max_clients=ctl.max_clients,
+                                   idle_timeout_s=ctl.idle_timeout_s, requests_per_s=ctl.requests_per_s,
+                                   burst=ctl.burst, access=self._access, audit=self._on_audit)
+
+    def _handle(self, command: str, args: dict[str, Any], peer: Peer) -> dict[str, Any] | Deferred:
+        """The socket's handler: never blocks (status from the snapshot, the rest deferred)."""
         if command == "status":
             with self._status_lock:
                 return dict(self._status)
-        done = threading.Event()
-        slot: dict[str, Any] = {}
+        if command in ("load", "task"):
+            return self._submit(command, args, peer)
+        d = Deferred(_LOOP_ANSWER_S, f"the control loop did not answer {command!r} in time")
+        if command in ("stop", "estop"):  # their own path: never refused as busy
+            with self._urgent_lock:
+                self._urgent.append((command, peer, d))
+            return d
         try:
-            self._requests.put_nowait((command, args, done, slot))
+            self._requests.put_nowait((command, args, d))
         except queue.Full:
             raise CommandRefused("the control loop is busy; try again") from None
-        if not done.wait(2.0):
-            raise CommandRefused("the control loop did not answer in time")
-        if "refused" in slot:
-            raise CommandRefused(slot["refused"])
-        return slot.get("result", {})
+        return d
+
+    def _submit(self, command: str, args: dict[str, Any], peer: Peer) -> Deferred:
+        """A load or task for the planner's worker; the loop applies its result between tasks."""
+        with self._status_lock:
+            state = self._status.get("state")
+        if not self.serve or state != State.IDLE.value:
+            raise CommandRefused(f"{command!r} is accepted only between tasks of a serving daemon "
+                                 f"(reflexd run --serve); it is {state}")
+        d = self._planner.deferred(command)
+        if command == "load":
+            path = Path(args["path"])
+            self._planner.submit(command, lambda: self._read_skill(path), peer, d)
+        else:
+            skill, start = self._skill, self._last_p.copy()  # where the tool is, between tasks
+            task = dict(args) | {"start_m": start}
+            self._planner.submit(command, lambda: (skill, self._plan(task, skill), start), peer, d)
+        return d
+
+    def _read_skill(self, path: Path) -> tuple[Skill, Any, Path, bytes, str]:
+        """On the planner's worker: the skill at ``path``, checked; the next tasks' stiffness
+        comes from its EMG calibration, so one without is refused while an armband drives it."""
+        data = read_skill_file(path)
+        skill = loads_skill(data, str(path))
+        emg_parts = None if self.config.run.emg == "none" else emg_filter_for(skill, path)
+        return skill, emg_parts, path, data, skill_hash(skill)
+
+    def _on_audit(self, rec: AuditRecord) -> None:
+        """The server's audit hook (its thread): the journal now, ``/events`` from the loop."""
+        how = "accepted" if rec.accepted else f"refused ({rec.outcome}: {rec.message})"
+        log.info("control %s%s from uid %d pid %d gid %d: %s", rec.command, _audit_args(rec.args),
+                 rec.peer.uid, rec.peer.pid, rec.peer.gid, how)
+        self._audit.append(rec)
 
     # -- requests, on the loop thread between ticks ----------------------------
-    def _apply_requests(self, now_ns: int, sup: Supervisor) -> None:
+    def _apply_requests(self, now_ns: int, sup: Supervisor, logger: Logger | None = None) -> None:
+        if self._urgent:  # a stop or an estop: ahead of everything else
+            self._apply_urgent(now_ns, sup)
+        if self._planner.ready is not None:
+            self._apply_planned(now_ns, sup, logger)
+        if self._audit:
+            self._log_audit(now_ns, logger)
         if self._requests.empty():  # the usual tick: no exception raised and caught for nothing
             return
         while True:
             try:
-                command, args, done, slot = self._requests.get_nowait()
+                command, args, deferred = self._requests.get_nowait()
             except queue.Empty:
                 return
-            try:
-                slot.update(self._request(command, args, now_ns, sup))
-            except ValueError as e:  # a bad skill or task: refused with its reason, nothing changed
-                slot["refused"] = str(e)
-            finally:
-                done.set()
+            self._settle(deferred, self._request(command, args, now_ns, sup))
+
+    @staticmethod
+    def _settle(deferred: Deferred, outcome: dict[str, Any]) -> None:
+        if "refused" in outcome:
+            deferred.refuse(outcome["refused"])
+        else:
+            deferred.resolve(outcome.get("result", {}))
+
+    def _apply_urgent(self, now_ns: int, sup: Supervisor) -> None:
+        with self._urgent_lock:
+            urgent, self._urgent = self._urgent, []
+        for command, _peer, deferred in sorted(urgent, key=lambda u: u[0] != "estop"):  # estop first
+            self._settle(deferred, self._request(command, {}, now_ns, sup))
+
+    def _apply_planned(self, now_ns: int, sup: Supervisor, logger: Logger | None) -> None:
+        """Swap in what the planner made, between tasks only; its Deferred settles it (a
+        result whose client was already told it timed out is discarded)."""
+        job = self._planner.take()
+        if job is None:
+            return
+        if not self.serve or sup.state != State.IDLE:
+            job.deferred.refuse(f"{job.kind!r} is accepted only between tasks of a serving daemon; "
+                                f"it is {sup.state.value}")
+            return
+        if job.kind == "task":
+            skill, plan, start = job.result
+            if skill is not self._skill:
+                job.deferred.refuse("the skill changed while the task was planned; send the task again")
+            elif job.deferred.resolve({"state": sup.state.value, "queued": True,
+                                       "start_m": [float(v) for v in start]}):
+                self._pending_task = plan
+            return
+        self._apply_loaded(job, now_ns, sup, logger)
+
+    def _apply_loaded(self, job: Job, now_ns: int, sup: Supervisor, logger: Logger | None) -> None:
+        skill, emg_parts, path, data, sha = job.result
+        if not job.deferred.resolve({"state": sup.state.value, "skill": str(path), "skill_sha256": sha}):
+            return
+        self._skill, self._pending_emg, self._skill_path, self._skill_bytes = skill, emg_parts, path, data
+        p = job.peer
+        log.info("skill loaded from %s (sha256 %s) by uid %d pid %d", path, sha, p.uid, p.pid)
+        if logger is not None:
+            logger.log_event(now_ns, "info", reason="skill loaded", detail={
+                "path": str(path), "skill_sha256": sha, "uid": str(p.uid), "pid": str(p.pid),
+                "gid": str(p.gid)})
+
+    def _log_audit(self, now_ns: int, logger: Logger | None) -> None:
+        """The audit records into ``/events`` (a few per request: not on the usual tick)."""
+        while self._audit:
+            rec = self._audit.popleft()
+            if logger is None:
+                continue
+            detail = {"command": rec.command, "outcome": rec.outcome, "uid": str(rec.peer.uid),
+                      "pid": str(rec.peer.pid), "gid": str(rec.peer.gid)}
+            detail |= {k: str(v) for k, v in rec.args.items()}
+            if rec.message:
+                detail["message"] = rec.message
+            logger.log_event(now_ns, "info" if rec.accepted else "warning",
+                             reason=f"control {rec.command} {'accepted' if rec.accepted else 'refused'}",
+                             detail=detail)
 
     def _request(self, command: str, args: dict[str, Any], now_ns: int, sup: Supervisor) -> dict[str, Any]:
         """Apply one request; returns ``{"result": ...}`` or ``{"refused": reason}``."""
@@ -255,32 +386,13 @@ class Runner:
             v = sup.reset(now_ns)
             if v:
                 self._latch.clear()
-        elif not self.serve or sup.state != State.IDLE:
-            return {"refused": f"{command!r} is accepted only between tasks of a serving daemon "
-                               f"(reflexd run --serve); it is {sup.state.value}"}
-        elif command == "load":
-            return self._load(Path(args["path"]), sup)
-        else:
-            return self._queue_task(args, sup)
+        else:  # load and task go through the planner (_submit), never this queue
+            return {"refused": f"{command!r} cannot be applied here"}
         return {"result": {"state": sup.state.value}} if v else {"refused": v.reason}
 
-    def _load(self, path: Path, sup: Supervisor) -> dict[str, Any]:
-        """A skill loaded between tasks; the next tasks' stiffness comes from its EMG
-        calibration, so a skill without one is refused while an armband drives it."""
-        skill = load_skill(path)
-        emg_parts = None if self.config.run.emg == "none" else emg_filter_for(skill, path)
-        self._skill, self._pending_emg, self._skill_path = skill, emg_parts, path
-        return {"result": {"state": sup.state.value, "skill": str(path), "skill_sha256": skill_hash(skill)}}
-
-    def _queue_task(self, args: dict[str, Any], sup: Supervisor) -> dict[str, Any]:
-        """A served task, planned now so a bad one is refused with its reason. It starts
-        where the tool is (between tasks the arm is passive and may have moved)."""
-        start = self._last_p.copy()
-        self._pending_task = self._plan(dict(args) | {"start_m": start})
-        return {"result": {"state": sup.state.value, "queued": True, "start_m": [float(v) for v in start]}}
-
-    def _plan(self, task: dict[str, Any]) -> _Plan:
-        """Generalise the current skill to a task (start_m, goal_m, obstacle_m, strategy).
+    def _plan(self, task: dict[str, Any], skill: Skill | None = None) -> _Plan:
+        """Generalise ``skill`` (default: the current one) to a task (start_m, goal_m,
+        obstacle_m, strategy).
 
         Raises:
             ValueError: the task cannot be generalised, or its whole reference does not stay
@@ -288,7 +400,7 @@ class Runner:
                 (:class:`~reflexd.daemon.safety.workspace.OutsideWorkspace`, naming the first
                 point out); nothing has changed.
         """
-        skill = self._skill
+        skill = self._skill if skill is None else skill
         assert skill is not None
         start = np.array(task["start_m"] if task.get("start_m") is not None else skill.ordinary.start,
                          dtype=float)
@@ -408,7 +520,7 @@ class Runner:
             plan = self._configured_task(start_m=p_tool)
         r.tick.follow(plan.reference)
         if self.serve_socket:
-            r.server = ControlSocketServer(run.socket, self._handle)
+            r.server = self._control_server()
             r.server.start()
         if r.realtime:
             r.rt_report = apply_realtime(RealtimePolicy(fifo_priority=run.realtime_fifo_priority,
@@ -463,7 +575,7 @@ class Runner:
                     and sup.state == State.RUNNING and not r.logger.writer_alive()):
                 sup.stop(now, "the log writer died and logging is required")
                 self._stop_flag, self._stop_reason = True, "log writer died"
-        self._apply_requests(now, sup)
+        self._apply_requests(now, sup, r.logger)
         if self._pending_emg is not None and r.tick.emg is not None:  # a skill loaded between tasks
             r.tick.emg.use(*self._pending_emg)
             self._pending_emg = None
