@@ -15,6 +15,8 @@ Modules:
 * ``runner`` -- the run's lifecycle (open in a safe order, close with the torque
   zeroed first), the run/serve state machine and the housekeeping between
   ticks (:class:`Runner`).
+* ``planner`` -- the socket's ``load`` and ``task`` read, checked and planned
+  on a worker thread with a time limit, off the control loop (:class:`Planner`).
 * ``closed_loop`` -- the tick stepped in lockstep for benchmarks and tests, with
   every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
@@ -32,6 +34,7 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
                                      "emg_backend", "gripper_backend"),
     "reflexd.daemon.loop.realtime": ("RealtimePolicy", "RealtimeReport", "apply_realtime", "undo_realtime"),
     "reflexd.daemon.loop.runner": ("RunResult", "Runner"),
+    "reflexd.daemon.loop.planner": ("MAX_SKILL_BYTES", "Job", "Planner", "read_skill_file"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),
     "reflexd.daemon.loop.replay": ("ReplayResult", "replay_run"),
 })
