@@ -248,7 +248,7 @@ def test_socket_errors_name_the_flags(no_systemd, skill_file, capsys):
         assert f"no reflexd is listening on {no_systemd / 'reflexd' / 'reflexd.sock'}" in err
         assert "--socket PATH" in err and "--no-socket" not in err
     (no_systemd / "reflexd").mkdir(mode=0o700)
-    with ControlSocketServer(no_systemd / "reflexd" / "reflexd.sock", lambda c, a: {"state": "IDLE"}):
+    with ControlSocketServer(no_systemd / "reflexd" / "reflexd.sock", lambda c, a, p: {"state": "IDLE"}):
         assert main(["run", "--skill", str(skill_file), "--duration-s", "0.2"]) == 2
         err = capsys.readouterr().err
         assert "another reflexd is running" in err
@@ -259,7 +259,7 @@ def test_socket_errors_name_the_flags(no_systemd, skill_file, capsys):
 def test_a_client_reaches_the_service_when_nothing_runs_by_hand(no_systemd, short_dir, capsys):
     service = short_dir / "run-reflexd"
     service.mkdir()
-    with ControlSocketServer(service / "reflexd.sock", lambda c, a: {"state": "SERVICE"}):
+    with ControlSocketServer(service / "reflexd.sock", lambda c, a, p: {"state": "SERVICE"}):
         assert main(["status"]) == 0
     assert '"SERVICE"' in capsys.readouterr().out
 
