@@ -16,6 +16,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from reflexd.daemon.control.protocol import (
+    PLAN_TIME_LIMIT_S,
     ControlSocketError,
     ControlSocketTimeout,
     DaemonNotRunning,
@@ -47,12 +48,14 @@ def _connect(sock: socket.socket, path: str, deadline_s: float) -> None:
 
 
 def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] | None = None,
-            timeout_s: float = 2.0, *, request_id: str | int | None = None,
+            timeout_s: float | None = None, *, request_id: str | int | None = None,
             max_reply_bytes: int = 16 * 1024 * 1024) -> dict[str, Any]:
     """Send one request to the daemon on ``path`` and return the reply's ``result``.
 
     Opens a connection, sends one line, reads one line, closes. Blocks for at
-    most about ``timeout_s`` in total.
+    most about ``timeout_s`` in total: by default 2 s, and for ``load`` and
+    ``task``, which the daemon plans for up to
+    :data:`~reflexd.daemon.control.protocol.PLAN_TIME_LIMIT_S`, 2 s more than that.
 
     Errors about reaching the daemon end with :data:`CLIENT_HINT`.
 
@@ -64,6 +67,8 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
             is not the protocol's.
     """
     p = os.fspath(path)
+    if timeout_s is None:
+        timeout_s = PLAN_TIME_LIMIT_S + 2.0 if command in ("load", "task") else 2.0
     deadline = time.monotonic() + timeout_s
     msg: dict[str, Any] = {"command": command}
     if args is not None:
