@@ -116,6 +116,11 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
             raise ControlSocketError(f"reflexd on {p} closed the connection: {e}") from e
     finally:
         sock.close()
+    return _result(bytes(buf), p)
+
+
+def _result(buf: bytes, p: str) -> dict[str, Any]:
+    """The ``result`` of the reply line in ``buf``; an error reply raises RequestFailed."""
     try:
         reply = json.loads(buf[: buf.index(b"\n")].decode("utf-8"))
     except ValueError as e:
