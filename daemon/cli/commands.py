@@ -392,13 +392,48 @@ def _run_config(args: argparse.Namespace):
     return cfg.with_overrides(**over) if over else cfg
 
 
+#: ``reflexd run``'s exit statuses (:func:`cmd_run`); the unit's ``RestartPreventExitStatus=``
+#: names :data:`EXIT_REFUSED`.
+EXIT_CLEAN, EXIT_FAILED, EXIT_REFUSED = 0, 1, 2
+
+
 def cmd_run(args: argparse.Namespace) -> int:
+    """``reflexd run``: the controller; with ``--serve`` the daemon (the service's mode),
+    which starts IDLE, holding the arm against gravity, and runs tasks only when asked
+    over the control socket (``reflexd task``, ``reflexd load``), never the configured
+    ``[task]`` by itself.
+
+    Exit status:
+        0 (:data:`EXIT_CLEAN`): a clean stop (the task done, the duration, a stop
+          request or SIGTERM/SIGINT), ending IDLE.
+        1 (:data:`EXIT_FAILED`): the run ended in FAULT or ESTOP (latched in the state
+          directory), or an error ended the running loop (the arm got the safe
+          torque first, and the error is a latched FAULT). A restart then refuses
+          with 2 until ``reflexd reset``.
+        2 (:data:`EXIT_REFUSED`): refused at start, before the loop ran: a usage or
+          configuration error, a stop latched in the state directory, a skill or
+          task that does not load or plan, a device or the control socket that
+          cannot be set up. Restarting does not help; the unit does not restart on it.
+    """
     from reflexd.daemon.loop.runner import Runner
 
     cfg = _run_config(args)
     if args.serve and args.no_socket:
         raise CliError("--serve takes its tasks over the control socket: drop --no-socket")
-    result = Runner(cfg, serve_socket=not args.no_socket, serve=args.serve).run()
+    runner = Runner(cfg, serve_socket=not args.no_socket, serve=args.serve)
+    try:
+        result = runner.run()
+    except Exception as e:
+        if not runner.loop_started:
+            raise  # refused at start: main's handler says why and exits 2
+        from reflexd.drivers.errors import ReflexdError
+
+        # the loop ran: the tick commanded the safe torque and latched a FAULT first
+        if not isinstance(e, (ReflexdError, OSError)):  # not a device's: the traceback helps
+            log.error("the running loop ended on an unexpected error", exc_info=True)
+        print(f"reflexd: error: the run ended on an error in its loop: {type(e).__name__}: {e}",
+              file=sys.stderr)
+        return EXIT_FAILED
     files = ", ".join(str(p) for p in result.log_files) or "no log"
     print(f"run ended in {result.state.value}: {result.reason} "
           f"({result.ticks} ticks, {result.missed} missed deadlines, "
@@ -406,8 +441,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if result.failed:
         print(f"reflexd: error: the run ended in {result.state.value}: {result.reason}",
               file=sys.stderr)
-        return 1
-    return 0
+        return EXIT_FAILED
+    return EXIT_CLEAN
 
 
 def cmd_client(args: argparse.Namespace) -> int:
@@ -513,7 +548,14 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_run(sub: argparse._SubParsersAction) -> None:
-    s = sub.add_parser("run", help="run the controller on a skill (the daemon)")
+    s = sub.add_parser("run", help="run the controller on a skill (the daemon)",
+                       description="Run the controller on a skill: the configured task, or with "
+                                   "--serve the daemon, which waits IDLE for tasks over the control "
+                                   "socket.",
+                       epilog="exit status: 0 a clean stop; 1 the run ended in FAULT or ESTOP, "
+                              "or an error ended its loop; 2 refused at start (usage, "
+                              "configuration, a latched stop, a device or socket that cannot "
+                              "be set up)")
     s.add_argument("--config", help="TOML configuration (flags override it)")
     s.add_argument("--arm", help="arm backend (sim)")
     s.add_argument("--emg", help="EMG backend (sim, or none)")
@@ -534,8 +576,10 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                                        "(default: $STATE_DIRECTORY, else $XDG_STATE_HOME/reflexd, "
                                        "else ~/.local/state/reflexd)")
     s.add_argument("--serve", action="store_true",
-                   help="after the task, stay up (arm passive) and take the next task or skill "
-                        "over the control socket until stopped (the service's mode)")
+                   help="the service's mode: start IDLE, holding the arm against gravity, and "
+                        "run only the tasks and skills sent over the control socket "
+                        "(reflexd task, reflexd load), never the configured task by itself, "
+                        "until stopped")
     s.set_defaults(func=cmd_run)
 
 

@@ -10,8 +10,9 @@ Lifecycle (:meth:`Runner.run`):
    and an open arm would wait on zero torque), then the arm. An arm that samples
    on its own thread (:attr:`~reflexd.drivers.types.TimeBase.MONOTONIC`: a
    device) is held against gravity until the loop starts, the task is planned
-   again from where its tool is, and the loop starts on a fresh sample. Then
-   the control socket, the real-time settings, the first deadline.
+   again from where its tool is (a run; a serving daemon has no task yet), and
+   the loop starts on a fresh sample. Then the control socket, the real-time
+   settings, the first deadline.
 3. *Loop*: the pacer wakes at its absolute deadline; the tick runs; its record
    goes to the log; requests from the socket are applied; the status snapshot,
    the EMG link's bookkeeping and the systemd watchdog are served; the state
@@ -19,10 +20,15 @@ Lifecycle (:meth:`Runner.run`):
 4. *Close*, the torque zeroed first: ``arm.close()`` before the socket, the
    armband and the log are shut down (each of those may take seconds).
 
-State machine. RUNNING ends in a stop (a request, a signal, the duration, the
-task done) whose ramp leads to IDLE; a serving daemon (``serve=True``) then
-holds the arm and takes the next task or skill over the socket until a stop;
-otherwise IDLE ends the run. FAULT and ESTOP are latched in the state directory
+State machine. A run starts RUNNING the configured ``[task]``. RUNNING ends in
+a stop (a request, a signal, the duration, the task done) whose ramp leads to
+IDLE, which ends the run. A serving daemon (``serve=True``, the service's mode)
+starts IDLE instead and never runs the configured task by itself: it holds the
+arm against gravity and takes tasks and skills only over the socket
+(``task``, ``load``), returning to that hold after each, until a stop. The
+configured task only places the simulated arm and is checked before anything
+opens; a ``task`` request names its own start and goal. So a restart of the
+service cannot move the arm. FAULT and ESTOP are latched in the state directory
 (:mod:`reflexd.daemon.safety.latch`): a run ends on them once the ramp has
 reached zero torque, a serving daemon stays up in them, commanding the
 supervisor's safe torque, until ``reset`` (which also clears the latch) or a
@@ -208,6 +214,10 @@ class Runner:
         self._latch = StopLatch(self.config.run.state_dir)
         # one set of settings for the supervisor and for the planning's workspace check
         self._supervisor_settings = supervisor_settings(self.config.supervisor)
+        #: True once the setup is done and the loop runs: an error raised by :meth:`run`
+        #: before that refused the start, one after it ended a running loop (the CLI's
+        #: exit statuses 2 and 1)
+        self.loop_started = False
 
     # -- socket side (server thread) ------------------------------------------
     def _handle(self, command: str, args: dict[str, Any]) -> dict[str, Any]:
@@ -334,6 +344,7 @@ class Runner:
         r = self._build(plan.generalization)
         try:
             self._open(r, plan)
+            self.loop_started = True
             self._loop(r)
         finally:
             self._close(r)
@@ -402,11 +413,13 @@ class Runner:
         r.arm.open()
         if r.device_arm:
             hold_gravity(r.arm, r.arm.limits.tau_max_nm * 0.999)
-            # the plan was checked before any device opened; now it starts at the tool
-            p_tool = r.arm.read().p_board_tool_m.copy()
-            log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
-            plan = self._configured_task(start_m=p_tool)
-        r.tick.follow(plan.reference)
+            if not self.serve:
+                # the plan was checked before any device opened; now it starts at the tool
+                p_tool = r.arm.read().p_board_tool_m.copy()
+                log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
+                plan = self._configured_task(start_m=p_tool)
+        if not self.serve:  # a serving daemon starts with no reference: a passive, held tick
+            r.tick.follow(plan.reference)
         if self.serve_socket:
             r.server = ControlSocketServer(run.socket, self._handle)
             r.server.start()
@@ -425,9 +438,13 @@ class Runner:
         r.pacer.start(r.arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
         r.loop_t0_ns = time.perf_counter_ns()
         t0 = r.clock.now_ns()
-        r.tick.start(t0)
+        if not self.serve:
+            r.tick.start(t0)  # armed and RUNNING from the first tick
+        elif r.tick.emg is not None:
+            r.tick.emg.start(t0)  # IDLE: the supervisor stays unarmed until a task comes
         r.last_state = r.supervisor.state
-        r.notifier.ready(f"running {self._skill_path.name}")
+        r.notifier.ready(f"serving {self._skill_path.name}, IDLE until a task comes" if self.serve
+                         else f"running {self._skill_path.name}")
 
     def _loop(self, r: _Run) -> None:
         pacer, tick = r.pacer, r.tick

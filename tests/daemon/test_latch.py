@@ -98,6 +98,49 @@ def test_a_fault_stays_latched_until_reset_in_the_state_directory(skill_path, tm
     assert rc == 0
 
 
+def state_is(sock: Path, want: str, limit_s: float = 30.0) -> bool:
+    """Poll the daemon's status on ``sock`` until its state is ``want`` (True) or the
+    time is up (False)."""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        try:
+            if request(sock, "status").get("state") == want:
+                return True
+        except Exception:  # not listening yet
+            pass
+        time.sleep(0.02)
+    return False
+
+
+def start_a_task_then_estop(sock: Path, state: Path) -> None:
+    """A serving daemon on ``sock``: wait for its IDLE, send the task, wait for
+    RUNNING, estop it and wait until the ESTOP is latched in ``state``."""
+    assert state_is(sock, "IDLE")  # serving: IDLE until a task comes
+    request(sock, "task", {"start": [v / 100 for v in START_CM], "goal": [v / 100 for v in GOAL_CM]})
+    assert state_is(sock, "RUNNING")
+    request(sock, "estop")
+    assert state_is(sock, "ESTOP")
+    deadline = time.monotonic() + 5.0
+    while not (state / LATCH_FILE).exists() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    latched = StopLatch(state).read()
+    assert latched is not None and latched.state == "ESTOP" and "estop" in latched.reason
+
+
+def stop_and_join(sock: Path, th: threading.Thread) -> None:
+    """Ask the daemon on ``sock`` to stop until its thread ends (a stop in ESTOP
+    ends the daemon although the supervisor refuses to ramp)."""
+    deadline = time.monotonic() + 30.0
+    while th.is_alive() and time.monotonic() < deadline:
+        if sock.exists():
+            try:
+                request(sock, "stop")
+            except Exception:  # refused in ESTOP, or the run ended already
+                pass
+        th.join(0.5)
+    assert not th.is_alive()
+
+
 def test_an_estop_of_a_serving_daemon_is_latched_and_reset_over_its_socket(skill_path, tmp_path):
     state, sock = tmp_path / "state", tmp_path / "serve.sock"
     cfg = config(skill_path, state, **{"run.clock": "realtime", "run.socket": str(sock),
@@ -106,27 +149,8 @@ def test_an_estop_of_a_serving_daemon_is_latched_and_reset_over_its_socket(skill
     out: dict = {}
     th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
     th.start()
-
-    def state_is(want: str, limit_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + limit_s
-        while time.monotonic() < deadline:
-            try:
-                if request(sock, "status").get("state") == want:
-                    return True
-            except Exception:  # not listening yet
-                pass
-            time.sleep(0.02)
-        return False
-
     try:
-        assert state_is("RUNNING")
-        request(sock, "estop")
-        assert state_is("ESTOP")
-        deadline = time.monotonic() + 5.0
-        while not (state / LATCH_FILE).exists() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        latched = StopLatch(state).read()
-        assert latched is not None and latched.state == "ESTOP" and "estop" in latched.reason
+        start_a_task_then_estop(sock, state)
         # the reset is refused while the unpowered arm still falls; once it rests, it is taken
         deadline, reset = time.monotonic() + 20.0, None
         while reset is None and time.monotonic() < deadline:
@@ -135,13 +159,49 @@ def test_an_estop_of_a_serving_daemon_is_latched_and_reset_over_its_socket(skill
             except RequestFailed as e:
                 assert "still moving" in str(e)
                 time.sleep(0.05)
-        assert reset is not None and state_is("IDLE")
+        assert reset is not None and state_is(sock, "IDLE")
         assert StopLatch(state).read() is None  # the daemon cleared it with the reset
     finally:
-        if sock.exists():
-            try:
-                request(sock, "stop")
-            except Exception:  # the run may have ended already
-                pass
-        th.join(30)
-    assert not th.is_alive()
+        stop_and_join(sock, th)
+    assert out["r"].state == State.IDLE
+
+
+def test_a_restart_after_an_estop_refuses_with_2_until_reset_in_the_state_directory(
+        skill_path, tmp_path, capsys):
+    # the service's path: the daemon ends in the ESTOP (1), Restart=on-failure starts it
+    # again, the restart refuses (2, RestartPreventExitStatus=2 keeps it down) naming the
+    # stop and the reset; after reflexd reset --state-dir the next start serves
+    state, sock = tmp_path / "state", tmp_path / "serve.sock"
+    conf = tmp_path / "desk.toml"
+    conf.write_text('[run]\nrealtime_fifo_priority = "none"\nlock_memory = false\n')
+    argv = ["run", "--config", str(conf), "--skill", str(skill_path), "--emg", "none",
+            "--state-dir", str(state), "--socket", str(sock), "--clock", "realtime", "--serve"]
+
+    def serve() -> tuple[threading.Thread, dict]:
+        out: dict = {}
+        th = threading.Thread(target=lambda: out.setdefault("rc", main(argv)))
+        th.start()
+        return th, out
+
+    th, out = serve()
+    try:
+        start_a_task_then_estop(sock, state)
+    finally:
+        stop_and_join(sock, th)
+    assert out["rc"] == 1
+    assert "the run ended in ESTOP" in capsys.readouterr().err
+
+    assert main(argv) == 2  # the restart: refused before anything opens
+    err = capsys.readouterr().err
+    assert "a stop is latched: ESTOP" in err and "estop requested over the control socket" in err
+    assert f"reflexd reset --state-dir {state}" in err
+    assert not sock.exists()
+
+    assert main(["reset", "--socket", str(tmp_path / "nobody.sock"), "--state-dir", str(state)]) == 0
+    assert "cleared the stop latched" in capsys.readouterr().out
+    th, out = serve()
+    try:
+        assert state_is(sock, "IDLE")
+    finally:
+        stop_and_join(sock, th)
+    assert out["rc"] == 0

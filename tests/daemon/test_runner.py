@@ -218,6 +218,9 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         return False
 
     try:
+        assert wait_state("IDLE"), last  # a serving daemon starts IDLE: the first task is asked for
+        queued = request(sock, "task", {"start": [0.04, 0.06, 0.005], "goal": [0.18, 0.04, 0.005]})
+        assert queued["queued"] is True
         assert wait_state("RUNNING"), last
         assert wait_state("IDLE"), last  # the first task is done, the daemon stays up
         from reflexd.daemon.control.protocol import RequestFailed
