@@ -86,7 +86,8 @@ from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skill import Skill
 from reflexd.skills.skillfile import load_skill, skill_hash
 
-__all__ = ["RunResult", "Runner", "resolve_strategy"]
+__all__ = ["ARM_CLOSE_S", "EMG_CLOSE_S", "LOG_CLOSE_S", "LOG_KILL_GRACE_S", "SERVER_STOP_S",
+           "SHUTDOWN_BUDGET_S", "STOP_RAMP_ALLOWANCE_S", "RunResult", "Runner", "resolve_strategy"]
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +97,29 @@ _COST_RING = 1 << 17
 _HOUSEKEEPING_TICKS = 20
 # the log writer's liveness costs a waitpid: asked every this many ticks
 _WRITER_CHECK_TICKS = 100
+
+# The shutdown budget: the longest a stop (SIGTERM) takes from the request to the
+# process's exit, s. The service manager's TimeoutStopSec= must be at least
+# SHUTDOWN_BUDGET_S (systemd/reflexd.service), or it kills the daemon while it
+# still closes the log.
+#: the stop ramp to the hold, with margin (``supervisor.stop_ramp_s``, 0.2 s by
+#: default; a longer ramp needs a longer ``TimeoutStopSec=`` too)
+STOP_RAMP_ALLOWANCE_S = 1.0
+#: ``arm.close()``: the Touch waits up to two stall timeouts (2 x 0.05 s by
+#: default) for its servo callback, then stops libHD's scheduler
+ARM_CLOSE_S = 0.2
+#: the control socket's thread, joined by ``ControlSocketServer.stop``
+SERVER_STOP_S = 5.0
+#: ``emg.close()``: the MYO's BLE link thread disconnects and is joined for up to
+#: this long (``MyoLink.join``'s default)
+EMG_CLOSE_S = 10.0
+#: ``Logger.close``: the rest of the log handed off and the writer's summary ...
+LOG_CLOSE_S = 5.0
+#: ... and the grace between its SIGTERM and SIGKILL when it overruns
+LOG_KILL_GRACE_S = 2.0
+#: their sum, 23.2 s
+SHUTDOWN_BUDGET_S = (STOP_RAMP_ALLOWANCE_S + ARM_CLOSE_S + SERVER_STOP_S + EMG_CLOSE_S
+                     + LOG_CLOSE_S + LOG_KILL_GRACE_S)
 
 
 @dataclass
@@ -572,13 +596,13 @@ class Runner:
             r.notifier.stopping("stopping")
             r.pacer.flush_overrun_log()
             if r.server is not None:
-                r.server.stop()
+                r.server.stop(SERVER_STOP_S)
             if r.emg is not None:
                 r.emg.close()
             if r.logger is not None:
                 r.logger.log_events(r.supervisor.drain_events())
                 r.logger.flush_tick()
-                r.logger.close()
+                r.logger.close(LOG_CLOSE_S)
             if r.rt_report is not None:
                 undo_realtime(r.rt_report)
             r.notifier.close()

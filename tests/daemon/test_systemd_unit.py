@@ -3,17 +3,23 @@
 ``systemd-analyze verify`` checks the unit where it is installed (it exits 0
 on unknown keys and bad values, so any output on stderr fails the test).
 Where it is not, the unit is checked against the directive names it may use.
-The required settings are checked from the parsed file in both cases.
+The required settings are checked from the parsed file in both cases, and
+``systemd-analyze security --offline=yes`` scores the sandbox (at most
+:data:`MAX_EXPOSURE`).
 """
 
 from __future__ import annotations
 
+import inspect
 import re
 import shutil
 import subprocess
 from pathlib import Path
 
 import pytest
+
+from reflexd.daemon.cli.commands import EXIT_REFUSED
+from reflexd.daemon.loop import runner
 
 SYSTEMD = Path(__file__).resolve().parents[2] / "systemd"
 UNIT = SYSTEMD / "reflexd.service"
@@ -72,6 +78,9 @@ KNOWN = {
         "ProtectKernelModules", "ProtectKernelLogs", "ProtectControlGroups", "ProtectClock",
         "ProtectHostname", "RestrictSUIDSGID", "LockPersonality", "DevicePolicy", "DeviceAllow",
         "RestrictAddressFamilies", "ReadWritePaths", "ReadOnlyPaths", "BindReadOnlyPaths",
+        "PrivateMounts", "RestrictNamespaces", "RemoveIPC", "CapabilityBoundingSet",
+        "AmbientCapabilities", "ProtectProc", "SystemCallFilter", "SystemCallErrorNumber",
+        "SystemCallArchitectures", "IPAddressDeny",
     },
     "Install": {"WantedBy", "RequiredBy", "Alias"},
 }
@@ -87,10 +96,16 @@ def test_required_settings(unit):
     assert one(unit, s, "Type") == "notify"
     assert one(unit, s, "NotifyAccess") == "main"
     exec_start = one(unit, s, "ExecStart")
-    assert re.fullmatch(r"/usr/bin/env reflexd run --config (%E|/etc)/reflexd/reflexd\.toml", exec_start)
+    # --serve: the daemon starts IDLE and moves only for a task sent over the socket
+    assert re.fullmatch(r"/usr/bin/env reflexd run --serve --config (%E|/etc)/reflexd/reflexd\.toml",
+                        exec_start)
     assert one(unit, s, "WatchdogSec") == "2"
+    # a restart cannot move the arm: it starts IDLE, and a latched stop refuses with 2
     assert one(unit, s, "Restart") == "on-failure"
     assert one(unit, s, "RestartSec") == "2"
+    assert one(unit, s, "RestartPreventExitStatus") == str(EXIT_REFUSED) == "2"
+    assert int(one(unit, "Unit", "StartLimitBurst")) >= 1
+    assert seconds(one(unit, "Unit", "StartLimitIntervalSec")) > 0
     assert one(unit, s, "LimitRTPRIO") == "95"
     assert one(unit, s, "LimitMEMLOCK") == "infinity"
     assert one(unit, s, "RuntimeDirectory") == "reflexd"
@@ -108,8 +123,71 @@ def test_required_settings(unit):
     assert sorted(one(unit, s, "RestrictAddressFamilies").split()) == [
         "AF_BLUETOOTH", "AF_CAN", "AF_NETLINK", "AF_UNIX"]
     assert one(unit, s, "KillSignal") == "SIGTERM"
-    assert one(unit, s, "TimeoutStopSec") == "5"
     assert one(unit, "Install", "WantedBy") == "multi-user.target"
+
+
+def seconds(text: str) -> float:
+    """A systemd time span (``30``, ``30s``, ``1min 30s``, ``500ms``) in seconds."""
+    scale = {"": 1.0, "s": 1.0, "sec": 1.0, "ms": 1e-3, "m": 60.0, "min": 60.0, "h": 3600.0}
+    parts = re.findall(r"(\d+(?:\.\d+)?)\s*([a-z]*)", text)
+    assert parts and "".join(n + u for n, u in parts) == text.replace(" ", ""), f"bad time span {text!r}"
+    return sum(float(n) * scale[u] for n, u in parts)
+
+
+def test_the_stop_timeout_covers_the_shutdown_budget(unit):
+    # the manager must not SIGKILL a daemon that still closes its log
+    assert seconds(one(unit, "Service", "TimeoutStopSec")) >= runner.SHUTDOWN_BUDGET_S
+    parts = (runner.STOP_RAMP_ALLOWANCE_S, runner.ARM_CLOSE_S, runner.SERVER_STOP_S, runner.EMG_CLOSE_S,
+             runner.LOG_CLOSE_S, runner.LOG_KILL_GRACE_S)
+    assert runner.SHUTDOWN_BUDGET_S == pytest.approx(sum(parts))
+    assert f"{runner.SHUTDOWN_BUDGET_S:.1f} s" in UNIT.read_text()  # the comment states the sum
+
+
+def test_the_close_path_keeps_to_the_budget():
+    # each part of the budget is the timeout the close path uses
+    from reflexd.daemon.runlog import logger
+    from reflexd.daemon.safety.types import SupervisorConfig
+    from reflexd.drivers.myo.link import MyoLink
+    from reflexd.drivers.touch.config import TouchConfig
+
+    close = inspect.getsource(runner.Runner._close)
+    assert "r.server.stop(SERVER_STOP_S)" in close and "r.logger.close(LOG_CLOSE_S)" in close
+    assert inspect.signature(MyoLink.join).parameters["timeout_s"].default == runner.EMG_CLOSE_S
+    assert logger._KILL_GRACE_S == runner.LOG_KILL_GRACE_S
+    assert 2 * TouchConfig().stall_timeout_s <= runner.ARM_CLOSE_S
+    assert SupervisorConfig().stop_ramp_s <= runner.STOP_RAMP_ALLOWANCE_S
+
+
+#: The highest ``systemd-analyze security`` exposure the unit may score (0 best, 10 worst).
+MAX_EXPOSURE = 2.5
+
+
+def test_the_sandbox_scores_at_most_max_exposure():
+    analyze = shutil.which("systemd-analyze")
+    if analyze is None:
+        pytest.skip("systemd-analyze is not installed: the exposure score cannot be computed")
+    p = subprocess.run([analyze, "security", "--offline=yes", "--no-pager", str(UNIT)],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stdout + p.stderr
+    m = re.search(r"Overall exposure level for reflexd\.service: (\d+(?:\.\d+)?)", p.stdout)
+    assert m, p.stdout + p.stderr
+    assert float(m.group(1)) <= MAX_EXPOSURE, p.stdout
+
+
+def test_the_hardening_settings(unit):
+    s = "Service"
+    # no capability: realtime comes from the limits, CAN and BlueZ need none
+    assert values(unit, s, "CapabilityBoundingSet") == [""]
+    assert values(unit, s, "AmbientCapabilities") == [""]
+    # the system calls a service needs, realtime's (sched_setscheduler, mlockall) among them
+    assert values(unit, s, "SystemCallFilter") == ["@system-service", "~@privileged"]
+    assert one(unit, s, "SystemCallErrorNumber") == "EPERM"
+    assert one(unit, s, "SystemCallArchitectures") == "native"
+    assert one(unit, s, "ProtectProc") == "invisible"
+    assert one(unit, s, "RestrictNamespaces") == "true"
+    assert one(unit, s, "PrivateMounts") == "true"
+    assert one(unit, s, "IPAddressDeny") == "any"
+    assert one(unit, s, "UMask") == "0027"
 
 
 def test_settings_that_would_break_the_daemon_are_absent(unit):
@@ -121,6 +199,8 @@ def test_settings_that_would_break_the_daemon_are_absent(unit):
     assert values(unit, "Service", "RestrictRealtime") in ([], ["false"], ["no"])
     assert values(unit, "Service", "PrivateDevices") in ([], ["false"], ["no"])
     assert "PrivateNetwork" not in keys and "MemoryDenyWriteExecute" not in keys
+    # the dialout group of the ttys would map to nogroup; /proc/cpuinfo would be hidden
+    assert "PrivateUsers" not in keys and "ProcSubset" not in keys
 
 
 def lint(text: str) -> list[str]:
