@@ -8,7 +8,9 @@ Learns a skill from simulated demonstrations (fixed seeds), then runs the
 daemon's :class:`~reflexd.daemon.loop.runner.Runner` in ``lockstep`` on the
 simulated arm (and armband) for a second or so per log, with the MCAP log on.
 Each log carries its config and the skill (attachment ``skill.json``), so
-``reflexd replay LOG --compare`` needs nothing else.
+``reflexd replay LOG --compare`` needs nothing else, and the machine facts
+that decide its bits (``machine.*`` metadata), so the replay knows whether to
+demand bit-identity.
 
 ``tests/daemon/test_replay.py`` uses the logs twice. It runs this script into
 a temporary folder (``--out``) and expects every fresh log to replay

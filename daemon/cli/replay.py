@@ -2,10 +2,17 @@
 around :func:`~reflexd.daemon.loop.replay.replay_run`, which reruns the controller on a
 run log's inputs and compares its commands with the logged ones.
 
+The tolerance of ``--compare`` follows the machine facts unless ``--tolerance``
+names one: when the log's facts (CPU, OpenBLAS core, numpy SIMD, library versions)
+match this machine's, the commands must be bit-identical; when they differ, or the
+log records none, they are compared within
+:data:`~reflexd.daemon.loop.replay.CROSS_MACHINE_TOLERANCE_NM` (1e-9 N m), and the
+report says why ("recorded on ..., replayed on ...", and which facts differ).
+
 Exit status: 0 when the replay ran (with ``--compare``: and its commands are within
-``--tolerance`` of the logged ones, default 0, i.e. bit-identical, for every logged
-tick); 1 with ``--compare`` otherwise. A file that is not a run log ends in
-``reflexd: error: FILE: ...`` (status 2, from the CLI's error handling).
+the tolerance of the logged ones for every logged tick); 1 with ``--compare``
+otherwise. A file that is not a run log ends in ``reflexd: error: FILE: ...``
+(status 2, from the CLI's error handling).
 """
 
 from __future__ import annotations
@@ -14,10 +21,9 @@ import argparse
 import math
 import sys
 
-from reflexd.daemon.loop.replay import replay_run
+from reflexd.daemon.loop.replay import ReplayResult, replay_run
 
 __all__ = ["cmd_replay", "register"]
-
 
 
 def _tolerance(text: str) -> float:
@@ -46,6 +52,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
               file=sys.stderr)
     if not args.compare:
         return 0
+    tolerance = _machine_note(r) if args.tolerance is None else args.tolerance
     print()
     print("| joint | max abs diff tau (N m) | at tick | t (s) |")
     print("|---:|---:|---:|---:|")
@@ -53,12 +60,27 @@ def cmd_replay(args: argparse.Namespace) -> int:
         k, t = r.max_diff_tick[j], r.max_diff_t_s[j]
         print(f"| {j + 1} | {float(r.max_abs_diff_nm[j])!r} | {'-' if k is None else k} | "
               f"{'-' if t is None else f'{t:.6f}'} |")
-    ok = r.identical(args.tolerance)
-    what = "bit-identical" if args.tolerance == 0 else f"within {args.tolerance!r} N m"
+    ok = r.identical(tolerance)
+    what = "bit-identical" if tolerance == 0 else f"within {tolerance!r} N m"
     verdict = what if ok else ("DIFFERENT" if r.ticks_match else "DIFFERENT (tick counts differ)")
+    if not ok and tolerance == 0 and r.facts_match:
+        verdict += " (the machine facts match: bit-identity was due)"
     print(f"max |tau_new - tau_logged| = {r.max_diff_nm!r} N m over {r.commands_compared} of "
           f"{r.commands_logged} logged commands: {verdict}")
     return 0 if ok else 1
+
+
+def _machine_note(r: ReplayResult) -> float:
+    """Print what the machine facts mean for the comparison; returns the tolerance
+    they call for, N m."""
+    if r.facts_match:
+        print(f"note: recorded and replayed on {r.replayed_on}: the machine facts match, "
+              "so bit-identity is demanded")
+    else:
+        print(f"note: recorded on {r.recorded_on}, replayed on {r.replayed_on}; "
+              f"differing: {'; '.join(r.fact_differences)}: compared within "
+              f"{r.default_tolerance_nm!r} N m")
+    return r.default_tolerance_nm
 
 
 def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -69,13 +91,16 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="Rerun the controller in lockstep on the inputs of a run log "
                     "(reflexd run --log) with its logged config and skill; with --compare, "
                     "report the largest difference from the logged commands and exit 1 "
-                    "unless it is within --tolerance.")
+                    "unless it is within the tolerance: bit-identical when the log was "
+                    "recorded on a machine with the same facts (CPU, OpenBLAS core, numpy "
+                    "SIMD, library versions), else --tolerance or 1e-9 N m.")
     s.add_argument("log", help="run log (MCAP; the first file of a rotated log)")
     s.add_argument("--compare", action="store_true",
                    help="compare the new commands with the logged ones (exit 1 if they differ)")
     s.add_argument("--skill", help="skill file to use instead of the log's attachment")
-    s.add_argument("--tolerance", type=_tolerance, default=0.0, metavar="NM",
-                   help="largest torque difference accepted by --compare, N m (default 0: "
-                        "bit-identical)")
+    s.add_argument("--tolerance", type=_tolerance, default=None, metavar="NM",
+                   help="largest torque difference accepted by --compare, N m (default: 0, "
+                        "bit-identical, when the log's machine facts match this machine's, "
+                        "else 1e-9)")
     s.set_defaults(func=cmd_replay)
     return s

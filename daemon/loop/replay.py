@@ -31,11 +31,21 @@ The command ``reflexd replay`` around it is :mod:`reflexd.daemon.cli.replay`.
 A log recorded with the ``realtime`` clock is replayed in lockstep: its ticks
 are taken one period apart, so where the recorded timing mattered (missed
 deadlines, jittered stamps, the stop ramp's timing) the commands can differ.
+
+Machines. Bit-identity holds where the same numpy SIMD loops, OpenBLAS kernels,
+scipy and libm run: every log records those facts
+(:mod:`reflexd.daemon.runlog.machine`), and the replay compares them with its
+own (:attr:`ReplayResult.fact_differences`). When they match, the replay must
+be bit-identical (:meth:`ReplayResult.default_tolerance_nm` is 0); when any
+differs, or the log records none (an older reflexd), the last bits may differ
+and grow through the closed loop, and the commands are compared within
+:data:`CROSS_MACHINE_TOLERANCE_NM`.
 """
 
 from __future__ import annotations
 
 import math
+import platform
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,12 +54,22 @@ import numpy as np
 
 from reflexd.daemon.config.root import Config, parse_config
 from reflexd.daemon.config.values import NO_EMG, ClockKind
+from reflexd.daemon.runlog.machine import PREFIX as MACHINE_PREFIX
+from reflexd.daemon.runlog.machine import describe, differences, machine_facts
 from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.drivers.arm import ArmLimits, ArmModel
 from reflexd.drivers.replay import ReplayArm, ReplayEmg, ReplayExhausted
 from reflexd.skills.skillfile import load_skill, skill_hash
 
-__all__ = ["ReplayResult", "arm_model_for", "replay_run"]
+__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "replay_run"]
+
+#: How far a replay's commands may be from the logged ones when the machine facts
+#: differ, N m. Measured across CPUs (an Intel with AVX-512 against an AMD EPYC
+#: with AVX2) the regression logs differ by at most 1.4e-13 N m on commands of up
+#: to 0.08 N m; 1e-9 leaves four orders of magnitude for other CPUs and library
+#: builds and still catches a change of the controller (a relative change of 1e-9
+#: in a single DMP weight moves the commands by 8e-10 N m).
+CROSS_MACHINE_TOLERANCE_NM = 1e-9
 
 
 @dataclass(frozen=True)
@@ -77,6 +97,11 @@ class ReplayResult:
         log_complete: no file of the log was cut off.
         notes: what to know about the log and the replay (cut file, dropped
             records, realtime recording, skill mismatch, tick counts).
+        recorded_on: the machine the log was recorded on, one line
+            (:func:`~reflexd.daemon.runlog.machine.describe`).
+        replayed_on: the machine of this replay, the same way.
+        fact_differences: the deciding machine facts that differ, each as
+            ``"key: recorded -> here"`` (empty: the same kernels ran).
     """
 
     files: tuple[Path, ...]
@@ -95,6 +120,20 @@ class ReplayResult:
     logged_skill_sha256: str | None
     log_complete: bool
     notes: tuple[str, ...]
+    recorded_on: str = ""
+    replayed_on: str = ""
+    fact_differences: tuple[str, ...] = ()
+
+    @property
+    def facts_match(self) -> bool:
+        """The log's machine facts are this replay's: the commands must be bit-identical."""
+        return not self.fact_differences
+
+    @property
+    def default_tolerance_nm(self) -> float:
+        """The tolerance the facts call for, N m: 0 when they match, else
+        :data:`CROSS_MACHINE_TOLERANCE_NM`."""
+        return 0.0 if self.facts_match else CROSS_MACHINE_TOLERANCE_NM
 
     @property
     def skill_matches(self) -> bool:
@@ -277,6 +316,8 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         SkillFileError: the skill does not load.
     """
     log = load_run_log(log_path)
+    # what decides the bits here: the machine, and the versions the logger records beside it
+    here = {**machine_facts(), "numpy": np.__version__, "python": platform.python_version()}
     cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
     notes = list(log.notes) + _timing_notes(log, cfg)
     with tempfile.TemporaryDirectory(prefix="reflexd-replay-") as tmp:
@@ -297,4 +338,14 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         ran_out=ran_out, end=end, commands_logged=int(log.command_stamp_ns.shape[0]),
         commands_compared=cmp.compared, max_abs_diff_nm=cmp.max_abs_diff_nm, max_diff_tick=cmp.at_tick,
         max_diff_t_s=cmp.at_t_s, skill_source=source, skill_sha256=used_hash,
-        logged_skill_sha256=log.skill_sha256, log_complete=log.complete, notes=tuple(notes))
+        logged_skill_sha256=log.skill_sha256, log_complete=log.complete, notes=tuple(notes),
+        recorded_on=describe(log.metadata), replayed_on=describe(here),
+        fact_differences=tuple(_fact_differences(log.metadata, here)))
+
+
+def _fact_differences(recorded: dict[str, str], here: dict[str, str]) -> list[str]:
+    """:func:`~reflexd.daemon.runlog.machine.differences`, or one entry for a log
+    that records no machine facts at all."""
+    if not any(k.startswith(MACHINE_PREFIX) for k in recorded):
+        return ["the log records no machine facts (recorded by an older reflexd)"]
+    return differences(recorded, here)

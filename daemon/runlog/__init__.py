@@ -12,6 +12,7 @@ Modules:
 * ``pack`` -- the control side's tick path: records into a batch buffer, the
   batch to the pipe.
 * ``logger`` -- the control side: :class:`Logger` starts the writer and feeds it.
+* ``machine`` -- the machine facts (CPU, BLAS core, numpy SIMD) each log records.
 * ``decode`` -- the writer's decoding: binary records to JSON messages.
 * ``writer`` -- the writer process and its files (:func:`run_writer`).
 * ``schemas`` -- the message schemas of reflexd's MCAP files (run logs and

@@ -72,6 +72,7 @@ from typing import Any
 
 import numpy as np
 
+from reflexd.daemon.runlog.machine import machine_facts
 from reflexd.daemon.runlog.pack import TickPath
 from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES
 from reflexd.daemon.runlog.writer import (
@@ -180,9 +181,10 @@ def _start_exec(rfd: int, cfg: WriterConfig) -> tuple[_ExecWriter, Connection]:
     return _ExecWriter(popen), status
 
 def _checked_metadata(metadata: Mapping[str, str]) -> dict[str, str]:
-    """The caller's metadata plus the software versions (which it may not set)."""
+    """The caller's metadata plus the software versions and the machine facts
+    (:mod:`~reflexd.daemon.runlog.machine`), which it may not set."""
     md = _check_str_map("metadata", metadata)
-    versions = {**software_versions(), "numpy": np.__version__}
+    versions = {**software_versions(), "numpy": np.__version__, **machine_facts()}
     clash = (RESERVED_METADATA_KEYS | set(versions)) & set(md)
     if clash:
         raise ValueError(f"metadata keys {sorted(clash)} are filled by the logger")

@@ -6,9 +6,12 @@ into a temporary folder, and replaying each of those with its own skill must
 give the same bits. The logs committed in ``tests/data/*.mcap`` (made by the
 same script on another machine) check compatibility: they must still load and
 replay, with the same tick counts and skill, within :data:`COMPAT_TOLERANCE_NM`.
-Also: a one-ulp change of a logged command is reported, a changed skill differs
-and is reported, a cut file replays up to its last chunk, a foreign file is
-refused by name.
+Every log records the machine facts that decide the bits; a replay on a
+machine whose facts match demands bit-identity, elsewhere the tolerance (and
+says why): a subprocess under another OpenBLAS core and numpy dispatch shows
+it. Also: a one-ulp change of a logged command is reported, a changed skill
+differs and is reported, a cut file replays up to its last chunk, a foreign
+file is refused by name.
 """
 
 from __future__ import annotations
@@ -33,8 +36,15 @@ from mcap.writer import Writer
 
 from reflexd.daemon.cli.replay import register
 from reflexd.daemon.config.root import parse_config
-from reflexd.daemon.loop.replay import ReplayResult, _replay_config, arm_model_for, replay_run
+from reflexd.daemon.loop.replay import (
+    CROSS_MACHINE_TOLERANCE_NM,
+    ReplayResult,
+    _replay_config,
+    arm_model_for,
+    replay_run,
+)
 from reflexd.daemon.loop.runner import Runner
+from reflexd.daemon.runlog.machine import DECIDING_KEYS, ENV_KEY, differences, machine_facts
 from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.daemon.runlog.schemas import ARM_COMMAND_TOPIC
 from reflexd.drivers.errors import CommandRejected, NotOpen
@@ -46,15 +56,15 @@ LOGS = sorted(DATA.glob("*.mcap"))
 NAMES = [p.name for p in LOGS]
 RECIPE = Path(__file__).parents[2] / "scripts" / "make_test_logs.py"
 
-#: How far a committed log's replayed commands may be from its logged ones, N m.
-#: The committed logs were recorded on an Intel CPU with AVX-512; numpy/OpenBLAS
-#: pick other kernels on other CPUs, whose results differ in the last bits and
-#: grow through the closed loop: measured on an AMD EPYC, at most 1.4e-13 N m
-#: (reactive_emg), 4.5e-14 (ordinary_noemg), 3.1e-16 (fault_emg_stale), on
-#: commands of up to 0.08 N m. 1e-9 N m leaves four orders of magnitude for other
-#: CPUs and library builds and still catches a change of the controller: a
-#: relative change of 1e-9 in a single DMP weight moves the commands by 8e-10 N m.
-COMPAT_TOLERANCE_NM = 1e-9
+#: How far a committed log's replayed commands may be from its logged ones, N m:
+#: the replay's own cross-machine tolerance. The committed logs were recorded on
+#: an Intel CPU with AVX-512 by a reflexd that did not record machine facts;
+#: numpy/OpenBLAS pick other kernels on other CPUs, whose results differ in the
+#: last bits and grow through the closed loop: measured on an AMD EPYC, at most
+#: 1.4e-13 N m (reactive_emg), 4.5e-14 (ordinary_noemg), 3.1e-16
+#: (fault_emg_stale), on commands of up to 0.08 N m.
+COMPAT_TOLERANCE_NM = CROSS_MACHINE_TOLERANCE_NM
+assert COMPAT_TOLERANCE_NM == 1e-9
 
 
 def cli(argv: list[str]) -> int:
@@ -130,9 +140,11 @@ def test_each_log_replays_bit_identically(name: str, fresh_logs: dict[str, Path]
     # equality of the bits, not closeness
     assert np.array_equal(bits(r.commands_nm), bits(log.command_tau_nm))
     assert r.max_diff_nm == 0.0 and r.max_diff_tick == (None, None, None)
+    assert r.facts_match and r.default_tolerance_nm == 0.0 and r.recorded_on == r.replayed_on
     assert cli(["replay", str(path), "--compare"]) == 0
     out = capsys.readouterr().out
     assert "max |tau_new - tau_logged| = 0.0 N m" in out and "bit-identical" in out
+    assert "the machine facts match, so bit-identity is demanded" in out
 
 
 def test_a_one_ulp_change_of_one_logged_command_is_different(
@@ -158,9 +170,10 @@ def test_a_one_ulp_change_of_one_logged_command_is_different(
     assert r.max_diff_nm == nudged - tau > 0.0 and r.max_diff_tick == (None, k, None)
     assert not r.identical() and r.identical(COMPAT_TOLERANCE_NM)
     # the report gives the difference and does not claim bit-identity ...
-    assert cli(["replay", str(dst), "--compare"]) == 1
+    assert cli(["replay", str(dst), "--compare"]) == 1  # the facts match: the bits must too
     out = capsys.readouterr().out
     assert f"= {r.max_diff_nm!r} N m" in out and "DIFFERENT" in out and "bit-identical" not in out
+    assert "the machine facts match: bit-identity was due" in out
     # ... and passes a tolerance above it, saying which
     assert cli(["replay", str(dst), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
     out = capsys.readouterr().out
@@ -198,13 +211,83 @@ def test_each_committed_log_replays_within_the_tolerance(path: Path, capsys) -> 
     assert cli(["replay", str(path), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
     out = capsys.readouterr().out
     assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "bit-identical" not in out
-    # without a tolerance the verdict is bit-identity only where the bits agree
-    # (on the CPU that recorded the logs), else the difference and exit 1
-    same = r.max_diff_nm == 0.0
-    assert cli(["replay", str(path), "--compare"]) == (0 if same else 1)
+    # without --tolerance too, on any CPU: the log records no machine facts, so the
+    # replay cannot demand bit-identity; it compares within the tolerance and says why
+    assert not r.facts_match and r.default_tolerance_nm == COMPAT_TOLERANCE_NM
+    assert cli(["replay", str(path), "--compare"]) == 0
     out = capsys.readouterr().out
-    assert f"= {r.max_diff_nm!r} N m" in out
-    assert ("bit-identical" in out) == same and ("DIFFERENT" in out) == (not same)
+    assert f"= {r.max_diff_nm!r} N m" in out and f"within {COMPAT_TOLERANCE_NM!r} N m" in out
+    assert "recorded on a machine the log does not describe, replayed on " in out
+    assert "the log records no machine facts" in out and "DIFFERENT" not in out
+
+
+def test_each_log_records_the_machine_facts(fresh_logs: dict[str, Path]) -> None:
+    here = machine_facts()
+    for name, path in fresh_logs.items():
+        md = load_run_log(path).metadata
+        for key in DECIDING_KEYS:
+            assert md.get(key), (name, key)
+        # the recipe ran here, in a subprocess of the same environment
+        assert {k: md[k] for k in here if k != ENV_KEY} == {k: v for k, v in here.items() if k != ENV_KEY}
+        assert "OPENBLAS_NUM_THREADS=1" in md[ENV_KEY]
+    assert here["machine.blas_core"] != "unknown" and here["machine.numpy_simd"] != "unknown"
+    assert here["machine.cpu_model"] != "unknown"
+
+
+def test_machine_fact_differences_name_what_differs() -> None:
+    here = {k: "x" for k in DECIDING_KEYS}
+    assert differences(here, dict(here)) == []
+    assert differences(here | {"machine.blas_core": "Haswell"}, here | {"machine.blas_core": "Zen"}) == [
+        "blas_core: Haswell -> Zen"]
+    # unknown on both sides is no match, nor is a fact one side lacks
+    assert differences(here | {"machine.cpu_model": "unknown"}, here | {"machine.cpu_model": "unknown"})
+    missing = dict(here)
+    del missing["machine.numpy_simd"]
+    assert differences(missing, here) == ["numpy_simd: (not recorded) -> x"]
+
+
+def _other_kernels() -> dict[str, str]:
+    """Environment that makes a fresh interpreter run other kernels than this one:
+    another OpenBLAS core and numpy without the SIMD targets it dispatches to here
+    (only targets this CPU has can be turned off)."""
+    import platform
+
+    if platform.machine() not in ("x86_64", "AMD64"):
+        pytest.skip("the OpenBLAS core names forced here are x86's")
+    try:
+        from numpy._core import _multiarray_umath as umath
+    except ImportError:  # numpy 1.x
+        from numpy.core import _multiarray_umath as umath
+    core = machine_facts()["machine.blas_core"]
+    env = {"OPENBLAS_CORETYPE": "Prescott" if core == "Sandybridge" else "Sandybridge"}
+    enabled = [d for d in umath.__cpu_dispatch__ if umath.__cpu_features__.get(d)]
+    if enabled:
+        env["NPY_DISABLE_CPU_FEATURES"] = " ".join(enabled)
+    return env
+
+
+@pytest.mark.parametrize("kind", ["fresh", "committed"])
+def test_a_replay_under_other_kernels_passes_within_the_tolerance_and_says_why(
+        kind: str, fresh_logs: dict[str, Path]) -> None:
+    path = fresh_logs["reactive_emg.mcap"] if kind == "fresh" else DATA / "reactive_emg.mcap"
+    here = machine_facts()
+    other = _other_kernels()
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", **other}
+    proc = subprocess.run([sys.executable, "-m", "reflexd.daemon.cli.commands", "replay", str(path),
+                           "--compare"], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "DIFFERENT" not in out
+    assert "bit-identical" not in out.split("max |tau_new")[-1]
+    if kind == "committed":
+        assert "the log records no machine facts" in out
+        return
+    # the report names both machines and each fact that differs
+    assert f"recorded on {here['machine.cpu_model']} ({here['machine.cpu_vendor']}; OpenBLAS core " \
+           f"{here['machine.blas_core']}," in out
+    assert f"blas_core: {here['machine.blas_core']} -> " in out
+    if "NPY_DISABLE_CPU_FEATURES" in other:
+        assert f"numpy_simd: {here['machine.numpy_simd']} -> " in out
 
 
 def test_a_changed_skill_differs_and_the_hash_mismatch_is_reported(tmp_path: Path, capsys) -> None:
