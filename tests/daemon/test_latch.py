@@ -144,7 +144,9 @@ def stop_and_join(sock: Path, th: threading.Thread) -> None:
 def test_an_estop_of_a_serving_daemon_is_latched_and_reset_over_its_socket(skill_path, tmp_path):
     state, sock = tmp_path / "state", tmp_path / "serve.sock"
     cfg = config(skill_path, state, **{"run.clock": "realtime", "run.socket": str(sock),
-                                       "run.realtime_fifo_priority": None, "run.lock_memory": False})
+                                       "run.realtime_fifo_priority": None, "run.lock_memory": False,
+                                       "supervisor.max_consecutive_overruns": 1000,
+                                       "supervisor.max_overrun_fraction": 0.9})
     runner = Runner(cfg, serve=True)
     out: dict = {}
     th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
@@ -173,7 +175,9 @@ def test_a_restart_after_an_estop_refuses_with_2_until_reset_in_the_state_direct
     # stop and the reset; after reflexd reset --state-dir the next start serves
     state, sock = tmp_path / "state", tmp_path / "serve.sock"
     conf = tmp_path / "desk.toml"
-    conf.write_text('[run]\nrealtime_fifo_priority = "none"\nlock_memory = false\n')
+    # the machine is shared: missed deadlines must not fault the run before the estop does
+    conf.write_text('[run]\nrealtime_fifo_priority = "none"\nlock_memory = false\n'
+                    '[supervisor]\nmax_consecutive_overruns = 1000\nmax_overrun_fraction = 0.9\n')
     argv = ["run", "--config", str(conf), "--skill", str(skill_path), "--emg", "none",
             "--state-dir", str(state), "--socket", str(sock), "--clock", "realtime", "--serve"]
 

@@ -66,7 +66,9 @@ def test_a_serving_daemon_does_not_move_until_a_task_arrives(skill_path, tmp_pat
         "run.skill": str(skill_path), "run.emg": "none", "run.clock": "realtime",
         "run.socket": str(sock), "run.log": str(log), "run.realtime_fifo_priority": None,
         "run.lock_memory": False, "task.start_cm": START_CM, "task.goal_cm": GOAL_CM,
-        "task.obstacle_cm": (10.0, 5.0, 4.0), "task.strategy": "left-forward"})
+        "task.obstacle_cm": (10.0, 5.0, 4.0), "task.strategy": "left-forward",
+        # the machine is shared: missed deadlines are not what this test is about
+        "supervisor.max_consecutive_overruns": 1000, "supervisor.max_overrun_fraction": 0.9})
     runner = Runner(cfg, serve=True)
     out: dict = {}
     th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
