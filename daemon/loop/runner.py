@@ -10,8 +10,9 @@ Lifecycle (:meth:`Runner.run`):
    and an open arm would wait on zero torque), then the arm. An arm that samples
    on its own thread (:attr:`~reflexd.drivers.types.TimeBase.MONOTONIC`: a
    device) is held against gravity until the loop starts, the task is planned
-   again from where its tool is, and the loop starts on a fresh sample. Then
-   the control socket, the real-time settings, the first deadline.
+   again from where its tool is (a run; a serving daemon has no task yet), and
+   the loop starts on a fresh sample. Then the control socket, the real-time
+   settings, the first deadline.
 3. *Loop*: the pacer wakes at its absolute deadline; the tick runs; its record
    goes to the log; requests from the socket are applied; the status snapshot,
    the EMG link's bookkeeping and the systemd watchdog are served; the state
@@ -19,10 +20,15 @@ Lifecycle (:meth:`Runner.run`):
 4. *Close*, the torque zeroed first: ``arm.close()`` before the socket, the
    armband and the log are shut down (each of those may take seconds).
 
-State machine. RUNNING ends in a stop (a request, a signal, the duration, the
-task done) whose ramp leads to IDLE; a serving daemon (``serve=True``) then
-holds the arm and takes the next task or skill over the socket until a stop;
-otherwise IDLE ends the run. FAULT and ESTOP are latched in the state directory
+State machine. A run starts RUNNING the configured ``[task]``. RUNNING ends in
+a stop (a request, a signal, the duration, the task done) whose ramp leads to
+IDLE, which ends the run. A serving daemon (``serve=True``, the service's mode)
+starts IDLE instead and never runs the configured task by itself: it holds the
+arm against gravity and takes tasks and skills only over the socket
+(``task``, ``load``), returning to that hold after each, until a stop. The
+configured task only places the simulated arm and is checked before anything
+opens; a ``task`` request names its own start and goal. So a restart of the
+service cannot move the arm. FAULT and ESTOP are latched in the state directory
 (:mod:`reflexd.daemon.safety.latch`): a run ends on them once the ramp has
 reached zero torque, a serving daemon stays up in them, commanding the
 supervisor's safe torque, until ``reset`` (which also clears the latch) or a
@@ -94,7 +100,9 @@ from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skill import Skill
 from reflexd.skills.skillfile import load_skill, loads_skill, skill_hash
 
-__all__ = ["RunResult", "Runner", "resolve_strategy", "skill_attachment_name"]
+__all__ = ["ARM_CLOSE_S", "EMG_CLOSE_S", "LOG_CLOSE_S", "LOG_KILL_GRACE_S", "SERVER_STOP_S",
+           "SHUTDOWN_BUDGET_S", "STOP_RAMP_ALLOWANCE_S", "RunResult", "Runner", "resolve_strategy",
+           "skill_attachment_name"]
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +116,29 @@ _WRITER_CHECK_TICKS = 100
 _LOOP_ANSWER_S = 2.0
 # audit records waiting for the loop to log them (a flood beyond this drops the oldest)
 _AUDIT_QUEUE = 1024
+
+# The shutdown budget: the longest a stop (SIGTERM) takes from the request to the
+# process's exit, s. The service manager's TimeoutStopSec= must be at least
+# SHUTDOWN_BUDGET_S (systemd/reflexd.service), or it kills the daemon while it
+# still closes the log.
+#: the stop ramp to the hold, with margin (``supervisor.stop_ramp_s``, 0.2 s by
+#: default; a longer ramp needs a longer ``TimeoutStopSec=`` too)
+STOP_RAMP_ALLOWANCE_S = 1.0
+#: ``arm.close()``: the Touch waits up to two stall timeouts (2 x 0.05 s by
+#: default) for its servo callback, then stops libHD's scheduler
+ARM_CLOSE_S = 0.2
+#: the control socket's thread, joined by ``ControlSocketServer.stop``
+SERVER_STOP_S = 5.0
+#: ``emg.close()``: the MYO's BLE link thread disconnects and is joined for up to
+#: this long (``MyoLink.join``'s default)
+EMG_CLOSE_S = 10.0
+#: ``Logger.close``: the rest of the log handed off and the writer's summary ...
+LOG_CLOSE_S = 5.0
+#: ... and the grace between its SIGTERM and SIGKILL when it overruns
+LOG_KILL_GRACE_S = 2.0
+#: their sum, 23.2 s
+SHUTDOWN_BUDGET_S = (STOP_RAMP_ALLOWANCE_S + ARM_CLOSE_S + SERVER_STOP_S + EMG_CLOSE_S
+                     + LOG_CLOSE_S + LOG_KILL_GRACE_S)
 
 
 @dataclass
@@ -249,6 +280,10 @@ class Runner:
         self._audit: deque[AuditRecord] = deque(maxlen=_AUDIT_QUEUE)
         self._planner = Planner()
         self._skill_bytes: bytes | None = None  # the file of the skill loaded over the socket
+        #: True once the setup is done and the loop runs: an error raised by :meth:`run`
+        #: before that refused the start, one after it ended a running loop (the CLI's
+        #: exit statuses 2 and 1)
+        self.loop_started = False
 
     # -- socket side (server thread) ------------------------------------------
     def _control_server(self) -> ControlSocketServer:
@@ -466,6 +501,7 @@ class Runner:
         r = self._build(plan.generalization)
         try:
             self._open(r, plan)
+            self.loop_started = True
             self._loop(r)
         finally:
             self._close(r)
@@ -542,11 +578,13 @@ class Runner:
         r.arm.open()
         if r.device_arm:
             hold_gravity(r.arm, r.arm.limits.tau_max_nm * 0.999)
-            # the plan was checked before any device opened; now it starts at the tool
-            p_tool = r.arm.read().p_board_tool_m.copy()
-            log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
-            plan = self._configured_task(start_m=p_tool)
-        r.tick.follow(plan.reference)
+            if not self.serve:
+                # the plan was checked before any device opened; now it starts at the tool
+                p_tool = r.arm.read().p_board_tool_m.copy()
+                log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
+                plan = self._configured_task(start_m=p_tool)
+        if not self.serve:  # a serving daemon starts with no reference: a passive, held tick
+            r.tick.follow(plan.reference)
         if self.serve_socket:
             r.server = self._control_server()
             r.server.start()
@@ -566,9 +604,13 @@ class Runner:
         r.pacer.start(r.arm.read().stamp_ns - period_ns // 2 if run.clock == ClockKind.DEVICE else None)
         r.loop_t0_ns = time.perf_counter_ns()
         t0 = r.clock.now_ns()
-        r.tick.start(t0)
+        if not self.serve:
+            r.tick.start(t0)  # armed and RUNNING from the first tick
+        elif r.tick.emg is not None:
+            r.tick.emg.start(t0)  # IDLE: the supervisor stays unarmed until a task comes
         r.last_state = r.supervisor.state
-        r.notifier.ready(f"running {self._skill_path.name}")
+        r.notifier.ready(f"serving {self._skill_path.name}, IDLE until a task comes" if self.serve
+                         else f"running {self._skill_path.name}")
 
     def _loop(self, r: _Run) -> None:
         pacer, tick = r.pacer, r.tick
@@ -699,7 +741,7 @@ class Runner:
             r.notifier.stopping("stopping")
             r.pacer.flush_overrun_log()
             if r.server is not None:
-                r.server.stop()
+                r.server.stop(SERVER_STOP_S)
             if r.emg is not None:
                 r.emg.close()
             if r.logger is not None:
@@ -708,7 +750,7 @@ class Runner:
                 if r.loop_t0_ns == 0:  # refused or failed before the loop started: nothing to keep
                     r.logger.discard()
                 else:
-                    r.logger.close()
+                    r.logger.close(LOG_CLOSE_S)
             if r.rt_report is not None:
                 undo_realtime(r.rt_report)
             r.notifier.close()

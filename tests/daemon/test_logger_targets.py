@@ -132,8 +132,11 @@ def test_a_second_run_on_a_state_directory_stops_before_touching_the_live_log(sk
             th.join(0.5)
     assert not th.is_alive() and out["rc"] == 0
     with open(log, "rb") as f:
-        events = [m for _, ch, m in make_reader(f).iter_messages(topics=["/events"])]
-    assert events  # the first run's whole log, finished
+        reader = make_reader(f)
+        states = [m for _, ch, m in reader.iter_messages(topics=["/arm/state"])]
+        summary = reader.get_summary()
+    # the first run's whole log, finished (indexed): a serving daemon held IDLE all along
+    assert states and summary is not None and summary.statistics.message_count >= len(states)
 
 
 def test_a_run_refused_at_start_up_writes_no_log(skill_path, tmp_path, capsys):
