@@ -62,7 +62,8 @@ from reflexd.drivers.errors import BackendUnavailable, DeviceError, DeviceNotFou
 __all__ = [
     "HDCallback", "HDErrorInfo", "HDLibrary", "SIGNATURES", "ERROR_NAMES",
     "HDError", "HDCommError", "HDDeviceFault", "HDForceError", "HDInitError", "HDLibraryError",
-    "CalibrationRequired", "hd_error", "severity", "worst_error", "init_failure", "load_library", "find_ttys", "find_library_file",
+    "CalibrationRequired", "hd_error", "severity", "worst_error", "init_failure", "load_library",
+    "find_ttys", "find_library_file",
     "PERMISSION_HINT",
 ]
 

@@ -29,20 +29,7 @@ def make_arm(stub_path: Path, stub: hdstub.StubHD, tmp_path: Path):
     and then watches the device is not at the mercy of a loaded machine (the
     expiry has its own tests, in test_touch_servo.py, at the default timeout).
     """
-    (tmp_path / "ttyACM0").touch()
-    arms: list[TouchArm] = []
-
-    def make(**kw: object) -> TouchArm:
-        kw.setdefault("library", str(stub_path))
-        kw.setdefault("tty_glob", str(tmp_path / "ttyACM*"))
-        kw.setdefault("command_timeout_ms", 1000.0)
-        arm = TouchArm(TouchConfig(**kw))
-        arms.append(arm)
-        return arm
-
-    yield make
-    for arm in arms:
-        arm.close()
+    yield from hdstub.touch_arms(stub_path, tmp_path, command_timeout_ms=1000.0)
 
 
 @pytest.fixture

@@ -20,27 +20,13 @@ from standins.hdstub import TorqueChange, wait_until
 
 from reflexd.drivers.errors import CommandRejected
 from reflexd.drivers.touch import openhaptics as hd
-from reflexd.drivers.touch.arm import TouchArm
-from reflexd.drivers.touch.config import TouchConfig
 from reflexd.drivers.touch.servo import FAULT_INTERNAL, INTERNAL_NOT_SET_UP, ServoShim
 
 
 @pytest.fixture
 def make_arm(stub_path: Path, stub: hdstub.StubHD, tmp_path: Path):
     """TouchArm factory on the stub (default command timeout); closed at teardown."""
-    (tmp_path / "ttyACM0").touch()
-    arms: list[TouchArm] = []
-
-    def make(**kw: object) -> TouchArm:
-        kw.setdefault("library", str(stub_path))
-        kw.setdefault("tty_glob", str(tmp_path / "ttyACM*"))
-        arm = TouchArm(TouchConfig(**kw))
-        arms.append(arm)
-        return arm
-
-    yield make
-    for arm in arms:
-        arm.close()
+    yield from hdstub.touch_arms(stub_path, tmp_path)
 
 
 def changes_to(stub: hdstub.StubHD, tau_mnm: list[float], after: int = 0) -> list[TorqueChange]:

@@ -29,14 +29,15 @@ import os
 import shutil
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from ctypes import POINTER, c_double, c_int, c_longlong, c_uint, c_ulonglong, c_ushort
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["SOURCE", "StubHD", "TorqueChange", "build_stub", "compile_stub", "wait_until"]
+__all__ = ["SOURCE", "StubHD", "TorqueChange", "build_stub", "compile_stub", "touch_arms", "wait_until"]
 
 SOURCE = Path(__file__).parent / "stub_hd" / "stub_hd.c"
 CFLAGS = ["-shared", "-fPIC", "-O2", "-pthread", "-Wall", "-Wextra"]
@@ -266,3 +267,25 @@ class StubHD:
     scheduler_running = _status_flag(2, "The servo scheduler runs.")
     force_output = _status_flag(4, "HD_FORCE_OUTPUT is enabled.")
     clamping = _status_flag(8, "HD_MAX_FORCE_CLAMPING is enabled.")
+
+
+def touch_arms(stub_path: Path, tmp_path: Path, **defaults: object) -> Iterator[Callable[..., Any]]:
+    """A TouchArm factory on the stub libHD with a fake, usable tty in ``tmp_path``:
+    ``make(**config)`` (``defaults`` first, then the call's); yields the factory and
+    closes every arm it made afterwards (the body of a fixture)."""
+    from reflexd.drivers.touch.arm import TouchArm
+    from reflexd.drivers.touch.config import TouchConfig
+
+    (tmp_path / "ttyACM0").touch()
+    arms: list[TouchArm] = []
+
+    def make(**kw: object) -> TouchArm:
+        cfg: dict[str, Any] = {"library": str(stub_path), "tty_glob": str(tmp_path / "ttyACM*"),
+                               **defaults, **kw}
+        arm = TouchArm(TouchConfig(**cfg))
+        arms.append(arm)
+        return arm
+
+    yield make
+    for arm in arms:
+        arm.close()
