@@ -25,5 +25,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.config.devices": ("MyoSection", "TouchSection"),
     "reflexd.daemon.config.loader": ("derived_section",),
     "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "ClockKind",
-                                     "ConfigError", "LawKind", "default_socket_path"),
+                                     "ConfigError", "LawKind", "default_socket_path", "default_state_dir"),
 })

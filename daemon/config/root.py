@@ -75,10 +75,12 @@ from reflexd.daemon.config.sections import (
 from reflexd.daemon.config.values import (
     NO_EMG,
     NONE,
+    STATE_DIR_PREFIX,
     ClockKind,
     ConfigError,
     check_obstacle,
     check_vec3,
+    expand_state_dir,
     spell,
     suggestion,
     toml_value,
@@ -134,10 +136,23 @@ def _prepare(cls: type[Any], table: Mapping[str, Any], base_dir: Path | None) ->
             check = check_obstacle if name == "obstacle_m" else check_vec3
             v = check(f"{sec}.{key}", value, "cm")
             value = tuple(c / _CM_PER_M for c in v)  # type: ignore[union-attr]
-        elif name in cls.PATH_KEYS and base_dir is not None and isinstance(value, str) and value.strip():
-            value = base_dir / value  # an absolute value replaces base_dir
+        elif name in cls.PATH_KEYS and isinstance(value, str) and value.strip():
+            if name != "state_dir":
+                value = expand_state_dir(f"{sec}.{key}", value, _table_state_dir(table, base_dir))
+            if base_dir is not None:
+                value = base_dir / value  # an absolute value replaces base_dir
         out[name] = value
     return out
+
+
+def _table_state_dir(table: Mapping[str, Any], base_dir: Path | None) -> Path | None:
+    """The state directory a section's own ``state_dir`` names (None: the default one)."""
+    v = table.get("state_dir")
+    if not isinstance(v, str) or not v.strip() or v == NONE:
+        return None
+    if STATE_DIR_PREFIX in v:
+        raise ConfigError("run.state_dir", f"cannot be given in terms of {STATE_DIR_PREFIX}")
+    return Path(v) if base_dir is None else base_dir / v
 
 
 def _unknown_keys(keys: list[str], valid: list[str]) -> ConfigError:

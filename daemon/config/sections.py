@@ -145,10 +145,10 @@ class RunConfig:
         For the four limits, None (unset, ``"none"``) takes the default of
         :meth:`log_limits` (set for a serving daemon, off otherwise) and 0 turns the
         limit off even when serving.
-        socket: control socket path (default :func:`default_socket_path`).
+        socket: control socket path (default, and ``"none"``: :func:`default_socket_path`).
         state_dir: where a FAULT or ESTOP is latched across restarts
             (:class:`~reflexd.daemon.safety.latch.StopLatch`), or None for
-            :func:`~reflexd.daemon.safety.latch.default_state_dir`.
+            :func:`~reflexd.daemon.config.values.default_state_dir`.
         realtime_fifo_priority: SCHED_FIFO priority 1-99 asked for, or None (default scheduling).
         realtime_cpu: CPU to pin the control thread to, or None.
         lock_memory: ask for mlockall.
@@ -157,7 +157,7 @@ class RunConfig:
     SECTION: ClassVar[str] = "run"
     OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset(
         {"skill", "duration_s", "log", "log_rotate_mb", "log_rotate_s", "log_retain_mb",
-         "log_min_free_mb", "realtime_fifo_priority", "realtime_cpu", "state_dir"})
+         "log_min_free_mb", "realtime_fifo_priority", "realtime_cpu", "state_dir", "socket"})
     PATH_KEYS: ClassVar[frozenset[str]] = frozenset({"skill", "log", "socket", "state_dir"})
 
     arm: str = "sim"
@@ -199,7 +199,9 @@ class RunConfig:
         set_field(self, "log_overwrite", check_bool("run.log_overwrite", self.log_overwrite))
         for key in ("log_rotate_mb", "log_rotate_s", "log_retain_mb", "log_min_free_mb"):
             set_field(self, key, check_number(f"run.{key}", getattr(self, key), NONNEGATIVE, optional=True))
-        set_field(self, "socket", check_path("run.socket", self.socket))
+        # "none" (None): the default rule, so one configuration serves the service and a desk
+        set_field(self, "socket", default_socket_path() if self.socket is None
+                  else check_path("run.socket", self.socket))
         set_field(self, "state_dir", check_path("run.state_dir", self.state_dir, optional=True))
         set_field(self, "realtime_fifo_priority",
              check_integer("run.realtime_fifo_priority", self.realtime_fifo_priority, Bounds(ge=1, le=99),

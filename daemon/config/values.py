@@ -33,6 +33,9 @@ __all__ = [
     "LawKind",
     "client_socket_path",
     "default_socket_path",
+    "default_state_dir",
+    "STATE_DIR_PREFIX",
+    "expand_state_dir",
     "user_runtime_dir",
     "NO_EMG",
     "NONE",
@@ -265,6 +268,43 @@ def check_obstacle(key: str, v: object, unit: str, *, optional: bool = False
     if o is not None and o[2] <= 0:
         raise ConfigError(f"{key}[2]", f"expected an obstacle height > 0 {unit}, got {spell(o[2])}")
     return o
+
+
+def default_state_dir(environ: Mapping[str, str] | None = None) -> Path:
+    """The state directory when ``run.state_dir`` does not name one: ``$STATE_DIRECTORY``
+    (its first entry: the service's ``StateDirectory=``), else ``$XDG_STATE_HOME/reflexd``,
+    else ``~/.local/state/reflexd``. Reads ``environ`` (default ``os.environ``)."""
+    env = os.environ if environ is None else environ
+    if env.get("STATE_DIRECTORY"):
+        return Path(env["STATE_DIRECTORY"].split(":")[0])
+    if env.get("XDG_STATE_HOME"):
+        return Path(env["XDG_STATE_HOME"]) / "reflexd"
+    return Path(env.get("HOME") or Path.home()) / ".local" / "state" / "reflexd"
+
+
+#: A path value that starts with this names a place in the state directory
+#: (``run.state_dir``, else :func:`default_state_dir`): ``"{state_dir}/logs/run.mcap"``.
+STATE_DIR_PREFIX = "{state_dir}"
+
+
+def expand_state_dir(key: str, value: str, state_dir: Path | None) -> str:
+    """``value`` with a leading :data:`STATE_DIR_PREFIX` replaced by ``state_dir``
+    (None: :func:`default_state_dir`), so one configuration writes under
+    ``/var/lib/reflexd`` as the service and under the user's own state directory at
+    a desk; any other value unchanged.
+
+    Raises:
+        ConfigError: the prefix stands elsewhere than at the start, or is not followed
+            by ``/`` or the end (naming ``key``).
+    """
+    if STATE_DIR_PREFIX not in value:
+        return value
+    rest = value[len(STATE_DIR_PREFIX):] if value.startswith(STATE_DIR_PREFIX) else None
+    if rest is None or (rest and not rest.startswith("/")) or STATE_DIR_PREFIX in rest:
+        raise ConfigError(key, f"{STATE_DIR_PREFIX} may only begin a path, as in "
+                               f"\"{STATE_DIR_PREFIX}/logs/run.mcap\"; got {value!r}")
+    base = default_state_dir() if state_dir is None else state_dir
+    return str(base) + rest
 
 
 def user_runtime_dir(environ: Mapping[str, str] | None = None, *,

@@ -576,6 +576,9 @@ class Runner:
         if r.emg is not None:
             r.emg.open()
         r.arm.open()
+        # where a served task starts until the first tick says otherwise (a task may
+        # arrive as soon as the socket listens)
+        self._last_p[:] = r.arm.read().p_board_tool_m
         if r.device_arm:
             hold_gravity(r.arm, r.arm.limits.tau_max_nm * 0.999)
             if not self.serve:

@@ -20,7 +20,7 @@ from reflexd.surface import lazy_surface
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.safety.types": ("Check", "Event", "EventKind", "State", "SupervisorConfig", "Verdict"),
     "reflexd.daemon.safety.supervisor": ("Supervisor",),
-    "reflexd.daemon.safety.latch": ("LatchedStop", "StopLatch", "StopLatched", "default_state_dir"),
+    "reflexd.daemon.safety.latch": ("LatchedStop", "StopLatch", "StopLatched"),
     "reflexd.daemon.safety.workspace": ("OutsideWorkspace", "check_reference_inside"),
     "reflexd.daemon.safety.instance": ("AlreadyRunning", "InstanceLock"),
 })

@@ -21,7 +21,8 @@ of a damaged record is "something stopped here".
 
 The state directory is ``run.state_dir``, or by default ``$STATE_DIRECTORY``
 (systemd's ``StateDirectory=``), else ``$XDG_STATE_HOME/reflexd``, else
-``~/.local/state/reflexd`` (:func:`default_state_dir`).
+``~/.local/state/reflexd``
+(:func:`~reflexd.daemon.config.values.default_state_dir`).
 """
 
 from __future__ import annotations
@@ -29,25 +30,15 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from reflexd.daemon.config.values import default_state_dir
 from reflexd.drivers.errors import ReflexdError
 
-__all__ = ["LATCH_FILE", "LatchedStop", "StopLatch", "StopLatched", "default_state_dir"]
+__all__ = ["LATCH_FILE", "LatchedStop", "StopLatch", "StopLatched"]
 
 LATCH_FILE = "latched-stop.json"
-
-
-def default_state_dir(environ: Mapping[str, str] | None = None) -> Path:
-    """The state directory when ``run.state_dir`` does not name one (module docstring)."""
-    env = os.environ if environ is None else environ
-    if env.get("STATE_DIRECTORY"):
-        return Path(env["STATE_DIRECTORY"].split(":")[0])
-    if env.get("XDG_STATE_HOME"):
-        return Path(env["XDG_STATE_HOME"]) / "reflexd"
-    return Path(env.get("HOME") or Path.home()) / ".local" / "state" / "reflexd"
 
 
 @dataclass(frozen=True)
@@ -76,7 +67,8 @@ class StopLatched(ReflexdError, ValueError):
 
 
 class StopLatch:
-    """The latch file in ``state_dir``, or in :func:`default_state_dir` when it is None
+    """The latch file in ``state_dir``, or in
+    :func:`~reflexd.daemon.config.values.default_state_dir` when it is None
     (module docstring). No I/O in the constructor."""
 
     def __init__(self, state_dir: str | os.PathLike[str] | None = None) -> None:

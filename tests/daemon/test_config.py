@@ -45,7 +45,8 @@ def error_of(text: str, source: str = "f.toml") -> ConfigError:
 # the example and the defaults
 
 
-def test_example_file_loads():
+def test_example_file_loads(monkeypatch):
+    monkeypatch.setenv("STATE_DIRECTORY", "/var/lib/reflexd")  # as the service
     cfg = load_config(EXAMPLE)
     assert cfg.run.arm == "sim"
     assert cfg.run.clock is ClockKind.REALTIME

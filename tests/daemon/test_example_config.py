@@ -104,3 +104,39 @@ def test_the_checks_fail_on_a_stale_example(service_env):
     assert changed[("supervisor", "damping_nm_s_rad")] == "0.02"
     changed = example_lines(text.replace('(default: "lockstep")', '(default: "realtime")'))
     assert changed[("run", "clock")] == '"realtime"'
+
+
+def test_the_example_writes_where_the_service_may_and_at_a_desk_under_the_users_state(monkeypatch, tmp_path):
+    from reflexd.daemon.config.root import load_config
+    from reflexd.daemon.config.values import user_runtime_dir
+
+    # as the service: StateDirectory= and RuntimeDirectory= of the unit
+    monkeypatch.setenv("STATE_DIRECTORY", "/var/lib/reflexd")
+    monkeypatch.setenv("RUNTIME_DIRECTORY", "/run/reflexd")
+    run = load_config(EXAMPLE).run
+    assert run.log == Path("/var/lib/reflexd/logs/run.mcap")
+    assert run.skill == Path("/var/lib/reflexd/skill.json")
+    assert run.socket == Path("/run/reflexd/reflexd.sock")
+    # at a desk: nothing of the service's, the user's own state and runtime folders
+    for k in ("STATE_DIRECTORY", "RUNTIME_DIRECTORY"):
+        monkeypatch.delenv(k)
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    run = load_config(EXAMPLE).run
+    assert run.log == tmp_path / "state" / "reflexd" / "logs" / "run.mcap"
+    assert run.skill == tmp_path / "state" / "reflexd" / "skill.json"
+    assert run.socket == user_runtime_dir() / "reflexd.sock"
+    # run.state_dir, when given, is the one the paths go under
+    run = parse_config(f'[run]\nstate_dir = "{tmp_path}/mine"\nlog = "{{state_dir}}/a.mcap"\n').run
+    assert run.log == tmp_path / "mine" / "a.mcap"
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[run]\nlog = "logs/{state_dir}/a.mcap"\n', "run.log"),
+    ('[run]\nlog = "{state_dir}a.mcap"\n', "run.log"),
+    ('[run]\nstate_dir = "{state_dir}/x"\nlog = "{state_dir}/a.mcap"\n', "run.state_dir"),
+])
+def test_the_state_dir_prefix_only_begins_a_path(text, key):
+    from reflexd.daemon.config.values import ConfigError
+
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        parse_config(text)
