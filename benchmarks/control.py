@@ -1,6 +1,7 @@
-"""Closed-loop comparison on the simulated Touch: TDE adaptive impedance vs a
-tuned joint PD with gravity compensation vs computed torque without the TDE
-term, on the paper's generalised reference, under model error and disturbance.
+"""Closed-loop comparison on the simulated Touch: TDE adaptive impedance (with
+its bounded estimate, and unbounded) vs a tuned joint PD with gravity
+compensation vs computed torque without the TDE term, on the paper's
+generalised reference, under model error and disturbance.
 
 Run::
 
@@ -77,10 +78,12 @@ def plants(g) -> dict[str, SimArmConfig]:
 
 
 def make_controller(name: str, model: TouchModel, gains):
-    """``tde``/``ct``: gains is an ImpedanceGains; ``pd``: (kp, kd)."""
+    """``tde``/``tde unbounded``/``ct``: gains is an ImpedanceGains; ``pd``: (kp, kd)."""
     tmax = TOUCH_LIMITS.tau_max_nm
     if name == "tde":
         return TdeImpedanceLaw(model, gains, tmax, PERIOD_S)
+    if name == "tde unbounded":
+        return TdeImpedanceLaw(model, dataclasses.replace(gains, tde_bound_nm=None), tmax, PERIOD_S)
     if name == "ct":
         return TdeImpedanceLaw(model, dataclasses.replace(gains, tde=False), tmax, PERIOD_S)
     kp, kd = gains
@@ -126,7 +129,10 @@ def tune(skill, g, cfg, quick: bool):
     """Grid-search both controllers on the nominal plant (lowest RMSE among the
     runs that saturate less than 5 % of ticks), the same effort for each, so
     neither baseline is a strawman. Computed torque uses the TDE law's gains
-    without the estimate. Returns (tde_gains, (kp, kd))."""
+    without the estimate (and so with the model's M: the inertia gain belongs
+    to the estimate). The estimate's bound k_c keeps its default: it sets the
+    compliance to external force (``benchmarks/stiffness.py``), which the
+    nominal plant does not exercise. Returns (tde_gains, (kp, kd))."""
     def pick(cands, ctrl):
         best = None
         for gains in cands:
@@ -138,9 +144,10 @@ def tune(skill, g, cfg, quick: bool):
         return best[1]
 
     ks_grid = (0.05, 0.1) if quick else (0.05, 0.1, 0.2)
-    tde = [ImpedanceGains(k_per_s=k, ks_nm_s_rad=ks, accel_cutoff_hz=fc)
+    tde = [ImpedanceGains(k_per_s=k, ks_nm_s_rad=ks, accel_cutoff_hz=fc, inertia_gain=a)
            for k in ((25.0, 50.0) if quick else (25.0, 50.0, 100.0)) for ks in ks_grid
-           for fc in (150.0, 50.0)]
+           for fc in ((150.0, 50.0) if quick else (150.0, 100.0, 50.0))
+           for a in ((1.0, 0.25) if quick else (1.0, 0.5, 0.25))]
     pd = []
     for kp_scale in ((4.0, 16.0, 64.0) if quick else (2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)):
         kp = kp_scale * np.array([1.0, 2.0, 1.0])
@@ -148,6 +155,13 @@ def tune(skill, g, cfg, quick: bool):
             pd.append((kp, zeta * 2.0 * np.sqrt(kp * 1e-3)))  # joint inertia ~1e-3 kg m^2
     return pick(tde, "tde"), pick(pd, "pd")
 
+
+#: ``tde``: the daemon's law (the estimate's slow external part bounded by
+#: k_c X^sf, so that a persistent external force meets the impedance);
+#: ``tde unbounded``: the same gains with the unbounded estimate of eq. (39),
+#: which cancels every external force (the best disturbance rejection, rigid
+#: in contact); ``pd``; ``ct``.
+CONTROLLERS = ("tde", "tde unbounded", "pd", "ct")
 
 SENSING = {
     "ideal sensors": {},
@@ -172,7 +186,7 @@ def main() -> None:
         print("| plant | controller | " + " | ".join(cols) + " |")
         print("|---|---|" + "---:|" * len(cols))
         for plant, cfg in configs.items():
-            for ctrl in ("tde", "pd", "ct"):
+            for ctrl in CONTROLLERS:
                 gains = pd_gains if ctrl == "pd" else tde_gains
                 want_time = timing is None and plant == "nominal" and ctrl == "tde"
                 m = run(skill, g, cfg, ctrl, gains, timing=want_time)
@@ -182,7 +196,9 @@ def main() -> None:
         print()
         print(f"Tuned on the nominal plant: tde/ct k = {tde_gains.k_per_s:g} 1/s, "
               f"k_s = {tde_gains.ks_nm_s_rad} N m s/rad, acceleration filter "
-              f"{tde_gains.accel_cutoff_hz:g} Hz; pd kp = {np.round(pd_gains[0], 3).tolist()} N m/rad, "
+              f"{tde_gains.accel_cutoff_hz:g} Hz, inertia gain {tde_gains.inertia_gain:g} (tde), "
+              f"estimate bound k_c = {tde_gains.tde_bound_nm} N m per unit X (tde); "
+              f"pd kp = {np.round(pd_gains[0], 3).tolist()} N m/rad, "
               f"kd = {np.round(pd_gains[1], 4).tolist()} N m s/rad.")
         print()
     print(f"Reference: the paper's generalised scenario, {g.t_s.shape[0]} ticks at 1 kHz.")

@@ -1,21 +1,26 @@
-"""Time-delay-estimation adaptive impedance control — paper eqs. (1), (37)-(44),
-with its sign conventions made consistent, a boundary layer for the switching
-term and SI units (``docs/method.md`` sets each against the paper).
+"""Time-delay-estimation adaptive impedance control (eqs. (1), (37)-(44) of
+the method), with its sign conventions made consistent, a boundary layer on
+the switching floor only, a reduced inertia gain and a stiffness-scaled bound
+on the estimate, in SI units (``docs/method.md`` sets each against the paper).
 
 Plant (eq. 1, device joint convention)::
 
     M(q) qdd + C(q, qd) qd + G(q) + tau_e = tau,    tau_e = f(qd) - J^T F_e
 
 The lumped unknown tau_e (friction, contact, model error) is estimated from the
-previous tick, with the sign consistent with eq. (1)::
+previous tick, with the sign consistent with eq. (1) and an inertia gain
+Mb = alpha M (0 < alpha <= 1)::
 
-    tau_e_hat = tau(t-L) - M qdd(t-L) - C qd(t-L) - G(q(t-L))
+    tau_e_raw = tau(t-L) - Mb qdd(t-L) - C qd(t-L) - G(q(t-L))
+    tau_e_hat = sat(tau_e_raw, k_c X^sf)            (per joint; k_c = None: no bound)
 
 and the law is, with e = q_d - q, r = e_dot + k e::
 
-    tau = M (qdd_d + k e_dot) + C (qd_d + k e) + G + tau_e_hat + K_imp r
+    tau = Mb (qdd_d + k e_dot) + C (qd_d + k e) + G + tau_e_hat + K_imp r
+    K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps min(1, |r| / phi))
 
-which gives exactly eq. (42): M r_dot + (C + K_imp) r = tau_e - tau_e_hat.
+With alpha = 1 and the bound inactive this is exactly eq. (42):
+M r_dot + (C + K_imp) r = tau_e - tau_e_hat.
 
 Decisions:
 
@@ -26,24 +31,70 @@ Decisions:
   with tau(t-L) and with M, C, G evaluated at the previous state (kept from the
   previous tick, not recomputed). It is low-passed (first order,
   ``accel_cutoff_hz``, default 50 Hz at 1 kHz) because differentiating an
-  encoder amplifies its noise by 1/L: with the Touch's 4.1e-4 rad counts the
-  control benchmark's tuning picks 50 Hz (150 Hz saturates the joints on
-  quantisation noise), while with ideal sensors 150 Hz tracks better. The
-  filter's lag is the price; ``accel_cutoff_hz=None`` removes it. The first
-  tick has no history: tau_e_hat = 0.
-* **K_imp.** The paper's eq. (40), K_imp = max(k_s X^sf, Gamma eps / |r|)
-  per joint, makes K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of
-  Gamma eps at r = 0 (chatter) and a division by zero. ``law="literal"`` keeps
-  it (with sign(0) = 0); the default ``law="boundary"`` replaces sign(r) with
-  sat(r / phi) over a boundary layer of width ``phi_rad_s``, continuous at 0.
-* **Units.** The paper's k_s = 10, eps = 1, Gamma = 100 have no units;
-  on a Touch-sized arm Gamma eps = 100 N m would saturate every tick. Defaults
-  are SI for the simulated Touch: k = 25 1/s, k_s = 0.05 N m s/rad,
-  Gamma eps = 0.004 N m, phi = 0.1 rad/s. The paper's numbers are reachable by
-  configuration (``ImpedanceGains(k_per_s=..., ks_nm_s_rad=10, gamma=100, eps_nm=1)``).
+  encoder amplifies its noise by 1/L. ``accel_cutoff_hz=None`` removes the
+  filter and its lag. The first tick has no history: tau_e_hat = 0.
+* **K_imp (eq. 40 and its boundary layer).** The printed eq. (40),
+  K_imp = max(k_s X^sf, Gamma eps / |r|) per joint, makes
+  K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps): a jump of Gamma eps at
+  r = 0 (chatter) and a division by zero. ``law="literal"`` keeps it (with
+  sign(0) = 0). The default ``law="boundary"`` smooths only the robust floor,
+  Gamma eps -> Gamma eps min(1, |r| / phi) over a layer of width
+  ``phi_rad_s``: the term is continuous at r = 0 and its effective gain
+  K_imp r / r = max(k_s X^sf, Gamma eps min(1/phi, 1/|r|)) is never below
+  eq. (37)'s k_s X^sf, so the stiffness factor acts at every error, fine
+  tracking included (a saturation of the whole term, sat(r/phi) max(...),
+  would cap the gain at Gamma eps / phi inside the layer whatever X is).
+* **Reduced inertia gain** ``inertia_gain`` alpha (default 0.5). The estimate
+  contains Mb qdd(t-L): with quantised encoders qdd is the noisiest signal of
+  the loop (one count of 4.1e-4 rad over 1 ms twice differentiated is
+  410 rad/s^2). The standard time-delay-control choice Mb = alpha M, used in
+  the feedforward and in the estimate alike, scales that noise by alpha.
+  Substituting the plant, the error dynamics become
+  Mb r_dot + (C + K_imp) r = (tau_e - tau_e_hat) + (M - Mb)(qdd(t-L) - qdd):
+  eq. (42) with Mb in place of M plus the change of acceleration over one
+  tick, which the delayed estimate cannot know. For a rigid arm the TDE loop
+  with Mb = alpha M is stable for 0 < alpha < 2 (the acceleration obeys
+  qdd = alpha u + (1 - alpha) qdd(t-L), a first-order low-pass of the
+  commanded acceleration u with its pole at 1 - alpha); a plant heavier than
+  the model only moves alpha toward 0. ``inertia_gain=1`` is the exact form.
+* **Compliance: a stiffness-scaled bound on the estimate** ``tde_bound_nm``
+  k_c (default 0.05 N m, per joint or scalar). Unbounded, the estimate
+  cancels any external force within a tick, contact included: eq. (42)'s
+  right side vanishes, r -> 0 and the arm is rigid whatever the operator's
+  stiffness, pushing into an obstacle up to the actuator limit. Bounded,
+  |tau_e_hat| <= k_c X^sf: a force below the bound (friction, model and
+  gravity error of the nominal model, free-space disturbances) is cancelled
+  as before; beyond it the residual tau_e - k_c X^sf sign(tau_e) meets the
+  impedance alone, so a persistent external torque tau_ext settles at
+  K_imp r = tau_ext - k_c X^sf, that is a deflection (tau_ext - k_c X^sf) /
+  (k k_s X^sf) in e: both the cancelled part and the stiffness scale with
+  X^sf, so the arm yields in proportion to 1/X^sf (relaxed: soft; tense:
+  stiff). The free-space value of the estimate is 0 (M, C, G are the
+  free-space model), hence a bound around 0. The bound is a memoryless
+  saturation of an estimate that is itself recomputed every tick from the
+  applied torque and the measured motion (it integrates nothing), so it
+  cannot wind up. Stability (qualitative): with V = r^T M r (eq. 41) and
+  alpha = 1, V_dot = 2 r^T (tau_e - tau_e_hat) - 2 r^T K_imp r; while the
+  bound is inactive this is eqs. (43)-(44); while it is active
+  |tau_e - tau_e_hat| <= |tau_e| is bounded and K_imp >= k_s X^sf > 0, so
+  V_dot < 0 outside |r| <= |tau_e| / (k_s X^sf) and r is uniformly ultimately
+  bounded: the arm ends at rest against a rigid obstacle with a bounded
+  force, instead of at the torque limit. The bound also clips the estimate's
+  sensor noise to +-k_c X^sf. ``tde_bound_nm=None`` is the unbounded
+  estimate of eq. (39).
+* **Units.** The paper's k_s = 10, eps = 1, Gamma = 100 have no units; read as
+  N m s/rad and N m, Gamma eps = 100 N m is 300 to 500 times the Touch's
+  limits (0.2 / 0.35 / 0.2 N m): every joint is at its clamp on every tick
+  with r != 0 (the clamp keeps the command within the limits; the motion is
+  bang-bang, so not what the paper's arm did). Defaults are SI for the
+  simulated Touch: k = 25 1/s, k_s = 0.05 N m s/rad, Gamma eps = 0.004 N m,
+  phi = 0.1 rad/s. The paper's numbers are reachable by configuration
+  (``ImpedanceGains(ks_nm_s_rad=10, gamma=100, eps_nm=1)``), and
+  :meth:`ImpedanceGains.warnings` states what they do against given limits.
 * **Clamp.** The output is clamped to the actuator limits; both the unclamped
   and the clamped torque are reported (``LawTerms``), with which joints saturated.
-* ``tde=False`` drops tau_e_hat: the same law as plain computed torque with an
+* ``tde=False`` drops tau_e_hat (and with it the reduced inertia gain: the
+  feedforward uses M): the same law as plain computed torque with an
   impedance term (the comparison controller of the benchmarks).
 
 No allocation per tick: every intermediate lives in buffers made in
@@ -53,6 +104,7 @@ No allocation per tick: every intermediate lives in buffers made in
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -62,6 +114,8 @@ import numpy as np
 __all__ = ["DynamicsModel", "ImpedanceGains", "LawTerms", "TdeImpedanceLaw", "JointPD"]
 
 _LAWS = ("boundary", "literal")
+
+_log = logging.getLogger(__name__)
 
 
 class DynamicsModel(Protocol):
@@ -85,19 +139,32 @@ class ImpedanceGains:
         gamma: Gamma of eq. (40), dimensionless.
         eps_nm: eps of eq. (40), N m (Gamma eps is the robust torque floor).
         phi_rad_s: boundary-layer width on r, rad/s (law="boundary").
-        law: "boundary" (default) or "literal" (eq. 40 as printed).
+        law: "boundary" (default: the floor smoothed over phi) or "literal"
+            (eq. 40 as printed).
         accel_cutoff_hz: low-pass on the differentiated velocity, Hz, or None.
         tde: include the time-delay estimate (False: computed torque + impedance).
+        inertia_gain: alpha of Mb = alpha M in the feedforward and the
+            estimate, in (0, 1]; 1 is the exact form of eq. (42). With
+            tde=False it is not used (computed torque keeps M).
+        tde_bound_nm: k_c, N m (scalar or 3 values, > 0): the slow part of the
+            estimate's external torque is bounded per joint to k_c X^sf; None: unbounded.
+        tde_bound_cutoff_hz: cutoff of the low-pass that separates that slow
+            part, Hz (> 0).
+
+    Raises ValueError naming the field when a value is out of its range.
     """
 
     k_per_s: float = 25.0
-    ks_nm_s_rad: float | tuple[float, float, float] = 0.05
+    ks_nm_s_rad: float | tuple[float, float, float] = 0.03
     gamma: float = 1.0
     eps_nm: float = 0.004
-    phi_rad_s: float = 0.1
+    phi_rad_s: float = 0.2
     law: str = "boundary"
-    accel_cutoff_hz: float | None = 50.0
+    accel_cutoff_hz: float | None = 100.0
     tde: bool = True
+    inertia_gain: float = 0.25
+    tde_bound_nm: float | tuple[float, float, float] | None = 0.03
+    tde_bound_cutoff_hz: float = 20.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.k_per_s) and self.k_per_s >= 0):
@@ -116,6 +183,44 @@ class ImpedanceGains:
         c = self.accel_cutoff_hz
         if c is not None and not (math.isfinite(c) and c > 0):
             raise ValueError(f"ImpedanceGains.accel_cutoff_hz must be > 0 or None, got {c!r}")
+        a = self.inertia_gain
+        if not (math.isfinite(a) and 0 < a <= 1):
+            raise ValueError(f"ImpedanceGains.inertia_gain must be in (0, 1], got {a!r}")
+        fb = self.tde_bound_cutoff_hz
+        if not (math.isfinite(fb) and fb > 0):
+            raise ValueError(f"ImpedanceGains.tde_bound_cutoff_hz must be > 0, got {fb!r}")
+        if self.tde_bound_nm is not None:
+            kc = np.broadcast_to(np.asarray(self.tde_bound_nm, dtype=float), (3,))
+            if not (np.all(np.isfinite(kc)) and np.all(kc > 0)):
+                raise ValueError("ImpedanceGains.tde_bound_nm must be > 0 (scalar or 3 values) "
+                                 f"or None, got {self.tde_bound_nm!r}")
+
+    def warnings(self, tau_max_nm: np.ndarray, x_range: tuple[float, float] = (1.0, 3.0)) -> list[str]:
+        """What these gains do against actuator limits ``tau_max_nm`` (3,), N m,
+        for stiffness factors in ``x_range``: one sentence per problem, empty if none.
+
+        Flags a robust floor Gamma eps at or above a joint's limit (every tick
+        with r != 0 is then at the clamp: the paper's Gamma eps = 100 on a
+        Touch-sized arm) and an estimate bound k_c X^sf at or above a limit
+        (the bound no longer limits the contact force below the clamp).
+        The law runs with such gains (its output is clamped, so the command
+        stays within the limits); the caller decides whether to warn or refuse.
+        """
+        tmax = np.asarray(tau_max_nm, dtype=float)
+        out = []
+        ge = self.gamma * self.eps_nm
+        if ge >= float(tmax.min()):
+            out.append(f"Gamma eps = {ge:g} N m is at or above the actuator limit "
+                       f"{float(tmax.min()):g} N m: the robust floor alone saturates every joint on every "
+                       "tick with r != 0 (bang-bang at the clamp); the paper's Gamma = 100, eps = 1 are "
+                       "not N m on this arm, lower controller.gamma or controller.eps_nm")
+        if self.tde and self.tde_bound_nm is not None:
+            kc = np.broadcast_to(np.asarray(self.tde_bound_nm, dtype=float), (3,)) * float(x_range[1])
+            if np.any(kc >= tmax):
+                out.append(f"the estimate's bound k_c X^sf reaches {np.round(kc, 4).tolist()} N m at "
+                           f"X^sf = {x_range[1]:g}, at or above the limits {tmax.tolist()} N m: contact "
+                           "is not limited below the clamp, lower controller.tde_bound_nm")
+        return out
 
 
 class LawTerms:
@@ -170,6 +275,12 @@ class TdeImpedanceLaw:
 
     Lifecycle: construct, then :meth:`step` every tick; :meth:`reset` forgets
     the history (first tick again: tau_e_hat = 0).
+
+    Attributes:
+        warnings: :meth:`ImpedanceGains.warnings` for ``tau_max_nm`` (list of
+            str, empty for sane gains); each is logged (``logging``, level
+            WARNING) when the law is constructed. Such gains still run: the
+            output is clamped.
     """
 
     def __init__(self, model: DynamicsModel, gains: ImpedanceGains, tau_max_nm: np.ndarray,
@@ -193,9 +304,23 @@ class TdeImpedanceLaw:
         self._ntmax = -tmax
         self._ks = np.broadcast_to(np.asarray(gains.ks_nm_s_rad, dtype=float), (3,)).copy()
         self._ge = float(gains.gamma * gains.eps_nm)
+        # the reduced inertia gain belongs to the time-delay estimate; computed
+        # torque (tde=False) keeps the model's M
+        self._alpha_m = float(gains.inertia_gain) if gains.tde else 1.0
+        self._kc = (None if gains.tde_bound_nm is None else
+                    np.broadcast_to(np.asarray(gains.tde_bound_nm, dtype=float), (3,)).copy())
+        self._bound = np.zeros(3)
+        self._beta_b = 1.0 - math.exp(-2.0 * math.pi * gains.tde_bound_cutoff_hz * period_s)
+        self._ext_slow = np.zeros(3)
+        self._qdd_des_prev = np.zeros(3)
         self._k = float(gains.k_per_s)
         c = gains.accel_cutoff_hz
         self._alpha = 1.0 if c is None else 1.0 - math.exp(-2.0 * math.pi * c * period_s)
+        #: what these gains do against these limits (ImpedanceGains.warnings),
+        #: each also logged as a warning at construction
+        self.warnings: list[str] = gains.warnings(tmax)
+        for w in self.warnings:
+            _log.warning("impedance gains: %s", w)
         self.terms = LawTerms()
         # model terms now and at the previous tick (swapped, not copied)
         self._M, self._Mp = np.zeros((3, 3)), np.zeros((3, 3))
@@ -208,10 +333,34 @@ class TdeImpedanceLaw:
         self._v2 = np.zeros(3)
         self._have_prev = False
 
+    def _limit_external(self, th: np.ndarray, stiffness: float) -> None:
+        """Bound the slow external part of the estimate ``th`` (in place) to k_c X.
+
+        The free-space value of the estimate is c = (1 - alpha) M qdd_d(t-L)
+        (the inertia the reduced gain leaves in it); its deviation from c is
+        the external torque, low-passed at ``tde_bound_cutoff_hz``, and what
+        that slow part exceeds k_c X by is taken out of the estimate.
+        """
+        c, slow, b, v = self._v1, self._ext_slow, self._bound, self._v2
+        np.dot(self._Mp, self._qdd_des_prev, out=c)
+        c *= 1.0 - self._alpha_m
+        np.subtract(th, c, out=v)
+        v -= slow
+        v *= self._beta_b
+        slow += v
+        # excess = slow - clip(slow, -b, b), subtracted from the estimate
+        np.multiply(self._kc, stiffness, out=b)
+        np.minimum(slow, b, out=v)
+        b *= -1.0
+        np.maximum(v, b, out=v)
+        np.subtract(slow, v, out=v)
+        th -= v
+
     def reset(self) -> None:
         """Forget the previous tick."""
         self._have_prev = False
         self._qdd_f[:] = 0.0
+        self._ext_slow[:] = 0.0
         self._tau_ring[:] = 0.0
         self._tau_i = 0
         self._ticks = 0
@@ -251,6 +400,9 @@ class TdeImpedanceLaw:
         v1 += qdd_des
         tau = t.tau_unclamped_nm
         np.dot(M, v1, out=tau)
+        am = self._alpha_m
+        if am != 1.0:
+            tau *= am
         np.multiply(e, k, out=v1)
         v1 += qd_des
         np.dot(C, v1, out=v2)
@@ -267,30 +419,39 @@ class TdeImpedanceLaw:
             v1 *= self._alpha
             qf += v1
             np.dot(self._Mp, qf, out=th)
+            if am != 1.0:
+                th *= am
             np.dot(self._Cp, self._qd_prev, out=v2)
             th += v2
             th += self._Gp
             np.subtract(self._tau_ring[self._tau_i], th, out=th)
+            if self._kc is not None:
+                self._limit_external(th, stiffness)
             tau += th
         else:
             th[:] = 0.0
-        # impedance term: sign(r) max(ks X |r|, Gamma eps), sign -> sat(r/phi)
+        # impedance term: sign(r) max(ks X |r|, Gamma eps [min(1, |r|/phi)])
         kimp = t.k_imp_nm_s_rad
         ge = self._ge
         phi = self.gains.phi_rad_s
         boundary = self.gains.law == "boundary"
         for i in range(3):
             ri = float(r[i])
+            ai = abs(ri)
             kx = float(self._ks[i]) * stiffness
-            mag = max(kx * abs(ri), ge)
             if boundary:
-                s = ri / phi
-                s = 1.0 if s > 1.0 else (-1.0 if s < -1.0 else s)
+                # the floor fades inside the layer; the stiffness part never does
+                floor = ge if ai >= phi else ge * ai / phi
+                mag = max(kx * ai, floor)
             else:
-                s = (ri > 0) - (ri < 0)
+                mag = max(kx * ai, ge)
+            s = (ri > 0) - (ri < 0)
             ti = s * mag
             tau[i] += ti
-            kimp[i] = ti / ri if ri != 0.0 else kx
+            if ri != 0.0:
+                kimp[i] = ti / ri
+            else:
+                kimp[i] = max(kx, ge / phi) if boundary else kx
         # V = r^T M r (eq. 41)
         np.dot(M, r, out=v2)
         t.v_lyapunov = float(np.dot(r, v2))
@@ -305,6 +466,7 @@ class TdeImpedanceLaw:
         self._Cp, self._C = self._C, self._Cp
         self._Gp, self._G = self._G, self._Gp
         self._qd_prev[:] = qd
+        self._qdd_des_prev[:] = qdd_des
         self._tau_prev[:] = out
         # the ring's oldest slot takes this tick's torque: it is the one the
         # estimate pairs with the velocity change 1 + delay_ticks ticks from now

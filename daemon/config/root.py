@@ -10,7 +10,8 @@ or of the component a section is derived from)::
     [task]        start_m | start_cm, goal_m | goal_cm, obstacle_m | obstacle_cm,
                   strategy
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,
-                  accel_cutoff_hz      (defaults: ImpedanceGains)
+                  accel_cutoff_hz, inertia_gain, tde_bound_nm,
+                  tde_bound_cutoff_hz  (defaults: ImpedanceGains)
     [control]     allowed_users, allowed_groups, idle_timeout_s, requests_per_s, burst,
                   max_clients
     [supervisor]  arm_stale_ms, emg_stale_ms, emg_required, max_consecutive_overruns,

@@ -296,10 +296,20 @@ class ControllerConfig:
         phi_rad_s: boundary-layer width, rad/s (> 0 with law "boundary").
         law: :class:`LawKind`, ``boundary`` or ``literal``.
         accel_cutoff_hz: low-pass on the differentiated velocity, Hz, or None.
+        inertia_gain: alpha of the estimate's inertia Mb = alpha M, in (0, 1].
+        tde_bound_nm: k_c, N m (> 0), one number or three (per joint): the
+            estimate is bounded to |tau_e_hat| <= k_c X^sf, so that contact
+            yields in proportion to 1/X^sf; None (``"none"``): unbounded.
+        tde_bound_cutoff_hz: low-pass that separates the slow external part
+            the bound acts on, Hz (> 0).
+
+    The paper's k_s = 10, eps = 1, Gamma = 100 are accepted: the law's output
+    is clamped to the actuator limits, and the law logs a warning that
+    Gamma eps then saturates every joint (:meth:`ImpedanceGains.warnings`).
     """
 
     SECTION: ClassVar[str] = "controller"
-    OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset({"accel_cutoff_hz"})
+    OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset({"accel_cutoff_hz", "tde_bound_nm"})
     PATH_KEYS: ClassVar[frozenset[str]] = frozenset()
 
     k_per_s: float = _GAINS.k_per_s
@@ -309,21 +319,20 @@ class ControllerConfig:
     phi_rad_s: float = _GAINS.phi_rad_s
     law: LawKind = LawKind(_GAINS.law)
     accel_cutoff_hz: float | None = _GAINS.accel_cutoff_hz
+    inertia_gain: float = _GAINS.inertia_gain
+    tde_bound_nm: float | tuple[float, float, float] | None = _GAINS.tde_bound_nm
+    tde_bound_cutoff_hz: float = _GAINS.tde_bound_cutoff_hz
 
     def __post_init__(self) -> None:
         set_field(self, "k_per_s", check_number("controller.k_per_s", self.k_per_s, NONNEGATIVE))
-        ks = self.ks_nm_s_rad
-        if isinstance(ks, numbers.Real) or isinstance(ks, (str, Mapping)) or ks is None:
-            try:
-                ks = check_number("controller.ks_nm_s_rad", ks)
-            except ConfigError:
-                raise ConfigError("controller.ks_nm_s_rad", "expected a number > 0 or 3 numbers > 0 "
-                                                            f"(per joint), got {spell(ks)}") from None
-        else:
-            ks = check_vec3("controller.ks_nm_s_rad", ks, "N m s/rad", what="(per joint)")
-            for i, x in enumerate(ks):  # type: ignore[arg-type]
-                check_number(f"controller.ks_nm_s_rad[{i}]", x)
-        set_field(self, "ks_nm_s_rad", ks)
+        set_field(self, "ks_nm_s_rad", _per_joint("controller.ks_nm_s_rad", self.ks_nm_s_rad, "N m s/rad"))
+        if self.tde_bound_nm is not None:
+            set_field(self, "tde_bound_nm", _per_joint("controller.tde_bound_nm", self.tde_bound_nm, "N m",
+                                                       or_none=True))
+        set_field(self, "inertia_gain", check_number("controller.inertia_gain", self.inertia_gain,
+                                                     Bounds(gt=0, le=1)))
+        set_field(self, "tde_bound_cutoff_hz", check_number("controller.tde_bound_cutoff_hz",
+                                                            self.tde_bound_cutoff_hz))
         for name in ("gamma", "eps_nm", "phi_rad_s"):
             set_field(self, name, check_number(f"controller.{name}", getattr(self, name), NONNEGATIVE))
         set_field(self, "law", check_enum("controller.law", self.law, LawKind))
@@ -341,7 +350,26 @@ class ControllerConfig:
         """These gains as the law's :class:`ImpedanceGains`."""
         return ImpedanceGains(k_per_s=self.k_per_s, ks_nm_s_rad=self.ks_nm_s_rad, gamma=self.gamma,
                               eps_nm=self.eps_nm, phi_rad_s=self.phi_rad_s, law=str(self.law),
-                              accel_cutoff_hz=self.accel_cutoff_hz, tde=tde)
+                              accel_cutoff_hz=self.accel_cutoff_hz, tde=tde,
+                              inertia_gain=self.inertia_gain, tde_bound_nm=self.tde_bound_nm,
+                              tde_bound_cutoff_hz=self.tde_bound_cutoff_hz)
+
+
+def _per_joint(key: str, v: object, unit: str, *,
+               or_none: bool = False) -> float | tuple[float, float, float]:
+    """A gain > 0 given as one number or three (per joint); ``or_none``: the
+    error also names ``"none"`` (the caller has let None through)."""
+    if isinstance(v, numbers.Real) or isinstance(v, (str, Mapping)) or v is None:
+        try:
+            return check_number(key, v)  # type: ignore[return-value]
+        except ConfigError:
+            alt = ', or "none"' if or_none else ""
+            raise ConfigError(key, f"expected a number > 0 or 3 numbers > 0 (per joint){alt}, "
+                                   f"got {spell(v)}") from None
+    out = check_vec3(key, v, unit, what="(per joint)")
+    for i, x in enumerate(out):  # type: ignore[arg-type]
+        check_number(f"{key}[{i}]", x)
+    return out  # type: ignore[return-value]
 
 
 #: ``control.max_clients``: the slots kept for stop, estop and status

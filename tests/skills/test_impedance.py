@@ -1,8 +1,12 @@
-"""The TDE adaptive impedance law on a rigid-body model: eq. (42) holds, V
-decreases, the clamp holds, the literal switching law chatters, no allocation."""
+"""The TDE adaptive impedance law on a rigid-body model: eq. (42) holds (and its
+reduced-inertia form), V decreases, the clamp holds, the literal switching law
+chatters, the stiffness acts at every error, contact yields in proportion to
+1/X, the paper's own gains are clamped and stated, no allocation."""
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 import tracemalloc
 
 import numpy as np
@@ -67,18 +71,19 @@ def qdd_plant(model, q, qd, tau, tau_e):
     return np.linalg.solve(M, tau - model.coriolis(q, qd) @ qd - model.gravity(q) - tau_e)
 
 
-def simulate(law, plant, ref, tau_e_fn, n_ticks, q0, substeps=4, transport_ticks=0):
+def simulate(law, plant, ref, tau_e_fn, n_ticks, q0, substeps=4, transport_ticks=0, x=1.5):
     """Closed loop: the law at 1 kHz, the plant integrated with RK4, torque held per tick.
 
     ``transport_ticks``: the plant applies each command that many ticks late
-    (a device whose servo loop applies a command at its next tick: 1)."""
+    (a device whose servo loop applies a command at its next tick: 1).
+    ``x``: the stiffness factor X^sf, held."""
     q, qd = np.array(q0, float), np.zeros(3)
     pending = [np.zeros(3)] * transport_ticks
     log = []
     for k in range(n_ticks):
         t = k * L
         qdes, qddes, qdddes = ref(t)
-        terms = law.step(q, qd, qdes, qddes, qdddes, 1.5)
+        terms = law.step(q, qd, qdes, qddes, qdddes, x)
         tau = terms.tau_nm.copy()
         if transport_ticks:
             pending.append(tau)
@@ -118,11 +123,19 @@ def disturbance(t):
 BIG = np.array([50.0, 50.0, 50.0])  # no clamp where the algebra is checked
 
 
-def test_error_dynamics_eq42_hold_with_a_known_disturbance():
+#: the exact estimate of eq. (39): full inertia, no bound, no filter
+EXACT = dict(accel_cutoff_hz=None, inertia_gain=1.0, tde_bound_nm=None)
+
+
+@pytest.mark.parametrize("kw", [EXACT, dict(accel_cutoff_hz=None, inertia_gain=0.25, tde_bound_nm=0.02)])
+def test_error_dynamics_eq42_hold_with_a_known_disturbance(kw):
+    # Mb r_dot + (C + K_imp) r = tau_e - tau_e_hat + (M - Mb) qdd, Mb = alpha M:
+    # eq. (42) for alpha = 1, an identity of the law and the plant for any
+    # alpha and whatever the bound did to tau_e_hat
     model = ArmLike()
-    law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
+    law = TdeImpedanceLaw(model, ImpedanceGains(**kw), BIG, L)
     log = simulate(law, model, smooth_ref, disturbance, 400, [0.0, 0.6, 0.6])
-    k = law.gains.k_per_s
+    k, alpha = law.gains.k_per_s, law.gains.inertia_gain
     worst = 0.0
     est_err = []
     for entry in log[5:]:
@@ -130,19 +143,19 @@ def test_error_dynamics_eq42_hold_with_a_known_disturbance():
         qdd = qdd_plant(model, q, qd, tau, disturbance(entry["t"]))  # right after tau is applied
         rdot = entry["qdd_d"] - qdd + k * entry["ed"]
         M, C = model.mass_matrix(q), model.coriolis(q, qd)
-        lhs = M @ rdot + C @ entry["r"] + entry["k"] * entry["r"]
-        rhs = disturbance(entry["t"]) - entry["th"]
+        lhs = alpha * M @ rdot + C @ entry["r"] + entry["k"] * entry["r"]
+        rhs = disturbance(entry["t"]) - entry["th"] + (1.0 - alpha) * M @ qdd
         worst = max(worst, float(np.abs(lhs - rhs).max()))
         est_err.append(np.abs(rhs).max())
-    assert worst < 1e-9  # (42) is an identity of the law and the plant
-    # and the estimate is good: tau_e - tau_e_hat is a small fraction of tau_e
-    assert max(est_err) < 0.05 * np.abs(disturbance(0.0)).max() + 2e-3
+    assert worst < 1e-9
+    if kw is EXACT:  # and the estimate is good: tau_e - tau_e_hat is a small fraction of tau_e
+        assert max(est_err) < 0.05 * np.abs(disturbance(0.0)).max() + 2e-3
 
 
 def test_tde_cancels_a_disturbance_along_a_moving_reference():
     model = ArmLike()
     good = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
-    log = simulate(good, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])
+    log = simulate(good, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])  # within the bound
     e_good = np.abs(np.array([x["e"] for x in log[100:]])).max()
     no_tde = TdeImpedanceLaw(model, ImpedanceGains(tde=False), BIG, L)
     log2 = simulate(no_tde, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])
@@ -152,7 +165,7 @@ def test_tde_cancels_a_disturbance_along_a_moving_reference():
 
 def test_v_decreases_without_disturbance():
     model = ArmLike()
-    law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=None), BIG, L)
+    law = TdeImpedanceLaw(model, ImpedanceGains(**EXACT), BIG, L)  # eqs. (41)-(44)
     hold = lambda t: (np.array([0.1, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
     log = simulate(law, model, hold, lambda t: np.zeros(3), 300, [0.0, 0.6, 0.6])
     V = np.array([x["V"] for x in log])
@@ -197,7 +210,8 @@ def test_literal_law_switches_and_boundary_layer_is_continuous():
 def test_tde_removes_a_constant_disturbance_the_others_keep():
     model = ArmLike()
     hold = lambda t: (np.array([0.0, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
-    dist = lambda t: np.array([0.0, 0.05, 0.03])  # noqa: E731  e.g. an unmodelled payload
+    # e.g. an unmodelled payload, within the default bound k_c X (0.045 N m at X = 1.5)
+    dist = lambda t: np.array([0.0, 0.04, 0.03])  # noqa: E731
     errs = {}
     for name, law in (("tde", TdeImpedanceLaw(model, ImpedanceGains(), TMAX, L)),
                       ("ct", TdeImpedanceLaw(model, ImpedanceGains(tde=False), TMAX, L)),
@@ -274,7 +288,9 @@ def test_a_device_that_applies_commands_a_tick_late_needs_delay_ticks():
     model = ArmLike()
     results = {}
     for delay in (0, 1):
-        law = TdeImpedanceLaw(model, ImpedanceGains(accel_cutoff_hz=150.0), TMAX, L, delay_ticks=delay)
+        # the exact estimate: the bound would clip the oscillation of a wrong delay
+        law = TdeImpedanceLaw(model, ImpedanceGains(**{**EXACT, "accel_cutoff_hz": 150.0}), TMAX, L,
+                              delay_ticks=delay)
         log = simulate(law, model, smooth_ref, disturbance, 1500, [0.0, 0.6, 0.5], substeps=2,
                        transport_ticks=1)
         err = np.array([np.abs(e["e"]).max() for e in log[500:]])
@@ -287,3 +303,133 @@ def test_a_device_that_applies_commands_a_tick_late_needs_delay_ticks():
 def test_delay_ticks_is_checked():
     with pytest.raises(ValueError, match="delay_ticks"):
         TdeImpedanceLaw(ArmLike(), ImpedanceGains(), TMAX, L, delay_ticks=-1)
+
+
+# -- K_imp: the boundary layer smooths the floor only ---------------------------
+
+def impedance_torque(gains, r, x):
+    """K_imp r of joint 2 alone: k = 0 and no estimate, so tau - G = K_imp r (C = 0 at rest)."""
+    model = ArmLike()
+    law = TdeImpedanceLaw(model, dataclasses.replace(gains, tde=False, k_per_s=0.0), BIG, L)
+    q = np.array([0.0, 0.6, 0.5])
+    t = law.step(q, np.zeros(3), q, np.array([0.0, r, 0.0]), np.zeros(3), x)
+    return float(t.tau_nm[1] - model.gravity(q)[1]), float(t.k_imp_nm_s_rad[1])
+
+
+def test_the_stiffness_acts_in_fine_tracking():
+    # inside the layer (|r| < phi) the torque follows k_s X: three times at X = 3
+    # (a saturation of the whole term gives Gamma eps r / phi at any X)
+    gains = ImpedanceGains(ks_nm_s_rad=0.05, gamma=1.0, eps_nm=0.004, phi_rad_s=0.1)
+    for r in (1e-4, 0.01, 0.05):
+        t1, _ = impedance_torque(gains, r, 1.0)
+        t3, _ = impedance_torque(gains, r, 3.0)
+        assert t1 == pytest.approx(0.05 * r, rel=1e-9)
+        assert t3 == pytest.approx(3.0 * t1, rel=1e-9)
+
+
+def test_the_effective_gain_is_never_below_ks_x(rng):
+    for _ in range(300):
+        gains = ImpedanceGains(ks_nm_s_rad=float(rng.uniform(0.005, 0.5)), gamma=float(rng.uniform(0, 5)),
+                               eps_nm=float(rng.uniform(0, 0.02)), phi_rad_s=float(rng.uniform(0.01, 1.0)),
+                               law=str(rng.choice(["boundary", "literal"])))
+        x = float(rng.uniform(0.3, 4.0))
+        r = float(rng.choice([-1, 1]) * 10 ** rng.uniform(-7, 1))
+        torque, k_imp = impedance_torque(gains, r, x)
+        kx = gains.ks_nm_s_rad * x
+        assert torque / r >= kx * (1 - 1e-9), (gains, x, r)
+        assert k_imp >= kx * (1 - 1e-9) and k_imp == pytest.approx(torque / r, rel=1e-6)
+        if gains.law == "boundary":  # and the floor is Gamma eps outside the layer
+            ge = gains.gamma * gains.eps_nm
+            assert abs(torque) >= min(1.0, abs(r) / gains.phi_rad_s) * ge * (1 - 1e-9)
+
+
+# -- compliance: the estimate's slow external part is bounded by k_c X ----------
+
+def held_against(tau_ext, x, bound):
+    """Hold a pose against a constant external torque (above the bound); the error at the end."""
+    model = ArmLike()
+    gains = ImpedanceGains(accel_cutoff_hz=None, tde_bound_nm=bound)
+    law = TdeImpedanceLaw(model, gains, BIG, L)
+    hold = lambda t: (np.array([0.0, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
+    log = simulate(law, model, hold, lambda t: tau_ext, 1200, [0.0, 0.7, 0.5], substeps=1, x=x)
+    return log[-1]["e"], law.gains
+
+
+def test_a_persistent_external_torque_meets_the_impedance_in_proportion_to_x():
+    # tau_e (eq. 1) pushes the joints toward -tau_e; above k_c X the impedance
+    # alone resists: at rest k k_s X e = tau_e - k_c X sign(tau_e), per joint
+    tau_e = np.array([0.02, 0.12, -0.08])
+    bound = 0.02
+    defl = {}
+    for x in (1.0, 3.0):
+        e, g = held_against(tau_e, x, bound)
+        want = np.sign(tau_e) * np.maximum(np.abs(tau_e) - bound * x, 0.0) / (g.k_per_s * g.ks_nm_s_rad * x)
+        np.testing.assert_allclose(e, want, atol=2e-4)
+        defl[x] = np.abs(e).max()
+    assert defl[3.0] < defl[1.0] / 3.0  # the cancelled part also scales with X
+    # unbounded, the estimate cancels the torque: rigid at any X
+    e, _ = held_against(tau_e, 1.0, None)
+    assert np.abs(e).max() < 1e-4
+
+
+def test_a_stalled_joint_does_not_wind_up_to_the_clamp():
+    # a rigid stop: the reference runs on, the joint cannot follow. The unbounded
+    # estimate integrates K_imp r into the stop up to the clamp; the bounded one
+    # settles at k_c X + K_imp r
+    model = ArmLike()
+
+    def run(bound):
+        law = TdeImpedanceLaw(model, ImpedanceGains(tde_bound_nm=bound), TMAX, L)
+        q = np.array([0.0, 0.7, 0.5])
+        q_des = q + np.array([0.0, 0.02, 0.0])
+        G = model.gravity(q)
+        out = []
+        for _ in range(1500):
+            t = law.step(q, np.zeros(3), q_des, np.zeros(3), np.zeros(3), 1.0)
+            out.append(t.tau_nm[1] - G[1])
+        return np.array(out)
+
+    free = run(None)
+    bounded = run(0.03)
+    assert free[-1] == pytest.approx(TMAX[1] - model.gravity(np.array([0.0, 0.7, 0.5]))[1], rel=1e-6)
+    g = ImpedanceGains()
+    assert bounded[-1] == pytest.approx(0.03 + g.ks_nm_s_rad * g.k_per_s * 0.02, rel=1e-3)
+
+
+# -- the paper's own gains (k_s = 10, eps = 1, Gamma = 100) ---------------------
+
+def test_the_papers_gains_are_clamped_and_stated(caplog):
+    model = ArmLike()
+    paper = ImpedanceGains(k_per_s=25.0, ks_nm_s_rad=10.0, gamma=100.0, eps_nm=1.0)
+    with caplog.at_level(logging.WARNING, logger="reflexd.skills.impedance"):
+        law = TdeImpedanceLaw(model, paper, TMAX, L)
+    assert law.warnings and "Gamma eps = 100 N m" in law.warnings[0]
+    assert any("Gamma eps = 100 N m" in r.getMessage() for r in caplog.records)
+    assert ImpedanceGains().warnings(TMAX) == []  # the defaults raise none
+    log = simulate(law, model, smooth_ref, disturbance, 300, [0.0, 0.6, 0.6])
+    taus = np.array([x["tau"] for x in log])
+    unc = np.array([x["unc"] for x in log])
+    r = np.array([x["r"] for x in log])
+    assert np.all(np.isfinite(taus)) and np.all(np.abs(taus) <= TMAX)
+    # a joint whose |r| is beyond a few per cent of the layer is at its clamp
+    # (Gamma eps |r| / phi > 100 x the limit): bang-bang, all but every tick
+    outside = np.abs(r) > 0.01 * paper.phi_rad_s * 2
+    assert outside.mean() > 0.9
+    assert np.all((np.abs(unc) > TMAX)[outside])
+    np.testing.assert_array_equal(np.abs(taus)[outside], np.broadcast_to(TMAX, taus.shape)[outside])
+    # the literal eq. (40): at the clamp on every tick with r != 0
+    literal = TdeImpedanceLaw(model, dataclasses.replace(paper, law="literal"), TMAX, L)
+    log = simulate(literal, model, smooth_ref, disturbance, 100, [0.0, 0.6, 0.6])
+    for x in log:
+        moving = x["r"] != 0
+        np.testing.assert_array_equal(np.abs(x["tau"])[moving], TMAX[moving])
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(inertia_gain=0.0), "inertia_gain"), (dict(inertia_gain=1.5), "inertia_gain"),
+    (dict(tde_bound_nm=0.0), "tde_bound_nm"), (dict(tde_bound_nm=(0.1, -1.0, 0.1)), "tde_bound_nm"),
+    (dict(tde_bound_cutoff_hz=0.0), "tde_bound_cutoff_hz"),
+])
+def test_bad_new_gains_name_the_field(kw, field):
+    with pytest.raises(ValueError, match=field):
+        ImpedanceGains(**kw)
