@@ -12,15 +12,21 @@ previous tick, with the sign consistent with eq. (1) and an inertia gain
 Mb = alpha M (0 < alpha <= 1)::
 
     tau_e_raw = tau(t-L) - Mb qdd(t-L) - C qd(t-L) - G(q(t-L))
-    tau_e_hat = sat(tau_e_raw, k_c X^sf)            (per joint; k_c = None: no bound)
+
+its slow external part bounded by the stiffness (per joint; k_c = None: no bound)::
+
+    c     = (1 - alpha) M qdd_d(t-L)                 free-space value of tau_e_raw
+    s     = lowpass(tau_e_raw - c)                   (tde_bound_cutoff_hz)
+    tau_e_hat = tau_e_raw - (s - sat(s, k_c X^sf))
 
 and the law is, with e = q_d - q, r = e_dot + k e::
 
     tau = Mb (qdd_d + k e_dot) + C (qd_d + k e) + G + tau_e_hat + K_imp r
     K_imp r = sign(r) max(k_s X^sf |r|, Gamma eps min(1, |r| / phi))
 
-With alpha = 1 and the bound inactive this is exactly eq. (42):
-M r_dot + (C + K_imp) r = tau_e - tau_e_hat.
+Substituting the plant gives, for any alpha and whatever the bound did,
+Mb r_dot + (C + K_imp) r = tau_e - tau_e_hat + (M - Mb) qdd; with alpha = 1
+that is exactly eq. (42): M r_dot + (C + K_imp) r = tau_e - tau_e_hat.
 
 Decisions:
 
@@ -30,7 +36,7 @@ Decisions:
   over the tick it is the mean acceleration that torque produced, so it pairs
   with tau(t-L) and with M, C, G evaluated at the previous state (kept from the
   previous tick, not recomputed). It is low-passed (first order,
-  ``accel_cutoff_hz``, default 50 Hz at 1 kHz) because differentiating an
+  ``accel_cutoff_hz``, default 100 Hz at 1 kHz) because differentiating an
   encoder amplifies its noise by 1/L. ``accel_cutoff_hz=None`` removes the
   filter and its lag. The first tick has no history: tau_e_hat = 0.
 * **K_imp (eq. 40 and its boundary layer).** The printed eq. (40),
@@ -44,51 +50,63 @@ Decisions:
   eq. (37)'s k_s X^sf, so the stiffness factor acts at every error, fine
   tracking included (a saturation of the whole term, sat(r/phi) max(...),
   would cap the gain at Gamma eps / phi inside the layer whatever X is).
-* **Reduced inertia gain** ``inertia_gain`` alpha (default 0.5). The estimate
+* **Reduced inertia gain** ``inertia_gain`` alpha (default 0.25). The estimate
   contains Mb qdd(t-L): with quantised encoders qdd is the noisiest signal of
-  the loop (one count of 4.1e-4 rad over 1 ms twice differentiated is
-  410 rad/s^2). The standard time-delay-control choice Mb = alpha M, used in
-  the feedforward and in the estimate alike, scales that noise by alpha.
-  Substituting the plant, the error dynamics become
-  Mb r_dot + (C + K_imp) r = (tau_e - tau_e_hat) + (M - Mb)(qdd(t-L) - qdd):
-  eq. (42) with Mb in place of M plus the change of acceleration over one
-  tick, which the delayed estimate cannot know. For a rigid arm the TDE loop
-  with Mb = alpha M is stable for 0 < alpha < 2 (the acceleration obeys
-  qdd = alpha u + (1 - alpha) qdd(t-L), a first-order low-pass of the
-  commanded acceleration u with its pole at 1 - alpha); a plant heavier than
-  the model only moves alpha toward 0. ``inertia_gain=1`` is the exact form.
-* **Compliance: a stiffness-scaled bound on the estimate** ``tde_bound_nm``
-  k_c (default 0.05 N m, per joint or scalar). Unbounded, the estimate
-  cancels any external force within a tick, contact included: eq. (42)'s
-  right side vanishes, r -> 0 and the arm is rigid whatever the operator's
-  stiffness, pushing into an obstacle up to the actuator limit. Bounded,
-  |tau_e_hat| <= k_c X^sf: a force below the bound (friction, model and
-  gravity error of the nominal model, free-space disturbances) is cancelled
-  as before; beyond it the residual tau_e - k_c X^sf sign(tau_e) meets the
-  impedance alone, so a persistent external torque tau_ext settles at
-  K_imp r = tau_ext - k_c X^sf, that is a deflection (tau_ext - k_c X^sf) /
-  (k k_s X^sf) in e: both the cancelled part and the stiffness scale with
-  X^sf, so the arm yields in proportion to 1/X^sf (relaxed: soft; tense:
-  stiff). The free-space value of the estimate is 0 (M, C, G are the
-  free-space model), hence a bound around 0. The bound is a memoryless
-  saturation of an estimate that is itself recomputed every tick from the
-  applied torque and the measured motion (it integrates nothing), so it
-  cannot wind up. Stability (qualitative): with V = r^T M r (eq. 41) and
-  alpha = 1, V_dot = 2 r^T (tau_e - tau_e_hat) - 2 r^T K_imp r; while the
-  bound is inactive this is eqs. (43)-(44); while it is active
-  |tau_e - tau_e_hat| <= |tau_e| is bounded and K_imp >= k_s X^sf > 0, so
-  V_dot < 0 outside |r| <= |tau_e| / (k_s X^sf) and r is uniformly ultimately
-  bounded: the arm ends at rest against a rigid obstacle with a bounded
-  force, instead of at the torque limit. The bound also clips the estimate's
-  sensor noise to +-k_c X^sf. ``tde_bound_nm=None`` is the unbounded
-  estimate of eq. (39).
+  the loop (one count of 4.1e-4 rad, differentiated twice over 1 ms, is
+  410 rad/s^2). The standard time-delay-control choice Mb = alpha M, in the
+  feedforward and in the estimate alike, scales that noise by alpha. Without
+  the bound the estimate is tau_e(t-L) + (M - Mb) qdd(t-L), so the right side
+  of the error dynamics above is tau_e - tau_e(t-L) + (M - Mb)(qdd - qdd(t-L)):
+  eq. (42)'s one-tick estimation error plus the change of acceleration over
+  one tick. For a rigid arm the acceleration then obeys
+  qdd = alpha u + (1 - alpha) qdd(t-L) (u the acceleration the law asks for),
+  a first-order low-pass with its pole at 1 - alpha, stable for 0 < alpha < 2;
+  a plant heavier than the model moves the effective alpha toward 0, still
+  stable. The control benchmark's tuning picks 0.25 with quantised encoders
+  and with ideal sensors alike; ``inertia_gain=1`` is the exact form.
+* **Compliance: the estimate's slow external part is bounded by k_c X^sf**
+  (``tde_bound_nm``, default 0.03 N m, scalar or per joint). Unbounded, the
+  estimate cancels any external force within a tick, contact included; it is
+  also an integrator (at a stall, qdd = 0 and tau_e_hat(t) = tau(t-L) - C qd - G
+  = tau_e_hat(t-L) + K_imp r + ...), so against a rigid obstacle it winds up
+  to the actuator limit whatever the operator's stiffness. Bounded: the
+  deviation of the estimate from its free-space value c (the inertia the
+  reduced gain leaves in it; 0 for alpha = 1), low-passed, is the external
+  torque the estimate is cancelling; what exceeds k_c X^sf of it is taken out.
+  A force below the bound (friction, model and gravity error of the nominal
+  model) is cancelled as before; beyond it the residual meets the impedance
+  alone, so a persistent external torque tau_ext settles at
+  K_imp r = tau_ext - k_c X^sf, a deflection (tau_ext - k_c X^sf) / (k k_s X^sf)
+  in e: the cancelled part and the stiffness both scale with X^sf, so the arm
+  yields in proportion to 1/X^sf (relaxed: soft; tense: stiff). The bound acts
+  on the low-passed part so that zero-mean sensor noise neither hits it nor is
+  clipped into a bias; the fast part of a force (an impact) is still met by
+  the estimate. The bound holds no state beyond its low-pass (the estimate is
+  recomputed every tick from the applied torque and the measured motion), so
+  it cannot wind up. Relation to eqs. (38)-(44): while the bound is inactive
+  the law is eqs. (38)-(40) and, with alpha = 1, eq. (42) holds and eq. (44)'s
+  argument applies. While it is active the estimation error
+  tau_e - tau_e_hat is the bounded excess of tau_e over k_c X^sf, no longer
+  the small one-tick difference eq. (43) assumes; with V = r^T M r (eq. 41),
+  V_dot = 2 r^T (tau_e - tau_e_hat) - 2 r^T K_imp r < 0 outside
+  |r| <= |tau_e - tau_e_hat| / (k_s X^sf), so r stays uniformly ultimately
+  bounded: the arm comes to rest against a rigid obstacle with a bounded
+  force instead of at the torque limit. The price is disturbance rejection:
+  an external force above k_c X^sf (a 1 N push on the Touch is about 0.1 N m
+  at the elbow) moves the arm by the impedance's compliance.
+  ``tde_bound_nm=None`` is the unbounded estimate of eq. (39).
 * **Units.** The paper's k_s = 10, eps = 1, Gamma = 100 have no units; read as
   N m s/rad and N m, Gamma eps = 100 N m is 300 to 500 times the Touch's
   limits (0.2 / 0.35 / 0.2 N m): every joint is at its clamp on every tick
   with r != 0 (the clamp keeps the command within the limits; the motion is
   bang-bang, so not what the paper's arm did). Defaults are SI for the
-  simulated Touch: k = 25 1/s, k_s = 0.05 N m s/rad, Gamma eps = 0.004 N m,
-  phi = 0.1 rad/s. The paper's numbers are reachable by configuration
+  simulated Touch: k = 25 1/s, k_s = 0.03 N m s/rad, Gamma eps = 0.004 N m,
+  phi = 0.2 rad/s (so Gamma eps / phi = 0.02 N m s/rad stays below k_s X
+  at every X >= 1: the stiffness, not the floor, sets fine tracking), the
+  bound k_c = 0.03 N m, alpha = 0.25. ``benchmarks/stiffness.py`` chose k_s
+  and k_c: at X = 1 the contact with an obstacle stays below half of that at
+  X = 3 and off the clamp; ``benchmarks/control.py`` chose alpha and the
+  filter. The paper's numbers are reachable by configuration
   (``ImpedanceGains(ks_nm_s_rad=10, gamma=100, eps_nm=1)``), and
   :meth:`ImpedanceGains.warnings` states what they do against given limits.
 * **Clamp.** The output is clamped to the actuator limits; both the unclamped

@@ -30,10 +30,10 @@ def reference(learned_skill):
     return learned_skill, g
 
 
-def closed_loop(skill, g, tde=True, **cfg):
+def closed_loop(skill, g, tde=True, gains=None, **cfg):
     model = TouchModel()
     base = SimArmConfig(q0_rad=tuple(model.ik(g.x[0])), obstacles_board_m=((0.10, 0.05, 0.04),))
-    law = TdeImpedanceLaw(model, ImpedanceGains(tde=tde), TOUCH_LIMITS.tau_max_nm, 0.001)
+    law = TdeImpedanceLaw(model, gains or ImpedanceGains(tde=tde), TOUCH_LIMITS.tau_max_nm, 0.001)
     pos, stiff = reference_steppers(skill, g)
     with SimArm(dataclasses.replace(base, **cfg)) as arm:
         return run_closed_loop(arm, law, pos, stiff, JointReference(model), g.t_s.shape[0])
@@ -55,7 +55,9 @@ def test_tracks_the_generalised_reference(reference):
                                    dict(push=((0.0, 1.0, 0.0), 1.2, 0.3))])
 def test_tde_beats_computed_torque_under_model_error_and_disturbance(reference, plant):
     skill, g = reference
-    tde = closed_loop(skill, g, tde=True, **plant).error_m
+    # the unbounded estimate: the default bounds what it cancels of an external
+    # force (the push) by k_c X, on purpose (tests/daemon/test_impedance_closed_loop.py)
+    tde = closed_loop(skill, g, gains=ImpedanceGains(tde_bound_nm=None), **plant).error_m
     ct = closed_loop(skill, g, tde=False, **plant).error_m
     assert np.sqrt(np.mean(tde**2)) < 0.2 * np.sqrt(np.mean(ct**2))
     assert tde.max() < 1e-3

@@ -57,12 +57,12 @@ NAMES = [p.name for p in LOGS]
 RECIPE = Path(__file__).parents[2] / "scripts" / "make_test_logs.py"
 
 #: How far a committed log's replayed commands may be from its logged ones, N m:
-#: the replay's own cross-machine tolerance. The committed logs were recorded on
-#: an Intel CPU with AVX-512 by a reflexd that did not record machine facts;
-#: numpy/OpenBLAS pick other kernels on other CPUs, whose results differ in the
-#: last bits and grow through the closed loop: measured on an AMD EPYC, at most
-#: 1.4e-13 N m (reactive_emg), 4.5e-14 (ordinary_noemg), 3.1e-16
-#: (fault_emg_stale), on commands of up to 0.08 N m.
+#: the replay's own cross-machine tolerance. numpy/OpenBLAS pick other kernels
+#: on other CPUs, whose results differ in the last bits and grow through the
+#: closed loop: measured between an Intel CPU with AVX-512 and an AMD EPYC, at
+#: most 1.4e-13 N m on commands of up to 0.08 N m. A committed log records the
+#: machine facts of where it was made (older ones record none); where they match
+#: the replay's own, it is bit-identical.
 COMPAT_TOLERANCE_NM = CROSS_MACHINE_TOLERANCE_NM
 assert COMPAT_TOLERANCE_NM == 1e-9
 
@@ -211,14 +211,19 @@ def test_each_committed_log_replays_within_the_tolerance(path: Path, capsys) -> 
     assert cli(["replay", str(path), "--compare", "--tolerance", repr(COMPAT_TOLERANCE_NM)]) == 0
     out = capsys.readouterr().out
     assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "bit-identical" not in out
-    # without --tolerance too, on any CPU: the log records no machine facts, so the
-    # replay cannot demand bit-identity; it compares within the tolerance and says why
-    assert not r.facts_match and r.default_tolerance_nm == COMPAT_TOLERANCE_NM
+    # without --tolerance too, on any CPU
     assert cli(["replay", str(path), "--compare"]) == 0
     out = capsys.readouterr().out
+    assert "DIFFERENT" not in out
+    if r.facts_match:  # replayed where it was made: bit-identical
+        assert r.max_diff_nm == 0.0
+        return
+    # elsewhere the replay cannot demand bit-identity; it compares within the tolerance and says why
+    assert r.default_tolerance_nm == COMPAT_TOLERANCE_NM
     assert f"= {r.max_diff_nm!r} N m" in out and f"within {COMPAT_TOLERANCE_NM!r} N m" in out
-    assert "recorded on a machine the log does not describe, replayed on " in out
-    assert "the log records no machine facts" in out and "DIFFERENT" not in out
+    if not any(k in log.metadata for k in DECIDING_KEYS):
+        assert "recorded on a machine the log does not describe, replayed on " in out
+        assert "the log records no machine facts" in out
 
 
 def test_each_log_records_the_machine_facts(fresh_logs: dict[str, Path]) -> None:
@@ -280,7 +285,8 @@ def test_a_replay_under_other_kernels_passes_within_the_tolerance_and_says_why(
     assert f"within {COMPAT_TOLERANCE_NM!r} N m" in out and "DIFFERENT" not in out
     assert "bit-identical" not in out.split("max |tau_new")[-1]
     if kind == "committed":
-        assert "the log records no machine facts" in out
+        if not any(k in load_run_log(path).metadata for k in DECIDING_KEYS):
+            assert "the log records no machine facts" in out
         return
     # the report names both machines and each fact that differs
     assert f"recorded on {here['machine.cpu_model']} ({here['machine.cpu_vendor']}; OpenBLAS core " \
