@@ -25,14 +25,30 @@ Decisions (``docs/method.md`` sets them against the paper):
   stiffness DMP uses it). A start->goal direction within 1e-9 of vertical takes
   y' from the board's y axis; a zero-length task uses the identity frame.
 * **Basis.** Centres evenly spaced in *time* (c_i = exp(-gamma t_i)), widths
-  from the spacing so neighbours cross at ``overlap`` of their peak.
-* **Fitting.** f_target from eq. (21) with derivatives from a Savitzky-Golay
-  filter (cubic, window ``sg_window_s`` = 50 ms by default). Measured on a
-  2 s, 19 cm reach with 0.02 mm sensor noise: a 15 ms window passes enough
-  noise into the second derivative to give 0.2-0.5 mm reproduction RMSE,
-  50 ms gives 0.03 mm, while on noise-free data it costs 0.003 mm. Several
-  demonstrations are each time-normalised to t~ in [0, 1] and fitted together by ridge
-  regression (relative ridge ``ridge``), no k-means.
+  from the spacing so neighbours cross at ``overlap`` of their peak. Evenly
+  in time gives every part of the movement the same resolution; evenly in s
+  would crowd the kernels into the slow end of the phase.
+* **Fitting** (``objective="path"``, the default). The weights minimise the
+  squared distance between the demonstrated path and the DMP's own rollout of
+  it, sample by sample in the task frame (each axis divided by its amplitude
+  A), plus a ridge (``ridge``, relative to the mean diagonal of the Gram
+  matrix). The rollout is linear in the weights: x[k] = x_free[k] + M[k] w,
+  where x_free is the response to the goal alone and column i of M the
+  response of the discretised transformation system below to kernel i's
+  forcing, so this is one linear least-squares problem of the same size as
+  eq. (20)'s, and no derivative of the data is taken. Eq. (20) fits the
+  forcing to the target of eq. (21) (``objective="forcing"``, kept as the
+  paper's form), which needs the demonstration's second derivative: a
+  Savitzky-Golay window (``sg_window_s``, 50 ms) wide enough to keep 0.02 mm
+  of sensor noise out of it also flattens the acceleration of fast strokes,
+  and the forcing residual is weighted alike at every frequency although the
+  second-order system passes a forcing error at frequency w to the path
+  divided by about w^2. Measured with 50 kernels on 2 s handwriting-like
+  shapes (about ten loops): 0.65-0.85 % relative path RMSE with the forcing
+  objective, 0.1-0.3 % with the path objective, and 0.017 % instead of
+  0.028 % on a plain 19 cm reach. Several demonstrations are each
+  time-normalised to t~ in [0, 1] and fitted together (their rows stacked),
+  no k-means.
 * **Integration.** The transformation system is linear and time-invariant in
   (x, v); it is discretised exactly for a forcing held over each step
   (zero-order hold, matrix exponential), the held value being the forcing at
@@ -41,6 +57,12 @@ Decisions (``docs/method.md`` sets them against the paper):
   second-order recursion with :func:`scipy.signal.lfilter`; the online
   :class:`DMPStepper` runs the same recursion one tick at a time without
   allocating. Both are stable at any dt and agree to rounding.
+* **Sign of D v in eqs. (21)-(23).** Eq. (3) solved for the forcing gives
+  A f = tau v_dot - K (g - x) + D v. The paper's eqs. (21) and (22) print
+  - D v; eq. (23), the difference of (22) and (21), follows from them as
+  printed and so carries - D (v^N - v). The slip is in (21)-(22) against
+  eq. (3); :meth:`DMP.forcing_targets` and the reactive targets use + D v,
+  hence + D (v^N - v) in eq. (23).
 * The paper's eq. (33) typo ``T X' = V'`` is read as ``T X' = V``.
 """
 
@@ -50,6 +72,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 from reflexd.skills.frames import TaskFrame, task_frame
 from reflexd.skills.smoothing import smooth_derivatives
@@ -70,6 +93,7 @@ class Rollout:
 
 
 _SCALINGS = ("task", "elementwise", "absolute")
+_OBJECTIVES = ("path", "forcing")
 
 
 class DMP:
@@ -84,7 +108,14 @@ class DMP:
             "absolute"; None picks "task" for d in {2, 3} else "absolute".
         overlap: value of a kernel at its neighbour's centre.
         ridge: ridge of the weight fit, relative to the mean diagonal of the Gram matrix.
-        sg_window_s: Savitzky-Golay window for the derivatives of the demonstration, s.
+        sg_window_s: Savitzky-Golay window for the derivatives of a demonstration, s
+            (the eq. (21) targets of :meth:`forcing_targets`, so the fit with
+            ``objective="forcing"``, and the reactive targets built on this DMP).
+        objective: what the weight fit minimises: "path" (default), the
+            squared error of the DMP's rollout against the demonstrated path;
+            "forcing", eq. (20)'s squared error of the forcing against the
+            eq. (21) target. Only fitting reads it: a rollout depends on the
+            weights alone.
         tail: a rollout longer than the duration fades the forcing out over
             this fraction of tau after t = tau (then only the spring acts).
 
@@ -105,11 +136,14 @@ class DMP:
         ridge: float = 1e-9,
         sg_window_s: float = 0.05,
         tail: float = 0.05,
+        objective: str = "path",
     ) -> None:
         if n_basis < 2:
             raise ValueError(f"n_basis must be >= 2, got {n_basis}")
         if scaling is not None and scaling not in _SCALINGS:
             raise ValueError(f"scaling must be one of {_SCALINGS} or None, got {scaling!r}")
+        if objective not in _OBJECTIVES:
+            raise ValueError(f"objective must be one of {_OBJECTIVES}, got {objective!r}")
         if not (0 < overlap < 1):
             raise ValueError(f"overlap must be in (0, 1), got {overlap}")
         self.n_basis = int(n_basis)
@@ -121,6 +155,7 @@ class DMP:
         self.ridge = float(ridge)
         self.sg_window_s = float(sg_window_s)
         self.tail = float(tail)
+        self.objective = objective
         t_c = np.linspace(0.0, 1.0, self.n_basis)
         self.centres = np.exp(-self.gamma * t_c)
         spacing = np.abs(np.diff(self.centres))
@@ -207,7 +242,8 @@ class DMP:
         """Eq. (21): A f_target on the demonstration's samples, in the task frame.
 
         The damping enters with +D v, as eq. (3) solved for f gives (the paper's
-        eq. (21) prints -D v).
+        eqs. (21) and (22) print -D v; module docstring). The fit uses these
+        targets with ``objective="forcing"``; the path objective does not.
 
         Returns (t_norm (T,), Af_target (T, d), tau_s, frame). Af is the forcing
         *times* the amplitude; divide by ``amplitude()`` for f.
@@ -236,18 +272,19 @@ class DMP:
     def fit_many(self, demos: Sequence[tuple[np.ndarray, np.ndarray]]) -> DMP:
         """Fit several demonstrations of one skill together (each normalised to
         its own duration; the DMP's nominal duration and start/goal are the
-        first demonstration's). Returns self."""
+        first demonstration's). Each demonstration is ``(t_s (T,), x (T, d))``
+        as for :meth:`fit`. Returns self; raises ValueError for an empty list,
+        a bad demonstration or demonstrations of different d."""
         if not demos:
             raise ValueError("fit_many needs at least one demonstration")
         rows_B, rows_Y = [], []
         d = None
         for t_s, x in demos:
-            t_norm, Af, tau, fr = self.forcing_targets(t_s, x)
-            x = np.asarray(x, dtype=float)
+            t_s, x = _check_demo(t_s, x)
             if d is None:
                 d = x.shape[1]
-                self.duration_s = tau
-                self.dt_s = tau / (len(t_norm) - 1)
+                self.duration_s = float(t_s[-1] - t_s[0])
+                self.dt_s = self.duration_s / (t_s.shape[0] - 1)
                 self.start = x[0].copy()
                 self.goal = x[-1].copy()
             elif x.shape[1] != d:
@@ -256,9 +293,12 @@ class DMP:
             if np.any(np.abs(A) < 1e-12):
                 # paper-literal scaling with g = x0 on an axis: the forcing cannot act there
                 A = np.where(np.abs(A) < 1e-12, np.inf, A)
-            rows_B.append(self._basis_grid(len(t_norm), float(t_norm[1])) if _uniform(t_norm)
-                          else self.basis(self.phase(t_norm)))
-            rows_Y.append(Af / A)
+            if self.objective == "path":
+                B, Y = self._path_rows(t_s, x)
+            else:
+                B, Y = self._forcing_rows(t_s, x)
+            rows_B.append(B)
+            rows_Y.append(Y / A)
         B = np.vstack(rows_B) if len(rows_B) > 1 else rows_B[0]
         Y = np.vstack(rows_Y) if len(rows_Y) > 1 else rows_Y[0]
         G = B.T @ B
@@ -269,6 +309,39 @@ class DMP:
         # order, so a saved and reloaded skill replays bit for bit.
         self.weights = np.ascontiguousarray(np.linalg.solve(G, B.T @ Y))
         return self
+
+    def _path_rows(self, t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Design matrix M (T, n_basis) and target (T, d) of the path objective.
+
+        The default rollout of the demonstration's own task, on its own grid
+        h = dt / tau, is x'[k] = r[k] g' + M[k] (A w) in the task frame: from
+        rest at x' = 0 the discretisation of :meth:`forcing_table` is the linear
+        filter ``zoh(h).bx / zoh(h).a`` from the input u to x', r is its
+        response to the constant input K and column i of M its response to
+        kernel i's held forcing (one filter pass for all of them). h is
+        computed as :meth:`forcing_table` computes it, so the cached basis grid
+        is the one the first rollout reuses. The target is (x' - r g') before
+        division by A.
+        """
+        T = x.shape[0]
+        tau = float(t_s[-1] - t_s[0])
+        h = (tau / (T - 1)) / tau
+        fr = self.frame(x[0], x[-1])
+        U = np.empty((T, self.n_basis + 1))
+        U[:, :-1] = self._basis_grid(T, h, 0.5)
+        U[:, -1] = self.K
+        zf = self.zoh(h)
+        R = lfilter(zf.bx, zf.a, U, axis=0)
+        xt = fr.to_task(x)
+        xt -= R[:, -1:] * fr.to_task(x[-1])
+        return R[:, :-1], xt
+
+    def _forcing_rows(self, t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Design matrix Psi (T, n_basis) and target A f (T, d) of eq. (20)."""
+        t_norm, Af, _tau, _fr = self.forcing_targets(t_s, x)
+        h = float(t_norm[1])
+        B = self._basis_grid(len(t_norm), h) if _uniform(t_norm) else self.basis(self.phase(t_norm))
+        return B, Af
 
     # -- rollout --------------------------------------------------------------
     def _require_fit(self) -> None:
