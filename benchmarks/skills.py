@@ -18,6 +18,12 @@ What is measured:
   ``DMP`` (execution_time 2 s, dt 2 ms): fitting (a fresh object each time, as
   a user would), a whole rollout, one online step, and the RMSE of each
   library's default rollout against the demonstration.
+* **DMP on handwriting-like shapes** (``handwriting.py`` beside this file: the
+  reach above, eleven cursive loops, a Lissajous figure, a sum of sinusoids, a
+  cursive word and the word written twice, each 1000 samples over 2 s from
+  rest to rest with the same noise): both libraries fitted with 50 kernels,
+  the RMSE of each default rollout over the shape's bounding-box diagonal, in
+  percent.
 * **Fuzzy** blending of the paper's 12 rules against simpful, **incremental
   broad learning** against a batch re-solve and the **EMG** filter against
   scipy's ``sosfilt``: the functions of ``bench_fuzzy_emg.py`` and
@@ -59,17 +65,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_bls  # from the benchmarks folder, put on sys.path above
 import bench_fuzzy_emg
+import handwriting
 
 from reflexd.daemon.recording.learn import learn_from_trials
 from reflexd.sim_backend.demonstrator.trials import synthesize
 from reflexd.skills.dmp import DMP
 from reflexd.skills.generalize import generalize
 
-N_SAMPLES = 1000
-DURATION_S = 2.0
+DURATION_S = handwriting.DURATION_S
 N_BASIS = 50
 PEER_DT_S = 0.002
-NOISE_M = 2e-5
+NOISE_M = handwriting.NOISE_M
 MIN_REPEATS = 7
 
 
@@ -128,19 +134,8 @@ def ratio(peer: float | None, ours: float) -> float | None:
 
 # -- DMP ----------------------------------------------------------------------
 def demonstration(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """The 3-D demonstration: times (T,) and positions (T, 3), m."""
-    t_s = np.linspace(0.0, DURATION_S, N_SAMPLES)
-    u = t_s / DURATION_S
-    s = u**3 * (10.0 + u * (-15.0 + 6.0 * u))  # minimum-jerk phase 0 -> 1
-    start = np.array([0.02, 0.03, 0.0])
-    goal = np.array([0.20, 0.09, 0.0])
-    along = goal - start
-    left = np.array([-along[1], along[0], 0.0]) / np.linalg.norm(along)
-    bump = np.sin(np.pi * s)
-    x = (start + s[:, None] * along + 0.02 * bump[:, None] * left
-         + 0.03 * (bump**2)[:, None] * np.array([0.0, 0.0, 1.0]))
-    x += np.random.default_rng(seed).normal(0.0, NOISE_M, x.shape)
-    return t_s, x
+    """The 3-D demonstration: times (T,) and positions (T, 3), m (the "reach" shape)."""
+    return handwriting.shape("reach", NOISE_M, seed)
 
 
 def peer_dmp_class() -> tuple[type, str | None]:
@@ -265,7 +260,32 @@ def bench_dmp(cfg: Settings) -> dict:
         "peer_rmse_mm": rmse_mm(Y_on_demo, x),
         "peer_step_function": DEFAULT_DMP_STEP_FUNCTION,
         "peer_import_note": import_note,
+        "shapes": bench_dmp_shapes(),
     }
+
+
+def peer_reproduction(PeerDMP: type, t_s: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """movement_primitives' default rollout of ``x`` (T, 3) on the times ``t_s``."""
+    peer = PeerDMP(n_dims=3, execution_time=float(t_s[-1] - t_s[0]), dt=PEER_DT_S,
+                   n_weights_per_dim=N_BASIS)
+    peer.imitate(t_s, x)
+    peer.configure(start_y=x[0].copy(), goal_y=x[-1].copy())
+    T_peer, Y_peer = peer.open_loop()
+    return np.column_stack([np.interp(t_s, T_peer, Y_peer[:, k]) for k in range(3)])
+
+
+def bench_dmp_shapes() -> list[dict]:
+    """Relative reproduction RMSE of both DMPs on each handwriting-like shape."""
+    PeerDMP, _ = peer_dmp_class()
+    out = []
+    for name in handwriting.SHAPES:
+        t_s, x = handwriting.shape(name)
+        ours = DMP(n_basis=N_BASIS).fit(t_s, x).rollout().x
+        out.append({"shape": name,
+                    "rel_rmse_pct": 100.0 * handwriting.relative_rmse(ours, x),
+                    "peer_rel_rmse_pct": 100.0 * handwriting.relative_rmse(
+                        peer_reproduction(PeerDMP, t_s, x), x)})
+    return out
 
 
 # -- generalisation -----------------------------------------------------------
@@ -292,6 +312,10 @@ def dmp_rows(d: dict) -> list[Row]:
             ratio(d["peer_step_us"], d["step_us"])),
         Row("dmp reproduction rmse (mm)", d["rmse_mm"], "movement_primitives",
             d["peer_rmse_mm"], ratio(d["peer_rmse_mm"], d["rmse_mm"]), "mm"),
+    ] + [
+        Row(f"dmp {c['shape']} rel. rmse (%)", c["rel_rmse_pct"], "movement_primitives",
+            c["peer_rel_rmse_pct"], ratio(c["peer_rel_rmse_pct"], c["rel_rmse_pct"]), "pct")
+        for c in d["shapes"]
     ]
 
 
@@ -321,6 +345,8 @@ def fmt_value(v: float | None, kind: str) -> str:
         return f"{v:.2e}"
     if kind == "mm":
         return f"{v:.4f}"
+    if kind == "pct":
+        return f"{v:.3f}"
     return f"{v:.2f}" if v < 100 else f"{v:.0f}"
 
 
@@ -346,6 +372,9 @@ def footnotes(d: dict) -> list[str]:
         f"rollout of a fresh DMP takes {d['fit_then_first_rollout_us']:.0f} us. RMSE is the "
         f"3-D Euclidean error over all samples against the noisy demonstration (noise floor "
         f"{NOISE_M * 1e3 * 3 ** 0.5:.3f} mm).",
+        "DMP shapes: `benchmarks/handwriting.py`; rel. rmse is the 3-D RMSE over the "
+        "bounding-box diagonal of the noisy shape, both libraries with 50 kernels and "
+        "their default settings.",
     ]
     if d["peer_import_note"]:
         notes.append(d["peer_import_note"] + ".")

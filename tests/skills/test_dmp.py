@@ -217,3 +217,53 @@ def test_task_frame_is_right_handed_and_vertical_tasks_work():
     fv = task_frame(np.zeros(3), np.array([0.0, 0.0, 0.1]))
     np.testing.assert_allclose(fv.R.T @ fv.R, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(fv.to_world(fv.to_task([0.01, 0.02, 0.03])), [0.01, 0.02, 0.03])
+
+
+def _path_error(dmp, t, x):
+    return float(np.sum((dmp.rollout().x - x) ** 2))
+
+
+def test_path_objective_minimises_the_rollout_error():
+    """The default fit is the least-squares fit of the rollout to the path: moving
+    any weight either way (on any axis) makes the reproduction worse."""
+    t, x = reach(bow=0.02, noise=2e-5)
+    x = x + 0.003 * np.sin(2 * np.pi * 9 * t / 2.0)[:, None] * np.sin(np.pi * t / 2.0)[:, None]
+    dmp = DMP(30).fit(t, x)
+    e0 = _path_error(dmp, t, x)
+    w0 = dmp.weights.copy()
+    scale = np.abs(w0).max()
+    for i in range(0, 30, 3):
+        for a in range(3):
+            for sign in (1.0, -1.0):
+                dmp.weights = w0.copy()
+                dmp.weights[i, a] += sign * 1e-4 * scale
+                assert _path_error(dmp, t, x) > e0, (i, a, sign)
+
+
+def test_forcing_objective_is_eq20_against_the_eq21_target():
+    t, x = reach(noise=2e-5)
+    dmp = DMP(20, objective="forcing").fit(t, x)
+    t_norm, Af, _, _ = dmp.forcing_targets(t, x)
+    A = dmp.amplitude(x[0], x[-1])
+    B = dmp.basis(dmp.phase(t_norm))
+    G = B.T @ B
+    G[np.diag_indices_from(G)] += dmp.ridge * np.trace(G) / G.shape[0]
+    np.testing.assert_allclose(dmp.weights, np.linalg.solve(G, B.T @ (Af / A)), rtol=1e-6,
+                               atol=1e-9 * np.abs(dmp.weights).max())
+    # both objectives reproduce a smooth reach; the path objective more closely
+    path = DMP(20).fit(t, x)
+    assert _path_error(path, t, x) < _path_error(dmp, t, x)
+
+
+def test_path_objective_fits_several_demonstrations_of_different_lengths():
+    runs = [reach(n=800, duration=1.6, lift=0.03), reach(n=1200, duration=2.4, lift=0.03)]
+    dmp = DMP(50).fit_many(runs)
+    assert dmp.duration_s == pytest.approx(1.6)
+    for t, x in runs:
+        r = dmp.rollout(x[0], x[-1], duration_s=t[-1], dt_s=t[1] - t[0])
+        assert np.sqrt(np.mean((r.x - x) ** 2)) < 2e-5
+
+
+def test_bad_objective_is_refused():
+    with pytest.raises(ValueError, match="objective"):
+        DMP(10, objective="position")
