@@ -43,10 +43,10 @@ Decisions (``docs/method.md`` sets them against the paper):
   of sensor noise out of it also flattens the acceleration of fast strokes,
   and the forcing residual is weighted alike at every frequency although the
   second-order system passes a forcing error at frequency w to the path
-  divided by about w^2. Measured with 50 kernels on 2 s handwriting-like
-  shapes (about ten loops): 0.65-0.85 % relative path RMSE with the forcing
-  objective, 0.1-0.3 % with the path objective, and 0.017 % instead of
-  0.028 % on a plain 19 cm reach. Several demonstrations are each
+  divided by about w^2. Measured with 50 kernels on 2 s demonstrations
+  with 0.02 mm noise (relative path RMSE, forcing objective -> path
+  objective): eleven cursive loops 0.84 % -> 0.30 %, a cursive word
+  0.38 % -> 0.14 %, a plain 19 cm reach 0.028 % -> 0.017 %. Several demonstrations are each
   time-normalised to t~ in [0, 1] and fitted together (their rows stacked),
   no k-means.
 * **Integration.** The transformation system is linear and time-invariant in
