@@ -318,7 +318,7 @@ class DMP:
         rest at x' = 0 the discretisation of :meth:`forcing_table` is the linear
         filter ``zoh(h).bx / zoh(h).a`` from the input u to x', r is its
         response to the constant input K and column i of M its response to
-        kernel i's held forcing (one filter pass for all of them). h is
+        kernel i's held forcing. h is
         computed as :meth:`forcing_table` computes it, so the cached basis grid
         is the one the first rollout reuses. The target is (x' - r g') before
         division by A.
@@ -327,14 +327,12 @@ class DMP:
         tau = float(t_s[-1] - t_s[0])
         h = (tau / (T - 1)) / tau
         fr = self.frame(x[0], x[-1])
-        U = np.empty((T, self.n_basis + 1))
-        U[:, :-1] = self._basis_grid(T, h, 0.5)
-        U[:, -1] = self.K
         zf = self.zoh(h)
-        R = lfilter(zf.bx, zf.a, U, axis=0)
+        M = lfilter(zf.bx, zf.a, self._basis_grid(T, h, 0.5), axis=0)
+        r = lfilter(zf.bx, zf.a, np.full(T, self.K))
         xt = fr.to_task(x)
-        xt -= R[:, -1:] * fr.to_task(x[-1])
-        return R[:, :-1], xt
+        xt -= r[:, None] * fr.to_task(x[-1])
+        return M, xt
 
     def _forcing_rows(self, t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Design matrix Psi (T, n_basis) and target A f (T, d) of eq. (20)."""
