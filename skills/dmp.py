@@ -32,7 +32,7 @@ Decisions (``docs/method.md`` sets them against the paper):
   squared distance between the demonstrated path and the DMP's own rollout of
   it, sample by sample in the task frame (each axis divided by its amplitude
   A), plus a ridge (``ridge``, relative to the mean diagonal of the Gram
-  matrix). The rollout is linear in the weights: x[k] = x_free[k] + M[k] w,
+  matrix). The rollout is linear in the weights: x[k] = x_free[k] + M[k] A w,
   where x_free is the response to the goal alone and column i of M the
   response of the discretised transformation system below to kernel i's
   forcing, so this is one linear least-squares problem of the same size as
@@ -46,9 +46,9 @@ Decisions (``docs/method.md`` sets them against the paper):
   divided by about w^2. Measured with 50 kernels on 2 s demonstrations
   with 0.02 mm noise (relative path RMSE, forcing objective -> path
   objective): eleven cursive loops 0.84 % -> 0.30 %, a cursive word
-  0.38 % -> 0.14 %, a plain 19 cm reach 0.028 % -> 0.017 %. Several demonstrations are each
-  time-normalised to t~ in [0, 1] and fitted together (their rows stacked),
-  no k-means.
+  0.38 % -> 0.14 %, a plain 19 cm reach 0.028 % -> 0.017 %. Several
+  demonstrations are each time-normalised to t~ in [0, 1] and fitted together
+  (their rows stacked), no k-means.
 * **Integration.** The transformation system is linear and time-invariant in
   (x, v); it is discretised exactly for a forcing held over each step
   (zero-order hold, matrix exponential), the held value being the forcing at
