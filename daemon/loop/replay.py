@@ -28,6 +28,19 @@ the cut is noted). A skill whose hash differs from the logged
 
 The command ``reflexd replay`` around it is :mod:`reflexd.daemon.cli.replay`.
 
+A served log (``reflexd run --serve``: its metadata says ``serve = true``, or it
+has ``task started`` events) is replayed in serve mode, without a socket: a
+:class:`~reflexd.daemon.loop.runner.TaskScript` made from its ``/events``
+(:func:`served_script`) feeds the Runner each task at the tick its ``task
+started`` event names, with the skill that event names by its sha256 (the
+run's own skill, i.e. the attachment or ``--skill``, or the attachment
+``skills/<sha256>.json``) and the plan's logged inputs; each ``skill loaded``
+at the tick it was swapped in (its EMG filter serving the next tick, as in the
+run); the requests that left a trace in the supervisor's transitions (an
+``estop``, a ``reset``, a stop of a running task) at their ticks; and the stop
+that ended the daemon after the log's last tick. A task's skill that the log
+does not attach is a :class:`ReplayLogError` naming its sha256.
+
 A log recorded with the ``realtime`` clock is replayed in lockstep: its ticks
 are taken one period apart, so where the recorded timing mattered (missed
 deadlines, jittered stamps, the stop ramp's timing) the commands can differ.
@@ -44,11 +57,13 @@ and grow through the closed loop, and the commands are compared within
 
 from __future__ import annotations
 
+import json
 import math
 import platform
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,9 +74,14 @@ from reflexd.daemon.runlog.machine import describe, differences, machine_facts
 from reflexd.daemon.runlog.read import ReplayLogError, RunLog, load_run_log
 from reflexd.drivers.arm import ArmLimits, ArmModel
 from reflexd.drivers.replay import ReplayArm, ReplayEmg, ReplayExhausted
+from reflexd.skills.skill import Skill
 from reflexd.skills.skillfile import load_skill, skill_hash
 
-__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "replay_run"]
+if TYPE_CHECKING:
+    from reflexd.daemon.loop.runner import TaskScript
+
+__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "is_served", "replay_run",
+           "served_script"]
 
 #: How far a replay's commands may be from the logged ones when the machine facts
 #: differ, N m. Measured across CPUs (an Intel with AVX-512 against an AMD EPYC
@@ -248,16 +268,161 @@ def _skill_note(source: str, used_hash: str, logged_hash: str | None) -> list[st
     return []
 
 
-def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path) -> tuple[ReplayArm, bool, str]:
+def is_served(log: RunLog) -> bool:
+    """The log is of a serving daemon (``reflexd run --serve``): its metadata says so,
+    or it has ``task started`` events."""
+    from reflexd.daemon.loop.runner import TASK_STARTED
+
+    return log.metadata.get("serve") == "true" or any(e["reason"] == TASK_STARTED for e in log.events)
+
+
+class _ServedSkills:
+    """The skill files a served log names by sha256: the run's own (``own_file``, the
+    attachment or ``--skill``) for the hash the metadata records, else the attachment
+    ``skills/<sha256>.json`` written to ``tmp``; each loaded once."""
+
+    def __init__(self, log: RunLog, own_file: Path, tmp: Path) -> None:
+        self.log, self.own_file, self.tmp = log, own_file, tmp
+        self.files: dict[str, Path] = {}
+        self.skills: dict[str, Skill] = {}
+        self.notes: list[str] = []
+
+    def file(self, sha: str, what: str) -> Path:
+        """The file of the skill ``sha``, which ``what`` used (for the error)."""
+        from reflexd.daemon.loop.runner import skill_attachment_name
+
+        if sha == self.log.skill_sha256:
+            return self.own_file
+        if sha not in self.files:
+            name = skill_attachment_name(sha)
+            data = self.log.attachments.get(name)
+            if data is None:
+                raise ReplayLogError(self.log.path, (
+                    f"{what} used the skill with sha256 {sha}, which the log does not attach (no "
+                    f"{name}): that skill cannot be replayed; --skill replaces only the run's own "
+                    f"skill (sha256 {self.log.skill_sha256})"))
+            path = self.tmp / "skills" / f"{sha}.json"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+            self.files[sha] = path
+        return self.files[sha]
+
+    def skill(self, sha: str, what: str) -> Skill:
+        """The skill ``sha`` (loaded from :meth:`file`; a file whose hash is not ``sha``
+        is noted: the commands are then expected to differ)."""
+        if sha not in self.skills:
+            path = self.file(sha, what)
+            skill = load_skill(path)
+            got = skill_hash(skill)
+            if got != sha and path != self.own_file:
+                self.notes.append(f"skill mismatch: the attachment for sha256 {sha[:16]} hashes to "
+                                  f"{got[:16]}; the commands are expected to differ")
+            self.skills[sha] = skill
+        return self.skills[sha]
+
+
+def _tick_after(log: RunLog, stamp_ns: int) -> int | None:
+    """The count of ticks run when an event stamped ``stamp_ns`` happened (its tick's
+    index + 1), None when no logged tick has that stamp."""
+    stamps = log.arm.stamp_ns
+    i = int(np.searchsorted(stamps, stamp_ns))
+    return i + 1 if i < stamps.shape[0] and stamps[i] == stamp_ns else None
+
+
+def _task_inputs(log: RunLog, ev: dict[str, Any]) -> tuple[int, str, Any, Any, Any, float | None]:
+    """A ``task started`` event's tick, skill hash, start, goal, obstacle (m) and strategy."""
+    d = ev["detail"]
+
+    def vec(key: str) -> tuple[float, float, float] | None:
+        text = d[key]
+        if text == "none":
+            return None
+        v = json.loads(text)
+        if not (isinstance(v, list) and len(v) == 3 and all(type(x) in (int, float) for x in v)):
+            raise ValueError(f"{key}: expected 3 numbers, got {text!r}")
+        return float(v[0]), float(v[1]), float(v[2])
+
+    try:
+        start, goal = vec("start_m"), vec("goal_m")
+        if start is None or goal is None:
+            raise ValueError("start_m and goal_m must be given")
+        strategy = None if d["strategy"] == "none" else float(d["strategy"])
+        return int(d["tick"]), d["skill_sha256"], start, goal, vec("obstacle_m"), strategy
+    except (KeyError, ValueError) as e:
+        raise ReplayLogError(log.path, f"the 'task started' event at log time {ev['stamp_ns']} ns "
+                                       f"does not read: {type(e).__name__}: {e}") from None
+
+
+def served_script(log: RunLog, own_file: Path, tmp: Path) -> tuple[TaskScript, list[str]]:
+    """The :class:`~reflexd.daemon.loop.runner.TaskScript` that replays a served log
+    (module docstring), and notes on it. ``own_file``: the run's own skill (the
+    attachment or ``--skill``); ``tmp``: where loaded skills' attachments are written.
+
+    Raises:
+        ReplayLogError: an event does not read, or names a skill the log does not attach.
+    """
+    from reflexd.daemon.loop.runner import (
+        DURATION_REACHED,
+        ESTOP_REQUESTED,
+        TASK_DONE,
+        TASK_STARTED,
+        ScriptedLoad,
+        ScriptedRequest,
+        ScriptedTask,
+        TaskScript,
+    )
+
+    skills = _ServedSkills(log, own_file, tmp)
+    steps: list[Any] = []
+    tasks = loads = 0
+    for ev in log.events:
+        reason, tick = ev["reason"], _tick_after(log, ev["stamp_ns"])
+        if reason == TASK_STARTED:
+            k, sha, start, goal, obstacle, strategy = _task_inputs(log, ev)
+            steps.append(ScriptedTask(k, skills.skill(sha, f"the task started after {k} ticks"), start, goal,
+                                      obstacle, strategy))
+            tasks += 1
+        elif reason == "skill loaded" and ev["kind"] == "info" and tick is not None:
+            sha = ev["detail"].get("skill_sha256", "")
+            skills.skill(sha, f"the skill load after {tick} ticks")  # attached and loadable
+            steps.append(ScriptedLoad(tick, skills.file(sha, "")))
+            loads += 1
+        elif ev["kind"] == "transition" and tick is not None:
+            command = _request_of(ev, ESTOP_REQUESTED, (TASK_DONE, DURATION_REACHED))
+            if command is not None:
+                steps.append(ScriptedRequest(tick, command))
+    steps.append(ScriptedRequest(len(log.arm), "stop"))  # what ended the daemon, after its last tick
+    notes = [f"a served log: replayed in serve mode with its {tasks} tasks and {loads} skill loads "
+             "at their logged ticks", *skills.notes]
+    return TaskScript(steps), notes
+
+
+def _request_of(ev: dict[str, Any], estop_reason: str, natural: tuple[str, ...]) -> str | None:
+    """The request a supervisor transition shows, or None: an ``estop`` (its reason), a
+    ``reset`` (FAULT or ESTOP -> IDLE), a ``stop`` (RUNNING -> STOPPING for another
+    reason than the task's own end)."""
+    frm, to = ev["from_state"], ev["to_state"]
+    if to == "ESTOP" and ev["reason"] == estop_reason:
+        return "estop"
+    if frm in ("FAULT", "ESTOP") and to == "IDLE":
+        return "reset"
+    if frm == "RUNNING" and to == "STOPPING" and ev["reason"] not in natural:
+        return "stop"
+    return None
+
+
+def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path,
+           script: TaskScript | None = None) -> tuple[ReplayArm, bool, str]:
     """Run the logged configuration again on the log's inputs (``tmp``: a scratch
-    folder): the replay arm (holding the commands it received), whether the input
-    ran out, and how the run ended."""
+    folder; ``script``: a served log's, run in serve mode): the replay arm (holding the
+    commands it received), whether the input ran out, and how the run ended."""
     from reflexd.daemon.loop.runner import Runner
 
     model, limits = arm_model_for(cfg, log.path)
     arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
     emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
-    runner = Runner(_replay_config(cfg, skill_file, tmp / "state"), serve_socket=False, arm=arm, emg=emg)
+    runner = Runner(_replay_config(cfg, skill_file, tmp / "state"), serve_socket=False, arm=arm, emg=emg,
+                    serve=script is not None, script=script)
     try:
         result = runner.run()
     except ReplayExhausted:
@@ -324,7 +489,11 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         skill_file, source = _skill_file(log, cfg, skill, Path(tmp))
         used_hash = skill_hash(load_skill(skill_file))
         notes += _skill_note(source, used_hash, log.skill_sha256)
-        arm, ran_out, end = _rerun(log, cfg, skill_file, Path(tmp))
+        script = None
+        if is_served(log):
+            script, served_notes = served_script(log, skill_file, Path(tmp))
+            notes += served_notes
+        arm, ran_out, end = _rerun(log, cfg, skill_file, Path(tmp), script)
     new = arm.commands
     cmp = _compare(log, new)
     notes += cmp.notes

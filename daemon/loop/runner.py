@@ -52,6 +52,7 @@ path, sha256 and who loaded it.
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import signal
@@ -59,6 +60,7 @@ import threading
 import time
 from array import array
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -100,8 +102,10 @@ from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.skill import Skill
 from reflexd.skills.skillfile import load_skill, loads_skill, skill_hash
 
-__all__ = ["ARM_CLOSE_S", "EMG_CLOSE_S", "LOG_CLOSE_S", "LOG_KILL_GRACE_S", "SERVER_STOP_S",
-           "SHUTDOWN_BUDGET_S", "STOP_RAMP_ALLOWANCE_S", "RunResult", "Runner", "resolve_strategy",
+__all__ = ["ARM_CLOSE_S", "DURATION_REACHED", "EMG_CLOSE_S", "ESTOP_REQUESTED", "LOG_CLOSE_S",
+           "LOG_KILL_GRACE_S", "SERVER_STOP_S", "SHUTDOWN_BUDGET_S", "STOP_RAMP_ALLOWANCE_S",
+           "TASK_DONE", "TASK_ENDED", "TASK_NOT_STARTED", "TASK_STARTED", "RunResult", "Runner",
+           "ScriptedLoad", "ScriptedRequest", "ScriptedTask", "TaskScript", "resolve_strategy",
            "skill_attachment_name"]
 
 log = logging.getLogger(__name__)
@@ -139,6 +143,97 @@ LOG_KILL_GRACE_S = 2.0
 #: their sum, 23.2 s
 SHUTDOWN_BUDGET_S = (STOP_RAMP_ALLOWANCE_S + ARM_CLOSE_S + SERVER_STOP_S + EMG_CLOSE_S
                      + LOG_CLOSE_S + LOG_KILL_GRACE_S)
+
+#: why a task stops by itself: the end of its reference ...
+TASK_DONE = "task done"
+#: ... or ``run.duration_s`` (every other reason of a RUNNING -> STOPPING transition
+#: is a stop from outside: a request, a signal, the log)
+DURATION_REACHED = "duration reached"
+#: the reason of the ESTOP transition an ``estop`` request makes
+ESTOP_REQUESTED = "estop requested over the control socket"
+#: the ``/events`` reasons of a serving daemon's tasks (:meth:`Runner._start_task`)
+TASK_STARTED = "task started"
+TASK_ENDED = "task ended"
+TASK_NOT_STARTED = "queued task not started"
+
+
+@dataclass(frozen=True)
+class ScriptedTask:
+    """A task a :class:`TaskScript` starts: the plan's inputs as a ``task started``
+    event records them (m; ``strategy`` the number the skill's map resolved).
+
+    ``tick`` is the count of ticks run when it starts (``tick`` ticks have run; its
+    first tick is the next). ``skill`` is the skill it is generalised from, whatever
+    the current skill is (the one the log names by its hash)."""
+
+    tick: int
+    skill: Skill
+    start_m: tuple[float, float, float]
+    goal_m: tuple[float, float, float]
+    obstacle_m: tuple[float, float, float] | None
+    strategy: float | None
+
+
+@dataclass(frozen=True)
+class ScriptedLoad:
+    """A skill file a :class:`TaskScript` loads once ``tick`` ticks have run, as a
+    ``load`` request would (its EMG filter too)."""
+
+    tick: int
+    path: Path
+
+
+@dataclass(frozen=True)
+class ScriptedRequest:
+    """A ``stop``, ``estop`` or ``reset`` a :class:`TaskScript` applies once ``tick``
+    ticks have run, as the socket's request would."""
+
+    tick: int
+    command: str
+
+    def __post_init__(self) -> None:
+        if self.command not in ("stop", "estop", "reset"):
+            raise ValueError(f"ScriptedRequest: command {self.command!r} is not stop, estop or reset")
+
+
+#: the order of a tick's scripted steps, as the loop takes the socket's: a stop or an
+#: estop first, then a load or task, then a reset
+_SCRIPT_RANK = {"stop": 0, "estop": 0, "load": 1, "task": 1, "reset": 2}
+
+
+class TaskScript:
+    """The requests of a serving :class:`Runner` from a script instead of the control
+    socket (replay: the tasks, loads and stops of a served log, at their logged ticks).
+
+    The Runner consults it between ticks, where it takes the socket's requests: a
+    request at its tick whatever the state; a load or a task once its tick has come
+    and the daemon is IDLE (a task that comes while another still runs waits, as a
+    client would have had to). A task whose plan fails is skipped with a warning in
+    the journal (the run it replays could not have had it).
+    """
+
+    def __init__(self, steps: Iterable[ScriptedTask | ScriptedLoad | ScriptedRequest]) -> None:
+        def key(step: ScriptedTask | ScriptedLoad | ScriptedRequest) -> tuple[int, int]:
+            kind = step.command if isinstance(step, ScriptedRequest) else "load"
+            return step.tick, _SCRIPT_RANK[kind]
+
+        self._steps = deque(sorted(steps, key=key))
+        #: the tick of the next step (a plain int: the tick path only compares it)
+        self.next_tick = self._steps[0].tick if self._steps else -1
+
+    def __len__(self) -> int:
+        return len(self._steps)
+
+    def take(self, ticks: int, idle: bool) -> ScriptedTask | ScriptedLoad | ScriptedRequest | None:
+        """The next step due once ``ticks`` ticks have run (``idle``: the daemon is IDLE,
+        as a load or task needs), or None."""
+        if not self._steps or self._steps[0].tick > ticks:
+            return None
+        if not idle and not isinstance(self._steps[0], ScriptedRequest):
+            return None
+        step = self._steps.popleft()
+        self.next_tick = self._steps[0].tick if self._steps else -1
+        return step
 
 
 @dataclass
@@ -197,10 +292,29 @@ def _audit_args(args: Any) -> str:
 
 @dataclass
 class _Plan:
-    """A task generalised from the current skill, ready to follow."""
+    """A task generalised from a skill, ready to follow, with what reproduces it: the
+    skill's hash and the inputs of :func:`~reflexd.skills.generalize.generalize` (m;
+    ``strategy`` the resolved number)."""
 
     generalization: Generalized
     reference: Reference
+    skill_sha256: str
+    start_m: np.ndarray
+    goal_m: np.ndarray
+    obstacle_m: np.ndarray | None
+    strategy: float | None
+
+    def started_detail(self, ticks: int) -> dict[str, str]:
+        """The ``task started`` event's detail: the floats as JSON (``repr``: they read
+        back bit for bit), ``"none"`` for no obstacle or strategy, and ``tick``, the
+        ticks run when the task starts."""
+        def floats(a: np.ndarray | None) -> str:
+            return "none" if a is None else json.dumps([float(v) for v in a])
+
+        return {"skill_sha256": self.skill_sha256, "start_m": floats(self.start_m),
+                "goal_m": floats(self.goal_m), "obstacle_m": floats(self.obstacle_m),
+                "strategy": "none" if self.strategy is None else repr(float(self.strategy)),
+                "tick": str(ticks), "ticks_planned": str(self.reference.n_ticks)}
 
 
 @dataclass
@@ -222,6 +336,7 @@ class _Run:
     rt_report: RealtimeReport | None = None
     ticks: int = 0
     ticks_at_start: int = 0
+    in_task: bool = False  # a serving daemon's task started and not yet ended
     reason: str | None = None
     last_state: State | None = None
     status_state: State | None = None
@@ -244,15 +359,19 @@ class Runner:
     the sim EMG backend only). ``arm`` / ``emg`` replace the backends that
     ``run.arm`` / ``run.emg`` name (replay, tests): constructed, not opened;
     the run opens and closes them. ``emg`` needs ``run.emg`` other than
-    ``"none"``.
+    ``"none"``. ``script`` (a serving daemon only) feeds it tasks, loads and stops
+    from a :class:`TaskScript` (replay) besides the socket's.
     """
 
     def __init__(self, config: Config, *, serve_socket: bool = True, serve: bool = False,
                  emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None,
-                 arm: Arm | None = None, emg: Emg | None = None) -> None:
+                 arm: Arm | None = None, emg: Emg | None = None, script: TaskScript | None = None) -> None:
         self.config = config.check_for_run()
         if emg is not None and self.config.run.emg == "none":
             raise ValueError('Runner: an emg backend was given but run.emg is "none"')
+        if script is not None and not serve:
+            raise ValueError("Runner: a task script is for a serving daemon (serve=True)")
+        self._script = script
         self.serve_socket = serve_socket
         self.serve = serve
         self.emg_activation = emg_activation
@@ -399,14 +518,49 @@ class Runner:
         self._skill, self._pending_emg, self._skill_path, self._skill_bytes = skill, emg_parts, path, data
         p = job.peer
         log.info("skill loaded from %s (sha256 %s) by uid %d pid %d", path, sha, p.uid, p.pid)
-        if logger is not None:
-            # the file itself, under a name its hash makes unique: the tasks that follow
-            # name the skill they used by that hash (their "task started" events)
-            attached = logger.attach(skill_attachment_name(sha), data, now_ns)
-            logger.log_event(now_ns, "info", reason="skill loaded", detail={
-                "path": str(path), "skill_sha256": sha, "attachment": skill_attachment_name(sha),
-                "attached": str(attached).lower(), "uid": str(p.uid), "pid": str(p.pid),
-                "gid": str(p.gid)})
+        self._log_loaded(logger, now_ns, path, sha, data,
+                         {"uid": str(p.uid), "pid": str(p.pid), "gid": str(p.gid)})
+
+    @staticmethod
+    def _log_loaded(logger: Logger | None, now_ns: int, path: Path, sha: str, data: bytes,
+                    who: dict[str, str]) -> None:
+        """Attach a loaded skill's file and log its ``skill loaded`` event (stamped with
+        the tick whose housekeeping swapped it in: its EMG filter serves the next tick)."""
+        if logger is None:
+            return
+        # the file itself, under a name its hash makes unique: the tasks that follow
+        # name the skill they used by that hash (their "task started" events)
+        attached = logger.attach(skill_attachment_name(sha), data, now_ns)
+        logger.log_event(now_ns, "info", reason="skill loaded", detail={
+            "path": str(path), "skill_sha256": sha, "attachment": skill_attachment_name(sha),
+            "attached": str(attached).lower(), **who})
+
+    def _apply_script(self, r: _Run, now_ns: int) -> None:
+        """The task script's steps due now (:class:`TaskScript`), applied as the socket's
+        requests are: a request through :meth:`_request`, a load as ``load`` swaps its
+        skill in, a task planned into the pending slot that :meth:`_advance` starts. A
+        refused request, an unreadable skill or a plan that fails is logged, not raised."""
+        assert self._script is not None
+        sup = r.supervisor
+        while (step := self._script.take(r.ticks, sup.state == State.IDLE
+                                         and self._pending_task is None)) is not None:
+            try:
+                if isinstance(step, ScriptedRequest):
+                    outcome = self._request(step.command, {}, now_ns, sup)
+                    if "refused" in outcome:
+                        log.warning("scripted %s after %d ticks refused: %s", step.command, r.ticks,
+                                    outcome["refused"])
+                elif isinstance(step, ScriptedLoad):
+                    skill, emg_parts, path, data, sha = self._read_skill(step.path)
+                    self._skill, self._pending_emg, self._skill_path = skill, emg_parts, path
+                    self._skill_bytes = data
+                    self._log_loaded(r.logger, now_ns, path, sha, data, {"by": "task script"})
+                else:
+                    task = {"start_m": step.start_m, "goal_m": step.goal_m, "obstacle_m": step.obstacle_m,
+                            "strategy": step.strategy}
+                    self._pending_task = self._plan(task, step.skill)
+            except ValueError as e:
+                log.warning("scripted %s after %d ticks skipped: %s", type(step).__name__, r.ticks, e)
 
     def _log_audit(self, now_ns: int, logger: Logger | None) -> None:
         """The audit records into ``/events`` (a few per request: not on the usual tick)."""
@@ -429,9 +583,15 @@ class Runner:
             self._stop_flag, self._stop_reason = True, "stop requested"
             if self.serve and sup.state == State.IDLE:  # nothing moves: a stop ends the serving daemon
                 return {"result": {"state": sup.state.value, "ending": True}}
+            if sup.state in (State.FAULT, State.ESTOP):
+                # the daemon ends (the loop's FAULT/ESTOP branch), so the reply says so: the
+                # arm is at the supervisor's safe torque and the stop stays latched in the
+                # state directory; a refusal would leave only reset (which clears the latch)
+                # or a signal to end it
+                return {"result": {"state": sup.state.value, "ending": True}}
             v = sup.stop(now_ns, "stop requested over the control socket")
         elif command == "estop":
-            v = sup.estop(now_ns, "estop requested over the control socket")
+            v = sup.estop(now_ns, ESTOP_REQUESTED)
         elif command == "reset":
             v = sup.reset(now_ns)
             if v:
@@ -461,7 +621,8 @@ class Runner:
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
-        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]))
+        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), skill_hash(skill), start, goal, obstacle,
+                     strategy)
 
     def _configured_task(self, start_m: Any = None) -> _Plan:
         task = self.config.task
@@ -560,7 +721,7 @@ class Runner:
         return Logger.start(
             run.log, self.config.to_toml(),
             {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg,
-             "clock": run.clock.value},
+             "clock": run.clock.value, "serve": str(self.serve).lower()},
             {self._skill_path.name: self._skill_path.read_bytes()},
             rotate_bytes=limits.rotate_bytes, rotate_s=limits.rotate_s,
             retain_bytes=limits.retain_bytes, min_free_bytes=limits.min_free_bytes,
@@ -650,6 +811,8 @@ class Runner:
                     sup.stop(now, f"logging is required and the log stopped: {why}")
                 self._stop_flag, self._stop_reason = True, f"the log stopped: {why}"
         self._apply_requests(now, sup, r.logger)
+        if self._script is not None and 0 <= self._script.next_tick <= r.ticks:
+            self._apply_script(r, now)
         if self._pending_emg is not None and r.tick.emg is not None:  # a skill loaded between tasks
             r.tick.emg.use(*self._pending_emg)
             self._pending_emg = None
@@ -705,30 +868,71 @@ class Runner:
             if self._stop_flag:
                 r.reason = self._stop_reason
             elif r.max_ticks is not None and r.ticks >= r.max_ticks:
-                r.reason = "duration reached"
+                r.reason = DURATION_REACHED
             elif (r.max_ticks is None and reference is not None
                   and reference.finished(r.ticks - r.ticks_at_start)):
-                r.reason = "task done"
+                r.reason = TASK_DONE
             else:
                 return True
             sup.stop(now, r.reason)
         elif sup.state == State.IDLE:
-            if not self.serve or self._stop_flag:
+            if r.in_task:
+                self._end_task(r, now, r.reason or self._stop_reason or "stopped")
+            if not self.serve:
+                return False
+            if self._stop_flag:  # a serving daemon ends on the stop, not on its last task's end
+                r.reason = self._stop_reason
                 return False
             if self._pending_task is not None:  # the next task of a serving daemon
                 plan, self._pending_task = self._pending_task, None
-                r.tick.follow(plan.reference)
-                r.ticks_at_start = r.ticks
-                sup.arm(now)
-                sup.start(now)
-                r.reason = None
+                self._start_task(r, plan, now)
         elif sup.state in (State.FAULT, State.ESTOP):
             r.reason = sup.fault_reason or sup.state.value
+            if r.in_task:
+                self._end_task(r, now, r.reason)
             # hold the safe command until the ramp is done, then end the run; a serving
             # daemon stays up on it (zero torque, latched) until a reset or a stop
             if self._stop_flag or (not self.serve and not rec.tau_nm.any()):
                 return False
         return True
+
+    def _start_task(self, r: _Run, plan: _Plan, now_ns: int) -> None:
+        """Start a serving daemon's queued task, or leave it unstarted (IDLE, holding)
+        when the supervisor refuses to arm or start: then a ``queued task not started``
+        warning says why (its client was told ``queued`` already), and a start refused
+        after the arm is disarmed again. A started task is followed from the next tick
+        and logged as ``task started`` with what reproduces its plan
+        (:meth:`_Plan.started_detail`); once per task, so its allocations are no
+        concern of the tick path."""
+        sup, logger = r.supervisor, r.logger
+        v = sup.arm(now_ns)
+        if v:
+            v = sup.start(now_ns)
+            if not v and sup.state == State.ARMED:
+                sup.stop(now_ns, "the queued task was not started")
+        if not v:
+            log.warning("a queued task was not started (its client was told it was queued): %s", v.reason)
+            if logger is not None:
+                logger.log_event(now_ns, "warning", reason=TASK_NOT_STARTED, detail={
+                    "why": v.reason, "queued": "true", "skill_sha256": plan.skill_sha256,
+                    "tick": str(r.ticks),
+                    "note": "the client was told the task was queued; it did not start"})
+            return
+        r.tick.follow(plan.reference)
+        r.ticks_at_start = r.ticks
+        r.reason = None
+        r.in_task = True
+        if logger is not None:
+            logger.log_event(now_ns, "info", reason=TASK_STARTED, detail=plan.started_detail(r.ticks))
+
+    def _end_task(self, r: _Run, now_ns: int, reason: str) -> None:
+        """A serving daemon's task is over (back in IDLE, or in FAULT or ESTOP): a
+        ``task ended`` event with its reason and the ticks it ran."""
+        r.in_task = False
+        if r.logger is not None:
+            r.logger.log_event(now_ns, "info", reason=TASK_ENDED, detail={
+                "why": reason, "state": r.supervisor.state.value, "tick": str(r.ticks),
+                "ticks_run": str(r.ticks - r.ticks_at_start)})
 
     def _close(self, r: _Run) -> None:
         """Shut down, the torque zeroed first (``arm.close`` commands zero)."""

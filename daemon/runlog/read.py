@@ -6,7 +6,8 @@ skill hash, versions), the attachments (the skill file), the arm's input as an
 :class:`~reflexd.drivers.replay.ArmTrack`, the EMG's as an
 :class:`~reflexd.drivers.replay.EmgTrack` (ready for the replay backends of
 :mod:`reflexd.drivers.replay`) and the logged ``/arm/command`` torques to
-compare a replay with. The other channels are skipped without decoding.
+compare a replay with, and the ``/events`` (a served run's tasks and loads are
+replayed from them). The other channels are skipped without decoding.
 
 Reading is sequential (mcap's non-seeking ``StreamReader``, CRCs checked), so
 a file cut off mid-write (kill -9, power loss) is read up to its last complete
@@ -47,6 +48,7 @@ from reflexd.daemon.runlog.schemas import (
     ARM_STATE_TOPIC,
     CHANNELS,
     EMG_RAW_TOPIC,
+    EVENTS_TOPIC,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
     stamp_from_json,
@@ -59,7 +61,7 @@ from reflexd.drivers.types import EMG_CHANNELS
 __all__ = ["ReplayLogError", "RunLog", "load_run_log"]
 
 _MAGIC = b"\x89MCAP0\r\n"
-_TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, EMG_RAW_TOPIC)
+_TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, EMG_RAW_TOPIC, EVENTS_TOPIC)
 
 
 class ReplayLogError(ReflexdError, ValueError):
@@ -94,6 +96,9 @@ class RunLog:
             None when it has none (a cut file).
         notes: what a reader should know: a cut file, records dropped while
             logging, a writer that ended without a clean close, a missing part.
+        events: the ``/events`` messages in file order, each a dict with
+            ``stamp_ns`` (its log time, int), ``kind``, ``from_state``,
+            ``to_state``, ``reason`` (str) and ``detail`` (str -> str).
     """
 
     files: tuple[Path, ...]
@@ -106,6 +111,7 @@ class RunLog:
     complete: bool
     end: dict[str, str] | None
     notes: tuple[str, ...]
+    events: tuple[dict[str, Any], ...] = ()
 
     @property
     def path(self) -> Path:
@@ -145,6 +151,7 @@ class _Builder:
         self.emg_stamps: list[int] = []
         self.emg_samples: list[int] = []
         self.emg_lost: list[int] = []
+        self.events: list[dict[str, Any]] = []
 
     def arm_track(self) -> ArmTrack:
         n = len(self.arm_stamp)
@@ -201,6 +208,13 @@ def _decode(b: _Builder, topic: str, log_time: int, data: bytes) -> None:
         tau = _floats(d["tau_nm"])
         b.cmd_stamp.append(log_time)
         b.cmd_tau.append(tau)
+    elif topic == EVENTS_TOPIC:
+        detail = d.get("detail", {})
+        if not isinstance(detail, dict):
+            raise ValueError(f"detail: expected an object, got {detail!r}")
+        b.events.append({"stamp_ns": log_time, "kind": str(d["kind"]), "from_state": str(d["from_state"]),
+                         "to_state": str(d["to_state"]), "reason": str(d["reason"]),
+                         "detail": {str(k): str(v) for k, v in detail.items()}})
     else:
         stamps = [stamp_from_json(s) for s in d["stamps"]]
         samples = d["samples"]
@@ -387,4 +401,4 @@ def load_run_log(path: str | os.PathLike[str]) -> RunLog:
                   arm=b.arm_track(), emg=b.emg_track(),
                   command_stamp_ns=np.array(b.cmd_stamp, dtype=np.int64),
                   command_tau_nm=np.array(b.cmd_tau, dtype=np.float64).reshape(-1, 3),
-                  complete=complete, end=end, notes=tuple(notes))
+                  complete=complete, end=end, notes=tuple(notes), events=tuple(b.events))
