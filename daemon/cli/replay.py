@@ -13,6 +13,12 @@ Exit status: 0 when the replay ran (with ``--compare``: and its commands are wit
 the tolerance of the logged ones for every logged tick); 1 with ``--compare``
 otherwise. A file that is not a run log ends in ``reflexd: error: FILE: ...``
 (status 2, from the CLI's error handling).
+
+A served log (``reflexd run --serve``) is replayed in serve mode: its tasks and
+skill loads at their logged ticks, each task with the skill its ``task started``
+event names (:mod:`reflexd.daemon.loop.replay`). ``--skill`` replaces the run's
+own skill (the one it started with, and every task that used it); skills loaded
+over the socket come from their ``skills/<sha256>.json`` attachments.
 """
 
 from __future__ import annotations
@@ -40,7 +46,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Handler of ``reflexd replay``: run :func:`replay_run`, print the report; the exit
     status as the module docstring says. Errors propagate to the CLI's handler."""
     r = replay_run(args.log, skill=args.skill)
-    print(f"replayed {r.files[0]}: {r.ticks_replayed} of {r.ticks_logged} logged ticks in lockstep "
+    print(f"replayed {r.files[0]}: {r.ticks_replayed} of {r.ticks_logged} logged ticks in lockstep"
+          f"{', serving its logged tasks,' if r.served else ''} "
           f"with the skill from {r.skill_source} (sha256 {r.skill_sha256[:12]}); "
           f"replay ended: {r.end}")
     for n in r.notes:
@@ -97,7 +104,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     s.add_argument("log", help="run log (MCAP; the first file of a rotated log)")
     s.add_argument("--compare", action="store_true",
                    help="compare the new commands with the logged ones (exit 1 if they differ)")
-    s.add_argument("--skill", help="skill file to use instead of the log's attachment")
+    s.add_argument("--skill", help="skill file to use instead of the log's attachment (of a served "
+                                   "log: instead of the run's own skill, not the ones loaded later)")
     s.add_argument("--tolerance", type=_tolerance, default=None, metavar="NM",
                    help="largest torque difference accepted by --compare, N m (default: 0, "
                         "bit-identical, when the log's machine facts match this machine's, "

@@ -122,6 +122,8 @@ class ReplayResult:
         replayed_on: the machine of this replay, the same way.
         fact_differences: the deciding machine facts that differ, each as
             ``"key: recorded -> here"`` (empty: the same kernels ran).
+        served: the log is of a serving daemon and was replayed in serve mode,
+            its tasks, loads and stops fed at their logged ticks.
     """
 
     files: tuple[Path, ...]
@@ -143,6 +145,7 @@ class ReplayResult:
     recorded_on: str = ""
     replayed_on: str = ""
     fact_differences: tuple[str, ...] = ()
+    served: bool = False
 
     @property
     def facts_match(self) -> bool:
@@ -509,7 +512,7 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         max_diff_t_s=cmp.at_t_s, skill_source=source, skill_sha256=used_hash,
         logged_skill_sha256=log.skill_sha256, log_complete=log.complete, notes=tuple(notes),
         recorded_on=describe(log.metadata), replayed_on=describe(here),
-        fact_differences=tuple(_fact_differences(log.metadata, here)))
+        fact_differences=tuple(_fact_differences(log.metadata, here)), served=script is not None)
 
 
 def _fact_differences(recorded: dict[str, str], here: dict[str, str]) -> list[str]:

@@ -32,7 +32,23 @@ service cannot move the arm. FAULT and ESTOP are latched in the state directory
 (:mod:`reflexd.daemon.safety.latch`): a run ends on them once the ramp has
 reached zero torque, a serving daemon stays up in them, commanding the
 supervisor's safe torque, until ``reset`` (which also clears the latch) or a
-stop; a run that finds a stop latched refuses to start.
+stop; a run that finds a stop latched refuses to start. A ``stop`` in FAULT or
+ESTOP ends the daemon and is answered so (accepted, ``ending: true``): the arm
+is at the safe torque already and the latch outlives the process, while a
+refusal would leave ``reset`` (which clears the latch) or a signal as the only
+ways to end it.
+
+A serving daemon's tasks in its log. Each task that starts is an ``/events``
+``info`` ``task started`` with what reproduces its plan: the skill's sha256,
+``start_m``, ``goal_m``, ``obstacle_m`` (JSON arrays of floats, read back bit
+for bit, or ``none``), the resolved ``strategy`` (or ``none``) and ``tick``, the
+count of ticks run when it started (its first tick is the next); each that ends
+(back in IDLE, or in FAULT or ESTOP) a ``task ended`` with its reason. A queued
+task the supervisor refuses to arm or start is not followed: a ``warning``
+``queued task not started`` says why (its client was told ``queued``), and the
+daemon stays IDLE, holding. The log's metadata records ``serve``. A
+:class:`TaskScript` feeds a serving Runner its tasks, loads and stops instead of
+the socket (``reflexd replay`` of a served log, :mod:`reflexd.daemon.loop.replay`).
 
 Threads: the loop runs on the calling thread; the control socket has its own
 (near idle); ``load`` and ``task`` are read, checked and planned on the
@@ -196,44 +212,50 @@ class ScriptedRequest:
             raise ValueError(f"ScriptedRequest: command {self.command!r} is not stop, estop or reset")
 
 
-#: the order of a tick's scripted steps, as the loop takes the socket's: a stop or an
-#: estop first, then a load or task, then a reset
-_SCRIPT_RANK = {"stop": 0, "estop": 0, "load": 1, "task": 1, "reset": 2}
-
-
 class TaskScript:
     """The requests of a serving :class:`Runner` from a script instead of the control
     socket (replay: the tasks, loads and stops of a served log, at their logged ticks).
 
-    The Runner consults it between ticks, where it takes the socket's requests: a
-    request at its tick whatever the state; a load or a task once its tick has come
-    and the daemon is IDLE (a task that comes while another still runs waits, as a
-    client would have had to). A task whose plan fails is skipped with a warning in
-    the journal (the run it replays could not have had it).
+    The Runner consults it between ticks, where it takes the socket's requests, in
+    the socket's order: a ``stop`` or ``estop`` at its tick whatever the state; then
+    a load or a task once its tick has come and the daemon is IDLE with no task
+    pending (one that comes while another task still runs waits, as a client would
+    have had to, and the loads and tasks after it wait behind it); then a ``reset``
+    at its tick. A request never waits behind a load or task. A task whose plan
+    fails is skipped with a warning in the journal.
     """
 
     def __init__(self, steps: Iterable[ScriptedTask | ScriptedLoad | ScriptedRequest]) -> None:
-        def key(step: ScriptedTask | ScriptedLoad | ScriptedRequest) -> tuple[int, int]:
-            kind = step.command if isinstance(step, ScriptedRequest) else "load"
-            return step.tick, _SCRIPT_RANK[kind]
+        ordered = sorted(steps, key=lambda step: step.tick)
+        self._urgent = deque(s for s in ordered if isinstance(s, ScriptedRequest) and s.command != "reset")
+        self._planned = deque(s for s in ordered if not isinstance(s, ScriptedRequest))
+        self._reset = deque(s for s in ordered if isinstance(s, ScriptedRequest) and s.command == "reset")
+        self._queues = (self._urgent, self._planned, self._reset)
+        self.next_tick = -1
+        self._update()
 
-        self._steps = deque(sorted(steps, key=key))
-        #: the tick of the next step (a plain int: the tick path only compares it)
-        self.next_tick = self._steps[0].tick if self._steps else -1
+    def _update(self) -> None:
+        heads = [q[0].tick for q in self._queues if q]
+        #: the tick of the earliest step left, -1 when none is (a plain int: the tick
+        #: path only compares it)
+        self.next_tick = min(heads) if heads else -1
 
     def __len__(self) -> int:
-        return len(self._steps)
+        return sum(len(q) for q in self._queues)
+
+    def steps(self) -> list[ScriptedTask | ScriptedLoad | ScriptedRequest]:
+        """The steps left, by tick."""
+        return sorted((s for q in self._queues for s in q), key=lambda step: step.tick)
 
     def take(self, ticks: int, idle: bool) -> ScriptedTask | ScriptedLoad | ScriptedRequest | None:
-        """The next step due once ``ticks`` ticks have run (``idle``: the daemon is IDLE,
-        as a load or task needs), or None."""
-        if not self._steps or self._steps[0].tick > ticks:
-            return None
-        if not idle and not isinstance(self._steps[0], ScriptedRequest):
-            return None
-        step = self._steps.popleft()
-        self.next_tick = self._steps[0].tick if self._steps else -1
-        return step
+        """The next step due once ``ticks`` ticks have run (``idle``: the daemon is IDLE
+        with no task pending, as a load or task needs), or None."""
+        for q in self._queues:
+            if q and q[0].tick <= ticks and (idle or q is not self._planned):
+                step = q.popleft()
+                self._update()
+                return step
+        return None
 
 
 @dataclass

@@ -31,6 +31,8 @@ from reflexd.daemon.loop.runner import (
     TASK_STARTED,
     Runner,
     ScriptedLoad,
+    ScriptedRequest,
+    ScriptedTask,
     TaskScript,
     skill_attachment_name,
 )
@@ -163,7 +165,7 @@ def test_the_loaded_skills_emg_filter_takes_effect_in_the_replay(served: dict[st
     own = tmp_path / "skill.json"
     own.write_bytes(log.attachments["skill.json"])
     script, _ = served_script(log, own, tmp_path)
-    steps = list(script._steps)
+    steps = script.steps()
     assert sum(isinstance(s, ScriptedLoad) for s in steps) == 1
     commands = []
     for kept in (steps, [s for s in steps if not isinstance(s, ScriptedLoad)]):
@@ -206,3 +208,42 @@ def test_a_loaded_skill_the_log_does_not_attach_is_refused_naming_it(served: dic
                                              rf"skill with sha256 {sha_b}, which the log does not "
                                              r"attach .*--skill replaces only the run's own skill"):
         replay_run(dst)
+
+
+# the requests of a served log that show in its supervisor transitions: a stop of a
+# running task, an estop, a reset; here a serving daemon gets them from a script
+SCRIPTS = {
+    "stop_while_running": [("task", 10, GOALS_M[0]), ("stop", 60, None)],
+    # the reset once the arm, at zero torque in ESTOP, has fallen to rest (seconds)
+    "estop_reset_task": [("task", 10, GOALS_M[0]), ("estop", 40, None), ("reset", 2000, None),
+                         ("task", 2020, GOALS_M[1]), ("stop", 2500, None)],
+}
+
+
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_stops_estops_and_resets_of_a_served_log_replay_at_their_ticks(
+        name: str, served: dict[str, Any], tmp_path: Path) -> None:
+    skill = load_skill(served["a"])
+    start = (0.04, 0.06, 0.005)
+    steps: list[Any] = []
+    for kind, tick, goal in SCRIPTS[name]:
+        steps.append(ScriptedTask(tick, skill, start, goal, None, None) if kind == "task"
+                     else ScriptedRequest(tick, kind))
+    log = tmp_path / f"{name}.mcap"
+    cfg = Config().with_overrides(**{
+        "run.skill": str(served["a"]), "run.emg": "sim", "run.clock": "lockstep", "run.rate_hz": 250.0,
+        "run.log": str(log), "run.state_dir": str(tmp_path / "state"), "controller.eps_nm": 1e-4,
+        "task.start_cm": (4.0, 6.0, 0.5), "task.goal_cm": (18.0, 4.0, 0.5)})
+    result = Runner(cfg, serve=True, serve_socket=False, script=TaskScript(steps)).run()
+    events = load_run_log(log).events
+    transitions = [(e["from_state"], e["to_state"]) for e in events if e["kind"] == "transition"]
+    if name == "stop_while_running":
+        assert result.state == State.IDLE and ("RUNNING", "STOPPING") in transitions
+        assert result.ticks > 60  # the ramp to the hold ran before the daemon ended
+    else:
+        assert ("IDLE", "ESTOP") not in transitions and ("RUNNING", "ESTOP") in transitions
+        assert ("ESTOP", "IDLE") in transitions and result.ticks == 2500
+        assert len([e for e in events if e["reason"] == TASK_STARTED]) == 2
+    r = replay_run(log)
+    assert r.served and r.ticks_match and not r.ran_out and r.identical()
+    assert np.array_equal(bits(r.commands_nm), bits(load_run_log(log).command_tau_nm))
