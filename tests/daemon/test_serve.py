@@ -91,8 +91,10 @@ def test_a_serving_daemon_does_not_move_until_a_task_arrives(skill_path, tmp_pat
     assert out["r"].state == State.IDLE and not out["r"].failed
 
     events, stamps, tool, ref = read_run_log(log)
-    assert [(e["from_state"], e["to_state"]) for e in events[:2]] == [("IDLE", "ARMED"), ("ARMED", "RUNNING")]
-    idle = stamps < events[0]["log_time"]  # every tick before the task was asked for
+    transitions = [e for e in events if e["kind"] == "transition"]
+    assert [(e["from_state"], e["to_state"]) for e in transitions[:2]] == [("IDLE", "ARMED"),
+                                                                          ("ARMED", "RUNNING")]
+    idle = stamps < transitions[0]["log_time"]  # every tick before the task was asked for
     assert idle.sum() >= 500
     # no reference of its own: the passive tick's reference is where the tool is ...
     assert np.array_equal(ref[idle], tool[idle])
