@@ -408,6 +408,9 @@ class Runner:
         self._stop_flag = False
         self._stop_reason = ""
         self._skill: Skill | None = None
+        # the current skill with its hash, one tuple assigned at once: the socket's thread
+        # reads the pair for a task (hashing a skill takes ~16 ms; done once per skill)
+        self._skill_pair: tuple[Skill | None, str] = (None, "")
         self._skill_path = Path(str(self.config.run.skill))
         self._period_s = 1.0 / self.config.run.rate_hz
         self._latch = StopLatch(self.config.run.state_dir)
@@ -463,9 +466,9 @@ class Runner:
             path = Path(args["path"])
             self._planner.submit(command, lambda: self._read_skill(path), peer, d)
         else:
-            skill, start = self._skill, self._last_p.copy()  # where the tool is, between tasks
+            (skill, sha), start = self._skill_pair, self._last_p.copy()  # where the tool is
             task = dict(args) | {"start_m": start}
-            self._planner.submit(command, lambda: (skill, self._plan(task, skill), start), peer, d)
+            self._planner.submit(command, lambda: (skill, self._plan(task, skill, sha), start), peer, d)
         return d
 
     def _read_skill(self, path: Path) -> tuple[Skill, Any, Path, bytes, str]:
@@ -538,6 +541,7 @@ class Runner:
         if not job.deferred.resolve({"state": sup.state.value, "skill": str(path), "skill_sha256": sha}):
             return
         self._skill, self._pending_emg, self._skill_path, self._skill_bytes = skill, emg_parts, path, data
+        self._skill_pair = (skill, sha)
         p = job.peer
         log.info("skill loaded from %s (sha256 %s) by uid %d pid %d", path, sha, p.uid, p.pid)
         self._log_loaded(logger, now_ns, path, sha, data,
@@ -575,12 +579,12 @@ class Runner:
                 elif isinstance(step, ScriptedLoad):
                     skill, emg_parts, path, data, sha = self._read_skill(step.path)
                     self._skill, self._pending_emg, self._skill_path = skill, emg_parts, path
-                    self._skill_bytes = data
+                    self._skill_bytes, self._skill_pair = data, (skill, sha)
                     self._log_loaded(r.logger, now_ns, path, sha, data, {"by": "task script"})
                 else:
                     task = {"start_m": step.start_m, "goal_m": step.goal_m, "obstacle_m": step.obstacle_m,
                             "strategy": step.strategy}
-                    self._pending_task = self._plan(task, step.skill)
+                    self._pending_task = self._plan(task, step.skill, skill_hash(step.skill))
             except ValueError as e:
                 log.warning("scripted %s after %d ticks skipped: %s", type(step).__name__, r.ticks, e)
 
@@ -622,9 +626,10 @@ class Runner:
             return {"refused": f"{command!r} cannot be applied here"}
         return {"result": {"state": sup.state.value}} if v else {"refused": v.reason}
 
-    def _plan(self, task: dict[str, Any], skill: Skill | None = None) -> _Plan:
+    def _plan(self, task: dict[str, Any], skill: Skill | None = None, sha: str = "") -> _Plan:
         """Generalise ``skill`` (default: the current one) to a task (start_m, goal_m,
-        obstacle_m, strategy).
+        obstacle_m, strategy); ``sha``, the skill's hash, is kept with the plan for its
+        ``task started`` event (given by the caller, which knows it: hashing is slow).
 
         Raises:
             ValueError: the task cannot be generalised, or its whole reference does not stay
@@ -643,8 +648,7 @@ class Runner:
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
-        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), skill_hash(skill), start, goal, obstacle,
-                     strategy)
+        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy)
 
     def _configured_task(self, start_m: Any = None) -> _Plan:
         task = self.config.task
@@ -680,6 +684,7 @@ class Runner:
         if held is not None:  # before anything is built, let alone opened
             raise StopLatched(held, self._latch.state_dir)
         self._skill = load_skill(self._skill_path)
+        self._skill_pair = (self._skill, skill_hash(self._skill))
         plan = self._configured_task()
         r = self._build(plan.generalization)
         try:
@@ -742,7 +747,7 @@ class Runner:
         limits = run.log_limits(self.serve)
         return Logger.start(
             run.log, self.config.to_toml(),
-            {"skill_sha256": skill_hash(self._skill), "arm": run.arm, "emg": run.emg,
+            {"skill_sha256": self._skill_pair[1], "arm": run.arm, "emg": run.emg,
              "clock": run.clock.value, "serve": str(self.serve).lower()},
             {self._skill_path.name: self._skill_path.read_bytes()},
             rotate_bytes=limits.rotate_bytes, rotate_s=limits.rotate_s,
