@@ -30,22 +30,32 @@ from typing import Any
 PY_KERNEL_MAX_CELLS = 80
 
 
-def make_py_kernel(n_in: int) -> Callable[..., float]:
+def make_py_kernel(n_in: int, two_sided: bool = False) -> Callable[..., float]:
     """Build the pure-Python blend kernel for ``n_in`` inputs.
 
     The generated function computes ``d_j = sum_i ((x_i - c_ij) * iw_ij)^2``
     for every rule by unpacking the rule's ``n_in`` (centre, inverse width)
     pairs, stores ``exp(d_min - d_j)`` normalised into ``out`` and returns
     ``d_min`` (inf when every ``d_j`` overflowed: the caller then takes the
-    log-domain path). Only the integer ``n_in`` enters the source.
+    log-domain path). With ``two_sided`` each rule holds ``n_in`` triples
+    (centre, inverse width below, inverse width above) and ``iw_ij`` is the
+    one of the side ``x_i`` is on (above when ``x_i > c_ij``). Only the
+    integer ``n_in`` and the flag enter the source.
     """
     if not (isinstance(n_in, int) and n_in >= 1):
         raise ValueError(f"n_in must be a positive int, got {n_in!r}")
-    pairs = ", ".join(f"c{i}, w{i}" for i in range(n_in))
+    if two_sided:
+        pairs = ", ".join(f"c{i}, w{i}, a{i}" for i in range(n_in))
+    else:
+        pairs = ", ".join(f"c{i}, w{i}" for i in range(n_in))
     xs = ", ".join(f"x{i}" for i in range(n_in)) + ","
     body = []
     for i in range(n_in):
-        body.append(f"        z = (x{i} - c{i}) * w{i}")
+        if two_sided:
+            body.append(f"        z = x{i} - c{i}")
+            body.append(f"        z *= a{i} if z > 0.0 else w{i}")
+        else:
+            body.append(f"        z = (x{i} - c{i}) * w{i}")
         body.append(f"        s {'=' if i == 0 else '+='} z * z")
     src = "\n".join(
         [
@@ -73,5 +83,6 @@ def make_py_kernel(n_in: int) -> Callable[..., float]:
         ]
     )
     namespace: dict[str, Any] = {}
-    exec(compile(src, f"<reflexd.skills.fuzzy kernel n={n_in}>", "exec"), namespace)
+    exec(compile(src, f"<reflexd.skills.fuzzy kernel n={n_in} two_sided={two_sided}>", "exec"),
+         namespace)
     return namespace["kernel"]

@@ -11,6 +11,11 @@ with Gaussian sets (eq. 30; note the paper's form, *not* ``2 sigma^2``)::
 
     mu_ij(x_i) = exp(-((x_i - c_ij) / w_ij)^2)
 
+A set may have a different width on each side of its centre (``widths`` for
+``x_i <= c_ij``, ``widths_above`` for ``x_i > c_ij``): on each side it is
+eq. (30) with that side's width, and it stays continuous and smooth (C1) at
+the centre. A rule base without ``widths_above`` is eq. (30) literally.
+
 product inference and centre-average defuzzification (eq. 11)::
 
     y(x) = sum_j y_j prod_i mu_ij(x_i) / sum_j prod_i mu_ij(x_i).
@@ -49,6 +54,34 @@ Rescaling (eq. 34, Remark 4). Each input has a kind, stored with the rules:
 * ``"strategy"``: a dimensionless demonstrator choice (t3, the direction, with
   the paper's example centres 0, 0.8, 1). Remark 4: held as demonstrated.
 
+Sets from demonstrated levels (:func:`level_widths`). Eq. (30) leaves
+``c_ij`` and ``sigma_ij`` to human choice, and eq. (34) only rescales them.
+Here the centres are the demonstrated inputs of each class, and the widths
+come from the spacing of the demonstrated levels of that input: the side of
+set j that faces a neighbouring level gets ``w_f * gap`` (``gap`` the
+distance to that neighbour), so the two sets of a pair of adjacent levels have
+equal widths where they meet. Then, for one input:
+
+* the crossover (equal membership) of two adjacent sets is at the midpoint
+  of their levels, and between them the pair's normalised weight is exactly
+  the logistic ``1 / (1 + exp((1 - 2 u) / w_f^2))`` of the fraction u of the
+  gap, so the blend interpolates smoothly and monotonically from one level to
+  the next however unevenly the levels are spaced (the paper's directions
+  0, 0.8, 1);
+* at a demonstrated level each neighbouring set has membership
+  ``exp(-1 / w_f^2)`` (0.7 % with the default ``w_f = 0.45``), so the
+  demonstrated class dominates its own condition and eq. (31) reproduces its
+  reaction (with three inputs of two or three levels the matching rule keeps
+  about 98 % of the weight);
+* the outward side of an outermost set gets ``w_f`` times the largest gap of
+  that input, at least as wide as any other set's side facing the same way,
+  so beyond the demonstrated range the nearest level has the largest
+  membership: far outside, the blend goes to the nearest rule in
+  width-normalised distance (see above), never to whichever set is widest.
+
+A single demonstrated level does not discriminate: its sets get width 1 on
+both sides (in the input's unit).
+
 Rules, sets and input kinds are data (:meth:`RuleBase.to_dict`,
 :meth:`RuleBase.from_dict`), not code.
 
@@ -74,6 +107,7 @@ __all__ = [
     "INPUT_KINDS",
     "BlendInfo",
     "RuleBase",
+    "level_widths",
     "rescale_metric",
 ]
 
@@ -145,6 +179,52 @@ def rescale_metric(distance_m: float, path_length_m: float) -> float:
     return d / length
 
 
+def level_widths(values: np.ndarray | Sequence[float], width_factor: float = 0.45,
+                 same_level_frac: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Two-sided set widths of one input from the demonstrated levels (module docstring).
+
+    Args:
+        values: (R,) the input's value of each rule (its set centre).
+        width_factor: ``w_f`` in (0, 1]: each side's width as a fraction of
+            the gap to the neighbouring level on that side. It sets how much a
+            neighbouring set keeps at a demonstrated level, ``exp(-1/w_f^2)``,
+            and how steep the logistic crossover between two levels is.
+        same_level_frac: values closer than this fraction of the input's range
+            are one level (the trial-to-trial scatter of one demonstrated
+            condition); a level is the mean of its values.
+
+    Returns:
+        ``(below, above)``: (R,) widths for ``x <= c`` and for ``x > c``, in the
+        input's unit. A side facing a neighbouring level gets ``w_f`` times the
+        gap to it; an outward side of an outermost level gets ``w_f`` times the
+        largest gap; a single level gets 1.0 on both sides.
+
+    Raises:
+        ValueError: values not a non-empty finite 1-D array, or a factor out of range.
+    """
+    v = np.asarray(values, dtype=float)
+    if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
+        raise ValueError(f"values must be a non-empty finite 1-D array, got shape {v.shape}")
+    wf = float(width_factor)
+    if not (0.0 < wf <= 1.0):
+        raise ValueError(f"width_factor must be in (0, 1], got {width_factor!r}")
+    if not (0.0 <= float(same_level_frac) < 1.0):
+        raise ValueError(f"same_level_frac must be in [0, 1), got {same_level_frac!r}")
+    order = np.sort(v)
+    rng = order[-1] - order[0]
+    if rng <= 0:
+        return np.ones_like(v), np.ones_like(v)
+    splits = np.nonzero(np.diff(order) > same_level_frac * rng)[0]
+    levels = np.array([g.mean() for g in np.split(order, splits + 1)])
+    if levels.size == 1:
+        return np.ones_like(v), np.ones_like(v)
+    gaps = np.diff(levels)
+    below_l = wf * np.r_[gaps.max(), gaps]
+    above_l = wf * np.r_[gaps, gaps.max()]
+    li = np.argmin(np.abs(v[:, None] - levels[None, :]), axis=1)
+    return below_l[li], above_l[li]
+
+
 class RuleBase:
     """Gaussian fuzzy rule base with product inference (eqs. 10, 11, 29, 30).
 
@@ -154,12 +234,15 @@ class RuleBase:
         centres: (R, n) set centres ``c_ij``, in each input's unit (path
             fraction, m, or dimensionless; see ``input_kinds``).
         widths: (R, n) set widths ``w_ij`` of eq. (30), same units, finite and
-            >= the smallest normal float (so that ``1/w`` is finite).
+            >= the smallest normal float (so that ``1/w`` is finite); with
+            ``widths_above`` these are the widths for ``x_i <= c_ij``.
         rule_names: optional (R,) unique rule names (default ``"rule0"``...).
         input_kinds: optional (n,) kinds from :data:`INPUT_KINDS` (default
             ``"absolute"`` for every input).
         fallback_floor: max raw strength below which a blend reports
             ``fallback="nearest_rule"`` (the inputs are far outside every set), in (0, 1).
+        widths_above: optional (R, n) widths for ``x_i > c_ij`` (same checks as
+            ``widths``); None means symmetric sets (eq. 30 literally).
 
     Raises:
         ValueError: wrong shapes, duplicate names, unknown kinds, non-finite
@@ -175,6 +258,8 @@ class RuleBase:
         rule_names: Sequence[str] | None = None,
         input_kinds: Sequence[str] | None = None,
         fallback_floor: float = 1e-9,
+        *,
+        widths_above: np.ndarray | Sequence[Sequence[float]] | None = None,
     ) -> None:
         names = [str(s) for s in input_names] if not isinstance(input_names, str) else None
         if not names:
@@ -188,6 +273,9 @@ class RuleBase:
             raise ValueError(f"centres must have shape (R>=1, {n_in}), got {c.shape}")
         if w.shape != c.shape:
             raise ValueError(f"widths must have the shape of centres {c.shape}, got {w.shape}")
+        wa = None if widths_above is None else np.array(widths_above, dtype=np.float64)
+        if wa is not None and wa.shape != c.shape:
+            raise ValueError(f"widths_above must have the shape of centres {c.shape}, got {wa.shape}")
         n_rules = c.shape[0]
         for j in range(n_rules):
             for i in range(n_in):
@@ -195,12 +283,15 @@ class RuleBase:
                     raise ValueError(
                         f"centre of rule {j}, input {names[i]!r} must be finite, got {c[j, i]!r}"
                     )
-                wij = w[j, i]
-                if not (math.isfinite(wij) and wij >= _MIN_WIDTH):
-                    raise ValueError(
-                        f"width of rule {j}, input {names[i]!r} must be finite and > 0 "
-                        f"(>= {_MIN_WIDTH:.3g}), got {wij!r}"
-                    )
+                for label, mat in (("width", w), ("width above the centre", wa)):
+                    if mat is None:
+                        continue
+                    wij = mat[j, i]
+                    if not (math.isfinite(wij) and wij >= _MIN_WIDTH):
+                        raise ValueError(
+                            f"{label} of rule {j}, input {names[i]!r} must be finite and > 0 "
+                            f"(>= {_MIN_WIDTH:.3g}), got {wij!r}"
+                        )
         if rule_names is None:
             rnames = [f"rule{j}" for j in range(n_rules)]
         else:
@@ -222,31 +313,40 @@ class RuleBase:
 
         c.setflags(write=False)
         w.setflags(write=False)
+        if wa is not None:
+            wa.setflags(write=False)
         self._input_names: tuple[str, ...] = tuple(names)
         self._rule_names: tuple[str, ...] = tuple(rnames)
         self._input_kinds: tuple[str, ...] = tuple(kinds)
         self._centres = c
         self._widths = w
         self._fallback_floor = floor
+        self._widths_above = wa
         self._inv_widths = 1.0 / w
         self._log_widths = np.log(w)
+        # Two-sided sets: inverse and log widths above the centre (the same
+        # arrays as below it for symmetric sets).
+        self._inv_widths_above = self._inv_widths if wa is None else 1.0 / wa
+        self._log_widths_above = self._log_widths if wa is None else np.log(wa)
 
         self._x_shape = (n_in,)
         self._w_shape = (n_rules,)
         # Preallocated scratch (the hot path allocates no numpy arrays).
         self._z = np.empty((n_rules, n_in))
+        self._iw = np.empty((n_rules, n_in))
+        self._above = np.empty((n_rules, n_in), dtype=bool)
         self._d = np.empty(n_rules)
         self._use_py = n_rules * n_in <= PY_KERNEL_MAX_CELLS
         if self._use_py:
-            # One flat tuple (c_0, 1/w_0, c_1, 1/w_1, ...) per rule.
+            # One flat tuple per rule: (c_0, 1/w_0, c_1, 1/w_1, ...) for
+            # symmetric sets, (c_0, 1/w_0, 1/wa_0, ...) for two-sided ones.
+            cols = [c, self._inv_widths] + ([] if wa is None else [self._inv_widths_above])
             self._py_rules = tuple(
-                tuple(v for pair in zip(c[j].tolist(), self._inv_widths[j].tolist(),
-                                        strict=True)
-                      for v in pair)
+                tuple(float(m[j, i]) for i in range(n_in) for m in cols)
                 for j in range(n_rules)
             )
             self._py_d = [0.0] * n_rules
-            self._py_kernel = make_py_kernel(n_in)
+            self._py_kernel = make_py_kernel(n_in, two_sided=wa is not None)
 
     # ------------------------------------------------------------------ data
     @property
@@ -271,8 +371,18 @@ class RuleBase:
 
     @property
     def widths(self) -> np.ndarray:
-        """(R, n) set widths of eq. (30), read-only."""
+        """(R, n) set widths of eq. (30) (below the centre for two-sided sets), read-only."""
         return self._widths
+
+    @property
+    def widths_above(self) -> np.ndarray:
+        """(R, n) set widths above the centre, read-only (:attr:`widths` for symmetric sets)."""
+        return self._widths if self._widths_above is None else self._widths_above
+
+    @property
+    def two_sided(self) -> bool:
+        """Whether the sets have their own widths above the centre (``widths_above``)."""
+        return self._widths_above is not None
 
     @property
     def fallback_floor(self) -> float:
@@ -288,8 +398,9 @@ class RuleBase:
         return self._centres.shape[1]
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able representation (floats round-trip exactly)."""
-        return {
+        """Plain JSON-able representation (floats round-trip exactly); the key
+        ``widths_above`` is present only for two-sided sets."""
+        out = {
             "input_names": list(self._input_names),
             "input_kinds": list(self._input_kinds),
             "rule_names": list(self._rule_names),
@@ -297,13 +408,16 @@ class RuleBase:
             "widths": self._widths.tolist(),
             "fallback_floor": self._fallback_floor,
         }
+        if self._widths_above is not None:
+            out["widths_above"] = self._widths_above.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> RuleBase:
         """Inverse of :meth:`to_dict`.
 
         Required keys: ``input_names``, ``centres``, ``widths``; optional:
-        ``rule_names``, ``input_kinds``, ``fallback_floor``.
+        ``rule_names``, ``input_kinds``, ``fallback_floor``, ``widths_above``.
 
         Raises:
             ValueError: naming the missing, unknown or malformed key.
@@ -311,7 +425,7 @@ class RuleBase:
         if not isinstance(d, Mapping):
             raise ValueError(f"rule base must be a mapping, got {type(d).__name__}")
         allowed = {"input_names", "input_kinds", "rule_names", "centres", "widths",
-                   "fallback_floor"}
+                   "fallback_floor", "widths_above"}
         for key in d:
             if key not in allowed:
                 raise ValueError(f"unknown key {key!r} in rule base (allowed: {sorted(allowed)})")
@@ -321,12 +435,16 @@ class RuleBase:
         input_names = str_list(d["input_names"], "input_names")
         centres = number_matrix(d["centres"], "centres")
         widths = number_matrix(d["widths"], "widths")
+        above = number_matrix(d["widths_above"], "widths_above") if "widths_above" in d else None
         n_in = len(input_names)
-        for key, mat in (("centres", centres), ("widths", widths)):
+        mats = [("centres", centres), ("widths", widths)]
+        mats += [] if above is None else [("widths_above", above)]
+        for key, mat in mats:
             if len(mat) == 0 or any(len(row) != n_in for row in mat):
                 raise ValueError(f"{key!r} must be a non-empty (R, {n_in}) list of lists")
-        if len(widths) != len(centres):
-            raise ValueError(f"'widths' must have {len(centres)} rows like 'centres'")
+        for key, mat in mats[1:]:
+            if len(mat) != len(centres):
+                raise ValueError(f"{key!r} must have {len(centres)} rows like 'centres'")
         rule_names = str_list(d["rule_names"], "rule_names") if "rule_names" in d else None
         input_kinds = (str_list(d["input_kinds"], "input_kinds")
                        if "input_kinds" in d else None)
@@ -335,7 +453,7 @@ class RuleBase:
             raise ValueError(f"'fallback_floor' must be a number, got {type(floor).__name__}")
         try:
             return cls(input_names, centres, widths, rule_names=rule_names,
-                       input_kinds=input_kinds, fallback_floor=floor)
+                       input_kinds=input_kinds, fallback_floor=floor, widths_above=above)
         except ValueError as exc:
             raise ValueError(f"invalid rule base: {exc}") from exc
 
@@ -361,7 +479,8 @@ class RuleBase:
             k[self._input_names.index(name)] = fv
         return RuleBase(self._input_names, self._centres * k, self._widths * k,
                         rule_names=self._rule_names, input_kinds=self._input_kinds,
-                        fallback_floor=self._fallback_floor)
+                        fallback_floor=self._fallback_floor,
+                        widths_above=None if self._widths_above is None else self._widths_above * k)
 
     def task_inputs(self, values: Mapping[str, float], path_length_m: float) -> np.ndarray:
         """Assemble the input vector for a task (eq. 34 / Remark 4).
@@ -412,7 +531,8 @@ class RuleBase:
         """
         xa = self._check_x(x)
         with np.errstate(over="ignore"):
-            z = (xa - self._centres) * self._inv_widths
+            z = xa - self._centres
+            z *= np.where(z > 0.0, self._inv_widths_above, self._inv_widths)
             return np.exp(-np.einsum("ji,ji->j", z, z))
 
     def _kernel(self, xa: np.ndarray, xs: list[float], out: np.ndarray) -> float:
@@ -427,7 +547,13 @@ class RuleBase:
             d = self._d
             with np.errstate(over="ignore", invalid="ignore"):
                 np.subtract(xa, self._centres, out=z)
-                np.multiply(z, self._inv_widths, out=z)
+                if self._widths_above is None:
+                    np.multiply(z, self._inv_widths, out=z)
+                else:
+                    np.greater(z, 0.0, out=self._above)
+                    np.copyto(self._iw, self._inv_widths)
+                    np.copyto(self._iw, self._inv_widths_above, where=self._above)
+                    np.multiply(z, self._iw, out=z)
                 np.multiply(z, z, out=z)
                 np.add.reduce(z, axis=1, out=d)
                 m = float(d.min())
@@ -448,8 +574,9 @@ class RuleBase:
         means a difference of ``d_j`` above 1e290, so ``exp(d_min - d_j)`` is 0
         for every rule but the exact ties, which share equally.
         """
+        log_w = np.where(xa > self._centres, self._log_widths_above, self._log_widths)
         with np.errstate(divide="ignore"):
-            la = 2.0 * (np.log(np.abs(0.5 * xa - 0.5 * self._centres)) + _LOG2 - self._log_widths)
+            la = 2.0 * (np.log(np.abs(0.5 * xa - 0.5 * self._centres)) + _LOG2 - log_w)
         lmax = la.max(axis=1)
         log_d = lmax + np.log(np.exp(la - lmax[:, None]).sum(axis=1))
         ties = log_d == log_d.min()

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from reflexd.skills.dmp import DMP
-from reflexd.skills.fuzzy import RuleBase
+from reflexd.skills.fuzzy import RuleBase, level_widths
 from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis, fit_reactive, forcing_of_deviation
 
 __all__ = [
@@ -67,7 +67,12 @@ class Demo:
 
 @dataclass(frozen=True)
 class LearnConfig:
-    """Learning parameters (see :mod:`dmp`, :mod:`reactive`)."""
+    """Learning parameters (see :mod:`dmp`, :mod:`reactive`, :mod:`fuzzy`).
+
+    ``width_factor`` is the fuzzy sets' ``w_f`` of
+    :func:`reflexd.skills.fuzzy.level_widths`: each side of a set is ``w_f``
+    times the gap to the neighbouring demonstrated level on that side.
+    """
 
     n_basis: int = 50
     react_kernels: int = 12
@@ -79,7 +84,7 @@ class LearnConfig:
     rank: int | None = None
     energy: float = 0.999
     seed: int = 0
-    width_factor: float = 0.6
+    width_factor: float = 0.45
     onset_frac: float = 0.05
     board_size_m: tuple[float, float] = (0.21, 0.13)
     distance_margin: float = 0.25
@@ -240,10 +245,14 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                        max_groups=config.max_groups, tol_m=config.tol_m, ridge=config.ridge,
                        rank=config.rank, energy=config.energy, seed=config.seed)
 
-    # Step 3: fuzzy rules, one per class (eq. 29), sets from the class inputs
-    widths = np.column_stack([config.width_factor * _level_gaps(inputs[:, i]) for i in range(3)])
-    rules = RuleBase(list(INPUT_NAMES), inputs, widths, rule_names=names,
-                     input_kinds=("path_fraction", "absolute", "strategy"))
+    # Step 3: fuzzy rules, one per class (eq. 29), centred on the class inputs,
+    # two-sided widths from the gaps between the demonstrated levels of each
+    # input (reflexd.skills.fuzzy.level_widths): crossovers at the midpoints,
+    # the matching class dominant at its own condition.
+    sides = [level_widths(inputs[:, i], config.width_factor) for i in range(3)]
+    rules = RuleBase(list(INPUT_NAMES), inputs, np.column_stack([b for b, _ in sides]),
+                     rule_names=names, input_kinds=("path_fraction", "absolute", "strategy"),
+                     widths_above=np.column_stack([a for _, a in sides]))
     ranges = {n: (float(inputs[:, i].min()), float(inputs[:, i].max()))
               for i, n in enumerate(INPUT_NAMES)}
     size = float(np.mean([d.obstacle_size_m for d in reactive]))
@@ -252,28 +261,3 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                  tuple(config.board_size_m), dict(strategy_map or DEFAULT_STRATEGY_MAP),
                  fit.curve, fit.ranks, fit.style_coefficients, size,
                  dict(provenance or {}) | {"distance_margin": config.distance_margin})
-
-
-def _level_gaps(values: np.ndarray) -> np.ndarray:
-    """Width basis of each rule's set on one input: the gap from its level to the
-    nearest other level. Values closer than 10 % of the range are one level
-    (trial-to-trial scatter of a demonstrated condition); a single level gets
-    1.0 (the input does not discriminate). Per-set widths matter for unevenly
-    spaced centres such as the paper's directions 0, 0.8, 1: one common width
-    would let 'forward' take a third of the weight at 'left'."""
-    v = np.asarray(values, dtype=float)
-    order = np.sort(v)
-    rng = order[-1] - order[0]
-    if rng <= 0:
-        return np.ones_like(v)
-    splits = np.nonzero(np.diff(order) > 0.1 * rng)[0]
-    groups = np.split(order, splits + 1)
-    levels = np.array([g.mean() for g in groups])
-    if levels.size == 1:
-        return np.ones_like(v)
-    out = np.empty_like(v)
-    for k, x in enumerate(v):
-        li = int(np.argmin(np.abs(levels - x)))
-        others = np.delete(levels, li)
-        out[k] = float(np.min(np.abs(others - levels[li])))
-    return out
