@@ -196,11 +196,13 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
         w = max(5, int(round(dmp.sg_window_s / tau / h_d)) | 1)
         dF = forcing_of_deviation(dev, h_d, dmp.K, dmp.D, w)
         dF[:, 0] = 0.0
-        p_o = float(fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[0])
+        p_o, y_o = fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[:2]
+        p_o = float(p_o)
         t_obs = crossing_time(xo[:, 0], p_o, h_d)
         per_demo.append(dict(
             demo=d, sigma=np.arange(n) * h_d - t_obs, dF=dF, tau=tau, dev=dev[:, 1:3],
             inputs=(p_o / fr.length, float(d.obstacle_xyh_m[2]), float(d.strategy)),
+            lateral=float(y_o), clearance=_box_clearance(d.x_m, d.obstacle_xyh_m, d.obstacle_size_m),
         ))
 
     # Reaction window: where the lateral or vertical path deviation of any
@@ -231,6 +233,7 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     targets = np.zeros((len(names), sigma.shape[0], 4))
     inputs = np.zeros((len(names), 3))
     ratio = np.zeros(len(names))
+    lateral = np.zeros(len(names))
     for k, name in enumerate(names):
         group = [pd for pd in per_demo if pd["demo"].condition == name]
         for pd in group:
@@ -239,6 +242,7 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
         targets[k] /= len(group)
         inputs[k] = np.mean([pd["inputs"] for pd in group], axis=0)
         ratio[k] = np.mean([pd["tau"] for pd in group]) / tau0
+        lateral[k] = np.mean([pd["lateral"] for pd in group])
 
     basis = ReactiveBasis(float(s_lo), float(s_hi), config.react_kernels, config.normalise)
     fit = fit_reactive(sigma, targets, basis, dmp.zoh(h), group_size=config.group_size,
@@ -260,4 +264,23 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                  rules, ranges,
                  tuple(config.board_size_m), dict(strategy_map or DEFAULT_STRATEGY_MAP),
                  fit.curve, fit.ranks, fit.style_coefficients, size,
-                 dict(provenance or {}) | {"distance_margin": config.distance_margin})
+                 dict(provenance or {}) | {
+                     "distance_margin": config.distance_margin,
+                     # where the demonstrated obstacles stood beside the path (per
+                     # class, task frame y', m) and the least clearance a
+                     # demonstrated reaction kept from its box (m): generalisation
+                     # places reactions relative to the obstacle and leaves the
+                     # path alone when it already keeps that much
+                     "obstacle_lateral_m": lateral.tolist(),
+                     "reaction_reach_m": float(min(pd["clearance"] for pd in per_demo)),
+                 })
+
+
+def _box_clearance(x_m: np.ndarray, xyh_m: np.ndarray, size_m: float) -> float:
+    """Least Euclidean distance (m) from the points x_m (T, 3) to the box of
+    footprint side ``size_m`` centred at xyh_m[:2], standing on the board up to
+    height xyh_m[2]."""
+    lo = np.array([xyh_m[0] - size_m / 2, xyh_m[1] - size_m / 2, 0.0])
+    hi = np.array([xyh_m[0] + size_m / 2, xyh_m[1] + size_m / 2, xyh_m[2]])
+    d = np.maximum(np.maximum(lo - x_m, 0.0), x_m - hi)
+    return float(np.sqrt(np.sum(d * d, axis=1)).min())
