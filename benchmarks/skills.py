@@ -24,7 +24,15 @@ What is measured:
   ``bench_bls.py`` beside this file.
 * **Generalisation**: one call of :func:`reflexd.skills.generalize.generalize` on
   the paper scenario, for a skill learned once from the synthetic
-  demonstrator.
+  demonstrator; and a second table of what generalisation produces
+  (:func:`generalization_quality`, no timing): obstacles beside the
+  demonstrated path at both demonstrated distances, lateral offsets of the
+  box's centre from -50 to +50 mm, heights 2, 5 and 8 cm and strategies 0 to 1
+  (least clearance, paths off the board, reactions to a box the ordinary path
+  already clears by the reach, mirrored sides, refusals, the largest guard
+  gain); the strategy scale on the paper scenario in steps of 0.1 (distinct
+  neighbouring paths, monotone lateral position alongside the obstacle); the
+  matching class's weight at each demonstrated condition.
 
 Timing: ``time.perf_counter_ns`` around loops of many calls, after a warm-up;
 the median over at least 7 repeats of the time per call. BLAS runs on one
@@ -63,7 +71,8 @@ import bench_fuzzy_emg
 from reflexd.daemon.recording.learn import learn_from_trials
 from reflexd.sim_backend.demonstrator.trials import synthesize
 from reflexd.skills.dmp import DMP
-from reflexd.skills.generalize import generalize
+from reflexd.skills.frames import task_frame
+from reflexd.skills.generalize import GeneralizationError, box_clearance, generalize
 
 N_SAMPLES = 1000
 DURATION_S = 2.0
@@ -281,6 +290,81 @@ def bench_generalize(cfg: Settings) -> dict:
     return {"generalize_us": median_us_per_call(loop, cfg.generalize_calls, cfg.repeats)}
 
 
+def _box(o: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    h = size / 2
+    return np.array([o[0] - h, o[1] - h, 0.0]), np.array([o[0] + h, o[1] + h, o[2]])
+
+
+def generalization_quality(quick: bool = False) -> dict:
+    """What generalisation produces around obstacles (module docstring); no timing."""
+    skill = learn_from_trials(synthesize(trials_per_condition=3, seed=7))
+    start, goal = np.array([0.02, 0.03, 0.0]), np.array([0.20, 0.09, 0.0])
+    fr = task_frame(start, goal)
+    board = (np.array([0.0, 0.0, -0.005]), np.array([*skill.board_size_m, 0.15]))
+    lo, hi = skill.ranges["distance"]
+    reach = float(skill.provenance.get("reaction_reach_m", 0.015))
+    offsets = (-0.05, -0.025, -0.012, 0.0, 0.012, 0.025, 0.05) if quick else \
+        (-0.05, -0.035, -0.025, -0.018, -0.012, -0.006, 0.0, 0.006, 0.012, 0.018, 0.025, 0.035, 0.05)
+    out = dict(tasks=0, refused=0, min_clearance_mm=np.inf, off_board=0, needless=0,
+               mirrored=0, max_gain=1.0)
+    for u in (lo, hi):
+        for off in offsets:
+            for height in (0.02, 0.05, 0.08):
+                for strategy in (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0):
+                    p = fr.to_world(np.array([u * fr.length, off, 0.0]))
+                    o = np.r_[p[:2], height]
+                    out["tasks"] += 1
+                    try:
+                        g = generalize(skill, start, goal, o, strategy)
+                    except GeneralizationError:
+                        out["refused"] += 1
+                        continue
+                    box = _box(o, skill.obstacle_size_m)
+                    out["min_clearance_mm"] = min(out["min_clearance_mm"],
+                                                  float(box_clearance(g.x, *box).min()) * 1e3)
+                    out["off_board"] += int(not (np.all(g.x >= board[0]) and np.all(g.x <= board[1])))
+                    n = len(g.x_ordinary)
+                    changed = float(np.abs(g.x[:n] - g.x_ordinary).max()) > 1e-3
+                    c_ord = float(box_clearance(g.x_ordinary, *box).min())
+                    out["needless"] += int(changed and c_ord >= reach)
+                    out["mirrored"] += int(getattr(g, "reaction", "") == "other_side")
+                    out["max_gain"] = max(out["max_gain"], g.reaction_gain)
+    # the strategy scale on the paper scenario
+    ps, pg, po = np.array([0.04, 0.06, 0.0]), np.array([0.18, 0.04, 0.0]), np.array([0.10, 0.05, 0.04])
+    fp = task_frame(ps, pg)
+    p_o = fp.to_task(np.r_[po[:2], 0.0])[0]
+    lats, paths = [], []
+    for strategy in np.linspace(0.0, 1.0, 11):
+        g = generalize(skill, ps, pg, po, float(strategy))
+        xt = fp.to_task(g.x)
+        lats.append(float(xt[int(np.argmin(np.abs(xt[:, 0] - p_o))), 1]))
+        paths.append(g.x)
+    distinct = sum(int(len(a) != len(b) or float(np.abs(a - b).max()) > 1e-4)
+                   for a, b in zip(paths, paths[1:], strict=False))
+    out["strategy_steps"] = len(paths) - 1
+    out["strategy_distinct"] = distinct
+    out["strategy_monotone"] = bool(np.all(np.diff(lats) > -5e-4))
+    out["lateral_mm"] = [round(v * 1e3, 1) for v in lats]
+    out["class_weight_min"] = float(min(skill.rules.blend_weights(c).weights[k]
+                                        for k, c in enumerate(skill.rules.centres)))
+    return out
+
+
+def generalization_rows(q: dict) -> list[tuple[str, str]]:
+    return [
+        ("obstacles beside the path: tasks (refused)", f"{q['tasks']} ({q['refused']})"),
+        ("least clearance from the box (mm)", f"{q['min_clearance_mm']:.1f}"),
+        ("paths leaving the board", f"{q['off_board']}"),
+        ("reactions to a box the ordinary path clears by the reach", f"{q['needless']}"),
+        ("reactions mirrored to the free side", f"{q['mirrored']}"),
+        ("largest clearance-guard gain", f"{q['max_gain']:.2f}"),
+        ("strategy 0..1 by 0.1: distinct neighbouring paths",
+         f"{q['strategy_distinct']} of {q['strategy_steps']}"),
+        ("strategy scale monotone right -> left", "yes" if q["strategy_monotone"] else "no"),
+        ("matching class's weight at a demonstrated condition (min)", f"{q['class_weight_min']:.3f}"),
+    ]
+
+
 # -- table --------------------------------------------------------------------
 def dmp_rows(d: dict) -> list[Row]:
     return [
@@ -434,10 +518,18 @@ def main(argv: list[str] | None = None) -> None:
         emg = bench_fuzzy_emg.bench_emg()
         bls = bench_bls.bench_bls(repeats=cfg.bls_repeats)
         gen = bench_generalize(cfg)
+        quality = generalization_quality(cfg.quick)
     rows = dmp_rows(dmp) + other_rows(fuzzy, bls, emg, gen)
     machine = machine_info(cfg)
 
     print(markdown_table(rows))
+    print()
+    print("| generalisation (no timing) | value |")
+    print("| --- | ---: |")
+    for name, value in generalization_rows(quality):
+        print(f"| {name} | {value} |")
+    print(f"\nlateral position alongside the obstacle, strategy 0..1 by 0.1 (mm): "
+          f"{quality['lateral_mm']}")
     print()
     for note in footnotes(dmp):
         print(note)
@@ -448,7 +540,7 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.json is not None:
         raw = {"machine": machine, "dmp": dmp, "fuzzy": fuzzy, "bls": bls, "emg": emg,
-               "generalize": gen, "rows": [asdict(r) for r in rows]}
+               "generalize": gen, "generalization": quality, "rows": [asdict(r) for r in rows]}
         args.json.write_text(json.dumps(raw, indent=2) + "\n")
 
 
