@@ -20,20 +20,25 @@ start -> goal). Two decisions use y_o:
   fired (nor are the distance, height and strategy checked against the
   demonstrated range). By default ``reach_m`` is the smallest clearance the
   demonstrated reactions kept from their own boxes (stored at learning as
-  provenance ``reaction_reach_m``; 15 mm for a skill without it): a path that
-  keeps what the demonstrator kept when reacting is one they would not have
-  changed. The decision is a switch: a partial reaction toward the far side of
-  a box beside the path could cut through it.
+  provenance ``reaction_reach_m``): a path that keeps what the demonstrator
+  kept when reacting is one they would not have changed. The decision is a
+  switch: a partial reaction toward the far side of a box beside the path could
+  cut through it.
 * *Beside the obstacle, not beside the path.* The demonstrator aims relative to
   the obstacle (a left pass keeps the same distance from the obstacle's centre
   line wherever the box stands), so the learned reaction is placed relative to
   the obstacle: on top of it the path is shifted laterally by
   y_o - y_demo (y_demo the blended lateral offset of the demonstrated
-  obstacles, provenance ``obstacle_lateral_m``, 0 for a skill without it),
-  with a C2 profile beta(sigma) in [0, 1] that rises where the blended
+  obstacles, provenance ``obstacle_lateral_m``), with a C2 profile beta(sigma) in [0, 1] that rises where the blended
   reaction rises (from 5 % to 90 % of its peak deviation) and falls where it
   falls. The shift is added to the reaction's deviation before its forcing is
   rebuilt (:func:`_reaction_on_task`), so the path still ends at the goal.
+
+A skill learned without these two records (a skill file from an earlier
+reflexd) cannot know where its demonstrated obstacles stood or how far its
+demonstrator kept from them: it reacts to every obstacle and places the
+reaction relative to the path, as it did when it was learned, so the run logs
+made with it replay unchanged. Learn it again to make it obstacle-aware.
 
 **Sides.** The strategy picks the side relative to the obstacle (left of it,
 over it, right of it, or a blend). That side is used if it is *free*: the
@@ -70,10 +75,7 @@ from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
 from reflexd.skills.zoh import DMPStepper
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
-           "box_clearance", "strategy_value", "DEFAULT_REACH_M", "DEFAULT_WORKSPACE_Z_M"]
-
-#: ``reach_m`` for a skill that does not record its demonstrations' clearance, m.
-DEFAULT_REACH_M = 0.015
+           "box_clearance", "strategy_value", "DEFAULT_WORKSPACE_Z_M"]
 #: Vertical extent of the default workspace (board frame, m): the supervisor's
 #: default box, 5 mm below the board surface to 150 mm above it.
 DEFAULT_WORKSPACE_Z_M = (-0.005, 0.15)
@@ -245,7 +247,7 @@ def generalize(
             ``settle_tol_m`` per tau; the still tail after that is cut.
         reach_m: the ordinary path keeping at least this from the obstacle's
             box needs no reaction (module docstring); default the skill's
-            ``reaction_reach_m`` or :data:`DEFAULT_REACH_M`.
+            ``reaction_reach_m`` (inf, every obstacle, for a skill without it).
         workspace_m: ((x, y, z), (x, y, z)) lower and upper corners every
             path must stay within, board frame, m; default the board's
             footprint with :data:`DEFAULT_WORKSPACE_Z_M`.
@@ -288,8 +290,9 @@ def generalize(
     lo_b, hi_b = _obstacle_box(obs, skill.obstacle_size_m)
 
     # In the way? The ordinary path's geometry does not depend on tau.
-    reach = float(skill.provenance.get("reaction_reach_m", DEFAULT_REACH_M)
-                  if reach_m is None else reach_m)
+    reach = _provenance_reach(skill) if reach_m is None else float(reach_m)
+    if not reach >= 0.0:  # NaN too
+        raise GeneralizationError(f"reach_m must be >= 0 m, got {reach_m!r}")
     c_ord = float(box_clearance(dmp.rollout(start, goal, tau_ord, dt_s).x, lo_b, hi_b).min())
     if c_ord >= reach:
         notes.append(f"obstacle out of reach: the ordinary path keeps {c_ord * 1e3:.1f} mm from "
@@ -317,8 +320,8 @@ def generalize(
     theta = np.tensordot(w, skill.class_weights, axes=1)  # (n_columns, 4)
     tau = (_speed_preserving_duration(skill, start, goal) * float(w @ skill.duration_ratio)
            if duration_s is None else float(duration_s))
-    demo_lat = np.asarray(skill.provenance.get("obstacle_lateral_m", np.zeros(len(w))), dtype=float)
-    shift_m = y_o - float(w @ demo_lat) if demo_lat.shape == w.shape else y_o
+    demo_lat = _provenance_lateral(skill)
+    shift_m = 0.0 if demo_lat is None else y_o - float(w @ demo_lat)
 
     ro = dmp.rollout(start, goal, tau, dt_s)
     h = dt_s / tau
@@ -400,6 +403,33 @@ def generalize(
                        rk_ord.x[:, 0], w, info.fallback, gain, clear,
                        float(np.linalg.norm(r.x[n - 1] - goal)), start, goal, tau, dt_s, notes,
                        extra[:n].copy(), dF[:n, 3:4].copy(), inputs, y_o, label)
+
+
+def _provenance_reach(skill: Skill) -> float:
+    """The skill's ``reaction_reach_m`` (m), inf for a skill without it."""
+    v = skill.provenance.get("reaction_reach_m")
+    if v is None:
+        return float("inf")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or not np.isfinite(v):
+        raise GeneralizationError(f"the skill's provenance 'reaction_reach_m' must be a finite "
+                                  f"number >= 0 (m), got {v!r}; learn the skill again")
+    return float(v)
+
+
+def _provenance_lateral(skill: Skill) -> np.ndarray | None:
+    """The skill's ``obstacle_lateral_m`` (K,) m, None for a skill without it."""
+    v = skill.provenance.get("obstacle_lateral_m")
+    if v is None:
+        return None
+    K = len(skill.class_names)
+    try:
+        a = np.array(v, dtype=float)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (K,) or not np.all(np.isfinite(a)):
+        raise GeneralizationError(f"the skill's provenance 'obstacle_lateral_m' must be {K} finite "
+                                  f"numbers (m, one per class), got {v!r}; learn the skill again")
+    return a
 
 
 def _guarded_gain(fr, base_t: np.ndarray, dx: np.ndarray, lo_b: np.ndarray, hi_b: np.ndarray,

@@ -207,3 +207,33 @@ def test_demonstrated_conditions_dominate_and_are_reproduced(learned_skill, monk
 def test_outside_the_strategy_range_the_nearest_direction_wins(learned_skill, strategy, direction):
     g = generalize(learned_skill, START, GOAL, OBST, strategy, extrapolate=True)
     assert learned_skill.class_names[int(np.argmax(g.weights))].endswith("/" + direction)
+
+
+def test_a_skill_without_the_records_generalises_as_it_was_learned(learned_skill):
+    """A skill file from an earlier reflexd records neither the demonstrated
+    clearance nor the obstacles' lateral offsets: it reacts to every obstacle,
+    placed relative to the path (so the run logs made with it replay unchanged)."""
+    old = dataclasses.replace(learned_skill, provenance={
+        k: v for k, v in learned_skill.provenance.items()
+        if k not in ("reaction_reach_m", "obstacle_lateral_m")})
+    lo, hi = learned_skill.ranges["distance"]
+    far = beside(DEMO_START, DEMO_GOAL, 0.5 * (lo + hi), 0.035, 0.02)
+    g = generalize(old, DEMO_START, DEMO_GOAL, far, 1.0)
+    assert g.reaction == "asked_side"
+    assert np.abs(g.x[: len(g.x_ordinary)] - g.x_ordinary).max() > 0.02
+    # the same reaction as for a box on the path, not shifted beside the box
+    on = beside(DEMO_START, DEMO_GOAL, 0.5 * (lo + hi), 0.0, 0.02)
+    g0 = generalize(old, DEMO_START, DEMO_GOAL, on, 1.0, guard=False)
+    g1 = generalize(old, DEMO_START, DEMO_GOAL, far, 1.0, guard=False)
+    np.testing.assert_allclose(g1.x, g0.x, atol=1e-12)
+
+
+@pytest.mark.parametrize("key, value", [("reaction_reach_m", -1.0), ("reaction_reach_m", "far"),
+                                        ("obstacle_lateral_m", [0.0, 1.0]),
+                                        ("obstacle_lateral_m", "left")])
+def test_malformed_records_are_named(learned_skill, key, value):
+    bad = dataclasses.replace(learned_skill, provenance=learned_skill.provenance | {key: value})
+    with pytest.raises(GeneralizationError, match=f"provenance '{key}'"):
+        generalize(bad, START, GOAL, OBST, 0.9)
+    with pytest.raises(GeneralizationError, match="reach_m"):
+        generalize(learned_skill, START, GOAL, OBST, 0.9, reach_m=float("nan"))
