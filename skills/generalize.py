@@ -59,8 +59,14 @@ part of the reaction (not the lateral shift) by the smallest gain kappa in
 obstacle's box, and reports kappa. The learned part is measured from the
 obstacle's centre line, so scaling it always moves the path away from the
 obstacle. Inputs outside the demonstrated range are refused unless
-``extrapolate=True``. Every path, the ordinary one included, is checked against
-the workspace.
+``extrapolate=True``.
+
+**Board and workspace.** A reacting path, whose shape generalisation chooses,
+must stay inside ``workspace_m``. The ordinary path (no obstacle, or one out of
+reach) has no alternative: it is refused if it leaves the board's footprint
+(the skill's ``board_size_m``), and its height is left to the caller's
+workspace check (the daemon checks every reference against its configured
+workspace before it accepts a task, and names the first point out).
 """
 
 from __future__ import annotations
@@ -190,15 +196,16 @@ def _outside(t_s: np.ndarray, x: np.ndarray, ws: tuple[np.ndarray, np.ndarray]) 
 
 def _ordinary_result(skill: Skill, start, goal, tau: float, dt_s: float, notes: list[str],
                      inputs: dict[str, float], lateral: float, reaction: str, clearance: float,
-                     ws, extrapolate: bool) -> Generalized:
+                     extrapolate: bool) -> Generalized:
     dmp, stiff = skill.ordinary, skill.stiffness
     ro = dmp.rollout(start, goal, tau, dt_s)
     rk = stiff.rollout(stiff.start, stiff.goal, tau, dt_s)
-    where = _outside(ro.t_s, ro.x, ws)
+    bx, by = skill.board_size_m
+    where = _outside(ro.t_s, ro.x, (np.array([0.0, 0.0, -np.inf]), np.array([bx, by, np.inf])))
     if where is not None:
         msg = f"the ordinary path {where}"
         if not extrapolate:
-            raise GeneralizationError(msg + "; move the start or goal inward")
+            raise GeneralizationError(msg + "; move the start or goal inward on the board")
         notes.append("extrapolating: " + msg)
     T = ro.t_s.shape[0]
     return Generalized(ro.t_s, ro.x, ro.xd, ro.xdd, rk.x[:, 0], ro.x, rk.x[:, 0],
@@ -248,11 +255,12 @@ def generalize(
         reach_m: the ordinary path keeping at least this from the obstacle's
             box needs no reaction (module docstring); default the skill's
             ``reaction_reach_m`` (inf, every obstacle, for a skill without it).
-        workspace_m: ((x, y, z), (x, y, z)) lower and upper corners every
+        workspace_m: ((x, y, z), (x, y, z)) lower and upper corners a reacting
             path must stay within, board frame, m; default the board's
             footprint with :data:`DEFAULT_WORKSPACE_Z_M`.
     Raises GeneralizationError (a ValueError) naming the input that is out of
-    range, or the point where a path leaves the board or the workspace.
+    range, or the point where a path leaves the board (any path) or the
+    workspace (a reacting path; module docstring).
     """
     start = _vec3(start, "start")
     goal = _vec3(goal, "goal")
@@ -271,7 +279,7 @@ def generalize(
 
     if obstacle_xyh_m is None:
         return _ordinary_result(skill, start, goal, tau_ord, dt_s, notes, {}, 0.0, "none",
-                                float("inf"), ws, extrapolate)
+                                float("inf"), extrapolate)
 
     obs = np.asarray(obstacle_xyh_m, dtype=float)
     if obs.shape != (3,) or not np.all(np.isfinite(obs)):
@@ -298,7 +306,7 @@ def generalize(
         notes.append(f"obstacle out of reach: the ordinary path keeps {c_ord * 1e3:.1f} mm from "
                      f"its box (>= {reach * 1e3:.1f} mm), no reaction")
         return _ordinary_result(skill, start, goal, tau_ord, dt_s, notes, inputs, y_o,
-                                "out_of_reach", c_ord, ws, extrapolate)
+                                "out_of_reach", c_ord, extrapolate)
 
     margin = skill.provenance.get("distance_margin", 0.25)
     for i, name in enumerate(INPUT_NAMES):

@@ -141,10 +141,16 @@ def test_no_free_side_is_refused_naming_both_sides_and_the_point(learned_skill):
     assert g.reaction == "asked_side" and any("no free side" in n for n in g.notes)
 
 
-def test_an_ordinary_path_outside_the_workspace_is_refused(learned_skill):
-    ws = ((0.0, 0.0, -0.005), (0.15, 0.13, 0.15))
-    with pytest.raises(GeneralizationError, match=r"ordinary path leaves the board .* x above 150\.0 mm"):
-        generalize(learned_skill, DEMO_START, DEMO_GOAL, workspace_m=ws)
+def test_an_ordinary_path_off_the_board_is_refused(learned_skill):
+    """Along the board's lower edge the ordinary path's bow takes it off the
+    board: refused, naming the point (the daemon's workspace check refuses the
+    same reference, bounds included)."""
+    with pytest.raises(GeneralizationError, match=r"the ordinary path leaves the board at t = .* "
+                                                  r"y below 0\.0 mm; move the start or goal inward"):
+        generalize(learned_skill, np.array([0.01, 0.0, 0.0]), np.array([0.20, 0.0, 0.0]))
+    g = generalize(learned_skill, np.array([0.01, 0.0, 0.0]), np.array([0.20, 0.0, 0.0]),
+                   extrapolate=True)
+    assert any("the ordinary path leaves the board" in n for n in g.notes)
     with pytest.raises(GeneralizationError, match="workspace_m"):
         generalize(learned_skill, DEMO_START, DEMO_GOAL, workspace_m=((0, 0, 0), (0.1, -0.1, 0.1)))
 
