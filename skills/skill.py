@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from reflexd.skills.dmp import DMP
-from reflexd.skills.fuzzy import RuleBase
+from reflexd.skills.fuzzy import RuleBase, level_widths
 from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis, fit_reactive, forcing_of_deviation
 
 __all__ = [
@@ -67,7 +67,12 @@ class Demo:
 
 @dataclass(frozen=True)
 class LearnConfig:
-    """Learning parameters (see :mod:`dmp`, :mod:`reactive`)."""
+    """Learning parameters (see :mod:`dmp`, :mod:`reactive`, :mod:`fuzzy`).
+
+    ``width_factor`` is the fuzzy sets' ``w_f`` of
+    :func:`reflexd.skills.fuzzy.level_widths`: each side of a set is ``w_f``
+    times the gap to the neighbouring demonstrated level on that side.
+    """
 
     n_basis: int = 50
     react_kernels: int = 12
@@ -79,7 +84,7 @@ class LearnConfig:
     rank: int | None = None
     energy: float = 0.999
     seed: int = 0
-    width_factor: float = 0.6
+    width_factor: float = 0.45
     onset_frac: float = 0.05
     board_size_m: tuple[float, float] = (0.21, 0.13)
     distance_margin: float = 0.25
@@ -191,11 +196,13 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
         w = max(5, int(round(dmp.sg_window_s / tau / h_d)) | 1)
         dF = forcing_of_deviation(dev, h_d, dmp.K, dmp.D, w)
         dF[:, 0] = 0.0
-        p_o = float(fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[0])
+        p_o, y_o = fr.to_task(np.array([d.obstacle_xyh_m[0], d.obstacle_xyh_m[1], 0.0]))[:2]
+        p_o = float(p_o)
         t_obs = crossing_time(xo[:, 0], p_o, h_d)
         per_demo.append(dict(
             demo=d, sigma=np.arange(n) * h_d - t_obs, dF=dF, tau=tau, dev=dev[:, 1:3],
             inputs=(p_o / fr.length, float(d.obstacle_xyh_m[2]), float(d.strategy)),
+            lateral=float(y_o), clearance=_box_clearance(d.x_m, d.obstacle_xyh_m, d.obstacle_size_m),
         ))
 
     # Reaction window: where the lateral or vertical path deviation of any
@@ -226,6 +233,7 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
     targets = np.zeros((len(names), sigma.shape[0], 4))
     inputs = np.zeros((len(names), 3))
     ratio = np.zeros(len(names))
+    lateral = np.zeros(len(names))
     for k, name in enumerate(names):
         group = [pd for pd in per_demo if pd["demo"].condition == name]
         for pd in group:
@@ -234,16 +242,21 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
         targets[k] /= len(group)
         inputs[k] = np.mean([pd["inputs"] for pd in group], axis=0)
         ratio[k] = np.mean([pd["tau"] for pd in group]) / tau0
+        lateral[k] = np.mean([pd["lateral"] for pd in group])
 
     basis = ReactiveBasis(float(s_lo), float(s_hi), config.react_kernels, config.normalise)
     fit = fit_reactive(sigma, targets, basis, dmp.zoh(h), group_size=config.group_size,
                        max_groups=config.max_groups, tol_m=config.tol_m, ridge=config.ridge,
                        rank=config.rank, energy=config.energy, seed=config.seed)
 
-    # Step 3: fuzzy rules, one per class (eq. 29), sets from the class inputs
-    widths = np.column_stack([config.width_factor * _level_gaps(inputs[:, i]) for i in range(3)])
-    rules = RuleBase(list(INPUT_NAMES), inputs, widths, rule_names=names,
-                     input_kinds=("path_fraction", "absolute", "strategy"))
+    # Step 3: fuzzy rules, one per class (eq. 29), centred on the class inputs,
+    # two-sided widths from the gaps between the demonstrated levels of each
+    # input (reflexd.skills.fuzzy.level_widths): crossovers at the midpoints,
+    # the matching class dominant at its own condition.
+    sides = [level_widths(inputs[:, i], config.width_factor) for i in range(3)]
+    rules = RuleBase(list(INPUT_NAMES), inputs, np.column_stack([b for b, _ in sides]),
+                     rule_names=names, input_kinds=("path_fraction", "absolute", "strategy"),
+                     widths_above=np.column_stack([a for _, a in sides]))
     ranges = {n: (float(inputs[:, i].min()), float(inputs[:, i].max()))
               for i, n in enumerate(INPUT_NAMES)}
     size = float(np.mean([d.obstacle_size_m for d in reactive]))
@@ -251,29 +264,23 @@ def learn_skill(demos: Sequence[Demo], config: LearnConfig = LearnConfig(),
                  rules, ranges,
                  tuple(config.board_size_m), dict(strategy_map or DEFAULT_STRATEGY_MAP),
                  fit.curve, fit.ranks, fit.style_coefficients, size,
-                 dict(provenance or {}) | {"distance_margin": config.distance_margin})
+                 dict(provenance or {}) | {
+                     "distance_margin": config.distance_margin,
+                     # where the demonstrated obstacles stood beside the path (per
+                     # class, task frame y', m) and the least clearance a
+                     # demonstrated reaction kept from its box (m): generalisation
+                     # places reactions relative to the obstacle and leaves the
+                     # path alone when it already keeps that much
+                     "obstacle_lateral_m": lateral.tolist(),
+                     "reaction_reach_m": float(min(pd["clearance"] for pd in per_demo)),
+                 })
 
 
-def _level_gaps(values: np.ndarray) -> np.ndarray:
-    """Width basis of each rule's set on one input: the gap from its level to the
-    nearest other level. Values closer than 10 % of the range are one level
-    (trial-to-trial scatter of a demonstrated condition); a single level gets
-    1.0 (the input does not discriminate). Per-set widths matter for unevenly
-    spaced centres such as the paper's directions 0, 0.8, 1: one common width
-    would let 'forward' take a third of the weight at 'left'."""
-    v = np.asarray(values, dtype=float)
-    order = np.sort(v)
-    rng = order[-1] - order[0]
-    if rng <= 0:
-        return np.ones_like(v)
-    splits = np.nonzero(np.diff(order) > 0.1 * rng)[0]
-    groups = np.split(order, splits + 1)
-    levels = np.array([g.mean() for g in groups])
-    if levels.size == 1:
-        return np.ones_like(v)
-    out = np.empty_like(v)
-    for k, x in enumerate(v):
-        li = int(np.argmin(np.abs(levels - x)))
-        others = np.delete(levels, li)
-        out[k] = float(np.min(np.abs(others - levels[li])))
-    return out
+def _box_clearance(x_m: np.ndarray, xyh_m: np.ndarray, size_m: float) -> float:
+    """Least Euclidean distance (m) from the points x_m (T, 3) to the box of
+    footprint side ``size_m`` centred at xyh_m[:2], standing on the board up to
+    height xyh_m[2]."""
+    lo = np.array([xyh_m[0] - size_m / 2, xyh_m[1] - size_m / 2, 0.0])
+    hi = np.array([xyh_m[0] + size_m / 2, xyh_m[1] + size_m / 2, xyh_m[2]])
+    d = np.maximum(np.maximum(lo - x_m, 0.0), x_m - hi)
+    return float(np.sqrt(np.sum(d * d, axis=1)).min())
