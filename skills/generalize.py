@@ -81,7 +81,7 @@ from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
 from reflexd.skills.zoh import DMPStepper
 
 __all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
-           "box_clearance", "strategy_value", "DEFAULT_WORKSPACE_Z_M"]
+           "box_clearance", "strategy_value", "DEFAULT_WORKSPACE_Z_M", "EDGE_TOLERANCE_M"]
 #: Vertical extent of the default workspace (board frame, m): the supervisor's
 #: default box, 5 mm below the board surface to 150 mm above it.
 DEFAULT_WORKSPACE_Z_M = (-0.005, 0.15)
@@ -177,10 +177,15 @@ def _workspace(skill: Skill, workspace_m) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+#: A point this close outside an edge counts as on it: a start or goal placed on
+#: the board's edge comes back from the task frame a few 1e-17 m off it.
+EDGE_TOLERANCE_M = 1e-9
+
+
 def _outside(t_s: np.ndarray, x: np.ndarray, ws: tuple[np.ndarray, np.ndarray]) -> str | None:
     """None if every point of x (T, 3) is inside the workspace, else where it leaves."""
     lo, hi = ws
-    out = ~((x >= lo) & (x <= hi))
+    out = ~((x >= lo - EDGE_TOLERANCE_M) & (x <= hi + EDGE_TOLERANCE_M))
     rows = np.flatnonzero(out.any(axis=1))
     if rows.size == 0:
         return None

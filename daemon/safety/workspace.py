@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from reflexd.daemon.safety.types import SupervisorConfig
+from reflexd.skills.generalize import EDGE_TOLERANCE_M
 
 __all__ = ["OutsideWorkspace", "check_reference_inside"]
 
@@ -63,7 +64,7 @@ def check_reference_inside(t_s: np.ndarray, x_m: np.ndarray, settings: Superviso
     lo = np.asarray(settings.workspace_min_board_m, dtype=float)
     hi = np.asarray(settings.workspace_max_board_m, dtype=float)
     # NaN is outside too: a comparison with NaN is False on both sides
-    out = ~((x >= lo) & (x <= hi))
+    out = ~((x >= lo - EDGE_TOLERANCE_M) & (x <= hi + EDGE_TOLERANCE_M))
     rows = np.flatnonzero(out.any(axis=1))
     if rows.size == 0:
         return

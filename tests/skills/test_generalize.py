@@ -115,12 +115,16 @@ def test_one_reaction_not_two_half_reactions(learned_skill):
     top = lat > 0.5 * lat.max()
     centre = float(np.sum(xt[top, 0] * lat[top]) / np.sum(lat[top]))
     assert abs(centre - u * fr.length) < 0.01
-    # unimodal: the lateral deviation rises to its peak and falls, no second hump
+    # unimodal: the lateral deviation rises to its peak and falls, no second hump;
+    # a flat top may ripple (0.2 mm on a 35 mm detour with the path-fitted DMP),
+    # two half-detours would dip by about half the peak between them
     smooth = np.convolve(lat, np.ones(25) / 25, mode="same")
-    rising = np.diff(smooth[:i]) >= -1e-6
-    falling = np.diff(smooth[i:]) <= 1e-6
-    big = smooth > 0.1 * lat.max()
-    assert rising[big[:i][1:]].all() and falling[big[i:][1:]].all()
+    peak = float(smooth.max())
+    big = np.flatnonzero(smooth > 0.1 * peak)  # the detour, not the ordinary path's own bow
+    up, down = smooth[big[0]:i + 1], smooth[i:big[-1] + 1]
+    dip_before = np.maximum.accumulate(up) - up
+    rise_after = down - np.minimum.accumulate(down)
+    assert dip_before.max() <= 0.02 * peak and rise_after.max() <= 0.02 * peak
 
 
 def test_reproduces_a_demonstrated_condition(learned_skill, synthetic_trials):

@@ -147,8 +147,8 @@ def test_an_ordinary_path_off_the_board_is_refused(learned_skill):
     same reference, bounds included)."""
     with pytest.raises(GeneralizationError, match=r"the ordinary path leaves the board at t = .* "
                                                   r"y below 0\.0 mm; move the start or goal inward"):
-        generalize(learned_skill, np.array([0.01, 0.0, 0.0]), np.array([0.20, 0.0, 0.0]))
-    g = generalize(learned_skill, np.array([0.01, 0.0, 0.0]), np.array([0.20, 0.0, 0.0]),
+        generalize(learned_skill, np.array([0.20, 0.0, 0.0]), np.array([0.01, 0.0, 0.0]))
+    g = generalize(learned_skill, np.array([0.20, 0.0, 0.0]), np.array([0.01, 0.0, 0.0]),
                    extrapolate=True)
     assert any("the ordinary path leaves the board" in n for n in g.notes)
     with pytest.raises(GeneralizationError, match="workspace_m"):
