@@ -645,10 +645,7 @@ class Runner:
                         dtype=float)
         obstacle = None if task.get("obstacle_m") is None else np.array(task["obstacle_m"], dtype=float)
         strategy = resolve_strategy(task.get("strategy"), skill.strategy_map)
-        ws = self._supervisor_settings
-        # the side a reaction may take is chosen inside the box the supervisor enforces
-        g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s,
-                       workspace_m=(ws.workspace_min_board_m, ws.workspace_max_board_m))
+        g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
         return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy)
