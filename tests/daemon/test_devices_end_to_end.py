@@ -61,10 +61,12 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, s
         # is not what this test is about, the link loss is
         "supervisor.arm_stale_ms": 25.0, "supervisor.max_consecutive_overruns": 200,
         "supervisor.max_overrun_fraction": 0.6,
-        # and a loop late by more than the default three servo periods gets zero
-        # torque from the servo tick (tests/drivers/test_touch_servo.py): here the
-        # arm must keep its task through such stalls
-        "touch.command_timeout_ms": 50.0,
+        # and a loop late by more than the command timeout gets zero torque from the
+        # servo tick (tests/drivers/test_touch_servo.py holds that): inside a test
+        # process that has run the rest of the suite the loop stalls for more than
+        # 50 ms now and then (its heap's collections), so the arm would fall here;
+        # this test is about the link loss, so its commands last the longest allowed
+        "touch.command_timeout_ms": 1000.0,
         "myo.scan_timeout_s": 0.5, "myo.connect_timeout_s": 10.0,
         "myo.reconnect_backoff_initial_s": 0.02, "myo.reconnect_backoff_max_s": 0.1})
     emg = MyoEmg(cfg.myo.myo_config(ble_backend=armband.backends))
