@@ -43,20 +43,26 @@ def read_whole(path: Path) -> tuple[list[str], dict[str, dict[str, str]]]:
     return topics, meta
 
 
-@pytest.fixture
-def tiny_fs(tmp_path: Path) -> Iterator[Path]:
-    """A 512 KiB tmpfs, unmounted afterwards."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    out = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=512k", "tmpfs", str(mnt)],
+def mounted_tmpfs(where: Path, size: str, covered_by: str) -> Iterator[Path]:
+    """A tmpfs of ``size`` at ``where`` (made), lazily unmounted afterwards; the test is
+    skipped, naming the test that covers the same path without a mount, where mounting
+    is not permitted (the fixtures' body)."""
+    where.mkdir()
+    out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
                          capture_output=True, text=True)
     if out.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({out.stderr.strip() or out.returncode}); "
-                    "test_an_injected_enospc_* covers the same path")
+                    f"{covered_by} covers the same path")
     try:
-        yield mnt
+        yield where
     finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
+        subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+@pytest.fixture
+def tiny_fs(tmp_path: Path) -> Iterator[Path]:
+    """A 512 KiB tmpfs."""
+    yield from mounted_tmpfs(tmp_path / "tiny", "512k", "test_an_injected_enospc_*")
 
 
 def test_a_full_tmpfs_leaves_a_whole_indexed_log_and_says_disk_full(tiny_fs: Path) -> None:
@@ -196,18 +202,8 @@ def test_a_served_run_rotates_retains_and_keeps_a_floor_by_default() -> None:
 
 @pytest.fixture
 def small_fs(tmp_path: Path) -> Iterator[Path]:
-    """A 1 MiB tmpfs (a run's log also carries its skill file), unmounted afterwards."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    out = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                         capture_output=True, text=True)
-    if out.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here ({out.stderr.strip() or out.returncode}); "
-                    "test_a_required_log_that_stops_* covers the run's policy")
-    try:
-        yield mnt
-    finally:
-        subprocess.run(["umount", "-l", str(mnt)], check=False)
+    """A 1 MiB tmpfs (a run's log also carries its skill file)."""
+    yield from mounted_tmpfs(tmp_path / "small", "1m", "test_a_required_log_that_stops_*")
 
 
 @pytest.fixture(scope="module")
