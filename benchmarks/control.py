@@ -19,6 +19,15 @@ Plants: ``nominal``; ``mass+30%`` (link masses and inertias x 1.3, the
 controller keeps the nominal model); ``friction x2``; ``push 1N`` (1 N on the
 tool, across the path, for 0.3 s mid-movement); ``contact`` (a 2 cm cube on the
 path near the goal, which the reference does not avoid).
+
+Below the tables, the checks ``check | tde | pd | ct | result``: on every
+perturbed plant that is about tracking (``mass+30%``, ``friction x2``,
+``push 1N``) the daemon's law has a lower RMSE than the tuned PD and than
+computed torque, in both sensor tables; the script exits 1 when one fails.
+``contact`` is printed for information and not ranked by RMSE: the reference
+runs through a rigid cube, so a lower RMSE there is a harder press into it.
+What the law should do in contact (yield in proportion to 1/X) is checked by
+``benchmarks/stiffness.py``.
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
+import sys  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -171,13 +181,28 @@ SENSING = {
 }
 
 
-def main() -> None:
+#: perturbed plants on which the law must track better than PD and computed torque
+TRACKING_PLANTS = ("mass+30%", "friction x2", "push 1N")
+
+
+def checks(results: dict[tuple[str, str, str], dict]) -> list[tuple[str, float, float, float, bool]]:
+    """(check, tde rmse, pd rmse, ct rmse, passed) for every sensing and tracking plant."""
+    out = []
+    for sensing in SENSING:
+        for plant in TRACKING_PLANTS:
+            tde, pd, ct = (results[(sensing, plant, c)]["rmse_mm"] for c in ("tde", "pd", "ct"))
+            out.append((f"{sensing}, {plant}: rmse_mm", tde, pd, ct, tde < pd and tde < ct))
+    return out
+
+
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a smaller tuning grid")
     args = ap.parse_args()
     skill, g = paper_reference()
     cols = ["rmse_mm", "max_err_mm", "tau_peak_nm", "tau_rms_nm", "saturated_pct", "v_decreasing"]
     timing = None
+    results: dict[tuple[str, str, str], dict] = {}
     for sensing, extra in SENSING.items():
         configs = {k: dataclasses.replace(v, **extra) for k, v in plants(g).items()}
         tde_gains, pd_gains = tune(skill, g, configs["nominal"], args.quick)
@@ -192,6 +217,7 @@ def main() -> None:
                 m = run(skill, g, cfg, ctrl, gains, timing=want_time)
                 if "tick_us" in m:
                     timing = (m.pop("tick_us"), m.pop("step_us"))
+                results[(sensing, plant, ctrl)] = m
                 print(f"| {plant} | {ctrl} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
         print()
         print(f"Tuned on the nominal plant: tde/ct k = {tde_gains.k_per_s:g} 1/s, "
@@ -211,7 +237,14 @@ def main() -> None:
               f"{np.percentile(tick, 99):.1f} | <= 150 median, <= 400 p99 |")
         print(f"| one PyBullet step of the arm (write) | {np.median(step):.1f} | "
               f"{np.percentile(step, 99):.1f} | <= 150 median |")
+    print()
+    print("| check | tde | pd | ct | result |")
+    print("|---|---:|---:|---:|---|")
+    rows = checks(results)
+    for name, tde, pd, ct, ok in rows:
+        print(f"| {name} | {tde:.3f} | {pd:.3f} | {ct:.3f} | {'pass' if ok else 'FAIL'} |")
+    return 0 if all(r[-1] for r in rows) else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

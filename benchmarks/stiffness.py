@@ -4,7 +4,8 @@ simulated Touch (ideal sensors, the daemon's default gains), the stiffness
 held at X = 1 (relaxed) and X = 3 (the top of the learned range), on the
 nominal plant, under a 1 N push across the path and against a 2 cm cube on
 the path near the goal (the plants of ``benchmarks/control.py``). Each is run
-with the default bounded estimate (|tau_e_hat| <= k_c X^sf) and with the
+with the default bounded estimate (its slow external part within
+(k_c + k_t) X^sf while the arm tracks, k_c X^sf when it is blocked) and with the
 unbounded one of eq. (39) (``tde_bound_nm=None``) for comparison.
 
 Run::
@@ -134,7 +135,9 @@ def main() -> int:
     print()
     print(f"Default gains: k = {d.k_per_s:g} 1/s, k_s = {d.ks_nm_s_rad} N m s/rad, Gamma eps = "
           f"{d.gamma * d.eps_nm:g} N m, phi = {d.phi_rad_s:g} rad/s, inertia gain {d.inertia_gain:g}, "
-          f"estimate bound k_c = {d.tde_bound_nm} N m per unit X; contact ticks "
+          f"estimate bound k_c = {d.tde_bound_nm} N m per unit X "
+          f"(k_c + k_t = {d.tde_bound_nm + d.tde_track_bound_nm:g} while the joint error is below "
+          f"{d.tde_block_error_rad[0]:g} rad, k_c beyond {d.tde_block_error_rad[1]:g} rad); contact ticks "
           + ", ".join(f"{n} X={x:g}: {m['contact_ticks']}" for (n, x), m in results.items()) + ".")
     b1, b3 = results[("bounded (default)", 1.0)], results[("bounded (default)", 3.0)]
     checks = [

@@ -17,7 +17,8 @@ its slow external part bounded by the stiffness (per joint; k_c = None: no bound
 
     c     = (1 - alpha) M qdd_d(t-L)                 free-space value of tau_e_raw
     s     = lowpass(tau_e_raw - c)                   (tde_bound_cutoff_hz)
-    tau_e_hat = tau_e_raw - (s - sat(s, k_c X^sf))
+    b     = (k_c + k_t w(|e|)) X^sf                  w = 1 below e_on, 0 beyond e_off
+    tau_e_hat = tau_e_raw - (s - sat(s, b))
 
 and the law is, with e = q_d - q, r = e_dot + k e::
 
@@ -94,6 +95,27 @@ Decisions:
   force instead of at the torque limit. The price is disturbance rejection:
   an external force above k_c X^sf (a 1 N push on the Touch is about 0.1 N m
   at the elbow) moves the arm by the impedance's compliance.
+  That price is kept for the blocked arm only: see the tracking allowance.
+* **Tracking allowance: a push is rejected, a blocked arm yields.** While the
+  arm tracks (|e| <= e_on, ``tde_block_error_rad``, default 0.01 rad of joint
+  error norm) the bound is (k_c + k_t) X^sf (``tde_track_bound_nm`` k_t,
+  default 0.12 N m: 0.15 N m at X = 1, above the 0.1 N m of a 1 N push on the
+  Touch), so a push, friction or a heavier payload is cancelled within ticks as
+  by the unbounded estimate, and the error stays far below e_on (a 1 N push
+  deflects the simulated Touch by 0.004 rad at X = 1). An arm held off its
+  reference beyond e_off (default 0.03 rad) is blocked: the reference runs
+  into something, and cancelling more would only press harder into it; there
+  the bound is k_c X^sf and the arm yields in proportion to 1/X^sf (the contact
+  run of the benchmarks holds 0.067 rad). w is a quintic smoothstep between the
+  two, so the bound is continuous in e. A force above (k_c + k_t) X^sf breaks
+  the arm away: the error passes e_off and the arm settles at the compliant
+  deflection (tau_ext - k_c X^sf) / (k k_s X^sf), like a torque-limiting
+  clutch: with the defaults the fade, k_t X^sf / (e_off - e_on), is steeper
+  than the impedance's static stiffness k k_s X^sf, so under a constant force
+  an equilibrium between e_on and e_off is unstable, and the arm is either
+  rigid (below e_on) or yielding (beyond e_off). The allowance scales with
+  X^sf as the bound does, so the stiffness still orders the response to every
+  force. ``tde_track_bound_nm=0`` gives the bound k_c X^sf at every error.
   ``tde_bound_nm=None`` is the unbounded estimate of eq. (39).
 * **Units.** The paper's k_s = 10, eps = 1, Gamma = 100 have no units; read as
   N m s/rad and N m, Gamma eps = 100 N m is 300 to 500 times the Touch's
@@ -103,10 +125,12 @@ Decisions:
   simulated Touch: k = 25 1/s, k_s = 0.03 N m s/rad, Gamma eps = 0.004 N m,
   phi = 0.2 rad/s (so Gamma eps / phi = 0.02 N m s/rad stays below k_s X
   at every X >= 1: the stiffness, not the floor, sets fine tracking), the
-  bound k_c = 0.03 N m, alpha = 0.25. ``benchmarks/stiffness.py`` chose k_s
-  and k_c: at X = 1 the contact with an obstacle stays below half of that at
-  X = 3 and off the clamp; ``benchmarks/control.py`` chose alpha and the
-  filter. The paper's numbers are reachable by configuration
+  bound k_c = 0.03 N m with the allowance k_t = 0.12 N m over
+  e_on, e_off = 0.01, 0.03 rad, alpha = 0.25. ``benchmarks/stiffness.py``
+  chose k_s, k_c and the allowance: at X = 1 the contact with an obstacle stays
+  below half of that at X = 3 and off the clamp, and a 1 N push moves the arm
+  as little as the unbounded estimate lets it; ``benchmarks/control.py`` chose
+  alpha and the filter. The paper's numbers are reachable by configuration
   (``ImpedanceGains(ks_nm_s_rad=10, gamma=100, eps_nm=1)``), and
   :meth:`ImpedanceGains.warnings` states what they do against given limits.
 * **Clamp.** The output is clamped to the actuator limits; both the unclamped
@@ -168,6 +192,13 @@ class ImpedanceGains:
             estimate's external torque is bounded per joint to k_c X^sf; None: unbounded.
         tde_bound_cutoff_hz: cutoff of the low-pass that separates that slow
             part, Hz (> 0).
+        tde_track_bound_nm: k_t, N m (scalar or 3 values, >= 0): while the arm
+            tracks its reference the bound is (k_c + k_t) X^sf, so a brief push
+            is cancelled as by the unbounded estimate; 0: the bound is k_c X^sf
+            at every error.
+        tde_block_error_rad: (e_on, e_off), rad, 0 <= e_on < e_off: the norm of
+            the joint error over which k_t fades out (all of it below e_on, none
+            above e_off: the arm is held off its reference, i.e. blocked).
 
     Raises ValueError naming the field when a value is out of its range.
     """
@@ -183,6 +214,8 @@ class ImpedanceGains:
     inertia_gain: float = 0.25
     tde_bound_nm: float | tuple[float, float, float] | None = 0.03
     tde_bound_cutoff_hz: float = 20.0
+    tde_track_bound_nm: float | tuple[float, float, float] = 0.12
+    tde_block_error_rad: tuple[float, float] = (0.01, 0.03)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.k_per_s) and self.k_per_s >= 0):
@@ -212,6 +245,17 @@ class ImpedanceGains:
             if not (np.all(np.isfinite(kc)) and np.all(kc > 0)):
                 raise ValueError("ImpedanceGains.tde_bound_nm must be > 0 (scalar or 3 values) "
                                  f"or None, got {self.tde_bound_nm!r}")
+        kt = np.broadcast_to(np.asarray(self.tde_track_bound_nm, dtype=float), (3,))
+        if not (np.all(np.isfinite(kt)) and np.all(kt >= 0)):
+            raise ValueError("ImpedanceGains.tde_track_bound_nm must be >= 0 (scalar or 3 values), "
+                             f"got {self.tde_track_bound_nm!r}")
+        try:
+            eb = tuple(float(v) for v in self.tde_block_error_rad)
+        except (TypeError, ValueError):
+            eb = ()
+        if not (len(eb) == 2 and all(math.isfinite(v) for v in eb) and 0 <= eb[0] < eb[1]):
+            raise ValueError("ImpedanceGains.tde_block_error_rad must be (e_on, e_off) with "
+                             f"0 <= e_on < e_off, rad, got {self.tde_block_error_rad!r}")
 
     def warnings(self, tau_max_nm: np.ndarray, x_range: tuple[float, float] = (1.0, 3.0)) -> list[str]:
         """What these gains do against actuator limits ``tau_max_nm`` (3,), N m,
@@ -328,6 +372,8 @@ class TdeImpedanceLaw:
         self._kc = (None if gains.tde_bound_nm is None else
                     np.broadcast_to(np.asarray(gains.tde_bound_nm, dtype=float), (3,)).copy())
         self._bound = np.zeros(3)
+        self._kt = np.broadcast_to(np.asarray(gains.tde_track_bound_nm, dtype=float), (3,)).copy()
+        self._e_on, self._e_off = (float(v) for v in gains.tde_block_error_rad)
         self._beta_b = 1.0 - math.exp(-2.0 * math.pi * gains.tde_bound_cutoff_hz * period_s)
         self._ext_slow = np.zeros(3)
         self._qdd_des_prev = np.zeros(3)
@@ -351,15 +397,25 @@ class TdeImpedanceLaw:
         self._v2 = np.zeros(3)
         self._have_prev = False
 
-    def _limit_external(self, th: np.ndarray, stiffness: float) -> None:
-        """Bound the slow external part of the estimate ``th`` (in place) to k_c X.
+    def _limit_external(self, th: np.ndarray, stiffness: float, e: np.ndarray) -> None:
+        """Bound the slow external part of the estimate ``th`` (in place) to
+        (k_c + k_t w(|e|)) X, ``e`` the joint error.
 
         The free-space value of the estimate is c = (1 - alpha) M qdd_d(t-L)
         (the inertia the reduced gain leaves in it); its deviation from c is
         the external torque, low-passed at ``tde_bound_cutoff_hz``, and what
-        that slow part exceeds k_c X by is taken out of the estimate.
+        that slow part exceeds the bound by is taken out of the estimate.
+        w is 1 for |e| <= e_on, 0 for |e| >= e_off, a quintic smoothstep between.
         """
         c, slow, b, v = self._v1, self._ext_slow, self._bound, self._v2
+        en = math.sqrt(float(e[0]) ** 2 + float(e[1]) ** 2 + float(e[2]) ** 2)
+        if en <= self._e_on:
+            w = 1.0
+        elif en >= self._e_off:
+            w = 0.0
+        else:
+            u = (en - self._e_on) / (self._e_off - self._e_on)
+            w = 1.0 - u * u * u * (u * (6.0 * u - 15.0) + 10.0)
         np.dot(self._Mp, self._qdd_des_prev, out=c)
         c *= 1.0 - self._alpha_m
         np.subtract(th, c, out=v)
@@ -367,7 +423,9 @@ class TdeImpedanceLaw:
         v *= self._beta_b
         slow += v
         # excess = slow - clip(slow, -b, b), subtracted from the estimate
-        np.multiply(self._kc, stiffness, out=b)
+        np.multiply(self._kt, w, out=b)
+        b += self._kc
+        b *= stiffness
         np.minimum(slow, b, out=v)
         b *= -1.0
         np.maximum(v, b, out=v)
@@ -444,7 +502,7 @@ class TdeImpedanceLaw:
             th += self._Gp
             np.subtract(self._tau_ring[self._tau_i], th, out=th)
             if self._kc is not None:
-                self._limit_external(th, stiffness)
+                self._limit_external(th, stiffness, e)
             tau += th
         else:
             th[:] = 0.0

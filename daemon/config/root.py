@@ -11,7 +11,8 @@ or of the component a section is derived from)::
                   strategy
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,
                   accel_cutoff_hz, inertia_gain, tde_bound_nm,
-                  tde_bound_cutoff_hz  (defaults: ImpedanceGains)
+                  tde_bound_cutoff_hz, tde_track_bound_nm,
+                  tde_block_error_rad  (defaults: ImpedanceGains)
     [control]     allowed_users, allowed_groups, idle_timeout_s, requests_per_s, burst,
                   max_clients
     [supervisor]  arm_stale_ms, emg_stale_ms, emg_required, max_consecutive_overruns,

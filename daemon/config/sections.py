@@ -27,6 +27,7 @@ from reflexd.daemon.config.loader import Key, derived_section
 from reflexd.daemon.config.values import (
     NO_EMG,
     NONNEGATIVE,
+    POSITIVE,
     ClockKind,
     ConfigError,
     LawKind,
@@ -304,6 +305,11 @@ class ControllerConfig:
             yields in proportion to 1/X^sf; None (``"none"``): unbounded.
         tde_bound_cutoff_hz: low-pass that separates the slow external part
             the bound acts on, Hz (> 0).
+        tde_track_bound_nm: k_t, N m (>= 0), one number or three: while the arm
+            tracks, the bound is (k_c + k_t) X^sf, so a brief push is rejected;
+            0: the bound is k_c X^sf at every error.
+        tde_block_error_rad: [e_on, e_off], rad (0 <= e_on < e_off): the joint
+            error norm over which k_t fades out (the arm is blocked beyond e_off).
 
     The paper's k_s = 10, eps = 1, Gamma = 100 are accepted: the law's output
     is clamped to the actuator limits, and the law logs a warning that
@@ -324,6 +330,8 @@ class ControllerConfig:
     inertia_gain: float = _GAINS.inertia_gain
     tde_bound_nm: float | tuple[float, float, float] | None = _GAINS.tde_bound_nm
     tde_bound_cutoff_hz: float = _GAINS.tde_bound_cutoff_hz
+    tde_track_bound_nm: float | tuple[float, float, float] = _GAINS.tde_track_bound_nm
+    tde_block_error_rad: tuple[float, float] = _GAINS.tde_block_error_rad
 
     def __post_init__(self) -> None:
         set_field(self, "k_per_s", check_number("controller.k_per_s", self.k_per_s, NONNEGATIVE))
@@ -335,6 +343,10 @@ class ControllerConfig:
                                                      Bounds(gt=0, le=1)))
         set_field(self, "tde_bound_cutoff_hz", check_number("controller.tde_bound_cutoff_hz",
                                                             self.tde_bound_cutoff_hz))
+        set_field(self, "tde_track_bound_nm", _per_joint("controller.tde_track_bound_nm",
+                                                         self.tde_track_bound_nm, "N m", bounds=NONNEGATIVE))
+        set_field(self, "tde_block_error_rad", _error_band("controller.tde_block_error_rad",
+                                                           self.tde_block_error_rad))
         for name in ("gamma", "eps_nm", "phi_rad_s"):
             set_field(self, name, check_number(f"controller.{name}", getattr(self, name), NONNEGATIVE))
         set_field(self, "law", check_enum("controller.law", self.law, LawKind))
@@ -354,24 +366,37 @@ class ControllerConfig:
                               eps_nm=self.eps_nm, phi_rad_s=self.phi_rad_s, law=str(self.law),
                               accel_cutoff_hz=self.accel_cutoff_hz, tde=tde,
                               inertia_gain=self.inertia_gain, tde_bound_nm=self.tde_bound_nm,
-                              tde_bound_cutoff_hz=self.tde_bound_cutoff_hz)
+                              tde_bound_cutoff_hz=self.tde_bound_cutoff_hz,
+                              tde_track_bound_nm=self.tde_track_bound_nm,
+                              tde_block_error_rad=self.tde_block_error_rad)
 
 
-def _per_joint(key: str, v: object, unit: str, *,
-               or_none: bool = False) -> float | tuple[float, float, float]:
-    """A gain > 0 given as one number or three (per joint); ``or_none``: the
-    error also names ``"none"`` (the caller has let None through)."""
+def _per_joint(key: str, v: object, unit: str, *, or_none: bool = False,
+               bounds: Bounds = POSITIVE) -> float | tuple[float, float, float]:
+    """A gain within ``bounds`` (default > 0) given as one number or three (per
+    joint); ``or_none``: the error also names ``"none"`` (the caller has let None through)."""
     if isinstance(v, numbers.Real) or isinstance(v, (str, Mapping)) or v is None:
         try:
-            return check_number(key, v)  # type: ignore[return-value]
+            return check_number(key, v, bounds)  # type: ignore[return-value]
         except ConfigError:
             alt = ', or "none"' if or_none else ""
-            raise ConfigError(key, f"expected a number > 0 or 3 numbers > 0 (per joint){alt}, "
+            raise ConfigError(key, f"expected a number {bounds} or 3 numbers {bounds} (per joint){alt}, "
                                    f"got {spell(v)}") from None
     out = check_vec3(key, v, unit, what="(per joint)")
     for i, x in enumerate(out):  # type: ignore[arg-type]
-        check_number(f"{key}[{i}]", x)
+        check_number(f"{key}[{i}]", x, bounds)
     return out  # type: ignore[return-value]
+
+
+def _error_band(key: str, v: object) -> tuple[float, float]:
+    """``[e_on, e_off]``: two numbers with 0 <= e_on < e_off."""
+    if isinstance(v, (str, bytes, Mapping)) or not isinstance(v, Iterable) or len(list(v)) != 2:
+        raise ConfigError(key, f"expected [e_on, e_off], two numbers in rad with 0 <= e_on < e_off, "
+                               f"got {spell(v)}")
+    on, off = (check_number(f"{key}[{i}]", x, NONNEGATIVE) for i, x in enumerate(v))
+    if not on < off:  # type: ignore[operator]
+        raise ConfigError(key, f"expected e_on < e_off, got {spell(v)}")
+    return (on, off)  # type: ignore[return-value]
 
 
 #: ``control.max_clients``: the slots kept for stop, estop and status

@@ -345,10 +345,11 @@ def test_the_effective_gain_is_never_below_ks_x(rng):
 
 # -- compliance: the estimate's slow external part is bounded by k_c X ----------
 
-def held_against(tau_ext, x, bound):
-    """Hold a pose against a constant external torque (above the bound); the error at the end."""
+def held_against(tau_ext, x, bound, track=0.0):
+    """Hold a pose against a constant external torque; the error at the end.
+    ``track``: the tracking allowance k_t (0: the bound is k_c X at every error)."""
     model = ArmLike()
-    gains = ImpedanceGains(accel_cutoff_hz=None, tde_bound_nm=bound)
+    gains = ImpedanceGains(accel_cutoff_hz=None, tde_bound_nm=bound, tde_track_bound_nm=track)
     law = TdeImpedanceLaw(model, gains, BIG, L)
     hold = lambda t: (np.array([0.0, 0.7, 0.5]), np.zeros(3), np.zeros(3))  # noqa: E731
     log = simulate(law, model, hold, lambda t: tau_ext, 1200, [0.0, 0.7, 0.5], substeps=1, x=x)
@@ -372,16 +373,34 @@ def test_a_persistent_external_torque_meets_the_impedance_in_proportion_to_x():
     assert np.abs(e).max() < 1e-4
 
 
+def test_the_tracking_allowance_rejects_a_push_and_breaks_away_beyond_it():
+    # while the arm tracks (|e| <= e_on) the bound is (k_c + k_t) X: a torque
+    # below it is cancelled as by the unbounded estimate
+    g = ImpedanceGains()
+    kc, kt = g.tde_bound_nm, g.tde_track_bound_nm
+    small = np.array([0.0, 0.9, -0.6]) * (kc + kt)
+    for x in (1.0, 3.0):
+        e, _ = held_against(small * x, x, kc, track=kt)
+        assert np.abs(e).max() < 1e-4, x
+    # beyond it the arm gives way, the error passes e_off and the bound falls
+    # to k_c X: the deflection of the k_c law, in proportion to 1/X
+    large = np.array([0.0, 0.3, 0.0])
+    e, _ = held_against(large, 1.0, kc, track=kt)
+    want = (0.3 - kc) / (g.k_per_s * g.ks_nm_s_rad)
+    assert np.linalg.norm(e) > g.tde_block_error_rad[1]
+    assert e[1] == pytest.approx(want, rel=2e-3)
+
+
 def test_a_stalled_joint_does_not_wind_up_to_the_clamp():
     # a rigid stop: the reference runs on, the joint cannot follow. The unbounded
     # estimate integrates K_imp r into the stop up to the clamp; the bounded one
     # settles at k_c X + K_imp r
     model = ArmLike()
 
-    def run(bound):
+    def run(bound, off=0.05):
         law = TdeImpedanceLaw(model, ImpedanceGains(tde_bound_nm=bound), TMAX, L)
         q = np.array([0.0, 0.7, 0.5])
-        q_des = q + np.array([0.0, 0.02, 0.0])
+        q_des = q + np.array([0.0, off, 0.0])
         G = model.gravity(q)
         out = []
         for _ in range(1500):
@@ -393,7 +412,13 @@ def test_a_stalled_joint_does_not_wind_up_to_the_clamp():
     bounded = run(0.03)
     assert free[-1] == pytest.approx(TMAX[1] - model.gravity(np.array([0.0, 0.7, 0.5]))[1], rel=1e-6)
     g = ImpedanceGains()
-    assert bounded[-1] == pytest.approx(0.03 + g.ks_nm_s_rad * g.k_per_s * 0.02, rel=1e-3)
+    # held off by 0.05 rad (beyond e_off): the bound is k_c X
+    assert bounded[-1] == pytest.approx(0.03 + g.ks_nm_s_rad * g.k_per_s * 0.05, rel=1e-3)
+    # held off by 0.005 rad (below e_on, a joint that still counts as tracking):
+    # the allowance is there, (k_c + k_t) X, and still no wind-up
+    near = run(0.03, off=0.005)
+    assert near[-1] == pytest.approx(0.03 + g.tde_track_bound_nm + g.ks_nm_s_rad * g.k_per_s * 0.005,
+                                     rel=1e-3)
 
 
 # -- the paper's own gains (k_s = 10, eps = 1, Gamma = 100) ---------------------
@@ -429,6 +454,9 @@ def test_the_papers_gains_are_clamped_and_stated(caplog):
     (dict(inertia_gain=0.0), "inertia_gain"), (dict(inertia_gain=1.5), "inertia_gain"),
     (dict(tde_bound_nm=0.0), "tde_bound_nm"), (dict(tde_bound_nm=(0.1, -1.0, 0.1)), "tde_bound_nm"),
     (dict(tde_bound_cutoff_hz=0.0), "tde_bound_cutoff_hz"),
+    (dict(tde_track_bound_nm=-0.1), "tde_track_bound_nm"),
+    (dict(tde_block_error_rad=(0.03, 0.01)), "tde_block_error_rad"),
+    (dict(tde_block_error_rad=(-0.01, 0.01)), "tde_block_error_rad"),
 ])
 def test_bad_new_gains_name_the_field(kw, field):
     with pytest.raises(ValueError, match=field):
