@@ -1,7 +1,8 @@
 """The TDE impedance law closed around the simulated Touch: with the Touch's
 encoder quantisation the reduced inertia gain tracks better than the exact
 estimate; against an obstacle the default law yields in proportion to 1/X
-where the unbounded estimate pushes to the clamp; the paper's own gains,
+where the unbounded estimate pushes to the clamp, while a push is rejected as
+the unbounded estimate rejects it; the paper's own gains,
 configured in ``[controller]``, run clamped and say what they do."""
 
 from __future__ import annotations
@@ -88,6 +89,26 @@ def test_against_an_obstacle_the_law_yields_in_proportion_to_one_over_x(referenc
     assert contact_torque(soft) < 0.5 * contact_torque(stiff)
     assert soft.saturated.mean() < 0.05
     assert rigid.saturated.mean() > 0.2  # the unbounded estimate winds up into the cube
+
+
+def test_a_push_is_rejected_as_by_the_unbounded_estimate_and_yielded_to_without_the_allowance(reference):
+    # 1 N across the path for 0.3 s mid-movement, X = 1: within the tracking
+    # allowance the default law moves as the unbounded estimate does; with the
+    # allowance off (k_c X alone) the same push moves the arm by centimetres
+    skill, g = reference
+    n = g.t_s.shape[0]
+    push = dict(push=((0.0, 1.0, 0.0), 0.5 * g.t_s[-1], 0.3))
+    nominal = closed_loop(skill, g, ImpedanceGains(), x=1.0)
+
+    def moved(gains):
+        log = closed_loop(skill, g, gains, x=1.0, **push)
+        return float(np.linalg.norm(log.p_m[:n] - nominal.p_m[:n], axis=1).max())
+
+    default = moved(ImpedanceGains())
+    unbounded = moved(ImpedanceGains(tde_bound_nm=None))
+    without = moved(ImpedanceGains(tde_track_bound_nm=0.0))
+    assert default < 1e-3 and default == pytest.approx(unbounded, rel=0.05, abs=2e-5)
+    assert without > 10 * default
 
 
 def test_the_papers_gains_from_the_configuration_run_clamped_and_warn(reference, caplog):
