@@ -126,7 +126,10 @@ class Planner:
             raise ValueError("Planner: time_limit_s must be > 0")
         self._lock = threading.Lock()
         self._job: Job | None = None  # submitted and not yet taken or discarded
-        self._thread: threading.Thread | None = None
+        # the job whose work() has not returned (it may have overrun its limit);
+        # cleared before the client can hear of the result, so a client that
+        # sends its next request on the answer never finds the worker busy
+        self._running: Job | None = None
         #: the finished job waiting for the loop, or None; read without the lock
         self.ready: Job | None = None
 
@@ -143,14 +146,13 @@ class Planner:
                 overran its limit and is still running.
         """
         with self._lock:
-            if self._job is not None or (self._thread is not None and self._thread.is_alive()):
+            if self._job is not None or self._running is not None:
                 raise CommandRefused("another load or task is being planned; try again when it is "
                                      "answered")
             job = Job(kind, peer, deferred, time.monotonic() + self.time_limit_s)
-            self._job = job
-            self._thread = threading.Thread(target=self._work, args=(job, work), daemon=True,
-                                            name=f"reflexd-planner-{kind}")
-            self._thread.start()
+            self._job = self._running = job
+            threading.Thread(target=self._work, args=(job, work), daemon=True,
+                             name=f"reflexd-planner-{kind}").start()
 
     def take(self) -> Job | None:
         """The ready job, removed (the loop applies it and settles its Deferred); None if none."""
@@ -167,8 +169,8 @@ class Planner:
             if not isinstance(e, ValueError):
                 log.error("planning a %s failed", job.kind, exc_info=True)
             reason = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+            self._finish(job, None)  # free before the answer: the client may submit on it
             job.deferred.refuse(reason)
-            self._finish(job, None)
             return
         if job.deferred.settled or time.monotonic() > job.deadline_s:
             log.warning("a %s finished after its %g s limit; its result is discarded", job.kind,
@@ -180,6 +182,8 @@ class Planner:
 
     def _finish(self, job: Job, ready: Job | None) -> None:
         with self._lock:
+            if self._running is job:
+                self._running = None
             if ready is not None:
                 self.ready = ready
             elif self._job is job:

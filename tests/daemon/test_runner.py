@@ -199,7 +199,7 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         "run.lock_memory": False})
     runner = Runner(cfg, serve=True)
     out = {}
-    th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
+    th = threading.Thread(target=lambda: out.setdefault("r", runner.run()), daemon=True)
     th.start()
 
     last = {}
@@ -259,5 +259,7 @@ def test_a_serving_daemon_takes_the_next_task_over_the_socket(skill_path, tmp_pa
         assert request(sock, "status")["state"] == "IDLE"
         request(sock, "stop")
     finally:
+        if th.is_alive() and out.get("r") is None:  # a failed step above: stop the daemon anyway
+            runner._stop_flag = True
         th.join(30)
     assert out["r"].state == State.IDLE and not out["r"].failed
