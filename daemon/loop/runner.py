@@ -615,6 +615,10 @@ class Runner:
                 # state directory; a refusal would leave only reset (which clears the latch)
                 # or a signal to end it
                 return {"result": {"state": sup.state.value, "ending": True}}
+            if sup.state == State.STOPPING:
+                # the stop ramp is already running (a task ending, or an earlier stop): this
+                # stop is what is happening, and the daemon ends once the ramp is done
+                return {"result": {"state": sup.state.value, "ending": True}}
             v = sup.stop(now_ns, "stop requested over the control socket")
         elif command == "estop":
             v = sup.estop(now_ns, ESTOP_REQUESTED)

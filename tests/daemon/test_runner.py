@@ -156,6 +156,9 @@ def test_control_socket_during_a_realtime_run(skill_path, tmp_path):
             time.sleep(0.01)
         assert status is not None and status["state"] == "RUNNING"
         assert request(sock, "stop")["state"] == "STOPPING"
+        # a second stop during the 0.2 s ramp is what is happening: answered, not refused
+        again = request(sock, "stop")
+        assert again == {"state": "STOPPING", "ending": True}
     finally:
         th.join(30)
     r = out["r"]
