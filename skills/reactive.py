@@ -201,12 +201,18 @@ class ReactiveBasis:
 class LearningCurvePoint:
     """Fit quality after ``groups`` enhancement groups (``columns`` in all):
     forcing RMS error relative to the targets' RMS, and the path RMSE (m) of the
-    position channels that the forcing error causes."""
+    position channels that the forcing error causes.
+
+    ``update`` is 0 for the points of a batch learn and n for those of a
+    skill's n-th incremental update: such a point is the fit with ``groups``
+    groups, evaluated on the class-mean targets of every demonstration learned
+    up to and including that update."""
 
     groups: int
     columns: int
     forcing_rel_rmse: float
     path_rmse_m: float
+    update: int = 0
 
 
 @dataclass
@@ -243,6 +249,7 @@ def fit_reactive(
     rank: int | None = None,
     energy: float = 0.999,
     seed: int = 0,
+    keep_groups: bool = False,
 ) -> ReactiveFit:
     """Learn K reactive styles on a shared basis, adding enhancement groups.
 
@@ -250,7 +257,7 @@ def fit_reactive(
         sigma: (N,) common grid of the obstacle-relative phase, evenly spaced by
             the normalised-time step of ``zoh`` (zoh.h).
         targets: (K, N, c) class-mean forcing targets Delta f^Tar on that grid.
-        basis: the basis to extend (its ``groups`` list is filled in place).
+        basis: the basis to extend (its ``groups`` list is changed in place).
         zoh: discretised DMP transformation system (normalised time), used to
             measure the path error a forcing error causes.
         position_channels: channels of ``targets`` that are positions (m).
@@ -259,10 +266,31 @@ def fit_reactive(
         tol_m: stop when the path RMSE is at or below this (m).
         min_gain: also stop when three more groups improved the path RMSE by
             less than this fraction (the rest is noise of the demonstrations).
-        ridge: ridge relative to the mean diagonal of the initial Gram matrix
-            (then fixed, so every addition solves the same regularised problem).
+        ridge: ridge relative to the mean diagonal of the group-free Gram
+            matrix (then fixed, so every addition solves the same regularised
+            problem; it does not depend on the targets).
         rank: style rank for every channel; None chooses it by ``energy``.
         seed: seed of the enhancement groups (group j uses seed + j).
+        keep_groups: False (a batch fit) starts from no group. True (an
+            incremental update) keeps the basis's groups as the first ones
+            the stopping rule visits: group j is the stored one where it exists
+            and ``make_group_from_seed(seed + j)`` after that, which is the
+            group a batch fit would make (the stored groups came from those
+            seeds), so both walk the same columns.
+
+    **One stopping rule for batch and update.** The curve is evaluated at
+    every group count g = 0, 1, ... in turn and the rule (``tol_m``,
+    ``min_gain`` over three groups, ``max_groups``) decides after each point
+    whether to go on. A kept group is not refitted: the regularised Gram
+    matrix of all the kept columns is factorised once (block Cholesky, the
+    same chain of :meth:`IncrementalRidge.add_columns` a batch fit runs), and
+    the weights of a prefix of g groups are two triangular solves on the
+    factor's leading block (:meth:`IncrementalRidge.prefix_weights`); past the
+    kept groups, new groups are appended with ``add_columns``; where the rule
+    stops before the kept groups run out, the rest are dropped from ``basis``.
+    Given the same targets, a fit with ``keep_groups=True`` therefore ends with
+    the group count and weights a batch fit ends with.
+
     Returns a :class:`ReactiveFit`.
     """
     sigma = np.asarray(sigma, dtype=float)
@@ -272,26 +300,9 @@ def fit_reactive(
     if not np.all(np.isfinite(targets)):
         raise ValueError("reactive targets contain NaN or inf")
     K, N, c = targets.shape
-    basis.groups.clear()
-
-    # -- styles: SVD per channel (eq. 27) -------------------------------------
-    ranks: list[int] = []
-    lambdas: list[np.ndarray] = []
-    base_cols: list[np.ndarray] = []
-    for a in range(c):
-        M = targets[:, :, a].T  # (N, K)
-        U, S, Vt = np.linalg.svd(M, full_matrices=False)
-        if rank is not None:
-            r = int(min(rank, len(S)))
-        else:
-            e = np.cumsum(S**2)
-            total = e[-1]
-            r = 1 if total <= 0 else int(np.searchsorted(e, energy * total) + 1)
-            r = min(r, len(S))
-        ranks.append(r)
-        lambdas.append(Vt[:r].T.copy())  # (K, r)
-        base_cols.append(U[:, :r] * S[:r])  # (N, r)
-    Y = np.hstack(base_cols)  # (N, sum r)
+    if not keep_groups:
+        basis.groups.clear()
+    ranks, lambdas, Y = _styles(targets, rank, energy)
     offsets = np.cumsum([0] + ranks)
 
     def class_weights(W: np.ndarray) -> np.ndarray:
@@ -317,32 +328,90 @@ def fit_reactive(
             p_rmse = 0.0
         return LearningCurvePoint(groups, X.shape[1], f_rel, p_rmse)
 
-    X = basis.design(sigma)
-    G0 = X.T @ X
+    X0 = basis.design(sigma, n_groups=0)
+    G0 = X0.T @ X0
     lam = ridge * float(np.trace(G0)) / G0.shape[0]
-    curve: list[LearningCurvePoint] = []
-    if basis.normalise == "rbf":
-        solver = IncrementalRidge(X, Y, lam)
-        W = solver.weights
-    else:
-        W = ridge_solve(X, Y, lam)
-    curve.append(evaluate(X, W, 0))
-    def improving() -> bool:
-        if len(curve) < 4:
-            return True
-        return curve[-1].path_rmse_m < (1.0 - min_gain) * curve[-4].path_rmse_m
-
-    while curve[-1].path_rmse_m > tol_m and len(basis.groups) < max_groups and improving():
-        j = len(basis.groups)
-        basis.groups.append(make_group_from_seed(seed + j, basis.n_kernels, group_size,
-                                                 weight_scale=basis.node_scale))
-        if basis.normalise == "rbf":
-            B = basis.group_columns(sigma, j)
-            solver.add_columns(B)
-            X = np.hstack([X, B])
-            W = solver.weights
-        else:
-            X = basis.design(sigma)
-            W = ridge_solve(X, Y, lam)
-        curve.append(evaluate(X, W, len(basis.groups)))
+    prefixes = (_CholeskyPrefixes if basis.normalise == "rbf" else _Refits)(basis, sigma, X0, Y, lam)
+    curve = [evaluate(*prefixes.solve(0), 0)]
+    g = 0
+    while curve[-1].path_rmse_m > tol_m and g < max_groups and _improving(curve, min_gain):
+        if g == len(basis.groups):
+            basis.groups.append(make_group_from_seed(seed + g, basis.n_kernels, group_size,
+                                                     weight_scale=basis.node_scale))
+            prefixes.append(g)
+        g += 1
+        curve.append(evaluate(*prefixes.solve(g), g))
+    del basis.groups[g:]
+    _, W = prefixes.solve(g)
     return ReactiveFit(basis, class_weights(W), ranks, lambdas, curve)
+
+
+def _improving(curve: Sequence[LearningCurvePoint], min_gain: float) -> bool:
+    """False when the last three groups improved the path RMSE by less than ``min_gain``."""
+    if len(curve) < 4:
+        return True
+    return curve[-1].path_rmse_m < (1.0 - min_gain) * curve[-4].path_rmse_m
+
+
+def _styles(targets: np.ndarray, rank: int | None,
+            energy: float) -> tuple[list[int], list[np.ndarray], np.ndarray]:
+    """Eq. (27) per channel: ranks r_a, style coefficients (K, r_a) and the
+    stacked base targets Y (N, sum r_a)."""
+    ranks: list[int] = []
+    lambdas: list[np.ndarray] = []
+    base_cols: list[np.ndarray] = []
+    for a in range(targets.shape[2]):
+        M = targets[:, :, a].T  # (N, K)
+        U, S, Vt = np.linalg.svd(M, full_matrices=False)
+        if rank is not None:
+            r = int(min(rank, len(S)))
+        else:
+            e = np.cumsum(S**2)
+            total = e[-1]
+            r = 1 if total <= 0 else int(np.searchsorted(e, energy * total) + 1)
+            r = min(r, len(S))
+        ranks.append(r)
+        lambdas.append(Vt[:r].T.copy())  # (K, r)
+        base_cols.append(U[:, :r] * S[:r])  # (N, r)
+    return ranks, lambdas, np.hstack(base_cols)
+
+
+class _CholeskyPrefixes:
+    """Ridge weights of every prefix of the basis's groups, "rbf" normalisation:
+    one block-Cholesky factor of all the groups' columns, prefix solves on its
+    leading blocks."""
+
+    def __init__(self, basis: ReactiveBasis, sigma: np.ndarray, X0: np.ndarray,
+                 Y: np.ndarray, lam: float) -> None:
+        self._basis, self._sigma = basis, sigma
+        self._solver = IncrementalRidge(X0, Y, lam)
+        for j in range(len(basis.groups)):
+            self.append(j)
+
+    def append(self, j: int) -> None:
+        self._solver.add_columns(self._basis.group_columns(self._sigma, j))
+
+    def solve(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        """(design (N, c_g), weights (c_g, k)) with the first g groups."""
+        W = self._solver.prefix_weights(g + 1)
+        return self._solver.design_matrix[:, :W.shape[0]], W
+
+
+class _Refits:
+    """Ridge weights of every prefix of the basis's groups, "paper"
+    normalisation: the normaliser changes with every group, so each prefix is
+    its own batch fit."""
+
+    def __init__(self, basis: ReactiveBasis, sigma: np.ndarray, X0: np.ndarray,
+                 Y: np.ndarray, lam: float) -> None:
+        self._basis, self._sigma, self._Y, self._lam = basis, sigma, Y, lam
+        self._last: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def append(self, j: int) -> None:
+        """Nothing to extend: :meth:`solve` builds each prefix's design."""
+
+    def solve(self, g: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._last is None or self._last[0] != g:
+            X = self._basis.design(self._sigma, n_groups=g)
+            self._last = (g, X, ridge_solve(X, self._Y, self._lam))
+        return self._last[1], self._last[2]

@@ -281,6 +281,49 @@ class IncrementalRidge:
         self._W = self._solve()
         self._resid = None
 
+    def prefix_weights(self, n_blocks: int) -> FloatArray:
+        """(c_n, k) ridge weights of the first ``n_blocks`` blocks alone (a new array).
+
+        The leading ``c_n x c_n`` block of ``L`` is the Cholesky factor of the
+        prefix's regularised Gram matrix (block Cholesky appends rows and
+        columns and never changes earlier ones), so this is two triangular
+        solves, ``O(c_n^2 k)``, and equals :func:`ridge_solve` on the prefix's
+        columns up to rounding. ``n_blocks`` counts ``A0`` as block 1.
+
+        Raises ValueError unless ``1 <= n_blocks <= len(block_sizes)``.
+        """
+        c = self._prefix_columns(n_blocks)
+        if c == self._c:
+            return self._W.copy()
+        L = np.asfortranarray(self._L[:c, :c])
+        return _tri_solve(L, _tri_solve(L, self._AtY[:c], 0), 1)
+
+    def truncate(self, n_blocks: int) -> None:
+        """Keep the first ``n_blocks`` blocks and drop the rest, exactly.
+
+        The state becomes the one the solver had after those blocks were added
+        (the factor's leading block, the leading rows of ``A^T Y``), so later
+        :meth:`add_columns` calls continue from there.
+
+        Raises ValueError unless ``1 <= n_blocks <= len(block_sizes)``.
+        """
+        c = self._prefix_columns(n_blocks)
+        if c == self._c:
+            return
+        self._L = np.asfortranarray(self._L[:c, :c])
+        self._AtY = self._AtY[:c].copy()
+        self._blocks = self._blocks[:n_blocks]
+        self._c = c
+        self._W = self._solve()
+        self._resid = None
+
+    def _prefix_columns(self, n_blocks: int) -> int:
+        if (isinstance(n_blocks, (bool, np.bool_)) or not isinstance(n_blocks, (int, np.integer))
+                or not 1 <= n_blocks <= len(self._blocks)):
+            raise ValueError(f"n_blocks must be an integer in [1, {len(self._blocks)}], "
+                             f"got {n_blocks!r}")
+        return int(sum(self._blocks[:n_blocks]))
+
     # -- read-only views ----------------------------------------------------
 
     @property

@@ -8,11 +8,27 @@ Layout (version 1)::
                    "ranks": [...], "style_coefficients": [...]},
      "rules": RuleBase, "ranges": {input: [lo, hi]}, "board_size_m": [x, y],
      "obstacle_size_m": s, "strategy_map": {direction: value},
-     "learning_curve": [{"groups", "columns", "forcing_rel_rmse", "path_rmse_m"}],
-     "emg": {...}, "provenance": {...}}
+     "learning_curve": [{"groups", "columns", "forcing_rel_rmse", "path_rmse_m"[, "update"]}],
+     "emg": {...}, "provenance": {...}[, "learning_statistics": {...}]}
 
 where a DMP is ``{"n_basis", "K", "D", "gamma", "scaling", "overlap", "ridge",
 "sg_window_s", "tail", "weights" (n_basis x d), "duration_s", "dt_s", "start", "goal"}``.
+
+``learning_statistics`` (:class:`reflexd.skills.skill.LearningStatistics`) is
+what ``reflexd learn --update`` continues from::
+
+    {"config": {every LearnConfig field}, "grid_step": h, "span": [lo, hi],
+     "extent": [lo, hi], "classes": [{"name", "count", "target_sum" (N x 4),
+     "input_sum" (3), "duration_sum_s", "lateral_sum_m"}], "reaction_reach_m",
+     "obstacle_size_sum_m", "reactive_count"}
+
+It is optional: a file without it (an earlier reflexd's) loads and runs, and
+only an update refuses it. When present it is checked like the rest, and
+against the rest: its classes are the skill's, in order; its window (from
+``span`` and ``extent``) is the reactive basis's; ``target_sum`` has one row
+per point of the sigma grid that window and ``grid_step`` give; the counts
+add up to ``reactive_count``. A learning-curve point's ``update`` is written
+only when it is not 0 (a batch learn's points), so older files round-trip.
 
 Floats are written with Python's shortest round-trip repr, so save -> load ->
 save is byte-identical and every array comes back bit for bit. Loading checks
@@ -26,6 +42,7 @@ into a RecursionError.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -39,7 +56,7 @@ from reflexd.skills.bls import EnhancementGroup
 from reflexd.skills.dmp import DMP
 from reflexd.skills.fuzzy import RuleBase
 from reflexd.skills.reactive import LearningCurvePoint, ReactiveBasis
-from reflexd.skills.skill import Skill
+from reflexd.skills.skill import ClassStatistics, LearnConfig, LearningStatistics, Skill
 
 __all__ = ["SkillFileError", "FORMAT", "VERSION", "MAX_JSON_DEPTH", "skill_to_dict", "skill_from_dict",
            "save_skill", "load_skill", "loads_skill", "dumps_skill", "skill_hash"]
@@ -108,10 +125,28 @@ def skill_to_dict(s: Skill) -> dict:
         "strategy_map": {k: float(v) for k, v in s.strategy_map.items()},
         "learning_curve": [
             {"groups": p.groups, "columns": p.columns, "forcing_rel_rmse": p.forcing_rel_rmse,
-             "path_rmse_m": p.path_rmse_m} for p in s.curve
+             "path_rmse_m": p.path_rmse_m} | ({"update": p.update} if p.update else {})
+            for p in s.curve
         ],
         "emg": s.emg,
         "provenance": s.provenance,
+    } | ({} if s.learning is None else {"learning_statistics": _stats_to_dict(s.learning)})
+
+
+def _stats_to_dict(st: LearningStatistics) -> dict:
+    cfg = dataclasses.asdict(st.config)
+    cfg["board_size_m"] = [float(v) for v in st.config.board_size_m]
+    return {
+        "config": cfg,
+        "grid_step": float(st.grid_step),
+        "span": [float(st.span[0]), float(st.span[1])],
+        "extent": [float(st.extent[0]), float(st.extent[1])],
+        "classes": [{"name": c.name, "count": int(c.count), "target_sum": _arr(c.target_sum),
+                     "input_sum": _arr(c.input_sum), "duration_sum_s": float(c.duration_sum_s),
+                     "lateral_sum_m": float(c.lateral_sum_m)} for c in st.classes],
+        "reaction_reach_m": float(st.reaction_reach_m),
+        "obstacle_size_sum_m": float(st.obstacle_size_sum_m),
+        "reactive_count": int(st.reactive_count),
     }
 
 
@@ -211,6 +246,66 @@ class _Reader:
         return m
 
 
+    def statistics(self, d: Any, names: list[str], basis: ReactiveBasis) -> LearningStatistics:
+        w = "learning_statistics"
+        if not isinstance(d, dict):
+            raise self.fail(w, f"expected an object, got {type(d).__name__}")
+        cfg = self.learn_config(self.get(d, "config", w), f"{w}.config")
+        h = self.number(d, "grid_step", w, positive=True)
+        span = self.array(self.get(d, "span", w), f"{w}.span", (2,))
+        extent = self.array(self.get(d, "extent", w), f"{w}.extent", (2,))
+        if not (extent[0] <= span[0] < span[1] <= extent[1]):
+            raise self.fail(f"{w}.span", f"expected extent[0] <= span[0] < span[1] <= extent[1], "
+                                         f"got span {span.tolist()}, extent {extent.tolist()}")
+        st = LearningStatistics(cfg, h, (float(span[0]), float(span[1])),
+                                (float(extent[0]), float(extent[1])), [], 0.0, 0.0, 0)
+        if st.window() != (basis.sigma_lo, basis.sigma_hi):
+            raise self.fail(f"{w}.span", f"its window {list(st.window())} is not the reactive basis's "
+                                         f"[{basis.sigma_lo}, {basis.sigma_hi}]")
+        n = st.sigma().shape[0]
+        classes_raw = self.get(d, "classes", w)
+        if not isinstance(classes_raw, list) or [c.get("name") if isinstance(c, dict) else None
+                                                 for c in classes_raw] != names:
+            raise self.fail(f"{w}.classes", f"expected one entry per class {names}, in that order")
+        for k, c in enumerate(classes_raw):
+            wk = f"{w}.classes[{k}]"
+            st.classes.append(ClassStatistics(
+                names[k], int(self.number(c, "count", wk, positive=True, integer=True)),
+                self.array(self.get(c, "target_sum", wk), f"{wk}.target_sum", (n, 4)),
+                self.array(self.get(c, "input_sum", wk), f"{wk}.input_sum", (3,)),
+                self.number(c, "duration_sum_s", wk, positive=True),
+                self.number(c, "lateral_sum_m", wk)))
+        st.reaction_reach_m = self.number(d, "reaction_reach_m", w)
+        st.obstacle_size_sum_m = self.number(d, "obstacle_size_sum_m", w, positive=True)
+        st.reactive_count = int(self.number(d, "reactive_count", w, positive=True, integer=True))
+        if st.reactive_count != sum(c.count for c in st.classes):
+            raise self.fail(f"{w}.reactive_count", f"{st.reactive_count} is not the sum of the "
+                                                   f"classes' counts ({sum(c.count for c in st.classes)})")
+        return st
+
+    def learn_config(self, d: Any, w: str) -> LearnConfig:
+        if not isinstance(d, dict):
+            raise self.fail(w, f"expected an object, got {type(d).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(LearnConfig)}
+        for key in d:
+            if key not in fields:
+                raise self.fail(f"{w}.{key}", f"unknown key (known: {sorted(fields)})")
+        kw: dict[str, Any] = {}
+        for name, f in fields.items():
+            default = f.default
+            if name == "board_size_m":
+                v = self.array(self.get(d, name, w), f"{w}.{name}", (2,))
+                kw[name] = (float(v[0]), float(v[1]))
+            elif name == "normalise":
+                kw[name] = self.string(d, name, w)
+            elif name == "rank":
+                kw[name] = (None if self.get(d, name, w) is None
+                            else int(self.number(d, name, w, positive=True, integer=True)))
+            else:
+                kw[name] = self.number(d, name, w, integer=isinstance(default, int))
+        return LearnConfig(**kw)
+
+
 def skill_from_dict(d: Any, path: str | None = None) -> Skill:
     """Rebuild a skill from its dict; raises :class:`SkillFileError` naming the field."""
     r = _Reader(path)
@@ -288,7 +383,9 @@ def skill_from_dict(d: Any, path: str | None = None) -> Skill:
     curve = [LearningCurvePoint(r.number(p, "groups", f"learning_curve[{i}]", integer=True),
                                 r.number(p, "columns", f"learning_curve[{i}]", integer=True),
                                 r.number(p, "forcing_rel_rmse", f"learning_curve[{i}]"),
-                                r.number(p, "path_rmse_m", f"learning_curve[{i}]"))
+                                r.number(p, "path_rmse_m", f"learning_curve[{i}]"),
+                                r.number(p, "update", f"learning_curve[{i}]", integer=True)
+                                if isinstance(p, dict) and "update" in p else 0)
              for i, p in enumerate(curve_raw)]
     emg = r.get(d, "emg", "")
     prov = r.get(d, "provenance", "")
@@ -296,9 +393,12 @@ def skill_from_dict(d: Any, path: str | None = None) -> Skill:
         raise r.fail("emg", "expected an object")
     if not isinstance(prov, dict):
         raise r.fail("provenance", "expected an object")
+    stats = None
+    if "learning_statistics" in d:
+        stats = r.statistics(d["learning_statistics"], names, basis)
     return Skill(ordinary, stiffness, basis, names, np.array(weights), np.array(ratios), rules,
                  ranges, (float(board[0]), float(board[1])), smap, curve, ranks, style,
-                 r.number(d, "obstacle_size_m", "", positive=True), prov, emg)
+                 r.number(d, "obstacle_size_m", "", positive=True), prov, emg, stats)
 
 
 def _json_depth(text: str) -> int:
