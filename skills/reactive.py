@@ -316,8 +316,12 @@ def fit_reactive(
     pos = list(position_channels)
 
     def evaluate(X: np.ndarray, W: np.ndarray, groups: int) -> LearningCurvePoint:
-        theta = class_weights(W)
-        fit = np.einsum("nj,kjc->knc", X, theta)
+        # the classes' fits through the base targets' fit: X theta_k[:, a] =
+        # (X W_a) lambda_a[k], one BLAS product instead of K
+        XW = X @ W  # (N, sum r)
+        fit = np.empty((K, N, c))
+        for a in range(c):
+            fit[:, :, a] = (XW[:, offsets[a]:offsets[a + 1]] @ lambdas[a].T).T
         err = fit - targets
         f_rel = float(np.sqrt(np.mean(err**2))) / t_rms
         if pos:

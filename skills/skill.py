@@ -214,6 +214,11 @@ class LearningStatistics:
     obstacle_size_sum_m: float
     reactive_count: int
 
+    def copy(self) -> LearningStatistics:
+        """An independent copy (the arrays copied, the frozen config shared)."""
+        return dataclasses.replace(self, classes=[dataclasses.replace(
+            c, target_sum=c.target_sum.copy(), input_sum=c.input_sum.copy()) for c in self.classes])
+
     def window(self) -> tuple[float, float]:
         """(sigma_lo, sigma_hi) of the reactive basis (:func:`reaction_window`)."""
         return reaction_window(self.span, self.extent)
@@ -479,7 +484,9 @@ def update_skill(skill: Skill, demos: Sequence[Demo], *, record: dict | None = N
     one entry: ``record`` (e.g. recordings and time) with the trials, the
     classes added and extended and the groups before and after.
 
-    Does not change ``skill``.
+    Does not change ``skill``; the result shares its ordinary and stiffness
+    DMPs (an update never changes them; copying their caches would cost more
+    than the rest of a small update).
 
     Raises ValueError, naming what to do, when ``skill`` has no learning
     statistics (a skill file from an earlier reflexd), ``demos`` is empty,
@@ -503,12 +510,12 @@ def update_skill(skill: Skill, demos: Sequence[Demo], *, record: dict | None = N
     _check_reactive(demos)
     samples = [_measure(d, skill.ordinary, skill.stiffness, stats.config.onset_frac) for d in demos]
     _check_window(stats, samples, skill.ordinary.duration_s)
-    new = copy.deepcopy(stats)
+    new = stats.copy()
     _accumulate(new, samples)
     basis = ReactiveBasis.from_dict(skill.basis.to_dict())
     before = {c.name: c.count for c in stats.classes}
     out = _skill_from_statistics(
-        copy.deepcopy(skill.ordinary), copy.deepcopy(skill.stiffness), new, basis,
+        skill.ordinary, skill.stiffness, new, basis,
         keep_groups=True, strategy_map=dict(skill.strategy_map),
         provenance=copy.deepcopy(skill.provenance))
     updates = list(out.provenance.get("updates", []))
