@@ -97,11 +97,15 @@ def _print_curve(skill) -> None:
     print("reactive learning curve (paper Fig. 8):")
     print("| groups | columns | forcing error (rel.) | path RMSE (mm) |")
     print("|---:|---:|---:|---:|")
+    last = skill.curve[-1].update if skill.curve else 0
     for p in skill.curve:
-        print(f"| {p.groups} | {p.columns} | {p.forcing_rel_rmse:.4f} | {p.path_rmse_m * 1e3:.3f} |")
+        if p.update == last:  # an updated skill: the latest fit's points
+            print(f"| {p.groups} | {p.columns} | {p.forcing_rel_rmse:.4f} | {p.path_rmse_m * 1e3:.3f} |")
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
+    if args.update is not None:
+        return _cmd_learn_update(args)
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import find_recordings, read_trials
     from reflexd.skills.skill import LearnConfig
@@ -123,6 +127,58 @@ def cmd_learn(args: argparse.Namespace) -> int:
     _print_curve(skill)
     save_skill(skill, args.output)
     print(f"skill written to {args.output} (sha256 {skill_hash(skill)[:12]})")
+    return 0
+
+
+#: ``learn`` flag -> LearnConfig field, for the flags an update must not change
+_LEARN_FLAGS = {"max_groups": "--max-groups", "normalise": "--normalise", "rank": "--rank",
+                "n_basis": "--n-basis", "seed": "--seed"}
+
+
+class _ExplicitFlag(argparse.Action):
+    """Stores the value and records that the flag was given (``args.explicit``),
+    so that ``learn --update`` can tell a flag's default from a user's choice."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        namespace.explicit = set(getattr(namespace, "explicit", ())) | {self.dest}
+
+
+def _cmd_learn_update(args: argparse.Namespace) -> int:
+    """``reflexd learn RECORDINGS --update SKILL -o OUT``: the recordings' reactive
+    trials added to SKILL (:mod:`reflexd.daemon.recording.update`), written to OUT."""
+    from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.daemon.recording.update import update_from_trials
+    from reflexd.skills.skillfile import load_skill, save_skill, skill_hash
+
+    skill = load_skill(args.update)
+    if skill.learning is None:
+        raise CliError(f"--update {args.update}: the skill file has no learning statistics (it was "
+                       "written by an earlier reflexd); relearn in batch: reflexd learn with all "
+                       "the recordings, without --update")
+    cfg = skill.learning.config
+    for dest in sorted(getattr(args, "explicit", ())):
+        if dest in _LEARN_FLAGS and getattr(args, dest) != getattr(cfg, dest):
+            raise CliError(f"{_LEARN_FLAGS[dest]} {getattr(args, dest)}: the skill was learned with "
+                           f"{dest} = {getattr(cfg, dest)!r} and an update keeps the first learn's "
+                           "settings; drop the flag, or relearn in batch")
+    paths = find_recordings(args.recordings)
+    if not paths:
+        raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
+    trials = read_trials(paths)
+    try:
+        updated = update_from_trials(skill, trials, sources=[str(p) for p in paths])
+    except ValueError as e:
+        raise CliError(f"--update {args.update}: {e}") from None
+    entry = updated.provenance["updates"][-1]
+    print(f"updated {args.update} with {len(trials)} trials "
+          f"(update {len(updated.provenance['updates'])}):")
+    print(f"  classes added:    {', '.join(entry['classes_added']) or '-'}")
+    print(f"  classes extended: {', '.join(entry['classes_extended']) or '-'}")
+    print(f"  enhancement groups: {entry['groups_before']} -> {entry['groups_after']}")
+    _print_curve(updated)
+    save_skill(updated, args.output)
+    print(f"skill written to {args.output} (sha256 {skill_hash(updated)[:12]})")
     return 0
 
 
@@ -529,11 +585,17 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("learn", help="learn a skill from recordings")
     s.add_argument("recordings", nargs="+", help="recordings (*.mcap) or folders of them")
     s.add_argument("-o", "--output", required=True, help="skill file to write (JSON)")
-    s.add_argument("--max-groups", type=int, default=20, help="cap on enhancement groups")
-    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf")
-    s.add_argument("--rank", type=int, default=None, help="style rank (default: by energy)")
-    s.add_argument("--n-basis", type=int, default=50)
-    s.add_argument("--seed", type=int, default=0, help="seed of the enhancement nodes")
+    s.add_argument("--update", metavar="SKILL", default=None,
+                   help="add the recordings' reactive trials to this learned skill instead of "
+                        "learning from scratch (the settings below stay the skill's)")
+    s.add_argument("--max-groups", type=int, default=20, action=_ExplicitFlag,
+                   help="cap on enhancement groups")
+    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf", action=_ExplicitFlag)
+    s.add_argument("--rank", type=int, default=None, action=_ExplicitFlag,
+                   help="style rank (default: by energy)")
+    s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag)
+    s.add_argument("--seed", type=int, default=0, action=_ExplicitFlag,
+                   help="seed of the enhancement nodes")
     s.set_defaults(func=cmd_learn)
 
 
