@@ -13,7 +13,7 @@ Modules:
 * ``greville`` -- the Greville pseudo-inverse update, for comparison only.
 * ``reactive`` -- reactive skills: forcing terms added to the ordinary DMP.
 * ``fuzzy`` -- the fuzzy rule base that blends reactive styles.
-* ``skill`` -- the whole skill and :func:`learn_skill`.
+* ``skill`` -- the whole skill, :func:`learn_skill` and :func:`update_skill`.
 * ``generalize`` -- a learned skill generalised to a new task
   (``from reflexd.skills.generalize import generalize``: the function shares
   its module's name, so it is not a name of this package).
@@ -36,7 +36,8 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.skills.ridge": ("IncrementalRidge", "NearlyDependentColumnsError", "ridge_solve"),
     "reflexd.skills.reactive": ("ReactiveBasis", "ReactiveFit", "fit_reactive"),
     "reflexd.skills.fuzzy": ("BlendInfo", "RuleBase"),
-    "reflexd.skills.skill": ("Demo", "LearnConfig", "Skill", "learn_skill"),
+    "reflexd.skills.skill": ("Demo", "LearnConfig", "LearningStatistics", "Skill", "learn_skill",
+                             "update_skill"),
     "reflexd.skills.generalize": ("GeneralizationError", "Generalized", "reference_steppers",
                                   "strategy_value"),
     "reflexd.skills.skillfile": ("MAX_JSON_DEPTH", "SkillFileError", "dumps_skill", "load_skill",

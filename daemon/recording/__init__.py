@@ -14,6 +14,8 @@ Modules:
 * ``decode`` -- the validation and decoding of a recording's messages, and
   :class:`RecordingError`.
 * ``learn`` -- recorded trials to a learned skill (:func:`learn_from_trials`).
+* ``update`` -- recorded reactive trials added to a learned skill
+  (:func:`update_from_trials`, ``reflexd learn --update``).
 """
 
 from reflexd.surface import lazy_surface
@@ -24,4 +26,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
                                         "write_trial"),
     "reflexd.daemon.recording.decode": ("RecordingError",),
     "reflexd.daemon.recording.learn": ("learn_from_trials", "movement_span", "trial_to_demo"),
+    "reflexd.daemon.recording.update": ("update_from_trials",),
 })
