@@ -28,6 +28,19 @@ What is measured:
   broad learning** against a batch re-solve and the **EMG** filter against
   scipy's ``sosfilt``: the functions of ``bench_fuzzy_emg.py`` and
   ``bench_bls.py`` beside this file.
+* **Incremental learning** (``reflexd learn --update``) at Table I's scale: the
+  65 trials of ``synthesize(trials_per_condition=5, seed=0)``; a skill learned
+  from the 60 trials without the class long/tall/left (and read back from its
+  file) gets that class's 5 trials by :func:`update_from_trials`, against a
+  batch :func:`learn_from_trials` on all 65 with the skill's EMG calibration
+  (the same calibration for every trial, so the two compute the same thing).
+  Timed: the update (stiffness of the 5 new trials, their reactive targets,
+  the refit from the stored statistics; the skill already loaded) and the
+  batch learn (every trial's stiffness, both DMPs, every target, the fit; the
+  trials already read). Compared: the largest class-weight difference over
+  the largest batch weight, and the largest distance between the two skills'
+  generalised paths (mm) on the paper scenario, a low obstacle with a right
+  pass and an obstacle at the new class's demonstrated condition.
 * **Generalisation**: one call of :func:`reflexd.skills.generalize.generalize` on
   the paper scenario, for a skill learned once from the synthetic
   demonstrator; and a second table of what generalisation produces
@@ -76,10 +89,13 @@ import bench_fuzzy_emg
 import handwriting
 
 from reflexd.daemon.recording.learn import learn_from_trials
+from reflexd.daemon.recording.update import update_from_trials
 from reflexd.sim_backend.demonstrator.trials import synthesize
 from reflexd.skills.dmp import DMP
+from reflexd.skills.emg_calibration import EmgCalibration
 from reflexd.skills.frames import task_frame
 from reflexd.skills.generalize import GeneralizationError, box_clearance, generalize
+from reflexd.skills.skillfile import dumps_skill, loads_skill
 
 DURATION_S = handwriting.DURATION_S
 N_BASIS = 50
@@ -310,6 +326,52 @@ def bench_generalize(cfg: Settings) -> dict:
     return {"generalize_us": median_us_per_call(loop, cfg.generalize_calls, cfg.repeats)}
 
 
+UPDATE_CLASS = "long/tall/left"
+
+
+def bench_update(cfg: Settings) -> dict:
+    """Update vs batch relearn at Table I's scale (module docstring)."""
+    trials = synthesize(trials_per_condition=5, seed=0)
+    first = [t for t in trials if t.label.key != UPDATE_CLASS]
+    new = [t for t in trials if t.label.key == UPDATE_CLASS]
+    skill = loads_skill(dumps_skill(learn_from_trials(first)))
+    cal = EmgCalibration.from_dict(skill.emg["calibration"])
+
+    def update(n: int) -> None:
+        for _ in range(n):
+            update_from_trials(skill, new)
+
+    def batch(n: int) -> None:
+        for _ in range(n):
+            learn_from_trials(trials, calibration=cal)
+
+    updated = update_from_trials(skill, new)
+    relearned = learn_from_trials(trials, calibration=cal)
+    weight_diff = float(np.abs(updated.class_weights - relearned.class_weights).max()
+                        / np.abs(relearned.class_weights).max())
+    k = relearned.class_names.index(UPDATE_CLASS)
+    dist, height, strategy = relearned.rules.centres[k]
+    start, goal = np.array([0.04, 0.06, 0.0]), np.array([0.18, 0.04, 0.0])
+    fr = task_frame(start, goal)
+    p = fr.to_world(np.array([dist * fr.length, 0.0, 0.0]))
+    tasks = [(np.array([0.10, 0.05, 0.04]), 0.9), (np.array([0.11, 0.05, 0.02]), 0.1),
+             (np.array([p[0], p[1], height]), float(strategy))]
+    path_mm = 0.0
+    for obstacle, s in tasks:
+        a, b = generalize(updated, start, goal, obstacle, s), generalize(relearned, start, goal, obstacle, s)
+        if a.x.shape != b.x.shape:
+            raise AssertionError("the updated and the relearned skill generalise to different lengths")
+        path_mm = max(path_mm, 1e3 * float(np.abs(a.x - b.x).max()))
+    return {
+        "update_us": median_us_per_call(update, 2 if cfg.quick else 5, cfg.repeats),
+        "batch_us": median_us_per_call(batch, 1, MIN_REPEATS),
+        "max_rel_weight_diff": weight_diff,
+        "max_path_diff_mm": path_mm,
+        "trials": len(trials), "new_trials": len(new),
+        "groups_before": len(skill.basis.groups), "groups_after": len(updated.basis.groups),
+    }
+
+
 def _box(o: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     h = size / 2
     return np.array([o[0] - h, o[1] - h, 0.0]), np.array([o[0] + h, o[1] + h, o[2]])
@@ -420,6 +482,18 @@ def other_rows(fuzzy: dict, bls: list[dict], emg: dict, gen: dict) -> list[Row]:
                     ratio(emg["peer_us_per_sample"], emg["reflexd_us_per_sample"])))
     rows.append(Row("generalize paper scenario (us)", gen["generalize_us"], "-", None, None))
     return rows
+
+
+def update_rows(u: dict) -> list[Row]:
+    peer = "batch relearn"
+    return [
+        Row(f"update vs batch relearn, {u['new_trials']} of {u['trials']} trials (us)", u["update_us"],
+            peer, u["batch_us"], ratio(u["batch_us"], u["update_us"])),
+        Row("update vs batch relearn max weight diff (rel.)", u["max_rel_weight_diff"], peer, None,
+            None, "diff"),
+        Row("update vs batch relearn max generalised-path diff (mm)", u["max_path_diff_mm"], peer,
+            None, None, "diff"),
+    ]
 
 
 def fmt_value(v: float | None, kind: str) -> str:
@@ -547,8 +621,9 @@ def main(argv: list[str] | None = None) -> None:
         emg = bench_fuzzy_emg.bench_emg()
         bls = bench_bls.bench_bls(repeats=cfg.bls_repeats)
         gen = bench_generalize(cfg)
+        upd = bench_update(cfg)
         quality = generalization_quality(cfg.quick)
-    rows = dmp_rows(dmp) + other_rows(fuzzy, bls, emg, gen)
+    rows = dmp_rows(dmp) + other_rows(fuzzy, bls, emg, gen) + update_rows(upd)
     machine = machine_info(cfg)
 
     print(markdown_table(rows))
@@ -569,7 +644,7 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.json is not None:
         raw = {"machine": machine, "dmp": dmp, "fuzzy": fuzzy, "bls": bls, "emg": emg,
-               "generalize": gen, "generalization": quality, "rows": [asdict(r) for r in rows]}
+               "generalize": gen, "update": upd, "generalization": quality, "rows": [asdict(r) for r in rows]}
         args.json.write_text(json.dumps(raw, indent=2) + "\n")
 
 

@@ -291,6 +291,12 @@ def fit_reactive(
     Given the same targets, a fit with ``keep_groups=True`` therefore ends with
     the group count and weights a batch fit ends with.
 
+    The factor is rebuilt from the basis at each call, not stored in the skill
+    file: for the synthetic Table I skill (1193 grid points, 72 columns) the
+    rebuild takes about 4 ms of a 45-90 ms update, while storing it would add
+    80 KB of JSON (0.9 MB at 20 groups) and a second description of the basis
+    that a loader would have to check against the first.
+
     Returns a :class:`ReactiveFit`.
     """
     sigma = np.asarray(sigma, dtype=float)

@@ -91,6 +91,15 @@ class LearnConfig:
     ``width_factor`` is the fuzzy sets' ``w_f`` of
     :func:`reflexd.skills.fuzzy.level_widths`: each side of a set is ``w_f``
     times the gap to the neighbouring demonstrated level on that side.
+
+    ``onset_frac``: a reactive demonstration's reaction span is where its
+    path deviates from the ordinary skill by more than this fraction of its
+    own largest deviation (and 1 mm), :func:`reaction_span`. Each
+    demonstration's own threshold keeps the span independent of the others
+    (composable); 0.1 gives the synthetic Table I set a window as tight as
+    5 % of the set's largest deviation did (a 5 % threshold of each
+    demonstration's own deviation follows the demonstrator's ordinary
+    variability far into the approach and the retreat).
     """
 
     n_basis: int = 50
