@@ -18,14 +18,20 @@ where a DMP is ``{"n_basis", "K", "D", "gamma", "scaling", "overlap", "ridge",
 what ``reflexd learn --update`` continues from::
 
     {"config": {every LearnConfig field}, "grid_step": h, "span": [lo, hi],
-     "extent": [lo, hi], "classes": [{"name", "count", "target_sum" (N x 4),
+     "extent": [lo, hi], "classes": [{"name", "count", "target_sum_b64" (N x 4),
      "input_sum" (3), "duration_sum_s", "lateral_sum_m"}], "reaction_reach_m",
      "obstacle_size_sum_m", "reactive_count"}
+
+``target_sum_b64`` is the (N, 4) array of sums as base64 of its float64
+values, little-endian, row by row: exact like the rest, and the bulk of the
+section (N is about 1100 for the synthetic Table I skill: 12 classes of 4400
+numbers) in 11 bytes a number instead of the 26 of an indented JSON list,
+which matters because a run's log carries the skill file.
 
 It is optional: a file without it (an earlier reflexd's) loads and runs, and
 only an update refuses it. When present it is checked like the rest, and
 against the rest: its classes are the skill's, in order; its window (from
-``span`` and ``extent``) is the reactive basis's; ``target_sum`` has one row
+``span`` and ``extent``) is the reactive basis's; ``target_sum_b64`` has one row
 per point of the sigma grid that window and ``grid_step`` give; the counts
 add up to ``reactive_count``. A learning-curve point's ``update`` is written
 only when it is not 0 (a batch learn's points), so older files round-trip.
@@ -42,6 +48,8 @@ into a RecursionError.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import dataclasses
 import hashlib
 import json
@@ -89,6 +97,10 @@ class SkillFileError(ValueError):
 
 def _arr(a: np.ndarray) -> Any:
     return np.asarray(a, dtype=float).tolist()
+
+
+def _b64(a: np.ndarray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a, dtype="<f8").tobytes()).decode("ascii")
 
 
 def _dmp_to_dict(d: DMP) -> dict:
@@ -141,7 +153,7 @@ def _stats_to_dict(st: LearningStatistics) -> dict:
         "grid_step": float(st.grid_step),
         "span": [float(st.span[0]), float(st.span[1])],
         "extent": [float(st.extent[0]), float(st.extent[1])],
-        "classes": [{"name": c.name, "count": int(c.count), "target_sum": _arr(c.target_sum),
+        "classes": [{"name": c.name, "count": int(c.count), "target_sum_b64": _b64(c.target_sum),
                      "input_sum": _arr(c.input_sum), "duration_sum_s": float(c.duration_sum_s),
                      "lateral_sum_m": float(c.lateral_sum_m)} for c in st.classes],
         "reaction_reach_m": float(st.reaction_reach_m),
@@ -222,6 +234,23 @@ class _Reader:
             raise self.fail(name, "contains NaN or inf")
         return a
 
+    def b64_array(self, d: Any, key: str, where: str, shape: tuple[int, int]) -> np.ndarray:
+        """A float64 array stored as base64 (:func:`_b64`) of exactly ``shape``."""
+        name = f"{where}.{key}"
+        text = self.string(d, key, where)
+        try:
+            raw = base64.b64decode(text.encode("ascii"), validate=True)
+        except (binascii.Error, UnicodeEncodeError):
+            raise self.fail(name, "not base64 text") from None
+        want = shape[0] * shape[1] * 8
+        if len(raw) != want:
+            raise self.fail(name, f"expected {shape[0]} x {shape[1]} float64 values ({want} bytes), "
+                                  f"got {len(raw)} bytes")
+        a = np.frombuffer(raw, dtype="<f8").reshape(shape).astype(float)
+        if not np.all(np.isfinite(a)):
+            raise self.fail(name, "contains NaN or inf")
+        return a
+
     def dmp(self, d: Any, where: str, dim: int | None) -> DMP:
         if not isinstance(d, dict):
             raise self.fail(where, f"expected an object, got {type(d).__name__}")
@@ -271,7 +300,7 @@ class _Reader:
             wk = f"{w}.classes[{k}]"
             st.classes.append(ClassStatistics(
                 names[k], int(self.number(c, "count", wk, positive=True, integer=True)),
-                self.array(self.get(c, "target_sum", wk), f"{wk}.target_sum", (n, 4)),
+                self.b64_array(c, "target_sum_b64", wk, (n, 4)),
                 self.array(self.get(c, "input_sum", wk), f"{wk}.input_sum", (3,)),
                 self.number(c, "duration_sum_s", wk, positive=True),
                 self.number(c, "lateral_sum_m", wk)))

@@ -4,6 +4,7 @@ rule, and the skill file's learning-statistics section."""
 
 from __future__ import annotations
 
+import base64
 import copy
 import dataclasses
 import json
@@ -128,8 +129,14 @@ def test_a_file_without_the_section_loads_runs_and_round_trips(learned_skill):
 
 @pytest.mark.parametrize("edit, field", [
     (lambda s: s.pop("grid_step"), "learning_statistics.grid_step"),
-    (lambda s: s["classes"][0].__setitem__("target_sum", [[0.0] * 4] * 3),
-     "learning_statistics.classes[0].target_sum"),
+    (lambda s: s["classes"][0].__setitem__("target_sum_b64", "AAAAAAAAAAA="),
+     "learning_statistics.classes[0].target_sum_b64"),
+    (lambda s: s["classes"][0].__setitem__("target_sum_b64", "not base64!"),
+     "learning_statistics.classes[0].target_sum_b64"),
+    (lambda s: s["classes"][0].__setitem__(
+        "target_sum_b64", base64.b64encode(np.full(len(base64.b64decode(s["classes"][0]["target_sum_b64"])) // 8,
+                                                   np.nan).tobytes()).decode()),
+     "learning_statistics.classes[0].target_sum_b64"),
     (lambda s: s["classes"][1].__setitem__("count", 0), "learning_statistics.classes[1].count"),
     (lambda s: s["classes"].reverse(), "learning_statistics.classes"),
     (lambda s: s.__setitem__("reactive_count", 35), "learning_statistics.reactive_count"),
