@@ -105,11 +105,17 @@ def _stiffness_panel(ax, g: Generalized, low_tall: Sequence[tuple[str, Generaliz
 
 
 def _curve_panel(ax, skill: Skill) -> None:
-    """(d) the reactive learning curve: path and forcing error against enhancement groups."""
-    if skill.curve:
-        gr = [p.groups for p in skill.curve]
-        ax.semilogy(gr, [p.path_rmse_m * 1e3 for p in skill.curve], "o-", label="path RMSE (mm)")
-        ax.semilogy(gr, [p.forcing_rel_rmse for p in skill.curve], "s--", label="forcing error (rel.)")
+    """(d) the reactive learning curve: path and forcing error against enhancement
+    groups, one pair of lines per stage (the first learn, then each update: every
+    stage re-walks the groups on all the demonstrations learned so far)."""
+    stages = sorted({p.update for p in skill.curve})
+    for n in stages:
+        pts = [p for p in skill.curve if p.update == n]
+        gr = [p.groups for p in pts]
+        tag = "" if len(stages) == 1 else (" learn" if n == 0 else f" update {n}")
+        ax.semilogy(gr, [p.path_rmse_m * 1e3 for p in pts], "o-", label=f"path RMSE (mm){tag}")
+        ax.semilogy(gr, [p.forcing_rel_rmse for p in pts], "s--", label=f"forcing error (rel.){tag}")
+    if stages:
         ax.set_xlabel("enhancement groups")
         ax.legend(fontsize=7)
     ax.set_title("(d) reactive learning curve")
