@@ -54,8 +54,13 @@ low-passes, steady envelope levels agree between online and offline.
 
 Staleness: this module does not read clocks. When EMG is
 stale or missing the caller must use :attr:`StiffnessMap.safe_x` (and log
-it), then :meth:`EmgStiffnessFilter.reset` once data returns, because the
-filter state is stale too. ``safe_x`` defaults to 1.0 = ``x_min``: the
+it), then :meth:`EmgStiffnessFilter.reset` before the first sample after the
+gap, because the filter state is stale too (the control loop's
+:class:`~reflexd.daemon.loop.tick.EmgInput` does so, and defines the gap). A
+reset filter is exactly a freshly constructed one. Re-filling from its zero
+state, the envelope approaches the signal's level from below: at the defaults
+the low-pass's step response is within 5 % of its final value after 31
+samples (155 ms) and overshoots by at most 4.3 %. ``safe_x`` defaults to 1.0 = ``x_min``: the
 nominal rest stiffness ``K_imp = k_s``, which is also the lowest the map
 commands. Low is the safe side: a stiff arm driven by a wrong or old
 reference produces larger contact forces, while the controller's robust term

@@ -32,13 +32,13 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from reflexd.daemon.runlog.records import StiffnessSource
 from reflexd.daemon.safety.supervisor import Supervisor
-from reflexd.daemon.safety.types import Event, State
+from reflexd.daemon.safety.types import Check, Event, EventKind, State, SupervisorConfig
 from reflexd.drivers.arm import Arm, ArmModel
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import ArmState, EmgBatch, TimeBase
@@ -46,7 +46,7 @@ from reflexd.skills.emg import EmgStiffnessFilter, StiffnessMap
 from reflexd.skills.impedance import LawTerms
 from reflexd.skills.joint_reference import JointReference
 
-__all__ = ["EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper", "Tick", "TickRecord"]
+__all__ = ["EMG_MAX_BRIDGED_SAMPLES", "EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper", "Tick", "TickRecord"]
 
 log = logging.getLogger(__name__)
 
@@ -148,30 +148,77 @@ class SampleClock:
         return stamp_ns + self._offset_ns
 
 
+#: The longest run of missing EMG samples the online filter bridges (10 samples = 50 ms
+#: at 200 Hz, about the envelope low-pass's time constant 1 / (2 pi 3 Hz) = 53 ms): a
+#: shorter hole only delays the envelope by its length, a longer one leaves state that
+#: describes a muscle from before the hole, so the filter restarts (:class:`EmgInput`).
+EMG_MAX_BRIDGED_SAMPLES = 10
+
+
 class EmgInput:
     """The EMG side of the tick: poll without blocking, filter to a stiffness
     factor, keep the time of the newest sample on the loop's clock.
 
     ``filter`` turns batches into X^sf (:class:`~reflexd.skills.emg.EmgStiffnessFilter`);
     ``stiffness_map.safe_x`` is the value used while the stream is stale.
+
+    Restart after a gap. The filter's state is only valid for the samples that
+    follow the ones it has seen, so before the first sample after a *gap* the
+    filter is reset (:meth:`~reflexd.skills.emg.EmgStiffnessFilter.reset`) and
+    fed only the post-gap samples: its outputs are then exactly those of a
+    freshly constructed filter fed them. A gap, once the filter has seen a sample, is any of
+
+    * a silence: the batch arrives more than ``stale_ns`` after the previous
+      one (the supervisor's ``emg_stale_ms``, which :meth:`Tick.start` passes;
+      the tick used ``safe_x`` meanwhile, the samples bridged nothing);
+    * a loss: the batch (or empty batches before it) reports more than
+      ``max_bridged_samples`` samples ``lost``;
+    * a jump: a step between consecutive sample stamps (from the previous
+      batch's last one, and inside the batch) of more than
+      ``max_bridged_samples + 1.5`` sample periods (the half period allows for
+      a driver's grid re-anchoring), or a stamp that does not increase. A
+      jump inside a batch restarts the filter at the sample after it.
+
+    While it re-fills, the restarted filter's output is used from its first
+    sample, as at the start of every stream: from its zero state the envelope
+    approaches the muscle's level from below (the 3 Hz Butterworth's step
+    response is within 5 % after 31 samples, 155 ms, and overshoots by at most
+    4.3 %), so the stiffness rises from ``x_min``, the low and safe side, to the
+    live value without the step a held ``safe_x`` would make when it ends; and a
+    restart is then exactly a fresh start, the same rule the first sample of a
+    run follows. Each restart counts in :attr:`restarts` and leaves one event
+    (:meth:`take_event`), which the tick logs with the supervisor's events.
     """
 
-    __slots__ = ("emg", "filter", "stiffness_map", "x", "last_ns", "_t0_ns")
+    __slots__ = ("emg", "filter", "stiffness_map", "x", "last_ns", "stale_ns", "max_bridged_samples",
+                 "restarts", "_t0_ns", "_last_stamp_ns", "_lost", "_event")
 
     def __init__(self, emg: Emg, stiffness_filter: EmgStiffnessFilter | None,
-                 stiffness_map: StiffnessMap | None = None) -> None:
+                 stiffness_map: StiffnessMap | None = None, *, stale_ns: int | None = None,
+                 max_bridged_samples: int = EMG_MAX_BRIDGED_SAMPLES) -> None:
+        if isinstance(max_bridged_samples, bool) or int(max_bridged_samples) < 0:
+            raise ValueError(f"max_bridged_samples must be >= 0, got {max_bridged_samples!r}")
         self.emg = emg
         self.filter = stiffness_filter
         self.stiffness_map = stiffness_map or StiffnessMap()
         self.x = self.stiffness_map.safe_x
         self.last_ns: int | None = None
+        self.stale_ns = SupervisorConfig().emg_stale_ns if stale_ns is None else int(stale_ns)
+        self.max_bridged_samples = int(max_bridged_samples)
+        self.restarts = 0
         self._t0_ns = 0
+        self._last_stamp_ns: int | None = None
+        self._lost = 0
+        self._event: tuple[int, str, dict[str, Any]] | None = None
 
-    def start(self, now_ns: int) -> None:
+    def start(self, now_ns: int, stale_ns: int | None = None) -> None:
         """The loop starts: staleness counts from now until a sample comes, and the
-        backend is polled with the time since now."""
+        backend is polled with the time since now. ``stale_ns``: the staleness
+        limit of the run's supervisor, ns (None keeps the one given before)."""
         self._t0_ns = now_ns
         self.last_ns = now_ns
+        if stale_ns is not None:
+            self.stale_ns = int(stale_ns)
 
     def use(self, stiffness_filter: EmgStiffnessFilter, stiffness_map: StiffnessMap) -> None:
         """Filter with another skill's calibration from the next tick on."""
@@ -183,13 +230,70 @@ class EmgInput:
         """The filter's current activation in [0, 1] (0 without a filter)."""
         return 0.0 if self.filter is None else float(self.filter.activation)
 
+    @property
+    def has_event(self) -> bool:
+        """A restart waits to be logged (:meth:`take_event`)."""
+        return self._event is not None
+
+    def take_event(self, state: State) -> Event:
+        """The pending restart as a warning event in supervisor ``state`` (and forget it).
+
+        Raises:
+            RuntimeError: no restart is pending (check :attr:`has_event`).
+        """
+        if self._event is None:
+            raise RuntimeError("no EMG filter restart to log")
+        now_ns, reason, detail = self._event
+        self._event = None
+        return Event(now_ns, EventKind.WARNING, state, state, reason, detail)
+
     def poll(self, now_ns: int) -> EmgBatch:
         batch = self.emg.poll(now_ns - self._t0_ns)
-        if len(batch):
-            if self.filter is not None:
-                self.x = self.filter.process(batch.samples)
-            self.last_ns = now_ns
+        n = len(batch)
+        if not n:
+            self._lost += batch.lost  # an empty batch can carry a loss count
+            return batch
+        lost, self._lost = self._lost + batch.lost, 0
+        f = self.filter
+        if f is not None:
+            first = self._restart_at(now_ns, batch, lost) if f.n_samples else None
+            if first is None:
+                self.x = f.process(batch.samples)
+            else:
+                f.reset()
+                self.x = f.process(batch.samples[first:] if first else batch.samples)
+        self._last_stamp_ns = int(batch.stamp_ns[n - 1])
+        self.last_ns = now_ns
         return batch
+
+    def _restart_at(self, now_ns: int, batch: EmgBatch, lost: int) -> int | None:
+        """The index of the batch's first post-gap sample, or None when there is no gap
+        (class docstring); a gap also records the restart's event."""
+        silent_ns = now_ns - self.last_ns if self.last_ns is not None else 0
+        prev = self._last_stamp_ns
+        limit_ns = (self.max_bridged_samples + 1.5) * 1e9 / self.filter.fs_hz
+        cut, jump_ns = None, 0
+        if prev is not None:
+            for i, s in enumerate(batch.stamp_ns.tolist()):
+                d = s - prev
+                if d <= 0 or d > limit_ns:
+                    cut, jump_ns = i, d
+                prev = s
+        why = []
+        if silent_ns > self.stale_ns:
+            why.append(f"stale for {silent_ns / 1e6:g} ms (limit {self.stale_ns / 1e6:g} ms)")
+        if lost > self.max_bridged_samples:
+            why.append(f"{lost} samples lost (more than {self.max_bridged_samples})")
+        if cut is not None:
+            why.append(f"a step of {jump_ns / 1e6:g} ms between sample stamps")
+        if not why:
+            return None
+        self.restarts += 1
+        first = 0 if cut is None else cut
+        detail = {"check": Check.EMG_RESTART.value, "stale_ns": int(silent_ns), "lost": int(lost),
+                  "stamp_step_ns": int(jump_ns), "first_sample": first, "restarts": self.restarts}
+        self._event = (now_ns, "EMG filter restarted after a gap (" + "; ".join(why) + ")", detail)
+        return first
 
 
 class TickRecord:
@@ -281,7 +385,7 @@ class Tick:
                 or not IDLE); its reason is the message.
         """
         if self.emg is not None:
-            self.emg.start(now_ns)
+            self.emg.start(now_ns, self.supervisor.config.emg_stale_ns)
         for request in (self.supervisor.arm, self.supervisor.start):
             verdict = request(now_ns)
             if not verdict:
@@ -371,4 +475,6 @@ class Tick:
         rec.supervisor_state = sup.state
         # most ticks have no event: no list is made for them
         rec.events = sup.drain_events() if sup.has_events else _NO_EVENTS
+        if emg is not None and emg.has_event:  # the EMG filter's restart, with the supervisor's events
+            rec.events = [*rec.events, emg.take_event(sup.state)]
         return rec

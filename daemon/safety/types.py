@@ -63,6 +63,7 @@ class Check(enum.StrEnum):
     SPEED = "speed"
     WORKSPACE = "workspace"
     EMG_STALE = "emg_stale"
+    EMG_RESTART = "emg_restart"
     OVERRUNS = "overruns"
     EXCEPTION = "exception"
     REQUEST = "request"
