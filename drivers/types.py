@@ -170,6 +170,8 @@ class TrialLabel:
     trials ``distance`` is ``"short"``/``"long"``, ``height`` ``"low"``/``"tall"``
     and ``direction`` a :class:`Direction`; the metric facts of the obstacle
     (its position and height in metres) travel with the trial, not the label.
+    ``"calibration"`` marks an EMG calibration recording (rest and maximal
+    contractions, no movement to learn, no obstacle): it is not a demonstration.
     """
 
     kind: str = "ordinary"
@@ -179,11 +181,13 @@ class TrialLabel:
     extra: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.kind not in ("ordinary", "reactive"):
-            raise ValueError(f"TrialLabel.kind must be 'ordinary' or 'reactive', got {self.kind!r}")
-        if self.kind == "ordinary":
+        if self.kind not in ("ordinary", "reactive", "calibration"):
+            raise ValueError(f"TrialLabel.kind must be 'ordinary', 'reactive' or 'calibration', "
+                             f"got {self.kind!r}")
+        if self.kind != "reactive":
             if self.distance or self.height or self.direction:
-                raise ValueError("an ordinary TrialLabel carries no distance, height or direction")
+                raise ValueError(f"a{'n' if self.kind == 'ordinary' else ''} {self.kind} TrialLabel "
+                                 "carries no distance, height or direction")
             return
         if self.distance not in _DISTANCES:
             raise ValueError(f"TrialLabel.distance must be one of {_DISTANCES}, got {self.distance!r}")
@@ -194,9 +198,9 @@ class TrialLabel:
 
     @property
     def key(self) -> str:
-        """A stable name of the condition, e.g. ``"long/tall/left"`` or ``"ordinary"``."""
-        if self.kind == "ordinary":
-            return "ordinary"
+        """A stable name of the condition, e.g. ``"long/tall/left"``, ``"ordinary"`` or ``"calibration"``."""
+        if self.kind != "reactive":
+            return self.kind
         assert self.direction is not None
         return f"{self.distance}/{self.height}/{self.direction.value}"
 

@@ -4,7 +4,8 @@ A frozen dataclass validated on construction (errors name the field,
 ``SimEmgConfig.<field> ...``), with its validation helpers, the BLE
 connection-interval bounds it enforces and the demonstrator defaults
 (:class:`~reflexd.sim_backend.demonstrator.config.DemoConfig`) its channel and band
-fields start from. The armband it configures is
+fields start from, and :func:`calibration_activation`, the simulated operator's
+activation over an EMG calibration protocol. The armband it configures is
 :class:`~reflexd.sim_backend.emg.SimEmg`, whose module docstring explains the
 stream, the losses and the link window.
 """
@@ -21,7 +22,7 @@ from reflexd.checks import float_array
 from reflexd.drivers.types import EMG_CHANNELS, EMG_RATE_HZ
 from reflexd.sim_backend.demonstrator.config import DemoConfig
 
-__all__ = ["REST_ACTIVATION", "SimEmgConfig"]
+__all__ = ["REST_ACTIVATION", "SimEmgConfig", "calibration_activation"]
 
 # BLE allows connection intervals from 7.5 ms to 4 s (Bluetooth Core Specification, LL connection
 # parameters); a value outside cannot be negotiated with a real armband.
@@ -184,3 +185,43 @@ class SimEmgConfig:
             if not (_is_real(r) and math.isfinite(r) and r > d):
                 raise ValueError(f"SimEmgConfig.reconnect_at_s must be finite and > disconnect_at_s "
                                  f"({d!r}), got {r!r}")
+
+
+def calibration_activation(contractions_s: Sequence[tuple[float, float]], end_s: float, *,
+                           rest_level: float = REST_ACTIVATION, mvc_level: float = 1.0,
+                           reaction_s: float = 0.25, rise_s: float = 0.4, fall_s: float = 0.3,
+                           period_s: float = 0.005) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The simulated operator's activation over a calibration protocol (synthetic).
+
+    At ``rest_level`` (the demonstrator's rest, 0.06) everywhere except the
+    prompted contractions ``(start_s, end_s)``: each begins ``reaction_s``
+    after its prompt (a simple reaction time), rises to ``mvc_level`` (1.0:
+    the activation scale's maximal voluntary contraction) over ``rise_s``,
+    holds, and relaxes ``reaction_s`` after the prompt ends, over ``fall_s``
+    (raised-cosine ramps). Sampled every ``period_s`` from 0 to ``end_s``.
+
+    Returns:
+        (times_s, values) for :attr:`SimEmgConfig.activation_times_s` /
+        :attr:`SimEmgConfig.activation_values`.
+
+    Raises:
+        ValueError: levels outside [0, 1], non-positive durations, or a
+            contraction whose end is not after its start.
+    """
+    for name, v in (("rest_level", rest_level), ("mvc_level", mvc_level)):
+        if not (_is_real(v) and 0.0 <= v <= 1.0):
+            raise ValueError(f"calibration_activation: {name} must be in [0, 1], got {v!r}")
+    for name, v in (("end_s", end_s), ("reaction_s", reaction_s), ("rise_s", rise_s),
+                    ("fall_s", fall_s), ("period_s", period_s)):
+        if not (_is_real(v) and math.isfinite(v) and v > 0.0):
+            raise ValueError(f"calibration_activation: {name} must be finite and > 0, got {v!r}")
+    t = np.arange(0.0, end_s + period_s / 2, period_s)
+    a = np.full(t.shape, float(rest_level))
+    for start, end in contractions_s:
+        if not end > start:
+            raise ValueError(f"calibration_activation: contraction ({start!r}, {end!r}) must end after it starts")
+        up = np.clip((t - start - reaction_s) / rise_s, 0.0, 1.0)
+        down = np.clip((t - end - reaction_s) / fall_s, 0.0, 1.0)
+        shape = (0.5 - 0.5 * np.cos(np.pi * up)) * (0.5 + 0.5 * np.cos(np.pi * down))
+        a = np.maximum(a, rest_level + (mvc_level - rest_level) * shape)
+    return tuple(t.tolist()), tuple(a.tolist())

@@ -81,8 +81,9 @@ from reflexd.skills.emg_calibration import N_CHANNELS, EmgCalibration, Stiffness
 # N_CHANNELS, EmgCalibration and StiffnessMap live in .emg_calibration and stay
 # importable from here (daemon.learn, tests and benchmarks import them from here).
 __all__ = [
-    "EmgStiffnessFilter", "activation_offline", "envelopes_offline", "estimate_calibration",
-    "stiffness_offline",
+    "MAX_RAIL_FRACTION", "MIN_MVC_REST_RATIO", "MIN_REST_S", "PEAK_WINDOW_S", "REST_SETTLE_S",
+    "EmgStiffnessFilter", "activation_offline", "calibration_from_segments", "envelopes_offline",
+    "estimate_calibration", "stiffness_offline",
 ]
 
 _DEFAULT_FS_HZ = 200.0
@@ -218,6 +219,156 @@ def estimate_calibration(
     if channel_weights is None:
         return EmgCalibration(rest=rest, mvc=mvc)
     return EmgCalibration(rest=rest, mvc=mvc, channel_weights=np.asarray(channel_weights))
+
+
+#: Calibration protocol estimator (:func:`calibration_from_segments`): seconds dropped at
+#: the start of each rest segment (the operator settles after the prompt).
+REST_SETTLE_S = 1.0
+#: Settled rest needed over all rest segments, s.
+MIN_REST_S = 1.0
+#: Length of the moving window whose highest mean is a contraction's peak, s.
+PEAK_WINDOW_S = 0.5
+#: A channel's MVC level must exceed this multiple of its rest level.
+MIN_MVC_REST_RATIO = 2.0
+#: Largest share of a channel's samples at the int8 limits (-128, 127), in the
+#: contractions or at rest, before the channel counts as saturated.
+MAX_RAIL_FRACTION = 0.25
+
+_RAILS = (-128, 127)
+
+
+def _ranges(ranges: Any, n: int, what: str, k: int) -> list[tuple[int, int]]:
+    out = []
+    for r in ranges:
+        i0, i1 = (int(v) for v in r)
+        if not 0 <= i0 < i1 <= n:
+            raise ValueError(f"recording {k}: {what} range ({i0}, {i1}) is not inside its {n} samples")
+        out.append((i0, i1))
+    return out
+
+
+def _peak_window_mean(env: np.ndarray, w: int) -> np.ndarray:
+    """(8,) highest mean over ``w`` consecutive rows of ``env`` (n >= w rows)."""
+    c = np.concatenate((np.zeros((1, env.shape[1])), np.cumsum(env, axis=0)))
+    return np.max((c[w:] - c[:-w]) / w, axis=0)
+
+
+def _rail_share(raw: np.ndarray, ranges: list[tuple[int, int]]) -> np.ndarray:
+    """(8,) share of the samples inside ``ranges`` at the int8 limits (0 without samples)."""
+    parts = [raw[i0:i1] for i0, i1 in ranges]
+    if not parts:
+        return np.zeros(N_CHANNELS)
+    x = np.concatenate(parts)
+    return np.mean((x <= _RAILS[0]) | (x >= _RAILS[1]), axis=0)
+
+
+def calibration_from_segments(
+    recordings: Sequence[tuple[np.ndarray, Sequence[tuple[int, int]], Sequence[tuple[int, int]]]],
+    fs_hz: float = _DEFAULT_FS_HZ,
+    *,
+    highpass_hz: float = _DEFAULT_HIGHPASS_HZ,
+    lowpass_hz: float = _DEFAULT_LOWPASS_HZ,
+    channel_weights: np.ndarray | Sequence[float] | None = None,
+    rest_settle_s: float = REST_SETTLE_S,
+    peak_window_s: float = PEAK_WINDOW_S,
+    min_ratio: float = MIN_MVC_REST_RATIO,
+    max_rail_fraction: float = MAX_RAIL_FRACTION,
+) -> EmgCalibration:
+    """Rest and MVC levels per channel from an explicit calibration protocol.
+
+    Each recording is ``(samples, rest, contractions)``: (N, 8) raw EMG and the
+    sample index ranges ``[i0, i1)`` in which the operator was told to relax and
+    to contract as hard as possible (one range per repetition). Each recording
+    is filtered as a whole with the zero-phase offline pipeline
+    (:func:`envelopes_offline`, the online filter's cut-offs, so steady levels
+    agree with the online filter: both have DC gain 1).
+
+    Estimator (per channel):
+
+    * ``rest`` = the **mean** envelope over the rest ranges, each without its
+      first ``rest_settle_s`` (the operator settles after the prompt). The
+      mean, not a low percentile, is the level the online filter's envelope
+      fluctuates around at rest, so a relaxed arm gives an activation around 0.
+    * ``mvc`` = the **mean over the repetitions of each contraction's peak
+      window**: the highest mean envelope over ``peak_window_s`` (0.5 s) within
+      the prompted range. The window skips the reaction and the rise of the
+      force and averages out the envelope's ripple; the mean over repetitions
+      is robust to one spike or one weak attempt (a later, stronger effort
+      clips at activation 1, the map's saturated end).
+
+    Refused, naming every bad channel:
+
+    * flat: ``mvc <= min_ratio * rest`` (default 2: a channel whose electrode
+      lost the skin, or a "contraction" that was none);
+    * saturated: more than ``max_rail_fraction`` (25 %) of its samples in the
+      contractions, or at rest, sit at the int8 limits (-128 or 127). A
+      clipped carrier's envelope underestimates (by about 15 % for a Gaussian
+      carrier clipped a quarter of the time) and stops growing with effort.
+
+    Args:
+        recordings: one or more ``(samples, rest, contractions)``; the rest
+            and contraction ranges are pooled over all recordings.
+        fs_hz: sample rate, Hz.
+        highpass_hz, lowpass_hz: pipeline cut-offs, Hz.
+        channel_weights: (8,) weights for the calibration (default uniform).
+        rest_settle_s, peak_window_s, min_ratio, max_rail_fraction: as above.
+
+    Raises:
+        ValueError: no recordings; a recording without rest or contraction
+            ranges, ranges outside it, under ``MIN_REST_S`` of settled rest
+            over all, or a contraction shorter than the peak window (the
+            message starts with ``recording k:``); flat or saturated channels.
+    """
+    if isinstance(recordings, np.ndarray) or len(recordings) == 0:
+        raise ValueError("no calibration recordings")
+    fs = _check_rates(fs_hz, highpass_hz, lowpass_hz)[0]
+    settle, w = int(round(rest_settle_s * fs)), max(1, int(round(peak_window_s * fs)))
+    rest_parts, peaks, rails_mvc, rails_rest = [], [], [], []
+    for k, (samples, rest, contractions) in enumerate(recordings):
+        raw = _check_recording(samples, f"recording {k}")
+        n = raw.shape[0]
+        rest_r = _ranges(rest, n, "rest", k)
+        mvc_r = _ranges(contractions, n, "contraction", k)
+        if not rest_r:
+            raise ValueError(f"recording {k}: no rest segment")
+        if not mvc_r:
+            raise ValueError(f"recording {k}: no contraction segment")
+        try:
+            env = envelopes_offline(raw, fs, highpass_hz, lowpass_hz, zero_phase=True)
+        except ValueError as exc:
+            raise ValueError(f"recording {k}: {exc}") from exc
+        rest_parts += [env[i0 + settle:i1] for i0, i1 in rest_r if i1 > i0 + settle]
+        for j, (i0, i1) in enumerate(mvc_r):
+            if i1 - i0 < w:
+                raise ValueError(f"recording {k}: contraction {j + 1} holds {(i1 - i0) / fs:g} s of EMG, "
+                                 f"shorter than the {w / fs:g} s peak window")
+            peaks.append(_peak_window_mean(env[i0:i1], w))
+        rails_mvc.append(_rail_share(raw, mvc_r) * sum(b - a for a, b in mvc_r))
+        rails_rest.append(_rail_share(raw, rest_r) * sum(b - a for a, b in rest_r))
+    n_rest = sum(p.shape[0] for p in rest_parts)
+    if n_rest < MIN_REST_S * fs:
+        raise ValueError(f"{n_rest / fs:g} s of settled rest (after {rest_settle_s:g} s of settling "
+                         f"per rest segment), need at least {MIN_REST_S:g} s")
+    rest_level = np.concatenate(rest_parts).mean(axis=0)
+    mvc_level = np.mean(peaks, axis=0)
+    n_mvc = sum(b - a for _, _, c in recordings for a, b in c)
+    n_rest_all = sum(b - a for _, r, _ in recordings for a, b in r)
+    share_mvc = np.sum(rails_mvc, axis=0) / n_mvc
+    share_rest = np.sum(rails_rest, axis=0) / n_rest_all
+    bad = []
+    for c in range(N_CHANNELS):
+        if max(share_mvc[c], share_rest[c]) > max_rail_fraction:
+            where = "the contractions" if share_mvc[c] >= share_rest[c] else "rest"
+            bad.append(f"channel {c}: saturated ({max(share_mvc[c], share_rest[c]):.0%} of its samples "
+                       f"in {where} at the int8 limits, more than {max_rail_fraction:.0%})")
+        elif not mvc_level[c] > min_ratio * rest_level[c]:
+            bad.append(f"channel {c}: flat (MVC level {mvc_level[c]:.3g} is not above {min_ratio:g} x "
+                       f"its rest level {rest_level[c]:.3g})")
+    if bad:
+        raise ValueError("; ".join(bad))
+    if channel_weights is None:
+        return EmgCalibration(rest=rest_level, mvc=mvc_level)
+    return EmgCalibration(rest=rest_level, mvc=mvc_level, channel_weights=np.asarray(channel_weights))
 
 
 # ------------------------------------------------------------ online filter

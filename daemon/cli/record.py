@@ -17,12 +17,20 @@ from typing import Any
 
 import numpy as np
 
-from reflexd.daemon.recording.record import RecordError, RecordSettings, record
+from reflexd.daemon.recording.record import (
+    CalibrationProtocol,
+    RecordError,
+    RecordSettings,
+    calibration_path,
+    record,
+    record_calibration,
+)
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import Obstacle, TrialLabel
 
-__all__ = ["SimPlant", "build_sim_plant", "cmd_record", "parse_label", "parse_obstacle", "register"]
+__all__ = ["SimPlant", "build_sim_calibration_plant", "build_sim_plant", "cmd_record", "parse_label",
+           "parse_obstacle", "register"]
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +109,28 @@ def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
                     tuple(demo_cfg.goal_board_m), meta)
 
 
+def build_sim_calibration_plant(protocol: CalibrationProtocol, seed: int = 0, *,
+                                rate_hz: float = 1000.0) -> SimPlant:
+    """The simulated operator calibrating: the simulated arm held still (no hand: the
+    stylus rests where the arm starts) and a simulated armband whose activation is the
+    operator's at rest, rising to full activation (1.0, the scale's MVC) after a
+    reaction time in each prompted contraction
+    (:func:`~reflexd.sim_backend.emg_config.calibration_activation`), seeded with ``seed``."""
+    from reflexd.sim_backend.arm import SimArm
+    from reflexd.sim_backend.arm_config import DEFAULT_START_BOARD_M, SimArmConfig
+    from reflexd.sim_backend.emg import SimEmg
+    from reflexd.sim_backend.emg_config import SimEmgConfig, calibration_activation
+
+    holds = [(a, b) for phase, _, a, b in protocol.phases() if phase == "mvc"]
+    times, values = calibration_activation(holds, protocol.duration_s + 1.0)
+    armband = SimEmg(SimEmgConfig(activation_times_s=times, activation_values=values, seed=seed))
+    arm_cfg = SimArmConfig(rate_hz=rate_hz, seed=seed)
+    meta = {"simulated_operator": "true", "synthetic": "true", "seed": str(seed),
+            "generator": "reflexd.sim_backend.emg_config.calibration_activation"}
+    start = tuple(float(v) for v in DEFAULT_START_BOARD_M)
+    return SimPlant(SimArm(arm_cfg), armband, protocol.duration_s, start, start, meta)
+
+
 # ---------------------------------------------------------------- the command
 
 def parse_label(text: str) -> TrialLabel:
@@ -143,6 +173,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     """``reflexd record`` (see :func:`register`)."""
     from reflexd.daemon.loop.backends import arm_runs_in_real_time, emg_backend
 
+    if args.calibrate:
+        return _cmd_calibrate(args)
+    if args.label is None:
+        raise RecordError("--label is required (or record an EMG calibration with --calibrate)")
     label = parse_label(args.label)
     obstacle = parse_obstacle(args.obstacle, args.unit, label)
     if args.trials < 1:
@@ -188,6 +222,60 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prompt(phase: str, rep: int, duration_s: float) -> None:
+    """The operator's prompt at the start of a calibration phase."""
+    text = {"rest": f"RELAX your forearm completely, hold the stylus loosely ({duration_s:g} s)",
+            "mvc": f"SQUEEZE AS HARD AS YOU CAN, now! (contraction {rep}, {duration_s:g} s)",
+            "relax": f"relax ({duration_s:g} s)"}[phase]
+    print(f"  >>> {text}", flush=True)
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    """``reflexd record --calibrate``: record rest and maximal contractions, check them."""
+    from reflexd.daemon.loop.backends import arm_runs_in_real_time, emg_backend
+    from reflexd.daemon.recording.calibration import CalibrationError, calibration_from_trials
+
+    if args.label is not None or args.obstacle is not None:
+        raise RecordError("--calibrate records rest and maximal contractions: drop --label and --obstacle")
+    if args.seed < 0:
+        raise RecordError(f"--seed must be >= 0, got {args.seed}")
+    protocol = CalibrationProtocol(rest_s=args.rest_s, reps=args.reps, hold_s=args.hold_s,
+                                   pause_s=args.pause_s)
+    clock = args.clock or ("realtime" if arm_runs_in_real_time(args.arm) else "lockstep")
+    path = calibration_path(Path(args.out))
+    meta: dict[str, str] = {}
+    if args.arm == "sim":
+        if args.emg != "sim":
+            if args.emg != "none":
+                emg_backend(args.emg)  # an unknown name fails here with the valid ones
+            raise RecordError(f"--emg {args.emg}: with --arm sim the calibration's EMG comes from the "
+                              "simulated operator: use --emg sim")
+        plant = build_sim_calibration_plant(protocol, args.seed)
+        arm, emg = plant.arm, plant.emg
+        meta.update(plant.meta)
+    else:
+        arm, emg = _device_backends(args)
+    realtime = clock == "realtime"
+    print(f"EMG calibration: {protocol.describe()} ({protocol.duration_s:g} s)"
+          + (": follow the prompts (Ctrl-C to stop)" if realtime else " by the simulated operator"))
+    result = record_calibration(arm, emg, protocol, path, clock_kind=clock, meta=meta,
+                                synthetic=args.arm == "sim", gravity_compensation=not args.zero_torque,
+                                on_phase=_prompt if realtime else None)
+    if result.path is None or result.trial is None:
+        raise RecordError(f"calibration not recorded ({result.reason}): run it again")
+    try:
+        cal = calibration_from_trials([result.trial], [str(result.path)])
+    except CalibrationError as e:
+        raise RecordError(f"{e} (the recording is kept; record the calibration again)") from None
+    print(f"{result.path} ({result.trial.t_s[-1]:.1f} s, {result.trial.emg_t_s.shape[0]} EMG samples)")
+    print("| channel | rest | MVC | MVC / rest |")
+    print("|---|---|---|---|")
+    for c in range(cal.rest.shape[0]):
+        print(f"| {c} | {cal.rest[c]:.2f} | {cal.mvc[c]:.2f} | {cal.mvc[c] / cal.rest[c]:.1f} |")
+    print(f"use it: reflexd learn DEMOS... --calibration {result.path} -o skill.json")
+    return 0
+
+
 def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
     """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
     and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
@@ -222,14 +310,17 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--arm", default="sim", help="arm backend: sim, or a device backend (default sim)")
     s.add_argument("--config", help="TOML configuration: the device sections [touch] and [myo]")
     s.add_argument("--emg", default="sim", help="EMG backend: sim, a device backend, or none (default sim)")
-    s.add_argument("--label", required=True,
-                   help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left'")
+    s.add_argument("--label",
+                   help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left' "
+                        "(required unless --calibrate)")
     s.add_argument("--trials", type=int, default=5,
                    help="trials to record (with --arm sim: demonstrations to play; default 5)")
     s.add_argument("--seed", type=int, default=0, help="seed of the simulated operator (default 0)")
     s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (default: the condition's standard one)")
     s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of --obstacle (default m)")
-    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("-o", "--out", required=True,
+                   help="output folder; with --calibrate a file (*.mcap) or a folder "
+                        "(calibration-NNN.mcap in it)")
     s.add_argument("--clock", choices=("lockstep", "realtime"),
                    help="loop clock (default lockstep with --arm sim, realtime otherwise)")
     s.add_argument("--zero-torque", action="store_true",
@@ -237,5 +328,16 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--timeout-s", type=float, default=None,
                    help="end the session after this long, s (default: none; with --arm sim the "
                         "simulated operator's script length)")
+    c = s.add_argument_group("EMG calibration (--calibrate)")
+    c.add_argument("--calibrate", action="store_true",
+                   help="record an EMG calibration instead of demonstrations: rest, then maximal "
+                        "contractions, prompted on the terminal (--arm sim: the simulated operator)")
+    d = CalibrationProtocol()
+    c.add_argument("--rest-s", type=float, default=d.rest_s, help=f"relaxed baseline, s (default {d.rest_s:g})")
+    c.add_argument("--reps", type=int, default=d.reps, help=f"maximal contractions (default {d.reps})")
+    c.add_argument("--hold-s", type=float, default=d.hold_s,
+                   help=f"length of each contraction, s (default {d.hold_s:g})")
+    c.add_argument("--pause-s", type=float, default=d.pause_s,
+                   help=f"relaxation between contractions, s (default {d.pause_s:g})")
     s.set_defaults(func=cmd_record)
     return s

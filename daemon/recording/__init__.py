@@ -14,6 +14,9 @@ Modules:
 * ``decode`` -- the validation and decoding of a recording's messages, and
   :class:`RecordingError`.
 * ``learn`` -- recorded trials to a learned skill (:func:`learn_from_trials`).
+* ``calibration`` -- the EMG calibration from calibration recordings
+  (:func:`calibration_from_recordings`, :func:`calibration_from_trials`,
+  :func:`choose_calibration`).
 """
 
 from reflexd.surface import lazy_surface
@@ -24,4 +27,6 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
                                         "write_trial"),
     "reflexd.daemon.recording.decode": ("RecordingError",),
     "reflexd.daemon.recording.learn": ("learn_from_trials", "movement_span", "trial_to_demo"),
+    "reflexd.daemon.recording.calibration": ("CalibrationError", "calibration_from_recordings",
+                                             "calibration_from_trials", "choose_calibration"),
 })

@@ -8,8 +8,10 @@ turn its EMG into a stiffness profile, hand the arrays to :mod:`reflexd.skills`.
   speed noise of a still hand on a 0.02 mm encoder after the 40 ms average). At 2 % of peak speed a
   minimum-jerk reach has covered under 0.5 % of its length, so the DMP, which
   starts and ends at rest, loses nothing measurable.
-* **Stiffness.** The EMG calibration (rest and MVC levels per channel) is
-  estimated from all trials' EMG together, unless one is given. Each trial's
+* **Stiffness.** The EMG calibration (rest and MVC levels per channel) is the
+  one given, else the calibration recordings' among the trials, else (with a
+  warning) estimated from all demonstrations' EMG together
+  (:func:`~reflexd.daemon.recording.calibration.choose_calibration`). Each trial's
   stiffness factor X^sf is the zero-phase offline pipeline of
   :mod:`reflexd.skills.emg`, interpolated onto the arm's sample times.
 """
@@ -21,8 +23,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from reflexd.daemon.recording.calibration import choose_calibration, is_calibration
 from reflexd.drivers.types import EMG_RATE_HZ, Trial
-from reflexd.skills.emg import estimate_calibration, stiffness_offline
+from reflexd.skills.emg import stiffness_offline
 from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
 from reflexd.skills.skill import DEFAULT_STRATEGY_MAP, Demo, LearnConfig, Skill, learn_skill
 
@@ -81,17 +84,19 @@ def learn_from_trials(trials: Sequence[Trial], config: LearnConfig | None = None
                       smap: StiffnessMap | None = None,
                       strategy_map: dict[str, float] | None = None,
                       sources: Sequence[str] = ()) -> Skill:
-    """Learn a skill from trials (ordinary and reactive). Raises ValueError when
-    a class of demonstrations is missing or a trial cannot be used."""
-    if not trials:
-        raise ValueError("no trials to learn from")
+    """Learn a skill from trials (ordinary and reactive). Calibration recordings
+    among ``trials`` are no demonstrations: they calibrate the EMG unless
+    ``calibration`` is given; ``skill.emg["source"]`` records the choice
+    (:func:`~reflexd.daemon.recording.calibration.choose_calibration`). Raises
+    ValueError when a class of demonstrations is missing or a trial cannot be used."""
+    demonstrations = [t for t in trials if not is_calibration(t)]
+    if not demonstrations:
+        raise ValueError("no trials to learn from" + (" (calibration recordings are no demonstrations)"
+                                                      if trials else ""))
+    calibration, emg_source = choose_calibration(trials, calibration)
+    trials = demonstrations
     config = config or LearnConfig()
     smap = smap or StiffnessMap()
-    if calibration is None:
-        emgs = [t.emg for t in trials if t.emg.shape[0] >= 16]
-        if not emgs:
-            raise ValueError("no trial carries EMG: give a calibration or record with EMG")
-        calibration = estimate_calibration(emgs, EMG_RATE_HZ)
     demos = [trial_to_demo(t, calibration, smap, strategy_map) for t in trials]
     provenance = {
         "recordings": list(sources),
@@ -101,5 +106,5 @@ def learn_from_trials(trials: Sequence[Trial], config: LearnConfig | None = None
     }
     skill = learn_skill(demos, config, strategy_map, provenance)
     skill.emg = {"calibration": calibration.to_dict(), "map": smap.to_dict(),
-                 "fs_hz": EMG_RATE_HZ}
+                 "fs_hz": EMG_RATE_HZ, **emg_source}
     return skill

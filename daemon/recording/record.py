@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from reflexd.daemon.loop.clock import Clock, LockstepClock, Pacer, RealtimeClock
-from reflexd.daemon.loop.tick import EmgInput, PassiveLaw, Tick
+from reflexd.daemon.loop.tick import EmgInput, PassiveLaw, Tick, TickRecord
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State, SupervisorConfig
 from reflexd.drivers.arm import Arm
@@ -73,11 +73,15 @@ from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Tr
 
 __all__ = [
     "PASSIVE_SUPERVISOR",
+    "CalibrationProtocol",
+    "CalibrationRecordResult",
     "RecordError",
     "RecordResult",
     "RecordSettings",
     "TrialSegmenter",
+    "calibration_path",
     "record",
+    "record_calibration",
 ]
 
 log = logging.getLogger(__name__)
@@ -208,6 +212,8 @@ class RecordSettings:
         object.__setattr__(self, "out_dir", Path(self.out_dir))
         if self.trials is not None and (isinstance(self.trials, bool) or int(self.trials) < 1):
             raise RecordError(f"--trials: need at least 1 trial, got {self.trials}")
+        if self.label.kind == "calibration":
+            raise RecordError("--label: a calibration is not a demonstration: record it with --calibrate")
         if (self.label.kind == "reactive") != (self.obstacle is not None):
             raise RecordError(f"--label {self.label.key}: a reactive label needs an obstacle "
                               "and an ordinary one takes none")
@@ -291,8 +297,21 @@ def _next_index(out_dir: Path, prefix: str) -> int:
     return max(used, default=-1) + 1
 
 
-def _make_trial(buf: _Buffer, settings: RecordSettings, trial_id: str, origin_ns: int,
+@dataclass(frozen=True)
+class _TrialFacts:
+    """What :func:`_make_trial` takes from :class:`RecordSettings`, for a calibration."""
+
+    label: TrialLabel
+    synthetic: bool
+    obstacle: Obstacle | None = None
+    start_board_m: tuple[float, float, float] | None = None
+    goal_board_m: tuple[float, float, float] | None = None
+
+
+def _make_trial(buf: _Buffer, settings: RecordSettings | _TrialFacts, trial_id: str, origin_ns: int,
                 meta: dict[str, str]) -> Trial:
+    """The trial of ``buf``: its arm samples, the EMG stamped within them, ``settings``'
+    label, obstacle, task and ``synthetic``."""
     stamps = np.array(buf.stamps, dtype=np.int64)
     t0 = int(stamps[0])
     t_s = (stamps - t0) / 1e9
@@ -454,18 +473,45 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
     realtime = settings.clock == "realtime"
     if clock is None:
         clock = RealtimeClock() if realtime else LockstepClock(0)
-    pacer = Pacer(clock, int(round(arm.period_s * 1e9)))
     timeout_ns = None if settings.timeout_s is None else int(round(settings.timeout_s * 1e9))
     session = _Session(settings, _base_meta(arm, emg, settings), on_trial)
+
+    def step(rec: TickRecord, rel: int, origin: int, sup: Supervisor, stopped: bool) -> str | None:
+        session.add(rec.sample_ns - origin, rel, rec.state, rec.emg, origin)
+        return _end_of_session(session, settings, sup, stopped, timeout_ns is not None and rel >= timeout_ns)
+
+    def finish(origin: int) -> None:
+        while session.closing:  # ended early: write what completed, with the EMG that came
+            session.finish(session.closing.pop(0), origin)
+
+    ticks, reason, missed = _passive_loop(arm, emg, clock, realtime, settings.gravity_compensation,
+                                          step, finish)
+    if session.incomplete:
+        log.warning("a trial was started but not ended when the session ended: dropped")
+    return RecordResult(session.paths, reason, ticks, missed, session.segmenter.ignored_presses,
+                        session.incomplete)
+
+
+def _passive_loop(arm: Arm, emg: Emg | None, clock: Clock, realtime: bool, gravity_compensation: bool,
+                  step: Callable[[TickRecord, int, int, Supervisor, bool], str | None],
+                  finish: Callable[[int], None]) -> tuple[int, str, int]:
+    """Open both devices, run the passive tick at the arm's rate on ``clock`` until
+    ``step(record, t since the start (ns), origin (ns), supervisor, stop signalled)``
+    names a reason, call ``finish(origin)``, and close the devices (also on error).
+
+    Returns:
+        (ticks run, the reason, deadlines missed).
+    """
+    pacer = Pacer(clock, int(round(arm.period_s * 1e9)))
     stop = threading.Event()
     old_handlers = _stop_on_signals(stop)
-    ticks, reason, origin = 0, "stopped", 0
+    ticks, reason = 0, "stopped"
     try:
         arm.open()
         if emg is not None:
             emg.open()
         sup = Supervisor(PASSIVE_SUPERVISOR, arm.limits)
-        law = PassiveLaw(arm.model, arm.limits.tau_max_nm, gravity_compensation=settings.gravity_compensation)
+        law = PassiveLaw(arm.model, arm.limits.tau_max_nm, gravity_compensation=gravity_compensation)
         tick = Tick(arm, law, sup, emg=None if emg is None else EmgInput(emg, None), realtime=realtime)
         pacer.start()
         origin = clock.now_ns()
@@ -474,14 +520,11 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
             timing = pacer.wait()
             rec = tick.step(timing.now_ns, timing.k, timing.lateness_ns, pacer.missed_ticks)
             ticks += 1
-            rel = timing.now_ns - origin
-            session.add(rec.sample_ns - origin, rel, rec.state, rec.emg, origin)
-            reason = _end_of_session(session, settings, sup, stop.is_set(),
-                                     timeout_ns is not None and rel >= timeout_ns)
-            if reason is not None:
+            why = step(rec, timing.now_ns - origin, origin, sup, stop.is_set())
+            if why is not None:
+                reason = why
                 break
-        while session.closing:  # ended early: write what completed, with the EMG that came
-            session.finish(session.closing.pop(0), origin)
+        finish(origin)
     finally:
         pacer.flush_overrun_log()
         arm.close()
@@ -489,7 +532,181 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
             emg.close()
         for sig, h in old_handlers:
             signal.signal(sig, h)
-    if session.incomplete:
-        log.warning("a trial was started but not ended when the session ended: dropped")
-    return RecordResult(session.paths, reason, ticks, pacer.missed_ticks, session.segmenter.ignored_presses,
-                        session.incomplete)
+    return ticks, reason, pacer.missed_ticks
+
+
+# ---------------------------------------------------------------- calibration
+
+@dataclass(frozen=True)
+class CalibrationProtocol:
+    """The EMG calibration protocol of ``reflexd record --calibrate`` (validated on construction).
+
+    Phases, in order: ``rest`` for ``rest_s`` (relax completely); then
+    ``reps`` times ``mvc`` for ``hold_s`` (squeeze as hard as you can) and
+    ``relax`` for ``pause_s``; the last relax lasts ``tail_s`` (it only records
+    the relaxation, no recovery is needed after it).
+
+    Defaults, and why: a 5 s rest leaves 4 s (800 samples) of baseline after
+    the estimator's 1 s of settling; three maximal contractions, the usual
+    count for MVC normalisation, averaged so that one weak attempt or one spike
+    moves the level by a third at most; 3 s holds: about 1 s to reach the
+    maximal grip and a plateau of about 2 s for the 0.5 s peak window, while a
+    short effort keeps fatigue low; 10 s pauses keep the duty cycle of the
+    maximal efforts under a quarter, and the whole protocol at 36 s.
+
+    Attributes:
+        rest_s, hold_s, pause_s, tail_s: phase durations, s (rest_s >= 2,
+            hold_s >= 1, the pauses > 0).
+        reps: number of contractions, 1..10.
+    """
+
+    rest_s: float = 5.0
+    reps: int = 3
+    hold_s: float = 3.0
+    pause_s: float = 10.0
+    tail_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name, low in (("rest_s", 2.0), ("hold_s", 1.0), ("pause_s", 0.0), ("tail_s", 0.0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < low \
+                    or (low == 0.0 and v <= 0.0) or v > 600.0:
+                bound = f">= {low:g}" if low else "> 0"
+                raise RecordError(f"--{name.replace('_', '-')}: must be {bound} and <= 600 s, got {v!r}")
+        if isinstance(self.reps, bool) or not isinstance(self.reps, int) or not 1 <= self.reps <= 10:
+            raise RecordError(f"--reps: need 1 to 10 contractions, got {self.reps!r}")
+
+    def phases(self) -> list[tuple[str, int, float, float]]:
+        """``(phase, rep, start_s, end_s)`` of every phase from the start of the session."""
+        out = [("rest", 0, 0.0, float(self.rest_s))]
+        t = float(self.rest_s)
+        for rep in range(1, self.reps + 1):
+            out.append(("mvc", rep, t, t + self.hold_s))
+            t += self.hold_s
+            pause = self.pause_s if rep < self.reps else self.tail_s
+            out.append(("relax", rep, t, t + pause))
+            t += pause
+        return out
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the whole protocol, s."""
+        return self.phases()[-1][3]
+
+    def describe(self) -> str:
+        return (f"rest {self.rest_s:g} s, then {self.reps} x (squeeze {self.hold_s:g} s, "
+                f"relax {self.pause_s:g} s)")
+
+
+def calibration_path(out: Path) -> Path:
+    """Where ``--out`` puts a calibration: the file itself when it ends in ``.mcap``, else
+    ``OUT/calibration-NNN.mcap`` (numbering continues after the calibrations in ``OUT``)."""
+    out = Path(out)
+    if out.suffix == ".mcap":
+        return out
+    return out / f"calibration-{_next_index(out, 'calibration') if out.is_dir() else 0:03d}.mcap"
+
+
+@dataclass
+class CalibrationRecordResult:
+    """How a calibration session ended.
+
+    Attributes:
+        path: the recording written, or None (stopped or ended by a fault before the end).
+        trial: the recorded trial, or None.
+        reason: ``"calibration recorded"``, ``"stopped"`` or ``"fault: ..."``.
+        ticks, missed: loop ticks run and deadlines missed.
+    """
+
+    path: Path | None
+    trial: Trial | None
+    reason: str
+    ticks: int
+    missed: int
+
+
+def record_calibration(arm: Arm, emg: Emg | None, protocol: CalibrationProtocol, path: Path, *,
+                       clock_kind: str = "realtime", clock: Clock | None = None,
+                       meta: dict[str, str] | None = None, synthetic: bool = False,
+                       gravity_compensation: bool = True,
+                       on_phase: Callable[[str, int, float], None] | None = None) -> CalibrationRecordResult:
+    """Record one EMG calibration following ``protocol`` and write it to ``path``.
+
+    The arm is held passive as in :func:`record` (the operator holds the
+    stylus as when demonstrating: the grip changes the forearm's EMG) and the
+    whole session is one trial with label kind ``"calibration"``, its phases
+    in the metadata ``calibration_segments``
+    (:mod:`reflexd.daemon.recording.calibration`), its ``trial_id`` the file's
+    stem. ``on_phase(phase, rep, duration_s)`` is called at the tick each phase
+    begins (the terminal prompt). The session ends ``emg_grace`` (0.15 s) after
+    the protocol's end; SIGINT/SIGTERM or a supervisor fault end it early and
+    nothing is written (a calibration cut short is incomplete).
+
+    Raises:
+        RecordError: no EMG backend, a bad clock name, or the folder of ``path``
+            cannot be created.
+        DeviceError and its subclasses: from the devices (the arm closed first).
+        OSError: the recording cannot be written.
+    """
+    from reflexd.daemon.recording.calibration import CALIBRATION_KIND, SEGMENTS_META_KEY, Segment, encode_segments
+    from reflexd.daemon.recording.trials import write_trial
+
+    if emg is None:
+        raise RecordError("--calibrate: a calibration records EMG: give an armband with --emg")
+    if clock_kind not in ("lockstep", "realtime"):
+        raise RecordError(f"--clock must be lockstep or realtime, got {clock_kind!r}")
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise RecordError(f"--out {path}: cannot create its folder ({e.strerror or e})") from None
+    realtime = clock_kind == "realtime"
+    clock = clock or (RealtimeClock() if realtime else LockstepClock(0))
+    phases = protocol.phases()
+    end_ns = int(round((protocol.duration_s + 0.15) * 1e9))
+    buf = _Buffer()
+    state = {"phase": -1, "done": 0}
+
+    def step(rec: TickRecord, rel: int, origin: int, sup: Supervisor, stopped: bool) -> str | None:
+        k = state["phase"]
+        while k + 1 < len(phases) and rel >= phases[k + 1][2] * 1e9:
+            k += 1
+            if on_phase is not None:
+                on_phase(phases[k][0], phases[k][1], phases[k][3] - phases[k][2])
+        state["phase"] = k
+        buf.add(rec.sample_ns - origin, rec.state)
+        if rec.emg is not None and len(rec.emg):
+            buf.emg.append(rec.emg)
+        if stopped:
+            return "stopped"
+        if sup.state is not State.RUNNING:
+            log.error("calibration ended by the supervisor: %s", sup.fault_reason)
+            return f"fault: {sup.fault_reason}"
+        if rel < end_ns:
+            return None
+        state["done"] = 1
+        return "calibration recorded"
+
+    base = {"recorder": RECORDER_NAME, "arm": arm.name, "emg": emg.name, "clock": clock_kind,
+            "condition": CALIBRATION_KIND, "calibration_protocol": protocol.describe(),
+            "passive": "gravity compensation" if gravity_compensation else "zero torque", **(meta or {})}
+    if synthetic:
+        base.setdefault("synthetic", "true")
+    written: list[tuple[Path, Trial]] = []
+
+    def finish(origin: int) -> None:
+        if not state["done"]:
+            return
+        t0 = buf.stamps[0] / 1e9
+        segments = [Segment(ph, max(a - t0, 0.0), b - t0, rep) for ph, rep, a, b in phases if b - t0 > 0]
+        facts = _TrialFacts(label=TrialLabel(kind=CALIBRATION_KIND), synthetic=bool(synthetic))
+        trial = _make_trial(buf, facts, path.stem, origin,
+                            {**base, SEGMENTS_META_KEY: encode_segments(segments)})
+        written.append((write_trial(path, trial), trial))
+
+    ticks, reason, missed = _passive_loop(arm, emg, clock, realtime, gravity_compensation, step, finish)
+    if reason != "calibration recorded":
+        log.warning("the calibration ended before the protocol did (%s): nothing written", reason)
+        return CalibrationRecordResult(None, None, reason, ticks, missed)
+    p, trial = written[0]
+    return CalibrationRecordResult(p, trial, reason, ticks, missed)

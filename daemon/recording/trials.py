@@ -8,8 +8,10 @@ A recording holds, in log-time order after a leading ``/demo/trial`` message:
 * ``/emg/raw`` (``reflexd.EmgBatch``): EMG samples in batches of 2, as the
   armband delivers them; the log time is the batch's first sample.
 
-and a metadata record ``"reflexd"`` (format version, software versions) at the
-start of the file. Schemas live in :mod:`reflexd.daemon.runlog.schemas`.
+and a metadata record ``"reflexd"`` (format version, ``kind`` --
+``"demonstration"``, or ``"calibration"`` for a calibration recording, whose
+label has kind ``"calibration"``: :mod:`reflexd.daemon.recording.calibration` --
+and software versions) at the start of the file. Schemas live in :mod:`reflexd.daemon.runlog.schemas`.
 
 Times: a sample at ``t_s`` seconds is stamped with the integer
 ``t0_ns + round(t_s * 1e9)`` ns (log time, publish time and the message's
@@ -186,7 +188,7 @@ def _sample_messages(c: _Checked, dumps: Callable[[Any], str]) -> list[tuple[int
 
 
 def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
-                msgs: list[tuple[int, str, int, bytes]], chunk_size: int) -> None:
+                msgs: list[tuple[int, str, int, bytes]], chunk_size: int, kind: str) -> None:
     """Write the recording's MCAP file at ``p`` and fsync it.
 
     Raises:
@@ -197,7 +199,7 @@ def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
         w.start(profile="", library=f"reflexd {__version__}")
         # Outside any chunk, right after the header: survives any truncation
         # that leaves the trial readable.
-        w.add_metadata(METADATA_NAME, {"format": str(RECORDING_FORMAT), "kind": "demonstration",
+        w.add_metadata(METADATA_NAME, {"format": str(RECORDING_FORMAT), "kind": kind,
                                        "trial_id": trial_id, **_versions()})
         ids = {}
         for topic in _TOPICS:
@@ -233,7 +235,8 @@ def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK
     dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
     demo = dumps(_demo_message(p, trial, checked)).encode()
     msgs = _sample_messages(checked, dumps)
-    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size)
+    kind = "calibration" if trial.label.kind == "calibration" else "demonstration"
+    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size, kind)
     return p
 
 
@@ -388,10 +391,22 @@ def find_recordings(dir_or_paths: PathLike | Iterable[PathLike]) -> list[Path]:
     return out
 
 
-def read_trials(paths: PathLike | Iterable[PathLike]) -> list[Trial]:
+def read_trials(paths: PathLike | Iterable[PathLike], *, include_calibration: bool = False) -> list[Trial]:
     """:func:`read_trial` on every file of :func:`find_recordings` ``(paths)``, in order.
+
+    Calibration recordings (label kind ``"calibration"``, written by ``reflexd
+    record --calibrate``) are demonstrations of nothing: they are left out
+    (and logged) unless ``include_calibration``, so a reader of demonstrations
+    never gets one. :func:`read_trial` reads either kind.
 
     Raises:
         RecordingError: from the first file that cannot be read.
     """
-    return [read_trial(q) for q in find_recordings(paths)]
+    out = []
+    for q in find_recordings(paths):
+        trial = read_trial(q)
+        if trial.label.kind == "calibration" and not include_calibration:
+            logger.info("%s: a calibration recording, not a demonstration: left out", q)
+            continue
+        out.append(trial)
+    return out
