@@ -102,6 +102,7 @@ def _print_curve(skill) -> None:
 
 
 def cmd_learn(args: argparse.Namespace) -> int:
+    from reflexd.daemon.recording.calibration import calibration_from_recordings, is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import find_recordings, read_trials
     from reflexd.skills.skill import LearnConfig
@@ -110,13 +111,19 @@ def cmd_learn(args: argparse.Namespace) -> int:
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths)
+    trials = read_trials(paths, include_calibration=True)
+    if args.calibration:  # the flag's calibration replaces any among the recordings
+        _, calibrations = calibration_from_recordings(args.calibration)
+        trials = [t for t in trials if not is_calibration(t)] + calibrations
     cfg = LearnConfig(max_groups=args.max_groups, normalise=args.normalise, rank=args.rank,
                       seed=args.seed, n_basis=args.n_basis)
     skill = learn_from_trials(trials, cfg, sources=[str(p) for p in paths])
+    trials = [t for t in trials if not is_calibration(t)]
     counts: dict[str, int] = {}
     for t in trials:
         counts[t.label.key] = counts.get(t.label.key, 0) + 1
+    names = skill.emg.get("calibration_recordings")
+    print(f"EMG calibration: {skill.emg['source']}" + (f" ({', '.join(names)})" if names else ""))
     print(f"learned from {len(trials)} trials in {len(counts)} groups:")
     for k in sorted(counts):
         print(f"  {k:<22} {counts[k]} trials")
@@ -250,13 +257,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     steps = 6
-    print(f"[1/{steps}] recording demonstrations: the simulated demonstrator's hand on the "
-          f"simulated arm, with the simulated armband (seed {args.seed}) ...")
+    print(f"[1/{steps}] recording an EMG calibration and demonstrations: the simulated demonstrator's "
+          f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
     paths = _demo_record(rec_dir, args.trials, args.seed)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
     print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
-    trials = read_trials(paths)
+    trials = read_trials(paths, include_calibration=True)
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
     skill_path = save_skill(skill, out / "skill.json")
     _print_curve(skill)
@@ -313,16 +320,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
-    """Record ``trials`` demonstrations of each Table I condition (and ordinary
+    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition (and ordinary
     ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator."""
     from reflexd.daemon.cli.record import build_sim_plant
     from reflexd.daemon.recording.record import RecordSettings, record
     from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
 
+    from reflexd.daemon.cli.record import record_sim_calibration
+
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
-    paths: list[Path] = []
+    # the documented way: calibrate the EMG first (rest, then maximal contractions)
+    paths: list[Path] = [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)]
+    print(f"      {'calibration':<22} rest and 3 maximal contractions")
     for label in condition_labels():
         obstacle = obstacle_for(label)
         plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
@@ -534,6 +545,10 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--rank", type=int, default=None, help="style rank (default: by energy)")
     s.add_argument("--n-basis", type=int, default=50)
     s.add_argument("--seed", type=int, default=0, help="seed of the enhancement nodes")
+    s.add_argument("--calibration", nargs="+", metavar="CALIB",
+                   help="EMG calibration recording(s) (reflexd record --calibrate); default: the "
+                        "calibration recordings among the recordings, else the pooled percentile "
+                        "estimate (with a warning)")
     s.set_defaults(func=cmd_learn)
 
 

@@ -30,7 +30,7 @@ from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import Obstacle, TrialLabel
 
 __all__ = ["SimPlant", "build_sim_calibration_plant", "build_sim_plant", "cmd_record", "parse_label",
-           "parse_obstacle", "register"]
+           "parse_obstacle", "record_sim_calibration", "register"]
 
 log = logging.getLogger(__name__)
 
@@ -274,6 +274,23 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         print(f"| {c} | {cal.rest[c]:.2f} | {cal.mvc[c]:.2f} | {cal.mvc[c] / cal.rest[c]:.1f} |")
     print(f"use it: reflexd learn DEMOS... --calibration {result.path} -o skill.json")
     return 0
+
+
+def record_sim_calibration(path: Path, seed: int = 0,
+                           protocol: CalibrationProtocol | None = None) -> Path:
+    """Record the simulated operator's calibration (default protocol, lockstep) at ``path``.
+
+    Raises:
+        RecordError: the session did not complete.
+        OSError: the recording cannot be written.
+    """
+    protocol = protocol or CalibrationProtocol()
+    plant = build_sim_calibration_plant(protocol, seed)
+    result = record_calibration(plant.arm, plant.emg, protocol, path, clock_kind="lockstep",
+                                meta=plant.meta, synthetic=True)
+    if result.path is None:
+        raise RecordError(f"the simulated calibration did not complete ({result.reason})")
+    return result.path
 
 
 def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
