@@ -227,7 +227,7 @@ REST_SETTLE_S = 1.0
 #: Settled rest needed over all rest segments, s.
 MIN_REST_S = 1.0
 #: Length of the moving window whose highest mean is a contraction's peak, s.
-PEAK_WINDOW_S = 0.5
+PEAK_WINDOW_S = 1.0
 #: A channel's MVC level must exceed this multiple of its rest level.
 MIN_MVC_REST_RATIO = 2.0
 #: Largest share of a channel's samples at the int8 limits (-128, 127), in the
@@ -290,11 +290,14 @@ def calibration_from_segments(
       mean, not a low percentile, is the level the online filter's envelope
       fluctuates around at rest, so a relaxed arm gives an activation around 0.
     * ``mvc`` = the **mean over the repetitions of each contraction's peak
-      window**: the highest mean envelope over ``peak_window_s`` (0.5 s) within
-      the prompted range. The window skips the reaction and the rise of the
-      force and averages out the envelope's ripple; the mean over repetitions
-      is robust to one spike or one weak attempt (a later, stronger effort
-      clips at activation 1, the map's saturated end).
+      window**: the highest mean envelope over ``peak_window_s`` (1 s) within
+      the prompted range, i.e. the strongest sustained second of the effort.
+      The window skips the reaction and the rise of the force; 1 s rather
+      than 0.5 s because the maximum over windows is biased upwards by the
+      envelope's ripple (on a constant simulated effort by about 5 % with 1 s,
+      11 % with 0.5 s). The mean over repetitions is robust to one spike or
+      one weak attempt (a later, stronger effort clips at activation 1, the
+      map's saturated end).
 
     Refused, naming every bad channel:
 

@@ -19,7 +19,7 @@ separates them from the demonstrations it is given.
 
 The levels are estimated by :func:`reflexd.skills.emg.calibration_from_segments`
 (rest: mean envelope of the settled rest; MVC: mean over the repetitions of
-each contraction's highest 0.5 s window; flat and saturated channels refused).
+each contraction's highest 1 s window; flat and saturated channels refused).
 
 Which calibration a learned skill uses (:func:`choose_calibration`): the one
 the caller gives; else the calibration recordings among the trials (all of

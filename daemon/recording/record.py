@@ -549,14 +549,14 @@ class CalibrationProtocol:
     Defaults, and why: a 5 s rest leaves 4 s (800 samples) of baseline after
     the estimator's 1 s of settling; three maximal contractions, the usual
     count for MVC normalisation, averaged so that one weak attempt or one spike
-    moves the level by a third at most; 3 s holds: about 1 s to reach the
-    maximal grip and a plateau of about 2 s for the 0.5 s peak window, while a
-    short effort keeps fatigue low; 10 s pauses keep the duty cycle of the
+    moves the level by a third at most; 3 s holds: about 0.7 s to react and
+    reach the maximal grip, a plateau of about 2 s for the estimator's 1 s
+    peak window, and a short effort keeps fatigue low; 10 s pauses keep the duty cycle of the
     maximal efforts under a quarter, and the whole protocol at 36 s.
 
     Attributes:
         rest_s, hold_s, pause_s, tail_s: phase durations, s (rest_s >= 2,
-            hold_s >= 1, the pauses > 0).
+            hold_s >= 2, the pauses > 0; each at most 600).
         reps: number of contractions, 1..10.
     """
 
@@ -567,7 +567,7 @@ class CalibrationProtocol:
     tail_s: float = 2.0
 
     def __post_init__(self) -> None:
-        for name, low in (("rest_s", 2.0), ("hold_s", 1.0), ("pause_s", 0.0), ("tail_s", 0.0)):
+        for name, low in (("rest_s", 2.0), ("hold_s", 2.0), ("pause_s", 0.0), ("tail_s", 0.0)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < low \
                     or (low == 0.0 and v <= 0.0) or v > 600.0:
