@@ -219,7 +219,8 @@ def calibration_activation(contractions_s: Sequence[tuple[float, float]], end_s:
     a = np.full(t.shape, float(rest_level))
     for start, end in contractions_s:
         if not end > start:
-            raise ValueError(f"calibration_activation: contraction ({start!r}, {end!r}) must end after it starts")
+            raise ValueError(f"calibration_activation: contraction ({start!r}, {end!r}) "
+                             "must end after it starts")
         up = np.clip((t - start - reaction_s) / rise_s, 0.0, 1.0)
         down = np.clip((t - end - reaction_s) / fall_s, 0.0, 1.0)
         shape = (0.5 - 0.5 * np.cos(np.pi * up)) * (0.5 + 0.5 * np.cos(np.pi * down))

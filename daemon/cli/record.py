@@ -350,7 +350,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="record an EMG calibration instead of demonstrations: rest, then maximal "
                         "contractions, prompted on the terminal (--arm sim: the simulated operator)")
     d = CalibrationProtocol()
-    c.add_argument("--rest-s", type=float, default=d.rest_s, help=f"relaxed baseline, s (default {d.rest_s:g})")
+    c.add_argument("--rest-s", type=float, default=d.rest_s,
+                   help=f"relaxed baseline, s (default {d.rest_s:g})")
     c.add_argument("--reps", type=int, default=d.reps, help=f"maximal contractions (default {d.reps})")
     c.add_argument("--hold-s", type=float, default=d.hold_s,
                    help=f"length of each contraction, s (default {d.hold_s:g})")

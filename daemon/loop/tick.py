@@ -46,7 +46,8 @@ from reflexd.skills.emg import EmgStiffnessFilter, StiffnessMap
 from reflexd.skills.impedance import LawTerms
 from reflexd.skills.joint_reference import JointReference
 
-__all__ = ["EMG_MAX_BRIDGED_SAMPLES", "EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper", "Tick", "TickRecord"]
+__all__ = ["EMG_MAX_BRIDGED_SAMPLES", "EmgInput", "Law", "PassiveLaw", "Reference", "SampleClock", "Stepper",
+           "Tick", "TickRecord"]
 
 log = logging.getLogger(__name__)
 

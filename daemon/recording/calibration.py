@@ -164,7 +164,8 @@ def _segments(trial: Trial) -> tuple[list[tuple[int, int]], list[tuple[int, int]
         raise ValueError("no EMG (record the calibration with an armband: --emg)")
     text = trial.meta.get(SEGMENTS_META_KEY)
     if text is None:
-        raise ValueError(f"no {SEGMENTS_META_KEY} in its metadata (which phase was rest, which a contraction?)")
+        raise ValueError(f"no {SEGMENTS_META_KEY} in its metadata "
+                         "(which phase was rest, which a contraction?)")
     segments = decode_segments(text)
     rest, mvc = _index_ranges(trial, segments, "rest"), _index_ranges(trial, segments, "mvc")
     if not rest:
@@ -205,8 +206,8 @@ def calibration_from_trials(trials: Sequence[Trial], names: Sequence[str] | None
             k, _, why = msg[len("recording "):].partition(": ")
             if k.isdigit() and int(k) < len(names):
                 raise CalibrationError(f"{names[int(k)]}: {why}") from None
-        raise CalibrationError(f"{', '.join(names)}: {msg}; record the calibration again "
-                               "(armband snug on the skin, relax fully, squeeze as hard as you can)") from None
+        raise CalibrationError(f"{', '.join(names)}: {msg}; record the calibration again (armband "
+                               "snug on the skin, relax fully, squeeze as hard as you can)") from None
 
 
 def calibration_from_recordings(paths: PathLike | Iterable[PathLike]) -> tuple[EmgCalibration, list[Trial]]:

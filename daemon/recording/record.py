@@ -648,9 +648,6 @@ def record_calibration(arm: Arm, emg: Emg | None, protocol: CalibrationProtocol,
         DeviceError and its subclasses: from the devices (the arm closed first).
         OSError: the recording cannot be written.
     """
-    from reflexd.daemon.recording.calibration import CALIBRATION_KIND, SEGMENTS_META_KEY, Segment, encode_segments
-    from reflexd.daemon.recording.trials import write_trial
-
     if emg is None:
         raise RecordError("--calibrate: a calibration records EMG: give an armband with --emg")
     if clock_kind not in ("lockstep", "realtime"):
@@ -662,51 +659,70 @@ def record_calibration(arm: Arm, emg: Emg | None, protocol: CalibrationProtocol,
         raise RecordError(f"--out {path}: cannot create its folder ({e.strerror or e})") from None
     realtime = clock_kind == "realtime"
     clock = clock or (RealtimeClock() if realtime else LockstepClock(0))
-    phases = protocol.phases()
-    end_ns = int(round((protocol.duration_s + 0.15) * 1e9))
-    buf = _Buffer()
-    state = {"phase": -1, "done": 0}
+    meta = {"recorder": RECORDER_NAME, "arm": arm.name, "emg": emg.name, "clock": clock_kind,
+            "condition": "calibration", "calibration_protocol": protocol.describe(),
+            "passive": "gravity compensation" if gravity_compensation else "zero torque", **(meta or {})}
+    if synthetic:
+        meta.setdefault("synthetic", "true")
+    session = _CalibrationSession(protocol, path, meta, bool(synthetic), on_phase)
+    ticks, reason, missed = _passive_loop(arm, emg, clock, realtime, gravity_compensation,
+                                          session.step, session.finish)
+    if session.trial is None:
+        log.warning("the calibration ended before the protocol did (%s): nothing written", reason)
+        return CalibrationRecordResult(None, None, reason, ticks, missed)
+    return CalibrationRecordResult(path, session.trial, reason, ticks, missed)
 
-    def step(rec: TickRecord, rel: int, origin: int, sup: Supervisor, stopped: bool) -> str | None:
-        k = state["phase"]
-        while k + 1 < len(phases) and rel >= phases[k + 1][2] * 1e9:
-            k += 1
-            if on_phase is not None:
-                on_phase(phases[k][0], phases[k][1], phases[k][3] - phases[k][2])
-        state["phase"] = k
-        buf.add(rec.sample_ns - origin, rec.state)
+
+class _CalibrationSession:
+    """One calibration session: the prompts at the phases' starts, every sample in one
+    buffer, the trial written once the protocol (and the EMG grace) has passed."""
+
+    def __init__(self, protocol: CalibrationProtocol, path: Path, meta: dict[str, str], synthetic: bool,
+                 on_phase: Callable[[str, int, float], None] | None) -> None:
+        self.phases = protocol.phases()
+        self.end_ns = int(round((protocol.duration_s + 0.15) * 1e9))
+        self.path, self.meta, self.synthetic, self.on_phase = path, meta, synthetic, on_phase
+        self.buf = _Buffer()
+        self.phase = -1
+        self.done = False
+        self.trial: Trial | None = None
+
+    def step(self, rec: TickRecord, rel: int, origin: int, sup: Supervisor, stopped: bool) -> str | None:
+        """One tick (:func:`_passive_loop`): prompt, keep the samples, say when to end."""
+        while self.phase + 1 < len(self.phases) and rel >= self.phases[self.phase + 1][2] * 1e9:
+            self.phase += 1
+            name, rep, a, b = self.phases[self.phase]
+            if self.on_phase is not None:
+                self.on_phase(name, rep, b - a)
+        self.buf.add(rec.sample_ns - origin, rec.state)
         if rec.emg is not None and len(rec.emg):
-            buf.emg.append(rec.emg)
+            self.buf.emg.append(rec.emg)
         if stopped:
             return "stopped"
         if sup.state is not State.RUNNING:
             log.error("calibration ended by the supervisor: %s", sup.fault_reason)
             return f"fault: {sup.fault_reason}"
-        if rel < end_ns:
+        if rel < self.end_ns:
             return None
-        state["done"] = 1
+        self.done = True
         return "calibration recorded"
 
-    base = {"recorder": RECORDER_NAME, "arm": arm.name, "emg": emg.name, "clock": clock_kind,
-            "condition": CALIBRATION_KIND, "calibration_protocol": protocol.describe(),
-            "passive": "gravity compensation" if gravity_compensation else "zero torque", **(meta or {})}
-    if synthetic:
-        base.setdefault("synthetic", "true")
-    written: list[tuple[Path, Trial]] = []
+    def finish(self, origin: int) -> None:
+        """Write the calibration trial, if the protocol completed."""
+        from reflexd.daemon.recording.calibration import (
+            CALIBRATION_KIND,
+            SEGMENTS_META_KEY,
+            Segment,
+            encode_segments,
+        )
+        from reflexd.daemon.recording.trials import write_trial
 
-    def finish(origin: int) -> None:
-        if not state["done"]:
+        if not self.done:
             return
-        t0 = buf.stamps[0] / 1e9
-        segments = [Segment(ph, max(a - t0, 0.0), b - t0, rep) for ph, rep, a, b in phases if b - t0 > 0]
-        facts = _TrialFacts(label=TrialLabel(kind=CALIBRATION_KIND), synthetic=bool(synthetic))
-        trial = _make_trial(buf, facts, path.stem, origin,
-                            {**base, SEGMENTS_META_KEY: encode_segments(segments)})
-        written.append((write_trial(path, trial), trial))
-
-    ticks, reason, missed = _passive_loop(arm, emg, clock, realtime, gravity_compensation, step, finish)
-    if reason != "calibration recorded":
-        log.warning("the calibration ended before the protocol did (%s): nothing written", reason)
-        return CalibrationRecordResult(None, None, reason, ticks, missed)
-    p, trial = written[0]
-    return CalibrationRecordResult(p, trial, reason, ticks, missed)
+        t0 = self.buf.stamps[0] / 1e9
+        segments = [Segment(ph, max(a - t0, 0.0), b - t0, rep) for ph, rep, a, b in self.phases if b - t0 > 0]
+        facts = _TrialFacts(label=TrialLabel(kind=CALIBRATION_KIND), synthetic=self.synthetic)
+        trial = _make_trial(self.buf, facts, self.path.stem, origin,
+                            {**self.meta, SEGMENTS_META_KEY: encode_segments(segments)})
+        write_trial(self.path, trial)
+        self.trial = trial

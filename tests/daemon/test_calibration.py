@@ -61,7 +61,8 @@ def test_a_calibration_recording_is_a_recording_of_kind_calibration(calib: Path)
     assert t.label.kind == "calibration" and t.label.key == "calibration" and t.obstacle is None
     assert t.trial_id == "calib" and t.synthetic
     segs = decode_segments(t.meta[SEGMENTS_META_KEY])
-    assert [(s.phase, s.rep) for s in segs] == [("rest", 0), ("mvc", 1), ("relax", 1), ("mvc", 2), ("relax", 2)]
+    assert [(s.phase, s.rep) for s in segs] == [("rest", 0), ("mvc", 1), ("relax", 1), ("mvc", 2),
+                                                ("relax", 2)]
     assert segs[1].end_s - segs[1].start_s == pytest.approx(2.0)
     # the protocol and the 0.15 s the session waits for late EMG after it
     assert t.emg.shape[0] == pytest.approx((SHORT.duration_s + 0.15) * EMG_RATE_HZ, abs=4)
@@ -110,7 +111,8 @@ def with_segments(trial, segments):
 def test_a_calibration_without_rest_or_contractions_is_refused(calib: Path) -> None:
     t = read_trial(calib)
     segs = decode_segments(t.meta[SEGMENTS_META_KEY])
-    with pytest.raises(CalibrationError, match="calib: no EMG inside a rest segment: the calibration lacks its rest"):
+    with pytest.raises(CalibrationError,
+                       match="calib: no EMG inside a rest segment: the calibration lacks its rest"):
         calibration_from_trials([with_segments(t, [s for s in segs if s.phase != "rest"])])
     with pytest.raises(CalibrationError, match="lacks its contractions"):
         calibration_from_trials([with_segments(t, [s for s in segs if s.phase != "mvc"])])
@@ -151,8 +153,9 @@ def test_a_saturated_channel_is_refused_naming_it(calib: Path) -> None:
 
 def test_a_demonstration_is_no_calibration(demos, tmp_path: Path) -> None:
     p = write_trial(tmp_path / "ordinary-000.mcap", demos[0])
-    with pytest.raises(CalibrationError, match=r"ordinary-000.mcap: label 'ordinary': a demonstration, not a "
-                                               r"calibration recording \(record one with: reflexd record --calibrate\)"):
+    with pytest.raises(CalibrationError,
+                       match=r"ordinary-000.mcap: label 'ordinary': a demonstration, not a calibration "
+                             r"recording \(record one with: reflexd record --calibrate\)"):
         calibration_from_recordings(p)
 
 
@@ -185,7 +188,8 @@ def test_a_given_calibration_wins(calib: Path, demos) -> None:
 
 
 def test_calibration_trials_alone_are_nothing_to_learn_from(calib: Path) -> None:
-    with pytest.raises(ValueError, match=r"no trials to learn from \(calibration recordings are no demonstrations\)"):
+    with pytest.raises(ValueError,
+                       match=r"no trials to learn from \(calibration recordings are no demonstrations\)"):
         learn_from_trials([read_trial(calib)])
 
 
