@@ -23,7 +23,11 @@ Pipeline, per channel ``c`` and sample ``n``:
 5. :class:`StiffnessMap`: monotone saturating ``a -> X^sf``.
 
 The calibration (step 4) and the map (step 5) are plain data defined in
-:mod:`reflexd.skills.emg_calibration`; import them from there.
+:mod:`reflexd.skills.emg_calibration`; import them from there. Two estimates
+of a calibration live here: :func:`calibration_from_segments`, from an
+explicit protocol (relaxed rest and maximal voluntary contractions, the
+documented way), and :func:`estimate_calibration`, percentiles of pooled
+recordings (the fallback when no calibration was recorded).
 
 Implementation note (why one scalar low-pass, and no per-channel clip).
 Steps 3 and 4 are linear and time-invariant, so

@@ -234,3 +234,18 @@ def test_bad_calibration_flags_are_refused(argv, message, tmp_path: Path, capsys
 def test_a_calibration_label_is_no_demonstration_label(tmp_path: Path) -> None:
     with pytest.raises(RecordError, match="record it with --calibrate"):
         RecordSettings(label=TrialLabel(kind="calibration"), out_dir=tmp_path)
+
+
+def test_the_operator_is_prompted_at_each_phase_and_no_armband_is_refused(tmp_path: Path) -> None:
+    from reflexd.daemon.cli.record import build_sim_calibration_plant
+    from reflexd.daemon.recording.record import record_calibration
+
+    plant = build_sim_calibration_plant(SHORT, seed=1)
+    prompts: list[tuple[str, int, float]] = []
+    result = record_calibration(plant.arm, plant.emg, SHORT, tmp_path / "c.mcap", clock_kind="lockstep",
+                                on_phase=lambda *p: prompts.append(p))
+    assert result.reason == "calibration recorded" and result.path == tmp_path / "c.mcap"
+    assert prompts == [("rest", 0, 3.0), ("mvc", 1, 2.0), ("relax", 1, 2.0), ("mvc", 2, 2.0), ("relax", 2, 1.0)]
+    with pytest.raises(RecordError, match="a calibration records EMG: give an armband with --emg"):
+        record_calibration(plant.arm, None, SHORT, tmp_path / "d.mcap", clock_kind="lockstep")
+    assert not (tmp_path / "d.mcap").exists()

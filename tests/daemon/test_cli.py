@@ -3,6 +3,7 @@ scenario checked from the CSV, errors reported without tracebacks."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -113,7 +114,11 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert main(["demo", "--out", str(out), "--trials", "1"]) == 0
     for name in ("skill.json", "reference.csv", "generalization.png"):
         assert (out / name).exists(), name
-    assert len(list((out / "recordings").glob("*.mcap"))) == 13
+    # 13 demonstrations and the EMG calibration recorded before them, which the skill uses
+    assert len(list((out / "recordings").glob("*.mcap"))) == 14
+    assert (out / "recordings" / "calibration-000.mcap").exists()
+    emg = json.loads((out / "skill.json").read_text())["emg"]
+    assert emg["source"] == "trials" and emg["calibration_recordings"] == ["calibration-000"]
     text = capsys.readouterr().out
     assert "| generalised path: clearance |" in text
 
