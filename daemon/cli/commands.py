@@ -320,14 +320,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
-    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition (and ordinary
-    ones) the way a user records them: button-cut trials from a passive arm and
+    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
+    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator."""
-    from reflexd.daemon.cli.record import build_sim_plant
+    from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
     from reflexd.daemon.recording.record import RecordSettings, record
     from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
-
-    from reflexd.daemon.cli.record import record_sim_calibration
 
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
