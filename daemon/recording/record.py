@@ -1,4 +1,5 @@
-"""``reflexd record``: record demonstrations from a passive arm, one recording per trial.
+"""``reflexd record``: record demonstrations from a passive arm, one recording per trial
+(:func:`record`), or an EMG calibration (:func:`record_calibration`, ``--calibrate``).
 
 The recorder opens an arm and (optionally) an EMG backend, holds the arm
 passive and lets the operator move it: at the arm's rate it commands gravity
@@ -48,6 +49,14 @@ objects and sees only what ``arm.read()`` and ``emg.poll()`` return, as with a
 person at a real Touch. (With the realtime clock the simulated arm steps once
 per tick, so skipped ticks delay the hand against the armband's wall-clock
 stream; use lockstep for simulated recordings.)
+
+EMG calibration (:func:`record_calibration`). The same passive loop runs a
+:class:`CalibrationProtocol` instead of cutting trials at the button: rest,
+then maximal contractions with pauses, each phase announced through
+``on_phase`` (the terminal prompt); the whole session is one recording with
+label kind ``"calibration"`` and the phases in its metadata
+(:mod:`reflexd.daemon.recording.calibration`), written once the protocol has
+ended and nothing if it was cut short.
 """
 
 from __future__ import annotations
