@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -106,6 +107,7 @@ def _print_curve(skill) -> None:
 def cmd_learn(args: argparse.Namespace) -> int:
     if args.update is not None:
         return _cmd_learn_update(args)
+    from reflexd.daemon.recording.calibration import calibration_from_recordings, is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import find_recordings, read_trials
     from reflexd.skills.skill import LearnConfig
@@ -114,13 +116,19 @@ def cmd_learn(args: argparse.Namespace) -> int:
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths)
+    trials = read_trials(paths, include_calibration=True)
+    if args.calibration:  # the flag's calibration replaces any among the recordings
+        _, calibrations = calibration_from_recordings(args.calibration)
+        trials = [t for t in trials if not is_calibration(t)] + calibrations
     cfg = LearnConfig(max_groups=args.max_groups, normalise=args.normalise, rank=args.rank,
                       seed=args.seed, n_basis=args.n_basis)
     skill = learn_from_trials(trials, cfg, sources=[str(p) for p in paths])
+    trials = [t for t in trials if not is_calibration(t)]
     counts: dict[str, int] = {}
     for t in trials:
         counts[t.label.key] = counts.get(t.label.key, 0) + 1
+    names = skill.emg.get("calibration_recordings")
+    print(f"EMG calibration: {skill.emg['source']}" + (f" ({', '.join(names)})" if names else ""))
     print(f"learned from {len(trials)} trials in {len(counts)} groups:")
     for k in sorted(counts):
         print(f"  {k:<22} {counts[k]} trials")
@@ -165,11 +173,14 @@ def _cmd_learn_update(args: argparse.Namespace) -> int:
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths)
+    trials = read_trials(paths, include_calibration=True)
+    calibration, emg_source, trials = _update_calibration(args, trials)
     try:
-        updated = update_from_trials(skill, trials, sources=[str(p) for p in paths])
+        updated = update_from_trials(skill, trials, calibration=calibration, sources=[str(p) for p in paths])
     except ValueError as e:
         raise CliError(f"--update {args.update}: {e}") from None
+    if emg_source:
+        updated.emg = dict(updated.emg) | emg_source
     entry = updated.provenance["updates"][-1]
     print(f"updated {args.update} with {len(trials)} trials "
           f"(update {len(updated.provenance['updates'])}):")
@@ -180,6 +191,43 @@ def _cmd_learn_update(args: argparse.Namespace) -> int:
     save_skill(updated, args.output)
     print(f"skill written to {args.output} (sha256 {skill_hash(updated)[:12]})")
     return 0
+
+
+def _update_calibration(args: argparse.Namespace, trials: list) -> tuple[Any, dict, list]:
+    """(calibration or None to keep the skill's, the ``skill.emg`` source entries, the
+    demonstrations) for ``learn --update``: the stored calibration unless
+    ``--recalibrate``, which takes ``--calibration`` or the calibration recordings
+    among the recordings."""
+    from reflexd.daemon.recording.calibration import (
+        CalibrationError,
+        calibration_from_recordings,
+        calibration_from_trials,
+        is_calibration,
+    )
+
+    among = [t for t in trials if is_calibration(t)]
+    demos = [t for t in trials if not is_calibration(t)]
+    if not args.recalibrate:
+        if args.calibration:
+            raise CliError("--calibration with --update: an update keeps the skill's EMG calibration "
+                           "(every stiffness it learned is on that scale); add --recalibrate to use "
+                           "this one for the new trials and from then on")
+        if among:
+            print(f"note: the skill's EMG calibration is kept; {len(among)} calibration recording(s) "
+                  "among the recordings are not used (--recalibrate uses them)")
+        return None, {}, demos
+    try:
+        if args.calibration:
+            cal, read = calibration_from_recordings(args.calibration)
+            names = [t.trial_id for t in read]
+        elif among:
+            cal, names = calibration_from_trials(among), [t.trial_id for t in among]
+        else:
+            raise CliError("--recalibrate: no calibration recording among the recordings and no "
+                           "--calibration (record one with: reflexd record --calibrate)")
+    except CalibrationError as e:
+        raise CliError(f"--recalibrate: {e}") from None
+    return cal, {"source": "trials", "calibration_recordings": names}, demos
 
 
 def _generalize(skill, start, goal, obstacle, strategy, args):
@@ -306,13 +354,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     steps = 6
-    print(f"[1/{steps}] recording demonstrations: the simulated demonstrator's hand on the "
-          f"simulated arm, with the simulated armband (seed {args.seed}) ...")
+    print(f"[1/{steps}] recording an EMG calibration and demonstrations: the simulated demonstrator's "
+          f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
     paths = _demo_record(rec_dir, args.trials, args.seed)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
     print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
-    trials = read_trials(paths)
+    trials = read_trials(paths, include_calibration=True)
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
     skill_path = save_skill(skill, out / "skill.json")
     _print_curve(skill)
@@ -369,16 +417,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
-    """Record ``trials`` demonstrations of each Table I condition (and ordinary
-    ones) the way a user records them: button-cut trials from a passive arm and
+    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
+    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator."""
-    from reflexd.daemon.cli.record import build_sim_plant
+    from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
     from reflexd.daemon.recording.record import RecordSettings, record
     from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
 
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
-    paths: list[Path] = []
+    # the documented way: calibrate the EMG first (rest, then maximal contractions)
+    paths: list[Path] = [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)]
+    print(f"      {'calibration':<22} rest and 3 maximal contractions")
     for label in condition_labels():
         obstacle = obstacle_for(label)
         plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
@@ -596,6 +646,14 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag)
     s.add_argument("--seed", type=int, default=0, action=_ExplicitFlag,
                    help="seed of the enhancement nodes")
+    s.add_argument("--calibration", nargs="+", metavar="CALIB",
+                   help="EMG calibration recording(s) (reflexd record --calibrate); default: the "
+                        "calibration recordings among the recordings, else the pooled percentile "
+                        "estimate (with a warning); with --update only together with --recalibrate")
+    s.add_argument("--recalibrate", action="store_true",
+                   help="with --update: the new trials' stiffness, and the skill's from then on, use "
+                        "the calibration recorded with them (--calibration, or the calibration "
+                        "recordings among the recordings) instead of the skill's stored one")
     s.set_defaults(func=cmd_learn)
 
 

@@ -16,6 +16,9 @@ Modules:
 * ``learn`` -- recorded trials to a learned skill (:func:`learn_from_trials`).
 * ``update`` -- recorded reactive trials added to a learned skill
   (:func:`update_from_trials`, ``reflexd learn --update``).
+* ``calibration`` -- the EMG calibration from calibration recordings
+  (:func:`calibration_from_recordings`, :func:`calibration_from_trials`,
+  :func:`choose_calibration`).
 """
 
 from reflexd.surface import lazy_surface
@@ -27,4 +30,6 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.recording.decode": ("RecordingError",),
     "reflexd.daemon.recording.learn": ("learn_from_trials", "movement_span", "trial_to_demo"),
     "reflexd.daemon.recording.update": ("update_from_trials",),
+    "reflexd.daemon.recording.calibration": ("CalibrationError", "calibration_from_recordings",
+                                             "calibration_from_trials", "choose_calibration"),
 })

@@ -205,3 +205,50 @@ def test_cli_learn_update(tmp_path, capsys, learned_skill, trials):
     write_trial(rec / "ordinary.mcap", ordinary)
     assert main(base) == 2
     assert "ordinary trials cannot be added" in capsys.readouterr().err
+
+
+def test_cli_learn_update_keeps_or_recalibrates(tmp_path, capsys, learned_skill, trials):
+    """An update keeps the skill's calibration; --recalibrate takes a new one
+    (given, or among the recordings) and stores it; --calibration alone, and
+    --recalibrate with no calibration anywhere, are refused."""
+    from reflexd.daemon.cli.commands import main
+    from reflexd.daemon.cli.record import record_sim_calibration
+    from reflexd.daemon.recording.record import CalibrationProtocol
+    from reflexd.daemon.recording.trials import write_trial
+    from reflexd.skills.skillfile import load_skill, save_skill
+
+    skill = save_skill(learned_skill, tmp_path / "skill.json")
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    for t in [t for t in trials if t.trial_id.endswith("-003") and t.label.key != "ordinary"][:2]:
+        write_trial(rec / f"{t.trial_id}.mcap", t)
+    out = tmp_path / "skill2.json"
+    base = ["learn", str(rec), "--update", str(skill), "-o", str(out)]
+
+    assert main(base + ["--recalibrate"]) == 2
+    assert "--recalibrate: no calibration recording among the recordings" in capsys.readouterr().err
+    calib = record_sim_calibration(tmp_path / "calib.mcap", seed=9, protocol=CalibrationProtocol(
+        rest_s=3.0, reps=2, hold_s=2.0, pause_s=2.0, tail_s=1.0))
+    assert main(base + ["--calibration", str(calib)]) == 2
+    assert "add --recalibrate" in capsys.readouterr().err and not out.exists()
+
+    assert main(base) == 0  # the stored calibration
+    kept = load_skill(out)
+    assert kept.emg["calibration"] == learned_skill.emg["calibration"]
+    assert kept.provenance["updates"][-1]["calibration"] == "stored"
+
+    assert main(base + ["--calibration", str(calib), "--recalibrate"]) == 0
+    given = load_skill(out)
+    assert given.emg["calibration"] != learned_skill.emg["calibration"]
+    assert given.emg["source"] == "trials" and given.emg["calibration_recordings"] == ["calib"]
+    assert given.provenance["updates"][-1]["calibration"] == "given"
+    # the new calibration scales the new trials' stiffness: the stiffness weights differ
+    assert not np.array_equal(given.class_weights[:, :, 3], kept.class_weights[:, :, 3])
+
+    (rec / "calib.mcap").write_bytes(calib.read_bytes())  # now among the recordings
+    capsys.readouterr()
+    assert main(base) == 0
+    assert "calibration recording(s) among the recordings are not used" in capsys.readouterr().out
+    assert load_skill(out).emg["calibration"] == learned_skill.emg["calibration"]
+    assert main(base + ["--recalibrate"]) == 0
+    assert load_skill(out).emg["calibration"] == given.emg["calibration"]
