@@ -75,7 +75,7 @@ def update_from_trials(skill: Skill, trials: Sequence[Trial], *,
     demos = [trial_to_demo(t, cal, stored_map, skill.strategy_map) for t in trials]
     record = {
         "recordings": list(sources),
-        "time": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "time": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "calibration": "stored" if calibration is None else "given",
         "synthetic": all(t.synthetic for t in trials),
     }

@@ -26,7 +26,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from reflexd.daemon.config import values
-from reflexd.daemon.config.values import default_socket_path
+from reflexd.daemon.config.values import ConfigError, default_socket_path
+from reflexd.daemon.control.access import PeerAccess
 from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import (
     COMMANDS,
@@ -45,8 +46,6 @@ from reflexd.daemon.control.protocol import (
     truncated_repr,
     validate_request,
 )
-from reflexd.daemon.config.values import ConfigError
-from reflexd.daemon.control.access import PeerAccess
 from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
 
 THREAD_NAME = "reflexd-control-socket"

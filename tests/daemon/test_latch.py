@@ -14,10 +14,10 @@ import pytest
 
 from reflexd.daemon.cli.commands import main
 from reflexd.daemon.config.root import Config
+from reflexd.daemon.config.values import default_state_dir
 from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import RequestFailed
 from reflexd.daemon.loop.runner import Runner
-from reflexd.daemon.config.values import default_state_dir
 from reflexd.daemon.safety.latch import LATCH_FILE, StopLatch, StopLatched
 from reflexd.daemon.safety.types import State
 from reflexd.drivers.replay import ArmTrack, ReplayArm
