@@ -24,6 +24,7 @@ read).
 
 from __future__ import annotations
 
+import math
 from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Protocol
@@ -121,18 +122,35 @@ class ServoClock(Protocol):
     def sleep_until_ns(self, deadline_ns: int) -> None: ...
 
 
+_FLOAT64 = np.dtype(np.float64)
+#: Relative tolerance of the torque-limit check: a command clamped to the limit passes
+#: whatever its last bit.
+_TAU_TOLERANCE = 1.0 + 1e-12
+
+
 def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarray:
     """The boundary check of :meth:`Arm.write`: shape (3,), finite, within limits.
 
-    Returns the command as a float64 array; raises CommandRejected naming what
-    is wrong.
+    Returns the command as a float64 array (``tau_nm`` itself when it is one);
+    raises CommandRejected naming what is wrong.
     """
+    # Fast path for the tick's own command, a (3,) float64 array: the same
+    # acceptance in plain floats (the same IEEE comparisons as the array path
+    # below), a few microseconds cheaper per tick. Anything it does not accept
+    # goes through the array path, which builds the error.
+    if type(tau_nm) is np.ndarray and tau_nm.dtype is _FLOAT64 and tau_nm.shape == (3,):
+        t1, t2, t3 = tau_nm.tolist()
+        m1, m2, m3 = limits.tau_max_nm.tolist()
+        if (math.isfinite(t1) and math.isfinite(t2) and math.isfinite(t3)
+                and abs(t1) <= m1 * _TAU_TOLERANCE and abs(t2) <= m2 * _TAU_TOLERANCE
+                and abs(t3) <= m3 * _TAU_TOLERANCE):
+            return tau_nm
     tau = np.asarray(tau_nm, dtype=float)
     if tau.shape != (3,):
         raise CommandRejected(device, f"shape {tau.shape}, expected (3,)", tau.copy())
     if not np.all(np.isfinite(tau)):
         raise CommandRejected(device, "non-finite torque", tau.copy())
-    over = np.abs(tau) > limits.tau_max_nm * (1.0 + 1e-12)
+    over = np.abs(tau) > limits.tau_max_nm * _TAU_TOLERANCE
     if np.any(over):
         j = int(np.argmax(over))
         raise CommandRejected(

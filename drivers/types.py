@@ -66,6 +66,32 @@ class ArmState:
         if not isinstance(self.stamp_ns, (int, np.integer)):
             raise ValueError(f"ArmState.stamp_ns must be an integer, got {type(self.stamp_ns)}")
 
+    @classmethod
+    def trusted(cls, stamp_ns: int, q_rad: np.ndarray, qd_rad_s: np.ndarray, gimbal_rad: np.ndarray,
+                buttons: int, p_board_tool_m: np.ndarray) -> ArmState:
+        """The same object as ``ArmState(...)`` with the same arguments, without the
+        checks of ``__post_init__``: for a producer whose values are well-formed by
+        construction (a simulator building (3,) float arrays and an int stamp on
+        every step), where the checks would cost several microseconds a sample.
+        The caller guarantees what ``__post_init__`` checks; nothing is checked here.
+        """
+        s = _new_object(cls)
+        _ARM_STATE_SET[0](s, stamp_ns)
+        _ARM_STATE_SET[1](s, q_rad)
+        _ARM_STATE_SET[2](s, qd_rad_s)
+        _ARM_STATE_SET[3](s, gimbal_rad)
+        _ARM_STATE_SET[4](s, buttons)
+        _ARM_STATE_SET[5](s, p_board_tool_m)
+        return s
+
+
+_new_object = object.__new__
+# The slots' own setters: they bypass the frozen dataclass's __setattr__ (which
+# refuses every assignment) as dataclasses' generated __init__ does.
+# In the order of ArmState.trusted's arguments (a test checks they are all the fields).
+_ARM_STATE_SET = tuple(ArmState.__dict__[name].__set__ for name in (
+    "stamp_ns", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "p_board_tool_m"))
+
 
 class TimeBase(StrEnum):
     """The timeline an arm stamps its samples on (``Arm.time_base``), and so what a

@@ -89,6 +89,15 @@ from reflexd.sim_backend.arm_config import SimArmConfig
 
 __all__ = ["SimArm"]
 
+
+def _round_half_even(x: float) -> float:
+    """``np.round(x)`` of one float: to the nearest integer, halves to even, the sign
+    kept (``-0.3`` gives ``-0.0``, as numpy's, where ``round`` alone gives ``0``); an
+    infinity or NaN is returned unchanged, as numpy returns it."""
+    if not math.isfinite(x):
+        return x
+    return math.copysign(round(x), x)
+
 #: Side of the paper's obstacle cubes, m.
 _CUBE_M = 0.02
 #: Thickness of the simulated board, m.
@@ -140,7 +149,8 @@ class SimArm(TouchModelArm):
         self._fric_w = cfg.friction_tanh_width_rad_s
         self._vel_alpha = (1.0 if cfg.velocity_filter_hz is None else
                            1.0 - math.exp(-2.0 * math.pi * cfg.velocity_filter_hz / cfg.rate_hz))
-        self._qd_meas = np.zeros(3)
+        self._qd_meas = [0.0, 0.0, 0.0]
+        self._rate_hz = cfg.rate_hz
         self._ideal_sensor = cfg.sensor_noise_rad == 0.0 and cfg.encoder_resolution_rad == 0.0
         self._push_dev_n = (None if cfg.push is None else
                             (cfg.board_placement.R_device_board @ np.array(cfg.push.force_board_n)).tolist())
@@ -155,7 +165,7 @@ class SimArm(TouchModelArm):
         self._rng = np.random.default_rng(cfg.seed)
         self._q_true = [0.0, 0.0, 0.0]
         self._qd_true = [0.0, 0.0, 0.0]
-        self._q_meas = np.zeros(3)
+        self._q_meas = [0.0, 0.0, 0.0]
         self._state: ArmState | None = None
 
     # -- lifecycle hooks -------------------------------------------------------
@@ -252,57 +262,87 @@ class SimArm(TouchModelArm):
         t1 -= b[0] * w1 + c[0] * math.tanh(w1 / w)
         t2 -= b[1] * w2 + c[1] * math.tanh(w2 / w)
         t3 -= b[2] * w3 + c[2] * math.tanh(w3 / w)
-        pushing = self._push_steps[0] <= self._step < self._push_steps[1]
-        if pushing or self._hand is not None:
-            q_true = np.array(self._q_true)
-            p_board = self._model.fk(q_true)
-            p_tip = self.config.board_placement.board_to_device(p_board)
-            force = self._push_dev_n if pushing else [0.0, 0.0, 0.0]
-            if self._hand is not None:
-                v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
-                f_hand = self._R_device_board @ self._hand.force_board_n(
-                    (self._step + 1) * self._period_s, p_board, v_board)
-                force = (np.asarray(force) + f_hand).tolist()
-            p.applyExternalForce(self._body, self._tip, force, p_tip.tolist(), p.WORLD_FRAME,
-                                 physicsClientId=cid)
+        if self._hand is not None or self._push_steps[0] <= self._step < self._push_steps[1]:
+            self._apply_tip_force(cid)
         # Device torques -> serial (URDF) joint torques: tau_serial = T^T tau_dev.
         p.setJointMotorControlArray(self._body, self._joints, p.TORQUE_CONTROL,
                                     forces=[t1, t2 + t3, t3], physicsClientId=cid)
-        p.stepSimulation(physicsClientId=cid)
+        p.stepSimulation(cid)
         self._step += 1
         self._sample(cid)
 
+    def _apply_tip_force(self, cid: int) -> None:
+        """The push (inside its window) plus the hand's force, at the true tip, for this step.
+
+        Called only when one of them acts: an external force costs a PyBullet
+        call and the kinematics of the tip, and lasts one step.
+        """
+        pushing = self._push_steps[0] <= self._step < self._push_steps[1]
+        q_true = np.array(self._q_true)
+        p_board = self._model.fk(q_true)
+        p_tip = self.config.board_placement.board_to_device(p_board)
+        force = self._push_dev_n if pushing else [0.0, 0.0, 0.0]
+        if self._hand is not None:
+            v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
+            f_hand = self._R_device_board @ self._hand.force_board_n(
+                (self._step + 1) * self._period_s, p_board, v_board)
+            force = (np.asarray(force) + f_hand).tolist()
+        p.applyExternalForce(self._body, self._tip, force, p_tip.tolist(), p.WORLD_FRAME,
+                             physicsClientId=cid)
+
     def _sample(self, cid: int, first: bool = False) -> None:
-        """Read the true joint state after a step and take the measurement."""
-        (s1, s2, s3) = p.getJointStates(self._body, self._joints, physicsClientId=cid)
-        q1, q2, e = (s1[_JOINT_STATE_POSITION], s2[_JOINT_STATE_POSITION], s3[_JOINT_STATE_POSITION])
-        v1, v2, ve = (s1[_JOINT_STATE_VELOCITY], s2[_JOINT_STATE_VELOCITY], s3[_JOINT_STATE_VELOCITY])
-        self._q_true = [q1, q2, q2 + e]
-        self._qd_true = [v1, v2, v2 + ve]
-        cfg = self.config
+        """Read the true joint state after a step and take the measurement.
+
+        Plain floats throughout (the same IEEE operations, in the same order, as
+        the equivalent numpy expressions, so the samples are those of the array
+        arithmetic bit for bit), and the sample built with
+        :meth:`ArmState.trusted`: its arrays are (3,) float64 and its stamp an
+        int by construction.
+        """
+        s1, s2, s3 = p.getJointStates(self._body, self._joints, cid)
+        q2, v2 = s2[_JOINT_STATE_POSITION], s2[_JOINT_STATE_VELOCITY]
+        q_true = [s1[_JOINT_STATE_POSITION], q2, q2 + s3[_JOINT_STATE_POSITION]]
+        qd_true = [s1[_JOINT_STATE_VELOCITY], v2, v2 + s3[_JOINT_STATE_VELOCITY]]
+        self._q_true, self._qd_true = q_true, qd_true
         if self._ideal_sensor:
-            q = np.array(self._q_true)
-            qd = np.array(self._qd_true)
+            q, qd = np.array(q_true), np.array(qd_true)
         else:
-            q = np.array(self._q_true)
-            if cfg.sensor_noise_rad > 0:
-                q += cfg.sensor_noise_rad * self._rng.standard_normal(3)
-            if cfg.encoder_resolution_rad > 0:
-                q = np.round(q / cfg.encoder_resolution_rad) * cfg.encoder_resolution_rad
-            # The arm starts at rest; afterwards the driver differentiates its
-            # encoders, optionally through the device's velocity filter.
-            if first:
-                qd = np.zeros(3)
-            else:
-                qd = (q - self._q_meas) / self._period_s
-                if self._vel_alpha < 1.0:
-                    qd = self._qd_meas + self._vel_alpha * (qd - self._qd_meas)
-            self._q_meas = q
-            self._qd_meas = qd
-        stamp_ns = int(round(self._step * 1e9 / cfg.rate_hz))
-        buttons = 0 if self._hand is None else self._hand.buttons(self._step * self._period_s)
-        self._state = ArmState(stamp_ns=stamp_ns, q_rad=q, qd_rad_s=qd, gimbal_rad=np.zeros(3),
-                               buttons=buttons, p_board_tool_m=self._model.fk(q))
+            q, qd = self._measure(q_true, first)
+        step = self._step
+        stamp_ns = int(round(step * 1e9 / self._rate_hz))
+        buttons = 0 if self._hand is None else self._hand.buttons(step * self._period_s)
+        self._state = ArmState.trusted(stamp_ns, q, qd, np.zeros(3), buttons, self._model.fk(q))
+
+    def _measure(self, q_true: list[float], first: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The non-ideal sensor: noise, encoder quantisation, differentiated velocity.
+
+        Returns the measured (q, qd), (3,) arrays each. Per element, the same
+        operations as ``q + noise · n``, ``np.round(q / res) · res``,
+        ``(q − q_prev) / dt`` and the filter, so the values equal the array
+        arithmetic's bit for bit (the rounding keeps numpy's signed zero).
+        """
+        cfg = self.config
+        q = q_true
+        if cfg.sensor_noise_rad > 0:
+            sd = cfg.sensor_noise_rad
+            n1, n2, n3 = self._rng.standard_normal(3).tolist()
+            q = [q[0] + sd * n1, q[1] + sd * n2, q[2] + sd * n3]
+        res = cfg.encoder_resolution_rad
+        if res > 0:
+            q = [_round_half_even(x / res) * res for x in q]
+        # The arm starts at rest; afterwards the driver differentiates its
+        # encoders, optionally through the device's velocity filter.
+        if first:
+            qd = [0.0, 0.0, 0.0]
+        else:
+            dt, prev = self._period_s, self._q_meas
+            qd = [(q[0] - prev[0]) / dt, (q[1] - prev[1]) / dt, (q[2] - prev[2]) / dt]
+            a = self._vel_alpha
+            if a < 1.0:
+                f = self._qd_meas
+                qd = [f[0] + a * (qd[0] - f[0]), f[1] + a * (qd[1] - f[1]), f[2] + a * (qd[2] - f[2])]
+        self._q_meas, self._qd_meas = q, qd
+        return np.array(q), np.array(qd)
 
     # -- sim-only diagnostics (never for a controller) ---------------------------
     def contact_force_n(self) -> float:
