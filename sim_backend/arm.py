@@ -157,6 +157,8 @@ class SimArm(TouchModelArm):
         self._push_steps = (0, 0) if cfg.push is None else cfg.push.window_steps(cfg.rate_hz)
         self._hand = cfg.hand
         self._R_device_board = cfg.board_placement.R_device_board
+        self._R_db = self._R_device_board.tolist()
+        self._t_db = [float(x) for x in cfg.board_placement.p_device_board_m]
         self._cid: int | None = None
         self._body = -1
         self._joints: list[int] = []
@@ -255,8 +257,10 @@ class SimArm(TouchModelArm):
         assert cid is not None
         t1, t2, t3 = tau_nm.tolist()
         m1, m2, m3 = self._tau_max
-        # The amplifiers saturate; an accepted command is already within the limits.
-        t1, t2, t3 = min(max(t1, -m1), m1), min(max(t2, -m2), m2), min(max(t3, -m3), m3)
+        # The amplifiers saturate. An accepted command is within the limits up to
+        # the boundary check's 1e-12 relative tolerance, which the clamp removes.
+        if not (-m1 <= t1 <= m1 and -m2 <= t2 <= m2 and -m3 <= t3 <= m3):
+            t1, t2, t3 = min(max(t1, -m1), m1), min(max(t2, -m2), m2), min(max(t3, -m3), m3)
         w1, w2, w3 = self._qd_true
         b, c, w = self._fric_b, self._fric_c, self._fric_w
         t1 -= b[0] * w1 + c[0] * math.tanh(w1 / w)
@@ -277,18 +281,31 @@ class SimArm(TouchModelArm):
         Called only when one of them acts: an external force costs a PyBullet
         call and the kinematics of the tip, and lasts one step.
         """
-        pushing = self._push_steps[0] <= self._step < self._push_steps[1]
         q_true = np.array(self._q_true)
         p_board = self._model.fk(q_true)
-        p_tip = self.config.board_placement.board_to_device(p_board)
-        force = self._push_dev_n if pushing else [0.0, 0.0, 0.0]
+        force = (self._push_dev_n if self._push_steps[0] <= self._step < self._push_steps[1]
+                 else [0.0, 0.0, 0.0])
         if self._hand is not None:
             v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
             f_hand = self._R_device_board @ self._hand.force_board_n(
                 (self._step + 1) * self._period_s, p_board, v_board)
             force = (np.asarray(force) + f_hand).tolist()
-        p.applyExternalForce(self._body, self._tip, force, p_tip.tolist(), p.WORLD_FRAME,
-                             physicsClientId=cid)
+        p.applyExternalForce(self._body, self._tip, force, self._tip_device(p_board.tolist()),
+                             p.WORLD_FRAME, cid)
+
+    def _tip_device(self, p_board: list[float]) -> list[float]:
+        """``BoardPlacement.board_to_device`` of one point, in plain floats.
+
+        The rotation is the fixed axis map (a signed permutation): every product
+        is exact and every sum but one adds zeros, so in any order the result is
+        the array expression's bit for bit.
+        """
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_db
+        t0, t1, t2 = self._t_db
+        b0, b1, b2 = p_board
+        return [r00 * b0 + r01 * b1 + r02 * b2 + t0,
+                r10 * b0 + r11 * b1 + r12 * b2 + t1,
+                r20 * b0 + r21 * b1 + r22 * b2 + t2]
 
     def _sample(self, cid: int, first: bool = False) -> None:
         """Read the true joint state after a step and take the measurement.
