@@ -24,7 +24,6 @@ read).
 
 from __future__ import annotations
 
-import math
 from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Protocol
@@ -141,8 +140,8 @@ def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarr
     if type(tau_nm) is np.ndarray and tau_nm.dtype is _FLOAT64 and tau_nm.shape == (3,):
         t1, t2, t3 = tau_nm.tolist()
         m1, m2, m3 = limits.tau_max_nm.tolist()
-        if (math.isfinite(t1) and math.isfinite(t2) and math.isfinite(t3)
-                and abs(t1) <= m1 * _TAU_TOLERANCE and abs(t2) <= m2 * _TAU_TOLERANCE
+        # NaN and infinities fail these comparisons, as they fail the array check.
+        if (abs(t1) <= m1 * _TAU_TOLERANCE and abs(t2) <= m2 * _TAU_TOLERANCE
                 and abs(t3) <= m3 * _TAU_TOLERANCE):
             return tau_nm
     tau = np.asarray(tau_nm, dtype=float)
