@@ -65,9 +65,24 @@ unverified).
 
 Environment: the board is a static 1 cm slab under the board frame's
 z = 0 (placed with the configured :class:`BoardPlacement`); each obstacle is
-one static 2 cm × 2 cm box from z = 0 to its height. Only the tip collides:
-a ball of :data:`~reflexd.drivers.touch.inertia.TIP_RADIUS_M` (3 mm) centred on
-the tool point, so the tool point stops 3 mm short of a surface.
+one static 2 cm × 2 cm box from z = 0 to its height. They are static rigid
+bodies (``useMaximalCoordinates``), which the dynamics world skips, rather than
+zero-link multibodies, which it steps like the arm: about 1 us less a step
+with the board and one cube (of about 7 us), for contact results equal to
+within 1e-16 m on ``benchmarks/control.py``'s contact run (the free runs are
+unchanged bit for bit). Only the tip collides: a ball of
+:data:`~reflexd.drivers.touch.inertia.TIP_RADIUS_M` (3 mm) centred on the tool
+point, so the tool point stops 3 mm short of a surface. The arm's other links
+have no collision shape and Bullet never pairs two static bodies, so the tip
+against the board and against each box are the only collision pairs there
+are: there is nothing to filter.
+
+Cost (``benchmarks/simstep.py``): a write is the boundary check, the motor
+command, one ``stepSimulation`` and the joint-state read (three PyBullet
+calls, most of its time), plus the sensor model and the sample; the per-step
+Python works in plain floats with the same IEEE operations as the array
+expressions (samples equal bit for bit) and builds the sample with
+:meth:`~reflexd.drivers.types.ArmState.trusted`.
 """
 
 from __future__ import annotations
@@ -234,7 +249,7 @@ class SimArm(TouchModelArm):
             shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half_board_m, physicsClientId=cid)
             p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
                               basePosition=pl.board_to_device(center_board_m).tolist(),
-                              baseOrientation=quat, physicsClientId=cid)
+                              baseOrientation=quat, useMaximalCoordinates=True, physicsClientId=cid)
 
         w, d = _BOARD_SIZE_M
         box(np.array([w / 2, d / 2, -_BOARD_THICKNESS_M / 2]), (w / 2, d / 2, _BOARD_THICKNESS_M / 2))
