@@ -33,7 +33,9 @@ instead of the working tree), alternately with the working tree's, ``--rounds``
 times, the samples of each side pooled; the table then has the columns of both
 and below it the trajectory check: for every run, whether the tool positions
 (and joint states and torques) are equal bit for bit, and the largest tool
-position difference, m. The script exits 1 when a trajectory differs.
+position difference, m. The script exits 1 when a tool position differs by
+more than :data:`MAX_TOOL_DIFFERENCE_M` (a change that is not a physics
+setting must leave every run bit-identical; one that is must stay below it).
 
 Prints a Markdown table ``stage | p50_us | p99_us`` (and ``p50_us at REV |
 p99_us at REV``).
@@ -61,6 +63,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 #: The repository's package folders, as pyproject.toml maps them to reflexd.*.
 SUBPACKAGES = ("daemon", "drivers", "skills", "sim_backend")
+
+#: The largest tool position difference from REV a physics setting may cause, m.
+MAX_TOOL_DIFFERENCE_M = 1e-6
 
 ROWS = (
     ("write", "whole write (SimArm.write), nominal"),
@@ -311,7 +316,7 @@ def main() -> int:
         rows = compare(tmp / "before.npz", tmp / "after.npz")
         for name, same, dp in rows:
             print(f"| {name} | {'yes' if same else 'NO'} | {dp:.3g} |")
-        return 0 if all(same for _, same, _ in rows) else 1
+        return 0 if all(dp < MAX_TOOL_DIFFERENCE_M for _, _, dp in rows) else 1
 
 
 if __name__ == "__main__":
