@@ -282,8 +282,14 @@ def main() -> int:
     args = ap.parse_args()
     if args.measure is not None:
         import reflexd
+        import reflexd.sim_backend.arm
 
-        print(f"measuring the package at {Path(reflexd.__file__).parent}", file=sys.stderr)
+        root = Path(reflexd.__file__).parent
+        # the subpackages must come from the same tree as the top package
+        if not Path(reflexd.sim_backend.arm.__file__).resolve().is_relative_to(root.parent.resolve()):
+            raise RuntimeError(f"reflexd from {root}, but its sim_backend from "
+                               f"{reflexd.sim_backend.arm.__file__}")
+        print(f"measuring the package at {root}", file=sys.stderr)
         args.measure.write_text(json.dumps(measure(args.repeat, args.trajectories)))
         return 0
     with tempfile.TemporaryDirectory(prefix="simstep-") as tmp_s:

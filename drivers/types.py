@@ -69,11 +69,13 @@ class ArmState:
     @classmethod
     def trusted(cls, stamp_ns: int, q_rad: np.ndarray, qd_rad_s: np.ndarray, gimbal_rad: np.ndarray,
                 buttons: int, p_board_tool_m: np.ndarray) -> ArmState:
-        """The same object as ``ArmState(...)`` with the same arguments, without the
-        checks of ``__post_init__``: for a producer whose values are well-formed by
-        construction (a simulator building (3,) float arrays and an int stamp on
-        every step), where the checks would cost several microseconds a sample.
-        The caller guarantees what ``__post_init__`` checks; nothing is checked here.
+        """An ArmState equal to ``ArmState(...)`` of the same arguments (the same
+        objects in its fields), built without the checks of ``__post_init__``.
+
+        For a producer whose values are well-formed by construction (a simulator
+        building (3,) float arrays and an int stamp on every step), where the
+        checks would cost several microseconds a sample. The caller guarantees
+        what ``__post_init__`` checks; nothing is checked here.
         """
         s = _new_object(cls)
         _ARM_STATE_SET[0](s, stamp_ns)

@@ -68,7 +68,7 @@ z = 0 (placed with the configured :class:`BoardPlacement`); each obstacle is
 one static 2 cm × 2 cm box from z = 0 to its height. They are static rigid
 bodies (``useMaximalCoordinates``), which the dynamics world skips, rather than
 zero-link multibodies, which it steps like the arm: about 1 us less a step
-with the board and one cube (of about 7 us), for contact results equal to
+with the board and two cubes (of about 7 us), for contact results equal to
 within 1e-16 m on ``benchmarks/control.py``'s contact run (the free runs are
 unchanged bit for bit). Only the tip collides: a ball of
 :data:`~reflexd.drivers.touch.inertia.TIP_RADIUS_M` (3 mm) centred on the tool
@@ -104,15 +104,6 @@ from reflexd.sim_backend.arm_config import SimArmConfig
 
 __all__ = ["SimArm"]
 
-
-def _round_half_even(x: float) -> float:
-    """``np.round(x)`` of one float: to the nearest integer, halves to even, the sign
-    kept (``-0.3`` gives ``-0.0``, as numpy's, where ``round`` alone gives ``0``); an
-    infinity or NaN is returned unchanged, as numpy returns it."""
-    if not math.isfinite(x):
-        return x
-    return math.copysign(round(x), x)
-
 #: Side of the paper's obstacle cubes, m.
 _CUBE_M = 0.02
 #: Thickness of the simulated board, m.
@@ -130,6 +121,15 @@ _CONTACT_NORMAL_FORCE = 9
 
 _ARM_JOINTS = ("yaw", "shoulder", "elbow")
 _TIP_JOINT = "tip"
+
+
+def _round_half_even(x: float) -> float:
+    """``np.round(x)`` of one float: to the nearest integer, halves to even, the sign
+    kept (``-0.3`` gives ``-0.0``, as numpy's, where ``round`` alone gives ``0``); an
+    infinity or NaN is returned unchanged, as numpy returns it."""
+    if not math.isfinite(x):
+        return x
+    return math.copysign(round(x), x)
 
 
 class SimArm(TouchModelArm):
@@ -312,8 +312,8 @@ class SimArm(TouchModelArm):
         """``BoardPlacement.board_to_device`` of one point, in plain floats.
 
         The rotation is the fixed axis map (a signed permutation): every product
-        is exact and every sum but one adds zeros, so in any order the result is
-        the array expression's bit for bit.
+        is exact and two of each row's three are zero, so in any order of
+        summation the result is the array expression's bit for bit.
         """
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R_db
         t0, t1, t2 = self._t_db
