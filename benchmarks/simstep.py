@@ -286,7 +286,7 @@ def main() -> int:
 
         root = Path(reflexd.__file__).parent
         # the subpackages must come from the same tree as the top package
-        if not Path(reflexd.sim_backend.arm.__file__).resolve().is_relative_to(root.parent.resolve()):
+        if not Path(reflexd.sim_backend.arm.__file__).is_relative_to(root.parent):
             raise RuntimeError(f"reflexd from {root}, but its sim_backend from "
                                f"{reflexd.sim_backend.arm.__file__}")
         print(f"measuring the package at {root}", file=sys.stderr)
