@@ -29,7 +29,8 @@ is deterministic), ``--repeat`` times each:
 
 With ``--against REV`` both measurements also run on the package as it is at
 ``REV`` (``git archive`` into a temporary folder, imported in a subprocess
-instead of the working tree), alternately with the working tree's, ``--rounds``
+instead of the working tree; the workload, this script and ``control.py``,
+stays the working tree's, so REV must offer the same API), alternately with the working tree's, ``--rounds``
 times, the samples of each side pooled; the table then has the columns of both
 and below it the trajectory check: for every run, whether the tool positions
 (and joint states and torques) are equal bit for bit, and the largest tool
@@ -294,12 +295,14 @@ def main() -> int:
         return 0
     with tempfile.TemporaryDirectory(prefix="simstep-") as tmp_s:
         tmp = Path(tmp_s)
-        old_path = export_tree(args.against, tmp / "old") if args.against else None
-        sides = {"after": [None], "before": [old_path]} if args.against else {"after": [None]}
+        # the package each side imports: REV's exported tree, or (None) the working tree's
+        sides: dict[str, Path | None] = {"after": None}
+        if args.against:
+            sides = {"before": export_tree(args.against, tmp / "old"), "after": None}
         pooled: dict[str, dict[str, list[int]]] = {s: {k: [] for k, _ in ROWS} for s in sides}
         for r in range(args.rounds if args.against else 1):
-            for side in (("before", "after") if args.against else ("after",)):
-                res = child(sides[side][0], args.repeat, tmp / f"{side}{r}.json", tmp / f"{side}.npz")
+            for side, path in sides.items():
+                res = child(path, args.repeat, tmp / f"{side}{r}.json", tmp / f"{side}.npz")
                 for k in pooled[side]:
                     pooled[side][k] += res[k]
         head = "| stage | p50_us | p99_us |"
