@@ -20,16 +20,33 @@ Run::
    measurement early; the stalls the daemon's default limit would have
    tripped on are counted from the log's ``/loop/timing`` instead.
 3. ``lockstep``: ``--lockstep-s`` of simulated time (10 s) as fast as it
-   goes, once with the log on (the writer is waited for, never dropped) and
-   once without; ticks per second of wall time over the loop (set-up excluded).
+   goes, ``--repeats`` times (3) with the log on (the writer is waited for,
+   never dropped) and as often without; ticks per second of wall time over
+   the loop (set-up excluded), the best and the median of the repeats (the
+   machine is shared: the best is the least disturbed).
+4. ``stages``: lockstep runs with the log on, instrumented from this script
+   (the daemon's code is not changed): the methods the tick calls are
+   replaced, for the run only, by a shim that times each call with
+   ``perf_counter_ns``. One run times :meth:`Tick.step` and the log
+   hand-off alone (the controller tick is the step's time less the arm's
+   write, which the tick itself measures; its goal excludes the hand-off,
+   shown beside it), the other every stage: arm read, EMG
+   poll, the two reference steppers, the joint reference, the law, the
+   supervisor, the write (its ``check_torque`` also on its own line), the
+   log hand-off, and the rest of :meth:`Tick.step` (the glue and the
+   record). Each stage is summed per tick (two stepper calls a tick), p50 and
+   p99 over the ticks; a shim adds about ``shim overhead`` to every stage it
+   wraps, which is why the controller tick comes from the run with one shim.
+   ``--repeats`` runs of each, figures from the run with the lowest p50.
 
 The task is the paper's scenario: start (4, 6, 0.5) cm, goal (18, 4, 0.5) cm,
 obstacle (10, 5, 4) cm, strategy left-forward. With ``run.duration_s`` given
 the run lasts exactly that many ticks (about 3.5 s of movement, then the
 reference holds the goal), then ramps to a stop.
 
-Prints a Markdown table ``metric | value | goal`` and lines on the machine
-and the realtime steps. A benchmark, not a test: it exits 0 whatever the
+Prints a Markdown table ``metric | value | goal``, the stage table
+``stage | p50 | p99 | goal`` and lines on the machine and the realtime steps
+(``--lockstep-only``: the lockstep runs and the stage table only). A benchmark, not a test: it exits 0 whatever the
 figures (1 only if a run fails).
 """
 
@@ -56,18 +73,29 @@ from mcap.reader import make_reader  # noqa: E402
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
+from reflexd.daemon.loop import tick as tick_module  # noqa: E402
 from reflexd.daemon.loop.runner import Runner, RunResult  # noqa: E402
 from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
+from reflexd.daemon.runlog.logger import Logger  # noqa: E402
+from reflexd.daemon.safety.supervisor import Supervisor  # noqa: E402
 from reflexd.daemon.safety.types import SupervisorConfig
+from reflexd.drivers import arm as arm_module  # noqa: E402
+from reflexd.sim_backend.arm import SimArm  # noqa: E402
 from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
+from reflexd.skills.impedance import TdeImpedanceLaw  # noqa: E402
+from reflexd.skills.joint_reference import JointReference  # noqa: E402
 from reflexd.skills.skillfile import save_skill  # noqa: E402
+from reflexd.skills.zoh import DMPStepper  # noqa: E402
 
 RATE_HZ = 1000.0
 TASK = {"task.start_cm": (4.0, 6.0, 0.5), "task.goal_cm": (18.0, 4.0, 0.5),
         "task.obstacle_cm": (10.0, 5.0, 4.0), "task.strategy": "left-forward"}
 GOAL_P99_US = 200.0
 GOAL_MISSED_PCT = 0.1
-GOAL_LOCKSTEP_TPS = 3000.0
+GOAL_LOCKSTEP_TPS = 10000.0
+GOAL_CONTROLLER_P50_US = 40.0
+GOAL_CONTROLLER_P99_US = 100.0
+GOAL_WRITE_P50_US = 20.0
 DEFAULT_OVERRUN_LIMIT = SupervisorConfig().max_consecutive_overruns
 
 
@@ -144,11 +172,171 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
     return result, hammer, time.monotonic() - t
 
 
-def lockstep_run(skill_path: Path, folder: Path, duration_s: float, log: bool) -> RunResult:
+def lockstep_run(skill_path: Path, folder: Path, duration_s: float, log: bool,
+                 name: str = "lockstep.mcap") -> RunResult:
     over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s}
     if log:
-        over["run.log"] = str(folder / "lockstep.mcap")
+        over["run.log"] = str(folder / name)
+        over["run.log_overwrite"] = True
     return Runner(config(skill_path, **over), serve_socket=False).run()
+
+
+#: (stage name, owner, attribute): what the stage run times; the owner's
+#: attribute is replaced by a timing shim for the run. The two reference
+#: steppers are both DMPStepper.step (summed per tick).
+STAGES = (
+    ("arm read", SimArm, "read"),
+    ("EMG poll", tick_module.EmgInput, "poll"),
+    ("reference steppers (2)", DMPStepper, "step"),
+    ("joint reference", JointReference, "step"),
+    ("law", TdeImpedanceLaw, "step"),
+    ("supervisor check", Supervisor, "check"),
+    ("write (check_torque + PyBullet)", SimArm, "write"),
+    ("check_torque (in the write)", arm_module, "check_torque"),
+    ("log hand-off (Logger.put)", Logger, "put"),
+)
+#: stages called inside Tick.step (the rest of Tick.step is its glue and the record)
+IN_STEP = ("arm read", "EMG poll", "reference steppers (2)", "joint reference", "law", "supervisor check",
+           "write (check_torque + PyBullet)")
+
+
+class StageClock:
+    """Timing shims for a lockstep run: :meth:`patch` replaces ``owner.name`` by
+    a wrapper adding each call's ``perf_counter_ns`` time to its stage, and
+    :meth:`Tick.step`'s wrapper closes the tick (every stage's sum goes into its
+    list, with the step's own time and the write the tick measured).
+    :meth:`restore` puts every original back. Single-threaded (the loop's)."""
+
+    def __init__(self) -> None:
+        self.acc: dict[str, int] = {}
+        self.ticks: dict[str, list[int]] = {"Tick.step": [], "tick write_ns": []}
+        self._saved: list[tuple[object, str, object, bool]] = []
+
+    def patch(self, owner: object, name: str, stage: str) -> None:
+        original = getattr(owner, name)
+        had = name in vars(owner)
+        acc = self.acc
+        acc[stage] = 0
+        self.ticks[stage] = []
+        clock = time.perf_counter_ns
+
+        def shim(*args, **kwargs):
+            t0 = clock()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                acc[stage] += clock() - t0
+
+        setattr(owner, name, shim)
+        self._saved.append((owner, name, vars(owner)[name] if had else None, had))
+
+    def patch_step(self) -> None:
+        original = tick_module.Tick.step
+        acc, ticks, clock = self.acc, self.ticks, time.perf_counter_ns
+        steps, writes = ticks["Tick.step"], ticks["tick write_ns"]
+
+        def step(tick, *args, **kwargs):
+            t0 = clock()
+            rec = original(tick, *args, **kwargs)
+            steps.append(clock() - t0)
+            writes.append(rec.write_ns)
+            for stage in acc:
+                ticks[stage].append(acc[stage])
+                acc[stage] = 0
+            return rec
+
+        self._saved.append((tick_module.Tick, "step", original, True))
+        tick_module.Tick.step = step
+
+    def restore(self) -> None:
+        for owner, name, original, had in reversed(self._saved):
+            if had:
+                setattr(owner, name, original)
+            else:
+                delattr(owner, name)
+        self._saved.clear()
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Per-tick ns of each stage (the first 100 ticks, the warm-up, dropped)."""
+        return {k: np.asarray(v[100:], dtype=np.int64) for k, v in self.ticks.items()}
+
+
+def shim_overhead_ns() -> float:
+    """The median cost a timing shim adds to a call (a shimmed no-op against the bare one), ns."""
+    class Probe:
+        def f(self) -> None:
+            return None
+
+    probe = Probe()
+    bare = []
+    for _ in range(20000):
+        t0 = time.perf_counter_ns()
+        probe.f()
+        bare.append(time.perf_counter_ns() - t0)
+    sc = StageClock()
+    sc.patch(Probe, "f", "probe")
+    shimmed = []
+    try:
+        for _ in range(20000):
+            t0 = time.perf_counter_ns()
+            probe.f()
+            shimmed.append(time.perf_counter_ns() - t0)
+    finally:
+        sc.restore()
+    return float(np.median(shimmed) - np.median(bare))
+
+
+def staged_run(skill_path: Path, folder: Path, duration_s: float, every_stage: bool) -> dict[str, np.ndarray]:
+    """A lockstep run with the log on, timed by shims (:class:`StageClock`): every
+    stage, or Tick.step and the log hand-off only. Returns the per-tick ns."""
+    sc = StageClock()
+    if every_stage:
+        for stage, owner, name in STAGES:
+            sc.patch(owner, name, stage)
+    else:
+        sc.patch(Logger, "put", "log hand-off (Logger.put)")
+    sc.patch_step()
+    try:
+        result = lockstep_run(skill_path, folder, duration_s, log=True, name="staged.mcap")
+    finally:
+        sc.restore()
+    if result.failed:
+        raise RuntimeError(f"the staged lockstep run ended {result.state.value}: {result.reason}")
+    return sc.arrays()
+
+
+def stage_rows(per_run: list[dict[str, np.ndarray]], controller_runs: list[dict[str, np.ndarray]],
+               shim_ns: float) -> list[tuple[str, str, str, str]]:
+    """``stage | p50 | p99 | goal``: the stages from the every-stage run with the lowest
+    Tick.step p50, the controller tick from the one-shim run with the lowest p50."""
+    def q(a: np.ndarray, p: float) -> float:
+        return float(np.percentile(a, p)) / 1e3 if a.size else float("nan")
+
+    ctrl = [run["Tick.step"] - run["tick write_ns"] for run in controller_runs]
+    best_c = min(range(len(ctrl)), key=lambda i: q(ctrl[i], 50))
+    c, cr = ctrl[best_c], controller_runs[best_c]
+    c50, c99 = q(c, 50), q(c, 99)
+    w50 = q(cr["tick write_ns"], 50)
+    with_put = c + cr["log hand-off (Logger.put)"]
+    rows = [("controller tick (Tick.step less the write: read, EMG, steppers, joint reference, law, "
+             "supervisor, record; one shim)", f"{c50:.1f} µs", f"{c99:.1f} µs",
+             f"p50 {check(c50 <= GOAL_CONTROLLER_P50_US, f'≤ {GOAL_CONTROLLER_P50_US:g} µs')}, "
+             f"p99 {check(c99 <= GOAL_CONTROLLER_P99_US, f'≤ {GOAL_CONTROLLER_P99_US:g} µs')}"),
+            ("controller tick, each repeat", ", ".join(f"{q(x, 50):.1f}" for x in ctrl) + " µs",
+             ", ".join(f"{q(x, 99):.1f}" for x in ctrl) + " µs", "—"),
+            ("controller tick plus the log hand-off (Logger.put)", f"{q(with_put, 50):.1f} µs",
+             f"{q(with_put, 99):.1f} µs", "—"),
+            ("write as the tick measures it (one shim)", f"{w50:.1f} µs", f"{q(cr['tick write_ns'], 99):.1f} µs",
+             check(w50 <= GOAL_WRITE_P50_US, f"p50 ≤ {GOAL_WRITE_P50_US:g} µs"))]
+    best = min(per_run, key=lambda run: q(run["Tick.step"], 50))
+    rest = best["Tick.step"] - sum(best[s] for s in IN_STEP)
+    for stage, _, _ in STAGES:
+        rows.append((stage, f"{q(best[stage], 50):.1f} µs", f"{q(best[stage], 99):.1f} µs", "—"))
+    rows.append(("rest of Tick.step (glue, record)", f"{q(rest, 50):.1f} µs", f"{q(rest, 99):.1f} µs", "—"))
+    rows.append(("Tick.step, every stage shimmed", f"{q(best['Tick.step'], 50):.1f} µs",
+                 f"{q(best['Tick.step'], 99):.1f} µs", "—"))
+    rows.append(("shim overhead per wrapped call (median)", f"{shim_ns / 1e3:.2f} µs", "—", "—"))
+    return rows
 
 
 def stalls_from_log(files: list[Path]) -> np.ndarray:
@@ -198,8 +386,8 @@ def pct(values_s: list[float], q: float) -> float:
     return float(np.percentile(values_s, q)) if values_s else float("nan")
 
 
-def table(rt: RunResult, rt_wall_s: float, hammer: StatusHammer, args: argparse.Namespace,
-          ls_log: RunResult, ls_nolog: RunResult) -> list[tuple[str, str, str]]:
+def realtime_rows(rt: RunResult, rt_wall_s: float, hammer: StatusHammer,
+                  args: argparse.Namespace) -> list[tuple[str, str, str]]:
     t = rt.timing
     served = int(t["ticks"])
     missed = int(t["missed_ticks"])
@@ -236,13 +424,25 @@ def table(rt: RunResult, rt_wall_s: float, hammer: StatusHammer, args: argparse.
         ("SCHED_FIFO / mlockall", f"{steps['sched_fifo']['status']} / {steps['lock_memory']['status']}",
          "—"),
     ]
-    for name, r in (("log on", ls_log), ("no log", ls_nolog)):
-        lt = r.timing
-        tps = lt["ticks"] / (lt["loop_wall_ns"] * 1e-9)
-        rows.append((f"lockstep ticks/s ({name})",
-                     f"{tps:,.0f} ({lt['ticks']} ticks in {lt['loop_wall_ns'] * 1e-9:.2f} s; "
-                     f"tick cost p50 {us(lt['tick_cost_p50_ns'])}, p99 {us(lt['tick_cost_p99_ns'])})",
-                     check(tps >= GOAL_LOCKSTEP_TPS, f"≥ {GOAL_LOCKSTEP_TPS:g} (PyBullet)")))
+    return rows
+
+
+def ticks_per_s(r: RunResult) -> float:
+    return r.timing["ticks"] / (r.timing["loop_wall_ns"] * 1e-9)
+
+
+def lockstep_rows(ls_log: list[RunResult], ls_nolog: list[RunResult]) -> list[tuple[str, str, str]]:
+    """Ticks/s of the lockstep repeats: the best (its tick cost beside it) and the median."""
+    rows = []
+    for name, runs in (("log on", ls_log), ("no log", ls_nolog)):
+        tps = [ticks_per_s(r) for r in runs]
+        best = runs[int(np.argmax(tps))]
+        lt = best.timing
+        goal = check(max(tps) >= GOAL_LOCKSTEP_TPS, f"≥ {GOAL_LOCKSTEP_TPS:g}") if name == "log on" else "—"
+        rows.append((f"lockstep ticks/s ({name}), best / median of {len(runs)}",
+                     f"{max(tps):,.0f} / {float(np.median(tps)):,.0f} (best: {lt['ticks']} ticks in "
+                     f"{lt['loop_wall_ns'] * 1e-9:.2f} s; tick cost p50 {us(lt['tick_cost_p50_ns'])}, "
+                     f"p99 {us(lt['tick_cost_p99_ns'])})", goal))
     return rows
 
 
@@ -264,7 +464,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overrun-limit", type=int, default=1000,
                     help="supervisor.max_consecutive_overruns of the realtime run (1000, so a stall "
                          f"does not end the measurement; the daemon's default is {DEFAULT_OVERRUN_LIMIT})")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="lockstep runs of each kind (best and median reported; 3)")
+    ap.add_argument("--lockstep-only", action="store_true",
+                    help="skip the realtime run: the lockstep runs and the stage table only")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be >= 1")
     if args.duration_s is None:
         args.duration_s = 10.0 if args.quick else 60.0
     if args.lockstep_s is None:
@@ -277,24 +483,45 @@ def main(argv: list[str] | None = None) -> int:
         t = time.monotonic()
         print("learning the skill ...", file=sys.stderr, flush=True)
         skill_path = learn_skill(folder)
-        print(f"  {time.monotonic() - t:.1f} s; realtime run of {args.duration_s:g} s ...",
-              file=sys.stderr, flush=True)
-        rt, hammer, rt_wall_s = realtime_run(skill_path, folder, args)
-        print(f"lockstep runs of {args.lockstep_s:g} s ...", file=sys.stderr, flush=True)
-        ls_log = lockstep_run(skill_path, folder, args.lockstep_s, log=True)
-        ls_nolog = lockstep_run(skill_path, folder, args.lockstep_s, log=False)
-        rows = table(rt, rt_wall_s, hammer, args, ls_log, ls_nolog)
+        print(f"  {time.monotonic() - t:.1f} s", file=sys.stderr, flush=True)
+        rows: list[tuple[str, str, str]] = []
+        rt = None
+        if not args.lockstep_only:
+            print(f"realtime run of {args.duration_s:g} s ...", file=sys.stderr, flush=True)
+            rt, hammer, rt_wall_s = realtime_run(skill_path, folder, args)
+            rows += realtime_rows(rt, rt_wall_s, hammer, args)
+        print(f"lockstep runs of {args.lockstep_s:g} s, {args.repeats} of each ...", file=sys.stderr, flush=True)
+        ls_log, ls_nolog = [], []
+        for _ in range(args.repeats):
+            ls_log.append(lockstep_run(skill_path, folder, args.lockstep_s, log=True))
+            ls_nolog.append(lockstep_run(skill_path, folder, args.lockstep_s, log=False))
+        rows += lockstep_rows(ls_log, ls_nolog)
+        print("staged lockstep runs ...", file=sys.stderr, flush=True)
+        controller_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=False)
+                           for _ in range(args.repeats)]
+        stage_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=True)
+                      for _ in range(args.repeats)]
+        stages = stage_rows(stage_runs, controller_runs, shim_overhead_ns())
 
     print("| metric | value | goal |")
     print("|---|---|---|")
     for row in rows:
         print("| " + " | ".join(row) + " |")
     print()
+    print(f"Stages of the lockstep tick, log on ({args.lockstep_s:g} s of simulated time, p50 / p99 per tick, "
+          f"{args.repeats} repeats; OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}):")
+    print()
+    print("| stage | p50 | p99 | goal |")
+    print("|---|---:|---:|---|")
+    for row in stages:
+        print("| " + " | ".join(row) + " |")
+    print()
     print(machine(load_before))
-    steps = rt.timing["realtime"]
-    print("Realtime steps: " + "; ".join(
-        f"{name} {s['status']}" + (f" ({s['detail']})" if s["detail"] else "") for name, s in steps.items()))
-    failed = [r for r in (rt, ls_log, ls_nolog) if r.failed]
+    if rt is not None:
+        steps = rt.timing["realtime"]
+        print("Realtime steps: " + "; ".join(
+            f"{name} {s['status']}" + (f" ({s['detail']})" if s["detail"] else "") for name, s in steps.items()))
+    failed = [r for r in ([rt] if rt is not None else []) + ls_log + ls_nolog if r.failed]
     for r in failed:
         print(f"run ended {r.state.value}: {r.reason}", file=sys.stderr)
     return 1 if failed else 0
