@@ -24,6 +24,7 @@ read).
 
 from __future__ import annotations
 
+import math
 from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Protocol
@@ -124,17 +125,21 @@ class ServoClock(Protocol):
 def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarray:
     """The boundary check of :meth:`Arm.write`: shape (3,), finite, within limits.
 
-    Returns the command as a float64 array; raises CommandRejected naming what
-    is wrong.
+    Returns the command as a float64 array (the argument itself when it is
+    one); raises CommandRejected naming what is wrong. The per-joint tests run
+    on Python floats: numpy's per-call cost is most of a check on three numbers.
     """
     tau = np.asarray(tau_nm, dtype=float)
     if tau.shape != (3,):
         raise CommandRejected(device, f"shape {tau.shape}, expected (3,)", tau.copy())
-    if not np.all(np.isfinite(tau)):
+    t0, t1, t2 = tau.tolist()
+    # the sum is the fast test (inf - inf is NaN); a non-finite sum looks closer
+    if not math.isfinite(t0 + t1 + t2) and not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
         raise CommandRejected(device, "non-finite torque", tau.copy())
-    over = np.abs(tau) > limits.tau_max_nm * (1.0 + 1e-12)
-    if np.any(over):
-        j = int(np.argmax(over))
+    m0, m1, m2 = limits.tau_max_nm.tolist()
+    slack = 1.0 + 1e-12
+    if abs(t0) > m0 * slack or abs(t1) > m1 * slack or abs(t2) > m2 * slack:
+        j = 0 if abs(t0) > m0 * slack else (1 if abs(t1) > m1 * slack else 2)
         raise CommandRejected(
             device, f"joint {j + 1} torque {tau[j]:.4g} N m above the limit "
             f"{limits.tau_max_nm[j]:.4g} N m", tau.copy())

@@ -353,7 +353,7 @@ class TdeImpedanceLaw:
             raise ValueError(f"delay_ticks must be an int >= 0, got {delay_ticks!r}")
         self.delay_ticks = delay_ticks
         # the torques written over the last 1 + delay_ticks ticks, oldest at _tau_i
-        self._tau_ring = np.zeros((delay_ticks + 1, 3))
+        self._tau_ring = [(0.0, 0.0, 0.0)] * (delay_ticks + 1)
         self._tau_i = 0
         self._ticks = 0
         tmax = np.asarray(tau_max_nm, dtype=float)
@@ -362,21 +362,24 @@ class TdeImpedanceLaw:
         self.model = model
         self.gains = gains
         self.period_s = float(period_s)
-        self._tmax = tmax.copy()
-        self._ntmax = -tmax
-        self._ks = np.broadcast_to(np.asarray(gains.ks_nm_s_rad, dtype=float), (3,)).copy()
+        # the per-tick arithmetic is on Python floats (module docstring: no
+        # allocation, and numpy's per-call cost dwarfs a 3-vector's arithmetic)
+        self._tmax = tuple(tmax.tolist())
+        self._ks = tuple(np.broadcast_to(np.asarray(gains.ks_nm_s_rad, dtype=float), (3,)).tolist())
         self._ge = float(gains.gamma * gains.eps_nm)
+        self._phi = float(gains.phi_rad_s)
+        self._boundary = gains.law == "boundary"
+        self._tde = bool(gains.tde)
         # the reduced inertia gain belongs to the time-delay estimate; computed
         # torque (tde=False) keeps the model's M
         self._alpha_m = float(gains.inertia_gain) if gains.tde else 1.0
         self._kc = (None if gains.tde_bound_nm is None else
-                    np.broadcast_to(np.asarray(gains.tde_bound_nm, dtype=float), (3,)).copy())
-        self._bound = np.zeros(3)
-        self._kt = np.broadcast_to(np.asarray(gains.tde_track_bound_nm, dtype=float), (3,)).copy()
+                    tuple(np.broadcast_to(np.asarray(gains.tde_bound_nm, dtype=float), (3,)).tolist()))
+        self._kt = tuple(np.broadcast_to(np.asarray(gains.tde_track_bound_nm, dtype=float), (3,)).tolist())
         self._e_on, self._e_off = (float(v) for v in gains.tde_block_error_rad)
         self._beta_b = 1.0 - math.exp(-2.0 * math.pi * gains.tde_bound_cutoff_hz * period_s)
-        self._ext_slow = np.zeros(3)
-        self._qdd_des_prev = np.zeros(3)
+        self._ext_slow = (0.0, 0.0, 0.0)
+        self._qdd_des_prev = (0.0, 0.0, 0.0)
         self._k = float(gains.k_per_s)
         c = gains.accel_cutoff_hz
         self._alpha = 1.0 if c is None else 1.0 - math.exp(-2.0 * math.pi * c * period_s)
@@ -386,29 +389,30 @@ class TdeImpedanceLaw:
         for w in self.warnings:
             _log.warning("impedance gains: %s", w)
         self.terms = LawTerms()
-        # model terms now and at the previous tick (swapped, not copied)
-        self._M, self._Mp = np.zeros((3, 3)), np.zeros((3, 3))
-        self._C, self._Cp = np.zeros((3, 3)), np.zeros((3, 3))
-        self._G, self._Gp = np.zeros(3), np.zeros(3)
-        self._qd_prev = np.zeros(3)
-        self._tau_prev = np.zeros(3)
-        self._qdd_f = np.zeros(3)
-        self._v1 = np.zeros(3)
-        self._v2 = np.zeros(3)
+        # the model writes M, C, G into these; the previous tick's are kept as
+        # rows of floats (M.tolist(), ...), which is all the estimate reads
+        self._M, self._C, self._G = np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(3)
+        zero33 = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+        self._Mp, self._Cp, self._Gp = zero33, zero33, [0.0, 0.0, 0.0]
+        self._qd_prev = (0.0, 0.0, 0.0)
+        self._qdd_f = (0.0, 0.0, 0.0)
         self._have_prev = False
 
-    def _limit_external(self, th: np.ndarray, stiffness: float, e: np.ndarray) -> None:
-        """Bound the slow external part of the estimate ``th`` (in place) to
-        (k_c + k_t w(|e|)) X, ``e`` the joint error.
+    def _limit_external(self, th: tuple[float, float, float], stiffness: float,
+                        e: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The estimate ``th`` with its slow external part bounded to
+        (k_c + k_t w(|e|)) X, ``e`` the joint error (floats, (3,) each).
 
         The free-space value of the estimate is c = (1 - alpha) M qdd_d(t-L)
         (the inertia the reduced gain leaves in it); its deviation from c is
         the external torque, low-passed at ``tde_bound_cutoff_hz``, and what
         that slow part exceeds the bound by is taken out of the estimate.
         w is 1 for |e| <= e_on, 0 for |e| >= e_off, a quintic smoothstep between.
+        Updates the low-pass state.
         """
-        c, slow, b, v = self._v1, self._ext_slow, self._bound, self._v2
-        en = math.sqrt(float(e[0]) ** 2 + float(e[1]) ** 2 + float(e[2]) ** 2)
+        t0, t1, t2 = th
+        e0, e1, e2 = e
+        en = math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2)
         if en <= self._e_on:
             w = 1.0
         elif en >= self._e_off:
@@ -416,28 +420,38 @@ class TdeImpedanceLaw:
         else:
             u = (en - self._e_on) / (self._e_off - self._e_on)
             w = 1.0 - u * u * u * (u * (6.0 * u - 15.0) + 10.0)
-        np.dot(self._Mp, self._qdd_des_prev, out=c)
-        c *= 1.0 - self._alpha_m
-        np.subtract(th, c, out=v)
-        v -= slow
-        v *= self._beta_b
-        slow += v
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = self._Mp
+        a0, a1, a2 = self._qdd_des_prev
+        ca = 1.0 - self._alpha_m
+        c0 = (m00 * a0 + m01 * a1 + m02 * a2) * ca
+        c1 = (m10 * a0 + m11 * a1 + m12 * a2) * ca
+        c2 = (m20 * a0 + m21 * a1 + m22 * a2) * ca
+        beta = self._beta_b
+        s0, s1, s2 = self._ext_slow
+        s0 += ((t0 - c0) - s0) * beta
+        s1 += ((t1 - c1) - s1) * beta
+        s2 += ((t2 - c2) - s2) * beta
+        self._ext_slow = (s0, s1, s2)
+        kt0, kt1, kt2 = self._kt
+        kc0, kc1, kc2 = self._kc
         # excess = slow - clip(slow, -b, b), subtracted from the estimate
-        np.multiply(self._kt, w, out=b)
-        b += self._kc
-        b *= stiffness
-        np.minimum(slow, b, out=v)
-        b *= -1.0
-        np.maximum(v, b, out=v)
-        np.subtract(slow, v, out=v)
-        th -= v
+        b = (kt0 * w + kc0) * stiffness
+        v = s0 if s0 < b else b
+        t0 -= s0 - (v if v > -b else -b)
+        b = (kt1 * w + kc1) * stiffness
+        v = s1 if s1 < b else b
+        t1 -= s1 - (v if v > -b else -b)
+        b = (kt2 * w + kc2) * stiffness
+        v = s2 if s2 < b else b
+        t2 -= s2 - (v if v > -b else -b)
+        return t0, t1, t2
 
     def reset(self) -> None:
         """Forget the previous tick."""
         self._have_prev = False
-        self._qdd_f[:] = 0.0
-        self._ext_slow[:] = 0.0
-        self._tau_ring[:] = 0.0
+        self._qdd_f = (0.0, 0.0, 0.0)
+        self._ext_slow = (0.0, 0.0, 0.0)
+        self._tau_ring = [(0.0, 0.0, 0.0)] * len(self._tau_ring)
         self._tau_i = 0
         self._ticks = 0
 
@@ -452,105 +466,147 @@ class TdeImpedanceLaw:
         Returns the :class:`LawTerms` (the same object every call).
         Raises ValueError when an input is not finite (nothing is updated then;
         the caller must drive its safe stop).
+
+        Each input is read once into floats and each term array written once;
+        the matrix-vector products are unrolled for a general 3x3 M and C (the
+        sums in row order, so the last bit may differ from a BLAS product).
         """
         t = self.terms
         if not (math.isfinite(stiffness) and stiffness > 0):
             raise ValueError(f"stiffness must be finite and > 0, got {stiffness!r}")
-        for name, a in (("q", q), ("qd", qd), ("q_des", q_des), ("qd_des", qd_des),
-                        ("qdd_des", qdd_des)):
-            if not (math.isfinite(a[0]) and math.isfinite(a[1]) and math.isfinite(a[2])):
-                raise ValueError(f"{name} is not finite: {a!r}")
+        q0, q1, q2 = _floats3(q)
+        w0, w1, w2 = _floats3(qd)
+        d0, d1, d2 = _floats3(q_des)
+        v0, v1, v2 = _floats3(qd_des)
+        a0, a1, a2 = _floats3(qdd_des)
+        # one test for all fifteen (a non-finite value makes the sum non-finite;
+        # only then, or on an overflow of the sum, is each input looked at)
+        if not math.isfinite(q0 + q1 + q2 + w0 + w1 + w2 + d0 + d1 + d2 + v0 + v1 + v2 + a0 + a1 + a2):
+            _check_finite((("q", q), ("qd", qd), ("q_des", q_des), ("qd_des", qd_des), ("qdd_des", qdd_des)))
         m = self.model
-        M, C, G = self._M, self._C, self._G
-        m.mass_matrix(q, out=M)
-        m.coriolis(q, qd, out=C)
-        m.gravity(q, out=G)
-        e, ed, r, v1, v2 = t.e_rad, t.ed_rad_s, t.r_rad_s, self._v1, self._v2
+        m.mass_matrix(q, out=self._M)
+        m.coriolis(q, qd, out=self._C)
+        m.gravity(q, out=self._G)
+        Mr = self._M.tolist()
+        Cr = self._C.tolist()
+        Gr = self._G.tolist()
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = Mr
+        (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = Cr
         k = self._k
-        np.subtract(q_des, q, out=e)
-        np.subtract(qd_des, qd, out=ed)
-        np.multiply(e, k, out=r)
-        r += ed
-        # tau = M (qdd_d + k ed) + C (qd_d + k e) + G + tau_e_hat + K_imp r
-        np.multiply(ed, k, out=v1)
-        v1 += qdd_des
-        tau = t.tau_unclamped_nm
-        np.dot(M, v1, out=tau)
+        e0, e1, e2 = d0 - q0, d1 - q1, d2 - q2
+        ed0, ed1, ed2 = v0 - w0, v1 - w1, v2 - w2
+        r0, r1, r2 = e0 * k + ed0, e1 * k + ed1, e2 * k + ed2
+        # tau = Mb (qdd_d + k ed) + C (qd_d + k e) + G + tau_e_hat + K_imp r
         am = self._alpha_m
-        if am != 1.0:
-            tau *= am
-        np.multiply(e, k, out=v1)
-        v1 += qd_des
-        np.dot(C, v1, out=v2)
-        tau += v2
-        tau += G
+        x0, x1, x2 = ed0 * k + a0, ed1 * k + a1, ed2 * k + a2
+        y0, y1, y2 = e0 * k + v0, e1 * k + v1, e2 * k + v2
+        g0, g1, g2 = Gr
+        u0 = (m00 * x0 + m01 * x1 + m02 * x2) * am + (c00 * y0 + c01 * y1 + c02 * y2) + g0
+        u1 = (m10 * x0 + m11 * x1 + m12 * x2) * am + (c10 * y0 + c11 * y1 + c12 * y2) + g1
+        u2 = (m20 * x0 + m21 * x1 + m22 * x2) * am + (c20 * y0 + c21 * y1 + c22 * y2) + g2
         # time-delay estimate from the previous tick
-        th = t.tau_e_hat_nm
-        if self.gains.tde and self._have_prev and self._ticks > self.delay_ticks:
-            np.subtract(qd, self._qd_prev, out=v1)
-            v1 *= 1.0 / self.period_s
-            qf = self._qdd_f
+        if self._tde and self._have_prev and self._ticks > self.delay_ticks:
+            p0, p1, p2 = self._qd_prev
+            inv = 1.0 / self.period_s
+            al = self._alpha
+            f0, f1, f2 = self._qdd_f
             # first-order low-pass: qf += alpha (raw - qf)
-            v1 -= qf
-            v1 *= self._alpha
-            qf += v1
-            np.dot(self._Mp, qf, out=th)
-            if am != 1.0:
-                th *= am
-            np.dot(self._Cp, self._qd_prev, out=v2)
-            th += v2
-            th += self._Gp
-            np.subtract(self._tau_ring[self._tau_i], th, out=th)
+            f0 += ((w0 - p0) * inv - f0) * al
+            f1 += ((w1 - p1) * inv - f1) * al
+            f2 += ((w2 - p2) * inv - f2) * al
+            self._qdd_f = (f0, f1, f2)
+            (n00, n01, n02), (n10, n11, n12), (n20, n21, n22) = self._Mp
+            (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = self._Cp
+            h0, h1, h2 = self._Gp
+            o0, o1, o2 = self._tau_ring[self._tau_i]
+            th = (o0 - ((n00 * f0 + n01 * f1 + n02 * f2) * am + (b00 * p0 + b01 * p1 + b02 * p2) + h0),
+                  o1 - ((n10 * f0 + n11 * f1 + n12 * f2) * am + (b10 * p0 + b11 * p1 + b12 * p2) + h1),
+                  o2 - ((n20 * f0 + n21 * f1 + n22 * f2) * am + (b20 * p0 + b21 * p1 + b22 * p2) + h2))
             if self._kc is not None:
-                self._limit_external(th, stiffness, e)
-            tau += th
+                th = self._limit_external(th, stiffness, (e0, e1, e2))
+            th0, th1, th2 = th
+            u0 += th0
+            u1 += th1
+            u2 += th2
         else:
-            th[:] = 0.0
+            th0 = th1 = th2 = 0.0
         # impedance term: sign(r) max(ks X |r|, Gamma eps [min(1, |r|/phi)])
-        kimp = t.k_imp_nm_s_rad
-        ge = self._ge
-        phi = self.gains.phi_rad_s
-        boundary = self.gains.law == "boundary"
-        for i in range(3):
-            ri = float(r[i])
-            ai = abs(ri)
-            kx = float(self._ks[i]) * stiffness
-            if boundary:
-                # the floor fades inside the layer; the stiffness part never does
-                floor = ge if ai >= phi else ge * ai / phi
-                mag = max(kx * ai, floor)
-            else:
-                mag = max(kx * ai, ge)
-            s = (ri > 0) - (ri < 0)
-            ti = s * mag
-            tau[i] += ti
-            if ri != 0.0:
-                kimp[i] = ti / ri
-            else:
-                kimp[i] = max(kx, ge / phi) if boundary else kx
+        ks0, ks1, ks2 = self._ks
+        ge, phi, boundary = self._ge, self._phi, self._boundary
+        i0, k0 = _impedance(r0, ks0 * stiffness, ge, phi, boundary)
+        i1, k1 = _impedance(r1, ks1 * stiffness, ge, phi, boundary)
+        i2, k2 = _impedance(r2, ks2 * stiffness, ge, phi, boundary)
+        u0 += i0
+        u1 += i1
+        u2 += i2
         # V = r^T M r (eq. 41)
-        np.dot(M, r, out=v2)
-        t.v_lyapunov = float(np.dot(r, v2))
-        # clamp
-        out = t.tau_nm
-        np.clip(tau, self._ntmax, self._tmax, out=out)
-        np.not_equal(out, tau, out=t.saturated)
-        if not (math.isfinite(out[0]) and math.isfinite(out[1]) and math.isfinite(out[2])):
-            raise ValueError(f"the law produced a non-finite torque {tau!r}")
-        # keep this tick for the next estimate (swap buffers, no copies of M, C, G)
-        self._Mp, self._M = self._M, self._Mp
-        self._Cp, self._C = self._C, self._Cp
-        self._Gp, self._G = self._G, self._Gp
-        self._qd_prev[:] = qd
-        self._qdd_des_prev[:] = qdd_des
-        self._tau_prev[:] = out
+        t.v_lyapunov = (r0 * (m00 * r0 + m01 * r1 + m02 * r2) + r1 * (m10 * r0 + m11 * r1 + m12 * r2)
+                        + r2 * (m20 * r0 + m21 * r1 + m22 * r2))
+        # clamp (as np.clip: a NaN stays NaN, an infinity goes to the limit)
+        l0, l1, l2 = self._tmax
+        s0 = -l0 if u0 < -l0 else (l0 if u0 > l0 else u0)
+        s1 = -l1 if u1 < -l1 else (l1 if u1 > l1 else u1)
+        s2 = -l2 if u2 < -l2 else (l2 if u2 > l2 else u2)
+        a = t.e_rad
+        a[0], a[1], a[2] = e0, e1, e2
+        a = t.ed_rad_s
+        a[0], a[1], a[2] = ed0, ed1, ed2
+        a = t.r_rad_s
+        a[0], a[1], a[2] = r0, r1, r2
+        a = t.tau_e_hat_nm
+        a[0], a[1], a[2] = th0, th1, th2
+        a = t.k_imp_nm_s_rad
+        a[0], a[1], a[2] = k0, k1, k2
+        a = t.tau_unclamped_nm
+        a[0], a[1], a[2] = u0, u1, u2
+        a = t.tau_nm
+        a[0], a[1], a[2] = s0, s1, s2
+        a = t.saturated
+        a[0], a[1], a[2] = s0 != u0, s1 != u1, s2 != u2
+        if not (math.isfinite(s0) and math.isfinite(s1) and math.isfinite(s2)):
+            raise ValueError(f"the law produced a non-finite torque {t.tau_unclamped_nm!r}")
+        # keep this tick for the next estimate
+        self._Mp, self._Cp, self._Gp = Mr, Cr, Gr
+        self._qd_prev = (w0, w1, w2)
+        self._qdd_des_prev = (a0, a1, a2)
         # the ring's oldest slot takes this tick's torque: it is the one the
         # estimate pairs with the velocity change 1 + delay_ticks ticks from now
-        self._tau_ring[self._tau_i] = out
-        self._tau_i = (self._tau_i + 1) % self._tau_ring.shape[0]
+        self._tau_ring[self._tau_i] = (s0, s1, s2)
+        self._tau_i = (self._tau_i + 1) % len(self._tau_ring)
         self._ticks += 1
         self._have_prev = True
         return t
+
+
+def _floats3(a: np.ndarray) -> list[float]:
+    """The three values of a (3,) input as Python numbers (``tolist`` for an ndarray)."""
+    if type(a) is np.ndarray:
+        return a.tolist()
+    return [float(a[0]), float(a[1]), float(a[2])]
+
+
+def _check_finite(inputs: tuple[tuple[str, np.ndarray], ...]) -> None:
+    """Raise ValueError naming the first input with a non-finite value."""
+    for name, a in inputs:
+        if not (math.isfinite(a[0]) and math.isfinite(a[1]) and math.isfinite(a[2])):
+            raise ValueError(f"{name} is not finite: {a!r}")
+
+
+def _impedance(ri: float, kx: float, ge: float, phi: float, boundary: bool) -> tuple[float, float]:
+    """One joint's impedance term sign(r) max(k_s X |r|, Gamma eps [min(1, |r|/phi)])
+    and its effective gain K_imp (the term over r; at r = 0 its limit), for
+    ``kx`` = k_s X and ``ge`` = Gamma eps."""
+    ai = abs(ri)
+    if boundary:
+        # the floor fades inside the layer; the stiffness part never does
+        floor = ge if ai >= phi else ge * ai / phi
+        mag = max(kx * ai, floor)
+    else:
+        mag = max(kx * ai, ge)
+    ti = ((ri > 0) - (ri < 0)) * mag
+    if ri != 0.0:
+        return ti, ti / ri
+    return ti, (max(kx, ge / phi) if boundary else kx)
 
 
 class JointPD:

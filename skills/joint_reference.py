@@ -48,13 +48,62 @@ class JointReference:
 
     def step(self, p_m: np.ndarray, v_m_s: np.ndarray,
              a_m_s2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Joint reference for a tool position, velocity and acceleration (3,) each."""
+        """Joint reference for a tool position, velocity and acceleration (3,) each.
+
+        Raises ValueError from the model's IK for a point it cannot reach, and
+        for a Jacobian with |det J| below ``min_abs_det`` (nothing is written
+        to qd and qdd then).
+
+        The two solves are the adjugate of J over its determinant (Cramer's
+        rule, on floats): for the 3x3 J of a reference that passed the
+        determinant check this agrees with an LU solve to a few ulps times
+        J's condition number, and costs a fraction of numpy's per-call time.
+        """
         m = self.model
-        self.q[:] = m.ik(p_m)
-        J = m.jacobian(self.q)
-        det = float(np.linalg.det(J))
+        q = self.q
+        q[:] = m.ik(p_m)
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = _rows33(m.jacobian(q))
+        # cofactors of the first row, then det J along it
+        k00 = j11 * j22 - j12 * j21
+        k01 = j12 * j20 - j10 * j22
+        k02 = j10 * j21 - j11 * j20
+        det = j00 * k00 + j01 * k01 + j02 * k02
         if not abs(det) >= self.min_abs_det:
             raise ValueError(f"the reference passes a kinematic singularity (|det J| = {abs(det):.3g})")
-        self.qd[:] = np.linalg.solve(J, v_m_s)
-        self.qdd[:] = np.linalg.solve(J, a_m_s2 - m.jacobian_dot(self.q, self.qd) @ self.qd)
-        return self.q, self.qd, self.qdd
+        # J^-1 = adj(J) / det, adj(J) the transposed cofactor matrix
+        k10 = j02 * j21 - j01 * j22
+        k11 = j00 * j22 - j02 * j20
+        k12 = j01 * j20 - j00 * j21
+        k20 = j01 * j12 - j02 * j11
+        k21 = j02 * j10 - j00 * j12
+        k22 = j00 * j11 - j01 * j10
+        b0, b1, b2 = _floats3(v_m_s)
+        x0 = (k00 * b0 + k10 * b1 + k20 * b2) / det
+        x1 = (k01 * b0 + k11 * b1 + k21 * b2) / det
+        x2 = (k02 * b0 + k12 * b1 + k22 * b2) / det
+        qd = self.qd
+        qd[0], qd[1], qd[2] = x0, x1, x2
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = _rows33(m.jacobian_dot(q, qd))
+        a0, a1, a2 = _floats3(a_m_s2)
+        b0 = a0 - (d00 * x0 + d01 * x1 + d02 * x2)
+        b1 = a1 - (d10 * x0 + d11 * x1 + d12 * x2)
+        b2 = a2 - (d20 * x0 + d21 * x1 + d22 * x2)
+        qdd = self.qdd
+        qdd[0] = (k00 * b0 + k10 * b1 + k20 * b2) / det
+        qdd[1] = (k01 * b0 + k11 * b1 + k21 * b2) / det
+        qdd[2] = (k02 * b0 + k12 * b1 + k22 * b2) / det
+        return q, qd, qdd
+
+
+def _floats3(a: np.ndarray) -> list[float]:
+    """A (3,) input as three Python numbers (``tolist`` for an ndarray)."""
+    if type(a) is np.ndarray:
+        return a.tolist()
+    return [float(a[0]), float(a[1]), float(a[2])]
+
+
+def _rows33(a: np.ndarray) -> list[list[float]]:
+    """A (3, 3) matrix as rows of Python numbers."""
+    if type(a) is not np.ndarray:
+        a = np.asarray(a, dtype=float)
+    return a.tolist()

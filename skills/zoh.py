@@ -72,6 +72,11 @@ class DMPStepper:
     table the forcing is zero (s ~ 0) and the system settles on the goal. The
     returned array is overwritten by the next call: copy it to keep it.
     ``reset()`` returns to the start.
+
+    For d = 1 and d = 3 (the stiffness and the tool path) the step is unrolled
+    on Python floats (numpy's per-call cost is most of a step on so few
+    numbers); other d take the matrix products. The unrolled sums run in row
+    order, so the last bit may differ from a BLAS product's.
     """
 
     def __init__(self, zf: ZohFilter, u: np.ndarray, u_hold: np.ndarray, fr: TaskFrame,
@@ -100,15 +105,37 @@ class DMPStepper:
         self._out = np.zeros((3, d))
         self._out_pos = self._out[0]
         self.k = 0
+        # the unrolled path (d = 1, 3): the same numbers as Python floats, the
+        # state x', v as a list of d floats each
+        self._unrolled = d in (1, 3)
+        if self._unrolled:
+            self._u_rows = self._u.tolist()
+            self._pg = self._PG.tolist()
+            self._p2 = self._P[2].tolist()
+            self._p11 = float(self._P[1, 1])
+            self._rt = self._RT.tolist()
+            self._org = self._origin.tolist()
+            self._x = [0.0] * d
+            self._v = [0.0] * d
 
     def reset(self) -> None:
         """Back to the start, at rest."""
         self._S[0:2] = 0.0
+        if self._unrolled:
+            self._x = [0.0] * self.d
+            self._v = [0.0] * self.d
         self.k = 0
 
     def step(self) -> np.ndarray:
         """Reference at the current tick (3, d) and advance one tick."""
         k = self.k if self.k < self.n_steps else self.n_steps
+        if self._unrolled:
+            if self.d == 3:
+                self._step3(self._u_rows[k])
+            else:
+                self._step1(self._u_rows[k][0])
+            self.k += 1
+            return self._out
         np.copyto(self._Su, self._u[k])
         np.dot(self._P, self._S, out=self._tmp)
         np.dot(self._tmp, self._RT, out=self._out)
@@ -117,6 +144,53 @@ class DMPStepper:
         np.copyto(self._Sx_v, self._z)
         self.k += 1
         return self._out
+
+    def _step3(self, u: list[float]) -> None:
+        """d = 3: out = P S R^T (+ origin on the position row), S's x', v <- [Phi | Gam] S.
+
+        P = [[1, 0, 0], [0, 1/tau, 0], p2]: its first two rows pick x' and
+        v / tau exactly, so only its last row is multiplied out."""
+        x0, x1, x2 = self._x
+        v0, v1, v2 = self._v
+        u0, u1, u2 = u
+        a, b, c = self._p2
+        p11 = self._p11
+        # task frame: position, velocity, acceleration per axis
+        w0, w1, w2 = v0 * p11, v1 * p11, v2 * p11
+        y0 = a * x0 + b * v0 + c * u0
+        y1 = a * x1 + b * v1 + c * u1
+        y2 = a * x2 + b * v2 + c * u2
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._rt
+        o0, o1, o2 = self._org
+        o = self._out
+        o[0, 0] = (x0 * r00 + x1 * r10 + x2 * r20) + o0
+        o[0, 1] = (x0 * r01 + x1 * r11 + x2 * r21) + o1
+        o[0, 2] = (x0 * r02 + x1 * r12 + x2 * r22) + o2
+        o[1, 0] = w0 * r00 + w1 * r10 + w2 * r20
+        o[1, 1] = w0 * r01 + w1 * r11 + w2 * r21
+        o[1, 2] = w0 * r02 + w1 * r12 + w2 * r22
+        o[2, 0] = y0 * r00 + y1 * r10 + y2 * r20
+        o[2, 1] = y0 * r01 + y1 * r11 + y2 * r21
+        o[2, 2] = y0 * r02 + y1 * r12 + y2 * r22
+        (f00, f01, f02), (f10, f11, f12) = self._pg
+        self._x = [f00 * x0 + f01 * v0 + f02 * u0, f00 * x1 + f01 * v1 + f02 * u1,
+                   f00 * x2 + f01 * v2 + f02 * u2]
+        self._v = [f10 * x0 + f11 * v0 + f12 * u0, f10 * x1 + f11 * v1 + f12 * u1,
+                   f10 * x2 + f11 * v2 + f12 * u2]
+
+    def _step1(self, u: float) -> None:
+        """d = 1: the same with a 1 x 1 frame."""
+        x = self._x[0]
+        v = self._v[0]
+        a, b, c = self._p2
+        r = self._rt[0][0]
+        o = self._out
+        o[0, 0] = x * r + self._org[0]
+        o[1, 0] = (v * self._p11) * r
+        o[2, 0] = (a * x + b * v + c * u) * r
+        (f00, f01, f02), (f10, f11, f12) = self._pg
+        self._x[0] = f00 * x + f01 * v + f02 * u
+        self._v[0] = f10 * x + f11 * v + f12 * u
 
     @property
     def done(self) -> bool:

@@ -80,6 +80,22 @@ def _nonfinite_word(x: float) -> str:
     return "NaN" if math.isnan(x) else "infinity"
 
 
+def _floats3(a: np.ndarray) -> list[float]:
+    """A (3,) array's values as Python numbers (``tolist`` for an ndarray)."""
+    if type(a) is np.ndarray:
+        return a.tolist()
+    return [float(a[0]), float(a[1]), float(a[2])]
+
+
+def _all_finite(v: list[float]) -> bool:
+    """All three values finite. The sum is the fast test (inf - inf is NaN); only
+    a non-finite sum, which an overflow could also give, looks at each value."""
+    x0, x1, x2 = v
+    if math.isfinite(x0 + x1 + x2):
+        return True
+    return math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2)
+
+
 class Supervisor:
     """The safety state machine and checks (module docstring).
 
@@ -113,15 +129,18 @@ class Supervisor:
         m = config.workspace_margin_m
         self._ws_min = np.asarray(config.workspace_min_board_m, dtype=float) - m
         self._ws_max = np.asarray(config.workspace_max_board_m, dtype=float) + m
+        # the same limits as Python floats for the per-tick comparisons
+        self._tau_trip_f = tuple(self._tau_trip.tolist())
+        self._qd_max_f = tuple(self._qd_max.tolist())
+        self._ws_min_f = tuple(self._ws_min.tolist())
+        self._ws_max_f = tuple(self._ws_max.tolist())
         self._ramp_ns = config.stop_ramp_ns
         self._damping = config.damping_nm_s_rad
         self._arm_stale_ns = config.arm_stale_ns
         self._emg_stale_ns = config.emg_stale_ns
 
-        # Preallocated per-tick buffers: the healthy path allocates nothing.
+        # The command is written into one preallocated array: the healthy path allocates nothing.
         self._out = np.zeros(3)
-        self._f3 = np.zeros(3)
-        self._b3 = np.zeros(3, dtype=bool)
 
         self._state = State.IDLE
         self._ramp_start_ns = 0
@@ -348,33 +367,41 @@ class Supervisor:
         return late
 
     def _finite(self, a: np.ndarray) -> bool:
-        """All of a (3,) array finite. The sum is the fast test (inf - inf is NaN);
-        only a non-finite sum, which an overflow could also give, looks closer."""
-        if math.isfinite(a[0] + a[1] + a[2]):
-            return True
-        np.isfinite(a, out=self._b3)
-        return bool(self._b3.all())
-
-    def _any3(self) -> bool:
-        b = self._b3
-        return bool(b[0] or b[1] or b[2])
+        """All of a (3,) array finite (:func:`_all_finite` on its values)."""
+        return _all_finite(_floats3(a))
 
     def _find_trip(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray,
                    emg_last_ns: int | None, late: int) -> _Trip | None:
-        """The first failing check, or None (allocation-free when all pass)."""
+        """The first failing check, or None (allocation-free when all pass).
+
+        Every array is read once into floats (numpy's per-call cost is most of
+        a check on three numbers); a failing check builds its reason from the
+        arrays themselves."""
         cfg = self._cfg
+        qd = None
+        p = None
         for name in _STATE_FIELDS:
             a = getattr(state, name)
-            if not self._finite(a):
+            v = _floats3(a)
+            if not _all_finite(v):
                 j = int(np.argmin(np.isfinite(a)))
                 where = f"axis {_AXES[j]}" if name == "p_board_tool_m" else f"joint {j + 1}"
                 return _Trip(Check.NAN_STATE, f"{_nonfinite_word(a[j])} in arm state {name} {where}",
                              {"check": Check.NAN_STATE.value, "field": name, "index": j})
-        tau = np.asarray(tau_cmd_nm)
-        if tau.ndim != 1 or tau.size != 3:
-            return _Trip(Check.COMMAND_SHAPE, f"command has shape {tau.shape}, expected (3,)",
-                         {"check": Check.COMMAND_SHAPE.value, "shape": list(tau.shape)})
-        if not self._finite(tau):
+            if name == "qd_rad_s":
+                qd = v
+            elif name == "p_board_tool_m":
+                p = v
+        assert qd is not None and p is not None
+        if type(tau_cmd_nm) is np.ndarray and tau_cmd_nm.shape == (3,):
+            tau = tau_cmd_nm
+        else:
+            tau = np.asarray(tau_cmd_nm)
+            if tau.ndim != 1 or tau.size != 3:
+                return _Trip(Check.COMMAND_SHAPE, f"command has shape {tau.shape}, expected (3,)",
+                             {"check": Check.COMMAND_SHAPE.value, "shape": list(tau.shape)})
+        t = tau.tolist()
+        if not _all_finite(t):
             j = int(np.argmin(np.isfinite(tau)))
             return _Trip(Check.NAN_COMMAND, f"{_nonfinite_word(tau[j])} in command joint {j + 1}",
                          {"check": Check.NAN_COMMAND.value, "joint": j + 1})
@@ -384,31 +411,20 @@ class Supervisor:
                          f"(limit {_g(self._arm_stale_ns / NS_PER_MS)} ms)",
                          {"check": Check.ARM_STALE.value, "age_ns": int(age_ns),
                           "limit_ns": self._arm_stale_ns})
-        trip = self._over(tau, self._tau_trip, self._tau_max, Check.TORQUE, "torque", "N m")
+        trip = self._over(t, self._tau_trip_f, self._tau_max, Check.TORQUE, "torque", "N m")
         if trip is not None:
             return trip
-        trip = self._over(state.qd_rad_s, self._qd_max, self._qd_max, Check.SPEED, "speed", "rad/s")
+        trip = self._over(qd, self._qd_max_f, self._qd_max, Check.SPEED, "speed", "rad/s")
         if trip is not None:
             return trip
-        p = state.p_board_tool_m
-        np.less(p, self._ws_min, out=self._b3)
-        outside = self._any3()
         # A stop already drives the safe command and leaves the arm to itself:
         # a passive Touch sinks under gravity as the ramp ends, and that must
         # not turn a routine stop into a FAULT. The workspace is not checked
         # in STOPPING; everything else is.
-        if self._state is State.STOPPING:
-            outside = False
-        elif not outside:
-            np.greater(p, self._ws_max, out=self._b3)
-            outside = self._any3()
-        if outside:
-            j = int(np.argmax((p < self._ws_min) | (p > self._ws_max)))
-            lo, hi = float(self._ws_min[j]), float(self._ws_max[j])
-            return _Trip(Check.WORKSPACE, f"tool {_AXES[j]} = {float(p[j]):.4g} m outside the workspace "
-                         f"[{lo:.4g}, {hi:.4g}] m (margin included)",
-                         {"check": Check.WORKSPACE.value, "axis": _AXES[j], "value_m": float(p[j]),
-                          "min_m": lo, "max_m": hi})
+        if self._state is not State.STOPPING:
+            (p0, p1, p2), (lo0, lo1, lo2), (hi0, hi1, hi2) = p, self._ws_min_f, self._ws_max_f
+            if (p0 < lo0 or p1 < lo1 or p2 < lo2) or (p0 > hi0 or p1 > hi1 or p2 > hi2):
+                return self._outside(state.p_board_tool_m)
         trip = self._check_emg(now_ns, emg_last_ns)
         if trip is not None:
             return trip
@@ -426,13 +442,23 @@ class Supervisor:
                           "limit_fraction": cfg.max_overrun_fraction})
         return None
 
-    def _over(self, a: np.ndarray, trip_at: np.ndarray, limit: np.ndarray, check: Check,
+    def _outside(self, p: np.ndarray) -> _Trip:
+        """The workspace trip for a tool position ``p`` (3,) outside the box."""
+        j = int(np.argmax((p < self._ws_min) | (p > self._ws_max)))
+        lo, hi = float(self._ws_min[j]), float(self._ws_max[j])
+        return _Trip(Check.WORKSPACE, f"tool {_AXES[j]} = {float(p[j]):.4g} m outside the workspace "
+                     f"[{lo:.4g}, {hi:.4g}] m (margin included)",
+                     {"check": Check.WORKSPACE.value, "axis": _AXES[j], "value_m": float(p[j]),
+                      "min_m": lo, "max_m": hi})
+
+    def _over(self, a: list[float], trip_at: tuple[float, ...], limit: np.ndarray, check: Check,
               what: str, unit: str) -> _Trip | None:
-        np.abs(a, out=self._f3)
-        np.greater(self._f3, trip_at, out=self._b3)
-        if not self._any3():
+        """The trip of the first joint whose ``|a|`` exceeds ``trip_at`` (floats), or None."""
+        a0, a1, a2 = a
+        t0, t1, t2 = trip_at
+        if not (abs(a0) > t0 or abs(a1) > t1 or abs(a2) > t2):
             return None
-        j = int(np.argmax(self._b3))
+        j = 0 if abs(a0) > t0 else (1 if abs(a1) > t1 else 2)
         v, lim = float(a[j]), float(limit[j])
         return _Trip(check, f"joint {j + 1} {what} {_g(abs(v))} {unit} above {_g(lim)} {unit}",
                      {"check": check.value, "joint": j + 1, "value": v, "limit": lim})

@@ -175,7 +175,15 @@ class TouchModel:
         self._g3 = g * m2 * c2
         R = placement.R_device_board
         self._R = tuple(tuple(float(x) for x in row) for row in R)
+        # R's columns, for R^T @ j (board rows from device rows)
+        self._RT = tuple(tuple(row[i] for row in self._R) for i in range(3))
         self._t = tuple(float(x) for x in placement.p_device_board_m)
+        # the IK's joint ranges with its tolerance, as floats
+        tol = 1e-12
+        self._ik_limits = tuple(float(v) for v in (
+            geometry.base_limits_rad[0] - tol, geometry.base_limits_rad[1] + tol,
+            geometry.shoulder_limits_rad[0] - tol, geometry.shoulder_limits_rad[1] + tol,
+            geometry.elbow_limits_rad[0] - tol, geometry.elbow_limits_rad[1] + tol))
 
     # -- construction ----------------------------------------------------------
     def scaled(self, mass_scale: float, inertia_scale: float) -> TouchModel:
@@ -237,12 +245,9 @@ class TouchModel:
             delta = -math.acos(min(1.0, max(-1.0, c)))
             q2 = math.atan2(yv, r) - math.atan2(l2 * math.sin(delta), l1 + l2 * math.cos(delta))
             q3 = q2 + delta + 0.5 * math.pi
-            g = self.geometry
             e = q3 - q2
-            tol = 1e-12
-            ok = (g.base_limits_rad[0] - tol <= q1 <= g.base_limits_rad[1] + tol
-                  and g.shoulder_limits_rad[0] - tol <= q2 <= g.shoulder_limits_rad[1] + tol
-                  and g.elbow_limits_rad[0] - tol <= e <= g.elbow_limits_rad[1] + tol)
+            b0, b1, s0, s1, e0, e1 = self._ik_limits
+            ok = b0 <= q1 <= b1 and s0 <= q2 <= s1 and e0 <= e <= e1
         if not ok:
             # The slow reference path raises with the detailed message.
             tk.ik(np.array([px, py, pz]), self.geometry)
@@ -289,12 +294,17 @@ class TouchModel:
                      out: np.ndarray | None) -> np.ndarray:
         """R^T @ j for a device-frame (3, 3) j given as nested tuples."""
         o = _out33(out)
-        R = self._R
-        for i in range(3):
-            a, b, c = R[0][i], R[1][i], R[2][i]
-            o[i, 0] = a * j[0][0] + b * j[1][0] + c * j[2][0]
-            o[i, 1] = a * j[0][1] + b * j[1][1] + c * j[2][1]
-            o[i, 2] = a * j[0][2] + b * j[1][2] + c * j[2][2]
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
+        (a, b, c), (d, e, f), (g, h, i) = self._RT
+        o[0, 0] = a * j00 + b * j10 + c * j20
+        o[0, 1] = a * j01 + b * j11 + c * j21
+        o[0, 2] = a * j02 + b * j12 + c * j22
+        o[1, 0] = d * j00 + e * j10 + f * j20
+        o[1, 1] = d * j01 + e * j11 + f * j21
+        o[1, 2] = d * j02 + e * j12 + f * j22
+        o[2, 0] = g * j00 + h * j10 + i * j20
+        o[2, 1] = g * j01 + h * j11 + i * j21
+        o[2, 2] = g * j02 + h * j12 + i * j22
         return o
 
     # -- dynamics (device joints) ------------------------------------------------

@@ -259,6 +259,10 @@ def test_step_does_not_allocate():
     first = law.step(q, z, q, z, z, 1.0)
     assert law.step(q, z, q, z, z, 1.0) is first
     tracemalloc.start()
+    # the state kept between ticks (floats, replaced every tick) is traced from
+    # the first traced tick on: growth is measured after it
+    for _ in range(20):
+        law.step(q, z, q, z, z, 1.0)
     s0 = tracemalloc.take_snapshot()
     for _ in range(500):
         law.step(q, z, q, z, z, 1.0)
