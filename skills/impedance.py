@@ -161,7 +161,13 @@ _log = logging.getLogger(__name__)
 
 
 class DynamicsModel(Protocol):
-    """What the law needs of the arm: M, C, G writing into ``out`` (3,) / (3, 3)."""
+    """What the law needs of the arm: M, C, G writing into ``out`` (3,) / (3, 3).
+
+    A model may also offer ``dynamics_rows(q, qd) -> (M, C, G)``, the same
+    numbers as rows of Python floats (nested lists, M and C 3 x 3, G 3); the law
+    then calls it instead of the three methods (one call, no array written
+    and read back), and must get the same bits either way.
+    """
 
     def mass_matrix(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray: ...
 
@@ -484,12 +490,16 @@ class TdeImpedanceLaw:
         if not math.isfinite(q0 + q1 + q2 + w0 + w1 + w2 + d0 + d1 + d2 + v0 + v1 + v2 + a0 + a1 + a2):
             _check_finite((("q", q), ("qd", qd), ("q_des", q_des), ("qd_des", qd_des), ("qdd_des", qdd_des)))
         m = self.model
-        m.mass_matrix(q, out=self._M)
-        m.coriolis(q, qd, out=self._C)
-        m.gravity(q, out=self._G)
-        Mr = self._M.tolist()
-        Cr = self._C.tolist()
-        Gr = self._G.tolist()
+        rows = getattr(m, "dynamics_rows", None)
+        if rows is not None:
+            Mr, Cr, Gr = rows(q, qd)
+        else:
+            m.mass_matrix(q, out=self._M)
+            m.coriolis(q, qd, out=self._C)
+            m.gravity(q, out=self._G)
+            Mr = self._M.tolist()
+            Cr = self._C.tolist()
+            Gr = self._G.tolist()
         (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = Mr
         (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = Cr
         k = self._k

@@ -21,6 +21,11 @@ __all__ = ["KinematicModel", "JointReference"]
 
 
 class KinematicModel(Protocol):
+    """The arm's kinematics in the board frame. A model may also offer
+    ``jacobian_rows(q)`` and ``jacobian_dot_rows(q, qd)``, the same numbers as
+    rows of Python floats (nested lists); :class:`JointReference` then calls
+    them instead (no array written and read back), and must get the same bits."""
+
     def ik(self, p_board_m: np.ndarray) -> np.ndarray: ...
 
     def jacobian(self, q_rad: np.ndarray) -> np.ndarray: ...
@@ -62,7 +67,9 @@ class JointReference:
         m = self.model
         q = self.q
         q[:] = m.ik(p_m)
-        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = _rows33(m.jacobian(q))
+        rows = getattr(m, "jacobian_rows", None)
+        J = rows(q) if rows is not None else _rows33(m.jacobian(q))
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
         # cofactors of the first row, then det J along it
         k00 = j11 * j22 - j12 * j21
         k01 = j12 * j20 - j10 * j22
@@ -83,7 +90,9 @@ class JointReference:
         x2 = (k02 * b0 + k12 * b1 + k22 * b2) / det
         qd = self.qd
         qd[0], qd[1], qd[2] = x0, x1, x2
-        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = _rows33(m.jacobian_dot(q, qd))
+        rows = getattr(m, "jacobian_dot_rows", None)
+        Jd = rows(q, qd) if rows is not None else _rows33(m.jacobian_dot(q, qd))
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Jd
         a0, a1, a2 = _floats3(a_m_s2)
         b0 = a0 - (d00 * x0 + d01 * x1 + d02 * x2)
         b1 = a1 - (d10 * x0 + d11 * x1 + d12 * x2)

@@ -356,18 +356,19 @@ class Tick:
         rec.k, rec.stamp_ns, rec.lateness_ns, rec.missed = k, now_ns, lateness_ns, missed
         rec.cost_ns, rec.write_ns = c2 - c0, c2 - c1
         rec.state, rec.sample_ns, rec.emg = s, sample_ns, batch
+        # slice assignment: the same copy as np.copyto at a third of its call cost
         if rows is not None:
-            np.copyto(rec.reference, rows)
+            rec.reference[:] = rows
         else:
             rec.reference[0] = s.p_board_tool_m
             rec.reference[1:] = 0.0
-        np.copyto(rec.q_ref_rad, q_d)
-        np.copyto(rec.qd_ref_rad_s, qd_d)
-        np.copyto(rec.qdd_ref_rad_s2, qdd_d)
+        rec.q_ref_rad[:] = q_d
+        rec.qd_ref_rad_s[:] = qd_d
+        rec.qdd_ref_rad_s2[:] = qdd_d
         rec.stiffness, rec.source = x_sf, src
         rec.activation = 0.0 if emg is None else emg.activation
         rec.terms = terms
-        np.copyto(rec.tau_nm, tau)
+        rec.tau_nm[:] = tau
         rec.supervisor_state = sup.state
         # most ticks have no event: no list is made for them
         rec.events = sup.drain_events() if sup.has_events else _NO_EVENTS

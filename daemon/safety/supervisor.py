@@ -378,21 +378,20 @@ class Supervisor:
         a check on three numbers); a failing check builds its reason from the
         arrays themselves."""
         cfg = self._cfg
-        qd = None
-        p = None
-        for name in _STATE_FIELDS:
-            a = getattr(state, name)
-            v = _floats3(a)
-            if not _all_finite(v):
-                j = int(np.argmin(np.isfinite(a)))
-                where = f"axis {_AXES[j]}" if name == "p_board_tool_m" else f"joint {j + 1}"
-                return _Trip(Check.NAN_STATE, f"{_nonfinite_word(a[j])} in arm state {name} {where}",
-                             {"check": Check.NAN_STATE.value, "field": name, "index": j})
-            if name == "qd_rad_s":
-                qd = v
-            elif name == "p_board_tool_m":
-                p = v
-        assert qd is not None and p is not None
+        q = _floats3(state.q_rad)
+        qd = _floats3(state.qd_rad_s)
+        gimbal = _floats3(state.gimbal_rad)
+        p = _floats3(state.p_board_tool_m)
+        # one test for all twelve (as _all_finite); the fields one by one only after it failed
+        if not math.isfinite(q[0] + q[1] + q[2] + qd[0] + qd[1] + qd[2] + gimbal[0] + gimbal[1] + gimbal[2]
+                             + p[0] + p[1] + p[2]):
+            for name, v in zip(_STATE_FIELDS, (q, qd, gimbal, p)):
+                if not _all_finite(v):
+                    a = getattr(state, name)
+                    j = int(np.argmin(np.isfinite(a)))
+                    where = f"axis {_AXES[j]}" if name == "p_board_tool_m" else f"joint {j + 1}"
+                    return _Trip(Check.NAN_STATE, f"{_nonfinite_word(a[j])} in arm state {name} {where}",
+                                 {"check": Check.NAN_STATE.value, "field": name, "index": j})
         if type(tau_cmd_nm) is np.ndarray and tau_cmd_nm.shape == (3,):
             tau = tau_cmd_nm
         else:
@@ -487,7 +486,7 @@ class Supervisor:
         out = self._out
         s = self._state
         if s is State.RUNNING:
-            np.copyto(out, tau_cmd_nm)
+            out[:] = tau_cmd_nm  # np.copyto's copy at a third of its call cost
             return out
         if s is State.STOPPING or s is State.FAULT:
             elapsed = now_ns - self._ramp_start_ns

@@ -63,7 +63,11 @@ Kinematics in the board frame: :meth:`TouchModel.fk` / ``ik`` / ``jacobian``
 compose :mod:`touch_kinematics` with a :class:`BoardPlacement` (scalar fast
 paths, checked against it in the tests). Every dynamics method accepts an
 ``out`` array so the 1 kHz control law allocates nothing; they take plain
-floats internally and cost a few microseconds each. Inputs are not checked
+floats internally and cost a few microseconds each. The per-tick callers use
+the ``*_rows`` forms (:meth:`TouchModel.dynamics_rows`,
+:meth:`TouchModel.jacobian_rows`, :meth:`TouchModel.jacobian_dot_rows`): the
+same expressions returning Python floats, which skips writing an array only
+to read it back. Inputs are not checked
 for finiteness (NaN in gives NaN out); the arm's ``write`` refuses it.
 """
 
@@ -104,6 +108,13 @@ def _out33(out: np.ndarray | None) -> np.ndarray:
     if out.shape != (3, 3):
         raise ValueError(f"out must have shape (3, 3), got {out.shape}")
     return out
+
+
+def _write33(rows: list[list[float]], out: np.ndarray | None) -> np.ndarray:
+    """Rows of floats into ``out`` (3, 3), or a new array."""
+    o = _out33(out)
+    (o[0, 0], o[0, 1], o[0, 2]), (o[1, 0], o[1, 1], o[1, 2]), (o[2, 0], o[2, 1], o[2, 2]) = rows
+    return o
 
 
 def _out3(out: np.ndarray | None) -> np.ndarray:
@@ -258,13 +269,17 @@ class TouchModel:
 
     def jacobian(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad)."""
+        return _write33(self.jacobian_rows(q_rad), out)
+
+    def jacobian_rows(self, q_rad: np.ndarray) -> list[list[float]]:
+        """:meth:`jacobian` as rows of Python floats (the same bits; no array written)."""
         l1, l2 = self._l1, self._l2
         s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
         # Device-frame Jacobian (touch_kinematics.jacobian), rows x, y, z.
         j = ((-r * c1, l1 * s2 * s1, -l2 * c3 * s1),
              (0.0, l1 * c2, l2 * s3),
              (-r * s1, -l1 * s2 * c1, l2 * c3 * c1))
-        return self._rotate_rows(j, out)
+        return self._rotate_rows(j)
 
     def jacobian_dot(self, q_rad: np.ndarray, qd_rad_s: np.ndarray,
                      out: np.ndarray | None = None) -> np.ndarray:
@@ -272,6 +287,10 @@ class TouchModel:
 
         For the joint reference ``qdd = J⁻¹ (a − J̇ q̇)``.
         """
+        return _write33(self.jacobian_dot_rows(q_rad, qd_rad_s), out)
+
+    def jacobian_dot_rows(self, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> list[list[float]]:
+        """:meth:`jacobian_dot` as rows of Python floats (the same bits; no array written)."""
         s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
         w1, w2, w3 = _floats3(qd_rad_s, "qd_rad_s")
         l1, l2 = self._l1, self._l2
@@ -281,7 +300,7 @@ class TouchModel:
              (0.0, -l1 * s2 * w2, l2 * c3 * w3),
              (-rd * s1 - r * c1 * w1, -l1 * (c2 * c1 * w2 - s2 * s1 * w1),
               -l2 * (s3 * c1 * w3 + c3 * s1 * w1)))
-        return self._rotate_rows(j, out)
+        return self._rotate_rows(j)
 
     def _trig(self, q_rad: np.ndarray) -> tuple[float, float, float, float, float, float, float]:
         """(sin q1, cos q1, sin q2, cos q2, sin q3, cos q3, r) of ``q_rad`` (3,), where
@@ -290,22 +309,13 @@ class TouchModel:
         c2, s3 = math.cos(q2), math.sin(q3)
         return (math.sin(q1), math.cos(q1), math.sin(q2), c2, s3, math.cos(q3), self._l1 * c2 + self._l2 * s3)
 
-    def _rotate_rows(self, j: tuple[tuple[float, float, float], ...],
-                     out: np.ndarray | None) -> np.ndarray:
-        """R^T @ j for a device-frame (3, 3) j given as nested tuples."""
-        o = _out33(out)
+    def _rotate_rows(self, j: tuple[tuple[float, float, float], ...]) -> list[list[float]]:
+        """R^T @ j for a device-frame (3, 3) j given as nested tuples, as rows."""
         (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
         (a, b, c), (d, e, f), (g, h, i) = self._RT
-        o[0, 0] = a * j00 + b * j10 + c * j20
-        o[0, 1] = a * j01 + b * j11 + c * j21
-        o[0, 2] = a * j02 + b * j12 + c * j22
-        o[1, 0] = d * j00 + e * j10 + f * j20
-        o[1, 1] = d * j01 + e * j11 + f * j21
-        o[1, 2] = d * j02 + e * j12 + f * j22
-        o[2, 0] = g * j00 + h * j10 + i * j20
-        o[2, 1] = g * j01 + h * j11 + i * j21
-        o[2, 2] = g * j02 + h * j12 + i * j22
-        return o
+        return [[a * j00 + b * j10 + c * j20, a * j01 + b * j11 + c * j21, a * j02 + b * j12 + c * j22],
+                [d * j00 + e * j10 + f * j20, d * j01 + e * j11 + f * j21, d * j02 + e * j12 + f * j22],
+                [g * j00 + h * j10 + i * j20, g * j01 + h * j11 + i * j21, g * j02 + h * j12 + i * j22]]
 
     # -- dynamics (device joints) ------------------------------------------------
     def mass_matrix(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -341,6 +351,27 @@ class TouchModel:
         o[1, 0], o[1, 1], o[1, 2] = -h2 * w1, 0.0, d * w3
         o[2, 0], o[2, 1], o[2, 2] = -h3 * w1, -d * w2, 0.0
         return o
+
+    def dynamics_rows(self, q_rad: np.ndarray, qd_rad_s: np.ndarray
+                      ) -> tuple[list[list[float]], list[list[float]], list[float]]:
+        """(M(q), C(q, q̇), G(q)) as rows of Python floats: the numbers
+        :meth:`mass_matrix`, :meth:`coriolis` and :meth:`gravity` write (the same
+        expressions, so the same bits), from one reading of the inputs and one
+        set of sines. The control law's per-tick call (a law finds it by name,
+        see :class:`~reflexd.skills.impedance.DynamicsModel`): no array is written."""
+        _, q2, q3 = _floats3(q_rad, "q_rad")
+        w1, w2, w3 = _floats3(qd_rad_s, "qd_rad_s")
+        s2, c2 = math.sin(q2), math.cos(q2)
+        s3, c3 = math.sin(q3), math.cos(q3)
+        r = self._l1 * c2 + self._c2 * s3
+        m11 = self._k11 + self._a2 * c2 * c2 + self._b3 * s3 * s3 + self._m2 * r * r
+        m23 = self._k23 * math.sin(q3 - q2)
+        h2 = -self._a2 * s2 * c2 - self._m2 * self._l1 * r * s2
+        h3 = self._b3 * s3 * c3 + self._m2 * self._c2 * r * c3
+        d = self._k23 * math.cos(q3 - q2)
+        return ([[m11, 0.0, 0.0], [0.0, self._m22, m23], [0.0, m23, self._m33]],
+                [[h2 * w2 + h3 * w3, h2 * w1, h3 * w1], [-h2 * w1, 0.0, d * w3], [-h3 * w1, -d * w2, 0.0]],
+                [0.0, self._g2 * c2, self._g3 * s3])
 
     def gravity(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """G(q) (3,), N m: the torques that hold the arm against gravity."""
