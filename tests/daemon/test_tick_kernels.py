@@ -589,6 +589,25 @@ def test_steppers_match_the_matrix_products(learned_skill):
         assert not st.done and worst <= REL, (st.d, worst)
 
 
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_steppers_in_a_general_frame_match_the_matrix_products(d):
+    from reflexd.skills.frames import TaskFrame
+    from reflexd.skills.zoh import ZohFilter
+
+    rng = np.random.default_rng(d)
+    R, _ = np.linalg.qr(rng.normal(size=(d, d)))  # no zero entry
+    if d == 1:
+        R = -np.abs(R)  # the one frame of d = 1 that is not the identity: a flip
+    frame = TaskFrame(rng.normal(size=d), R, 1.0)
+    u = rng.normal(0, 50.0, (800, d))
+    st = DMPStepper(ZohFilter(100.0, 20.0, 0.002), u, rng.normal(size=d), frame, 1.7, 0.001)
+    twin = numpy_twin(st)
+    worst = 0.0
+    for _ in range(1000):
+        worst = max(worst, rel_diff(st.step(), twin.step()))
+    assert worst <= REL, worst
+
+
 def test_stepper_keeps_the_matrix_path_for_other_dimensions():
     from reflexd.skills.dmp import DMP
 
@@ -655,6 +674,15 @@ def test_supervisor_matches_the_numpy_checks(seed):
         assert [(e.kind, e.from_state, e.to_state, e.reason, e.detail) for e in ea] == \
                [(e.kind, e.from_state, e.to_state, e.reason, e.detail) for e in eb]
         trips.update(e.detail.get("check") for e in ea)
+    # several joints over at once: the first is named
+    for tau, qd in ((TMAX * [0.5, 1.5, 2.0], (0, 0, 0)), (TMAX * [-2.0, 0, 1.5], (0, 0, 0)),
+                    (np.zeros(3), (0.0, 40.0, -40.0)), (np.zeros(3), (-40.0, 0.0, 40.0))):
+        new, ref = started(t, cfg)
+        t += 1_000_000
+        state = ArmState(t, np.zeros(3), np.array(qd, dtype=float), np.zeros(3), 0,
+                         0.5 * (np.asarray(cfg.workspace_min_board_m) + cfg.workspace_max_board_m))
+        np.testing.assert_array_equal(new.check(t, state, tau, t, overruns), ref.check(t, state, tau, t, overruns))
+        assert new.fault_reason == ref.fault_reason and new.fault_reason is not None
     # every per-tick check tripped at least once
     assert {c.value for c in (Check.NAN_STATE, Check.NAN_COMMAND, Check.COMMAND_SHAPE, Check.ARM_STALE,
                               Check.TORQUE, Check.SPEED, Check.WORKSPACE)} <= trips, trips
@@ -663,7 +691,8 @@ def test_supervisor_matches_the_numpy_checks(seed):
 def test_check_torque_matches_the_numpy_check():
     rng = np.random.default_rng(11)
     cases = [rng.normal(0, 0.25, 3) for _ in range(3000)]
-    cases += [TMAX.copy(), -TMAX, TMAX * (1 + 2e-12), np.array([np.nan, 0, 0]), np.array([0, np.inf, -np.inf]),
+    cases += [TMAX.copy(), -TMAX, TMAX * (1 + 2e-12), TMAX * (1 + 0.5e-12), -TMAX * (1 + 0.5e-12),
+              TMAX * np.array([0.5, 1.1, 1.2]), -TMAX * np.array([1.1, 0.0, 1.3]), np.array([np.nan, 0, 0]), np.array([0, np.inf, -np.inf]),
               np.array([1e308, 1e308, 0.0]), np.zeros(2), np.zeros((3, 1)), [0.1, 0.0, -0.1], (1, 0, 0)]
     for tau in cases:
         try:
