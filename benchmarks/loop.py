@@ -46,8 +46,9 @@ reference holds the goal), then ramps to a stop.
 
 Prints a Markdown table ``metric | value | goal``, the stage table
 ``stage | p50 | p99 | goal`` and lines on the machine and the realtime steps
-(``--lockstep-only``: the lockstep runs and the stage table only). A benchmark, not a test: it exits 0 whatever the
-figures (1 only if a run fails).
+(``--lockstep-only``: the lockstep runs and the stage table only). A
+benchmark, not a test: it exits 0 whatever the figures (1 only if a run
+fails).
 """
 
 from __future__ import annotations
@@ -326,13 +327,15 @@ def stage_rows(per_run: list[dict[str, np.ndarray]], controller_runs: list[dict[
              ", ".join(f"{q(x, 99):.1f}" for x in ctrl) + " µs", "—"),
             ("controller tick plus the log hand-off (Logger.put)", f"{q(with_put, 50):.1f} µs",
              f"{q(with_put, 99):.1f} µs", "—"),
-            ("write as the tick measures it (one shim)", f"{w50:.1f} µs", f"{q(cr['tick write_ns'], 99):.1f} µs",
+            ("write as the tick measures it (one shim)", f"{w50:.1f} µs",
+             f"{q(cr['tick write_ns'], 99):.1f} µs",
              check(w50 <= GOAL_WRITE_P50_US, f"p50 ≤ {GOAL_WRITE_P50_US:g} µs"))]
     best = min(per_run, key=lambda run: q(run["Tick.step"], 50))
     rest = best["Tick.step"] - sum(best[s] for s in IN_STEP)
     for stage, _, _ in STAGES:
         rows.append((stage, f"{q(best[stage], 50):.1f} µs", f"{q(best[stage], 99):.1f} µs", "—"))
-    rows.append(("rest of Tick.step (glue, record)", f"{q(rest, 50):.1f} µs", f"{q(rest, 99):.1f} µs", "—"))
+    rows.append(("rest of Tick.step (glue, record)", f"{q(rest, 50):.1f} µs", f"{q(rest, 99):.1f} µs",
+                 "—"))
     rows.append(("Tick.step, every stage shimmed", f"{q(best['Tick.step'], 50):.1f} µs",
                  f"{q(best['Tick.step'], 99):.1f} µs", "—"))
     rows.append(("shim overhead per wrapped call (median)", f"{shim_ns / 1e3:.2f} µs", "—", "—"))
@@ -438,7 +441,8 @@ def lockstep_rows(ls_log: list[RunResult], ls_nolog: list[RunResult]) -> list[tu
         tps = [ticks_per_s(r) for r in runs]
         best = runs[int(np.argmax(tps))]
         lt = best.timing
-        goal = check(max(tps) >= GOAL_LOCKSTEP_TPS, f"≥ {GOAL_LOCKSTEP_TPS:g}") if name == "log on" else "—"
+        goal = "—" if name != "log on" else check(max(tps) >= GOAL_LOCKSTEP_TPS,
+                                                   f"≥ {GOAL_LOCKSTEP_TPS:g}")
         rows.append((f"lockstep ticks/s ({name}), best / median of {len(runs)}",
                      f"{max(tps):,.0f} / {float(np.median(tps)):,.0f} (best: {lt['ticks']} ticks in "
                      f"{lt['loop_wall_ns'] * 1e-9:.2f} s; tick cost p50 {us(lt['tick_cost_p50_ns'])}, "
@@ -490,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"realtime run of {args.duration_s:g} s ...", file=sys.stderr, flush=True)
             rt, hammer, rt_wall_s = realtime_run(skill_path, folder, args)
             rows += realtime_rows(rt, rt_wall_s, hammer, args)
-        print(f"lockstep runs of {args.lockstep_s:g} s, {args.repeats} of each ...", file=sys.stderr, flush=True)
+        print(f"lockstep runs of {args.lockstep_s:g} s, {args.repeats} of each ...", file=sys.stderr,
+              flush=True)
         ls_log, ls_nolog = [], []
         for _ in range(args.repeats):
             ls_log.append(lockstep_run(skill_path, folder, args.lockstep_s, log=True))
@@ -508,7 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     for row in rows:
         print("| " + " | ".join(row) + " |")
     print()
-    print(f"Stages of the lockstep tick, log on ({args.lockstep_s:g} s of simulated time, p50 / p99 per tick, "
+    print(f"Stages of the lockstep tick, log on ({args.lockstep_s:g} s of simulated time, "
+          "p50 / p99 per tick, "
           f"{args.repeats} repeats; OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}):")
     print()
     print("| stage | p50 | p99 | goal |")
@@ -520,7 +526,8 @@ def main(argv: list[str] | None = None) -> int:
     if rt is not None:
         steps = rt.timing["realtime"]
         print("Realtime steps: " + "; ".join(
-            f"{name} {s['status']}" + (f" ({s['detail']})" if s["detail"] else "") for name, s in steps.items()))
+            f"{name} {s['status']}" + (f" ({s['detail']})" if s["detail"] else "")
+            for name, s in steps.items()))
     failed = [r for r in ([rt] if rt is not None else []) + ls_log + ls_nolog if r.failed]
     for r in failed:
         print(f"run ended {r.state.value}: {r.reason}", file=sys.stderr)

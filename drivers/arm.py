@@ -134,7 +134,8 @@ def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarr
         raise CommandRejected(device, f"shape {tau.shape}, expected (3,)", tau.copy())
     t0, t1, t2 = tau.tolist()
     # the sum is the fast test (inf - inf is NaN); a non-finite sum looks closer
-    if not math.isfinite(t0 + t1 + t2) and not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
+    if not math.isfinite(t0 + t1 + t2) and not (
+            math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
         raise CommandRejected(device, "non-finite torque", tau.copy())
     m0, m1, m2 = limits.tau_max_nm.tolist()
     slack = 1.0 + 1e-12

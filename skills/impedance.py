@@ -480,11 +480,20 @@ class TdeImpedanceLaw:
         t = self.terms
         if not (math.isfinite(stiffness) and stiffness > 0):
             raise ValueError(f"stiffness must be finite and > 0, got {stiffness!r}")
-        q0, q1, q2 = _floats3(q)
-        w0, w1, w2 = _floats3(qd)
-        d0, d1, d2 = _floats3(q_des)
-        v0, v1, v2 = _floats3(qd_des)
-        a0, a1, a2 = _floats3(qdd_des)
+        nd = np.ndarray
+        if (type(q) is nd and type(qd) is nd and type(q_des) is nd and type(qd_des) is nd
+                and type(qdd_des) is nd):
+            q0, q1, q2 = q.tolist()
+            w0, w1, w2 = qd.tolist()
+            d0, d1, d2 = q_des.tolist()
+            v0, v1, v2 = qd_des.tolist()
+            a0, a1, a2 = qdd_des.tolist()
+        else:
+            q0, q1, q2 = _floats3(q)
+            w0, w1, w2 = _floats3(qd)
+            d0, d1, d2 = _floats3(q_des)
+            v0, v1, v2 = _floats3(qd_des)
+            a0, a1, a2 = _floats3(qdd_des)
         # one test for all fifteen (a non-finite value makes the sum non-finite;
         # only then, or on an overflow of the sum, is each input looked at)
         if not math.isfinite(q0 + q1 + q2 + w0 + w1 + w2 + d0 + d1 + d2 + v0 + v1 + v2 + a0 + a1 + a2):

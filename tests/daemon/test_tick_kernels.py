@@ -22,12 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
 
 from reflexd.daemon.loop.closed_loop import run_closed_loop
-from reflexd.daemon.safety.supervisor import Supervisor, _Trip
+from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import Check, State, SupervisorConfig
 from reflexd.drivers.arm import check_torque
 from reflexd.drivers.errors import CommandRejected
@@ -58,6 +59,14 @@ def rel_diff(new, ref) -> float:
 
 
 # -- numpy reference implementations ---------------------------------------------
+class _Trip(NamedTuple):
+    """A failed check as the supervisor takes it (check, reason, detail)."""
+
+    check: Check
+    reason: str
+    detail: dict[str, Any]
+
+
 class NumpyLaw:
     """The TDE law of :mod:`reflexd.skills.impedance` in numpy arithmetic (array
     operations into buffers, np.dot for the products), the same gains and state."""
@@ -289,7 +298,8 @@ class NumpySupervisor(Supervisor):
         if age_ns > self._arm_stale_ns:
             return _Trip(Check.ARM_STALE, f"arm state stale for {age_ns / 1e6:.3g} ms "
                          f"(limit {self._arm_stale_ns / 1e6:.3g} ms)",
-                         {"check": Check.ARM_STALE.value, "age_ns": int(age_ns), "limit_ns": self._arm_stale_ns})
+                         {"check": Check.ARM_STALE.value, "age_ns": int(age_ns),
+                          "limit_ns": self._arm_stale_ns})
         trip = self._numpy_over(tau, self._tau_trip, self._tau_max, Check.TORQUE, "torque", "N m")
         if trip is not None:
             return trip
@@ -419,7 +429,8 @@ def test_law_matches_the_numpy_formulation(name, model_kind, delay):
     rng = np.random.default_rng(7)
     worst = dict.fromkeys(LAW_ARRAYS + ("v_lyapunov",), 0.0)
     saturated = 0
-    for i, (q, qd, qs, vs, acc, x) in enumerate(random_law_inputs(rng, 1500, 0.003 if name != "per joint" else 0.05)):
+    spread = 0.05 if name == "per joint" else 0.003
+    for i, (q, qd, qs, vs, acc, x) in enumerate(random_law_inputs(rng, 1500, spread)):
         if i == 700:
             law.reset()
             ref.reset()
@@ -456,7 +467,8 @@ def test_law_refuses_the_same_inputs_with_the_same_messages():
     big = np.array([1e308, 1e308, 0.0])  # finite, but their sum overflows
     for args in [(q, z, q, z, z, float("nan")), (q, z, q, z, z, -1.0),
                  (np.array([0.0, np.nan, 0.5]), z, q, z, z, 1.0), (q, np.array([np.inf, 0, 0]), q, z, z, 1.0),
-                 (q, z, q, z, np.array([0, 0, -np.inf]), 1.0), (q, z, np.array([np.inf, -np.inf, 0]), z, z, 1.0)]:
+                 (q, z, q, z, np.array([0, 0, -np.inf]), 1.0),
+                 (q, z, np.array([np.inf, -np.inf, 0]), z, z, 1.0)]:
         with pytest.raises(ValueError) as got:
             law.step(*args)
         with pytest.raises(ValueError) as want:
@@ -681,7 +693,8 @@ def test_supervisor_matches_the_numpy_checks(seed):
         t += 1_000_000
         state = ArmState(t, np.zeros(3), np.array(qd, dtype=float), np.zeros(3), 0,
                          0.5 * (np.asarray(cfg.workspace_min_board_m) + cfg.workspace_max_board_m))
-        np.testing.assert_array_equal(new.check(t, state, tau, t, overruns), ref.check(t, state, tau, t, overruns))
+        np.testing.assert_array_equal(new.check(t, state, tau, t, overruns),
+                                      ref.check(t, state, tau, t, overruns))
         assert new.fault_reason == ref.fault_reason and new.fault_reason is not None
     # every per-tick check tripped at least once
     assert {c.value for c in (Check.NAN_STATE, Check.NAN_COMMAND, Check.COMMAND_SHAPE, Check.ARM_STALE,
@@ -692,7 +705,8 @@ def test_check_torque_matches_the_numpy_check():
     rng = np.random.default_rng(11)
     cases = [rng.normal(0, 0.25, 3) for _ in range(3000)]
     cases += [TMAX.copy(), -TMAX, TMAX * (1 + 2e-12), TMAX * (1 + 0.5e-12), -TMAX * (1 + 0.5e-12),
-              TMAX * np.array([0.5, 1.1, 1.2]), -TMAX * np.array([1.1, 0.0, 1.3]), np.array([np.nan, 0, 0]), np.array([0, np.inf, -np.inf]),
+              TMAX * np.array([0.5, 1.1, 1.2]), -TMAX * np.array([1.1, 0.0, 1.3]),
+              np.array([np.nan, 0, 0]), np.array([0, np.inf, -np.inf]),
               np.array([1e308, 1e308, 0.0]), np.zeros(2), np.zeros((3, 1)), [0.1, 0.0, -0.1], (1, 0, 0)]
     for tau in cases:
         try:
