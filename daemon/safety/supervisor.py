@@ -224,7 +224,9 @@ class Supervisor:
         self._remember(state)
         self._sample_ns = state.stamp_ns if sample_ns is None else sample_ns
         late = self._count_overruns(overruns)
-        if self._state in MONITORED:
+        s = self._state
+        # RUNNING first: the common case, without the set lookup's Python-level enum hash
+        if s is State.RUNNING or s in MONITORED:
             trip = self._find_trip(now_ns, state, tau_cmd_nm, emg_last_ns, late)
             if trip is not None:
                 self._enter_fault(now_ns, trip)
