@@ -148,8 +148,9 @@ class DMPStepper:
     def _step3(self, u: list[float]) -> None:
         """d = 3: out = P S R^T (+ origin on the position row), S's x', v <- [Phi | Gam] S.
 
-        P = [[1, 0, 0], [0, 1/tau, 0], p2]: its first two rows pick x' and
-        v / tau exactly, so only its last row is multiplied out."""
+        P = [[1, 0, 0], [0, 1/tau, 0], p2]: its first two rows give x' and
+        (1/tau) v (the zero terms of their sums add nothing), so only its last
+        row is multiplied out."""
         x0, x1, x2 = self._x
         v0, v1, v2 = self._v
         u0, u1, u2 = u

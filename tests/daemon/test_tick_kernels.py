@@ -15,7 +15,9 @@ on a closed-loop run of the simulated arm:
   torques and V, the joint reference's qd and qdd, the DMP stepper's rows.
 
 "Relative" is normwise: the largest difference over an array, divided by the
-largest magnitude in it.
+largest magnitude in it. In the closed loop the last-bit differences of the
+reference reach the plant, and V = r^T M r, quadratic in the tracking error
+(a difference of nearly equal angles), is checked within 1e-11.
 """
 
 from __future__ import annotations
