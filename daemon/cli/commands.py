@@ -377,6 +377,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[4/{steps}] plotting ...")
     fig = out / "generalization.png"
     _plot(fig, skill, g, obstacle, strategy, args, start, goal)
+    from reflexd.daemon.cli.plots import plot_stiffness_cases
+
+    stiffness_fig = plot_stiffness_cases(out / "stiffness.png", skill, trials)
     print(f"[5/{steps}] running the daemon in lockstep on the simulated arm and armband ...")
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
@@ -412,7 +415,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
-          f"{run_fig}, run log {run_log} (open it in Foxglove)")
+          f"{stiffness_fig}, {run_fig}, run log {run_log} (open it in Foxglove)")
     return 0 if not result.failed else 1
 
 

@@ -17,7 +17,7 @@ from reflexd.drivers.types import Trial
 from reflexd.skills.generalize import Generalized
 from reflexd.skills.skill import Skill
 
-__all__ = ["plot_generalization", "PlotUnavailable"]
+__all__ = ["plot_generalization", "plot_stiffness_cases", "PlotUnavailable"]
 
 
 class PlotUnavailable(RuntimeError):
@@ -141,6 +141,81 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     _curve_panel(axs[1, 1], skill)
     fig.suptitle("reflexd — generalised skill" + (" (synthetic demonstrations)"
                                                  if skill.provenance.get("synthetic") else ""))
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def stiffness_cases(skill: Skill, trials: Sequence[Trial], n: int = 200
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """The measured stiffness profile of each demonstrated condition (the data
+    of :func:`plot_stiffness_cases`): per condition key, on ``n`` points of
+    normalised time t / T in [0, 1], the mean, the smallest and the largest
+    stiffness factor over its trials, and the trial count.
+
+    Each trial's profile is what the learner fitted: the EMG through the skill's
+    own calibration and stiffness map (``skill.emg``), cut to the movement.
+    Calibration recordings are left out. Raises ValueError naming a skill without
+    an EMG calibration."""
+    from reflexd.daemon.recording.learn import trial_to_demo
+    from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
+
+    emg = skill.emg or {}
+    if "calibration" not in emg or "map" not in emg:
+        raise ValueError("the skill's emg section lacks its calibration or map: "
+                         "the stiffness profiles cannot be rebuilt")
+    cal = EmgCalibration.from_dict(emg["calibration"])
+    smap = StiffnessMap.from_dict(emg["map"])
+    u = np.linspace(0.0, 1.0, n)
+    per: dict[str, list[np.ndarray]] = {}
+    for t in trials:
+        if t.label.kind not in ("ordinary", "reactive"):
+            continue
+        d = trial_to_demo(t, cal, smap, skill.strategy_map)
+        per.setdefault(d.condition, []).append(np.interp(u, d.t_s / d.t_s[-1], d.stiffness))
+    return {k: (np.mean(v, axis=0), np.min(v, axis=0), np.max(v, axis=0), len(v))
+            for k, v in per.items()}
+
+
+def plot_stiffness_cases(path: str | Path, skill: Skill, trials: Sequence[Trial]) -> Path:
+    """The paper's Fig. 7 analogue: the stiffness profile of each Table I case.
+
+    Four panels, one per obstacle distance and height (the paper divides them so
+    because the stiffness follows the obstacle's height and place far more than
+    the direction of the pass); in each, the three directions' mean profiles
+    with their trials' range shaded, and the ordinary demonstrations' mean in
+    grey for reference. Time is normalised to each movement's duration."""
+    cases = stiffness_cases(skill, trials)
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True, sharey=True)
+    u = None
+    for i, dist in enumerate(("short", "long")):
+        for j, height in enumerate(("low", "tall")):
+            ax = axs[i, j]
+            if "ordinary" in cases:
+                mean = cases["ordinary"][0]
+                u = np.linspace(0.0, 1.0, mean.shape[0])
+                ax.plot(u, mean, color="0.5", lw=1.5, label="ordinary")
+            for direction, color in (("left", "tab:blue"), ("forward", "tab:green"),
+                                     ("right", "tab:red")):
+                key = f"{dist}/{height}/{direction}"
+                if key not in cases:
+                    continue
+                mean, lo, hi, count = cases[key]
+                u = np.linspace(0.0, 1.0, mean.shape[0])
+                ax.fill_between(u, lo, hi, color=color, alpha=0.15, lw=0)
+                ax.plot(u, mean, color=color, lw=1.8, label=f"{direction} ({count} trials)")
+            ax.set_title(f"({'abcd'[2 * i + j]}) {dist} distance, {height} obstacle")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper left")
+            if i == 1:
+                ax.set_xlabel("t / T (movement duration)")
+            if j == 0:
+                ax.set_ylabel("stiffness factor X^sf")
+    fig.suptitle("reflexd — stiffness of each Table I case (from the demonstrations' EMG)"
+                 + (" (synthetic demonstrations)" if skill.provenance.get("synthetic") else ""))
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

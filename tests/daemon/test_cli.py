@@ -112,7 +112,7 @@ def test_learn_reports_bad_recordings(tmp_path, capsys):
 def test_demo_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--trials", "1"]) == 0
-    for name in ("skill.json", "reference.csv", "generalization.png"):
+    for name in ("skill.json", "reference.csv", "generalization.png", "stiffness.png", "run.png", "run.mcap"):
         assert (out / name).exists(), name
     # 13 demonstrations and the EMG calibration recorded before them, which the skill uses
     assert len(list((out / "recordings").glob("*.mcap"))) == 14

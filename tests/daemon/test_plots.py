@@ -37,3 +37,65 @@ def test_an_updated_skill_draws_each_stage_apart(learned_skill):
         "path RMSE (mm) update 1", "forcing error (rel.) update 1"]
     # each stage restarts at 0 groups: one line per stage, not a zigzag through both
     assert lines[2][1] == [p.groups for p in later]
+
+
+# -- the Table I stiffness figure (Fig. 7 analogue) --------------------------------------
+
+
+def test_stiffness_cases_are_the_demonstrations_profiles(learned_skill, synthetic_trials):
+    import numpy as np
+
+    from reflexd.daemon.cli.plots import stiffness_cases
+
+    cases = stiffness_cases(learned_skill, synthetic_trials, n=101)
+    keys = {t.label.key for t in synthetic_trials}
+    assert set(cases) == keys and len(keys) == 13
+    for key, (mean, lo, hi, count) in cases.items():
+        assert count == sum(t.label.key == key for t in synthetic_trials)
+        assert mean.shape == (101,) and np.all(lo <= mean + 1e-12) and np.all(mean <= hi + 1e-12)
+    # the simulated demonstrator stiffens more for a tall obstacle than for a low
+    # one, and more in any reaction than in the ordinary motion: the figure shows it
+    for dist in ("short", "long"):
+        for direction in ("left", "forward", "right"):
+            low = cases[f"{dist}/low/{direction}"][0].max()
+            tall = cases[f"{dist}/tall/{direction}"][0].max()
+            assert tall > low + 0.3 > cases["ordinary"][0].max() + 0.3
+
+
+def test_the_stiffness_figure_has_a_panel_per_distance_and_height(tmp_path, learned_skill,
+                                                                  synthetic_trials, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from reflexd.daemon.cli import plots
+
+    seen = []
+    real_close = plt.close
+
+    def keep(fig):
+        seen.append([(ax.get_title(), [line.get_label() for line in ax.get_lines()]) for ax in fig.axes])
+        real_close(fig)
+
+    monkeypatch.setattr(plt, "close", keep)
+    out = plots.plot_stiffness_cases(tmp_path / "s.png", learned_skill, synthetic_trials)
+    assert out.stat().st_size > 10_000
+    (panels,) = seen
+    assert [title for title, _ in panels] == [
+        "(a) short distance, low obstacle", "(b) short distance, tall obstacle",
+        "(c) long distance, low obstacle", "(d) long distance, tall obstacle"]
+    assert all(labels == ["ordinary", "left (3 trials)", "forward (3 trials)", "right (3 trials)"]
+               for _, labels in panels)
+
+
+def test_a_skill_without_its_emg_calibration_cannot_draw_the_cases(learned_skill, synthetic_trials):
+    import dataclasses
+
+    import pytest
+
+    from reflexd.daemon.cli.plots import stiffness_cases
+
+    bare = dataclasses.replace(learned_skill, emg={})
+    with pytest.raises(ValueError, match="lacks its calibration or map"):
+        stiffness_cases(bare, synthetic_trials)
