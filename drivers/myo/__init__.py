@@ -27,5 +27,6 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.drivers.myo.link_status": ("LinkStatus", "Phase"),
     "reflexd.drivers.myo.link": ("MyoLink",),
     "reflexd.drivers.myo.emg": ("MyoConfig", "MyoEmg", "probe"),
-    "reflexd.drivers.myo.scripted": ("ArmbandScript", "ScriptedArmband", "ScriptedMyoClient", "ScriptedMyoScanner"),
+    "reflexd.drivers.myo.scripted": ("ArmbandScript", "ScriptedArmband", "ScriptedMyoClient",
+                                     "ScriptedMyoScanner"),
 })

@@ -2,9 +2,10 @@
 
 The MYO's EMG payload carries neither a timestamp nor a sequence number.
 The host knows only when each notification arrived, and BLE delivers
-notifications in bursts, one burst per connection interval (7.5-50 ms), so arrival times scatter by up to a connection interval although
-the armband samples on a steady 200 Hz grid. :class:`SampleClock` rebuilds
-that grid: the k-th received-or-lost sample gets the stamp
+notifications in bursts, one burst per connection interval (7.5-50 ms), so
+arrival times scatter by up to a connection interval although the armband
+samples on a steady 200 Hz grid. :class:`SampleClock` rebuilds that grid: the
+k-th received-or-lost sample gets the stamp
 
     stamp_k = anchor + k * period_ns
 

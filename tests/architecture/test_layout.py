@@ -121,7 +121,8 @@ def _layer(m: str) -> str:
     """The layer a module belongs to: ``reflexd.<folder>``, or ``reflexd`` for the top
     package's own modules (the version and the shared value checks), which every layer may use."""
     parts = m.split(".")
-    if len(parts) == 1 or f"{parts[0]}.{parts[1]}" not in MODULES or MODULES[".".join(parts[:2])].name != "__init__.py":
+    head = ".".join(parts[:2])
+    if len(parts) == 1 or head not in MODULES or MODULES[head].name != "__init__.py":
         return "reflexd"
     return ".".join(parts[:2])
 
@@ -156,7 +157,8 @@ def test_no_module_but_a_package_init_re_exports(name: str) -> None:
     assert not aliases, f"{name}: 'import X as X' aliases {aliases}"
     exported: list[str] = []
     for n in tree.body:
-        if isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__" for t in n.targets):
+        if isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "__all__"
+                                             for t in n.targets):
             exported = [ast.literal_eval(e) for e in n.value.elts]
     foreign = sorted(set(exported) - _top_level_names(tree))
     assert not foreign, f"{name}: __all__ names what it does not define: {foreign}"

@@ -245,7 +245,8 @@ def test_the_operator_is_prompted_at_each_phase_and_no_armband_is_refused(tmp_pa
     result = record_calibration(plant.arm, plant.emg, SHORT, tmp_path / "c.mcap", clock_kind="lockstep",
                                 on_phase=lambda *p: prompts.append(p))
     assert result.reason == "calibration recorded" and result.path == tmp_path / "c.mcap"
-    assert prompts == [("rest", 0, 3.0), ("mvc", 1, 2.0), ("relax", 1, 2.0), ("mvc", 2, 2.0), ("relax", 2, 1.0)]
+    assert prompts == [("rest", 0, 3.0), ("mvc", 1, 2.0), ("relax", 1, 2.0), ("mvc", 2, 2.0),
+                       ("relax", 2, 1.0)]
     with pytest.raises(RecordError, match="a calibration records EMG: give an armband with --emg"):
         record_calibration(plant.arm, None, SHORT, tmp_path / "d.mcap", clock_kind="lockstep")
     assert not (tmp_path / "d.mcap").exists()

@@ -477,7 +477,8 @@ def test_decode_line_refuses_what_is_not_one_json_value(line: bytes, words: str)
     with pytest.raises(BadRequest, match="bad_json") as e:
         decode_line(line)
     assert e.value.code == "bad_json" and words in e.value.message
-    assert decode_line('{"command": "status", "id": "\u00e9"}'.encode()) == {"command": "status", "id": "\u00e9"}
+    assert decode_line('{"command": "status", "id": "\u00e9"}'.encode()) == {
+        "command": "status", "id": "\u00e9"}
 
 
 def test_replies_are_one_compact_ascii_line() -> None:
@@ -719,7 +720,8 @@ def test_deferred_replies_leave_the_server_free_and_time_out(sock_path: str) -> 
 
     with ControlSocketServer(sock_path, handler) as srv:
         slow = Conn(sock_path)
-        slow.send(b'{"id": 1, "command": "load", "args": {"path": "/s.json"}}\n{"id": 2, "command": "status"}\n')
+        slow.send(b'{"id": 1, "command": "load", "args": {"path": "/s.json"}}\n'
+                  b'{"id": 2, "command": "status"}\n')
         for _ in range(20):  # the server keeps serving the others meanwhile
             assert request(sock_path, "status") == {"state": "IDLE"}
         release.set()

@@ -70,7 +70,8 @@ def scripted_arm(track: ArmTrack) -> ReplayArm:
     return ReplayArm(track, model=model, limits=model.limits, period_s=PERIOD_S)
 
 
-def by_hand(arm: ReplayArm, law, supervisor: Supervisor, n: int, reference: Reference | None = None) -> np.ndarray:
+def by_hand(arm: ReplayArm, law, supervisor: Supervisor, n: int,
+            reference: Reference | None = None) -> np.ndarray:
     """The tick stepped by hand, ``n`` ticks one period apart from 0: their commands."""
     tick = Tick(arm, law, supervisor, joint_reference=JointReference(arm.model), reference=reference)
     period_ns = int(PERIOD_S * 1e9)
@@ -125,7 +126,8 @@ def test_record_commands_what_the_passive_tick_commands(setup, tmp_path):
     n = recorded.shape[0]
 
     arm = scripted_arm(track)
-    hand = by_hand(arm, PassiveLaw(arm.model, arm.limits.tau_max_nm), Supervisor(PASSIVE_SUPERVISOR, arm.limits), n)
+    hand = by_hand(arm, PassiveLaw(arm.model, arm.limits.tau_max_nm),
+                   Supervisor(PASSIVE_SUPERVISOR, arm.limits), n)
     np.testing.assert_array_equal(recorded.view(np.int64), hand.view(np.int64))
     # and it is gravity compensation, computed here independently
     model, tau_max = arm.model, arm.limits.tau_max_nm

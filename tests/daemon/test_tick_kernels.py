@@ -532,7 +532,7 @@ def test_joint_reference_rows_and_arrays_give_the_same_bits():
 
     fused, arrays = JointReference(model), JointReference(Arrays())
     for p, v, a in reachable_points(np.random.default_rng(6), model, 500):
-        for x, y in zip(fused.step(p, v, a), arrays.step(p, v, a)):
+        for x, y in zip(fused.step(p, v, a), arrays.step(p, v, a), strict=True):
             np.testing.assert_array_equal(x, y)
 
 

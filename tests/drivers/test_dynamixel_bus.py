@@ -3,7 +3,8 @@
 The contract tests (``contract_bus``) also run on a real servo, id 1 at 57600
 baud, when asked for::
 
-    python -m pytest tests/drivers/test_dynamixel_bus.py tests/drivers/test_dynamixel_gripper.py --hil-dynamixel /dev/ttyUSB0
+    python -m pytest tests/drivers/test_dynamixel_bus.py tests/drivers/test_dynamixel_gripper.py \\
+        --hil-dynamixel /dev/ttyUSB0
 
 They only ping, read, and write the LED (address 65); nothing moves.
 """

@@ -1,4 +1,5 @@
-"""Byte-for-byte tests of the MYO codec (reflexd.drivers.myo.protocol) against the armband's documented layouts."""
+"""Byte-for-byte tests of the MYO codec (reflexd.drivers.myo.protocol) against the
+armband's documented layouts."""
 
 from __future__ import annotations
 

@@ -72,7 +72,8 @@ def test_recordings_are_pooled() -> None:
 @pytest.mark.parametrize("edit, message", [
     (lambda x, r, m: (x, [], m), "recording 0: no rest segment"),
     (lambda x, r, m: (x, r, []), "recording 0: no contraction segment"),
-    (lambda x, r, m: (x, r, [(5000, 99999)]), r"recording 0: contraction range \(5000, 99999\) is not inside"),
+    (lambda x, r, m: (x, r, [(5000, 99999)]),
+     r"recording 0: contraction range \(5000, 99999\) is not inside"),
     (lambda x, r, m: (x, r, [(1000, 1150)]), "recording 0: contraction 1 holds 0.75 s of EMG, shorter than "
                                              "the 1 s peak window"),
     (lambda x, r, m: (x, [(0, 350)], m), r"0.75 s of settled rest \(after 1 s of settling per rest "

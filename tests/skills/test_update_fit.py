@@ -134,8 +134,8 @@ def test_a_file_without_the_section_loads_runs_and_round_trips(learned_skill):
     (lambda s: s["classes"][0].__setitem__("target_sum_b64", "not base64!"),
      "learning_statistics.classes[0].target_sum_b64"),
     (lambda s: s["classes"][0].__setitem__(
-        "target_sum_b64", base64.b64encode(np.full(len(base64.b64decode(s["classes"][0]["target_sum_b64"])) // 8,
-                                                   np.nan).tobytes()).decode()),
+        "target_sum_b64", base64.b64encode(np.full(
+            len(base64.b64decode(s["classes"][0]["target_sum_b64"])) // 8, np.nan).tobytes()).decode()),
      "learning_statistics.classes[0].target_sum_b64"),
     (lambda s: s["classes"][1].__setitem__("count", 0), "learning_statistics.classes[1].count"),
     (lambda s: s["classes"].reverse(), "learning_statistics.classes"),
