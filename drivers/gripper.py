@@ -18,6 +18,11 @@ device; :attr:`GripperState.hardware_error` then shows it, and
 :meth:`Gripper.recover` clears it and powers the motor again.
 
 Units: rad for the jaw position (the motor shaft angle), A for currents.
+
+Where the calls may run: :attr:`Gripper.io_blocks` says whether a call waits on
+a device (serial round trips of milliseconds: the caller keeps it off a control
+loop, on a worker thread) or only computes (a simulated gripper, part of the
+simulation's physics, may be called on the loop thread).
 """
 
 from __future__ import annotations
@@ -100,6 +105,8 @@ class Gripper(Device):
     and the command check live here."""
 
     kind = "gripper"
+    #: a call waits on device I/O (module docstring); False: it only computes
+    io_blocks: bool = True
 
     @property
     @abstractmethod

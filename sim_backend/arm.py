@@ -392,6 +392,13 @@ class SimArm(TouchModelArm):
         self._require_open()
         return np.array(self._q_true), np.array(self._qd_true)
 
+    def physics_handles(self) -> tuple[int, int, int]:
+        """SIM-ONLY: ``(physics client id, arm body id, tip link index)`` of the open
+        simulation, for a simulated device mounted on the arm
+        (:class:`~reflexd.sim_backend.gripper.SimGripper`). Raises NotOpen outside
+        the lifecycle."""
+        return self._require_open(), self._body, self._tip
+
     def _require_open(self) -> int:
         if self._cid is None or not self.is_open:
             raise NotOpen(self.name, "diagnostic used before open() or after close()")

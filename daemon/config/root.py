@@ -8,7 +8,7 @@ or of the component a section is derived from)::
                   log, log_required, log_rotate_mb, log_rotate_s, socket,
                   realtime_fifo_priority, realtime_cpu, lock_memory
     [task]        start_m | start_cm, goal_m | goal_cm, obstacle_m | obstacle_cm,
-                  strategy
+                  strategy, pick_place
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,
                   accel_cutoff_hz, inertia_gain, tde_bound_nm,
                   tde_bound_cutoff_hz, tde_track_bound_nm,
@@ -25,6 +25,10 @@ or of the component a section is derived from)::
                                                               (from: TouchConfig)
     [myo]         address, scan_timeout_s, connect_timeout_s, reconnect_backoff_initial_s,
                   reconnect_backoff_max_s, vibrate_on_connect (from: MyoConfig)
+    [gripper]     backend, payload_kg, port, dxl_id, baudrate, current_limit_a, open_rad,
+                  closed_rad, grip_current_a, grasp_min_gap_rad, grasp_current_fraction,
+                  drop_margin_rad, grasp_timeout_s, release_timeout_s, settle_timeout_s,
+                  settle_error_m, on_drop, on_gripper_error, poll_hz  (GripperSection)
 
 Rules:
 
@@ -66,6 +70,7 @@ from pathlib import Path
 from typing import Any
 
 from reflexd.daemon.config.devices import MyoSection, TouchSection
+from reflexd.daemon.config.gripper import GripperSection
 from reflexd.daemon.config.sections import (
     ControlConfig,
     ControllerConfig,
@@ -94,7 +99,7 @@ _CM_PER_M = 100.0
 
 
 _Section = (RunConfig | TaskConfig | ControllerConfig | ControlConfig | SupervisorSection | SimSection
-            | TouchSection | MyoSection)
+            | TouchSection | MyoSection | GripperSection)
 _SECTIONS: dict[str, type[Any]] = {
     "run": RunConfig,
     "task": TaskConfig,
@@ -104,6 +109,7 @@ _SECTIONS: dict[str, type[Any]] = {
     "sim": SimSection,
     "touch": TouchSection,
     "myo": MyoSection,
+    "gripper": GripperSection,
 }
 
 
@@ -174,7 +180,8 @@ class Config:
     """The whole configuration (:func:`load_config`, :func:`parse_config`).
 
     Attributes:
-        run, task, controller, control, supervisor, sim, touch, myo: one frozen dataclass per section.
+        run, task, controller, control, supervisor, sim, touch, myo, gripper: one frozen
+            dataclass per section.
     """
 
     run: RunConfig = field(default_factory=RunConfig)
@@ -185,6 +192,7 @@ class Config:
     sim: SimSection = field(default_factory=SimSection)
     touch: TouchSection = field(default_factory=TouchSection)
     myo: MyoSection = field(default_factory=MyoSection)
+    gripper: GripperSection = field(default_factory=GripperSection)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
@@ -193,6 +201,12 @@ class Config:
         if self.supervisor.emg_required and self.run.emg == NO_EMG:
             raise ConfigError("supervisor.emg_required",
                               'true needs an EMG backend, but run.emg = "none"')
+        if self.task.pick_place and not self.gripper.enabled:
+            raise ConfigError("task.pick_place", 'true needs a gripper: set gripper.backend ("sim" or '
+                                                 '"dynamixel"), or reflexd run --gripper')
+        if self.gripper.backend == "sim" and self.run.arm != "sim":
+            raise ConfigError("gripper.backend", f'"sim" is mounted on the simulated arm (run.arm = "sim"), '
+                                                 f'but run.arm = "{self.run.arm}"')
 
     def with_overrides(self, **flat: Any) -> Config:
         """A copy with dotted keys replaced, e.g. from CLI flags::

@@ -245,6 +245,9 @@ class TaskConfig:
         obstacle_m: (x, y, height) of the obstacle, m, or None (no obstacle).
         strategy: a number, or a name such as ``"left-forward"`` that the
             caller resolves against the skill's strategy map; required with an obstacle.
+        pick_place: the task is a pick and place: grasp the object at the start,
+            carry it along the path, place it at the goal (needs ``[gripper]``;
+            :mod:`reflexd.daemon.loop.pickplace`).
 
     In a file, each coordinate may be written in centimetres instead, under
     ``start_cm``, ``goal_cm`` or ``obstacle_cm``.
@@ -261,8 +264,10 @@ class TaskConfig:
     goal_m: tuple[float, float, float] | None = None
     obstacle_m: tuple[float, float, float] | None = None
     strategy: str | float | None = None
+    pick_place: bool = False
 
     def __post_init__(self) -> None:
+        set_field(self, "pick_place", check_bool("task.pick_place", self.pick_place))
         set_field(self, "start_m", check_vec3("task.start_m", self.start_m, "m", optional=True))
         set_field(self, "goal_m", check_vec3("task.goal_m", self.goal_m, "m", optional=True))
         set_field(self, "obstacle_m", check_obstacle("task.obstacle_m", self.obstacle_m, "m", optional=True))

@@ -52,6 +52,7 @@ EMG_BACKENDS: dict[str, str] = {
 }
 #: the small actuators of a desk robot: a gripper servo and a joint actuator
 GRIPPER_BACKENDS: dict[str, str] = {
+    "sim": "reflexd.sim_backend.gripper:SimGripper",
     "dynamixel": "reflexd.drivers.dynamixel.gripper:DynamixelGripper",
 }
 ACTUATOR_BACKENDS: dict[str, str] = {

@@ -90,6 +90,7 @@ from reflexd.daemon.control.protocol import CommandRefused, Peer
 from reflexd.daemon.control.sdnotify import Notifier
 from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
 from reflexd.daemon.loop.clock import Pacer
+from reflexd.daemon.loop.gripper_setup import build_pick_place
 from reflexd.daemon.loop.planner import Job, Planner, read_skill_file
 from reflexd.daemon.loop.realtime import RealtimePolicy, RealtimeReport, apply_realtime, undo_realtime
 from reflexd.daemon.loop.setup import (
@@ -325,6 +326,7 @@ class _Plan:
     goal_m: np.ndarray
     obstacle_m: np.ndarray | None
     strategy: float | None
+    pick_place: bool = False
 
     def started_detail(self, ticks: int) -> dict[str, str]:
         """The ``task started`` event's detail: the floats as JSON (``repr``: they read
@@ -336,7 +338,8 @@ class _Plan:
         return {"skill_sha256": self.skill_sha256, "start_m": floats(self.start_m),
                 "goal_m": floats(self.goal_m), "obstacle_m": floats(self.obstacle_m),
                 "strategy": "none" if self.strategy is None else repr(float(self.strategy)),
-                "tick": str(ticks), "ticks_planned": str(self.reference.n_ticks)}
+                "tick": str(ticks), "ticks_planned": str(self.reference.n_ticks),
+                "pick_place": str(self.pick_place).lower()}
 
 
 @dataclass
@@ -368,6 +371,7 @@ class _Run:
     loop_t0_ns: int = 0
     loop_t1_ns: int = 0
     log_stopped: bool = False
+    grip: Any = None  # the gripper's pick-and-place machine (gripper_setup), or None
 
 
 class Runner:
@@ -649,15 +653,21 @@ class Runner:
                         dtype=float)
         obstacle = None if task.get("obstacle_m") is None else np.array(task["obstacle_m"], dtype=float)
         strategy = resolve_strategy(task.get("strategy"), skill.strategy_map)
+        pick_place = bool(task.get("pick_place", False))
+        if pick_place and not self.config.gripper.enabled:
+            raise ValueError('pick_place: needs a gripper (gripper.backend "sim" or "dynamixel", '
+                             'reflexd run --gripper)')
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
-        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy)
+        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy,
+                     pick_place)
 
     def _configured_task(self, start_m: Any = None) -> _Plan:
         task = self.config.task
         return self._plan({"start_m": task.start_m if start_m is None else start_m, "goal_m": task.goal_m,
-                           "obstacle_m": task.obstacle_m, "strategy": task.strategy})
+                           "obstacle_m": task.obstacle_m, "strategy": task.strategy,
+                           "pick_place": task.pick_place})
 
     def _request_stop(self, signum: int, _frame: object) -> None:
         self._stop_flag = True
@@ -728,6 +738,7 @@ class Runner:
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
         tick = Tick(arm, law, sup, joint_reference=JointReference(arm.model), emg=emg_input,
                     realtime=realtime, hold_between_tasks=self.serve)
+        grip = build_pick_place(cfg, arm, sup, tick)
         clock = make_clock(run, arm)
         r = _Run(arm=arm, emg=emg, tick=tick, supervisor=sup,
                  pacer=Pacer(clock, int(round(self._period_s * 1e9))), clock=clock, logger=None,
@@ -736,6 +747,7 @@ class Runner:
                  # it, holding its last command between servo ticks
                  device_arm=realtime and arm.time_base is TimeBase.MONOTONIC,
                  max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)))
+        r.grip = grip
         r.logger = self._start_log(realtime)  # last: nothing after it can fail and leave a writer behind
         return r
 
@@ -768,6 +780,8 @@ class Runner:
         if r.emg is not None:
             r.emg.open()
         r.arm.open()
+        if r.grip is not None:
+            r.grip.open()  # after the arm: a simulated gripper lives in the arm's world
         # where a served task starts until the first tick says otherwise (a task may
         # arrive as soon as the socket listens)
         self._last_p[:] = r.arm.read().p_board_tool_m
@@ -779,7 +793,7 @@ class Runner:
                 log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
                 plan = self._configured_task(start_m=p_tool)
         if not self.serve:  # a serving daemon starts with no reference: a passive, held tick
-            r.tick.follow(plan.reference)
+            self._follow(r, plan)
         if self.serve_socket:
             r.server = self._control_server()
             r.server.start()
@@ -862,6 +876,8 @@ class Runner:
             self._publish_status(r, rec)
         if sup.state in (State.RUNNING, State.STOPPING, State.IDLE):
             r.notifier.watchdog_if_due(time.monotonic())
+        if r.grip is not None:
+            r.grip.service(now, rec, r.logger)
 
     def _publish_status(self, r: _Run, rec: TickRecord) -> None:
         """The socket's status snapshot (a dict and a lock: not every tick)."""
@@ -903,8 +919,7 @@ class Runner:
                 r.reason = self._stop_reason
             elif r.max_ticks is not None and r.ticks >= r.max_ticks:
                 r.reason = DURATION_REACHED
-            elif (r.max_ticks is None and reference is not None
-                  and reference.finished(r.ticks - r.ticks_at_start)):
+            elif r.max_ticks is None and self._task_done(r, reference):
                 r.reason = TASK_DONE
             else:
                 return True
@@ -952,12 +967,29 @@ class Runner:
                     "tick": str(r.ticks),
                     "note": "the client was told the task was queued; it did not start"})
             return
-        r.tick.follow(plan.reference)
+        self._follow(r, plan)
         r.ticks_at_start = r.ticks
         r.reason = None
         r.in_task = True
         if logger is not None:
             logger.log_event(now_ns, "info", reason=TASK_STARTED, detail=plan.started_detail(r.ticks))
+
+    @staticmethod
+    def _task_done(r: _Run, reference: Reference | None) -> bool:
+        """The task has used up its reference; a pick and place once the object is placed."""
+        if r.grip is not None and (r.grip.active or r.grip.finished):
+            return bool(r.grip.finished)
+        return reference is not None and reference.finished(r.ticks - r.ticks_at_start)
+
+    @staticmethod
+    def _follow(r: _Run, plan: _Plan) -> None:
+        """Follow a task's reference, or hand a pick and place to the gripper's machine
+        (which holds the start while the jaw closes)."""
+        if plan.pick_place and r.grip is not None:
+            g = plan.generalization
+            r.grip.begin(plan.reference, g.x[0], g.x[-1], (float(g.stiffness[0]), float(g.stiffness[-1])))
+        else:
+            r.tick.follow(plan.reference)
 
     def _end_task(self, r: _Run, now_ns: int, reason: str) -> None:
         """A serving daemon's task is over (back in IDLE, or in FAULT or ESTOP): a
@@ -974,6 +1006,8 @@ class Runner:
         try:
             r.arm.close()
         finally:
+            if r.grip is not None:
+                r.grip.close()
             if r.supervisor.state in (State.FAULT, State.ESTOP):
                 self._latch_stop(r.supervisor)
             r.notifier.stopping("stopping")

@@ -42,12 +42,15 @@ def _sim_arm_config(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarr
 
     obstacles = cfg.sim.obstacles_m or (() if obstacle_m is None else (tuple(obstacle_m),))
     q0 = tuple(TouchModel().ik(np.asarray(first_point_m, dtype=float)))
-    return dataclasses.replace(cfg.sim.arm_config(cfg.run.rate_hz, q0_rad=q0), obstacles_board_m=obstacles)
+    # a gripper on the tip: the arm's gripper variant, whose jaw mass the model knows
+    return dataclasses.replace(cfg.sim.arm_config(cfg.run.rate_hz, q0_rad=q0, gripper=cfg.gripper.enabled),
+                               obstacles_board_m=obstacles)
 
 
 def _touch_arm_config(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | None) -> Any:
-    """The Touch's configuration: ``[touch]`` at the run's rate."""
-    return cfg.touch.touch_config(cfg.run.rate_hz)
+    """The Touch's configuration: ``[touch]`` at the run's rate (with a gripper, the
+    model includes its mass)."""
+    return cfg.touch.build(rate_hz=cfg.run.rate_hz, gripper=cfg.gripper.enabled)
 
 
 #: the configuration each arm backend is constructed with, by backend name, from
@@ -63,8 +66,10 @@ def build_arm(cfg: Config, first_point_m: np.ndarray, obstacle_m: np.ndarray | N
 
     The simulated arm starts at the task's first reference point (its joint
     angles by inverse kinematics) and its board carries the task's obstacle
-    unless ``[sim] obstacles_m`` places others; the Touch is built from
-    ``[touch]``.
+    unless ``[sim] obstacles_m`` places others; with a gripper (``gripper.backend``
+    not ``"none"``) it simulates its gripper variant (``touch_gripper.urdf``, in the
+    model too). The Touch is built from ``[touch]`` (its model with the gripper's
+    mass when a gripper is configured).
 
     Raises:
         ValueError: an unknown backend name; BackendUnavailable: its library is missing.

@@ -25,16 +25,21 @@ from reflexd.daemon.runlog.records import (
     EMG_HEAD,
     END,
     EVENT_HEAD,
+    GRIPPER,
     HEADER,
     K_ARM_STATE,
     K_COMMAND,
     K_EMG,
     K_END,
     K_EVENT,
+    K_GRIPPER,
     K_REFERENCE,
+    K_SIM_OBJECT,
     K_STIFFNESS,
     K_TIMING,
+    PICK_PLACE_PHASES,
     REFERENCE,
+    SIM_OBJECT,
     STIFFNESS,
     STR_LEN,
     TIMING,
@@ -45,8 +50,10 @@ from reflexd.daemon.runlog.schemas import (
     EMG_RAW_TOPIC,
     EMG_STIFFNESS_TOPIC,
     EVENTS_TOPIC,
+    GRIPPER_STATE_TOPIC,
     LOOP_TIMING_TOPIC,
     REFERENCE_TOPIC,
+    SIM_OBJECT_TOPIC,
     STIFFNESS_SOURCES,
 )
 from reflexd.drivers.errors import ProtocolError
@@ -54,13 +61,15 @@ from reflexd.drivers.errors import ProtocolError
 __all__ = ["TOPICS", "Encoder"]
 
 _FIXED = {K_ARM_STATE: ARM_STATE, K_COMMAND: COMMAND, K_REFERENCE: REFERENCE,
-          K_STIFFNESS: STIFFNESS, K_TIMING: TIMING, K_END: END}
+          K_STIFFNESS: STIFFNESS, K_TIMING: TIMING, K_GRIPPER: GRIPPER, K_SIM_OBJECT: SIM_OBJECT,
+          K_END: END}
 
-#: Topics in channel order; the index of a kind's topic in every file.
+#: Topics in channel order; the index of a kind's topic in every file (the gripper's
+#: channels come last: a run without a gripper leaves them empty)
 TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, REFERENCE_TOPIC, EMG_RAW_TOPIC,
-          EMG_STIFFNESS_TOPIC, LOOP_TIMING_TOPIC, EVENTS_TOPIC)
+          EMG_STIFFNESS_TOPIC, LOOP_TIMING_TOPIC, EVENTS_TOPIC, GRIPPER_STATE_TOPIC, SIM_OBJECT_TOPIC)
 _TOPIC_OF = {K_ARM_STATE: 0, K_COMMAND: 1, K_REFERENCE: 2, K_EMG: 3, K_STIFFNESS: 4,
-             K_TIMING: 5, K_EVENT: 6}
+             K_TIMING: 5, K_EVENT: 6, K_GRIPPER: 7, K_SIM_OBJECT: 8}
 
 _NS_PER_S = 1_000_000_000
 
@@ -91,7 +100,11 @@ _REFERENCE_JSON = (_STAMP + '"p_board_m":[%r,%r,%r],"v_board_m_s":[%r,%r,%r],'
 _STIFFNESS_JSON = _STAMP + '"stiffness":%r,"activation":%r,"source":%s}'
 _TIMING_JSON = (_STAMP + '"k":%d,"lateness_ns":%d,"tick_cost_ns":%d,"overruns":%d,'
                 '"log_drops":%d}')
+_GRIPPER_JSON = (_STAMP + '"position_rad":%r,"current_a":%r,"moving":%s,"hardware_error":%d,'
+                 '"phase":%s}')
+_SIM_OBJECT_JSON = _STAMP + '"p_board_m":[%r,%r,%r],"quat_board_xyzw":[%r,%r,%r,%r],"held":%s}'
 _BOOL = ("false", "true")
+_PHASES = {i: json.dumps(s) for i, s in enumerate(PICK_PLACE_PHASES)}
 _SOURCES = {i: json.dumps(s) for i, s in enumerate(STIFFNESS_SOURCES)}
 
 
@@ -100,8 +113,9 @@ def _slow(template: str) -> str:
     return template.replace("%r", "%s")
 
 
-_ARM_SLOW, _COMMAND_SLOW, _REFERENCE_SLOW, _STIFFNESS_SLOW = (
-    _slow(t) for t in (_ARM_JSON, _COMMAND_JSON, _REFERENCE_JSON, _STIFFNESS_JSON))
+_ARM_SLOW, _COMMAND_SLOW, _REFERENCE_SLOW, _STIFFNESS_SLOW, _GRIPPER_SLOW, _SIM_OBJECT_SLOW = (
+    _slow(t) for t in (_ARM_JSON, _COMMAND_JSON, _REFERENCE_JSON, _STIFFNESS_JSON, _GRIPPER_JSON,
+                       _SIM_OBJECT_JSON))
 
 
 def _fmt(fast: str, slow: str, sec: int, nsec: int, vals: tuple[Any, ...],
@@ -168,6 +182,15 @@ class Encoder:
         elif kind == K_TIMING:
             assert v is not None
             data = (_TIMING_JSON % (sec, nsec, *v[3:])).encode()
+        elif kind == K_GRIPPER:
+            assert v is not None
+            phase = _PHASES.get(v[7])
+            if phase is None:
+                return None
+            data = _fmt(_GRIPPER_JSON, _GRIPPER_SLOW, sec, nsec, v[3:5], (_BOOL[v[5]], v[6], phase))
+        elif kind == K_SIM_OBJECT:
+            assert v is not None
+            data = _fmt(_SIM_OBJECT_JSON, _SIM_OBJECT_SLOW, sec, nsec, v[3:10], (_BOOL[v[10]],))
         elif kind == K_EMG:
             data = self._emg(buf, off, length)
         else:

@@ -48,6 +48,7 @@ from reflexd.daemon.runlog.records import (
     EMG_HEAD,
     END,
     EVENT_HEAD,
+    GRIPPER,
     HEADER,
     K_ARM_STATE,
     K_ATTACHMENT,
@@ -55,11 +56,14 @@ from reflexd.daemon.runlog.records import (
     K_EMG,
     K_END,
     K_EVENT,
+    K_GRIPPER,
     K_REFERENCE,
+    K_SIM_OBJECT,
     K_STIFFNESS,
     K_TIMING,
     MAX_EVENT_STR,
     REFERENCE,
+    SIM_OBJECT,
     STIFFNESS,
     STR_LEN,
     TIMING,
@@ -84,6 +88,8 @@ _REFERENCE_LEN = REFERENCE.size - HEADER.size
 _STIFFNESS_LEN = STIFFNESS.size - HEADER.size
 _TIMING_LEN = TIMING.size - HEADER.size
 _END_LEN = END.size - HEADER.size
+_GRIPPER_LEN = GRIPPER.size - HEADER.size
+_SIM_OBJECT_LEN = SIM_OBJECT.size - HEADER.size
 _MAX_U32 = 0xFFFFFFFF
 
 
@@ -230,6 +236,20 @@ class TickPath:
         self._stamp = stamp_ns
         self._pack(TIMING, K_TIMING, _TIMING_LEN, stamp_ns, k, lateness_ns, tick_cost_ns, overruns,
                    self._drops)
+
+    def log_gripper(self, stamp_ns: int, position_rad: float, current_a: float, moving: bool,
+                    hardware_error: int, phase: int) -> None:
+        """``/gripper/state``: jaw position (rad), current (A), moving, hardware error bits
+        (0..255), the pick-and-place phase's code (:data:`~.records.PICK_PLACE_PHASES`)."""
+        self._pack(GRIPPER, K_GRIPPER, _GRIPPER_LEN, stamp_ns, position_rad, current_a, bool(moving),
+                   hardware_error & 0xFF, phase)
+
+    def log_sim_object(self, stamp_ns: int, p_board_m: Sequence[float], quat_board_xyzw: Sequence[float],
+                       held: bool) -> None:
+        """``/sim/object``: the simulated object's centre (board frame, m), orientation
+        quaternion (x, y, z, w) and whether the gripper holds it."""
+        self._pack(SIM_OBJECT, K_SIM_OBJECT, _SIM_OBJECT_LEN, stamp_ns, *_floats(p_board_m, quat_board_xyzw),
+                   bool(held))
 
     def log_emg(self, batch: EmgBatch) -> None:
         """``/emg/raw``: one batch as the armband delivered it (log time = first sample).

@@ -26,6 +26,9 @@ kind                  payload after the stamp
 ``K_EVENT``           n_detail: u16; kind, from_state, to_state, reason, then
                       n_detail key/value pairs: each ``u16 length + UTF-8``
 ``K_ATTACHMENT``      name length: u16; name (UTF-8); the file's bytes (the rest)
+``K_GRIPPER``         position, current: f64; moving: bool; hardware error:
+                      u8; pick-and-place phase code: u8
+``K_SIM_OBJECT``      position: 3 f64; orientation quaternion: 4 f64; held: bool
 ``K_END``             the control side's total dropped records: i64
 ====================  =====================================================
 
@@ -46,6 +49,8 @@ __all__ = [
     "EMG_HEAD",
     "END",
     "EVENT_HEAD",
+    "GRIPPER",
+    "PICK_PLACE_PHASES",
     "HEADER",
     "K_ARM_STATE",
     "K_ATTACHMENT",
@@ -53,11 +58,14 @@ __all__ = [
     "K_EMG",
     "K_END",
     "K_EVENT",
+    "K_GRIPPER",
+    "K_SIM_OBJECT",
     "K_REFERENCE",
     "K_STIFFNESS",
     "K_TIMING",
     "MAX_EVENT_STR",
     "REFERENCE",
+    "SIM_OBJECT",
     "STIFFNESS",
     "STR_LEN",
     "SUPERVISOR_STATE_NAMES",
@@ -73,6 +81,8 @@ K_TIMING = 5
 K_EMG = 6
 K_EVENT = 7
 K_ATTACHMENT = 8
+K_GRIPPER = 9
+K_SIM_OBJECT = 10
 K_END = 255
 
 HEADER = struct.Struct("<BI")
@@ -82,6 +92,8 @@ COMMAND = struct.Struct("<BIq15d3?B")
 REFERENCE = struct.Struct("<BIq13d")
 STIFFNESS = struct.Struct("<BIqddB")
 TIMING = struct.Struct("<BIq5q")
+GRIPPER = struct.Struct("<BIqdd?BB")
+SIM_OBJECT = struct.Struct("<BIq7d?")
 END = struct.Struct("<BIq")
 #: Fixed part of the variable-size kinds (header included).
 EMG_HEAD = struct.Struct("<BIqII")
@@ -94,6 +106,8 @@ MAX_EVENT_STR = 8192
 
 #: Supervisor state names by code (code = index; logs store the code, so the order is fixed).
 SUPERVISOR_STATE_NAMES = ("IDLE", "ARMED", "RUNNING", "STOPPING", "FAULT", "ESTOP")
+#: Pick-and-place phase names by code (``/gripper/state`` field ``phase``; fixed order)
+PICK_PLACE_PHASES = ("none", "grasp", "carry", "release", "done", "failed")
 
 
 class StiffnessSource(IntEnum):

@@ -37,10 +37,12 @@ __all__ = [
     "EMG_RAW_TOPIC",
     "EMG_STIFFNESS_TOPIC",
     "EVENTS_TOPIC",
+    "GRIPPER_STATE_TOPIC",
     "LOOP_TIMING_TOPIC",
     "MESSAGE_ENCODING",
     "REFERENCE_TOPIC",
     "SCHEMA_ENCODING",
+    "SIM_OBJECT_TOPIC",
     "STIFFNESS_SOURCES",
     "TIME_SCHEMA",
     "known_schema_names",
@@ -66,6 +68,8 @@ REFERENCE_TOPIC = "/reference"
 EMG_STIFFNESS_TOPIC = "/emg/stiffness"
 LOOP_TIMING_TOPIC = "/loop/timing"
 EVENTS_TOPIC = "/events"
+GRIPPER_STATE_TOPIC = "/gripper/state"
+SIM_OBJECT_TOPIC = "/sim/object"
 
 #: Where the stiffness of a tick came from (``/emg/stiffness`` field ``source``).
 STIFFNESS_SOURCES = ("emg", "skill", "safe")
@@ -297,7 +301,28 @@ EVENT_SCHEMA = _message("reflexd.Event",
     "detail": {**_STRING_MAP, "description": "further fields, as strings"},
 })
 
+GRIPPER_STATE_SCHEMA = _message("reflexd.GripperState",
+                                 "The gripper's reading and the pick-and-place phase (about 100 Hz).", {
+    "stamp": {**TIME_SCHEMA, "description": "tick time when the reading was taken over"},
+    "position_rad": _field("number", "jaw (shaft) position, rad"),
+    "current_a": _field("number", "motor current, A (positive closes the simulated jaw)"),
+    "moving": _field("boolean", "the jaw is moving"),
+    "hardware_error": _field("integer", "the device's hardware error bits (0 = none)", minimum=0),
+    "phase": _field("string", "the pick-and-place phase (none outside a pick-and-place task)",
+                    enum=["none", "grasp", "carry", "release", "done", "failed"]),
+})
+
+SIM_OBJECT_SCHEMA = _message("reflexd.SimObject",
+                             "SIMULATION ONLY: the pose of the object the simulated gripper picks.", {
+    "stamp": {**TIME_SCHEMA, "description": "tick time"},
+    "p_board_m": _vector(3, "the object's centre in the board frame, m"),
+    "quat_board_xyzw": _vector(4, "the object's orientation in the board frame, quaternion (x, y, z, w)"),
+    "held": _field("boolean", "attached to the tool tip"),
+})
+
 register(ARM_COMMAND_TOPIC, "reflexd.ArmCommand", ARM_COMMAND_SCHEMA)
+register(GRIPPER_STATE_TOPIC, "reflexd.GripperState", GRIPPER_STATE_SCHEMA)
+register(SIM_OBJECT_TOPIC, "reflexd.SimObject", SIM_OBJECT_SCHEMA)
 register(REFERENCE_TOPIC, "reflexd.Reference", REFERENCE_SCHEMA)
 register(EMG_STIFFNESS_TOPIC, "reflexd.Stiffness", EMG_STIFFNESS_SCHEMA)
 register(LOOP_TIMING_TOPIC, "reflexd.LoopTiming", LOOP_TIMING_SCHEMA)

@@ -263,6 +263,25 @@ class Supervisor:
             return self._out
         return self._command(now_ns, latest, self._out)
 
+    def trip(self, now_ns: int, check: Check, reason: str, detail: dict[str, Any] | None = None) -> Verdict:
+        """A check made outside the tick failed (the gripper: a grasp that failed, a
+        dropped object, a stalled servo): FAULT with ``reason``, as a failed check of
+        the tick's, from ARMED, RUNNING and STOPPING (its ramp kept). Refused in IDLE
+        (nothing moves), FAULT and ESTOP (already stopped: a warning event records it)."""
+        d = {"check": check.value, **(detail or {})}
+        if self._state in (State.FAULT, State.ESTOP):
+            self.warn(now_ns, check, f"{reason} (while in {self._state.value})", detail)
+            return Verdict(False, self._state, f"already in {self._state.value}")
+        if self._state is State.IDLE:
+            return self._refuse("trip", "ARMED, RUNNING or STOPPING")
+        self._enter_fault(now_ns, _Trip(check, reason, d))
+        return Verdict(True, State.FAULT, reason)
+
+    def warn(self, now_ns: int, check: Check, reason: str, detail: dict[str, Any] | None = None) -> None:
+        """A warning event from a check made outside the tick (the state is kept)."""
+        self._push(Event(now_ns, EventKind.WARNING, self._state, self._state, reason,
+                         {"check": check.value, **(detail or {})}))
+
     # -- requests ------------------------------------------------------------
     def arm(self, now_ns: int) -> Verdict:
         """IDLE -> ARMED: checks start to count; output stays zero. Also clears

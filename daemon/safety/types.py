@@ -68,6 +68,7 @@ class Check(enum.StrEnum):
     EXCEPTION = "exception"
     REQUEST = "request"
     RAMP_DONE = "ramp_done"
+    GRIPPER = "gripper"
 
 
 @dataclass(frozen=True)
