@@ -481,12 +481,15 @@ def _run_config(args: argparse.Namespace):
                       ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
                       ("duration_s", "run.duration_s"), ("log", "run.log"),
                       ("socket", "run.socket"), ("state_dir", "run.state_dir"),
-                      ("strategy", "task.strategy")):
+                      ("strategy", "task.strategy"), ("gripper", "gripper.backend"),
+                      ("payload_kg", "gripper.payload_kg")):
         v = getattr(args, flag, None)
         if v is not None:
             over[key] = v
     if getattr(args, "overwrite", False):
         over["run.log_overwrite"] = True
+    if getattr(args, "pick_place", False):
+        over["task.pick_place"] = True
     if args.arm is not None and args.clock is None and cfg.run.clock == "lockstep":
         from reflexd.daemon.loop.backends import arm_runs_in_real_time
 
@@ -586,6 +589,8 @@ def cmd_client(args: argparse.Namespace) -> int:
                    "obstacle": None if args.obstacle is None
                    else (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
                    "strategy": args.strategy, "unit": "m"}
+        if args.pick_place:
+            payload["pick_place"] = True
     try:
         result = request(path, args.command, payload)
     except DaemonNotRunning as e:
@@ -715,6 +720,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--state-dir", help="where a FAULT or ESTOP stays latched until `reflexd reset` "
                                        "(default: $STATE_DIRECTORY, else $XDG_STATE_HOME/reflexd, "
                                        "else ~/.local/state/reflexd)")
+    s.add_argument("--gripper", choices=("none", "sim", "dynamixel"),
+                   help="the gripper on the tip (gripper.backend); sim also simulates the arm's gripper "
+                        "variant")
+    s.add_argument("--pick-place", action="store_true",
+                   help="the task is a pick and place: grasp at the start, carry, place at the goal "
+                        "(task.pick_place; needs a gripper)")
+    s.add_argument("--payload-kg", type=float, help="the simulated object's mass, kg (gripper.payload_kg)")
     s.add_argument("--serve", action="store_true",
                    help="the service's mode: start IDLE, holding the arm against gravity, and "
                         "run only the tasks and skills sent over the control socket "
@@ -738,6 +750,8 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
             s.add_argument("path", help="skill file (JSON)")
         if name == "task":
             _task_flags(s, required=True)
+            s.add_argument("--pick-place", action="store_true",
+                           help="grasp at the start, carry, place at the goal (needs a gripper)")
         s.set_defaults(func=cmd_client, command=name)
 
 

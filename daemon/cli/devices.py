@@ -7,7 +7,9 @@ answering ping, a CAN interface and a motor answering. The findings are
 printed as a table, one line per check, with the fix where one is known.
 
 A device is *required* when the configuration or the flags name it
-(``run.arm = "touch"``, ``run.emg = "myo"``, ``--gripper-port``, ``--can``);
+(``run.arm = "touch"``, ``run.emg = "myo"``, ``gripper.backend = "dynamixel"`` or
+``--gripper dynamixel``, ``--gripper-port``, ``--can``); a simulated gripper
+(``gripper.backend = "sim"``) is part of the simulation and reported present;
 the command exits 1 when a required device is unusable, 0 otherwise. The CAN
 bus is probed only when ``--can`` names it: a probe sends each motor an
 exit-motor-mode frame, which would stop a motor another program is driving.
@@ -91,8 +93,13 @@ def checks_for(cfg: Any, args: argparse.Namespace) -> list[DeviceCheck]:
     }
     configured = {cfg.run.arm, cfg.run.emg}
     checks = [DeviceCheck(name, name in configured, probe) for name, probe in backend_probes.items()]
-    checks.append(DeviceCheck("dynamixel", args.gripper_port is not None,
-                              lambda: _probe_dynamixel(args.gripper_port)))
+    g = cfg.gripper
+    if g.backend == "sim":  # part of the simulation: present whenever the simulated arm is
+        checks.append(DeviceCheck("gripper", True, lambda: [Finding(
+            "gripper", True, f"simulated gripper on the simulated arm (payload {g.payload_kg * 1e3:g} g)")]))
+    port = args.gripper_port or (g.port if g.backend == "dynamixel" else None)
+    checks.append(DeviceCheck("dynamixel", port is not None or g.backend == "dynamixel",
+                              lambda: _probe_dynamixel(port)))
     if args.can:
         checks.append(DeviceCheck("can", True, lambda: _probe_can(args.can)))
     else:
@@ -136,6 +143,10 @@ def cmd_devices(args: argparse.Namespace) -> int:
         over["run.emg"] = args.emg
     if args.myo_address:
         over["myo.address"] = args.myo_address
+    if args.gripper:
+        over["gripper.backend"] = args.gripper
+        if args.gripper == "dynamixel" and args.gripper_port and cfg.gripper.port is None:
+            over["gripper.port"] = args.gripper_port
     if over:
         cfg = cfg.with_overrides(**over)
     results = run_checks(checks_for(cfg, args))
@@ -156,6 +167,8 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     s.add_argument("--arm", help="require this arm backend (e.g. touch)")
     s.add_argument("--emg", help="require this EMG backend (e.g. myo)")
     s.add_argument("--myo-address", help="the MYO's MAC address (default: any advertising)")
+    s.add_argument("--gripper", choices=("none", "sim", "dynamixel"),
+                   help="require this gripper backend (gripper.backend)")
     s.add_argument("--gripper-port", help="serial port of the Dynamixel gripper: ping its servo")
     s.add_argument("--can", metavar="INTERFACE:CHANNEL",
                    help="probe this CAN bus and its motor id 1 (sends exit-motor-mode)")

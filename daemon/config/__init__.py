@@ -10,6 +10,8 @@ Modules:
   and ``[supervisor]``, ``[sim]`` derived from their components' settings.
 * ``devices`` -- the device sections ``[touch]`` and ``[myo]``, derived from
   the Touch's and the MYO's settings.
+* ``gripper`` -- the ``[gripper]`` section: the gripper backend and the
+  pick-and-place settings.
 * ``loader`` -- builds a section from a component's settings dataclass: its
   keys, types, defaults and ranges in one place.
 * ``values`` -- how one key's value is checked and spelt; the enumerations of
@@ -23,6 +25,7 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.config.sections": ("ControllerConfig", "RunConfig", "SimSection", "SupervisorSection",
                                        "TaskConfig"),
     "reflexd.daemon.config.devices": ("MyoSection", "TouchSection"),
+    "reflexd.daemon.config.gripper": ("GripperSection",),
     "reflexd.daemon.config.loader": ("derived_section",),
     "reflexd.daemon.config.values": ("NO_EMG", "SOCKET_NAME", "SYSTEM_RUNTIME_DIR", "ClockKind",
                                      "ConfigError", "LawKind", "default_socket_path", "default_state_dir"),

@@ -104,7 +104,8 @@ class GripperSection:
             set_field(self, name, check_choice(k + name, getattr(self, name), REACTIONS))
         travel = abs(self.closed_rad - self.open_rad)
         if travel == 0:
-            raise ConfigError(k + "closed_rad", f"must differ from gripper.open_rad, got {spell(self.closed_rad)}")
+            raise ConfigError(k + "closed_rad",
+                              f"must differ from gripper.open_rad, got {spell(self.closed_rad)}")
         if self.grasp_min_gap_rad >= travel:
             raise ConfigError(k + "grasp_min_gap_rad", f"expected less than the jaw's travel |closed_rad - "
                                                        f"open_rad| = {travel:g} rad, "

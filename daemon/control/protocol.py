@@ -37,9 +37,10 @@ handler receives the normalised form on the right, so it never parses):
 * ``load`` ``{"path": "/abs/skill.json"}`` -> ``{"path": str}`` (absolute:
   the daemon's working directory is not the client's);
 * ``task`` ``{"start": [x, y, z], "goal": [x, y, z], "obstacle": [x, y, h] | null,
-  "strategy": number | name, "unit": "m" | "cm"}`` ->
+  "strategy": number | name, "unit": "m" | "cm", "pick_place": bool}`` ->
   ``{"start_m": (3 floats), "goal_m": ..., "obstacle_m": ... | None,
-  "strategy": float | str | None}`` in metres; ``obstacle`` needs ``strategy``
+  "strategy": float | str | None, "pick_place": bool}`` in metres (``pick_place``
+  false unless given: a pick and place needs the daemon's gripper); ``obstacle`` needs ``strategy``
   (as ``reflexd generalize`` does). Strategy names are resolved by the handler,
   which knows the skill; it raises :class:`InvalidArguments` for an unknown one.
 
@@ -109,7 +110,7 @@ MAX_STRATEGY_CHARS = 64
 _CM_TO_M = 0.01
 
 _REQUEST_KEYS = ("command", "args", "id")
-_TASK_KEYS = ("start", "goal", "obstacle", "strategy", "unit")
+_TASK_KEYS = ("start", "goal", "obstacle", "strategy", "unit", "pick_place")
 
 
 @dataclass(frozen=True)
@@ -326,6 +327,10 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
     if out["obstacle_m"] is not None and out["strategy"] is None:
         raise _bad("args.strategy: required when args.obstacle is given "
                    "(a number, or a name such as left-forward)")
+    pick_place = args.get("pick_place", False)
+    if not isinstance(pick_place, bool):
+        raise _bad(f"args.pick_place: expected true or false, got {_json_type(pick_place)}")
+    out["pick_place"] = pick_place
     return out
 
 

@@ -17,6 +17,12 @@ Modules:
   ticks (:class:`Runner`).
 * ``planner`` -- the socket's ``load`` and ``task`` read, checked and planned
   on a worker thread with a time limit, off the control loop (:class:`Planner`).
+* ``gripper_link`` -- the loop's non-blocking line to a gripper, a device's
+  I/O on a worker thread (:class:`GripperLink`).
+* ``pickplace`` -- pick and place as a task: grasp, carry, release, driven
+  between ticks (:class:`PickPlace`).
+* ``gripper_setup`` -- the run's gripper and pick-and-place machine, read off
+  ``[gripper]`` (:func:`build_pick_place`).
 * ``closed_loop`` -- the tick stepped in lockstep for benchmarks and tests, with
   every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
@@ -35,6 +41,9 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.realtime": ("RealtimePolicy", "RealtimeReport", "apply_realtime", "undo_realtime"),
     "reflexd.daemon.loop.runner": ("RunResult", "Runner"),
     "reflexd.daemon.loop.planner": ("MAX_SKILL_BYTES", "Job", "Planner", "read_skill_file"),
+    "reflexd.daemon.loop.gripper_link": ("GripperLink", "GripperSnapshot"),
+    "reflexd.daemon.loop.pickplace": ("PickPlace", "PickPlaceSettings"),
+    "reflexd.daemon.loop.gripper_setup": ("build_gripper", "build_pick_place"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),
     "reflexd.daemon.loop.replay": ("ReplayResult", "replay_run"),
 })
