@@ -129,7 +129,10 @@ class SimGripper(Gripper):
 
     @property
     def holding(self) -> bool:
-        """SIM-ONLY DIAGNOSTIC: the object is attached to the tip."""
+        """SIM-ONLY DIAGNOSTIC: the object is attached to the tip (advances the gripper to
+        the arm's time first, when open)."""
+        if self.is_open:
+            self._advance()
         return self._constraint is not None
 
     # -- lifecycle ---------------------------------------------------------------

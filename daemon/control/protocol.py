@@ -39,8 +39,8 @@ handler receives the normalised form on the right, so it never parses):
 * ``task`` ``{"start": [x, y, z], "goal": [x, y, z], "obstacle": [x, y, h] | null,
   "strategy": number | name, "unit": "m" | "cm", "pick_place": bool}`` ->
   ``{"start_m": (3 floats), "goal_m": ..., "obstacle_m": ... | None,
-  "strategy": float | str | None, "pick_place": bool}`` in metres (``pick_place``
-  false unless given: a pick and place needs the daemon's gripper); ``obstacle`` needs ``strategy``
+  "strategy": float | str | None}`` in metres, with ``"pick_place": True`` when
+  asked for (a pick and place needs the daemon's gripper); ``obstacle`` needs ``strategy``
   (as ``reflexd generalize`` does). Strategy names are resolved by the handler,
   which knows the skill; it raises :class:`InvalidArguments` for an unknown one.
 
@@ -330,7 +330,8 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
     pick_place = args.get("pick_place", False)
     if not isinstance(pick_place, bool):
         raise _bad(f"args.pick_place: expected true or false, got {_json_type(pick_place)}")
-    out["pick_place"] = pick_place
+    if pick_place:  # absent when false: the normal form of a plain task is unchanged
+        out["pick_place"] = True
     return out
 
 

@@ -41,6 +41,11 @@ run); the requests that left a trace in the supervisor's transitions (an
 that ended the daemon after the log's last tick. A task's skill that the log
 does not attach is a :class:`ReplayLogError` naming its sha256.
 
+A run with a gripper is replayed without it (the arm's model with the gripper's
+mass, as the run had it): the gripper's readings never reached the commands. A
+pick and place is refused (:func:`check_no_pick_place`): the gripper's feedback
+timed its phases. Logs without a gripper (every older log) replay as before.
+
 A log recorded with the ``realtime`` clock is replayed in lockstep: its ticks
 are taken one period apart, so where the recorded timing mattered (missed
 deadlines, jittered stamps, the stop ramp's timing) the commands can differ.
@@ -196,7 +201,8 @@ def arm_model_for(cfg: Config, log_path: Path) -> tuple[ArmModel, ArmLimits]:
     from reflexd.drivers.touch.model import TouchModel
 
     if cfg.run.arm == "sim":
-        sc = cfg.sim.arm_config(cfg.run.rate_hz)
+        # a run with a gripper simulated the arm's gripper variant (daemon.loop.setup)
+        sc = cfg.sim.arm_config(cfg.run.rate_hz, gripper=cfg.gripper.enabled)
         model = TouchModel(placement=sc.board_placement, gripper=sc.gripper)
         return model, model.limits
     raise ReplayLogError(log_path, f"recorded on arm backend {cfg.run.arm!r}, whose model replay "
@@ -219,11 +225,29 @@ def _pick_attachment(log: RunLog, cfg: Config) -> str:
 
 def _replay_config(cfg: Config, skill_file: Path, state_dir: Path) -> Config:
     """The logged config as a replay runs it: lockstep, no log, the given skill, and
-    its own state directory (a replayed FAULT must not latch a real arm's runs)."""
+    its own state directory (a replayed FAULT must not latch a real arm's runs), and
+    no gripper: the gripper's readings are not replayed, and without a pick and place
+    (:func:`check_no_pick_place`) they never reached the arm's commands."""
     return cfg.with_overrides(**{
         "run.skill": str(skill_file), "run.clock": ClockKind.LOCKSTEP.value, "run.log": None,
         "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None,
-        "run.state_dir": str(state_dir)})
+        "run.state_dir": str(state_dir), "gripper.backend": "none", "task.pick_place": False})
+
+
+def check_no_pick_place(log: RunLog, cfg: Config) -> None:
+    """Refuse a log with a pick and place: its phases (how long the arm held the start
+    while the jaw closed, when it released at the goal) were timed by the gripper's
+    feedback, which a replay does not have, so its commands could not be compared.
+
+    Raises:
+        ReplayLogError: naming the task.
+    """
+    served = [e for e in log.events if e.get("reason") == "task started"
+              and e.get("detail", {}).get("pick_place") == "true"]
+    if served or (cfg.task.pick_place and not is_served(log)):
+        raise ReplayLogError(log.path, "a pick-and-place task cannot be replayed: the gripper's "
+                                       "feedback timed its grasp and release, and the replay has "
+                                       "no gripper (replay runs without pick_place)")
 
 
 def _abs_diff(new: np.ndarray, old: np.ndarray) -> np.ndarray:
@@ -488,6 +512,7 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
     here = {**machine_facts(), "numpy": np.__version__, "python": platform.python_version()}
     cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
     notes = list(log.notes) + _timing_notes(log, cfg)
+    check_no_pick_place(log, cfg)
     with tempfile.TemporaryDirectory(prefix="reflexd-replay-") as tmp:
         skill_file, source = _skill_file(log, cfg, skill, Path(tmp))
         used_hash = skill_hash(load_skill(skill_file))

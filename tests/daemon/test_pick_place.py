@@ -1,0 +1,216 @@
+"""Pick and place on the simulated arm: the object delivered, a grasp that fails, a drop, the
+Dynamixel gripper against the simulated servo, the gripper's log channels and keys."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from standins.dxl_servo import ServoLine, SimServo
+
+from reflexd.daemon.cli.commands import main
+from reflexd.daemon.config.root import Config, parse_config
+from reflexd.daemon.config.values import ConfigError
+from reflexd.daemon.control.protocol import BadRequest, validate_args
+from reflexd.daemon.loop import gripper_setup
+from reflexd.daemon.loop.replay import replay_run
+from reflexd.daemon.loop.runner import Runner
+from reflexd.daemon.runlog.read import ReplayLogError
+from reflexd.daemon.safety.types import State
+from reflexd.skills.skillfile import save_skill
+
+GOAL_XY = np.array([0.18, 0.04])
+
+
+@pytest.fixture
+def skill_path(tmp_path_factory, learned_skill):
+    p = tmp_path_factory.mktemp("pick") / "skill.json"
+    save_skill(learned_skill, p)
+    return p
+
+
+def config(skill_path, log=None, **over):
+    base = {"run.skill": str(skill_path), "task.start_cm": (4.0, 6.0, 0.5),
+            "task.goal_cm": (18.0, 4.0, 0.5), "task.obstacle_cm": (10.0, 5.0, 4.0),
+            "task.strategy": "left-forward", "run.emg": "none", "gripper.backend": "sim",
+            "task.pick_place": True}
+    if log is not None:
+        base["run.log"] = str(log)
+    return Config().with_overrides(**(base | over))
+
+
+def read(path):
+    """topic counts, events, /gripper/state and /sim/object messages, /arm/command torques."""
+    topics: Counter[str] = Counter()
+    out: dict[str, list] = {"/events": [], "/gripper/state": [], "/sim/object": [], "/arm/command": []}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            topics[ch.topic] += 1
+            if ch.topic in out:
+                out[ch.topic].append(json.loads(m.data))
+    return topics, out
+
+
+def reasons(events):
+    return [e["reason"] for e in events]
+
+
+@pytest.mark.parametrize("payload_kg", [0.0, 0.02, 0.05])
+def test_the_object_is_delivered_within_1_cm_of_the_goal(skill_path, tmp_path, payload_kg):
+    log = tmp_path / "run.mcap"
+    result = Runner(config(skill_path, log, **{"gripper.payload_kg": payload_kg}), serve_socket=False).run()
+    assert result.state == State.IDLE and result.reason == "task done", result.reason
+    topics, msgs = read(log)
+    why = reasons(msgs["/events"])
+    assert why.index("pick and place: grasp confirmed") < why.index("pick and place: at the goal, releasing") \
+        < why.index("pick and place: placed") < why.index("task done")
+    objects = msgs["/sim/object"]
+    assert objects[0]["p_board_m"] == pytest.approx([0.04, 0.06, 0.0075], abs=1e-4)
+    assert any(o["held"] for o in objects) and not objects[-1]["held"]
+    end = np.array(objects[-1]["p_board_m"])
+    assert np.linalg.norm(end[:2] - GOAL_XY) < 0.01, end  # delivered within 1 cm of the goal
+    assert end[2] == pytest.approx(0.0075, abs=1e-3)  # standing on the board again
+    phases = [m["phase"] for m in msgs["/gripper/state"]]
+    assert [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]][:4] == [
+        "grasp", "carry", "release", "done"]
+    # about 100 Hz: one reading every 10 ticks
+    assert topics["/gripper/state"] == pytest.approx(result.ticks / 10, abs=2)
+
+
+def test_a_grasp_with_nothing_between_the_fingers_stops_with_the_reason(skill_path, tmp_path, monkeypatch):
+    sim = gripper_setup.sim_gripper_config
+    monkeypatch.setattr(gripper_setup, "sim_gripper_config",
+                        lambda cfg: dataclasses.replace(sim(cfg), place_object=False))
+    log = tmp_path / "run.mcap"
+    result = Runner(config(skill_path, log), serve_socket=False).run()
+    assert result.state == State.FAULT and result.failed
+    assert result.reason.startswith("grasp failed: the jaw closed to 1.5 rad with 0")
+    assert "no object between the fingers" in result.reason
+    _, msgs = read(log)
+    fault = [e for e in msgs["/events"] if e["to_state"] == "FAULT"]
+    assert fault and fault[0]["detail"]["check"] == "gripper"
+    # the arm held the start while the jaw closed, then the stop: it ends at zero torque
+    assert msgs["/arm/command"][-1]["tau_nm"] == [0.0, 0.0, 0.0]
+    assert "pick and place: grasp confirmed" not in reasons(msgs["/events"])
+    # the stop stays stopped: the next run refuses to start
+    with pytest.raises(Exception, match="grasp failed"):
+        Runner(config(skill_path), serve_socket=False).run()
+
+
+@pytest.mark.parametrize("policy", ["warn", "fault"])
+def test_a_drop_during_the_carry_is_the_configured_warning_or_fault(skill_path, tmp_path, monkeypatch,
+                                                                     policy):
+    sim = gripper_setup.sim_gripper_config
+    monkeypatch.setattr(gripper_setup, "sim_gripper_config",
+                        lambda cfg: dataclasses.replace(sim(cfg), slip_at_s=1.0))
+    log = tmp_path / "run.mcap"
+    result = Runner(config(skill_path, log, **{"gripper.on_drop": policy}), serve_socket=False).run()
+    _, msgs = read(log)
+    drops = [e for e in msgs["/events"] if e["reason"].startswith("object dropped during the carry")]
+    assert len(drops) == 1 and drops[0]["detail"]["check"] == "gripper"
+    if policy == "warn":
+        assert drops[0]["kind"] == "warning"
+        assert result.state == State.IDLE and result.reason == "task done"
+    else:
+        assert drops[0]["kind"] == "transition" and drops[0]["to_state"] == "FAULT"
+        assert result.state == State.FAULT and result.reason.startswith("object dropped during the carry")
+    # the object fell near where it slipped (1 s into the run), not at the goal
+    end = np.array(msgs["/sim/object"][-1]["p_board_m"])
+    assert np.linalg.norm(end[:2] - GOAL_XY) > 0.03
+
+
+def _dynamixel(skill_path, line, log, **over):
+    return config(skill_path, log, **{"gripper.backend": "dynamixel", "gripper.port": line.port,
+                                      "gripper.grip_current_a": 0.3} | over)
+
+
+def test_the_dynamixel_gripper_on_the_simulated_servo_closes_confirms_and_opens(skill_path, tmp_path):
+    # the object stops the jaw at 0.75 rad (2048 counts = 0 rad, 4096 counts a turn)
+    object_counts = 2048 + round(0.75 * 4096 / (2 * math.pi))
+    log = tmp_path / "run.mcap"
+    with ServoLine(SimServo(1, position_counts=2048, object_counts=object_counts)) as line:
+        result = Runner(_dynamixel(skill_path, line, log), serve_socket=False).run()
+        assert result.state == State.IDLE and result.reason == "task done", result.reason
+        servo = line.servos[1]
+        assert servo.get("goal_position", 4, True) == 2048  # opened again at the goal
+    _, msgs = read(log)
+    why = reasons(msgs["/events"])
+    assert "pick and place: grasp confirmed" in why and "pick and place: placed" in why
+    grasp = next(e for e in msgs["/events"] if e["reason"] == "pick and place: grasp confirmed")
+    assert float(grasp["detail"]["position_rad"]) == pytest.approx(0.75, abs=0.01)
+    assert float(grasp["detail"]["current_a"]) == pytest.approx(0.3, abs=0.01)
+    assert not msgs["/sim/object"]  # a real gripper has no simulated object
+
+
+def test_the_dynamixel_gripper_with_no_object_fails_the_grasp(skill_path, tmp_path):
+    with ServoLine(SimServo(1, position_counts=2048)) as line:
+        result = Runner(_dynamixel(skill_path, line, tmp_path / "run.mcap"), serve_socket=False).run()
+    assert result.state == State.FAULT
+    assert result.reason.startswith("grasp failed: the jaw closed to 1.5 rad")
+
+
+def test_cli_pick_place_flags(skill_path, tmp_path, capsys):
+    log = tmp_path / "run.mcap"
+    rc = main(["run", "--skill", str(skill_path), "--start", "4,6,0.5", "--goal", "18,4,0.5", "--unit", "cm",
+               "--emg", "none", "--gripper", "sim", "--pick-place", "--payload-kg", "0.03", "--no-socket",
+               "--log", str(log)])
+    assert rc == 0, capsys.readouterr().err
+    assert "task done" in capsys.readouterr().out
+    _, msgs = read(log)
+    assert msgs["/sim/object"] and not msgs["/sim/object"][-1]["held"]
+    # --pick-place without a gripper is refused, naming the key
+    rc = main(["run", "--skill", str(skill_path), "--pick-place", "--no-socket"])
+    assert rc == 2 and "task.pick_place" in capsys.readouterr().err
+
+
+def test_a_pick_and_place_log_is_refused_by_replay_with_the_reason(skill_path, tmp_path):
+    log = tmp_path / "run.mcap"
+    Runner(config(skill_path, log), serve_socket=False).run()
+    with pytest.raises(ReplayLogError, match="a pick-and-place task cannot be replayed"):
+        replay_run(log)
+
+
+def test_a_run_with_a_gripper_but_no_pick_place_replays_identically(skill_path, tmp_path):
+    log = tmp_path / "run.mcap"
+    result = Runner(config(skill_path, log, **{"task.pick_place": False}), serve_socket=False).run()
+    assert result.reason == "task done"
+    topics, _ = read(log)
+    assert topics["/gripper/state"] > 0  # the gripper is logged between (and without) pick and place tasks
+    rep = replay_run(log)
+    assert rep.identical(rep.default_tolerance_nm)
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[gripper]\nbackend = "robotiq"', "gripper.backend"),
+    ('[gripper]\nbackend = "sim"\non_drop = "explode"', "gripper.on_drop"),
+    ('[gripper]\npayload_kg = -1', "gripper.payload_kg"),
+    ('[gripper]\npayload = 0.1', "gripper.payload"),
+    ('[gripper]\nbackend = "dynamixel"', "gripper.port"),
+    ('[gripper]\ngrip_current_a = 2.0', "gripper.grip_current_a"),
+    ('[gripper]\nopen_rad = 1.5', "gripper.closed_rad"),
+    ('[gripper]\ngrasp_current_fraction = 1.5', "gripper.grasp_current_fraction"),
+    ('[task]\npick_place = true', "task.pick_place"),
+    ('[task]\npick_place = "yes"', "task.pick_place"),
+    ('[run]\narm = "touch"\nclock = "realtime"\n[gripper]\nbackend = "sim"', "gripper.backend"),
+])
+def test_bad_gripper_keys_and_values_are_named(text, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        parse_config(text)
+
+
+def test_an_unknown_key_gets_the_closest_one():
+    with pytest.raises(ConfigError, match="payload_kg"):
+        parse_config('[gripper]\npayload = 0.1')
+
+
+def test_the_task_request_takes_pick_place():
+    task = {"start": [0.04, 0.06, 0.005], "goal": [0.18, 0.04, 0.005]}
+    assert "pick_place" not in validate_args("task", task)
+    assert validate_args("task", task | {"pick_place": True})["pick_place"] is True
+    with pytest.raises(BadRequest, match="args.pick_place: expected true or false"):
+        validate_args("task", task | {"pick_place": "yes"})
