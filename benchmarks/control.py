@@ -28,6 +28,17 @@ computed torque, in both sensor tables; the script exits 1 when one fails.
 runs through a rigid cube, so a lower RMSE there is a harder press into it.
 What the law should do in contact (yield in proportion to 1/X) is checked by
 ``benchmarks/stiffness.py``.
+
+Then the load the model does not know (``--payload-only`` prints only this):
+the arm's gripper variant (``touch_gripper.urdf``, its 30 g jaw in every
+controller's model) carries the simulated gripper's object of 0, 20 and 50 g
+along the same reference, with the ideal-sensor gains tuned above (tuned on the
+nominal plant without a gripper). Before each run the arm holds the start with
+a stiff PD on the nominal model's gravity while the jaw closes on the object
+(400 ticks); the object is then attached to the tip by the fixed constraint, so
+its weight and inertia reach the joints through the physics only. Table
+``payload | controller | rmse_mm | max_err_mm | tau_peak_nm | saturated_pct``;
+the checks require the TDE law's RMSE below PD's and CT's with 20 and 50 g.
 """
 
 from __future__ import annotations
@@ -49,6 +60,8 @@ from reflexd.drivers.touch.model import TouchModel  # noqa: E402
 from reflexd.sim_backend.arm import SimArm  # noqa: E402
 from reflexd.sim_backend.arm_config import SimArmConfig  # noqa: E402
 from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
+from reflexd.sim_backend.gripper import SimGripper  # noqa: E402
+from reflexd.sim_backend.gripper_config import SimGripperConfig  # noqa: E402
 from reflexd.skills.generalize import generalize, reference_steppers  # noqa: E402
 from reflexd.skills.impedance import ImpedanceGains, JointPD, TdeImpedanceLaw  # noqa: E402
 from reflexd.skills.joint_reference import JointReference  # noqa: E402
@@ -100,13 +113,42 @@ def make_controller(name: str, model: TouchModel, gains):
     return JointPD(model, kp, kd, tmax)
 
 
-def run(skill, g, cfg: SimArmConfig, controller: str, gains, timing: bool = False):
-    """One closed-loop run; returns the metrics dict (and tick costs if timing)."""
-    model = TouchModel()
+def grasp(arm: SimArm, payload_kg: float) -> SimGripper:
+    """The simulated gripper on the open arm, its jaw closed on the object under the tool
+    while a stiff PD on the nominal gravity holds the start (400 ticks)."""
+    gripper = SimGripper(SimGripperConfig(payload_kg=payload_kg), arm=arm)
+    gripper.open()
+    gripper.command(gripper.config.closed_rad, 1.0)
+    q0 = arm.read().q_rad.copy()
+    kp = 64.0 * np.array([1.0, 2.0, 1.0])
+    kd = 2.0 * np.sqrt(kp * 1e-3)
+    for k in range(400):
+        s = arm.read()
+        tau = arm.model.gravity(s.q_rad) + kp * (q0 - s.q_rad) - kd * s.qd_rad_s
+        arm.write(np.clip(tau, -arm.limits.tau_max_nm, arm.limits.tau_max_nm))
+        if k % 10 == 0:
+            gripper.state()
+    if not gripper.holding:
+        raise RuntimeError(f"the simulated gripper did not grasp the {payload_kg * 1e3:g} g object")
+    return gripper
+
+
+def run(skill, g, cfg: SimArmConfig, controller: str, gains, timing: bool = False,
+        payload_kg: float | None = None):
+    """One closed-loop run; returns the metrics dict (and tick costs if timing). With
+    ``payload_kg`` the arm's gripper variant carries an object of that mass (:func:`grasp`)."""
+    model = TouchModel(gripper=payload_kg is not None)
     law = make_controller(controller, model, gains)
     pos, stiff = reference_steppers(skill, g)
+    if payload_kg is not None:
+        cfg = dataclasses.replace(cfg, gripper=True)
     with SimArm(cfg) as arm:
+        gripper = None if payload_kg is None else grasp(arm, payload_kg)
         log = run_closed_loop(arm, law, pos, stiff, JointReference(model), g.t_s.shape[0])
+        if gripper is not None:
+            if not gripper.holding:
+                raise RuntimeError(f"{controller}: the {payload_kg * 1e3:g} g object came loose")
+            gripper.close()
     err = log.error_m
     # V = r^T M r with the TDE law's k for every controller (like with like)
     k_r = ImpedanceGains().k_per_s
@@ -195,17 +237,55 @@ def checks(results: dict[tuple[str, str, str], dict]) -> list[tuple[str, float, 
     return out
 
 
+#: the carried object's mass, kg
+PAYLOADS_KG = (0.0, 0.02, 0.05)
+
+
+def payload_table(skill, g, gains, pd_gains) -> list[tuple[str, float, float, float, bool]]:
+    """The payload table (module docstring), printed; returns its checks."""
+    cols = ["rmse_mm", "max_err_mm", "tau_peak_nm", "saturated_pct"]
+    base = plants(g)["nominal"]
+    print("### payload carried by the gripper (ideal sensors)")
+    print()
+    print("| payload | controller | " + " | ".join(cols) + " |")
+    print("|---|---|" + "---:|" * len(cols))
+    rmse: dict[tuple[float, str], float] = {}
+    for payload in PAYLOADS_KG:
+        for ctrl in ("tde", "pd", "ct"):
+            m = run(skill, g, base, ctrl, pd_gains if ctrl == "pd" else gains, payload_kg=payload)
+            rmse[(payload, ctrl)] = m["rmse_mm"]
+            print(f"| {payload * 1e3:g} g | {ctrl} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
+    print()
+    return [(f"payload {p * 1e3:g} g: rmse_mm", rmse[(p, "tde")], rmse[(p, "pd")], rmse[(p, "ct")],
+             rmse[(p, "tde")] < min(rmse[(p, "pd")], rmse[(p, "ct")])) for p in PAYLOADS_KG if p > 0]
+
+
+def print_checks(rows: list[tuple[str, float, float, float, bool]]) -> int:
+    print("| check | tde | pd | ct | result |")
+    print("|---|---:|---:|---:|---|")
+    for name, tde, pd, ct, ok in rows:
+        print(f"| {name} | {tde:.3f} | {pd:.3f} | {ct:.3f} | {'pass' if ok else 'FAIL'} |")
+    return 0 if all(r[-1] for r in rows) else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a smaller tuning grid")
+    ap.add_argument("--payload-only", action="store_true",
+                    help="only the payload table (tuned on the nominal plant, ideal sensors)")
     args = ap.parse_args()
     skill, g = paper_reference()
+    if args.payload_only:
+        tde_gains, pd_gains = tune(skill, g, plants(g)["nominal"], args.quick)
+        return print_checks(payload_table(skill, g, tde_gains, pd_gains))
     cols = ["rmse_mm", "max_err_mm", "tau_peak_nm", "tau_rms_nm", "saturated_pct", "v_decreasing"]
     timing = None
     results: dict[tuple[str, str, str], dict] = {}
+    ideal_gains = None
     for sensing, extra in SENSING.items():
         configs = {k: dataclasses.replace(v, **extra) for k, v in plants(g).items()}
         tde_gains, pd_gains = tune(skill, g, configs["nominal"], args.quick)
+        ideal_gains = ideal_gains or (tde_gains, pd_gains)
         print(f"### {sensing}")
         print()
         print("| plant | controller | " + " | ".join(cols) + " |")
@@ -238,12 +318,9 @@ def main() -> int:
         print(f"| one PyBullet step of the arm (write) | {np.median(step):.1f} | "
               f"{np.percentile(step, 99):.1f} | <= 150 median |")
     print()
-    print("| check | tde | pd | ct | result |")
-    print("|---|---:|---:|---:|---|")
-    rows = checks(results)
-    for name, tde, pd, ct, ok in rows:
-        print(f"| {name} | {tde:.3f} | {pd:.3f} | {ct:.3f} | {'pass' if ok else 'FAIL'} |")
-    return 0 if all(r[-1] for r in rows) else 1
+    assert ideal_gains is not None
+    rows = checks(results) + payload_table(skill, g, *ideal_gains)
+    return print_checks(rows)
 
 
 if __name__ == "__main__":

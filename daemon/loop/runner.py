@@ -181,7 +181,8 @@ class ScriptedTask:
 
     ``tick`` is the count of ticks run when it starts (``tick`` ticks have run; its
     first tick is the next). ``skill`` is the skill it is generalised from, whatever
-    the current skill is (the one the log names by its hash)."""
+    the current skill is (the one the log names by its hash). ``pick_place``: the
+    task is a pick and place (the socket's ``"pick_place": true``)."""
 
     tick: int
     skill: Skill
@@ -189,6 +190,7 @@ class ScriptedTask:
     goal_m: tuple[float, float, float]
     obstacle_m: tuple[float, float, float] | None
     strategy: float | None
+    pick_place: bool = False
 
 
 @dataclass(frozen=True)
@@ -587,7 +589,7 @@ class Runner:
                     self._log_loaded(r.logger, now_ns, path, sha, data, {"by": "task script"})
                 else:
                     task = {"start_m": step.start_m, "goal_m": step.goal_m, "obstacle_m": step.obstacle_m,
-                            "strategy": step.strategy}
+                            "strategy": step.strategy, "pick_place": step.pick_place}
                     self._pending_task = self._plan(task, step.skill, skill_hash(step.skill))
             except ValueError as e:
                 log.warning("scripted %s after %d ticks skipped: %s", type(step).__name__, r.ticks, e)

@@ -67,8 +67,10 @@ def test_the_object_is_delivered_within_1_cm_of_the_goal(skill_path, tmp_path, p
     assert result.state == State.IDLE and result.reason == "task done", result.reason
     topics, msgs = read(log)
     why = reasons(msgs["/events"])
-    assert why.index("pick and place: grasp confirmed") < why.index("pick and place: at the goal, releasing") \
-        < why.index("pick and place: placed") < why.index("task done")
+    order = [why.index(r) for r in ("pick and place: grasp confirmed",
+                                    "pick and place: at the goal, releasing",
+                                    "pick and place: placed", "task done")]
+    assert order == sorted(order)
     objects = msgs["/sim/object"]
     assert objects[0]["p_board_m"] == pytest.approx([0.04, 0.06, 0.0075], abs=1e-4)
     assert any(o["held"] for o in objects) and not objects[-1]["held"]
@@ -214,3 +216,101 @@ def test_the_task_request_takes_pick_place():
     assert validate_args("task", task | {"pick_place": True})["pick_place"] is True
     with pytest.raises(BadRequest, match="args.pick_place: expected true or false"):
         validate_args("task", task | {"pick_place": "yes"})
+
+
+def test_a_serving_daemon_runs_a_pick_and_place_task_then_a_plain_one(skill_path, tmp_path, learned_skill):
+    """Two tasks of a serving daemon (as the socket's ``task`` would queue them): a pick and
+    place from the start, then a plain move back; the gripper's machine hands over."""
+    from reflexd.daemon.loop.runner import ScriptedRequest, ScriptedTask, TaskScript
+
+    log = tmp_path / "serve.mcap"
+    start, goal = (0.04, 0.06, 0.005), (0.18, 0.04, 0.005)
+    script = TaskScript([ScriptedTask(10, learned_skill, start, goal, None, None, pick_place=True),
+                         ScriptedTask(20, learned_skill, goal, start, None, None),
+                         ScriptedRequest(12000, "stop")])
+    cfg = config(skill_path, log, **{"task.pick_place": False, "run.clock": "lockstep"})
+    result = Runner(cfg, serve=True, serve_socket=False, script=script).run()
+    assert result.state == State.IDLE and result.reason == "stop requested"
+    _, msgs = read(log)
+    started = [e for e in msgs["/events"] if e["reason"] == "task started"]
+    ended = [e for e in msgs["/events"] if e["reason"] == "task ended"]
+    assert [e["detail"]["pick_place"] for e in started] == ["true", "false"]
+    assert [e["detail"]["why"] for e in ended] == ["task done", "task done"]
+    assert "pick and place: placed" in reasons(msgs["/events"])
+    end = np.array(msgs["/sim/object"][-1]["p_board_m"])
+    assert np.linalg.norm(end[:2] - GOAL_XY) < 0.01  # left at the goal; the arm went back without it
+    assert not msgs["/sim/object"][-1]["held"]
+
+
+def test_the_link_never_waits_on_a_slow_device():
+    """A device answering in 30 ms: command() and poll() return at once; the worker sends
+    the command and the readings that follow it carry its sequence number."""
+    import threading
+    import time
+
+    from reflexd.daemon.loop.gripper_link import GripperLink
+    from reflexd.drivers.errors import DeviceTimeout
+    from reflexd.drivers.gripper import Gripper, GripperLimits, GripperState
+
+    class Slow(Gripper):
+        backend = "slow"
+
+        def __init__(self):
+            super().__init__()
+            self.goal, self.fail = 0.0, False
+            self.thread = None
+
+        @property
+        def limits(self):
+            return GripperLimits(0.0, 2.0, 1.0)
+
+        def _open(self):
+            pass
+
+        def _close(self):
+            pass
+
+        def _command(self, q, i):
+            time.sleep(0.03)
+            self.goal, self.thread = q, threading.current_thread()
+
+        def _state(self):
+            time.sleep(0.03)
+            if self.fail:
+                raise DeviceTimeout(self.name, "no status packet")
+            return GripperState(time.monotonic_ns(), self.goal, 0.0, False, 0)
+
+        def _recover(self):
+            pass
+
+    dev = Slow()
+    link = GripperLink(dev, period_s=0.005)
+    assert link.threaded
+    link.open()
+    try:
+        t0 = time.perf_counter()
+        seq = link.command(1.2, 0.5)
+        snap = link.poll()
+        assert time.perf_counter() - t0 < 0.005  # neither call waited on the 30 ms device
+        deadline = time.monotonic() + 2.0
+        while (snap.applied < seq or snap.state is None or snap.state.position_rad != 1.2) \
+                and time.monotonic() < deadline:
+            time.sleep(0.01)
+            snap = link.poll()
+        assert snap.applied == seq and snap.state.position_rad == 1.2 and snap.error == ""
+        assert dev.thread is not threading.current_thread()  # the device's I/O ran on the worker
+        dev.fail = True
+        deadline = time.monotonic() + 2.0
+        while not link.poll().error and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert "no status packet" in link.poll().error  # kept for the loop, never raised into it
+        assert link.poll().state.position_rad == 1.2  # the last good reading stays
+        # a refused command is an error too, not an exception
+        link.command(5.0, 0.5)
+        deadline = time.monotonic() + 2.0
+        while "outside" not in link.poll().error and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert "position 5 rad outside" in link.poll().error
+    finally:
+        link.close()
+    assert not dev.is_open
