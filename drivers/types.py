@@ -325,6 +325,10 @@ class Trial:
         synthetic: True when produced by the simulated demonstrator.
         t0_ns: absolute time of ``t_s == 0``, ns (on the recorder's clock).
         meta: free-form string metadata (versions, operator, seed, ...).
+        gripper_t_s: (G,) gripper reading times on the same time base, s, or None
+            (no gripper was attached).
+        gripper: (G, 4) the readings: jaw position (rad), current (A), moving (0 or
+            1), hardware error bits; None with ``gripper_t_s``.
     """
 
     trial_id: str
@@ -343,8 +347,17 @@ class Trial:
     synthetic: bool = False
     t0_ns: int = 0
     meta: dict[str, str] = field(default_factory=dict)
+    gripper_t_s: np.ndarray | None = None
+    gripper: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if (self.gripper_t_s is None) != (self.gripper is None):
+            raise ValueError(f"Trial {self.trial_id!r}: gripper and gripper_t_s go together")
+        if self.gripper_t_s is not None:
+            g = np.shape(self.gripper_t_s)
+            if len(g) != 1 or np.shape(self.gripper) != (g[0], 4):
+                raise ValueError(f"Trial {self.trial_id!r}: gripper must have shape (G, 4) matching "
+                                 f"gripper_t_s, got {np.shape(self.gripper)} and {g}")
         n = np.shape(self.t_s)
         if len(n) != 1 or n[0] < 2:
             raise ValueError(f"Trial {self.trial_id!r}: t_s must be 1-D with >= 2 samples, got {n}")

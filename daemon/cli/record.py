@@ -59,7 +59,8 @@ class SimPlant:
 
 def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
                     obstacle: Obstacle | None = None, emg: bool = True,
-                    rate_hz: float = 1000.0, hand_options: dict[str, Any] | None = None) -> SimPlant:
+                    rate_hz: float = 1000.0, hand_options: dict[str, Any] | None = None,
+                    gripper: bool = False) -> SimPlant:
     """The simulated operator at the simulated arm: ``trials`` demonstrations of ``label``.
 
     The demonstrations are the simulated demonstrator's
@@ -69,7 +70,8 @@ def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
     :class:`~reflexd.sim_backend.demonstrator.hand.SimHand` (``hand_options`` are its
     keyword arguments) given to the arm's configuration; the board carries the
     obstacle. With ``emg``, a simulated armband whose activation is the
-    demonstrator's over the hand's script (seeded with ``seed``).
+    demonstrator's over the hand's script (seeded with ``seed``). ``gripper``: the
+    arm's gripper variant (for a simulated gripper on its tip).
 
     Raises:
         RecordError: the demonstrator cannot produce the condition (e.g. an
@@ -91,7 +93,8 @@ def build_sim_plant(label: TrialLabel, trials: int, seed: int = 0, *,
     obstacles = () if ob is None else ((float(ob.p_board_m[0]), float(ob.p_board_m[1]),
                                         float(ob.height_m)),)
     try:
-        arm_cfg = SimArmConfig(rate_hz=rate_hz, obstacles_board_m=obstacles, hand=hand, seed=seed)
+        arm_cfg = SimArmConfig(rate_hz=rate_hz, obstacles_board_m=obstacles, hand=hand, seed=seed,
+                               gripper=gripper)
     except ValueError as e:
         raise RecordError(f"cannot place the simulated arm: {e}") from None
     armband = None
@@ -193,7 +196,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             raise RecordError(f"--emg {args.emg}: with --arm sim the EMG comes from the simulated "
                               "operator: use --emg sim or --emg none")
         plant = build_sim_plant(label, args.trials, args.seed, obstacle=obstacle,
-                                emg=args.emg == "sim")
+                                emg=args.emg == "sim", gripper=args.gripper == "sim")
         arm, emg = plant.arm, plant.emg
         meta.update(plant.meta)
         start, goal = plant.start_board_m, plant.goal_board_m
@@ -209,7 +212,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"recording {args.trials} trial(s) of {label.key}: press button 1 to start "
               "a trial and again to end it (Ctrl-C to stop)")
     t0 = time.perf_counter()
-    result = record(arm, emg, settings,
+    result = record(arm, emg, settings, gripper=_gripper(args, arm),
                     on_trial=lambda p, t: print(f"  {p} ({t.t_s[-1]:.2f} s, "
                                                 f"{t.emg_t_s.shape[0]} EMG samples)"))
     wall = time.perf_counter() - t0
@@ -293,6 +296,21 @@ def record_sim_calibration(path: Path, seed: int = 0,
     return result.path
 
 
+def _gripper(args: argparse.Namespace, arm: Arm) -> Any:
+    """The gripper ``--gripper`` names (its readings go with the trials), built from the
+    ``[gripper]`` section of ``--config`` with ``--gripper-port``; None for ``none``."""
+    if args.gripper in (None, "none"):
+        return None
+    from reflexd.daemon.config.root import Config, load_config
+    from reflexd.daemon.loop.gripper_setup import build_gripper
+
+    cfg = load_config(args.config) if args.config else Config()
+    over: dict[str, Any] = {"gripper.backend": args.gripper, "run.arm": args.arm}
+    if args.gripper_port:
+        over["gripper.port"] = args.gripper_port
+    return build_gripper(cfg.with_overrides(**over), arm)
+
+
 def _device_backends(args: argparse.Namespace) -> tuple[Arm, Emg | None]:
     """The arm and armband ``--arm`` / ``--emg`` name, built from the ``[touch]``
     and ``[myo]`` sections of ``--config`` (or their defaults); not opened."""
@@ -342,6 +360,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="loop clock (default lockstep with --arm sim, realtime otherwise)")
     s.add_argument("--zero-torque", action="store_true",
                    help="command zero torque instead of gravity compensation")
+    s.add_argument("--gripper", choices=("none", "sim", "dynamixel"), default=None,
+                   help="record the gripper's state with the trials (sim: a simulated gripper on the "
+                        "simulated arm; dynamixel: [gripper] of --config, or --gripper-port)")
+    s.add_argument("--gripper-port", help="the Dynamixel gripper's serial port")
     s.add_argument("--timeout-s", type=float, default=None,
                    help="end the session after this long, s (default: none; with --arm sim the "
                         "simulated operator's script length)")

@@ -178,6 +178,29 @@ def parse_arm(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, dict[str
     return _rel_times(p, t, t0, stamps, given, list(range(len(raws)))), arrays
 
 
+def parse_gripper(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """Decode the ``/gripper/state`` payloads of the recording at ``p``: ``(t_s, readings)``,
+    (G,) s since ``t0`` and (G, 4) position (rad), current (A), moving (0/1), hardware
+    error bits; ``(None, None)`` when there are none (no gripper was attached).
+
+    Raises:
+        RecordingError: a message is malformed (names the message and field).
+    """
+    if not raws:
+        return None, None
+    t = "/gripper/state"
+    times, rows = [], []
+    for i, raw in enumerate(raws):
+        d = _load(p, t, i, raw)
+        times.append((_stamp(p, t, i, _get(p, t, i, d, "stamp", (dict,)), "stamp") - t0) / 1e9)
+        pos = _get(p, t, i, d, "position_rad", (int, float))
+        cur = _get(p, t, i, d, "current_a", (int, float))
+        moving = _get(p, t, i, d, "moving", (bool,))
+        hw = _get(p, t, i, d, "hardware_error", (int,))
+        rows.append((float(pos), float(cur), 1.0 if moving else 0.0, float(hw)))
+    return np.array(times, dtype=float), np.array(rows, dtype=float).reshape(-1, 4)
+
+
 def parse_emg(p: Path, raws: list[bytes], t0: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Decode the ``/emg/raw`` payloads ``raws`` of the recording at ``p``.
 

@@ -57,6 +57,14 @@ then maximal contractions with pauses, each phase announced through
 label kind ``"calibration"`` and the phases in its metadata
 (:mod:`reflexd.daemon.recording.calibration`), written once the protocol has
 ended and nothing if it was cut short.
+
+A gripper (``record(..., gripper=...)``, ``reflexd record --gripper``) is opened
+after the arm and read every ``gripper_poll_ticks`` ticks (10: 100 Hz at 1 kHz)
+through a :class:`~reflexd.daemon.loop.gripper_link.GripperLink` (a device's
+serial I/O on its worker thread, never in the loop); the readings within a
+trial travel with it (:attr:`~reflexd.drivers.types.Trial.gripper`, the
+recording's ``/gripper/state`` channel). The recorder never commands the jaw:
+the operator's demonstration is what is recorded.
 """
 
 from __future__ import annotations
@@ -73,11 +81,13 @@ from typing import Any
 import numpy as np
 
 from reflexd.daemon.loop.clock import Clock, LockstepClock, Pacer, RealtimeClock
+from reflexd.daemon.loop.gripper_link import GripperLink
 from reflexd.daemon.loop.tick import EmgInput, PassiveLaw, Tick, TickRecord
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.daemon.safety.types import State, SupervisorConfig
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
+from reflexd.drivers.gripper import Gripper
 from reflexd.drivers.types import EMG_CHANNELS, ArmState, EmgBatch, Obstacle, Trial, TrialLabel
 
 __all__ = [
@@ -270,7 +280,7 @@ class RecordResult:
 class _Buffer:
     """Arm samples and EMG batches of one trial, on the loop-relative time base (ns)."""
 
-    __slots__ = ("stamps", "q", "qd", "gimbal", "buttons", "p", "emg", "end_ns", "write_at_ns")
+    __slots__ = ("stamps", "q", "qd", "gimbal", "buttons", "p", "emg", "gripper", "end_ns", "write_at_ns")
 
     def __init__(self) -> None:
         self.stamps: list[int] = []
@@ -280,6 +290,7 @@ class _Buffer:
         self.buttons: list[int] = []
         self.p: list[np.ndarray] = []
         self.emg: list[EmgBatch] = []
+        self.gripper: list[tuple[int, float, float, float, float]] = []  # (t_ns, position, current, ...)
         self.end_ns = 0
         self.write_at_ns = 0
 
@@ -336,13 +347,19 @@ def _make_trial(buf: _Buffer, settings: RecordSettings | _TrialFacts, trial_id: 
         emg_t, emg, lost = np.zeros(0), np.zeros((0, EMG_CHANNELS), dtype=np.int8), 0
     if lost:
         meta = {**meta, "emg_lost_samples": str(lost)}
+    gripper_t = gripper = None
+    rows = [r for r in buf.gripper if t0 <= r[0] <= int(stamps[-1])]
+    if buf.gripper:  # a gripper was attached: the trial carries its readings (maybe none)
+        gripper_t = np.array([(r[0] - t0) / 1e9 for r in rows], dtype=float)
+        gripper = np.array([r[1:] for r in rows], dtype=float).reshape(-1, 4)
     start = np.array(settings.start_board_m) if settings.start_board_m is not None else p[0].copy()
     goal = np.array(settings.goal_board_m) if settings.goal_board_m is not None else p[-1].copy()
     return Trial(trial_id=trial_id, label=settings.label, t_s=t_s, p_board_tool_m=p,
                  q_rad=np.array(buf.q), qd_rad_s=np.array(buf.qd), gimbal_rad=np.array(buf.gimbal),
                  buttons=np.array(buf.buttons, dtype=np.int64), emg_t_s=emg_t, emg=emg,
                  start_board_m=start, goal_board_m=goal, obstacle=settings.obstacle,
-                 synthetic=bool(settings.synthetic), t0_ns=origin_ns + t0, meta=meta)
+                 synthetic=bool(settings.synthetic), t0_ns=origin_ns + t0, meta=meta,
+                 gripper_t_s=gripper_t, gripper=gripper)
 
 
 #: The supervisor of a passive recording. The operator guides the arm, so the
@@ -397,6 +414,12 @@ class _Session:
         while self.closing and rel_ns >= self.closing[0].write_at_ns:
             self.finish(self.closing.pop(0), origin_ns)
 
+    def add_gripper(self, t_ns: int, st: Any) -> None:
+        """A gripper reading (``t_ns`` on the session's time base) for the trial under way."""
+        if self.current is not None:
+            self.current.gripper.append((t_ns, float(st.position_rad), float(st.current_a),
+                                         1.0 if st.moving else 0.0, float(st.hardware_error)))
+
     def finish(self, buf: _Buffer, origin_ns: int) -> None:
         from reflexd.daemon.recording.trials import write_trial
 
@@ -450,8 +473,13 @@ def _end_of_session(session: _Session, settings: RecordSettings, sup: Supervisor
     return None
 
 
+#: a gripper is read every this many ticks while recording
+GRIPPER_POLL_TICKS = 10
+
+
 def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock | None = None,
-           on_trial: Callable[[Path, Trial], None] | None = None) -> RecordResult:
+           on_trial: Callable[[Path, Trial], None] | None = None,
+           gripper: Gripper | None = None) -> RecordResult:
     """Record trials from ``arm`` (and ``emg``) until ``settings.trials`` are written.
 
     Opens both devices (and closes them on return, also on error), runs the
@@ -464,9 +492,12 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
     (``on_trial(path, trial)`` is called after each). SIGINT/SIGTERM (when
     called on the main thread) end the session after the current tick;
     completed trials are kept, an unfinished one is dropped. A supervisor
-    fault ends the session the same way (reason ``"fault: ..."``).
+    fault ends the session the same way (reason ``"fault: ..."``). A ``gripper``
+    (constructed, not opened) is opened after the arm, read every
+    :data:`GRIPPER_POLL_TICKS` ticks and closed after the arm; its readings go
+    with the trials (module docstring).
 
-    Only the :class:`Arm` and :class:`Emg` interfaces are used.
+    Only the :class:`Arm`, :class:`Emg` and :class:`Gripper` interfaces are used.
 
     Raises:
         RecordError: the output folder cannot be created.
@@ -484,8 +515,16 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
         clock = RealtimeClock() if realtime else LockstepClock(0)
     timeout_ns = None if settings.timeout_s is None else int(round(settings.timeout_s * 1e9))
     session = _Session(settings, _base_meta(arm, emg, settings), on_trial)
+    link = None if gripper is None else GripperLink(gripper)
+    if gripper is not None:
+        session.base_meta["gripper"] = gripper.name
+    count = [0]
 
     def step(rec: TickRecord, rel: int, origin: int, sup: Supervisor, stopped: bool) -> str | None:
+        if link is not None:
+            count[0] += 1
+            if count[0] % GRIPPER_POLL_TICKS == 0 and (st := link.poll().state) is not None:
+                session.add_gripper(rec.sample_ns - origin, st)
         session.add(rec.sample_ns - origin, rel, rec.state, rec.emg, origin)
         return _end_of_session(session, settings, sup, stopped, timeout_ns is not None and rel >= timeout_ns)
 
@@ -494,7 +533,7 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
             session.finish(session.closing.pop(0), origin)
 
     ticks, reason, missed = _passive_loop(arm, emg, clock, realtime, settings.gravity_compensation,
-                                          step, finish)
+                                          step, finish, link)
     if session.incomplete:
         log.warning("a trial was started but not ended when the session ended: dropped")
     return RecordResult(session.paths, reason, ticks, missed, session.segmenter.ignored_presses,
@@ -503,7 +542,7 @@ def record(arm: Arm, emg: Emg | None, settings: RecordSettings, *, clock: Clock 
 
 def _passive_loop(arm: Arm, emg: Emg | None, clock: Clock, realtime: bool, gravity_compensation: bool,
                   step: Callable[[TickRecord, int, int, Supervisor, bool], str | None],
-                  finish: Callable[[int], None]) -> tuple[int, str, int]:
+                  finish: Callable[[int], None], gripper: GripperLink | None = None) -> tuple[int, str, int]:
     """Open both devices, run the passive tick at the arm's rate on ``clock`` until
     ``step(record, t since the start (ns), origin (ns), supervisor, stop signalled)``
     names a reason, call ``finish(origin)``, and close the devices (also on error).
@@ -517,6 +556,8 @@ def _passive_loop(arm: Arm, emg: Emg | None, clock: Clock, realtime: bool, gravi
     ticks, reason = 0, "stopped"
     try:
         arm.open()
+        if gripper is not None:
+            gripper.open()  # after the arm: a simulated gripper lives in the arm's world
         if emg is not None:
             emg.open()
         sup = Supervisor(PASSIVE_SUPERVISOR, arm.limits)
@@ -537,6 +578,8 @@ def _passive_loop(arm: Arm, emg: Emg | None, clock: Clock, realtime: bool, gravi
     finally:
         pacer.flush_overrun_log()
         arm.close()
+        if gripper is not None:
+            gripper.close()
         if emg is not None:
             emg.close()
         for sig, h in old_handlers:

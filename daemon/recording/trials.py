@@ -57,6 +57,7 @@ from reflexd.daemon.recording.decode import (
     parse_arm,
     parse_demo,
     parse_emg,
+    parse_gripper,
 )
 from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.daemon.runlog.schemas import (
@@ -64,6 +65,7 @@ from reflexd.daemon.runlog.schemas import (
     CHANNELS,
     DEMO_TRIAL_TOPIC,
     EMG_RAW_TOPIC,
+    GRIPPER_STATE_TOPIC,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
     known_schema_names,
@@ -85,6 +87,9 @@ DEFAULT_CHUNK_SIZE = 64 * 1024
 
 _MAGIC = b"\x89MCAP0\r\n"
 _TOPICS = (DEMO_TRIAL_TOPIC, ARM_STATE_TOPIC, EMG_RAW_TOPIC)
+#: the channels a recording has only when it holds such samples (a gripper attached)
+_OPTIONAL_TOPICS = (GRIPPER_STATE_TOPIC,)
+_READ_TOPICS = _TOPICS + _OPTIONAL_TOPICS
 
 
 # ---------------------------------------------------------------- writing
@@ -114,6 +119,8 @@ class _Checked:
     obstacle: dict[str, Any] | None
     arm_ns: list[int]  # absolute stamps, Python ints
     emg_ns: list[int]
+    gripper: list[list[float]] | None = None  # (G, 4) rows
+    gripper_ns: list[int] | None = None
 
 
 def _check(p: Path, trial: Trial) -> _Checked:
@@ -146,7 +153,14 @@ def _check(p: Path, trial: Trial) -> _Checked:
     emg_ns = (t0 + ns_offsets(emg_t).astype(object)).tolist()
     if min(arm_ns + emg_ns + [t0]) < 0:
         raise RecordingError(p, "cannot write: a sample's absolute time t0_ns + t_s*1e9 is < 0")
-    return _Checked(t_s, emg_t, vecs, emg, buttons, meta, obstacle, arm_ns, emg_ns)
+    c = _Checked(t_s, emg_t, vecs, emg, buttons, meta, obstacle, arm_ns, emg_ns)
+    if trial.gripper_t_s is not None:
+        g_t = _finite(p, "gripper_t_s", trial.gripper_t_s)
+        c.gripper = _finite(p, "gripper", trial.gripper, (4,)).tolist()
+        c.gripper_ns = (t0 + ns_offsets(g_t).astype(object)).tolist()
+        if min(c.gripper_ns, default=0) < 0:
+            raise RecordingError(p, "cannot write: a gripper reading's time is < 0")
+    return c
 
 
 def _demo_message(p: Path, trial: Trial, c: _Checked) -> dict[str, Any]:
@@ -183,6 +197,11 @@ def _sample_messages(c: _Checked, dumps: Callable[[Any], str]) -> list[tuple[int
         msgs.append((emg_ns[k], EMG_RAW_TOPIC, j, dumps(
             {"stamps": [stamp_to_json(ns) for ns in emg_ns[k:k + 2]], "t_s": emg_t_list[k:k + 2],
              "samples": flat[8 * k:8 * (k + 2)], "lost": 0}).encode()))
+    if c.gripper is not None and c.gripper_ns is not None:
+        for j, (ns, (pos, cur, moving, hw)) in enumerate(zip(c.gripper_ns, c.gripper, strict=True)):
+            msgs.append((ns, GRIPPER_STATE_TOPIC, j, dumps(
+                {"stamp": stamp_to_json(ns), "position_rad": pos, "current_a": cur, "moving": bool(moving),
+                 "hardware_error": int(hw), "phase": "none"}).encode()))
     msgs.sort(key=lambda m: m[0])  # stable: arm stays before EMG on equal times
     return msgs
 
@@ -202,7 +221,8 @@ def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
         w.add_metadata(METADATA_NAME, {"format": str(RECORDING_FORMAT), "kind": kind,
                                        "trial_id": trial_id, **_versions()})
         ids = {}
-        for topic in _TOPICS:
+        present = {topic for _, topic, _, _ in msgs}
+        for topic in _TOPICS + tuple(t for t in _OPTIONAL_TOPICS if t in present):
             sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
             ids[topic] = w.register_channel(topic, MESSAGE_ENCODING, sid)
         w.add_message(ids[DEMO_TRIAL_TOPIC], t0, demo, t0, 0)
@@ -247,7 +267,7 @@ class _Scan:
     """What a sequential pass over the file found."""
 
     metadata: dict[str, str] | None = None
-    messages: dict[str, list[bytes]] = field(default_factory=lambda: {t: [] for t in _TOPICS})
+    messages: dict[str, list[bytes]] = field(default_factory=lambda: {t: [] for t in _READ_TOPICS})
     bad_channels: dict[str, str] = field(default_factory=dict)  # topic -> why
     complete: bool = False
     stop_reason: str = ""
@@ -275,14 +295,14 @@ def _scan(p: Path, data: bytes) -> _Scan:
             enc = (s.encoding if s is not None else "", rec.message_encoding)
             expected = CHANNELS.get(rec.topic, (None,))[0]
             ok_enc = enc == (SCHEMA_ENCODING, MESSAGE_ENCODING)
-            if rec.topic in _TOPICS and (name != expected or not ok_enc):
+            if rec.topic in _READ_TOPICS and (name != expected or not ok_enc):
                 scan.bad_channels[rec.topic] = (
                     f"channel {rec.topic} has schema {name!r} ({enc[0] or 'none'}/{enc[1]}), "
                     f"expected {expected!r} ({SCHEMA_ENCODING}/{MESSAGE_ENCODING})")
-            elif rec.topic not in _TOPICS and (name not in known or not ok_enc):
+            elif rec.topic not in _READ_TOPICS and (name not in known or not ok_enc):
                 scan.bad_channels[rec.topic] = (
                     f"channel {rec.topic} has unknown schema {name!r} (not a reflexd recording?)")
-            ok = rec.topic in _TOPICS and rec.topic not in scan.bad_channels
+            ok = rec.topic in _READ_TOPICS and rec.topic not in scan.bad_channels
             channels[rec.id] = rec.topic if ok else None
         elif isinstance(rec, Metadata) and rec.name == METADATA_NAME and scan.metadata is None:
             scan.metadata = dict(rec.metadata)
@@ -359,6 +379,7 @@ def read_trial(path: PathLike) -> Trial:
     t0 = demo.pop("t0_ns")
     t_s, arm = parse_arm(p, scan.messages[ARM_STATE_TOPIC], t0)
     emg_t_s, emg, lost = parse_emg(p, scan.messages[EMG_RAW_TOPIC], t0)
+    gripper_t_s, gripper = parse_gripper(p, scan.messages[GRIPPER_STATE_TOPIC], t0)
     meta = dict(demo.pop("meta"))
     if lost:
         meta["emg_lost"] = str(lost)
@@ -367,7 +388,8 @@ def read_trial(path: PathLike) -> Trial:
         logger.warning("%s: %skept %d arm and %d EMG samples from the complete chunks",
                        p, trunc, n_arm, len(emg_t_s))
     try:
-        return Trial(t_s=t_s, emg_t_s=emg_t_s, emg=emg, t0_ns=t0, meta=meta, **arm, **demo)
+        return Trial(t_s=t_s, emg_t_s=emg_t_s, emg=emg, t0_ns=t0, meta=meta, gripper_t_s=gripper_t_s,
+                     gripper=gripper, **arm, **demo)
     except (ValueError, OverflowError) as e:
         raise RecordingError(p, f"inconsistent recording ({e})") from None
 

@@ -314,3 +314,34 @@ def test_the_link_never_waits_on_a_slow_device():
     finally:
         link.close()
     assert not dev.is_open
+
+
+def test_reflexd_record_keeps_the_grippers_state_with_the_trial(tmp_path):
+    from reflexd.daemon.cli.record import build_sim_plant
+    from reflexd.daemon.recording.record import RecordSettings, record
+    from reflexd.daemon.recording.trials import read_trial
+    from reflexd.drivers.types import TrialLabel
+    from reflexd.sim_backend.gripper import SimGripper
+
+    plant = build_sim_plant(TrialLabel(), 1, seed=2, emg=False, gripper=True,
+                            hand_options=dict(lead_in_s=0.1, tail_s=0.3))
+    settings = RecordSettings(label=TrialLabel(), out_dir=tmp_path, trials=1, clock="lockstep",
+                              synthetic=True, timeout_s=plant.duration_s + 1)
+    result = record(plant.arm, None, settings, gripper=SimGripper(arm=plant.arm))
+    assert len(result.paths) == 1
+    trial = read_trial(result.paths[0])
+    assert trial.gripper is not None and trial.gripper.shape[1] == 4
+    n_expected = trial.t_s[-1] * 100  # 100 Hz
+    assert abs(trial.gripper.shape[0] - n_expected) <= 2
+    assert np.all(trial.gripper[:, 0] == 0.0) and np.all(trial.gripper[:, 3] == 0)  # open, no error
+    assert 0.0 <= trial.gripper_t_s[0] <= 0.011 and trial.gripper_t_s[-1] <= trial.t_s[-1]
+    assert trial.meta["gripper"] == "gripper/sim"
+    # and without a gripper a recording has no such channel (older readers still read it)
+    with open(result.paths[0], "rb") as f:
+        assert "/gripper/state" in {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+    bare = build_sim_plant(TrialLabel(), 1, seed=2, emg=False, hand_options=dict(lead_in_s=0.1, tail_s=0.3))
+    out = tmp_path / "bare"
+    r2 = record(bare.arm, None, dataclasses.replace(settings, out_dir=out))
+    assert read_trial(r2.paths[0]).gripper is None
+    with open(r2.paths[0], "rb") as f:
+        assert "/gripper/state" not in {ch.topic for ch in make_reader(f).get_summary().channels.values()}
