@@ -40,6 +40,15 @@ fingers: the jaw then closes through (a grasp needs the jaw opened wider than
 the object again). Released, the object falls onto the board. ``slip_at_s``
 injects a slip at a sim time (tests).
 
+**Cost.** An object at rest is a static body: the world does not step it and
+Bullet pairs no two static bodies, so an object standing on the board (before
+the grasp, and again once it has come to rest after a release: below 1 mm/s
+and 0.01 rad/s for 0.2 s) costs the arm's write nothing. At the grasp, and while
+it is held or falling, it is a dynamic body at the same pose (a one-link
+multibody: a fixed constraint from the arm's link to a maximal-coordinates
+rigid body gave NaN joint states in this PyBullet), which costs the write a few
+microseconds more (``benchmarks/gripper.py`` measures it).
+
 **Time.** The gripper keeps no thread and costs the arm's write nothing: it
 advances itself to the arm's simulated time (the stamp of the arm's latest
 sample) whenever it is called (:meth:`~Gripper.command`, :meth:`~Gripper.state`,
@@ -77,6 +86,8 @@ __all__ = ["MIN_BODY_KG", "SimGripper"]
 MIN_BODY_KG = 1e-4
 #: A jaw slower than this is not moving, rad/s.
 _MOVING_RAD_S = 0.02
+#: A released object slower than these for this long is at rest again (made static).
+_REST_M_S, _REST_RAD_S, _REST_NS = 1e-3, 1e-2, 200_000_000
 # Fields of PyBullet's result tuples (pybullet quickstart guide).
 _LINK_WORLD_POSITION = 0
 _LINK_WORLD_ORIENTATION = 1
@@ -120,6 +131,8 @@ class SimGripper(Gripper):
         self._excluded = False  # slipped out: not between the fingers until the jaw opens past it
         self._v_obj: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._v_obj_ns = 0
+        self._dynamic = False
+        self._still_since: int | None = None
         #: why the object was last let go ("released", "slipped", ""), sim-only
         self.last_release = ""
 
@@ -147,22 +160,29 @@ class SimGripper(Gripper):
             self._place_object()
 
     def _place_object(self) -> None:
-        """The object on the board, centred under the tool point, square to the board."""
-        cid, c = self._cid, self.config
+        """The object on the board, centred under the tool point, square to the board (static)."""
+        c = self.config
         pl = self._arm.config.board_placement
         tool_board = self._board(self._tool_device())
         centre = np.array([tool_board[0], tool_board[1], c.object_side_m / 2])
-        half = [c.object_side_m / 2] * 3
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=cid)
         quat = Rotation.from_matrix(pl.R_device_board).as_quat().tolist()
-        side = c.object_side_m
-        inertia = self._mass * side * side / 6.0
-        self._obj = p.createMultiBody(baseMass=self._mass, baseCollisionShapeIndex=shape,
-                                      basePosition=pl.board_to_device(centre).tolist(), baseOrientation=quat,
-                                      physicsClientId=cid)
-        p.changeDynamics(self._obj, -1, localInertiaDiagonal=[inertia] * 3, physicsClientId=cid)
+        self._make_body(pl.board_to_device(centre).tolist(), quat, dynamic=False)
+
+    def _make_body(self, pos: list[float], orn: list[float], *, dynamic: bool) -> None:
+        """(Re)create the object's body at a pose: dynamic (its mass and inertia) or static."""
+        cid, c = self._cid, self.config
+        if self._obj >= 0:
+            p.removeBody(self._obj, physicsClientId=cid)
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[c.object_side_m / 2] * 3, physicsClientId=cid)
+        self._obj = p.createMultiBody(baseMass=self._mass if dynamic else 0.0, baseCollisionShapeIndex=shape,
+                                      basePosition=list(pos), baseOrientation=list(orn),
+                                      useMaximalCoordinates=not dynamic, physicsClientId=cid)
+        if dynamic:
+            inertia = self._mass * c.object_side_m ** 2 / 6.0
+            p.changeDynamics(self._obj, -1, localInertiaDiagonal=[inertia] * 3, physicsClientId=cid)
         # the tip's ball lies inside the object it holds: that pair never collides
         p.setCollisionFilterPair(self._obj, self._body, -1, self._tip, 0, physicsClientId=cid)
+        self._dynamic, self._still_since = dynamic, None
 
     def _close(self) -> None:
         if self._arm.is_open and self._cid >= 0:
@@ -212,6 +232,8 @@ class SimGripper(Gripper):
         if self._constraint is None:
             if (blocked and q >= self._q_obj and self._current > 0.0):
                 self._attach()
+            elif self._dynamic:
+                self._settle()
         else:
             self._check_grip()
         if self._excluded and q < self._q_obj - 0.05:
@@ -229,8 +251,22 @@ class SimGripper(Gripper):
         pos, _ = p.getBasePositionAndOrientation(self._obj, physicsClientId=self._cid)
         return math.dist(pos, self._tool_device()) <= self.config.capture_m
 
+    def _settle(self) -> None:
+        """A let-go object at rest for long enough becomes static again (module docstring)."""
+        v, w = p.getBaseVelocity(self._obj, physicsClientId=self._cid)
+        if math.hypot(*v) > _REST_M_S or math.hypot(*w) > _REST_RAD_S:
+            self._still_since = None
+        elif self._still_since is None:
+            self._still_since = self._t_ns
+        elif self._t_ns - self._still_since >= _REST_NS:
+            pos, orn = p.getBasePositionAndOrientation(self._obj, physicsClientId=self._cid)
+            self._make_body(list(pos), list(orn), dynamic=False)
+
     def _attach(self) -> None:
         cid = self._cid
+        if not self._dynamic:
+            pos, orn = p.getBasePositionAndOrientation(self._obj, physicsClientId=cid)
+            self._make_body(list(pos), list(orn), dynamic=True)
         tip = p.getLinkState(self._body, self._tip, computeForwardKinematics=1, physicsClientId=cid)
         tip_pos, tip_orn = tip[_LINK_WORLD_POSITION], tip[_LINK_WORLD_ORIENTATION]
         obj_pos, obj_orn = p.getBasePositionAndOrientation(self._obj, physicsClientId=cid)
