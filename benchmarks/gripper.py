@@ -14,10 +14,12 @@ body more in the world, its contacts with the board), and with the object held
 every 10 ticks by the daemon: it advances the jaw to the arm's time and checks
 the grasp or the slip).
 
-Table 2, ``payload | result | ticks | sim_s | wall_s | grasp_s | carry_s | release_s | goal_error_mm``:
-the daemon's whole pick and place on the paper's task (``reflexd run --gripper sim
---pick-place``, lockstep, no EMG, logged), with 0, 20 and 50 g: the phases' times
-from the ``/events`` of its log, and how far from the goal the object stands at the end.
+Table 2, ``payload | result | ticks | sim_s | wall_s | grasp_s | carry_s | release_s |
+carry_rmse_mm | carry_max_mm | goal_error_mm``: the daemon's whole pick and place on the
+paper's task (``reflexd run --gripper sim --pick-place``, lockstep, no EMG, logged, the
+daemon's default gains), with 0, 20 and 50 g: the phases' times from the ``/events``
+of its log, the tool's tracking error during the carry (``/arm/state`` against
+``/reference``), and how far from the goal the object stands at the end.
 """
 
 from __future__ import annotations
@@ -102,20 +104,29 @@ def pick_place(skill_path: Path, payload_kg: float, folder: Path) -> dict:
     wall = time.perf_counter() - t0
     at: dict[str, float] = {}
     last = None
+    track: dict[str, list] = {"/arm/state": [], "/reference": []}
     with open(log, "rb") as f:
-        for _, ch, m in make_reader(f).iter_messages(topics=["/events", "/sim/object"]):
+        for _, ch, m in make_reader(f).iter_messages(topics=["/events", "/sim/object", *track]):
             d = json.loads(m.data)
+            t = d["stamp"]["sec"] + d["stamp"]["nsec"] * 1e-9
             if ch.topic == "/sim/object":
                 last = d["p_board_m"]
+            elif ch.topic == "/events":
+                at.setdefault(d["reason"], t)
             else:
-                at.setdefault(d["reason"], d["stamp"]["sec"] + d["stamp"]["nsec"] * 1e-9)
+                track[ch.topic].append((t, d["p_board_tool_m" if ch.topic == "/arm/state" else "p_board_m"]))
     grasp = at.get("pick and place: grasp confirmed", float("nan"))
     release = at.get("pick and place: at the goal, releasing", float("nan"))
     placed = at.get("pick and place: placed", float("nan"))
     err = float(np.linalg.norm(np.array(last[:2]) - [0.18, 0.04]) * 1e3) if last else float("nan")
+    t = np.array([a for a, _ in track["/arm/state"]])
+    carry = (t > grasp) & (t <= release)
+    e = np.linalg.norm(np.array([v for _, v in track["/arm/state"]])[carry]
+                       - np.array([v for _, v in track["/reference"]])[carry], axis=1) * 1e3
     return {"result": f"{result.state.value}: {result.reason}", "ticks": result.ticks,
             "sim_s": result.ticks * 1e-3, "wall_s": wall, "grasp_s": grasp, "carry_s": release - grasp,
-            "release_s": placed - release, "goal_error_mm": err}
+            "release_s": placed - release, "carry_rmse_mm": float(np.sqrt(np.mean(e**2))),
+            "carry_max_mm": float(e.max()), "goal_error_mm": err}
 
 
 def main() -> int:
@@ -138,7 +149,8 @@ def main() -> int:
         folder = Path(tmp)
         skill_path = save_skill(learn_from_trials(synthesize(trials_per_condition=3, seed=0)),
                                 folder / "skill.json")
-        cols = ["result", "ticks", "sim_s", "wall_s", "grasp_s", "carry_s", "release_s", "goal_error_mm"]
+        cols = ["result", "ticks", "sim_s", "wall_s", "grasp_s", "carry_s", "release_s", "carry_rmse_mm",
+                "carry_max_mm", "goal_error_mm"]
         print("| payload | " + " | ".join(cols) + " |")
         print("|---|---|" + "---:|" * (len(cols) - 1))
         for payload in (0.0, 0.02, 0.05):
