@@ -7,7 +7,8 @@ Lifecycle (:meth:`Runner.run`):
    any device opens), the arm and EMG backends, the law, the supervisor, the
    clock and pacer, the log.
 2. *Open*, in a safe order: the armband first (a BLE scan can take seconds,
-   and an open arm would wait on zero torque), then the arm. An arm that samples
+   and an open arm would wait on zero torque), then the arm, then the gripper if
+   one is configured (a simulated gripper lives in the arm's world). An arm that samples
    on its own thread (:attr:`~reflexd.drivers.types.TimeBase.MONOTONIC`: a
    device) is held against gravity until the loop starts, the task is planned
    again from where its tool is (a run; a serving daemon has no task yet), and
@@ -17,8 +18,13 @@ Lifecycle (:meth:`Runner.run`):
    goes to the log; requests from the socket are applied; the status snapshot,
    the EMG link's bookkeeping and the systemd watchdog are served; the state
    machine decides whether the task is done, the next task starts or the run ends.
-4. *Close*, the torque zeroed first: ``arm.close()`` before the socket, the
-   armband and the log are shut down (each of those may take seconds).
+4. *Close*, the torque zeroed first: ``arm.close()`` before the gripper, the
+   socket, the armband and the log are shut down (each of those may take seconds).
+
+A pick and place (``task.pick_place``, a ``task`` request's ``pick_place``) is
+handed to the gripper's machine (:mod:`reflexd.daemon.loop.pickplace`), serviced
+in the housekeeping: it holds the start while the jaw closes, follows the
+reference, releases at the goal, and the task is done once the object is placed.
 
 State machine. A run starts RUNNING the configured ``[task]``. RUNNING ends in
 a stop (a request, a signal, the duration, the task done) whose ramp leads to

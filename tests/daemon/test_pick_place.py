@@ -345,3 +345,22 @@ def test_reflexd_record_keeps_the_grippers_state_with_the_trial(tmp_path):
     assert read_trial(r2.paths[0]).gripper is None
     with open(r2.paths[0], "rb") as f:
         assert "/gripper/state" not in {ch.topic for ch in make_reader(f).get_summary().channels.values()}
+
+
+def test_the_readme_pick_and_place_example_exits_zero(skill_path, tmp_path, monkeypatch, capsys):
+    import re
+    import shlex
+    import shutil
+    from pathlib import Path
+
+    readme = Path(__file__).resolve().parents[2] / "README.md"
+    section = readme.read_text().split("## Pick and place with a gripper", 1)[1]
+    block = re.search(r"```sh\n(.*?)```", section, re.S).group(1)
+    words = shlex.split(block.replace("\\\n", " "))
+    assert words[:2] == ["reflexd", "run"] and "--pick-place" in words
+    shutil.copy(skill_path, tmp_path / words[words.index("--skill") + 1])
+    monkeypatch.chdir(tmp_path)
+    assert main([*words[1:], "--no-socket"]) == 0, capsys.readouterr().err
+    assert "run ended in IDLE: task done" in capsys.readouterr().out
+    _, msgs = read(tmp_path / words[words.index("--log") + 1])
+    assert np.linalg.norm(np.array(msgs["/sim/object"][-1]["p_board_m"][:2]) - GOAL_XY) < 0.01
