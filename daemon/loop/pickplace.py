@@ -14,7 +14,8 @@ tick follows with :meth:`~reflexd.daemon.loop.tick.Tick.follow`. Phases
     rest, the grasp is judged by the gripper's feedback alone: stopped at least
     ``grasp_min_gap_rad`` short of closed, pressing with at least
     ``grasp_current_fraction`` of the grip current (something is between the
-    fingers) is a grasp; a jaw closed to within that gap, or still moving after
+    fingers), having closed at least that gap from ``open_rad`` (a reading taken
+    as the jaw sets off is not one), is a grasp; a jaw closed to within that gap, or still moving after
     ``grasp_timeout_s``, is not, and the task stops: a FAULT (latched, as every
     FAULT) with the reason, e.g. "grasp failed: the jaw closed to 1.5 rad with
     0.01 A, no object between the fingers"; the arm gets the supervisor's safe
@@ -242,7 +243,9 @@ class PickPlace:
         s = self.settings
         gap = s.closing * (s.closed_rad - st.position_rad)
         pressing = s.closing * st.current_a >= s.grasp_current_fraction * s.grip_current_a
-        if not st.moving and gap >= s.grasp_min_gap_rad and pressing:
+        # a reading taken as the jaw sets off (at rest, the current already high) is no grasp
+        travelled = s.closing * (st.position_rad - s.open_rad) >= s.grasp_min_gap_rad
+        if not st.moving and gap >= s.grasp_min_gap_rad and pressing and travelled:
             self._grasp_rad = st.position_rad
             self._info(logger, now_ns, "pick and place: grasp confirmed", {
                 "position_rad": f"{st.position_rad:.4g}", "current_a": f"{st.current_a:.4g}"})
@@ -257,8 +260,8 @@ class PickPlace:
         if gap < s.grasp_min_gap_rad:
             why = (f"grasp failed: the jaw closed to {st.position_rad:.3g} rad with {st.current_a:.3g} A, "
                    "no object between the fingers")
-        elif not timed_out and not st.moving and not pressing:
-            return  # stopped short and not pressing yet: the current is still rising
+        elif not timed_out and not (pressing and travelled):
+            return  # not under way yet, or stopped short with the current still rising
         else:
             why = (f"grasp failed: after {s.grasp_timeout_s:g} s the jaw is at {st.position_rad:.3g} rad "
                    f"with {st.current_a:.3g} A{', moving' if st.moving else ''} (a grasp is the jaw at rest "

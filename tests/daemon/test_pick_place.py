@@ -364,3 +364,58 @@ def test_the_readme_pick_and_place_example_exits_zero(skill_path, tmp_path, monk
     assert "run ended in IDLE: task done" in capsys.readouterr().out
     _, msgs = read(tmp_path / words[words.index("--log") + 1])
     assert np.linalg.norm(np.array(msgs["/sim/object"][-1]["p_board_m"][:2]) - GOAL_XY) < 0.01
+
+
+class _ScriptedLink:
+    """A gripper link whose readings a test sets (the machine's logic alone)."""
+
+    name = "gripper/scripted"
+
+    def __init__(self):
+        from reflexd.daemon.loop.gripper_link import GripperSnapshot
+
+        self._snap = GripperSnapshot
+        self.commands = []
+        self.reading = None
+
+    def command(self, q, i):
+        self.commands.append((q, i))
+        return len(self.commands)
+
+    def poll(self):
+        return self._snap(self.reading, len(self.commands), "")
+
+
+def test_the_grasp_is_judged_by_the_jaws_feedback_only_once_it_has_closed_on_something():
+    from types import SimpleNamespace
+
+    from reflexd.daemon.loop.pickplace import Phase, PickPlace, PickPlaceSettings
+    from reflexd.daemon.safety.supervisor import Supervisor
+    from reflexd.daemon.safety.types import SupervisorConfig
+    from reflexd.drivers.gripper import GripperState
+    from reflexd.drivers.touch.inertia import TOUCH_LIMITS
+
+    sup = Supervisor(SupervisorConfig(), TOUCH_LIMITS)
+    sup.arm(0)
+    sup.start(0)
+    followed = []
+    tick = SimpleNamespace(follow=followed.append)
+    link = _ScriptedLink()
+    pp = PickPlace(link, PickPlaceSettings(poll_ticks=1), sup, tick)  # type: ignore[arg-type]
+    carry = object()
+    pp.begin(carry, np.zeros(3), np.ones(3))  # type: ignore[arg-type]
+    assert link.commands == [(1.5, 0.3)] and pp.phase == Phase.GRASP and followed[-1] is not carry
+    rec = SimpleNamespace()
+
+    def reading(t_ms, q, i, moving):
+        link.reading = GripperState(t_ms * 1_000_000, q, i, moving, 0)
+        pp.service(t_ms * 1_000_000, rec, None)  # type: ignore[arg-type]
+
+    reading(1, 0.0, 0.3, False)  # as the jaw sets off: at rest, open, the current at the limit
+    assert pp.phase == Phase.GRASP
+    reading(50, 0.4, 0.3, True)  # closing
+    assert pp.phase == Phase.GRASP
+    reading(100, 0.75, 0.1, False)  # stopped short, the current still rising
+    assert pp.phase == Phase.GRASP
+    reading(110, 0.75, 0.29, False)  # pressing on something: a grasp
+    assert pp.phase == Phase.CARRY and followed[-1] is carry and sup.state == State.RUNNING
