@@ -419,3 +419,20 @@ def test_the_grasp_is_judged_by_the_jaws_feedback_only_once_it_has_closed_on_som
     assert pp.phase == Phase.GRASP
     reading(110, 0.75, 0.29, False)  # pressing on something: a grasp
     assert pp.phase == Phase.CARRY and followed[-1] is carry and sup.state == State.RUNNING
+
+
+def test_reflexd_devices_reports_the_gripper(capsys, tmp_path):
+    assert main(["devices", "--gripper", "sim", "--scan-s", "0.1"]) == 0
+    out = capsys.readouterr().out
+    assert "| gripper | yes | ok | simulated gripper on the simulated arm (payload 20 g) |" in out
+    # a configured Dynamixel on a port that is not there is required and missing
+    cfg = tmp_path / "grip.toml"
+    cfg.write_text(f'[gripper]\nbackend = "dynamixel"\nport = "{tmp_path / "ttyUSB9"}"\n')
+    assert main(["devices", "--config", str(cfg), "--scan-s", "0.1"]) == 1
+    out = capsys.readouterr().out
+    assert "| dynamixel | yes | MISSING |" in out and "ttyUSB9 does not exist" in out
+    # and one answering on the simulated servo's pty is usable
+    with ServoLine(SimServo(1)) as line:
+        assert main(["devices", "--gripper", "dynamixel", "--gripper-port", line.port,
+                     "--scan-s", "0.1"]) == 0
+    assert "servo id 1 at 57600 baud" in capsys.readouterr().out
