@@ -199,6 +199,11 @@ class PickPlace:
         self._enter(Phase.GRASP, None)
         self._seq = self.link.command(s.closed_rad, s.grip_current_a)
 
+    def stand_aside(self) -> None:
+        """A plain task follows (no pick and place): the phase is ``none`` from now on, so
+        the last pick and place's ``done`` does not end it."""
+        self._enter(Phase.NONE, None)
+
     # -- between ticks -----------------------------------------------------------
     def service(self, now_ns: int, rec: TickRecord, logger: Any) -> None:
         """Called after every tick (the runner's housekeeping): every ``poll_ticks`` ticks

@@ -996,8 +996,10 @@ class Runner:
         if plan.pick_place and r.grip is not None:
             g = plan.generalization
             r.grip.begin(plan.reference, g.x[0], g.x[-1], (float(g.stiffness[0]), float(g.stiffness[-1])))
-        else:
-            r.tick.follow(plan.reference)
+            return
+        if r.grip is not None:
+            r.grip.stand_aside()
+        r.tick.follow(plan.reference)
 
     def _end_task(self, r: _Run, now_ns: int, reason: str) -> None:
         """A serving daemon's task is over (back in IDLE, or in FAULT or ESTOP): a

@@ -228,7 +228,9 @@ def test_a_serving_daemon_runs_a_pick_and_place_task_then_a_plain_one(skill_path
     script = TaskScript([ScriptedTask(10, learned_skill, start, goal, None, None, pick_place=True),
                          ScriptedTask(20, learned_skill, goal, start, None, None),
                          ScriptedRequest(12000, "stop")])
-    cfg = config(skill_path, log, **{"task.pick_place": False, "run.clock": "lockstep"})
+    # a stop ramp of 205 ticks: the next task starts off the gripper's 10-tick reading cycle
+    cfg = config(skill_path, log, **{"task.pick_place": False, "run.clock": "lockstep",
+                                     "supervisor.stop_ramp_s": 0.205})
     result = Runner(cfg, serve=True, serve_socket=False, script=script).run()
     assert result.state == State.IDLE and result.reason == "stop requested"
     _, msgs = read(log)
@@ -236,6 +238,8 @@ def test_a_serving_daemon_runs_a_pick_and_place_task_then_a_plain_one(skill_path
     ended = [e for e in msgs["/events"] if e["reason"] == "task ended"]
     assert [e["detail"]["pick_place"] for e in started] == ["true", "false"]
     assert [e["detail"]["why"] for e in ended] == ["task done", "task done"]
+    # the plain task ran its whole reference (the pick and place's "done" did not end it)
+    assert int(ended[1]["detail"]["ticks_run"]) >= int(started[1]["detail"]["ticks_planned"])
     assert "pick and place: placed" in reasons(msgs["/events"])
     end = np.array(msgs["/sim/object"][-1]["p_board_m"])
     assert np.linalg.norm(end[:2] - GOAL_XY) < 0.01  # left at the goal; the arm went back without it
