@@ -440,3 +440,39 @@ def test_reflexd_devices_reports_the_gripper(capsys, tmp_path):
         assert main(["devices", "--gripper", "dynamixel", "--gripper-port", line.port,
                      "--scan-s", "0.1"]) == 0
     assert "servo id 1 at 57600 baud" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("policy", ["fault", "warn"])
+def test_a_hardware_error_of_the_servo_is_the_configured_fault_or_warning(skill_path, tmp_path, policy):
+    """The servo overloads as the jaw starts to close (its torque drops, the alert bit shows)."""
+    import threading
+    import time
+
+    object_counts = 2048 + round(0.75 * 4096 / (2 * math.pi))
+    log = tmp_path / "run.mcap"
+    with ServoLine(SimServo(1, position_counts=2048, object_counts=object_counts)) as line:
+        done = threading.Event()
+
+        def overload_when_told_to_close():
+            while not done.is_set():
+                if line.with_servo(1, lambda s: s.get("goal_position", 4, True)) > 2500:
+                    line.hardware_error(1, 0x20)
+                    return
+                time.sleep(0.001)
+
+        t = threading.Thread(target=overload_when_told_to_close)
+        t.start()
+        try:
+            result = Runner(_dynamixel(skill_path, line, log, **{"gripper.on_gripper_error": policy}),
+                            serve_socket=False).run()
+        finally:
+            done.set()
+            t.join()
+    _, msgs = read(log)
+    hw = [e for e in msgs["/events"] if e["reason"] == "gripper error: hardware error bits 0x20"]
+    assert len(hw) == 1 and hw[0]["detail"]["check"] == "gripper" and hw[0]["detail"]["kind"] == "hardware"
+    assert result.state == State.FAULT  # either way the grasp cannot be made
+    if policy == "fault":
+        assert hw[0]["kind"] == "transition" and result.reason == "gripper error: hardware error bits 0x20"
+    else:
+        assert hw[0]["kind"] == "warning" and result.reason.startswith("grasp failed")
