@@ -172,7 +172,12 @@ class PickPlace:
         self.link.open()
 
     def close(self) -> None:
-        self.link.close()
+        """Close the link (the worker, then the gripper). Never raises: it runs on the way
+        out, where the stop's latch and the log must still be kept."""
+        try:
+            self.link.close()
+        except Exception:
+            log.exception("%s: closing the gripper failed", self.link.name)
 
     @property
     def active(self) -> bool:
