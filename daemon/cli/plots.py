@@ -17,7 +17,8 @@ from reflexd.drivers.types import Trial
 from reflexd.skills.generalize import Generalized
 from reflexd.skills.skill import Skill
 
-__all__ = ["plot_generalization", "plot_stiffness_cases", "PlotUnavailable"]
+__all__ = ["plot_generalization", "plot_pick_place", "plot_stiffness_cases", "read_run_extras",
+           "PlotUnavailable"]
 
 
 class PlotUnavailable(RuntimeError):
@@ -291,6 +292,121 @@ def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> P
     ax.set_title(f"(d) loop: median {np.median(log['cost']):.0f} us, "
                  f"p99 {np.percentile(log['cost'], 99):.0f} us")
     fig.suptitle(title or "reflexd — run on the simulated arm")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def read_run_extras(path: str | Path) -> dict[str, Any]:
+    """What a pick-and-place figure adds to :func:`read_run_log`: the ``/events``
+    (t_s, level, reason, detail) in order, the gripper's phase over time
+    (``/gripper/state``: t_s, phase) and the simulated object's centre
+    (``/sim/object``: t_s, p (n, 3), held). Topics a log lacks give empty lists."""
+    import json
+
+    from mcap.reader import make_reader
+
+    out: dict[str, Any] = {"events": [], "phase_t": [], "phase": [], "object_t": [], "object_p": [],
+                           "object_held": []}
+    with open(path, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=["/events", "/gripper/state", "/sim/object"]):
+            d = json.loads(m.data)
+            t = m.log_time * 1e-9
+            if ch.topic == "/events":
+                out["events"].append((t, d.get("level", ""), d.get("reason", ""), d.get("detail", {})))
+            elif ch.topic == "/gripper/state":
+                out["phase_t"].append(t)
+                out["phase"].append(d.get("phase", ""))
+            else:
+                out["object_t"].append(t)
+                out["object_p"].append(d["p_board_m"])
+                out["object_held"].append(bool(d.get("held", False)))
+    out["object_p"] = np.asarray(out["object_p"], dtype=float).reshape(-1, 3)
+    return out
+
+
+def _event_obstacles(events: Sequence[tuple]) -> list[tuple[float, np.ndarray, float | None]]:
+    """(time announced, (x, y, height) m, time swapped in or None) of each obstacle
+    announced during the run, from its ``obstacle announced`` and ``obstacle
+    reaction`` events."""
+    import json
+
+    found: list[list] = []
+    for t, _, reason, detail in events:
+        if reason == "obstacle announced" and "obstacle_m" in detail:
+            found.append([t, np.asarray(json.loads(detail["obstacle_m"]), dtype=float), None])
+        elif reason == "obstacle reaction" and found:
+            found[-1][2] = t
+    return [(a, o, b) for a, o, b in found]
+
+
+_PHASE_COLORS = {"grasp": "tab:orange", "carry": "tab:blue", "release": "tab:green"}
+
+
+def plot_pick_place(path: str | Path, log: dict[str, np.ndarray], extras: dict[str, Any], *,
+                    start_m: np.ndarray, goal_m: np.ndarray, obstacle_size_m: float,
+                    board_size_m: tuple[float, float] | None = None, title: str = "") -> Path:
+    """The paper's Fig. 11 analogue for a pick and place: (a)-(c) the three joint
+    torques over time with the task's phases shaded (grasp, carry, release) and
+    where an obstacle was announced (dashed) and its reaction swapped in
+    (dotted); (d) the board from above: the planned and the real tool path, the
+    object's path, start, goal, the obstacle's box and the point of the path
+    where the obstacle appeared. ``log`` is :func:`read_run_log`'s, ``extras``
+    :func:`read_run_extras`'s."""
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
+    obstacles = _event_obstacles(extras["events"])
+    spans: list[tuple[str, float, float]] = []
+    pt, ph = extras["phase_t"], extras["phase"]
+    i = 0
+    while i < len(ph):
+        j = i
+        while j + 1 < len(ph) and ph[j + 1] == ph[i]:
+            j += 1
+        if ph[i] in _PHASE_COLORS:
+            spans.append((ph[i], pt[i], pt[j]))
+        i = j + 1
+    for j, ax in enumerate((axs[0, 0], axs[0, 1], axs[1, 0])):
+        ax.plot(log["t_cmd"], log["tau"][:, j] * 1e3, color="k", lw=0.8)
+        for name, a, b in spans:
+            ax.axvspan(a, b, color=_PHASE_COLORS[name], alpha=0.12, lw=0, label=name)
+        for k, (ta, _, ts) in enumerate(obstacles):
+            ax.axvline(ta, color="tab:red", ls="--", lw=1, label="obstacle announced" if k == 0 else None)
+            if ts is not None:
+                ax.axvline(ts, color="tab:red", ls=":", lw=1, label="reaction swapped in" if k == 0 else None)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(f"joint {j + 1} torque (mN m)")
+        ax.set_title(f"({'abc'[j]}) joint {j + 1}")
+        ax.grid(alpha=0.3)
+        handles, labels = ax.get_legend_handles_labels()
+        uniq = dict(zip(labels, handles, strict=True))
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7, loc="upper right")
+    ax = axs[1, 1]
+    n = min(len(log["p"]), len(log["p_ref"]))
+    ax.plot(log["p_ref"][:n, 0] * 100, log["p_ref"][:n, 1] * 100, "k--", lw=1, label="planned")
+    ax.plot(log["p"][:n, 0] * 100, log["p"][:n, 1] * 100, color="tab:red", lw=1.4, label="real")
+    op = extras["object_p"]
+    if len(op):
+        ax.plot(op[:, 0] * 100, op[:, 1] * 100, color="tab:green", lw=1, alpha=0.8, label="object")
+    for k, (ta, o, _) in enumerate(obstacles):
+        _box(ax, o, obstacle_size_m, color="0.6", alpha=0.6, label="obstacle" if k == 0 else None)
+        if len(log["t_arm"]):
+            at = int(np.clip(np.searchsorted(log["t_arm"], ta), 0, len(log["p"]) - 1))
+            ax.plot(log["p"][at, 0] * 100, log["p"][at, 1] * 100, "x", color="tab:red", ms=9,
+                    mew=2, label="where it appeared" if k == 0 else None)
+    ax.plot(start_m[0] * 100, start_m[1] * 100, "o", color="tab:orange", label="start (pick)")
+    ax.plot(goal_m[0] * 100, goal_m[1] * 100, "s", color="tab:blue", label="goal (place)")
+    if board_size_m is not None:
+        ax.set_xlim(0.0, board_size_m[0] * 100)
+        ax.set_ylim(0.0, board_size_m[1] * 100)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.set_title("(d) planned and real path")
+    ax.legend(fontsize=7, loc="best")
+    fig.suptitle(title or "reflexd — pick and place on the simulated arm")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
