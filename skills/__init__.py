@@ -17,6 +17,8 @@ Modules:
 * ``generalize`` -- a learned skill generalised to a new task
   (``from reflexd.skills.generalize import generalize``: the function shares
   its module's name, so it is not a name of this package).
+* ``replan`` -- the rest of a running reference re-planned for an obstacle that
+  appears during the motion (:func:`replan`).
 * ``skillfile`` -- the versioned JSON skill file.
 * ``emg_calibration`` -- the EMG calibration and stiffness map.
 * ``emg`` -- raw EMG to the muscle stiffness factor.
@@ -29,7 +31,7 @@ from reflexd.surface import lazy_surface
 
 __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.skills.dmp": ("DMP", "Rollout"),
-    "reflexd.skills.zoh": ("DMPStepper", "ZohFilter"),
+    "reflexd.skills.zoh": ("DMPStepper", "ForcingSplice", "StepperState", "ZohFilter"),
     "reflexd.skills.frames": ("TaskFrame", "task_frame"),
     "reflexd.skills.smoothing": ("smooth_derivatives",),
     "reflexd.skills.bls": ("EnhancementGroup", "make_group", "make_group_from_seed"),

@@ -29,10 +29,11 @@ start -> goal). Two decisions use y_o:
   line wherever the box stands), so the learned reaction is placed relative to
   the obstacle: on top of it the path is shifted laterally by
   y_o - y_demo (y_demo the blended lateral offset of the demonstrated
-  obstacles, provenance ``obstacle_lateral_m``), with a C2 profile beta(sigma) in [0, 1] that rises where the blended
-  reaction rises (from 5 % to 90 % of its peak deviation) and falls where it
-  falls. The shift is added to the reaction's deviation before its forcing is
-  rebuilt (:func:`_reaction_on_task`), so the path still ends at the goal.
+  obstacles, provenance ``obstacle_lateral_m``), with a C2 profile beta(sigma)
+  in [0, 1] that rises where the blended reaction rises (from 5 % to 90 % of
+  its peak deviation) and falls where it falls. The shift is added to the
+  reaction's deviation before its forcing is rebuilt
+  (:func:`_reaction_on_task`), so the path still ends at the goal.
 
 A skill learned without these two records (a skill file from an earlier
 reflexd) cannot know where its demonstrated obstacles stood or how far its
@@ -80,8 +81,9 @@ from reflexd.skills.reactive import smoothstep
 from reflexd.skills.skill import INPUT_NAMES, Skill, crossing_time
 from reflexd.skills.zoh import DMPStepper
 
-__all__ = ["Generalized", "GeneralizationError", "generalize", "reference_steppers",
-           "box_clearance", "strategy_value", "DEFAULT_WORKSPACE_Z_M", "EDGE_TOLERANCE_M"]
+__all__ = ["Generalized", "GeneralizationError", "ReactionTooLate", "generalize", "reference_steppers",
+           "box_clearance", "obstacle_box", "reaction_reach", "strategy_value", "DEFAULT_WORKSPACE_Z_M",
+           "EDGE_TOLERANCE_M"]
 #: Vertical extent of the default workspace (board frame, m): the supervisor's
 #: default box, 5 mm below the board surface to 150 mm above it.
 DEFAULT_WORKSPACE_Z_M = (-0.005, 0.15)
@@ -93,6 +95,11 @@ class GeneralizationError(ValueError):
     """A task the skill cannot generalise to (outside the demonstrated range,
     off the board, outside the workspace, or no clearance on either side of the
     obstacle); the message says which input or which point, and why."""
+
+
+class ReactionTooLate(GeneralizationError):
+    """The learned reaction would have had to start before the movement (or before
+    ``react_from_s``): the obstacle is too close to react to in time."""
 
 
 @dataclass
@@ -157,6 +164,22 @@ def box_clearance(p: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) -> np
 def _obstacle_box(xyh: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     h = size / 2
     return (np.array([xyh[0] - h, xyh[1] - h, 0.0]), np.array([xyh[0] + h, xyh[1] + h, xyh[2]]))
+
+
+def obstacle_box(skill: Skill, obstacle_xyh_m) -> tuple[np.ndarray, np.ndarray]:
+    """The (lo, hi) corners of an obstacle's box, board frame, m: the skill's square
+    footprint (``obstacle_size_m``) centred at (x, y), from the board up to the height."""
+    return _obstacle_box(np.asarray(obstacle_xyh_m, dtype=float), skill.obstacle_size_m)
+
+
+def reaction_reach(skill: Skill) -> float:
+    """How far from an obstacle's box a path needs no reaction, m: the skill's
+    ``reaction_reach_m`` (inf for a skill learned without it: every obstacle is in reach).
+
+    Raises:
+        GeneralizationError: the skill's record is not a finite number >= 0.
+    """
+    return _provenance_reach(skill)
 
 
 def _workspace(skill: Skill, workspace_m) -> tuple[np.ndarray, np.ndarray]:
@@ -237,6 +260,8 @@ def generalize(
     settle_tol_m: float = 2e-4,
     reach_m: float | None = None,
     workspace_m: tuple | None = None,
+    react_from_s: float = 0.0,
+    clamp_distance: bool = False,
 ) -> Generalized:
     """Generalise the skill to a new task (module docstring).
 
@@ -263,6 +288,14 @@ def generalize(
         workspace_m: ((x, y, z), (x, y, z)) lower and upper corners a reacting
             path must stay within, board frame, m; default the board's
             footprint with :data:`DEFAULT_WORKSPACE_Z_M`.
+        react_from_s: the earliest time (s from the movement's start) the
+            reaction may deviate from the path: 0 for a task planned before it
+            starts; for an obstacle announced during the motion, the time from
+            which the reference can still change (*Obstacles announced during
+            the motion* in the module docstring).
+        clamp_distance: a distance input outside the demonstrated range is
+            blended as the nearest demonstrated level (the rules' behaviour
+            beyond their range) with a note, instead of refused.
     Raises GeneralizationError (a ValueError) naming the input that is out of
     range, or the point where a path leaves the board (any path) or the
     workspace (a reacting path; module docstring).
@@ -318,6 +351,10 @@ def generalize(
         lo, hi = skill.ranges[name]
         pad = margin * (hi - lo) if name == "distance" else 1e-9 * max(1.0, abs(hi))
         if not (lo - pad <= x_in[i] <= hi + pad):
+            if name == "distance" and clamp_distance:
+                notes.append(f"distance {x_in[i]:.4g} is outside the demonstrated range "
+                             f"[{lo - pad:.4g}, {hi + pad:.4g}]: the nearest demonstrated level is used")
+                continue
             msg = (f"{name} {x_in[i]:.4g} is outside the demonstrated range "
                    f"[{lo - pad:.4g}, {hi + pad:.4g}]"
                    + (" (fraction of the path length)" if name == "distance" else "")
@@ -339,15 +376,23 @@ def generalize(
     ro = dmp.rollout(start, goal, tau, dt_s)
     h = dt_s / tau
     t_obs = crossing_time(fr.to_task(ro.x)[:, 0], p_o, h)
-    dF_full, dev_full, sF_full, t_full = _reaction_on_task(skill, theta, fr.length, t_obs, h, shift_m)
-    # Its front cannot start before the movement does: the path deviation the
-    # reaction would have made before t = 0 must stay below 1 mm.
-    before = np.abs(dev_full[t_full < 0.0, 1:3])
+    t_from = float(react_from_s) / tau
+    if not np.isfinite(t_from) or t_from < 0.0:
+        raise GeneralizationError(f"react_from_s must be a finite time >= 0 s, got {react_from_s!r}")
+    dF_full, dev_full, sF_full, t_full = _reaction_on_task(skill, theta, fr.length, t_obs, h, shift_m,
+                                                           t_from)
+    # Its front cannot start before the movement does (or before react_from_s):
+    # the path deviation the reaction would have made before then must stay below 1 mm.
+    before = np.abs(dev_full[t_full < t_from, 1:3])
     if before.size and before.max() > 1e-3:
-        msg = (f"the obstacle is too close to the start for the learned reaction "
-               f"({before.max() * 1e3:.1f} mm of it would fall before the movement starts)")
+        if t_from > 0.0:
+            msg = (f"the obstacle is too close to react to from t = {react_from_s:.3f} s "
+                   f"({before.max() * 1e3:.1f} mm of the learned reaction would fall before then)")
+        else:
+            msg = (f"the obstacle is too close to the start for the learned reaction "
+                   f"({before.max() * 1e3:.1f} mm of it would fall before the movement starts)")
         if not extrapolate:
-            raise GeneralizationError(msg + "; move the obstacle or pass extrapolate=True")
+            raise ReactionTooLate(msg + "; move the obstacle or pass extrapolate=True")
         notes.append(msg)
     # The reaction may run on past the ordinary duration (an obstacle near the
     # goal): the reference is extended until it has ended, then settles.
@@ -474,7 +519,7 @@ def _side_name(dx: np.ndarray) -> str:
 
 
 def _reaction_on_task(skill: Skill, theta: np.ndarray, length_m: float, t_obs: float,
-                      h: float, shift_m: float = 0.0
+                      h: float, shift_m: float = 0.0, t_from: float = 0.0
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The blended reactive forcing for a task of path length ``length_m``.
 
@@ -520,8 +565,8 @@ def _reaction_on_task(skill: Skill, theta: np.ndarray, length_m: float, t_obs: f
     # The clearance guard then judges the result.
     big = np.nonzero(np.abs(dev[:, 1:3]).max(axis=1) > 5e-4)[0]
     on = sig[big[0]] if big.size else 0.0
-    if on < 0 and t_obs + c * on < 0:
-        c = max(min(c, t_obs / -on), 0.5)
+    if on < 0 and t_obs + c * on < t_from:
+        c = max(min(c, (t_obs - t_from) / -on), 0.5)
     for cols, m in ((slice(0, 3), dmp), (slice(3, 4), stiff)):
         d, v = dev[:, cols], vel[:, cols]
         a = F[:, cols] - m.D * v - m.K * d

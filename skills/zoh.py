@@ -1,7 +1,22 @@
 """The DMP transformation system discretised exactly (zero-order hold), and the
-online stepper that runs it one control tick at a time."""
+online stepper that runs it one control tick at a time.
+
+Re-planning a running stepper. The stepper's reference is open loop: its state
+at any later tick follows from its state now and its forcing table alone. So a
+planner on another thread can take :meth:`DMPStepper.state` now, build a new
+table for the rows from a later tick k_s (:meth:`DMPStepper.splice`, which
+allocates), roll the result out from that state (:meth:`DMPStepper.predict`,
+equal to what the stepper will produce up to rounding: the batch recursion
+sums in another order) and check it; the loop then swaps the rows in at
+exactly k_s (:meth:`DMPStepper.replace_forcing`: attribute assignments, no
+allocation). The state (x, v) is never touched, so position and velocity are
+continuous across k_s by construction; the acceleration changes by the
+forcing's change at k_s over tau^2.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
@@ -9,7 +24,7 @@ from scipy.signal import lfilter
 
 from reflexd.skills.frames import TaskFrame
 
-__all__ = ["ZohFilter", "DMPStepper"]
+__all__ = ["ZohFilter", "DMPStepper", "StepperState", "ForcingSplice"]
 
 
 class ZohFilter:
@@ -61,6 +76,28 @@ class ZohFilter:
         return x, v
 
 
+@dataclass(frozen=True)
+class StepperState:
+    """A :class:`DMPStepper`'s state before its tick ``k``: task-frame position ``x``
+    and normalised velocity ``v``, (d,) each (copies)."""
+
+    k: int
+    x: np.ndarray
+    v: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ForcingSplice:
+    """A stepper's forcing table with the rows from ``from_tick`` on replaced
+    (:meth:`DMPStepper.splice`): ``table`` (n_steps + 1, d) with the hold row last,
+    and the same rows as lists of floats for the unrolled step."""
+
+    from_tick: int
+    n_steps: int
+    table: np.ndarray
+    rows: list
+
+
 class DMPStepper:
     """One DMP step per control tick, no allocation per step.
 
@@ -71,7 +108,10 @@ class DMPStepper:
     at the current tick, then advances one tick. Past the end of the forcing
     table the forcing is zero (s ~ 0) and the system settles on the goal. The
     returned array is overwritten by the next call: copy it to keep it.
-    ``reset()`` returns to the start.
+    ``reset()`` returns to the start (with the table it has then).
+
+    :meth:`state`, :meth:`splice`, :meth:`predict` and :meth:`replace_forcing`
+    re-plan the rest of a running reference (module docstring).
 
     For d = 1 and d = 3 (the stiffness and the tool path) the step is unrolled
     on Python floats (numpy's per-call cost is most of a step on so few
@@ -92,6 +132,8 @@ class DMPStepper:
         self._S = np.zeros((3, d))
         self._Sx_v = self._S[0:2]
         self._Su = self._S[2]
+        self._zf = zf
+        self.frame = fr
         self._PG = np.column_stack([zf.Phi, zf.Gam])  # (2, 3): z+ = [Phi | Gam] [z; u]
         self._P = np.array([
             [1.0, 0.0, 0.0],
@@ -192,6 +234,65 @@ class DMPStepper:
         (f00, f01, f02), (f10, f11, f12) = self._pg
         self._x[0] = f00 * x + f01 * v + f02 * u
         self._v[0] = f10 * x + f11 * v + f12 * u
+
+    # -- re-planning (module docstring) ----------------------------------------
+    def state(self) -> StepperState:
+        """The state before the next tick (copies)."""
+        if self._unrolled:
+            return StepperState(self.k, np.array(self._x), np.array(self._v))
+        return StepperState(self.k, self._S[0].copy(), self._S[1].copy())
+
+    @property
+    def forcing(self) -> np.ndarray:
+        """The forcing table (n_steps + 1, d), task frame, the hold row last (read only)."""
+        view = self._u.view()
+        view.flags.writeable = False
+        return view
+
+    def splice(self, from_tick: int, rows: np.ndarray) -> ForcingSplice:
+        """This table with its rows from ``from_tick`` on replaced by ``rows`` (n, d):
+        the new table has ``from_tick + n`` steps, then the hold row. Rows before
+        ``from_tick`` are this table's (past its end, its hold row). Nothing changes
+        until :meth:`replace_forcing`. Allocates: call it off the control loop."""
+        rows = np.asarray(rows, dtype=float)
+        k = int(from_tick)
+        if k < 0 or rows.ndim != 2 or rows.shape[1] != self.d or not np.all(np.isfinite(rows)):
+            raise ValueError(f"splice: need from_tick >= 0 and finite rows (n, {self.d}), got "
+                             f"from_tick {from_tick!r}, rows of shape {rows.shape}")
+        head = self._u[np.minimum(np.arange(k), self.n_steps)]
+        table = np.vstack([head, rows, self._u[self.n_steps][None, :]])
+        return ForcingSplice(k, k + rows.shape[0], table, table.tolist())
+
+    def replace_forcing(self, splice: ForcingSplice) -> None:
+        """Use ``splice``'s table from now on. Only at its ``from_tick``: the rows
+        already used stay what they were. No allocation.
+
+        Raises:
+            ValueError: the stepper is not at ``splice.from_tick``, or the table's width differs.
+        """
+        if self.k != splice.from_tick or splice.table.shape[1] != self.d:
+            raise ValueError(f"replace_forcing: the splice starts at tick {splice.from_tick} with width "
+                             f"{splice.table.shape[1]}; the stepper is at tick {self.k} with width {self.d}")
+        self._u = splice.table
+        self._u_rows = splice.rows
+        self.n_steps = splice.n_steps
+
+    def predict(self, state: StepperState, splice: ForcingSplice | None = None,
+                extra_ticks: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What this stepper returns from ``state`` on, with its table or ``splice``'s:
+        position, velocity and acceleration (n, d) each, world frame, for the ticks
+        ``state.k`` to the table's end plus ``extra_ticks`` on the hold row (by the
+        batch recursion: equal to the steps up to rounding)."""
+        table = self._u if splice is None else splice.table
+        n_steps = self.n_steps if splice is None else splice.n_steps
+        k0 = int(state.k)
+        idx = np.minimum(np.arange(k0, max(n_steps, k0) + 1 + int(extra_ticks)), n_steps)
+        u = table[idx]
+        zf, tau = self._zf, self.tau_s
+        x, v = zf.run(u, state.x, state.v)
+        acc = u - zf.K * x - zf.D * v
+        R, o = self._RT, self._origin
+        return x @ R + o, (v @ R) / tau, (acc @ R) / tau**2
 
     @property
     def done(self) -> bool:

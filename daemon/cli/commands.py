@@ -5,7 +5,7 @@ the commands ``synth`` (simulated demonstrations to recordings), ``learn``
 (recordings to a skill file, with the learning curve), ``generalize`` (a skill
 to a reference CSV and a figure), ``demo`` (all of them on the paper's
 scenario), ``run`` (the controller, the daemon's mode with ``--serve``) and
-``status|stop|estop|reset|load|task`` (one request over the control socket).
+``status|stop|estop|reset|load|task|obstacle`` (one request over the control socket).
 ``record``, ``devices`` and ``replay`` are registered by
 :mod:`reflexd.daemon.cli.record`, :mod:`reflexd.daemon.cli.devices` and
 :mod:`reflexd.daemon.loop.replay`. Errors in the user's input end the command
@@ -586,6 +586,10 @@ def cmd_client(args: argparse.Namespace) -> int:
                    "obstacle": None if args.obstacle is None
                    else (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
                    "strategy": args.strategy, "unit": "m"}
+    elif args.command == "obstacle":
+        scale = 0.01 if args.unit == "cm" else 1.0
+        payload = {"obstacle": (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
+                   "strategy": args.strategy, "unit": "m"}
     try:
         result = request(path, args.command, payload)
     except DaemonNotRunning as e:
@@ -727,7 +731,8 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
     """The commands that talk to a running daemon over its control socket."""
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
-                       ("load", "load a skill file"), ("task", "set the next task")):
+                       ("load", "load a skill file"), ("task", "set the next task"),
+                       ("obstacle", "an obstacle has appeared in front of the running task")):
         s = sub.add_parser(name, help=text + " (over the control socket)")
         s.add_argument("--socket", help="the daemon's control socket (default: where reflexd run "
                                         "puts it, else the service's /run/reflexd/reflexd.sock)")
@@ -738,6 +743,10 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
             s.add_argument("path", help="skill file (JSON)")
         if name == "task":
             _task_flags(s, required=True)
+        if name == "obstacle":
+            s.add_argument("obstacle", help="X,Y,HEIGHT of the obstacle, board frame")
+            s.add_argument("--strategy", help="how to pass it (default: the task's)")
+            s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
         s.set_defaults(func=cmd_client, command=name)
 
 

@@ -53,7 +53,7 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
     """Send one request to the daemon on ``path`` and return the reply's ``result``.
 
     Opens a connection, sends one line, reads one line, closes. Blocks for at
-    most about ``timeout_s`` in total: by default 2 s, and for ``load`` and
+    most about ``timeout_s`` in total: by default 2 s, and for ``load``, ``obstacle`` and
     ``task``, which the daemon plans for up to
     :data:`~reflexd.daemon.control.protocol.PLAN_TIME_LIMIT_S`, 2 s more than that.
 
@@ -68,7 +68,7 @@ def request(path: str | os.PathLike[str], command: str, args: Mapping[str, Any] 
     """
     p = os.fspath(path)
     if timeout_s is None:
-        timeout_s = PLAN_TIME_LIMIT_S + 2.0 if command in ("load", "task") else 2.0
+        timeout_s = PLAN_TIME_LIMIT_S + 2.0 if command in ("load", "task", "obstacle") else 2.0
     deadline = time.monotonic() + timeout_s
     msg: dict[str, Any] = {"command": command}
     if args is not None:

@@ -42,6 +42,10 @@ handler receives the normalised form on the right, so it never parses):
   "strategy": float | str | None}`` in metres; ``obstacle`` needs ``strategy``
   (as ``reflexd generalize`` does). Strategy names are resolved by the handler,
   which knows the skill; it raises :class:`InvalidArguments` for an unknown one.
+* ``obstacle`` ``{"obstacle": [x, y, h], "strategy": number | name | null,
+  "unit": "m" | "cm"}`` -> ``{"obstacle_m": (3 floats), "strategy": ...}``: an
+  obstacle that has appeared in front of the running task (board frame, the
+  height > 0); ``strategy`` is optional (default the task's).
 
 Bad input is answered and changes nothing: the handler only ever sees valid
 requests.
@@ -88,12 +92,12 @@ __all__ = [
 ]
 
 #: The commands of the protocol.
-COMMANDS = ("status", "stop", "estop", "reset", "load", "task")
+COMMANDS = ("status", "stop", "estop", "reset", "load", "task", "obstacle")
 #: The error codes a reply can carry.
 ERROR_CODES = ("bad_json", "too_long", "unknown_command", "bad_args", "refused", "rate_limited",
                "internal")
 #: The commands that change the daemon's state: each one is audited (who, what, the outcome).
-STATE_COMMANDS = ("stop", "estop", "reset", "load", "task")
+STATE_COMMANDS = ("stop", "estop", "reset", "load", "task", "obstacle")
 #: The commands that always get through: never rate limited, served on the slots kept
 #: for them when the socket is full, and applied by the control loop ahead of the others.
 URGENT_COMMANDS = ("stop", "estop")
@@ -110,6 +114,7 @@ _CM_TO_M = 0.01
 
 _REQUEST_KEYS = ("command", "args", "id")
 _TASK_KEYS = ("start", "goal", "obstacle", "strategy", "unit")
+_OBSTACLE_KEYS = ("obstacle", "strategy", "unit")
 
 
 @dataclass(frozen=True)
@@ -308,12 +313,14 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
             raise _bad(f"args.path: expected an absolute path (the daemon's working directory "
                        f"is not yours), got {truncated_repr(path)}")
         return {"path": path}
-    # task
-    _check_keys(args, _TASK_KEYS, command)
+    _check_keys(args, _OBSTACLE_KEYS if command == "obstacle" else _TASK_KEYS, command)
     unit = args.get("unit", "m")
     if not isinstance(unit, str) or unit not in ("m", "cm"):
         raise _bad(f"args.unit: expected \"m\" or \"cm\", got {truncated_repr(unit)}")
     scale = _CM_TO_M if unit == "cm" else 1.0
+    if command == "obstacle":
+        return _obstacle_args(args, scale)
+    # task
     out: dict[str, Any] = {}
     for key, what in (("start", "[x, y, z]"), ("goal", "[x, y, z]")):
         if key not in args:
@@ -327,6 +334,16 @@ def validate_args(command: str, args: object) -> dict[str, Any]:
         raise _bad("args.strategy: required when args.obstacle is given "
                    "(a number, or a name such as left-forward)")
     return out
+
+
+def _obstacle_args(args: dict[str, Any], scale: float) -> dict[str, Any]:
+    """``obstacle``'s arguments (keys and unit already checked)."""
+    if "obstacle" not in args:
+        raise _bad("args.obstacle: missing (expected [x, y, height])")
+    obstacle = tuple(x * scale for x in _vec3(args["obstacle"], "args.obstacle", "[x, y, height]"))
+    if not obstacle[2] > 0.0:
+        raise _bad(f"args.obstacle[2]: the height must be > 0, got {args['obstacle'][2]!r}")
+    return {"obstacle_m": obstacle, "strategy": _strategy(args.get("strategy"))}
 
 
 def validate_request(obj: object) -> tuple[str, dict[str, Any], str | int | None]:

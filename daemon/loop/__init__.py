@@ -17,6 +17,8 @@ Modules:
   ticks (:class:`Runner`).
 * ``planner`` -- the socket's ``load`` and ``task`` read, checked and planned
   on a worker thread with a time limit, off the control loop (:class:`Planner`).
+* ``react`` -- an obstacle announced during a task: re-planned on a worker
+  thread, swapped in by the loop at a tick chosen ahead (:class:`ObstacleReactor`).
 * ``closed_loop`` -- the tick stepped in lockstep for benchmarks and tests, with
   every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
@@ -35,6 +37,7 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.realtime": ("RealtimePolicy", "RealtimeReport", "apply_realtime", "undo_realtime"),
     "reflexd.daemon.loop.runner": ("RunResult", "Runner"),
     "reflexd.daemon.loop.planner": ("MAX_SKILL_BYTES", "Job", "Planner", "read_skill_file"),
+    "reflexd.daemon.loop.react": ("ObstacleReactor", "ScriptedObstacle"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),
     "reflexd.daemon.loop.replay": ("ReplayResult", "replay_run"),
 })

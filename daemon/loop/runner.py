@@ -91,6 +91,7 @@ from reflexd.daemon.control.sdnotify import Notifier
 from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
 from reflexd.daemon.loop.clock import Pacer
 from reflexd.daemon.loop.planner import Job, Planner, read_skill_file
+from reflexd.daemon.loop.react import ObstacleReactor, ScriptedObstacle
 from reflexd.daemon.loop.realtime import RealtimePolicy, RealtimeReport, apply_realtime, undo_realtime
 from reflexd.daemon.loop.setup import (
     build_arm,
@@ -115,6 +116,7 @@ from reflexd.drivers.types import TimeBase
 from reflexd.skills.generalize import Generalized, generalize, reference_steppers, strategy_value
 from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
+from reflexd.skills.replan import PlannedTask
 from reflexd.skills.skill import Skill
 from reflexd.skills.skillfile import load_skill, loads_skill, skill_hash
 
@@ -212,6 +214,10 @@ class ScriptedRequest:
             raise ValueError(f"ScriptedRequest: command {self.command!r} is not stop, estop or reset")
 
 
+#: what a :class:`TaskScript` holds
+_Step = ScriptedTask | ScriptedLoad | ScriptedRequest | ScriptedObstacle
+
+
 class TaskScript:
     """The requests of a serving :class:`Runner` from a script instead of the control
     socket (replay: the tasks, loads and stops of a served log, at their logged ticks).
@@ -219,16 +225,19 @@ class TaskScript:
     The Runner consults it between ticks, where it takes the socket's requests, in
     the socket's order: a ``stop`` or ``estop`` at its tick whatever the state; then
     a load or a task once its tick has come and the daemon is IDLE with no task
-    pending (one that comes while another task still runs waits, as a client would
+    pending (an obstacle at its tick, as a stop; a script of obstacles alone also
+    serves a configured run) (one that comes while another task still runs waits, as a client would
     have had to, and the loads and tasks after it wait behind it); then a ``reset``
     at its tick. A request never waits behind a load or task. A task whose plan
     fails is skipped with a warning in the journal.
     """
 
-    def __init__(self, steps: Iterable[ScriptedTask | ScriptedLoad | ScriptedRequest]) -> None:
+    def __init__(self, steps: Iterable[_Step]) -> None:
         ordered = sorted(steps, key=lambda step: step.tick)
-        self._urgent = deque(s for s in ordered if isinstance(s, ScriptedRequest) and s.command != "reset")
-        self._planned = deque(s for s in ordered if not isinstance(s, ScriptedRequest))
+        # an obstacle comes at its tick whatever the state, as a stop does
+        self._urgent = deque(s for s in ordered if isinstance(s, ScriptedObstacle)
+                             or (isinstance(s, ScriptedRequest) and s.command != "reset"))
+        self._planned = deque(s for s in ordered if isinstance(s, (ScriptedTask, ScriptedLoad)))
         self._reset = deque(s for s in ordered if isinstance(s, ScriptedRequest) and s.command == "reset")
         self._queues = (self._urgent, self._planned, self._reset)
         self.next_tick = -1
@@ -243,11 +252,11 @@ class TaskScript:
     def __len__(self) -> int:
         return sum(len(q) for q in self._queues)
 
-    def steps(self) -> list[ScriptedTask | ScriptedLoad | ScriptedRequest]:
+    def steps(self) -> list[_Step]:
         """The steps left, by tick."""
         return sorted((s for q in self._queues for s in q), key=lambda step: step.tick)
 
-    def take(self, ticks: int, idle: bool) -> ScriptedTask | ScriptedLoad | ScriptedRequest | None:
+    def take(self, ticks: int, idle: bool) -> _Step | None:
         """The next step due once ``ticks`` ticks have run (``idle``: the daemon is IDLE
         with no task pending, as a load or task needs), or None."""
         for q in self._queues:
@@ -325,6 +334,7 @@ class _Plan:
     goal_m: np.ndarray
     obstacle_m: np.ndarray | None
     strategy: float | None
+    skill: Skill | None = None
 
     def started_detail(self, ticks: int) -> dict[str, str]:
         """The ``task started`` event's detail: the floats as JSON (``repr``: they read
@@ -391,8 +401,10 @@ class Runner:
         self.config = config.check_for_run()
         if emg is not None and self.config.run.emg == "none":
             raise ValueError('Runner: an emg backend was given but run.emg is "none"')
-        if script is not None and not serve:
-            raise ValueError("Runner: a task script is for a serving daemon (serve=True)")
+        if script is not None and not serve and not all(isinstance(s, ScriptedObstacle)
+                                                        for s in script.steps()):
+            raise ValueError("Runner: a task script is for a serving daemon (serve=True), or holds "
+                             "obstacles only")
         self._script = script
         self.serve_socket = serve_socket
         self.serve = serve
@@ -423,6 +435,7 @@ class Runner:
         self._urgent_lock = threading.Lock()
         self._audit: deque[AuditRecord] = deque(maxlen=_AUDIT_QUEUE)
         self._planner = Planner()
+        self._react = ObstacleReactor(self._period_s, self._supervisor_settings)
         self._skill_bytes: bytes | None = None  # the file of the skill loaded over the socket
         #: True once the setup is done and the loop runs: an error raised by :meth:`run`
         #: before that refused the start, one after it ended a running loop (the CLI's
@@ -443,6 +456,9 @@ class Runner:
                 return dict(self._status)
         if command in ("load", "task"):
             return self._submit(command, args, peer)
+        if command == "obstacle":  # re-planned on the reactor's worker, swapped in by the loop
+            with self._status_lock:
+                return self._react.submit(args, peer, self._status.get("state"))
         d = Deferred(_LOOP_ANSWER_S, f"the control loop did not answer {command!r} in time")
         if command in ("stop", "estop"):  # their own path: never refused as busy
             with self._urgent_lock:
@@ -461,6 +477,8 @@ class Runner:
         if not self.serve or state != State.IDLE.value:
             raise CommandRefused(f"{command!r} is accepted only between tasks of a serving daemon "
                                  f"(reflexd run --serve); it is {state}")
+        if command == "task":
+            self._react.check_task_allowed()
         d = self._planner.deferred(command)
         if command == "load":
             path = Path(args["path"])
@@ -571,7 +589,9 @@ class Runner:
         while (step := self._script.take(r.ticks, sup.state == State.IDLE
                                          and self._pending_task is None)) is not None:
             try:
-                if isinstance(step, ScriptedRequest):
+                if isinstance(step, ScriptedObstacle):
+                    self._react.script(now_ns, r.ticks, step)
+                elif isinstance(step, ScriptedRequest):
                     outcome = self._request(step.command, {}, now_ns, sup)
                     if "refused" in outcome:
                         log.warning("scripted %s after %d ticks refused: %s", step.command, r.ticks,
@@ -623,9 +643,12 @@ class Runner:
         elif command == "estop":
             v = sup.estop(now_ns, ESTOP_REQUESTED)
         elif command == "reset":
+            if sup.state not in (State.FAULT, State.ESTOP) and self._react.clear_stop():
+                return {"result": {"state": sup.state.value, "cleared": "the stop for an obstacle"}}
             v = sup.reset(now_ns)
             if v:
                 self._latch.clear()
+                self._react.clear_stop()
         else:  # load and task go through the planner (_submit), never this queue
             return {"refused": f"{command!r} cannot be applied here"}
         return {"result": {"state": sup.state.value}} if v else {"refused": v.reason}
@@ -652,7 +675,13 @@ class Runner:
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
-        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy)
+        return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy, skill)
+
+    def _follow(self, plan: _Plan) -> None:
+        """The obstacle reactor learns what the task that starts was planned from."""
+        assert plan.skill is not None
+        self._react.follow(plan.reference, plan.skill,
+                           PlannedTask.from_generalized(plan.generalization, plan.obstacle_m, plan.strategy))
 
     def _configured_task(self, start_m: Any = None) -> _Plan:
         task = self.config.task
@@ -778,8 +807,11 @@ class Runner:
                 p_tool = r.arm.read().p_board_tool_m.copy()
                 log.info("the task starts at the tool's position (%.1f, %.1f, %.1f) mm", *(p_tool * 1e3))
                 plan = self._configured_task(start_m=p_tool)
+        self._react.bind(r.tick, r.supervisor, r.logger, realtime=r.realtime,
+                         on_stop=lambda reason: setattr(r, "reason", reason))
         if not self.serve:  # a serving daemon starts with no reference: a passive, held tick
             r.tick.follow(plan.reference)
+            self._follow(plan)
         if self.serve_socket:
             r.server = self._control_server()
             r.server.start()
@@ -847,6 +879,8 @@ class Runner:
         self._apply_requests(now, sup, r.logger)
         if self._script is not None and 0 <= self._script.next_tick <= r.ticks:
             self._apply_script(r, now)
+        if self._react.busy:
+            self._react.service(now, r.ticks)
         if self._pending_emg is not None and r.tick.emg is not None:  # a skill loaded between tasks
             r.tick.emg.use(*self._pending_emg)
             self._pending_emg = None
@@ -871,6 +905,7 @@ class Runner:
                   "stiffness": rec.stiffness, "fault": r.supervisor.fault_reason or ""}
         if r.emg_status is not None:
             status["emg"] = r.emg_status
+        status |= self._react.status()
         with self._status_lock:
             self._status = status
 
@@ -953,6 +988,7 @@ class Runner:
                     "note": "the client was told the task was queued; it did not start"})
             return
         r.tick.follow(plan.reference)
+        self._follow(plan)
         r.ticks_at_start = r.ticks
         r.reason = None
         r.in_task = True
