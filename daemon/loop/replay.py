@@ -41,6 +41,11 @@ run); the requests that left a trace in the supervisor's transitions (an
 that ended the daemon after the log's last tick. A task's skill that the log
 does not attach is a :class:`ReplayLogError` naming its sha256.
 
+Obstacles announced during a task (a run's or a served task's ``obstacle
+announced`` events) are announced again at their logged ticks with their
+logged swap ticks (:func:`obstacle_steps`), so the replay re-plans and swaps
+at the same tick, or stops there as the run did.
+
 A log recorded with the ``realtime`` clock is replayed in lockstep: its ticks
 are taken one period apart, so where the recorded timing mattered (missed
 deadlines, jittered stamps, the stop ramp's timing) the commands can differ.
@@ -80,8 +85,8 @@ from reflexd.skills.skillfile import load_skill, skill_hash
 if TYPE_CHECKING:
     from reflexd.daemon.loop.runner import TaskScript
 
-__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "is_served", "replay_run",
-           "served_script"]
+__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "is_served", "obstacle_steps",
+           "replay_run", "served_script"]
 
 #: How far a replay's commands may be from the logged ones when the machine facts
 #: differ, N m. Measured across CPUs (an Intel with AVX-512 against an AMD EPYC
@@ -376,7 +381,7 @@ def served_script(log: RunLog, own_file: Path, tmp: Path) -> tuple[TaskScript, l
     )
 
     skills = _ServedSkills(log, own_file, tmp)
-    steps: list[Any] = []
+    steps: list[Any] = obstacle_steps(log)
     tasks = loads = 0
     for ev in log.events:
         reason, tick = ev["reason"], _tick_after(log, ev["stamp_ns"])
@@ -397,14 +402,59 @@ def served_script(log: RunLog, own_file: Path, tmp: Path) -> tuple[TaskScript, l
     steps.append(ScriptedRequest(len(log.arm), "stop"))  # what ended the daemon, after its last tick
     notes = [f"a served log: replayed in serve mode with its {tasks} tasks and {loads} skill loads "
              "at their logged ticks", *skills.notes]
+    if len(steps) > tasks + loads:
+        notes.append(_obstacle_note(steps))
     return TaskScript(steps), notes
+
+
+def obstacle_steps(log: RunLog) -> list[Any]:
+    """The log's ``obstacle announced`` events as
+    :class:`~reflexd.daemon.loop.react.ScriptedObstacle` steps: at the logged tick, with
+    the logged obstacle (JSON floats: bit for bit), strategy and swap tick, and
+    ``late`` when an ``obstacle stop`` says its plan was not ready by then.
+
+    Raises:
+        ReplayLogError: an event does not read.
+    """
+    from reflexd.daemon.loop.react import OBSTACLE_ANNOUNCED, OBSTACLE_STOP, ScriptedObstacle
+
+    steps: list[ScriptedObstacle] = []
+    for ev in log.events:
+        d = ev["detail"]
+        try:
+            if ev["reason"] == OBSTACLE_ANNOUNCED and ev["kind"] == "info":
+                v = json.loads(d["obstacle_m"])
+                if not (isinstance(v, list) and len(v) == 3 and all(type(x) in (int, float) for x in v)):
+                    raise ValueError(f"obstacle_m: expected 3 numbers, got {d['obstacle_m']!r}")
+                steps.append(ScriptedObstacle(int(d["tick"]), (float(v[0]), float(v[1]), float(v[2])),
+                                              float(d["strategy"]), int(d["k_swap"])))
+            elif ev["reason"] == OBSTACLE_STOP and d.get("kind") == "late" and steps:
+                if steps[-1].k_swap == int(d["k_swap"]):
+                    steps[-1] = ScriptedObstacle(steps[-1].tick, steps[-1].obstacle_m, steps[-1].strategy,
+                                                 steps[-1].k_swap, late=True)
+        except (KeyError, ValueError) as e:
+            raise ReplayLogError(log.path, f"the {ev['reason']!r} event at log time {ev['stamp_ns']} ns does "
+                                           f"not read: {type(e).__name__}: {e}") from None
+    return list(steps)
+
+
+def _obstacle_note(steps: list[Any]) -> str:
+    from reflexd.daemon.loop.react import ScriptedObstacle
+
+    n = sum(isinstance(s, ScriptedObstacle) for s in steps)
+    return f"{n} obstacles announced during the run, announced again at their logged ticks and swap ticks"
 
 
 def _request_of(ev: dict[str, Any], estop_reason: str, natural: tuple[str, ...]) -> str | None:
     """The request a supervisor transition shows, or None: an ``estop`` (its reason), a
     ``reset`` (FAULT or ESTOP -> IDLE), a ``stop`` (RUNNING -> STOPPING for another
-    reason than the task's own end)."""
+    reason than the task's own end or an obstacle's stop, which the replay repeats by
+    itself)."""
+    from reflexd.daemon.loop.react import OBSTACLE_STOP_PREFIX
+
     frm, to = ev["from_state"], ev["to_state"]
+    if ev["reason"].startswith(OBSTACLE_STOP_PREFIX):
+        return None
     if to == "ESTOP" and ev["reason"] == estop_reason:
         return "estop"
     if frm in ("FAULT", "ESTOP") and to == "IDLE":
@@ -425,7 +475,7 @@ def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path,
     arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
     emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
     runner = Runner(_replay_config(cfg, skill_file, tmp / "state"), serve_socket=False, arm=arm, emg=emg,
-                    serve=script is not None, script=script)
+                    serve=is_served(log), script=script)
     try:
         result = runner.run()
     except ReplayExhausted:
@@ -496,6 +546,11 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
         if is_served(log):
             script, served_notes = served_script(log, skill_file, Path(tmp))
             notes += served_notes
+        elif obstacles := obstacle_steps(log):
+            from reflexd.daemon.loop.runner import TaskScript
+
+            script = TaskScript(obstacles)
+            notes.append(_obstacle_note(obstacles))
         arm, ran_out, end = _rerun(log, cfg, skill_file, Path(tmp), script)
     new = arm.commands
     cmp = _compare(log, new)
