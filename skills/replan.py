@@ -25,13 +25,21 @@ state at any tick and swapped in at a later tick k_s without a jump
    forcing is added to it, and the result is judged against every box.
 3. *The new rows.* From k_s on, the position table is the ordinary forcing
    plus every reaction's forcing, over the longer of the two plans; the
-   stiffness table likewise. The rows pass from the old to the new ones over
-   ``blend_s`` (20 ms, a quintic smoothstep in the forcing): position and
-   velocity are continuous at any swap, and so the acceleration is too, where
-   a bare swap would jump by the forcing's change over tau^2 (about 1 m/s^2
-   for a reaction whose lead is cut at k_s). The rows before k_s stay: the reaction's part
-   before k_s (at most 1 mm of path deviation, else the generaliser refuses
-   with :class:`~reflexd.skills.generalize.ReactionTooLate`) is dropped.
+   stiffness table likewise (the *target*: the reference as if it had been
+   planned with the new obstacle from the start). The rows before k_s stay, so
+   the reaction's part before k_s (at most 1 mm of path deviation, else the
+   generaliser refuses with :class:`~reflexd.skills.generalize.ReactionTooLate`)
+   is missing from the state at k_s. Two terms make up for it: the rows pass
+   from the old to the target's over ``blend_s`` (20 ms, a quintic smoothstep
+   in the forcing), so the acceleration does not jump at k_s (a bare swap
+   jumps by the forcing's change over tau^2, about 1 m/s^2 for a reaction whose
+   lead is cut); and a catch-up forcing over ``catch_up_s`` (100 ms), the
+   least-energy input under a sin^2 window (zero at both ends) that brings the
+   discretised system's state (x, v) exactly to the target's, so from
+   k_s + 100 ms on the reference *is* the target (up to rounding) and keeps
+   the clearance the generaliser's guard gave it. The catch-up's own
+   acceleration stays within about 1.6 times the reaction's peak (the two
+   scenarios of ``benchmarks/replan.py``, two skills).
 4. *The check.* The spliced reference is rolled out from the state at k_r
    (:meth:`~reflexd.skills.zoh.DMPStepper.predict`: what the loop will
    produce, up to rounding) and must keep ``clearance_m`` (5 mm) from every
@@ -59,15 +67,17 @@ from reflexd.skills.generalize import (
     reaction_reach,
 )
 from reflexd.skills.skill import Skill
-from reflexd.skills.zoh import DMPStepper, ForcingSplice, StepperState
+from reflexd.skills.zoh import DMPStepper, ForcingSplice, StepperState, ZohFilter
 
-__all__ = ["BLEND_S", "CLEARANCE_M", "PlannedTask", "Replan", "ReplanRefused", "replan"]
+__all__ = ["BLEND_S", "CATCH_UP_S", "CLEARANCE_M", "PlannedTask", "Replan", "ReplanRefused", "replan"]
 
 #: The least distance a re-planned reference keeps from every obstacle's box, m.
 CLEARANCE_M = 0.005
 #: The forcing passes from the old rows to the new ones by a quintic smoothstep over
 #: this long after the swap, s, so that the acceleration does not jump either.
 BLEND_S = 0.02
+#: The state reaches the generalised reference's this long after the swap, s.
+CATCH_UP_S = 0.1
 
 
 class ReplanRefused(ValueError):
@@ -154,10 +164,35 @@ def _ramp(n: int, n_blend: float) -> np.ndarray:
     return (v * v * v * (v * (6.0 * v - 15.0) + 10.0))[:, None]
 
 
-def _blended(stepper: DMPStepper, k_swap: int, new_rows: np.ndarray, ramp: np.ndarray) -> np.ndarray:
-    """The stepper's rows from ``k_swap`` on moved to ``new_rows`` by ``ramp``."""
-    old = stepper.forcing[np.minimum(np.arange(k_swap, k_swap + new_rows.shape[0]), stepper.n_steps)]
-    return old + ramp * (new_rows - old)
+def _rows(stepper: DMPStepper, zf: ZohFilter, at: StepperState, k_swap: int, u: np.ndarray,
+          ramp: np.ndarray, m: int) -> np.ndarray:
+    """The new rows from ``k_swap`` on (module docstring, step 3): the stepper's own
+    rows moved to ``u``'s by ``ramp``, plus the catch-up forcing over ``m`` ticks that
+    brings the state at ``k_swap + m`` to the one ``u`` reaches from the start, so the
+    reference from there on is ``u``'s exactly (up to rounding)."""
+    table = stepper.forcing
+    idx = np.minimum(np.arange(at.k, u.shape[0]), stepper.n_steps)
+    old = table[idx]
+    j = k_swap - at.k
+    rows = old[j:] + ramp * (u[k_swap:] - old[j:])
+    x_now, v_now = zf.run(old[: j + 1], at.x, at.v)
+    x_to, v_to = zf.run(u[: k_swap + 1], np.zeros(u.shape[1]), np.zeros(u.shape[1]))
+    e0 = np.vstack([x_now[j] - x_to[k_swap], v_now[j] - v_to[k_swap]])  # (2, d)
+    if m < 2:
+        return rows
+    # e[k+1] = Phi e[k] + Gam (d[k] + c[k]), d = rows - u: choose the c of least
+    # weighted energy (a sin^2 bump, so c starts and ends at 0) with e[m] = 0
+    cols = np.empty((m, 2))
+    g = zf.Gam.copy()
+    for i in range(m - 1, -1, -1):
+        cols[i] = g
+        g = zf.Phi @ g
+    phi_m = np.linalg.matrix_power(zf.Phi, m)
+    need = -(phi_m @ e0) - cols.T @ (rows[:m] - u[k_swap:k_swap + m])
+    w = np.sin(np.pi * (np.arange(m) + 0.5) / m) ** 2
+    wc = cols * w[:, None]
+    rows[:m] += wc @ np.linalg.solve(cols.T @ wc, need)
+    return rows
 
 
 def _least(x: np.ndarray, boxes: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
@@ -171,7 +206,7 @@ def _least(x: np.ndarray, boxes: list[tuple[np.ndarray, np.ndarray]]) -> np.ndar
 def replan(skill: Skill, task: PlannedTask, position: DMPStepper, stiffness: DMPStepper,
            at: tuple[StepperState, StepperState], k_swap: int, obstacle_m, strategy: float, *,
            workspace_m: tuple | None = None, clearance_m: float = CLEARANCE_M,
-           blend_s: float = BLEND_S) -> Replan:
+           blend_s: float = BLEND_S, catch_up_s: float = CATCH_UP_S) -> Replan:
     """Re-plan the rest of a running reference for a new obstacle (module docstring).
 
     Args:
@@ -185,6 +220,7 @@ def replan(skill: Skill, task: PlannedTask, position: DMPStepper, stiffness: DMP
         workspace_m: the workspace a reacting path must stay in (generalize's).
         clearance_m: the least distance to every box, m.
         blend_s: the forcing passes from the old rows to the new over this long (s).
+        catch_up_s: the state reaches the generalised reference's this long after k_s (s).
 
     Raises:
         ReplanRefused: too late, no clearance, or the generaliser refused.
@@ -221,8 +257,10 @@ def replan(skill: Skill, task: PlannedTask, position: DMPStepper, stiffness: DMP
     u = dmp.forcing_table(task.start, task.goal, task.duration_s, task.dt_s, n_steps=n)[0] + extra
     uk = st.forcing_table(st.start, st.goal, task.duration_s, task.dt_s, n_steps=n)[0] + extra_k
     ramp = _ramp(n - k_swap, blend_s / task.dt_s)
-    sp_pos = position.splice(k_swap, _blended(position, k_swap, u[k_swap:], ramp))
-    sp_k = stiffness.splice(k_swap, _blended(stiffness, k_swap, uk[k_swap:], ramp))
+    m = min(n - k_swap, max(int(round(catch_up_s / task.dt_s)), int(round(blend_s / task.dt_s)) + 1))
+    h = task.dt_s / task.duration_s
+    sp_pos = position.splice(k_swap, _rows(position, dmp.zoh(h), sp, k_swap, u, ramp, m))
+    sp_k = stiffness.splice(k_swap, _rows(stiffness, st.zoh(h), ss, k_swap, uk, ramp, m))
     x, xd, xdd = position.predict(sp, sp_pos)
     kx = stiffness.predict(ss, sp_k)[0][:, 0]
     c_all = _least(x, boxes)

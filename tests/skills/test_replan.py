@@ -81,9 +81,13 @@ def test_a_swapped_stepper_matches_its_prediction_and_is_continuous(learned_skil
     step = np.linalg.norm(rows[j, 0] - rows[j - 1, 0])
     assert step <= np.linalg.norm(rows[j - 1, 1]) * 1e-3 * 1.01
     assert np.abs(rows[j, 1] - old[1][j - n]).max() < 1e-9
-    # the acceleration is blended in too: its change at k_s is an ordinary tick's
-    da = np.linalg.norm(rows[j, 2] - rows[j - 1, 2])
-    assert da < 3 * np.linalg.norm(rows[j - 1, 2] - rows[j - 2, 2]) + 1e-3
+    # the acceleration is blended in too (a bare swap jumps by about 1 m/s^2 here)
+    assert np.linalg.norm(rows[j, 2] - rows[j - 1, 2]) < 0.1
+    # and 100 ms after the swap the reference is the one planned with the obstacle
+    # from the start, which keeps the generaliser's clearance
+    target = rp.generalized
+    after = slice(j + 100, min(len(rows), target.x.shape[0]))
+    assert np.abs(rows[after, 0] - target.x[after]).max() < 1e-12
     # the rows before the swap are the old reference's
     g = generalize(learned_skill, *PAPER)
     assert np.abs(rows[:j, 0] - g.x[:j]).max() < 1e-12
