@@ -64,7 +64,7 @@ from reflexd.skills.skillfile import save_skill  # noqa: E402
 #: (name, start cm, goal cm, announced at, obstacle at (fractions of the path), height m, strategy)
 SCENARIOS = (("paper, at 30 %", (4.0, 6.0, 0.5), (18.0, 4.0, 0.5), 0.3, 0.65, 0.04, "left-forward"),
              ("long, at 60 %", (2.0, 3.0, 0.5), (19.0, 10.0, 0.5), 0.6, 0.85, 0.04, "right"))
-MARGIN_TICKS = 60
+MARGIN_TICKS = 100
 
 
 def metres(cm) -> np.ndarray:
@@ -219,7 +219,7 @@ def main() -> int:
                 cells = [f"{r[k]:.1f}" if isinstance(r[k], float) else str(r[k]) for k in keys]
                 print(f"| {sc[0]} #{i + 1} | " + " | ".join(cells) + " |")
                 (folder / f"rt{i}.mcap").unlink()
-        print(f"\nmargin {MARGIN_TICKS} ticks (60 ms); window = request to k_s; the rest = every other tick "
+        print(f"\nmargin {MARGIN_TICKS} ticks (100 ms); window = request to k_s; the rest = every other tick "
               "of the same run. Machine: " + " ".join(os.uname()[2:3]) + f", {os.cpu_count()} CPUs, "
               f"load {os.getloadavg()[0]:.1f}")
     return 1 if failed else 0

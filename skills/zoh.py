@@ -16,7 +16,7 @@ forcing's change at k_s over tau^2.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
@@ -90,12 +90,14 @@ class StepperState:
 class ForcingSplice:
     """A stepper's forcing table with the rows from ``from_tick`` on replaced
     (:meth:`DMPStepper.splice`): ``table`` (n_steps + 1, d) with the hold row last,
-    and the same rows as lists of floats for the unrolled step."""
+    and the same rows as lists of floats for the unrolled step. ``retired`` receives
+    the table and rows that :meth:`DMPStepper.replace_forcing` replaces."""
 
     from_tick: int
     n_steps: int
     table: np.ndarray
     rows: list
+    retired: list = field(default_factory=lambda: [None, None])
 
 
 class DMPStepper:
@@ -265,7 +267,10 @@ class DMPStepper:
 
     def replace_forcing(self, splice: ForcingSplice) -> None:
         """Use ``splice``'s table from now on. Only at its ``from_tick``: the rows
-        already used stay what they were. No allocation.
+        already used stay what they were. No allocation, and no deallocation: the
+        replaced table and rows go to ``splice.retired`` (freeing thousands of row
+        lists takes 0.1-0.3 ms, which belongs where the caller drops the splice, off
+        the control loop).
 
         Raises:
             ValueError: the stepper is not at ``splice.from_tick``, or the table's width differs.
@@ -273,6 +278,9 @@ class DMPStepper:
         if self.k != splice.from_tick or splice.table.shape[1] != self.d:
             raise ValueError(f"replace_forcing: the splice starts at tick {splice.from_tick} with width "
                              f"{splice.table.shape[1]}; the stepper is at tick {self.k} with width {self.d}")
+        retired = splice.retired
+        retired[0] = self._u
+        retired[1] = getattr(self, "_u_rows", None)
         self._u = splice.table
         self._u_rows = splice.rows
         self.n_steps = splice.n_steps

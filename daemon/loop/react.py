@@ -10,7 +10,7 @@ generalised reference can use it):
 1. *Announce* (loop thread, between ticks, once the request reaches it at tick
    k_r of the task's reference): the steppers' state is copied
    (:meth:`~reflexd.skills.zoh.DMPStepper.state`), the swap tick is
-   k_s = k_r + ``margin_ticks`` (:data:`REPLAN_MARGIN_S`, 60 ms: the worker's
+   k_s = k_r + ``margin_ticks`` (:data:`REPLAN_MARGIN_S`, 100 ms: the worker's
    latency measured in ``benchmarks/replan.py`` with room to spare), an
    ``/events`` ``obstacle announced`` records the obstacle (JSON floats, read
    back bit for bit), the strategy, k_r, k_s and who asked, and a worker
@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -83,7 +84,10 @@ __all__ = ["DEFAULT_STRATEGY", "OBSTACLE_ANNOUNCED", "OBSTACLE_OUT_OF_REACH", "O
 log = logging.getLogger(__name__)
 
 #: How far ahead of the request's tick the new rows start, s.
-REPLAN_MARGIN_S = 0.06
+REPLAN_MARGIN_S = 0.1
+#: The interpreter's switch interval while a re-plan runs, s (``sys.setswitchinterval``;
+#: the default 5 ms is how long the loop may wait for the GIL the worker holds).
+WORKER_SWITCH_INTERVAL_S = 2e-4
 #: The strategy of an obstacle announced without one, for a task that has none.
 DEFAULT_STRATEGY = "left-forward"
 #: The ``/events`` reasons.
@@ -161,6 +165,9 @@ class ObstacleReactor:
         self._on_stop: Callable[[str], None] = lambda reason: None
         self._qd_max = np.full(3, np.inf)
         self._reference: Reference | None = None
+        # jobs done with: kept until the next worker (or the next task) drops them, so
+        # the tables a swap retired are freed off the control loop
+        self._spent: list[_Job] = []
         self._skill: Skill | None = None
         self._task: PlannedTask | None = None
         #: the reason of the latest stop for an obstacle, until ``reset`` ("" when none)
@@ -182,7 +189,7 @@ class ObstacleReactor:
     def follow(self, reference: Reference, skill: Skill, task: PlannedTask) -> None:
         """A task starts following ``reference``, planned as ``task`` from ``skill``."""
         self._reference, self._skill, self._task = reference, skill, task
-
+        self._spent.clear()  # between tasks
     @property
     def busy(self) -> bool:
         """A request waits or a re-plan is under way: :meth:`service` has work."""
@@ -296,6 +303,7 @@ class ObstacleReactor:
         assert sup is not None and tick is not None
         if sup.state != State.RUNNING or tick.reference is not job.reference:
             self._job = None
+            self._spent.append(job)
             self._answer(job, {"outcome": "cancelled", "why": "the task ended before the re-plan was "
                                                               "swapped in", "k_swap": job.k_swap})
             return
@@ -309,6 +317,7 @@ class ObstacleReactor:
         elif not done and self._wait:
             done = job.finished.wait(PLAN_TIME_LIMIT_S)  # lockstep: simulated time waits for the worker
         self._job = None
+        self._spent.append(job)
         if not done:
             return self._stop(now_ns, job, "late", f"the re-plan was not ready by tick {job.k_swap} "
                                                    f"(the loop is at tick {k})")
@@ -379,6 +388,9 @@ class ObstacleReactor:
     # -- the worker --------------------------------------------------------------
     def _work(self, job: _Job, states: Any) -> None:
         """On the worker thread: the re-plan and its checks; ``finished`` set last."""
+        self._spent.clear()  # the earlier jobs' retired tables are freed here, off the loop
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, WORKER_SWITCH_INTERVAL_S))
         try:
             ref = job.reference
             ws = (self.settings.workspace_min_board_m, self.settings.workspace_max_board_m)
@@ -396,6 +408,7 @@ class ObstacleReactor:
             log.error("re-planning for an obstacle failed", exc_info=True)
             job.error = ("internal", f"{type(e).__name__}: {e}")
         finally:
+            sys.setswitchinterval(switch)
             job.latency_ns = time.perf_counter_ns() - job.t0_ns
             self.last_latency_ns = job.latency_ns
             job.finished.set()

@@ -40,7 +40,7 @@ from reflexd.skills.skillfile import save_skill
 
 PAPER_CM = ((4.0, 6.0, 0.5), (18.0, 4.0, 0.5))
 LONG_CM = ((2.0, 3.0, 0.5), (19.0, 10.0, 0.5))
-MARGIN = 60  # REPLAN_MARGIN_S at 1 kHz
+MARGIN = 100  # REPLAN_MARGIN_S at 1 kHz
 DT = 1e-3
 
 

@@ -22,7 +22,7 @@ from reflexd.skills.replan import CLEARANCE_M, PlannedTask, ReplanRefused, repla
 # the paper's generalisation task (Fig. 9) and a longer one across the board
 PAPER = (np.array([0.04, 0.06, 0.0]), np.array([0.18, 0.04, 0.0]))
 LONG = (np.array([0.02, 0.03, 0.0]), np.array([0.19, 0.10, 0.0]))
-MARGIN = 60  # ticks at 1 kHz
+MARGIN = 100  # ticks at 1 kHz (the daemon's margin)
 
 
 def along(task, u, height):
