@@ -190,15 +190,31 @@ def realtime_once(skill, skill_path: Path, folder: Path, sc, i: int) -> dict:
             "cost_win_p50_us": pct(lg["cost"][win], 50) / 1e3,
             "cost_rest_p50_us": pct(lg["cost"][rest], 50) / 1e3,
             "missed_win": int(lg["over"][k_s] - lg["over"][k_r]), "k_request": k_r,
+            "missed_win_pct": 100.0 * (lg["over"][k_s] - lg["over"][k_r])
+            / (k_s - k_r + lg["over"][k_s] - lg["over"][k_r]),
+            "missed_rest_pct": 100.0 * (lg["over"][-1] - (lg["over"][k_s] - lg["over"][k_r]))
+            / (lg["over"].shape[0] - (k_s - k_r) + lg["over"][-1] - (lg["over"][k_s] - lg["over"][k_r])),
             "clear_ref_mm": float(box_clearance(lg["ref"], lo, hi).min()) * 1e3,
             "clear_tip_mm": float(box_clearance(lg["tool"], lo, hi).min()) * 1e3,
             "state": out["r"].state.value, "reason": out["r"].reason}
 
 
+def _switch() -> float:
+    from reflexd.daemon.loop.react import WORKER_SWITCH_INTERVAL_S
+
+    return WORKER_SWITCH_INTERVAL_S
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5, help="realtime runs per scenario (5)")
+    ap.add_argument("--switch-interval-s", type=float, default=None,
+                    help="the worker's switch interval (default the daemon's WORKER_SWITCH_INTERVAL_S)")
     args = ap.parse_args()
+    if args.switch_interval_s is not None:
+        from reflexd.daemon.loop import react
+
+        react.WORKER_SWITCH_INTERVAL_S = args.switch_interval_s
     with tempfile.TemporaryDirectory(prefix="reflexd-replan-") as tmp:
         folder = Path(tmp)
         skill = learn_from_trials(synthesize(trials_per_condition=3, seed=0))
@@ -208,17 +224,29 @@ def main() -> int:
             print(f"| {name} | {p50:.1f} | {p90:.1f} |")
         s50, s99 = swap_cost(skill)
         print(f"\nswap at k_s (replace_forcing on both steppers): median {s50:.2f} us, p99 {s99:.2f} us\n")
-        keys = ("outcome", "latency_ms", "swap_us", "missed_win", "late_win_p99_us", "late_win_max_us",
+        keys = ("outcome", "latency_ms", "swap_us", "missed_win_pct", "missed_rest_pct", "late_win_p99_us",
                 "late_rest_p99_us", "cost_win_p50_us", "cost_rest_p50_us", "clear_ref_mm", "clear_tip_mm")
+        runs = []
         print("| realtime run | " + " | ".join(keys) + " |\n|---|" + "---:|" * len(keys))
         failed = False
         for sc in SCENARIOS:
             for i in range(args.repeats):
                 r = realtime_once(skill, skill_path, folder, sc, i)
+                runs.append(r)
                 failed |= r["state"] != "IDLE"
                 cells = [f"{r[k]:.1f}" if isinstance(r[k], float) else str(r[k]) for k in keys]
                 print(f"| {sc[0]} #{i + 1} | " + " | ".join(cells) + " |")
                 (folder / f"rt{i}.mcap").unlink()
+        lat = [r["latency_ms"] for r in runs if r["outcome"] == "react"]
+        print(f"\n{sum(r['outcome'] == 'react' for r in runs)} of {len(runs)} reacted; worker latency "
+              f"median {pct(lat, 50):.1f} ms, max {max(lat, default=float('nan')):.1f} ms; swap in the loop "
+              f"median {pct([r['swap_us'] for r in runs if r['outcome'] == 'react'], 50):.1f} us; missed "
+              f"deadlines {np.mean([r['missed_win_pct'] for r in runs]):.1f} % in the windows, "
+              f"{np.mean([r['missed_rest_pct'] for r in runs]):.1f} % elsewhere; least clearance "
+              f"{min(r['clear_ref_mm'] for r in runs if r['outcome'] == 'react'):.1f} mm (reference), "
+              f"{min(r['clear_tip_mm'] for r in runs if r['outcome'] == 'react'):.1f} mm (tip); "
+              "switch interval "
+              f"{(args.switch_interval_s if args.switch_interval_s is not None else _switch()) * 1e3:g} ms")
         print(f"\nmargin {MARGIN_TICKS} ticks (100 ms); window = request to k_s; the rest = every other tick "
               "of the same run. Machine: " + " ".join(os.uname()[2:3]) + f", {os.cpu_count()} CPUs, "
               f"load {os.getloadavg()[0]:.1f}")

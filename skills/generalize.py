@@ -62,6 +62,19 @@ obstacle's centre line, so scaling it always moves the path away from the
 obstacle. Inputs outside the demonstrated range are refused unless
 ``extrapolate=True``.
 
+**Obstacles announced during the motion.** A task under way that learns of an
+obstacle is generalised again with the same start, goal and duration (so the
+ordinary forcing is the same) and ``react_from_s``, the time from which its
+reference can still change (:mod:`reflexd.skills.replan`). The reaction is then
+placed as for any task, and two rules change: the lead that would fall before
+``react_from_s`` must stay below 1 mm, as before the movement's start (a
+reaction whose lead does not fit is compressed in time, down to half its
+demonstrated duration; beyond that :class:`ReactionTooLate`), and with
+``clamp_distance`` an obstacle beyond the demonstrated distances (one that
+appears near the goal of a task well under way) is blended as the nearest
+demonstrated distance level, which is what the rules do beyond their range
+anyway, with a note; the height and the strategy are still checked.
+
 **Board and workspace.** A reacting path, whose shape generalisation chooses,
 must stay inside ``workspace_m``. The ordinary path (no obstacle, or one out of
 reach) has no alternative: it is refused if it leaves the board's footprint
