@@ -190,14 +190,19 @@ class ObstacleReactor:
         """A task starts following ``reference``, planned as ``task`` from ``skill``."""
         self._reference, self._skill, self._task = reference, skill, task
         self._spent.clear()  # between tasks
+
     @property
     def busy(self) -> bool:
         """A request waits or a re-plan is under way: :meth:`service` has work."""
         return self._job is not None or bool(self._inbox)
 
     def status(self) -> dict[str, Any]:
-        """For the status reply: a re-plan pending, the obstacles the task reacts to."""
-        task = self._task if self._reference is not None else None
+        """For the status reply: a re-plan pending, the obstacles the running task
+        reacts to (its own and those announced), the stop for an obstacle."""
+        sup, tick = self._sup, self._tick
+        moving = (sup is not None and tick is not None and sup.state in (State.RUNNING, State.STOPPING)
+                  and self._reference is not None and tick.reference is self._reference)
+        task = self._task if moving else None
         obstacles = [] if task is None else [list(o) for o in task.obstacles]
         return {"replan_pending": self.busy, "obstacle_m": obstacles[-1] if obstacles else None,
                 "obstacles_m": obstacles, "obstacle_stop": self.stopped}

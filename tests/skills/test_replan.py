@@ -156,3 +156,28 @@ def test_react_from_keeps_the_reaction_after_it(learned_skill):
     assert np.abs(g.x[:n] - g0.x[:n])[:, 1:].max() < 1e-3 < np.abs(g.x - g.x_ordinary).max()
     with pytest.raises(ReactionTooLate, match="too close to react to from t = 0.800 s"):
         generalize(learned_skill, start, goal, obs, 0.9, duration_s=g0.duration_s, react_from_s=0.8)
+
+
+def test_a_second_obstacle_adds_its_reaction_to_the_task_s_own(learned_skill):
+    """The task reacts to its own obstacle; one announced later adds its reaction, and
+    the swapped reference clears both boxes."""
+    start, goal = LONG
+    own = along(LONG, 0.35, 0.02)
+    g = generalize(learned_skill, start, goal, own, 0.9)
+    assert g.reaction == "asked_side"
+    pos, k = reference_steppers(learned_skill, g)
+    progress = (g.x - start) @ (goal - start) / float(np.sum((goal - start) ** 2))
+    n = int(np.argmax(progress >= 0.5))
+    before = [pos.step().copy() for _ in range(n)]
+    for _ in range(n):
+        k.step()
+    second = along(LONG, 0.8, 0.04)
+    rp = replan(learned_skill, PlannedTask.from_generalized(g, own, 0.9), pos, k, at(pos, k), n + MARGIN,
+                second, strategy_value("right", learned_skill.strategy_map))
+    assert rp.outcome == "react" and rp.task.obstacles == (tuple(own), tuple(second))
+    path = np.concatenate([np.array(before)[:, 0], run_through(pos, k, rp)[:, 0]])
+    for o in (own, second):
+        assert box_clearance(path, *obstacle_box(learned_skill, o)).min() >= CLEARANCE_M
+    # both were in the way of the ordinary path
+    ordinary = generalize(learned_skill, start, goal).x
+    assert max(box_clearance(ordinary, *obstacle_box(learned_skill, o)).min() for o in (own, second)) == 0
