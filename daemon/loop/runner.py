@@ -223,13 +223,14 @@ class TaskScript:
     socket (replay: the tasks, loads and stops of a served log, at their logged ticks).
 
     The Runner consults it between ticks, where it takes the socket's requests, in
-    the socket's order: a ``stop`` or ``estop`` at its tick whatever the state; then
-    a load or a task once its tick has come and the daemon is IDLE with no task
-    pending (an obstacle at its tick, as a stop; a script of obstacles alone also
-    serves a configured run) (one that comes while another task still runs waits, as a client would
-    have had to, and the loads and tasks after it wait behind it); then a ``reset``
-    at its tick. A request never waits behind a load or task. A task whose plan
-    fails is skipped with a warning in the journal.
+    the socket's order: a ``stop``, an ``estop`` or an obstacle
+    (:class:`~reflexd.daemon.loop.react.ScriptedObstacle`) at its tick whatever the
+    state; then a load or a task once its tick has come and the daemon is IDLE with
+    no task pending (one that comes while another task still runs waits, as a client
+    would have had to, and the loads and tasks after it wait behind it); then a
+    ``reset`` at its tick. A request never waits behind a load or task. A task whose
+    plan fails is skipped with a warning in the journal. A script of obstacles alone
+    also serves a configured run (its replay).
     """
 
     def __init__(self, steps: Iterable[_Step]) -> None:
