@@ -348,13 +348,15 @@ def test_bad_obstacle_requests_are_refused_and_the_daemon_runs_on(skill_path, tm
 
 def test_a_plan_not_ready_by_the_swap_stops_a_clocked_loop_and_replays(skill_path, learned_skill, tmp_path,
                                                                        monkeypatch):
-    """A loop paced by a clock does not wait for the worker: here its re-plan takes
-    0.5 s (lockstep runs 100 ticks in about 30 ms) and the task stops at k_s; the
-    replay (lockstep, which would wait) repeats the stop from the log."""
+    """A loop paced by a clock does not wait for the worker: here its re-plan does not
+    finish before the run has ended, and the task stops at k_s; the replay (lockstep,
+    which would wait) repeats the stop from the log."""
     from reflexd.daemon.loop import react
 
+    release = threading.Event()
+
     def slow(*a: Any, **k: Any) -> Any:
-        time.sleep(0.5)
+        release.wait(60)
         return real(*a, **k)
 
     real = react.replan
@@ -365,7 +367,11 @@ def test_a_plan_not_ready_by_the_swap_stops_a_clocked_loop_and_replays(skill_pat
     obstacle = along(PAPER_CM, 0.65, 0.04)
     n = tick_at(learned_skill, PAPER_CM, 0.3)
     script = TaskScript([ScriptedObstacle(n, obstacle, 0.9, n + MARGIN)])
-    result = Runner(config(skill_path, tmp_path, PAPER_CM, obstacle), serve_socket=False, script=script).run()
+    try:
+        result = Runner(config(skill_path, tmp_path, PAPER_CM, obstacle), serve_socket=False,
+                        script=script).run()
+    finally:
+        release.set()
     assert result.reason.startswith(OBSTACLE_STOP_PREFIX + "late: the re-plan was not ready by tick")
     log = read_log(tmp_path / "run.mcap")
     stop = event(log, OBSTACLE_STOP)["detail"]
