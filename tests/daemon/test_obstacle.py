@@ -161,9 +161,9 @@ class _Paused(Runner):
         super()._housekeeping(r, rec)
 
 
-def announce(runner: _Paused, sock: Path, args: dict[str, Any]) -> dict[str, Any]:
+def announce(runner: _Paused, sock: Path, args: dict[str, Any], wait: bool = True) -> Any:
     """Wait for the pause, send ``obstacle``, let the loop go on, return the reply
-    (or the RequestFailed)."""
+    (or the RequestFailed); without ``wait``, the sending thread and its result."""
     assert runner.paused.wait(60), "the loop never paused"
     runner.paused.clear()
     out: dict[str, Any] = {}
@@ -181,6 +181,8 @@ def announce(runner: _Paused, sock: Path, args: dict[str, Any]) -> dict[str, Any
         assert time.monotonic() < deadline
         time.sleep(0.002)
     runner.resume.set()
+    if not wait:
+        return th, out
     th.join(20)
     return out["reply"]
 
@@ -197,14 +199,26 @@ def test_an_obstacle_at_60_percent_over_the_socket_is_cleared(skill_path, learne
     n = tick_at(learned_skill, LONG_CM, 0.6)
     sock = tmp_path / "run.sock"
     runner = _Paused(config(skill_path, tmp_path, LONG_CM, obstacle, **{"run.socket": str(sock)}),
-                     pause_at=(n,))
+                     pause_at=(n, n + MARGIN // 2, n + MARGIN + 50))
     th, out = run_in_thread(runner)
     try:
-        reply = announce(runner, sock, {"obstacle": [v * 100 for v in obstacle], "unit": "cm",
-                                        "strategy": "right"})
+        sender, got = announce(runner, sock, {"obstacle": [v * 100 for v in obstacle], "unit": "cm",
+                                              "strategy": "right"}, wait=False)
+        statuses = []
+        for _ in range(2):  # halfway to k_s, and after it (the snapshot of 20 ticks before)
+            assert runner.paused.wait(60)
+            runner.paused.clear()
+            statuses.append(request(sock, "status"))
+            runner.resume.set()
+        sender.join(20)
+        reply = got["reply"]
     finally:
         runner.resume.set()
         th.join(60)
+    pending, swapped = statuses
+    assert pending["replan_pending"] is True and pending["obstacle_m"] is None
+    assert swapped["replan_pending"] is False
+    assert np.allclose(swapped["obstacle_m"], obstacle, rtol=0, atol=1e-15)
     assert reply["outcome"] == "react" and reply["k_swap"] == n + MARGIN, reply
     assert reply["clearance_mm"] >= 5.0
     assert out["r"].state == State.IDLE and out["r"].reason == TASK_DONE
