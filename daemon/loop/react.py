@@ -19,13 +19,23 @@ generalised reference can use it):
    (out of reach, or the new rows from k_s and their predicted reference),
    then the daemon's own checks of the prediction: every point inside the
    supervisor's workspace (:func:`~reflexd.daemon.safety.workspace.check_reference_inside`)
-   and every joint speed (the arm's inverse kinematics and Jacobian) within the
-   supervisor's limit. It reads the steppers' tables, which the loop only reads.
+   and every joint speed (the arm's inverse kinematics and Jacobian, every
+   5 ms from k_s) within the supervisor's limit. It reads the steppers' tables,
+   which the loop only reads. The worker shares the GIL with the loop, so while
+   it runs the interpreter's switch interval is 0.2 ms
+   (:data:`WORKER_SWITCH_INTERVAL_S`) instead of 5 ms: the loop waits at most
+   about that long for the GIL at a wake-up.
+   Why not the :class:`~reflexd.daemon.loop.planner.Planner`: its one slot is
+   shared with ``load`` and ``task`` and it discards a result whose client timed
+   out, while the loop must act on every re-plan (a discarded one would leave
+   the arm running at the obstacle).
 3. *Swap* (loop thread): in the housekeeping after the tick that leaves the
    steppers at k_s, :meth:`~reflexd.skills.zoh.DMPStepper.replace_forcing` on
-   both (no allocation; the new ``Reference`` was made by the worker) and an
-   ``obstacle reaction`` event with k_s, the side and the clearance. From then
-   on ``/reference`` carries the new reference.
+   both (no allocation; the new ``Reference`` was made by the worker; the
+   replaced tables are kept and freed by the next worker, since freeing
+   thousands of row lists cost 0.1-0.3 ms in the tick) and an ``obstacle
+   reaction`` event with k_s, the side, the clearance, the worker's latency and
+   the swap's cost. From then on ``/reference`` carries the new reference.
 
 Outcomes. Every outcome but one takes effect at k_s, whenever the worker
 finished, so the tick a run stops or swaps at does not depend on the worker's
