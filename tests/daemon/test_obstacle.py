@@ -117,6 +117,7 @@ def check_cleared(skill: Any, log: dict[str, Any], obstacle, k_swap: int, task_m
     speed = np.maximum(np.linalg.norm(vel[:-1], axis=1), np.linalg.norm(vel[1:], axis=1))
     assert np.all(steps <= speed * DT * 1.001 + 1e-12)
     ordinary = generalize(skill, np.array(task_m[0]), np.array(task_m[1]), dt_s=DT)
+    assert box_clearance(ordinary.x, lo, hi).min() == 0.0  # in the way of the ordinary path
     j = k_swap
     assert np.abs(ref[:j] - ordinary.x[:j]).max() < 1e-12
     assert np.abs(vel[j] - ordinary.xd[j]).max() < 1e-9  # the velocity is continuous across k_s
