@@ -5,7 +5,7 @@ the commands ``synth`` (simulated demonstrations to recordings), ``learn``
 (recordings to a skill file, with the learning curve), ``generalize`` (a skill
 to a reference CSV and a figure), ``demo`` (all of them on the paper's
 scenario), ``run`` (the controller, the daemon's mode with ``--serve``) and
-``status|stop|estop|reset|load|task`` (one request over the control socket).
+``status|stop|estop|reset|load|task|obstacle`` (one request over the control socket).
 ``record``, ``devices`` and ``replay`` are registered by
 :mod:`reflexd.daemon.cli.record`, :mod:`reflexd.daemon.cli.devices` and
 :mod:`reflexd.daemon.loop.replay`. Errors in the user's input end the command
@@ -594,6 +594,10 @@ def cmd_client(args: argparse.Namespace) -> int:
                    "strategy": args.strategy, "unit": "m"}
         if args.pick_place:
             payload["pick_place"] = True
+    elif args.command == "obstacle":
+        scale = 0.01 if args.unit == "cm" else 1.0
+        payload = {"obstacle": (_vec(args.obstacle, 3, "obstacle") * scale).tolist(),
+                   "strategy": args.strategy, "unit": "m"}
     try:
         result = request(path, args.command, payload)
     except DaemonNotRunning as e:
@@ -742,7 +746,8 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
     """The commands that talk to a running daemon over its control socket."""
     for name, text in (("status", "the daemon's state"), ("stop", "stop the motion (ramp)"),
                        ("estop", "emergency stop"), ("reset", "reset after FAULT or ESTOP"),
-                       ("load", "load a skill file"), ("task", "set the next task")):
+                       ("load", "load a skill file"), ("task", "set the next task"),
+                       ("obstacle", "an obstacle has appeared in front of the running task")):
         s = sub.add_parser(name, help=text + " (over the control socket)")
         s.add_argument("--socket", help="the daemon's control socket (default: where reflexd run "
                                         "puts it, else the service's /run/reflexd/reflexd.sock)")
@@ -755,6 +760,10 @@ def _add_client_commands(sub: argparse._SubParsersAction) -> None:
             _task_flags(s, required=True)
             s.add_argument("--pick-place", action="store_true",
                            help="grasp at the start, carry, place at the goal (needs a gripper)")
+        if name == "obstacle":
+            s.add_argument("obstacle", help="X,Y,HEIGHT of the obstacle, board frame")
+            s.add_argument("--strategy", help="how to pass it (default: the task's)")
+            s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
         s.set_defaults(func=cmd_client, command=name)
 
 

@@ -23,6 +23,8 @@ Modules:
   between ticks (:class:`PickPlace`).
 * ``gripper_setup`` -- the run's gripper and pick-and-place machine, read off
   ``[gripper]`` (:func:`build_pick_place`).
+* ``react`` -- an obstacle announced during a task: re-planned on a worker
+  thread, swapped in by the loop at a tick chosen ahead (:class:`ObstacleReactor`).
 * ``closed_loop`` -- the tick stepped in lockstep for benchmarks and tests, with
   every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
@@ -44,6 +46,7 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.gripper_link": ("GripperLink", "GripperSnapshot"),
     "reflexd.daemon.loop.pickplace": ("PickPlace", "PickPlaceSettings"),
     "reflexd.daemon.loop.gripper_setup": ("build_gripper", "build_pick_place"),
+    "reflexd.daemon.loop.react": ("ObstacleReactor", "ScriptedObstacle"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),
     "reflexd.daemon.loop.replay": ("ReplayResult", "replay_run"),
 })

@@ -406,7 +406,7 @@ class Supervisor:
         # one test for all twelve (as _all_finite); the fields one by one only after it failed
         if not math.isfinite(q[0] + q[1] + q[2] + qd[0] + qd[1] + qd[2] + gimbal[0] + gimbal[1] + gimbal[2]
                              + p[0] + p[1] + p[2]):
-            for name, v in zip(_STATE_FIELDS, (q, qd, gimbal, p)):
+            for name, v in zip(_STATE_FIELDS, (q, qd, gimbal, p), strict=True):
                 if not _all_finite(v):
                     a = getattr(state, name)
                     j = int(np.argmin(np.isfinite(a)))
