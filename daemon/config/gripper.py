@@ -59,6 +59,10 @@ class GripperSection:
         on_drop: ``"warn"`` (an ``/events`` warning; the task goes on) or ``"fault"``.
         on_gripper_error: the same for a gripper error (I/O, hardware error bits, a jaw
             that does not open).
+        io_error_s: a failed reading or command counts as a gripper error once the
+            link has failed for this long without a good reading, s (one lost status
+            packet on a serial line is no error: the device holds its last command,
+            and the next transaction usually succeeds). Hardware error bits count at once.
         poll_hz: how often the gripper is read and logged, Hz (at most the control rate).
     """
 
@@ -85,6 +89,7 @@ class GripperSection:
     on_drop: str = "warn"
     on_gripper_error: str = "fault"
     poll_hz: float = 100.0
+    io_error_s: float = 0.3
 
     def __post_init__(self) -> None:
         k = "gripper."
@@ -94,7 +99,8 @@ class GripperSection:
         set_field(self, "dxl_id", check_integer(k + "dxl_id", self.dxl_id, Bounds(ge=0, le=252)))
         set_field(self, "baudrate", check_integer(k + "baudrate", self.baudrate, Bounds(ge=1)))
         for name in ("current_limit_a", "grip_current_a", "grasp_min_gap_rad", "drop_margin_rad",
-                     "grasp_timeout_s", "release_timeout_s", "settle_timeout_s", "settle_error_m", "poll_hz"):
+                     "grasp_timeout_s", "release_timeout_s", "settle_timeout_s", "settle_error_m", "poll_hz",
+                     "io_error_s"):
             set_field(self, name, check_number(k + name, getattr(self, name)))
         for name in ("open_rad", "closed_rad"):
             set_field(self, name, check_number(k + name, getattr(self, name), Bounds()))
@@ -133,4 +139,5 @@ class GripperSection:
             drop_margin_rad=self.drop_margin_rad, grasp_timeout_s=self.grasp_timeout_s,
             release_timeout_s=self.release_timeout_s, settle_timeout_s=self.settle_timeout_s,
             settle_error_m=self.settle_error_m, on_drop=self.on_drop, on_gripper_error=self.on_gripper_error,
+            io_error_s=self.io_error_s,
             poll_ticks=max(1, round(rate_hz / self.poll_hz)))

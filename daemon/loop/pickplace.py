@@ -92,6 +92,7 @@ class PickPlaceSettings:
         grasp_timeout_s, release_timeout_s, settle_timeout_s: s.
         settle_error_m: the tool within this of the goal has arrived, m.
         on_drop, on_gripper_error: ``"warn"`` or ``"fault"``.
+        io_error_s: a link error counts once it has lasted this long, s.
         poll_ticks: the gripper is read every this many ticks.
     """
 
@@ -108,6 +109,7 @@ class PickPlaceSettings:
     on_drop: str = "warn"
     on_gripper_error: str = "fault"
     poll_ticks: int = 10
+    io_error_s: float = 0.3
 
     @property
     def closing(self) -> float:
@@ -163,6 +165,7 @@ class PickPlace:
         self._carry_ticks = 0
         self._dropped = False
         self._errors: set[str] = set()
+        self._io_since: int | None = None  # when the link's current failure began, ns
         self._t_finished: int | None = None
         #: the reason the machine failed ("" while it has not)
         self.failure = ""
@@ -199,6 +202,7 @@ class PickPlace:
         self._start, self._goal = np.array(start_m, dtype=float), np.array(goal_m, dtype=float)
         self._x_start, self._x_goal = float(stiffness[0]), float(stiffness[1])
         self._dropped, self.failure, self._errors = False, "", set()
+        self._io_since = None
         self._carry_ticks, self._t_finished = 0, None
         self.tick.follow(hold_reference(self._start, self._x_start))
         self._enter(Phase.GRASP, None)
@@ -324,7 +328,14 @@ class PickPlace:
         """The link's errors and the hardware error bits: reported once per kind until they clear."""
         kinds = {}
         if snap.error:
-            kinds["io"] = f"gripper error: {snap.error}"
+            # a transient failure (one lost status packet) is no error: it counts once
+            # the link has failed for io_error_s without a good reading
+            if self._io_since is None:
+                self._io_since = now_ns
+            if (now_ns - self._io_since) * 1e-9 >= self.settings.io_error_s:
+                kinds["io"] = f"gripper error: {snap.error}"
+        else:
+            self._io_since = None
         if snap.state is not None and snap.state.hardware_error:
             kinds["hardware"] = f"gripper error: hardware error bits 0x{snap.state.hardware_error:02X}"
         for kind, why in kinds.items():

@@ -381,13 +381,16 @@ class _ScriptedLink:
         self._snap = GripperSnapshot
         self.commands = []
         self.reading = None
+        self.error = ""
 
     def command(self, q, i):
         self.commands.append((q, i))
         return len(self.commands)
 
+        self.error = ""
+
     def poll(self):
-        return self._snap(self.reading, len(self.commands), "")
+        return self._snap(self.reading, len(self.commands), self.error)
 
 
 def test_the_grasp_is_judged_by_the_jaws_feedback_only_once_it_has_closed_on_something():
@@ -423,6 +426,47 @@ def test_the_grasp_is_judged_by_the_jaws_feedback_only_once_it_has_closed_on_som
     assert pp.phase == Phase.GRASP
     reading(110, 0.75, 0.29, False)  # pressing on something: a grasp
     assert pp.phase == Phase.CARRY and followed[-1] is carry and sup.state == State.RUNNING
+
+
+def test_a_link_error_counts_only_once_it_has_lasted_io_error_s():
+    """One lost status packet (a failed reading, then a good one) is no error; a
+    link that keeps failing for io_error_s is the configured fault."""
+    from types import SimpleNamespace
+
+    from reflexd.daemon.loop.pickplace import Phase, PickPlace, PickPlaceSettings
+    from reflexd.daemon.safety.supervisor import Supervisor
+    from reflexd.daemon.safety.types import SupervisorConfig
+    from reflexd.drivers.gripper import GripperState
+    from reflexd.drivers.touch.inertia import TOUCH_LIMITS
+
+    sup = Supervisor(SupervisorConfig(), TOUCH_LIMITS)
+    sup.arm(0)
+    sup.start(0)
+    link = _ScriptedLink()
+    pp = PickPlace(link, PickPlaceSettings(poll_ticks=1, io_error_s=0.3), sup,  # type: ignore[arg-type]
+                   SimpleNamespace(follow=lambda r: None))
+    pp.begin(object(), np.zeros(3), np.ones(3))  # type: ignore[arg-type]
+
+    def at(t_ms, error=""):
+        link.error = error
+        link.reading = GripperState(t_ms * 1_000_000, 0.4, 0.1, True, 0)
+        pp.service(t_ms * 1_000_000, SimpleNamespace(), None)  # type: ignore[arg-type]
+
+    at(10, "no status from id 1 within 0.1 s")
+    at(200, "no status from id 1 within 0.1 s")  # 190 ms of failures
+    at(210)  # a good reading: the failure is over
+    at(400, "no status from id 1 within 0.1 s")
+    at(690, "no status from id 1 within 0.1 s")  # 290 ms: not yet
+    assert sup.state == State.RUNNING and pp.phase == Phase.GRASP
+    at(700, "no status from id 1 within 0.1 s")  # 300 ms without a good reading
+    assert sup.state == State.FAULT and pp.phase == Phase.FAILED
+    assert pp.failure == "gripper error: no status from id 1 within 0.1 s"
+
+
+def test_io_error_s_is_a_checked_key():
+    with pytest.raises(ConfigError, match="gripper.io_error_s"):
+        parse_config("[gripper]\nio_error_s = -1.0\n")
+    assert Config().with_overrides(**{"gripper.io_error_s": 0.5}).gripper.io_error_s == 0.5
 
 
 def test_reflexd_devices_reports_the_gripper(capsys, tmp_path):
