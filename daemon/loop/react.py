@@ -93,6 +93,10 @@ __all__ = ["DEFAULT_STRATEGY", "OBSTACLE_ANNOUNCED", "OBSTACLE_OUT_OF_REACH", "O
 
 log = logging.getLogger(__name__)
 
+#: The share of each joint's torque limit a re-planned reference may take by the arm
+#: model's inverse dynamics (:meth:`ObstacleReactor._check`); the rest is the
+#: impedance's headroom.
+REPLAN_TORQUE_FRACTION = 0.8
 #: How far ahead of the request's tick the new rows start, s.
 REPLAN_MARGIN_S = 0.1
 #: The interpreter's switch interval while a re-plan runs, s (``sys.setswitchinterval``;
@@ -114,13 +118,20 @@ class ScriptedObstacle:
     """An obstacle a :class:`~reflexd.daemon.loop.runner.TaskScript` announces once
     ``tick`` ticks have run, with the logged swap tick ``k_swap`` (m; ``strategy``
     the resolved number); ``late``: the run stopped because its plan was not ready
-    by ``k_swap``, which the replay repeats."""
+    by ``k_swap``, which the replay repeats.
+
+    ``on_reference``: ``tick`` counts the running task's reference instead (the
+    ticks its position reference has stepped), so a script can announce an
+    obstacle at a point of the motion whatever came before it (the grasp of a pick
+    and place takes as long as the jaw does); ``k_swap`` None: the reactor's
+    margin after the announcement, as for a request."""
 
     tick: int
     obstacle_m: tuple[float, float, float]
     strategy: float | None
-    k_swap: int
+    k_swap: int | None
     late: bool = False
+    on_reference: bool = False
 
 
 @dataclass(eq=False)
@@ -200,6 +211,16 @@ class ObstacleReactor:
         """A task starts following ``reference``, planned as ``task`` from ``skill``."""
         self._reference, self._skill, self._task = reference, skill, task
         self._spent.clear()  # between tasks
+
+    @property
+    def reference_tick(self) -> int | None:
+        """The ticks the running task's reference has stepped, while the task follows
+        it (None otherwise: no task, or a pick and place grasping or releasing)."""
+        sup, tick, ref = self._sup, self._tick, self._reference
+        if (sup is None or tick is None or ref is None or sup.state != State.RUNNING
+                or tick.reference is not ref):
+            return None
+        return getattr(ref.position, "k", None)
 
     @property
     def busy(self) -> bool:
@@ -429,8 +450,18 @@ class ObstacleReactor:
             job.finished.set()
 
     def _check(self, rp: Replan) -> None:
-        """The daemon's checks of a predicted reference: the workspace and the joint
-        speeds (raises ValueError naming the first point out)."""
+        """The daemon's checks of a predicted reference: the workspace, the joint
+        speeds and the torque it takes (raises ValueError naming the first point out).
+
+        The torque: the arm model's inverse dynamics M(q) q_dd + C(q, q_d) q_d + G(q)
+        of the predicted joint path must stay within :data:`REPLAN_TORQUE_FRACTION` of
+        each joint's limit. A reaction announced late is compressed in time (and the
+        catch-up adds to it), so its accelerations can be several times those of the
+        same reaction planned from the start; a reference the arm cannot follow within
+        its torque would saturate the clamp and leave the path by millimetres next to
+        the obstacle. Such an obstacle is one too close to react to in time: the task
+        stops on the ramp instead. The rest of the limit is the impedance's headroom
+        (and an unmodelled payload's weight)."""
         t = (rp.k_request + np.arange(rp.x.shape[0])) * self.period_s
         check_reference_inside(t, rp.x, self.settings)
         assert self._tick is not None
@@ -438,12 +469,29 @@ class ObstacleReactor:
         # from the swap on, every 5 ms: the speeds change slowly, and an IK with a solve
         # costs about 14 us a point
         stride = max(1, int(round(0.005 / self.period_s)))
-        for i in range(max(0, rp.k_swap - rp.k_request), rp.x.shape[0], stride):
+        tau_max = np.asarray(self._tick.arm.limits.tau_max_nm, dtype=float) * REPLAN_TORQUE_FRACTION
+        # the torque from the swap on, every tick of the catch-up's reach (the peaks are
+        # short), every 5 ms after it
+        first = max(0, rp.k_swap - rp.k_request)
+        dense = range(first, min(rp.x.shape[0], first + int(round(0.4 / self.period_s))))
+        sparse = range(dense.stop, rp.x.shape[0], stride)
+        for i in (*dense, *sparse):
             q = model.ik(rp.x[i])
-            qd = np.linalg.solve(model.jacobian(q), rp.xd[i])
-            over = np.abs(qd) > self._qd_max
+            J = model.jacobian(q)
+            qd = np.linalg.solve(J, rp.xd[i])
+            if (i - first) % stride == 0:
+                over = np.abs(qd) > self._qd_max
+                if over.any():
+                    j = int(np.argmax(over))
+                    raise ValueError(f"the re-planned reference needs joint {j + 1} at {abs(qd[j]):.3g} "
+                                     f"rad/s at tick {rp.k_request + i}, above the supervisor's limit "
+                                     f"{self._qd_max[j]:.3g} rad/s")
+            qdd = np.linalg.solve(J, rp.xdd[i] - model.jacobian_dot(q, qd) @ qd)
+            tau = model.mass_matrix(q) @ qdd + model.coriolis(q, qd) @ qd + model.gravity(q)
+            over = np.abs(tau) > tau_max
             if over.any():
                 j = int(np.argmax(over))
-                raise ValueError(f"the re-planned reference needs joint {j} at {abs(qd[j]):.3g} rad/s at "
-                                 f"tick {rp.k_request + i}, above the supervisor's limit "
-                                 f"{self._qd_max[j]:.3g} rad/s")
+                raise ValueError(f"the re-planned reference needs joint {j + 1} at {abs(tau[j]):.3g} N m "
+                                 f"at tick {rp.k_request + i}, above {REPLAN_TORQUE_FRACTION:.0%} of its "
+                                 f"{tau_max[j] / REPLAN_TORQUE_FRACTION:.3g} N m limit: too late to react "
+                                 "within the arm's torque")

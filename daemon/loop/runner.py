@@ -244,20 +244,23 @@ class TaskScript:
 
     def __init__(self, steps: Iterable[_Step]) -> None:
         ordered = sorted(steps, key=lambda step: step.tick)
-        # an obstacle comes at its tick whatever the state, as a stop does
-        self._urgent = deque(s for s in ordered if isinstance(s, ScriptedObstacle)
+        # an obstacle comes at its tick whatever the state, as a stop does; one placed
+        # on the task's reference comes when that reference has stepped so far
+        self._urgent = deque(s for s in ordered if (isinstance(s, ScriptedObstacle) and not s.on_reference)
                              or (isinstance(s, ScriptedRequest) and s.command != "reset"))
+        self._on_reference = deque(s for s in ordered if isinstance(s, ScriptedObstacle) and s.on_reference)
         self._planned = deque(s for s in ordered if isinstance(s, (ScriptedTask, ScriptedLoad)))
         self._reset = deque(s for s in ordered if isinstance(s, ScriptedRequest) and s.command == "reset")
-        self._queues = (self._urgent, self._planned, self._reset)
+        self._queues = (self._urgent, self._planned, self._reset, self._on_reference)
         self.next_tick = -1
         self._update()
 
     def _update(self) -> None:
-        heads = [q[0].tick for q in self._queues if q]
+        heads = [q[0].tick for q in self._queues if q and q is not self._on_reference]
         #: the tick of the earliest step left, -1 when none is (a plain int: the tick
-        #: path only compares it)
-        self.next_tick = min(heads) if heads else -1
+        #: path only compares it); 0 while a step waits on the task's reference, whose
+        #: tick the run's does not tell
+        self.next_tick = 0 if self._on_reference else (min(heads) if heads else -1)
 
     def __len__(self) -> int:
         return sum(len(q) for q in self._queues)
@@ -266,11 +269,16 @@ class TaskScript:
         """The steps left, by tick."""
         return sorted((s for q in self._queues for s in q), key=lambda step: step.tick)
 
-    def take(self, ticks: int, idle: bool) -> _Step | None:
+    def take(self, ticks: int, idle: bool, reference_tick: int | None = None) -> _Step | None:
         """The next step due once ``ticks`` ticks have run (``idle``: the daemon is IDLE
-        with no task pending, as a load or task needs), or None."""
+        with no task pending, as a load or task needs; ``reference_tick``: the ticks the
+        running task's reference has stepped, None while no reference runs), or None."""
         for q in self._queues:
-            if q and q[0].tick <= ticks and (idle or q is not self._planned):
+            if q is self._on_reference:
+                due = q and reference_tick is not None and q[0].tick <= reference_tick
+            else:
+                due = q and q[0].tick <= ticks and (idle or q is not self._planned)
+            if due:
                 step = q.popleft()
                 self._update()
                 return step
@@ -599,8 +607,8 @@ class Runner:
         refused request, an unreadable skill or a plan that fails is logged, not raised."""
         assert self._script is not None
         sup = r.supervisor
-        while (step := self._script.take(r.ticks, sup.state == State.IDLE
-                                         and self._pending_task is None)) is not None:
+        while (step := self._script.take(r.ticks, sup.state == State.IDLE and self._pending_task is None,
+                                         self._react.reference_tick)) is not None:
             try:
                 if isinstance(step, ScriptedObstacle):
                     self._react.script(now_ns, r.ticks, step)

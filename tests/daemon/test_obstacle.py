@@ -395,3 +395,35 @@ def test_a_plan_not_ready_by_the_swap_stops_a_clocked_loop_and_replays(skill_pat
     r = replay_run(tmp_path / "run.mcap")
     assert r.identical(r.default_tolerance_nm), (r.max_diff_nm, r.notes, r.end)
     assert r.end.startswith("IDLE: " + OBSTACLE_STOP_PREFIX + "late")
+
+
+def test_a_reaction_the_arm_cannot_follow_within_its_torque_stops_safely(skill_path, learned_skill,
+                                                                          tmp_path, monkeypatch):
+    """Announced late, the reaction is compressed in time: its inverse dynamics need
+    more than 80 % of joint 2's torque, so the task stops on the ramp with the reason.
+    With the check relaxed the same run saturates the clamp: the check is what keeps it."""
+    import reflexd.daemon.loop.react as react
+
+    cube = (0.13, 0.046, 0.04)
+    n = tick_at(learned_skill, PAPER_CM, 0.33)
+    script = [ScriptedObstacle(n, cube, 0.9, None, on_reference=True)]
+    result = Runner(config(skill_path, tmp_path, PAPER_CM, cube, **{"task.strategy": "left-forward"}),
+                    serve_socket=False, script=TaskScript(script)).run()
+    assert result.state == State.IDLE
+    assert result.reason.startswith(OBSTACLE_STOP_PREFIX + "limits: the re-planned reference needs joint 2")
+    assert "too late to react within the arm's torque" in result.reason
+    log = read_log(tmp_path / "run.mcap")
+    stop = event(log, OBSTACLE_STOP)["detail"]
+    assert stop["kind"] == "limits" and int(stop["k_swap"]) == n + MARGIN
+    stopped_peak = float(np.abs(log["tau"][:, 1]).max())
+    assert stopped_peak < 0.7 * 0.35  # the arm never neared joint 2's limit
+    check_replay(tmp_path / "run.mcap")
+
+    monkeypatch.setattr(react, "REPLAN_TORQUE_FRACTION", 10.0)
+    relaxed = tmp_path / "relaxed"
+    relaxed.mkdir()
+    result = Runner(config(skill_path, relaxed, PAPER_CM, cube, **{"task.strategy": "left-forward"}),
+                    serve_socket=False, script=TaskScript(script)).run()
+    assert result.reason == TASK_DONE
+    peak = float(np.abs(read_log(relaxed / "run.mcap")["tau"][:, 1]).max())
+    assert peak > 0.8 * 0.35  # what the check predicted: the run needs more than 80 % of the limit

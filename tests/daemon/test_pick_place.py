@@ -520,3 +520,46 @@ def test_a_hardware_error_of_the_servo_is_the_configured_fault_or_warning(skill_
         assert hw[0]["kind"] == "transition" and result.reason == "gripper error: hardware error bits 0x20"
     else:
         assert hw[0]["kind"] == "warning" and result.reason.startswith("grasp failed")
+
+
+def test_an_obstacle_announced_during_the_carry_is_cleared_and_the_object_delivered(skill_path, tmp_path,
+                                                                                    learned_skill):
+    """Pick and place with 20 g and no obstacle known at the start; one is announced
+    when the carry has run 20 % of its path (a point of the motion, whatever the grasp
+    took): the reaction is swapped in, the tool clears the box by 5 mm, the reference
+    stays continuous and the object arrives."""
+    from reflexd.daemon.loop.react import ScriptedObstacle
+    from reflexd.daemon.loop.runner import TaskScript
+    from reflexd.skills.generalize import box_clearance, generalize, obstacle_box
+
+    cube = (0.13, 0.046, 0.04)
+    s, g = np.array([0.04, 0.06, 0.005]), np.array([0.18, 0.04, 0.005])
+    plain = generalize(learned_skill, s, g, dt_s=1e-3)
+    k = int(np.argmax((plain.x - s) @ (g - s) / float(np.sum((g - s) ** 2)) >= 0.2))
+    log = tmp_path / "run.mcap"
+    cfg = config(skill_path, log, **{"gripper.payload_kg": 0.02, "sim.obstacles_m": [list(cube)]})
+    cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, obstacle_m=None))  # none known
+    result = Runner(cfg, serve_socket=False,
+                    script=TaskScript([ScriptedObstacle(k, cube, None, None, on_reference=True)])).run()
+    assert result.state == State.IDLE and result.reason == "task done", result.reason
+    _, msgs = read(log)
+    why = reasons(msgs["/events"])
+    assert why.index("pick and place: grasp confirmed") < why.index("obstacle announced") \
+        < why.index("obstacle reaction") < why.index("pick and place: at the goal, releasing")
+    ann = next(e for e in msgs["/events"] if e["reason"] == "obstacle announced")["detail"]
+    assert int(ann["k_request"]) == k and int(ann["k_swap"]) == k + 100
+    lo, hi = obstacle_box(learned_skill, np.array(cube))
+    tip = []
+    refs = []
+    with open(log, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=["/arm/state", "/reference"]):
+            d = json.loads(m.data)
+            (tip if ch.topic == "/arm/state" else refs).append(
+                d["p_board_tool_m"] if ch.topic == "/arm/state" else d["p_board_m"])
+    tip, refs = np.array(tip), np.array(refs)
+    assert box_clearance(tip, lo, hi).min() >= 0.005
+    assert box_clearance(plain.x, lo, hi).min() < 0.005  # it was in the way
+    v_max = 2.0  # m/s, far above the task's speed: no step a tick could not have made
+    assert np.abs(np.diff(refs, axis=0)).max() < v_max * 1e-3
+    end = np.array(msgs["/sim/object"][-1]["p_board_m"])
+    assert np.linalg.norm(end[:2] - GOAL_XY) < 0.01
