@@ -353,7 +353,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir = out / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    steps = 6
+    steps = 7
     print(f"[1/{steps}] recording an EMG calibration and demonstrations: the simulated demonstrator's "
           f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
     paths = _demo_record(rec_dir, args.trials, args.seed)
@@ -384,8 +384,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
     print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
-    print(f"[6/{steps}] plotting the run ...")
-    from reflexd.daemon.cli.plots import plot_run, read_run_log
+    print(f"[6/{steps}] pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
+          f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when the "
+          f"carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
+    pp_log = out / "pick_place.mcap"
+    pp_result, pp = _demo_pick_place(skill, skill_path, pp_log)
+    print(f"      ended in {pp_result.state.value}: {pp_result.reason}")
+    print(f"[7/{steps}] plotting the runs ...")
+    from reflexd.daemon.cli.plots import plot_pick_place, plot_run, read_run_log
+
+    pp_fig = plot_pick_place(out / "pick_place.png", read_run_log(pp_log), pp["extras"],
+                             start_m=pp["start_m"], goal_m=pp["goal_m"], obstacle_size_m=pp["size_m"],
+                             board_size_m=skill.board_size_m,
+                             title=f"reflexd — pick and place, {DEMO_PAYLOAD_KG * 1e3:.0f} g payload, "
+                                   "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
 
     log_arrays = read_run_log(run_log)
     n = min(len(log_arrays["p"]), len(log_arrays["p_ref"]), run_stats["running_ticks"])
@@ -412,11 +424,78 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
     print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
     print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
+    print(f"| pick and place: object placed from the goal | {pp['placed_error_mm']:.1f} mm "
+          f"({DEMO_PAYLOAD_KG * 1e3:.0f} g) |")
+    print(f"| pick and place: obstacle announced / swapped in | {pp['announced']} |")
+    print(f"| pick and place: tool's clearance from it | {pp['clearance_mm']:.1f} mm |")
+    print(f"| pick and place: tracking error in the carry (RMSE / max) | {pp['carry_rmse_mm']:.3f} / "
+          f"{pp['carry_max_mm']:.3f} mm |")
     print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
-          f"{stiffness_fig}, {run_fig}, run log {run_log} (open it in Foxglove)")
-    return 0 if not result.failed else 1
+          f"{stiffness_fig}, {run_fig}, {pp_fig}, run logs {run_log}, {pp_log} (open them in Foxglove)")
+    return 0 if not (result.failed or pp_result.failed) else 1
+
+
+#: The demo's pick and place: the payload the controller does not know, kg; the
+#: obstacle announced during the carry (x, y, height in cm) and where (the fraction
+#: of the start -> goal line the carry has covered when it is announced).
+DEMO_PAYLOAD_KG = 0.02
+DEMO_LATE_OBSTACLE_CM = (13.0, 4.6, 4.0)
+DEMO_ANNOUNCE_FRAC = 0.2
+
+
+def _demo_pick_place(skill, skill_path: Path, log_path: Path):
+    """A pick and place on the simulated arm with its gripper: the object grasped at the
+    paper's start, carried along the ordinary path (no obstacle known at the start) and
+    placed at its goal; when the carry has covered ``DEMO_ANNOUNCE_FRAC`` of the way an
+    obstacle is announced (a scripted ``reflexd obstacle``, placed on the task's
+    reference so it comes at that point of the motion whatever the grasp took), and the
+    daemon re-plans and swaps the reaction in. Lockstep, so the run is reproducible
+    (``reflexd replay`` of the log re-plans and swaps at the same tick)."""
+    from reflexd.daemon.cli.plots import read_run_extras, read_run_log
+    from reflexd.daemon.config.root import Config
+    from reflexd.daemon.loop.react import ScriptedObstacle
+    from reflexd.daemon.loop.runner import Runner, TaskScript
+    from reflexd.skills.generalize import box_clearance, generalize, obstacle_box
+
+    lift_cm = 0.5
+    start = np.array([PAPER_START_CM[0], PAPER_START_CM[1], lift_cm]) / 100
+    goal = np.array([PAPER_GOAL_CM[0], PAPER_GOAL_CM[1], lift_cm]) / 100
+    cube = tuple(v / 100 for v in DEMO_LATE_OBSTACLE_CM)
+    cfg = Config().with_overrides(**{
+        "run.skill": str(skill_path), "run.log": str(log_path), "run.clock": "lockstep", "run.emg": "none",
+        "run.state_dir": str(log_path.parent / "state"), "run.log_overwrite": True,
+        "task.start_cm": tuple(start * 100), "task.goal_cm": tuple(goal * 100),
+        "task.strategy": PAPER_STRATEGY, "task.pick_place": True,
+        "gripper.backend": "sim", "gripper.payload_kg": DEMO_PAYLOAD_KG,
+        "sim.obstacles_m": [list(cube)]})
+    plain = generalize(skill, start, goal, dt_s=1.0 / cfg.run.rate_hz)
+    along = (plain.x - start) @ (goal - start) / float(np.sum((goal - start) ** 2))
+    k = int(np.argmax(along >= DEMO_ANNOUNCE_FRAC))
+    script = TaskScript([ScriptedObstacle(k, cube, None, None, on_reference=True)])
+    result = Runner(cfg, serve_socket=False, script=script).run()
+    log = read_run_log(log_path)
+    extras = read_run_extras(log_path)
+    lo, hi = obstacle_box(skill, np.array(cube))
+    phase_t = np.asarray(extras["phase_t"])
+    carry = [t for t, ph in zip(phase_t, extras["phase"], strict=True) if ph == "carry"]
+    n = min(len(log["p"]), len(log["p_ref"]))
+    t_arm = log["t_arm"][:n]
+    in_carry = (t_arm >= carry[0]) & (t_arm <= carry[-1]) if carry else np.zeros(n, bool)
+    err = np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1)[in_carry] * 1e3
+    times = {reason: t for t, _, reason, _ in extras["events"]}
+    t0 = float(log["t_arm"][0]) if len(log["t_arm"]) else 0.0  # the run's first tick
+    announced = (f"{times['obstacle announced'] - t0:.3f} s / {times['obstacle reaction'] - t0:.3f} s"
+                 if "obstacle announced" in times and "obstacle reaction" in times else "-")
+    obj = extras["object_p"]
+    return result, {
+        "extras": extras, "start_m": start, "goal_m": goal, "size_m": float(hi[0] - lo[0]),
+        "placed_error_mm": float(np.linalg.norm(obj[-1, :2] - goal[:2]) * 1e3) if len(obj) else float("nan"),
+        "clearance_mm": float(box_clearance(log["p"], lo, hi).min() * 1e3),
+        "carry_rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
+        "carry_max_mm": float(err.max()) if err.size else float("nan"),
+        "announced": announced}
 
 
 def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:

@@ -112,7 +112,8 @@ def test_learn_reports_bad_recordings(tmp_path, capsys):
 def test_demo_runs_end_to_end(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--trials", "1"]) == 0
-    for name in ("skill.json", "reference.csv", "generalization.png", "stiffness.png", "run.png", "run.mcap"):
+    for name in ("skill.json", "reference.csv", "generalization.png", "stiffness.png", "run.png", "run.mcap",
+                 "pick_place.png", "pick_place.mcap"):
         assert (out / name).exists(), name
     # 13 demonstrations and the EMG calibration recorded before them, which the skill uses
     assert len(list((out / "recordings").glob("*.mcap"))) == 14
@@ -121,6 +122,11 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert emg["source"] == "trials" and emg["calibration_recordings"] == ["calibration-000"]
     text = capsys.readouterr().out
     assert "| generalised path: clearance |" in text
+    # the pick and place: delivered, and the obstacle announced mid-motion cleared
+    placed = re.search(r"\| pick and place: object placed from the goal \| ([0-9.]+) mm", text)
+    clear = re.search(r"\| pick and place: tool's clearance from it \| ([0-9.]+) mm", text)
+    assert placed and float(placed.group(1)) < 10.0 and clear and float(clear.group(1)) >= 5.0
+    assert "ended in IDLE: task done" in text.split("[6/7]")[1]
 
 
 def test_run_on_a_device_arm_defaults_to_the_realtime_clock(tmp_path):

@@ -99,3 +99,53 @@ def test_a_skill_without_its_emg_calibration_cannot_draw_the_cases(learned_skill
     bare = dataclasses.replace(learned_skill, emg={})
     with pytest.raises(ValueError, match="lacks its calibration or map"):
         stiffness_cases(bare, synthetic_trials)
+
+
+# -- the pick and place figure (Fig. 11 analogue) ---------------------------------------
+
+
+def test_the_pick_place_figure_marks_the_phases_and_where_the_obstacle_appeared(tmp_path, monkeypatch):
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from reflexd.daemon.cli import plots
+
+    t = np.arange(0.0, 2.0, 0.001)
+    p = np.column_stack([0.04 + 0.07 * t, 0.06 - 0.01 * t, np.full_like(t, 0.005)])
+    log = {"t_cmd": t, "tau": np.column_stack([0.01 * np.sin(t), 0.1 + 0 * t, 0.05 + 0 * t]),
+           "t_arm": t, "p": p, "p_ref": p + 1e-4}
+    phases = ["grasp"] * 200 + ["carry"] * 1500 + ["release"] * 300
+    extras = {"events": [(0.6, "info", "obstacle announced", {"obstacle_m": json.dumps([0.13, 0.046, 0.04])}),
+                         (0.7, "info", "obstacle reaction", {"k_swap": "500"})],
+              "phase_t": list(t), "phase": phases, "object_p": p.copy(), "object_held": [True] * len(t)}
+    seen = {}
+    real_close = plt.close
+
+    def keep(fig):
+        axes = fig.axes
+        seen["titles"] = [ax.get_title() for ax in axes]
+        seen["vlines"] = sorted({float(line.get_xdata()[0]) for line in axes[0].get_lines()
+                                 if line.get_linestyle() in ("--", ":")})
+        seen["spans"] = [patch for patch in axes[0].patches]
+        top = axes[3]
+        seen["boxes"] = [(patch.get_x(), patch.get_y(), patch.get_width()) for patch in top.patches]
+        seen["marker"] = [tuple(line.get_xydata()[0]) for line in top.get_lines()
+                          if line.get_label() == "where it appeared"]
+        real_close(fig)
+
+    monkeypatch.setattr(plt, "close", keep)
+    out = plots.plot_pick_place(tmp_path / "pp.png", log, extras, start_m=p[0], goal_m=p[-1],
+                                obstacle_size_m=0.02, board_size_m=(0.21, 0.13))
+    assert out.stat().st_size > 10_000
+    assert seen["titles"] == ["(a) joint 1", "(b) joint 2", "(c) joint 3", "(d) planned and real path"]
+    assert seen["vlines"] == [0.6, 0.7]  # announced, swapped in
+    assert len(seen["spans"]) == 3  # grasp, carry, release
+    (box,) = seen["boxes"]
+    assert np.allclose(box, (12.0, 3.6, 2.0))  # the 2 cm box centred at (13, 4.6) cm
+    (marker,) = seen["marker"]
+    assert np.allclose(marker, p[600, :2] * 100)  # the tool's position when it was announced
