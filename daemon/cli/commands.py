@@ -384,20 +384,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
     print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
-    print(f"[6/{steps}] pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
-          f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when the "
-          f"carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
     pp_log = out / "pick_place.mcap"
-    pp_result, pp = _demo_pick_place(skill, skill_path, pp_log)
-    print(f"      ended in {pp_result.state.value}: {pp_result.reason}")
+    pp_result, pp = _demo_pick_place_step(f"[6/{steps}]", skill, skill_path, pp_log)
     print(f"[7/{steps}] plotting the runs ...")
-    from reflexd.daemon.cli.plots import plot_pick_place, plot_run, read_run_log
+    from reflexd.daemon.cli.plots import plot_run, read_run_log
 
-    pp_fig = plot_pick_place(out / "pick_place.png", read_run_log(pp_log), pp["extras"],
-                             start_m=pp["start_m"], goal_m=pp["goal_m"], obstacle_size_m=pp["size_m"],
-                             board_size_m=skill.board_size_m,
-                             title=f"reflexd — pick and place, {DEMO_PAYLOAD_KG * 1e3:.0f} g payload, "
-                                   "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
+    pp_fig = _demo_pick_place_figure(out / "pick_place.png", skill, pp_log, pp)
 
     log_arrays = read_run_log(run_log)
     n = min(len(log_arrays["p"]), len(log_arrays["p_ref"]), run_stats["running_ticks"])
@@ -424,12 +416,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
           f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
     print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
     print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
-    print(f"| pick and place: object placed from the goal | {pp['placed_error_mm']:.1f} mm "
-          f"({DEMO_PAYLOAD_KG * 1e3:.0f} g) |")
-    print(f"| pick and place: obstacle announced / swapped in | {pp['announced']} |")
-    print(f"| pick and place: tool's clearance from it | {pp['clearance_mm']:.1f} mm |")
-    print(f"| pick and place: tracking error in the carry (RMSE / max) | {pp['carry_rmse_mm']:.3f} / "
-          f"{pp['carry_max_mm']:.3f} mm |")
+    _print_pick_place_rows(pp)
     print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
@@ -496,6 +483,33 @@ def _demo_pick_place(skill, skill_path: Path, log_path: Path):
         "carry_rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
         "carry_max_mm": float(err.max()) if err.size else float("nan"),
         "announced": announced}
+
+
+def _demo_pick_place_step(step: str, skill, skill_path: Path, pp_log: Path):
+    print(f"{step} pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
+          f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when the "
+          f"carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
+    pp_result, pp = _demo_pick_place(skill, skill_path, pp_log)
+    print(f"      ended in {pp_result.state.value}: {pp_result.reason}")
+    return pp_result, pp
+
+
+def _print_pick_place_rows(pp: dict) -> None:
+    print(f"| pick and place: object placed from the goal | {pp['placed_error_mm']:.1f} mm "
+          f"({DEMO_PAYLOAD_KG * 1e3:.0f} g) |")
+    print(f"| pick and place: obstacle announced / swapped in | {pp['announced']} |")
+    print(f"| pick and place: tool's clearance from it | {pp['clearance_mm']:.1f} mm |")
+    print(f"| pick and place: tracking error in the carry (RMSE / max) | {pp['carry_rmse_mm']:.3f} / "
+          f"{pp['carry_max_mm']:.3f} mm |")
+
+
+def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
+    from reflexd.daemon.cli.plots import plot_pick_place, read_run_log
+
+    return plot_pick_place(path, read_run_log(pp_log), pp["extras"], start_m=pp["start_m"],
+                           goal_m=pp["goal_m"], obstacle_size_m=pp["size_m"], board_size_m=skill.board_size_m,
+                           title=f"reflexd — pick and place, {DEMO_PAYLOAD_KG * 1e3:.0f} g payload, "
+                                 "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
 
 
 def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
