@@ -11,7 +11,7 @@ they enter are described). Each key is checked on construction, errors naming
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from reflexd.checks import Bounds
 from reflexd.daemon.config.values import (
@@ -127,17 +127,3 @@ class GripperSection:
     @property
     def enabled(self) -> bool:
         return self.backend != NO_GRIPPER
-
-    def pick_place_settings(self, rate_hz: float) -> Any:
-        """The :class:`~reflexd.daemon.loop.pickplace.PickPlaceSettings` of these keys at
-        the control rate ``rate_hz`` (Hz)."""
-        from reflexd.daemon.loop.pickplace import PickPlaceSettings
-
-        return PickPlaceSettings(
-            open_rad=self.open_rad, closed_rad=self.closed_rad, grip_current_a=self.grip_current_a,
-            grasp_min_gap_rad=self.grasp_min_gap_rad, grasp_current_fraction=self.grasp_current_fraction,
-            drop_margin_rad=self.drop_margin_rad, grasp_timeout_s=self.grasp_timeout_s,
-            release_timeout_s=self.release_timeout_s, settle_timeout_s=self.settle_timeout_s,
-            settle_error_m=self.settle_error_m, on_drop=self.on_drop, on_gripper_error=self.on_gripper_error,
-            io_error_s=self.io_error_s,
-            poll_ticks=max(1, round(rate_hz / self.poll_hz)))

@@ -19,7 +19,7 @@ from reflexd.daemon.config.root import Config
 from reflexd.daemon.config.values import ConfigError
 from reflexd.daemon.loop.backends import gripper_backend
 from reflexd.daemon.loop.gripper_link import GripperLink
-from reflexd.daemon.loop.pickplace import PickPlace
+from reflexd.daemon.loop.pickplace import PickPlace, PickPlaceSettings
 from reflexd.daemon.loop.tick import Tick
 from reflexd.daemon.safety.supervisor import Supervisor
 from reflexd.drivers.arm import Arm
@@ -80,7 +80,7 @@ def build_pick_place(cfg: Config, arm: Arm, supervisor: Supervisor, tick: Tick) 
         if not lo <= v <= hi:
             raise ConfigError(f"gripper.{key}", f"{v:g} rad is outside the {gripper.name} jaw's range "
                                                 f"{lo:g} .. {hi:g} rad")
-    settings = cfg.gripper.pick_place_settings(cfg.run.rate_hz)
+    settings = PickPlaceSettings.from_section(cfg.gripper, cfg.run.rate_hz)
     link = GripperLink(gripper, period_s=1.0 / cfg.gripper.poll_hz)
     return PickPlace(link, settings, supervisor, tick, object_pose=_object_pose(gripper))
 

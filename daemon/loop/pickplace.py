@@ -47,12 +47,13 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
+from reflexd.daemon.config.gripper import GripperSection
 from reflexd.daemon.loop.gripper_link import GripperLink, GripperSnapshot
 from reflexd.daemon.loop.tick import Reference, Tick, TickRecord
 from reflexd.daemon.safety.supervisor import Supervisor
@@ -80,6 +81,9 @@ class Phase(IntEnum):
     FAILED = 5
 
 
+_KEYS = GripperSection()
+
+
 @dataclass(frozen=True)
 class PickPlaceSettings:
     """How the gripper is used (the ``[gripper]`` keys of the same names; module docstring).
@@ -96,20 +100,27 @@ class PickPlaceSettings:
         poll_ticks: the gripper is read every this many ticks.
     """
 
-    open_rad: float = 0.0
-    closed_rad: float = 1.5
-    grip_current_a: float = 0.3
-    grasp_min_gap_rad: float = 0.1
-    grasp_current_fraction: float = 0.8
-    drop_margin_rad: float = 0.1
-    grasp_timeout_s: float = 2.0
-    release_timeout_s: float = 2.0
-    settle_timeout_s: float = 1.0
-    settle_error_m: float = 0.002
-    on_drop: str = "warn"
-    on_gripper_error: str = "fault"
-    poll_ticks: int = 10
-    io_error_s: float = 0.3
+    # the defaults are the [gripper] section's (one source for both)
+    open_rad: float = _KEYS.open_rad
+    closed_rad: float = _KEYS.closed_rad
+    grip_current_a: float = _KEYS.grip_current_a
+    grasp_min_gap_rad: float = _KEYS.grasp_min_gap_rad
+    grasp_current_fraction: float = _KEYS.grasp_current_fraction
+    drop_margin_rad: float = _KEYS.drop_margin_rad
+    grasp_timeout_s: float = _KEYS.grasp_timeout_s
+    release_timeout_s: float = _KEYS.release_timeout_s
+    settle_timeout_s: float = _KEYS.settle_timeout_s
+    settle_error_m: float = _KEYS.settle_error_m
+    on_drop: str = _KEYS.on_drop
+    on_gripper_error: str = _KEYS.on_gripper_error
+    poll_ticks: int = 10  # [gripper] poll_hz at the default 1 kHz
+    io_error_s: float = _KEYS.io_error_s
+
+    @classmethod
+    def from_section(cls, section: GripperSection, rate_hz: float) -> PickPlaceSettings:
+        """The settings of a ``[gripper]`` section at the control rate ``rate_hz`` (Hz)."""
+        keys = {f.name: getattr(section, f.name) for f in fields(cls) if f.name != "poll_ticks"}
+        return cls(**keys, poll_ticks=max(1, round(rate_hz / section.poll_hz)))
 
     @property
     def closing(self) -> float:
