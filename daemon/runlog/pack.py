@@ -92,6 +92,14 @@ _GRIPPER_LEN = GRIPPER.size - HEADER.size
 _SIM_OBJECT_LEN = SIM_OBJECT.size - HEADER.size
 _MAX_U32 = 0xFFFFFFFF
 
+#: The five fixed records of a tick (``/arm/state``, ``/arm/command``, ``/reference``,
+#: ``/emg/stiffness``, ``/loop/timing``) as one struct: their formats joined, so one
+#: ``pack_into`` writes exactly the bytes of the five ``log_*`` calls (little-endian,
+#: no padding between fields, so no padding between records either).
+_TICK = struct.Struct("<" + "".join(r.format.lstrip("<") for r in (ARM_STATE, COMMAND, REFERENCE,
+                                                                    STIFFNESS, TIMING)))
+_TICK_RECORDS = 5
+
 
 def _floats(*vectors: Sequence[float] | Sequence[bool]) -> list:
     """The vectors' elements in one flat list (one ``tolist()`` per numpy array is
@@ -157,10 +165,56 @@ class TickPath:
         ``/reference``, ``/emg/stiffness``, the supervisor's events, then
         ``/loop/timing``. Never blocks (but for ``block_when_full``); returns what
         :meth:`flush_tick` returns.
+
+        The five fixed records are packed by one ``pack_into`` of :data:`_TICK` (a
+        fifth of the cost of five ``log_*`` calls) and are byte for byte what those
+        calls pack. The events are queued first: they go on the reliable queue, not
+        in the batch, so the byte stream is the same, and ``log_drops`` in
+        ``/loop/timing`` still counts an event the queue refused. When the five do
+        not all fit in the batch, or a value does not pack (a caller bug), the
+        records are packed one by one as the ``log_*`` methods do, with the same
+        drops and the same ``struct.error``.
         """
+        emg = tick.emg
+        if emg is not None and len(emg):
+            self.log_emg(emg)
+        if tick.events:
+            self.log_events(tick.events)
+        off = self._n
+        end = off + _TICK.size
+        if end > self._cap:
+            self._put_records(tick)
+            return self.flush_tick()
         now = tick.stamp_ns
-        if tick.emg is not None and len(tick.emg):
-            self.log_emg(tick.emg)
+        s = tick.state
+        t = tick.terms
+        x = tick.stiffness
+        try:
+            _TICK.pack_into(
+                self._buf, off,
+                K_ARM_STATE, _ARM_LEN, now, *s.q_rad.tolist(), *s.qd_rad_s.tolist(), *s.gimbal_rad.tolist(),
+                s.buttons, *s.p_board_tool_m.tolist(),
+                K_COMMAND, _COMMAND_LEN, now, *tick.tau_nm.tolist(), *t.tau_unclamped_nm.tolist(),
+                *t.tau_e_hat_nm.tolist(), *t.k_imp_nm_s_rad.tolist(), *t.r_rad_s.tolist(),
+                *t.saturated.tolist(), _STATE_CODE[tick.supervisor_state],
+                K_REFERENCE, _REFERENCE_LEN, now, *tick.reference.ravel().tolist(), *tick.q_ref_rad.tolist(),
+                x,
+                K_STIFFNESS, _STIFFNESS_LEN, now, x, tick.activation, tick.source,
+                K_TIMING, _TIMING_LEN, now, tick.k, tick.lateness_ns, tick.cost_ns, tick.missed, self._drops)
+        except (AttributeError, TypeError, ValueError, struct.error):
+            # not (3,) float arrays, or a value out of range: the per-record path packs what
+            # it can and raises what it raised before
+            self._put_records(tick)
+            return self.flush_tick()
+        self._stamp = now
+        self._n = end
+        self._nrec += _TICK_RECORDS
+        return self.flush_tick()
+
+    def _put_records(self, tick: TickRecord) -> None:
+        """:meth:`put`'s five fixed records, one ``log_*`` call each (:meth:`put` has
+        packed the EMG batch and queued the events)."""
+        now = tick.stamp_ns
         s = tick.state
         self.log_arm_state(now, s.q_rad, s.qd_rad_s, s.gimbal_rad, s.buttons, s.p_board_tool_m)
         t = tick.terms
@@ -169,10 +223,7 @@ class TickPath:
         ref = tick.reference
         self.log_reference(now, ref[0], ref[1], ref[2], tick.q_ref_rad, tick.stiffness)
         self.log_stiffness(now, tick.stiffness, tick.activation, tick.source)
-        if tick.events:
-            self.log_events(tick.events)
         self.log_timing(now, tick.k, tick.lateness_ns, tick.cost_ns, tick.missed)
-        return self.flush_tick()
 
     def log_events(self, events: Iterable[Event]) -> None:
         """``/events``: the supervisor's events, each with its stamp, kind, states,
