@@ -24,7 +24,13 @@ class KinematicModel(Protocol):
     """The arm's kinematics in the board frame. A model may also offer
     ``jacobian_rows(q)`` and ``jacobian_dot_rows(q, qd)``, the same numbers as
     rows of Python floats (nested lists); :class:`JointReference` then calls
-    them instead (no array written and read back), and must get the same bits."""
+    them instead (no array written and read back), and must get the same bits.
+
+    A model may offer, beyond those, ``ik_jacobian_rows(p)`` -> (q as three floats,
+    J(q) rows, an opaque tuple of q's sines) and ``jacobian_dot_trig_rows(that tuple,
+    qd0, qd1, qd2)`` -> Jdot rows, the same numbers again from one reading of the
+    point and one set of sines (both or neither); :class:`JointReference` then uses
+    those."""
 
     def ik(self, p_board_m: np.ndarray) -> np.ndarray: ...
 
@@ -66,9 +72,15 @@ class JointReference:
         """
         m = self.model
         q = self.q
-        q[:] = m.ik(p_m)
-        rows = getattr(m, "jacobian_rows", None)
-        J = rows(q) if rows is not None else _rows33(m.jacobian(q))
+        fused = getattr(m, "ik_jacobian_rows", None)
+        if fused is not None:
+            (q0, q1, q2), J, trig = fused(p_m)
+            q[0], q[1], q[2] = q0, q1, q2
+        else:
+            trig = None
+            q[:] = m.ik(p_m)
+            rows = getattr(m, "jacobian_rows", None)
+            J = rows(q) if rows is not None else _rows33(m.jacobian(q))
         (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = J
         # cofactors of the first row, then det J along it
         k00 = j11 * j22 - j12 * j21
@@ -90,8 +102,11 @@ class JointReference:
         x2 = (k02 * b0 + k12 * b1 + k22 * b2) / det
         qd = self.qd
         qd[0], qd[1], qd[2] = x0, x1, x2
-        rows = getattr(m, "jacobian_dot_rows", None)
-        Jd = rows(q, qd) if rows is not None else _rows33(m.jacobian_dot(q, qd))
+        if trig is not None:
+            Jd = m.jacobian_dot_trig_rows(trig, x0, x1, x2)
+        else:
+            rows = getattr(m, "jacobian_dot_rows", None)
+            Jd = rows(q, qd) if rows is not None else _rows33(m.jacobian_dot(q, qd))
         (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = Jd
         a0, a1, a2 = _floats3(a_m_s2)
         b0 = a0 - (d00 * x0 + d01 * x1 + d02 * x2)

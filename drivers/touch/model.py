@@ -239,7 +239,14 @@ class TouchModel:
         message) if the point is out of reach, on the base axis or only
         reachable outside the joint limits.
         """
-        bx, by, bz = _floats3(p_board_m, "p_board_m")
+        q1, q2, q3 = self._ik_floats(_floats3(p_board_m, "p_board_m"))
+        o = _out3(out)
+        o[0], o[1], o[2] = q1, q2, q3
+        return o
+
+    def _ik_floats(self, b: list[float]) -> tuple[float, float, float]:
+        """:meth:`ik` of a board-frame point given as three floats, as floats (raises as ik)."""
+        bx, by, bz = b
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = self._R
         tx, ty, tz = self._t
         px = r00 * bx + r01 * by + r02 * bz + tx
@@ -263,9 +270,20 @@ class TouchModel:
             # The slow reference path raises with the detailed message.
             tk.ik(np.array([px, py, pz]), self.geometry)
             raise ValueError(f"point {[bx, by, bz]} m (board frame) is not reachable")
-        o = _out3(out)
-        o[0], o[1], o[2] = q1, q2, q3
-        return o
+        return q1, q2, q3
+
+    def ik_jacobian_rows(self, p_board_m: np.ndarray) -> tuple[tuple[float, float, float], list[list[float]],
+                                                               tuple[float, ...]]:
+        """The joint reference's per-tick kinematics in one call: ``q = ik(p_board_m)``
+        as three floats, :meth:`jacobian_rows` of that q, and the sines of q for
+        :meth:`jacobian_dot_trig_rows` (an opaque tuple). The same expressions as
+        those methods, so the same bits; q is neither written to an array nor read
+        back, and its sines are taken once for both Jacobians. Raises as :meth:`ik`."""
+        q = self._ik_floats(_floats3(p_board_m, "p_board_m"))
+        q1, q2, q3 = q
+        c2, s3 = math.cos(q2), math.sin(q3)
+        trig = (math.sin(q1), math.cos(q1), math.sin(q2), c2, s3, math.cos(q3), self._l1 * c2 + self._l2 * s3)
+        return q, self._jacobian_trig_rows(trig), trig
 
     def jacobian(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad)."""
@@ -273,8 +291,12 @@ class TouchModel:
 
     def jacobian_rows(self, q_rad: np.ndarray) -> list[list[float]]:
         """:meth:`jacobian` as rows of Python floats (the same bits; no array written)."""
+        return self._jacobian_trig_rows(self._trig(q_rad))
+
+    def _jacobian_trig_rows(self, trig: tuple[float, ...]) -> list[list[float]]:
+        """:meth:`jacobian_rows` from :meth:`_trig`'s tuple."""
         l1, l2 = self._l1, self._l2
-        s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
+        s1, c1, s2, c2, s3, c3, r = trig
         # Device-frame Jacobian (touch_kinematics.jacobian), rows x, y, z.
         j = ((-r * c1, l1 * s2 * s1, -l2 * c3 * s1),
              (0.0, l1 * c2, l2 * s3),
@@ -291,8 +313,15 @@ class TouchModel:
 
     def jacobian_dot_rows(self, q_rad: np.ndarray, qd_rad_s: np.ndarray) -> list[list[float]]:
         """:meth:`jacobian_dot` as rows of Python floats (the same bits; no array written)."""
-        s1, c1, s2, c2, s3, c3, r = self._trig(q_rad)
+        trig = self._trig(q_rad)
         w1, w2, w3 = _floats3(qd_rad_s, "qd_rad_s")
+        return self.jacobian_dot_trig_rows(trig, w1, w2, w3)
+
+    def jacobian_dot_trig_rows(self, trig: tuple[float, ...], w1: float, w2: float,
+                               w3: float) -> list[list[float]]:
+        """:meth:`jacobian_dot_rows` of the q whose sines ``trig`` holds (from
+        :meth:`ik_jacobian_rows`) and of qd = (w1, w2, w3) floats: the same bits."""
+        s1, c1, s2, c2, s3, c3, r = trig
         l1, l2 = self._l1, self._l2
         rd = -l1 * s2 * w2 + l2 * c3 * w3
         j = ((-rd * c1 + r * s1 * w1, l1 * (c2 * s1 * w2 + s2 * c1 * w1),

@@ -530,10 +530,33 @@ def test_joint_reference_rows_and_arrays_give_the_same_bits():
     class Arrays:  # the same kinematics without the *_rows methods
         ik, jacobian, jacobian_dot = model.ik, model.jacobian, model.jacobian_dot
 
-    fused, arrays = JointReference(model), JointReference(Arrays())
+    class Rows(Arrays):  # the *_rows methods without the fused ik_jacobian_rows
+        jacobian_rows, jacobian_dot_rows = model.jacobian_rows, model.jacobian_dot_rows
+
+    fused, arrays, rows = JointReference(model), JointReference(Arrays()), JointReference(Rows())
     for p, v, a in reachable_points(np.random.default_rng(6), model, 500):
-        for x, y in zip(fused.step(p, v, a), arrays.step(p, v, a), strict=True):
+        for x, y, z in zip(fused.step(p, v, a), arrays.step(p, v, a), rows.step(p, v, a), strict=True):
             np.testing.assert_array_equal(x, y)
+            np.testing.assert_array_equal(x, z)
+
+
+def test_touch_model_fused_kinematics_are_the_separate_methods_bits():
+    model = TouchModel(gripper=True)
+    rng = np.random.default_rng(9)
+    for p, _v, _ in reachable_points(rng, model, 1000):
+        (q0, q1, q2), J, trig = model.ik_jacobian_rows(p)
+        q = model.ik(p)
+        assert [q0, q1, q2] == q.tolist()
+        assert J == model.jacobian_rows(q)
+        qd = rng.normal(0, 2.0, 3)
+        w0, w1, w2 = qd.tolist()
+        assert model.jacobian_dot_trig_rows(trig, w0, w1, w2) == model.jacobian_dot_rows(q, qd)
+    far = np.array([5.0, 5.0, 5.0])
+    with pytest.raises(ValueError) as fused:
+        model.ik_jacobian_rows(far)
+    with pytest.raises(ValueError) as separate:
+        model.ik(far)
+    assert str(fused.value) == str(separate.value)
 
 
 @pytest.mark.parametrize("J, det", [
