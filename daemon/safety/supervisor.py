@@ -226,7 +226,8 @@ class Supervisor:
         late = self._count_overruns(overruns)
         s = self._state
         # RUNNING first: the common case, without the set lookup's Python-level enum hash
-        if s is State.RUNNING or s in MONITORED:
+        if ((s is State.RUNNING or s in MONITORED)
+                and not self._passes(now_ns, state, tau_cmd_nm, emg_last_ns)):
             trip = self._find_trip(now_ns, state, tau_cmd_nm, emg_last_ns, late)
             if trip is not None:
                 self._enter_fault(now_ns, trip)
@@ -390,6 +391,43 @@ class Supervisor:
     def _finite(self, a: np.ndarray) -> bool:
         """All of a (3,) array finite (:func:`_all_finite` on its values)."""
         return _all_finite(_floats3(a))
+
+    def _passes(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray, emg_last_ns: int | None) -> bool:
+        """The healthy tick's fast path: True only when every check of :meth:`_find_trip`
+        passes and none has anything to record (no EMG staleness change to warn of).
+        One call, the arrays read with ``tolist`` and every limit compared inline; False
+        (anything unusual: a failing check, an EMG change, inputs that are not (3,)
+        float arrays, a sum of the values that overflows) sends the tick through
+        :meth:`_find_trip`, which finds the trip or the event, so the outcome of a
+        check is :meth:`_find_trip`'s whichever path it takes."""
+        try:
+            q0, q1, q2 = state.q_rad.tolist()
+            w0, w1, w2 = state.qd_rad_s.tolist()
+            g0, g1, g2 = state.gimbal_rad.tolist()
+            p0, p1, p2 = state.p_board_tool_m.tolist()
+            t0, t1, t2 = tau_cmd_nm.tolist()
+        except (AttributeError, TypeError, ValueError):
+            return False
+        # a NaN or an infinity anywhere makes the sum non-finite (inf - inf is NaN)
+        if not math.isfinite(q0 + q1 + q2 + w0 + w1 + w2 + g0 + g1 + g2 + p0 + p1 + p2 + t0 + t1 + t2):
+            return False
+        if now_ns - self._sample_ns > self._arm_stale_ns:
+            return False
+        a0, a1, a2 = self._tau_trip_f
+        if abs(t0) > a0 or abs(t1) > a1 or abs(t2) > a2:
+            return False
+        a0, a1, a2 = self._qd_max_f
+        if abs(w0) > a0 or abs(w1) > a1 or abs(w2) > a2:
+            return False
+        if self._state is not State.STOPPING:
+            (a0, a1, a2), (b0, b1, b2) = self._ws_min_f, self._ws_max_f
+            if p0 < a0 or p1 < a1 or p2 < a2 or p0 > b0 or p1 > b1 or p2 > b2:
+                return False
+        if emg_last_ns is not None and (now_ns - emg_last_ns > self._emg_stale_ns) != self._emg_stale:
+            return False
+        cfg = self._cfg
+        return not (self._consecutive > cfg.max_consecutive_overruns
+                    or self._window_sum > cfg.max_overrun_fraction * len(self._window))
 
     def _find_trip(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray,
                    emg_last_ns: int | None, late: int) -> _Trip | None:

@@ -726,6 +726,51 @@ def test_supervisor_matches_the_numpy_checks(seed):
                               Check.TORQUE, Check.SPEED, Check.WORKSPACE)} <= trips, trips
 
 
+def test_supervisor_fast_path_passes_only_ticks_without_a_trip_or_an_event():
+    """Supervisor._passes (the healthy tick's fast path) against _find_trip: True only
+    where _find_trip finds nothing and records nothing; True on most healthy ticks (so
+    the fast path is the one taken); False at each limit's first value over."""
+    rng = np.random.default_rng(21)
+    cfg = SupervisorConfig()
+    t = 1_000_000_000
+    sup, _ = started(t, cfg)
+    passed = 0
+    for _ in range(3000):
+        t += 1_000_000
+        state = random_state(rng, t - int(rng.choice([0] * 200 + [60_000_000])), cfg)
+        tau = rng.normal(0, 0.05, 3)
+        emg = t - int(rng.choice([0] * 100 + [200_000_000]))
+        sup._sample_ns = state.stamp_ns
+        fast = sup._passes(t, state, tau, emg)
+        events_before = len(sup._events)
+        stale_before = sup._emg_stale
+        trip = sup._find_trip(t, state, tau, emg, 0)
+        if fast:
+            passed += 1
+            assert trip is None and len(sup._events) == events_before and sup._emg_stale == stale_before
+    assert passed > 2000
+    centre = 0.5 * (np.asarray(cfg.workspace_min_board_m) + cfg.workspace_max_board_m)
+    hi = np.asarray(cfg.workspace_max_board_m) + cfg.workspace_margin_m
+    sup, _ = started(t, cfg)
+    t += 1_000_000
+    sup._sample_ns = t
+
+    def passes(tau=None, qd=None, p=centre, emg=None):
+        qd = np.zeros(3) if qd is None else np.asarray(qd, dtype=float)
+        state = ArmState(t, np.zeros(3), qd, np.zeros(3), 0, np.asarray(p, dtype=float))
+        return sup._passes(t, state, np.zeros(3) if tau is None else tau, emg)
+
+    assert passes(tau=TMAX) and passes(tau=-TMAX)  # a command clamped to the limit passes
+    assert not passes(tau=TMAX * np.array([1.0, 1.0, 1.0 + 2e-12]))
+    qd_max = np.asarray(TOUCH_LIMITS.qd_max_rad_s, dtype=float)
+    assert passes(qd=qd_max) and not passes(qd=qd_max * np.array([1.0, 1.0 + 1e-15, 1.0]))
+    assert passes(p=np.array([centre[0], hi[1], centre[2]]))
+    assert not passes(p=np.array([centre[0], np.nextafter(hi[1], 1.0), centre[2]]))
+    assert not passes(tau=np.array([0.0, np.nan, 0.0]))
+    assert not passes(tau=np.zeros(2)) and not passes(tau=[0.0, 0.0, 0.0])
+    assert passes(emg=t) and not passes(emg=t - cfg.emg_stale_ns - 1)  # a change to warn of
+
+
 def test_check_torque_matches_the_numpy_check():
     rng = np.random.default_rng(11)
     cases = [rng.normal(0, 0.25, 3) for _ in range(3000)]
