@@ -591,8 +591,7 @@ class Logger(TickPath):
         ``block_when_full`` mode only; False if the deadline passed or the writer died."""
         view = memoryview(data)
         off = 0
-        poller = select.poll()
-        poller.register(self._fd, select.POLLOUT)
+        poller = None  # made when the pipe is first full: a write that finds room needs none
         while off < len(view):
             try:
                 off += os.write(self._fd, view[off:])
@@ -602,6 +601,9 @@ class Logger(TickPath):
             except BrokenPipeError:
                 self._mark_dead("broken pipe")
                 return False
+            if poller is None:
+                poller = select.poll()
+                poller.register(self._fd, select.POLLOUT)
             if deadline is None:
                 if not self.writer_alive():
                     return False
