@@ -22,8 +22,8 @@ supervisor's staleness check compares like with like for every backend.
 
 Allocation. :meth:`Tick.step` allocates nothing on the healthy path beyond what
 the backends return: its :class:`TickRecord` is made once and overwritten every
-tick (copy what you keep). The arm's state, the EMG batch and the supervisor's
-events are held by reference.
+tick (copy what you keep). The arm's state, the EMG batch, the joint reference
+and the supervisor's events are held by reference.
 """
 
 from __future__ import annotations
@@ -309,7 +309,9 @@ class TickRecord:
             the loop's clock, ns.
         emg: the EMG batch this tick received (possibly empty), or None without EMG.
         reference: (3, 3) tool position, velocity, acceleration, board frame (m, m/s, m/s^2).
-        q_ref_rad, qd_ref_rad_s, qdd_ref_rad_s2: (3,) the joint reference.
+        q_ref_rad, qd_ref_rad_s, qdd_ref_rad_s2: (3,) the joint reference (held by
+            reference: the joint reference's arrays, or in a passive tick the arm
+            state's q and qd and a zero array; never write into them).
         stiffness: the X^sf the law used; activation: the EMG activation;
             source: where the stiffness came from.
         terms: the law's terms (the law's own object).
@@ -467,9 +469,9 @@ class Tick:
         else:
             rec.reference[0] = s.p_board_tool_m
             rec.reference[1:] = 0.0
-        rec.q_ref_rad[:] = q_d
-        rec.qd_ref_rad_s[:] = qd_d
-        rec.qdd_ref_rad_s2[:] = qdd_d
+        # by reference: the joint reference's own arrays (overwritten by its next step, as
+        # the record is by the next tick), or the arm state's in a passive tick
+        rec.q_ref_rad, rec.qd_ref_rad_s, rec.qdd_ref_rad_s2 = q_d, qd_d, qdd_d
         rec.stiffness, rec.source = x_sf, src
         rec.activation = 0.0 if emg is None else emg.activation
         rec.terms = terms
