@@ -438,9 +438,15 @@ class TickPath:
             if self._reliable and not self._send_reliable_blocking():
                 self._drops += nrec
                 return False
-            if n and not self._write_all(self._view[:n], None):
-                self._drops += nrec
-                return False
+            if n:
+                # one write when the pipe has room (the common case); _write_all waits for the rest
+                try:
+                    sent = os.write(fd, self._view[:n])
+                except (BlockingIOError, BrokenPipeError):  # _write_all waits, or marks the writer dead
+                    sent = 0
+                if sent < n and not self._write_all(self._view[sent:n], None):
+                    self._drops += nrec
+                    return False
             self._bytes_sent += n
             self._records_sent += nrec
             return True
