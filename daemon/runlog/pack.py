@@ -166,9 +166,9 @@ class TickPath:
         ``/loop/timing``. Never blocks (but for ``block_when_full``); returns what
         :meth:`flush_tick` returns.
 
-        The five fixed records are packed by one ``pack_into`` of :data:`_TICK` (a
-        fifth of the cost of five ``log_*`` calls) and are byte for byte what those
-        calls pack. The events are queued first: they go on the reliable queue, not
+        The five fixed records are packed by one ``pack_into`` of :data:`_TICK` (about
+        half the cost of the five ``log_*`` calls, ``benchmarks/logwriter.py``) and are
+        byte for byte what those calls pack. The events are queued first: they go on the reliable queue, not
         in the batch, so the byte stream is the same, and ``log_drops`` in
         ``/loop/timing`` still counts an event the queue refused. When the five do
         not all fit in the batch, or a value does not pack (a caller bug), the
