@@ -49,11 +49,15 @@ class GripperSnapshot:
             command's number, so the loop can tell a reading that follows its command.
         error: the latest communication or command error (``""``: the latest
             transaction went through).
+        command: the command numbered ``applied`` (jaw position rad, current limit A),
+            or None before the first (logged with the reading, so a replay can tell
+            that the replayed machine asked for the same).
     """
 
     state: GripperState | None
     applied: int
     error: str
+    command: tuple[float, float] | None = None
 
 
 _EMPTY = GripperSnapshot(None, 0, "")
@@ -77,6 +81,7 @@ class GripperLink:
         self._pending: tuple[int, float, float] | None = None
         self._seq = 0
         self._applied = 0
+        self._applied_command: tuple[float, float] | None = None
         self._snapshot = _EMPTY
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -135,12 +140,13 @@ class GripperLink:
             except ReflexdError as e:
                 error = f"command ({q:.4g} rad, {i:.4g} A) failed: {e}"
             self._applied = seq  # sent, refused or not: the loop judges by the reading and the error
+            self._applied_command = (q, i)
         state = self._snapshot.state
         try:
             state = self.gripper.state()
         except ReflexdError as e:
             error = error or f"reading the gripper failed: {e}"
-        self._snapshot = GripperSnapshot(state, self._applied, error)
+        self._snapshot = GripperSnapshot(state, self._applied, error, self._applied_command)
 
     def _work(self) -> None:
         """The worker: one transaction a period until close()."""
@@ -150,5 +156,6 @@ class GripperLink:
             except Exception as e:  # never let the worker die silently: the loop sees it
                 log.exception("%s: the gripper's worker failed", self.name)
                 self._snapshot = GripperSnapshot(self._snapshot.state, self._applied,
-                                                 f"the gripper's worker failed: {type(e).__name__}: {e}")
+                                                 f"the gripper's worker failed: {type(e).__name__}: {e}",
+                                                 self._applied_command)
             self._stop.wait(self.period_s)

@@ -69,8 +69,14 @@ def build_gripper(cfg: Config, arm: Arm) -> Gripper | None:
     return cls()
 
 
-def build_pick_place(cfg: Config, arm: Arm, supervisor: Supervisor, tick: Tick) -> PickPlace | None:
-    """The run's pick-and-place machine on its gripper's link, or None without a gripper."""
+def build_pick_place(cfg: Config, arm: Arm, supervisor: Supervisor, tick: Tick,
+                     link: GripperLink | None = None) -> PickPlace | None:
+    """The run's pick-and-place machine on its gripper's link, or None without a gripper.
+    ``link``: a link to use instead of the configured gripper's (a replay's, which
+    feeds back the logged readings: :mod:`reflexd.daemon.loop.gripper_replay`)."""
+    if link is not None:
+        settings = PickPlaceSettings.from_section(cfg.gripper, cfg.run.rate_hz)
+        return PickPlace(link, settings, supervisor, tick, object_pose=_object_pose(link.gripper))
     gripper = build_gripper(cfg, arm)
     if gripper is None:
         return None

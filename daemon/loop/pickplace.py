@@ -39,7 +39,11 @@ not open) are an ``/events`` warning (once per kind until it clears) or a FAULT,
 as ``on_gripper_error`` says. The gripper is read every ``poll_ticks`` ticks
 (10 at 1 kHz: 100 Hz) and each reading goes to ``/gripper/state``, with the
 simulated object's pose to ``/sim/object`` when the gripper is the simulated
-one; also between tasks, with phase ``none``.
+one; also between tasks, with phase ``none``. With each reading go what the
+machine decided by besides the jaw: the ticks run, the link's ``applied``
+command (its number and values) and whether the link reported an error, so
+that a replay (:mod:`reflexd.daemon.loop.gripper_replay`) feeds the machine the
+same snapshots at the same ticks.
 """
 
 from __future__ import annotations
@@ -167,6 +171,7 @@ class PickPlace:
         self._object_pose = object_pose
         self.phase = Phase.NONE
         self._count = 0
+        self._ticks = 0  # service() calls: the ticks run (logged with each reading)
         self._reference: Reference | None = None
         self._start = self._goal = np.zeros(3)
         self._x_start = self._x_goal = 1.0
@@ -230,6 +235,7 @@ class PickPlace:
         the gripper is read, logged and the phase advanced."""
         if self.phase == Phase.CARRY:
             self._carry_ticks += 1
+        self._ticks += 1
         self._count += 1
         if self._count < self.settings.poll_ticks:
             return
@@ -381,8 +387,10 @@ class PickPlace:
             return
         st = snap.state
         if st is not None:
+            nan = math.nan
             logger.log_gripper(now_ns, st.position_rad, st.current_a, st.moving, st.hardware_error,
-                               int(self.phase))
+                               int(self.phase), self._ticks, snap.applied,
+                               snap.command if snap.command is not None else (nan, nan), bool(snap.error))
         if self._object_pose is not None:
             pose = self._object_pose()
             if pose is not None:

@@ -41,10 +41,22 @@ run); the requests that left a trace in the supervisor's transitions (an
 that ended the daemon after the log's last tick. A task's skill that the log
 does not attach is a :class:`ReplayLogError` naming its sha256.
 
-A run with a gripper is replayed without it (the arm's model with the gripper's
-mass, as the run had it): the gripper's readings never reached the commands. A
-pick and place is refused (:func:`check_no_pick_place`): the gripper's feedback
-timed its phases. Logs without a gripper (every older log) replay as before.
+A pick and place (a run's ``task.pick_place``, a served task's ``pick_place``)
+is replayed with its gripper from the log: its phases (how long the arm held
+the start while the jaw closed, when it released at the goal) were timed by the
+gripper's feedback, so a :class:`~reflexd.daemon.loop.gripper_replay.ReplayLink`
+feeds the pick-and-place machine, at each poll, the ``/gripper/state`` reading
+logged at that poll's tick (with the command it followed, the link's error flag
+and, simulated, whether the object was held), and the machine makes the same
+decisions at the same ticks; its grasp, drop and release events, and a failed
+grasp's FAULT, come again. Readings that run out or disagree with what the
+replayed machine asks (a gap, a command never logged) end the replay with a
+note (:attr:`ReplayResult.end`), the commands up to there compared. A pick and
+place logged by an older reflexd (readings without their tick and command
+sequence) is refused, naming why (:func:`~reflexd.daemon.loop.gripper_replay.gripper_track`).
+A run with a gripper but no pick and place is replayed without it (the arm's
+model with the gripper's mass, as the run had it): the gripper's readings never
+reached the commands. Logs without a gripper (every older log) replay as before.
 
 Obstacles announced during a task (a run's or a served task's ``obstacle
 announced`` events) are announced again at their logged ticks with their
@@ -90,8 +102,8 @@ from reflexd.skills.skillfile import load_skill, skill_hash
 if TYPE_CHECKING:
     from reflexd.daemon.loop.runner import TaskScript
 
-__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "is_served", "obstacle_steps",
-           "replay_run", "served_script"]
+__all__ = ["CROSS_MACHINE_TOLERANCE_NM", "ReplayResult", "arm_model_for", "has_pick_place", "is_served",
+           "obstacle_steps", "replay_run", "served_script"]
 
 #: How far a replay's commands may be from the logged ones when the machine facts
 #: differ, N m. Measured across CPUs (an Intel with AVX-512 against an AMD EPYC
@@ -228,31 +240,27 @@ def _pick_attachment(log: RunLog, cfg: Config) -> str:
                                    f"none is named {wanted!r}; give the skill with --skill")
 
 
-def _replay_config(cfg: Config, skill_file: Path, state_dir: Path) -> Config:
+def _replay_config(cfg: Config, skill_file: Path, state_dir: Path, pick_place: bool = False) -> Config:
     """The logged config as a replay runs it: lockstep, no log, the given skill, and
-    its own state directory (a replayed FAULT must not latch a real arm's runs), and
-    no gripper: the gripper's readings are not replayed, and without a pick and place
-    (:func:`check_no_pick_place`) they never reached the arm's commands."""
-    return cfg.with_overrides(**{
+    its own state directory (a replayed FAULT must not latch a real arm's runs). With
+    ``pick_place`` (:func:`has_pick_place`) the gripper section stays as logged (the
+    machine's settings; its link is the replay's); without, no gripper: its readings
+    never reached the arm's commands."""
+    over: dict[str, Any] = {
         "run.skill": str(skill_file), "run.clock": ClockKind.LOCKSTEP.value, "run.log": None,
         "run.log_required": False, "run.log_rotate_mb": None, "run.log_rotate_s": None,
-        "run.state_dir": str(state_dir), "gripper.backend": "none", "task.pick_place": False})
+        "run.state_dir": str(state_dir)}
+    if not pick_place:
+        over |= {"gripper.backend": "none", "task.pick_place": False}
+    return cfg.with_overrides(**over)
 
 
-def check_no_pick_place(log: RunLog, cfg: Config) -> None:
-    """Refuse a log with a pick and place: its phases (how long the arm held the start
-    while the jaw closed, when it released at the goal) were timed by the gripper's
-    feedback, which a replay does not have, so its commands could not be compared.
-
-    Raises:
-        ReplayLogError: naming the task.
-    """
-    served = [e for e in log.events if e.get("reason") == "task started"
-              and e.get("detail", {}).get("pick_place") == "true"]
-    if served or (cfg.task.pick_place and not is_served(log)):
-        raise ReplayLogError(log.path, "a pick-and-place task cannot be replayed: the gripper's "
-                                       "feedback timed its grasp and release, and the replay has "
-                                       "no gripper (replay runs without pick_place)")
+def has_pick_place(log: RunLog, cfg: Config) -> bool:
+    """The log holds a pick and place: the run's task (``task.pick_place``, not served)
+    or a served task whose ``task started`` event says ``pick_place``."""
+    served = any(e.get("reason") == "task started" and e.get("detail", {}).get("pick_place") == "true"
+                 for e in log.events)
+    return served or (cfg.task.pick_place and not is_served(log))
 
 
 def _abs_diff(new: np.ndarray, old: np.ndarray) -> np.ndarray:
@@ -411,8 +419,9 @@ def served_script(log: RunLog, own_file: Path, tmp: Path) -> tuple[TaskScript, l
         reason, tick = ev["reason"], _tick_after(log, ev["stamp_ns"])
         if reason == TASK_STARTED:
             k, sha, start, goal, obstacle, strategy = _task_inputs(log, ev)
+            pick_place = ev["detail"].get("pick_place") == "true"
             steps.append(ScriptedTask(k, skills.skill(sha, f"the task started after {k} ticks"), start, goal,
-                                      obstacle, strategy))
+                                      obstacle, strategy, pick_place=pick_place))
             tasks += 1
         elif reason == "skill loaded" and ev["kind"] == "info" and tick is not None:
             sha = ev["detail"].get("skill_sha256", "")
@@ -488,23 +497,76 @@ def _request_of(ev: dict[str, Any], estop_reason: str, natural: tuple[str, ...])
     return None
 
 
+class _EndingArm(ReplayArm):
+    """A :class:`ReplayArm` that a replayed gripper can end early (:meth:`end`): its
+    next read is the end of the input; nothing is stored after it."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.ended = False
+
+    def end(self, note: str) -> None:
+        self.ended = True
+
+    def _read(self) -> Any:
+        if self.ended:
+            raise ReplayExhausted(self.name, self.ticks)
+        return super()._read()
+
+    def _write(self, tau_nm: np.ndarray) -> None:
+        if not self.ended:
+            super()._write(tau_nm)
+
+
 def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path,
            script: TaskScript | None = None) -> tuple[ReplayArm, bool, str]:
     """Run the logged configuration again on the log's inputs (``tmp``: a scratch
     folder; ``script``: a served log's, run in serve mode): the replay arm (holding the
-    commands it received), whether the input ran out, and how the run ended."""
+    commands it received), whether the input ran out, and how the run ended. A pick
+    and place runs on a :class:`~reflexd.daemon.loop.gripper_replay.ReplayLink` of the
+    log's readings (``arm.gripper_link``), which can end the replay early with a note.
+
+    Raises:
+        ReplayLogError: a pick and place whose readings cannot be replayed (named).
+    """
+    from reflexd.daemon.loop.gripper_replay import ReplayLink, gripper_track
+    from reflexd.daemon.loop.pickplace import PickPlaceSettings
     from reflexd.daemon.loop.runner import Runner
 
+    pick_place = has_pick_place(log, cfg)
     model, limits = arm_model_for(cfg, log.path)
-    arm = ReplayArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
+    arm = _EndingArm(log.arm, model=model, limits=limits, period_s=cfg.run.period_s)
+    link = None
+    if pick_place:
+        poll_ticks = PickPlaceSettings.from_section(cfg.gripper, cfg.run.rate_hz).poll_ticks
+        link = ReplayLink(gripper_track(log), poll_ticks, arm.end)
+    arm.gripper_link = link  # type: ignore[attr-defined]
     emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
-    runner = Runner(_replay_config(cfg, skill_file, tmp / "state"), serve_socket=False, arm=arm, emg=emg,
-                    serve=is_served(log), script=script)
+    runner = Runner(_replay_config(cfg, skill_file, tmp / "state", pick_place), serve_socket=False, arm=arm,
+                    emg=emg, serve=is_served(log), script=script, gripper_link=link)
     try:
         result = runner.run()
     except ReplayExhausted:
+        if link is not None and link.note:
+            return arm, True, f"the gripper's replay ended after {arm.ticks} ticks: {link.note}"
         return arm, True, f"the log's input ended after {len(log.arm)} ticks"
     return arm, False, f"{result.state.value}: {result.reason}"
+
+
+def _gripper_notes(arm: ReplayArm) -> list[str]:
+    """What a pick and place's replayed gripper left to say: its early end, commands no
+    reading follows, readings no poll took."""
+    link = getattr(arm, "gripper_link", None)
+    if link is None:
+        return []
+    notes = [f"a pick and place: its gripper replayed from the log's {len(link.track.readings)} readings"]
+    if link.note:
+        notes.append(f"the gripper's replay ended early: {link.note}")
+    if unsent := link.unsent_note():
+        notes.append(unsent)
+    if link.left and not link.note:
+        notes.append(f"{link.left} logged gripper readings were not taken by the replay")
+    return notes
 
 
 @dataclass(frozen=True)
@@ -562,7 +624,6 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
     here = {**machine_facts(), "numpy": np.__version__, "python": platform.python_version()}
     cfg = parse_config(log.config_text, source=f"{log.path} (logged config)")
     notes = list(log.notes) + _timing_notes(log, cfg)
-    check_no_pick_place(log, cfg)
     with tempfile.TemporaryDirectory(prefix="reflexd-replay-") as tmp:
         skill_file, source = _skill_file(log, cfg, skill, Path(tmp))
         used_hash = skill_hash(load_skill(skill_file))
@@ -577,6 +638,7 @@ def replay_run(log_path: str | Path, *, skill: str | Path | None = None) -> Repl
             script = TaskScript(obstacles)
             notes.append(_obstacle_note(obstacles))
         arm, ran_out, end = _rerun(log, cfg, skill_file, Path(tmp), script)
+    notes += _gripper_notes(arm)
     new = arm.commands
     cmp = _compare(log, new)
     notes += cmp.notes

@@ -413,12 +413,16 @@ class Runner:
     ``run.arm`` / ``run.emg`` name (replay, tests): constructed, not opened;
     the run opens and closes them. ``emg`` needs ``run.emg`` other than
     ``"none"``. ``script`` (a serving daemon only) feeds it tasks, loads and stops
-    from a :class:`TaskScript` (replay) besides the socket's.
+    from a :class:`TaskScript` (replay) besides the socket's. ``gripper_link``
+    replaces the configured gripper's link (a replay's
+    :class:`~reflexd.daemon.loop.gripper_replay.ReplayLink`; ``gripper.backend``
+    still says there is a gripper).
     """
 
     def __init__(self, config: Config, *, serve_socket: bool = True, serve: bool = False,
                  emg_activation: float | tuple[np.ndarray, np.ndarray] | None = None,
-                 arm: Arm | None = None, emg: Emg | None = None, script: TaskScript | None = None) -> None:
+                 arm: Arm | None = None, emg: Emg | None = None, script: TaskScript | None = None,
+                 gripper_link: Any = None) -> None:
         self.config = config.check_for_run()
         if emg is not None and self.config.run.emg == "none":
             raise ValueError('Runner: an emg backend was given but run.emg is "none"')
@@ -432,6 +436,7 @@ class Runner:
         self.emg_activation = emg_activation
         self._arm = arm
         self._emg = emg
+        self._gripper_link = gripper_link  # a replay's GripperLink instead of the configured gripper's
         self._pending_task: _Plan | None = None
         self._pending_emg: tuple[Any, Any] | None = None
         self._last_p = np.zeros(3)
@@ -784,7 +789,7 @@ class Runner:
         realtime = run.clock in (ClockKind.REALTIME, ClockKind.DEVICE)
         tick = Tick(arm, law, sup, joint_reference=JointReference(arm.model), emg=emg_input,
                     realtime=realtime, hold_between_tasks=self.serve)
-        grip = build_pick_place(cfg, arm, sup, tick)
+        grip = build_pick_place(cfg, arm, sup, tick, link=self._gripper_link)
         clock = make_clock(run, arm)
         r = _Run(arm=arm, emg=emg, tick=tick, supervisor=sup,
                  pacer=Pacer(clock, int(round(self._period_s * 1e9))), clock=clock, logger=None,

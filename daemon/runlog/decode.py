@@ -100,8 +100,8 @@ _REFERENCE_JSON = (_STAMP + '"p_board_m":[%r,%r,%r],"v_board_m_s":[%r,%r,%r],'
 _STIFFNESS_JSON = _STAMP + '"stiffness":%r,"activation":%r,"source":%s}'
 _TIMING_JSON = (_STAMP + '"k":%d,"lateness_ns":%d,"tick_cost_ns":%d,"overruns":%d,'
                 '"log_drops":%d}')
-_GRIPPER_JSON = (_STAMP + '"position_rad":%r,"current_a":%r,"moving":%s,"hardware_error":%d,'
-                 '"phase":%s}')
+_GRIPPER_JSON = (_STAMP + '"position_rad":%r,"current_a":%r,"command_rad":%r,"command_a":%r,"moving":%s,'
+                 '"hardware_error":%d,"phase":%s,"tick":%d,"applied":%d,"link_error":%s}')
 _SIM_OBJECT_JSON = _STAMP + '"p_board_m":[%r,%r,%r],"quat_board_xyzw":[%r,%r,%r,%r],"held":%s}'
 _BOOL = ("false", "true")
 _PHASES = {i: json.dumps(s) for i, s in enumerate(PICK_PLACE_PHASES)}
@@ -187,7 +187,8 @@ class Encoder:
             phase = _PHASES.get(v[7])
             if phase is None:
                 return None
-            data = _fmt(_GRIPPER_JSON, _GRIPPER_SLOW, sec, nsec, v[3:5], (_BOOL[v[5]], v[6], phase))
+            data = _fmt(_GRIPPER_JSON, _GRIPPER_SLOW, sec, nsec, (*v[3:5], *v[10:12]),
+                        (_BOOL[v[5]], v[6], phase, v[8], v[9], _BOOL[v[12]]))
         elif kind == K_SIM_OBJECT:
             assert v is not None
             data = _fmt(_SIM_OBJECT_JSON, _SIM_OBJECT_SLOW, sec, nsec, v[3:10], (_BOOL[v[10]],))

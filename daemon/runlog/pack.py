@@ -238,11 +238,16 @@ class TickPath:
                    self._drops)
 
     def log_gripper(self, stamp_ns: int, position_rad: float, current_a: float, moving: bool,
-                    hardware_error: int, phase: int) -> None:
+                    hardware_error: int, phase: int, tick: int = -1, applied: int = 0,
+                    command: tuple[float, float] = (float("nan"), float("nan")),
+                    link_error: bool = False) -> None:
         """``/gripper/state``: jaw position (rad), current (A), moving, hardware error bits
-        (0..255), the pick-and-place phase's code (:data:`~.records.PICK_PLACE_PHASES`)."""
+        (0..255), the pick-and-place phase's code (:data:`~.records.PICK_PLACE_PHASES`);
+        the ticks run at the poll (-1: not given), the sequence number of the last command
+        the link sent before the reading, that command (rad, A; NaN before the first) and
+        whether the link reported an error (what a replay feeds back)."""
         self._pack(GRIPPER, K_GRIPPER, _GRIPPER_LEN, stamp_ns, position_rad, current_a, bool(moving),
-                   hardware_error & 0xFF, phase)
+                   hardware_error & 0xFF, phase, tick, applied, command[0], command[1], bool(link_error))
 
     def log_sim_object(self, stamp_ns: int, p_board_m: Sequence[float], quat_board_xyzw: Sequence[float],
                        held: bool) -> None:

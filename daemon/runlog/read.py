@@ -6,8 +6,11 @@ skill hash, versions), the attachments (the skill file), the arm's input as an
 :class:`~reflexd.drivers.replay.ArmTrack`, the EMG's as an
 :class:`~reflexd.drivers.replay.EmgTrack` (ready for the replay backends of
 :mod:`reflexd.drivers.replay`) and the logged ``/arm/command`` torques to
-compare a replay with, and the ``/events`` (a served run's tasks and loads are
-replayed from them). The other channels are skipped without decoding.
+compare a replay with, the ``/events`` (a served run's tasks and loads are
+replayed from them), and the ``/gripper/state`` and ``/sim/object`` messages as
+they are (a pick and place replays its gripper from them:
+:mod:`reflexd.daemon.loop.gripper_replay` reads their fields). The other
+channels are skipped without decoding.
 
 Reading is sequential (mcap's non-seeking ``StreamReader``, CRCs checked), so
 a file cut off mid-write (kill -9, power loss) is read up to its last complete
@@ -49,8 +52,10 @@ from reflexd.daemon.runlog.schemas import (
     CHANNELS,
     EMG_RAW_TOPIC,
     EVENTS_TOPIC,
+    GRIPPER_STATE_TOPIC,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,
+    SIM_OBJECT_TOPIC,
     stamp_from_json,
 )
 from reflexd.daemon.runlog.writer import END_METADATA_NAME, LOG_FORMAT, METADATA_NAME
@@ -61,7 +66,8 @@ from reflexd.drivers.types import EMG_CHANNELS
 __all__ = ["ReplayLogError", "RunLog", "load_run_log"]
 
 _MAGIC = b"\x89MCAP0\r\n"
-_TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, EMG_RAW_TOPIC, EVENTS_TOPIC)
+_TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, EMG_RAW_TOPIC, EVENTS_TOPIC, GRIPPER_STATE_TOPIC,
+           SIM_OBJECT_TOPIC)
 
 
 class ReplayLogError(ReflexdError, ValueError):
@@ -99,6 +105,9 @@ class RunLog:
         events: the ``/events`` messages in file order, each a dict with
             ``stamp_ns`` (its log time, int), ``kind``, ``from_state``,
             ``to_state``, ``reason`` (str) and ``detail`` (str -> str).
+        gripper: the ``/gripper/state`` messages in file order, each its JSON object
+            with ``stamp_ns`` (its log time, int) added.
+        sim_object: the ``/sim/object`` messages the same way.
     """
 
     files: tuple[Path, ...]
@@ -112,6 +121,8 @@ class RunLog:
     end: dict[str, str] | None
     notes: tuple[str, ...]
     events: tuple[dict[str, Any], ...] = ()
+    gripper: tuple[dict[str, Any], ...] = ()
+    sim_object: tuple[dict[str, Any], ...] = ()
 
     @property
     def path(self) -> Path:
@@ -152,6 +163,8 @@ class _Builder:
         self.emg_samples: list[int] = []
         self.emg_lost: list[int] = []
         self.events: list[dict[str, Any]] = []
+        self.gripper: list[dict[str, Any]] = []
+        self.sim_object: list[dict[str, Any]] = []
 
     def arm_track(self) -> ArmTrack:
         n = len(self.arm_stamp)
@@ -208,6 +221,10 @@ def _decode(b: _Builder, topic: str, log_time: int, data: bytes) -> None:
         tau = _floats(d["tau_nm"])
         b.cmd_stamp.append(log_time)
         b.cmd_tau.append(tau)
+    elif topic in (GRIPPER_STATE_TOPIC, SIM_OBJECT_TOPIC):
+        if not isinstance(d, dict):
+            raise ValueError(f"expected an object, got {d!r}")
+        (b.gripper if topic == GRIPPER_STATE_TOPIC else b.sim_object).append({**d, "stamp_ns": log_time})
     elif topic == EVENTS_TOPIC:
         detail = d.get("detail", {})
         if not isinstance(detail, dict):
@@ -401,4 +418,5 @@ def load_run_log(path: str | os.PathLike[str]) -> RunLog:
                   arm=b.arm_track(), emg=b.emg_track(),
                   command_stamp_ns=np.array(b.cmd_stamp, dtype=np.int64),
                   command_tau_nm=np.array(b.cmd_tau, dtype=np.float64).reshape(-1, 3),
-                  complete=complete, end=end, notes=tuple(notes), events=tuple(b.events))
+                  complete=complete, end=end, notes=tuple(notes), events=tuple(b.events),
+                  gripper=tuple(b.gripper), sim_object=tuple(b.sim_object))

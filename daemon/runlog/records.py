@@ -27,7 +27,9 @@ kind                  payload after the stamp
                       n_detail key/value pairs: each ``u16 length + UTF-8``
 ``K_ATTACHMENT``      name length: u16; name (UTF-8); the file's bytes (the rest)
 ``K_GRIPPER``         position, current: f64; moving: bool; hardware error:
-                      u8; pick-and-place phase code: u8
+                      u8; pick-and-place phase code: u8; then the link's side
+                      (what a replay feeds back): tick: i64; applied: i64;
+                      applied command position, current: f64; link error: bool
 ``K_SIM_OBJECT``      position: 3 f64; orientation quaternion: 4 f64; held: bool
 ``K_END``             the control side's total dropped records: i64
 ====================  =====================================================
@@ -92,7 +94,7 @@ COMMAND = struct.Struct("<BIq15d3?B")
 REFERENCE = struct.Struct("<BIq13d")
 STIFFNESS = struct.Struct("<BIqddB")
 TIMING = struct.Struct("<BIq5q")
-GRIPPER = struct.Struct("<BIqdd?BB")
+GRIPPER = struct.Struct("<BIqdd?BBqqdd?")
 SIM_OBJECT = struct.Struct("<BIq7d?")
 END = struct.Struct("<BIq")
 #: Fixed part of the variable-size kinds (header included).

@@ -310,7 +310,16 @@ GRIPPER_STATE_SCHEMA = _message("reflexd.GripperState",
     "hardware_error": _field("integer", "the device's hardware error bits (0 = none)", minimum=0),
     "phase": _field("string", "the pick-and-place phase (none outside a pick-and-place task)",
                     enum=["none", "grasp", "carry", "release", "done", "failed"]),
-})
+    # what a replay feeds the pick-and-place machine back (absent from older logs and recordings)
+    "tick": _field("integer", "ticks run when the reading was taken over (the tick's index + 1)", minimum=0),
+    "applied": _field("integer", "sequence number of the last gripper command sent before the reading "
+                                 "(0: none yet)", minimum=0),
+    "command_rad": {"type": ["number", "null"], "description": "that command's jaw position, rad "
+                                                               "(null before the first)"},
+    "command_a": {"type": ["number", "null"], "description": "that command's current limit, A "
+                                                             "(null before the first)"},
+    "link_error": _field("boolean", "the gripper's link reported an error at this reading"),
+}, optional=("tick", "applied", "command_rad", "command_a", "link_error"))
 
 SIM_OBJECT_SCHEMA = _message("reflexd.SimObject",
                              "SIMULATION ONLY: the pose of the object the simulated gripper picks.", {
