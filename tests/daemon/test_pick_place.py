@@ -20,7 +20,6 @@ from reflexd.daemon.control.protocol import BadRequest, validate_args
 from reflexd.daemon.loop import gripper_setup
 from reflexd.daemon.loop.replay import replay_run
 from reflexd.daemon.loop.runner import Runner
-from reflexd.daemon.runlog.read import ReplayLogError
 from reflexd.daemon.safety.types import State
 from reflexd.skills.skillfile import save_skill
 
@@ -170,11 +169,13 @@ def test_cli_pick_place_flags(skill_path, tmp_path, capsys):
     assert rc == 2 and "task.pick_place" in capsys.readouterr().err
 
 
-def test_a_pick_and_place_log_is_refused_by_replay_with_the_reason(skill_path, tmp_path):
+def test_a_pick_and_place_log_replays_with_its_gripper_from_the_log(skill_path, tmp_path):
+    # more in test_pick_place_replay.py (obstacle, failed grasp, Dynamixel, older and tampered logs)
     log = tmp_path / "run.mcap"
     Runner(config(skill_path, log), serve_socket=False).run()
-    with pytest.raises(ReplayLogError, match="a pick-and-place task cannot be replayed"):
-        replay_run(log)
+    rep = replay_run(log)
+    assert rep.identical(rep.default_tolerance_nm), (rep.end, rep.notes)
+    assert rep.end == "IDLE: task done"
 
 
 def test_a_run_with_a_gripper_but_no_pick_place_replays_identically(skill_path, tmp_path):
