@@ -29,6 +29,8 @@ Modules:
   every tick kept in arrays (:func:`run_closed_loop`).
 * ``replay`` -- ``reflexd replay``: reruns the controller on a run log's inputs
   and compares the commands (:func:`replay_run`).
+* ``gripper_replay`` -- a pick and place's gripper replayed from its log, the
+  logged reading at each poll (:class:`ReplayLink`).
 """
 
 from reflexd.surface import lazy_surface
@@ -49,4 +51,5 @@ __getattr__, __dir__, __all__ = lazy_surface(__name__, {
     "reflexd.daemon.loop.react": ("ObstacleReactor", "ScriptedObstacle"),
     "reflexd.daemon.loop.closed_loop": ("ClosedLoopLog", "run_closed_loop"),
     "reflexd.daemon.loop.replay": ("ReplayResult", "replay_run"),
+    "reflexd.daemon.loop.gripper_replay": ("ReplayLink",),
 })
