@@ -504,6 +504,8 @@ class _EndingArm(ReplayArm):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.ended = False
+        #: the pick and place's replayed gripper (None: the run had none)
+        self.gripper_link: Any = None
 
     def end(self, note: str) -> None:
         self.ended = True
@@ -540,7 +542,7 @@ def _rerun(log: RunLog, cfg: Config, skill_file: Path, tmp: Path,
     if pick_place:
         poll_ticks = PickPlaceSettings.from_section(cfg.gripper, cfg.run.rate_hz).poll_ticks
         link = ReplayLink(gripper_track(log), poll_ticks, arm.end)
-    arm.gripper_link = link  # type: ignore[attr-defined]
+    arm.gripper_link = link
     emg = ReplayEmg(log.emg) if cfg.run.emg != NO_EMG else None
     runner = Runner(_replay_config(cfg, skill_file, tmp / "state", pick_place), serve_socket=False, arm=arm,
                     emg=emg, serve=is_served(log), script=script, gripper_link=link)

@@ -204,3 +204,20 @@ def test_a_reading_that_does_not_read_is_named(pick_place_log, tmp_path):
     with pytest.raises(ReplayLogError, match=r"/gripper/state message at log time \d+ ns does not read: "
                                              "ValueError: moving"):
         replay_run(bad)
+
+
+@pytest.mark.parametrize("change, note", [
+    (lambda d: d | {"applied": 2, "command_rad": 0.0, "command_a": 0.3} if d["phase"] == "grasp" else d,
+     "the gripper reading at tick 10 follows command #2, which the replayed machine has not sent "
+     "(it sent 1)"),
+    (lambda d: d | {"tick": d["tick"] - 5} if d["tick"] >= 300 else d,
+     "the log has a gripper reading at tick 295, where the replay did not poll (it polled after 300 ticks)"),
+])
+def test_readings_that_disagree_with_the_replayed_machine_end_the_replay_with_a_note(pick_place_log, tmp_path,
+                                                                                      change, note):
+    bad = tmp_path / "bad.mcap"
+    rewrite(pick_place_log, bad, lambda topic, d: change(d) if topic == "/gripper/state" else d)
+    rep = replay_run(bad)
+    assert note in rep.end, rep.end
+    assert any(n.startswith("the gripper's replay ended early: ") for n in rep.notes)
+    assert not rep.identical()
