@@ -66,7 +66,8 @@ class GripperReading:
         applied: the number of the last command sent before it (0: none).
         command: that command (rad, A), or None before the first.
         link_error: the link reported an error.
-        held: the simulated object was held (None: no ``/sim/object`` at the poll).
+        sim_object: the simulated object's logged (position, quaternion, held) at the poll
+            (None: no ``/sim/object`` there).
     """
 
     tick: int
@@ -74,7 +75,7 @@ class GripperReading:
     applied: int
     command: tuple[float, float] | None
     link_error: bool
-    held: tuple[np.ndarray, np.ndarray, bool] | None = None
+    sim_object: tuple[np.ndarray, np.ndarray, bool] | None = None
 
     def snapshot(self) -> GripperSnapshot:
         return GripperSnapshot(self.state, self.applied, LINK_ERROR_TEXT if self.link_error else "",
@@ -179,11 +180,11 @@ class ReplayGripper(Gripper):
 
     @property
     def holding(self) -> bool:
-        got = self._link.current.held if self._link.current is not None else None
+        got = self._link.current.sim_object if self._link.current is not None else None
         return bool(got is not None and got[2])
 
     def _object_pose(self) -> tuple[np.ndarray, np.ndarray] | None:
-        got = self._link.current.held if self._link.current is not None else None
+        got = self._link.current.sim_object if self._link.current is not None else None
         return None if got is None else (got[0], got[1])
 
     def _open(self) -> None:
