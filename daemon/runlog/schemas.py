@@ -314,10 +314,8 @@ GRIPPER_STATE_SCHEMA = _message("reflexd.GripperState",
     "tick": _field("integer", "ticks run when the reading was taken over (the tick's index + 1)", minimum=0),
     "applied": _field("integer", "sequence number of the last gripper command sent before the reading "
                                  "(0: none yet)", minimum=0),
-    "command_rad": {"type": ["number", "null"], "description": "that command's jaw position, rad "
-                                                               "(null before the first)"},
-    "command_a": {"type": ["number", "null"], "description": "that command's current limit, A "
-                                                             "(null before the first)"},
+    "command_rad": _field("number", "that command's jaw position, rad (null before the first)"),
+    "command_a": _field("number", "that command's current limit, A (null before the first)"),
     "link_error": _field("boolean", "the gripper's link reported an error at this reading"),
 }, optional=("tick", "applied", "command_rad", "command_a", "link_error"))
 

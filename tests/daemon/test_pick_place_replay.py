@@ -114,7 +114,10 @@ def test_the_dynamixel_pick_and_place_on_the_simulated_servo_replays(skill_path,
     log = tmp_path / "run.mcap"
     with ServoLine(SimServo(1, position_counts=2048, object_counts=object_counts)) as line:
         cfg = config(skill_path, log, **{"gripper.backend": "dynamixel", "gripper.port": line.port,
-                                         "gripper.grip_current_a": 0.3})
+                                         "gripper.grip_current_a": 0.3,
+                                         # the servo moves in wall time, lockstep runs ahead of it:
+                                         # room for a loaded machine (the replay does not wait)
+                                         "gripper.grasp_timeout_s": 20.0, "gripper.release_timeout_s": 20.0})
         result = Runner(cfg, serve_socket=False).run()
     assert result.reason == "task done", result.reason
     rep = replay_run(log)  # the servo's line is closed: the replay needs no device
