@@ -126,8 +126,11 @@ def test_a_drop_during_the_carry_is_the_configured_warning_or_fault(skill_path, 
 
 
 def _dynamixel(skill_path, line, log, **over):
+    # the servo stand-in moves in wall time: generous jaw timeouts keep a loaded machine from
+    # failing a grasp or release the servo is still making
     return config(skill_path, log, **{"gripper.backend": "dynamixel", "gripper.port": line.port,
-                                      "gripper.grip_current_a": 0.3} | over)
+                                      "gripper.grip_current_a": 0.3, "gripper.grasp_timeout_s": 20.0,
+                                      "gripper.release_timeout_s": 20.0} | over)
 
 
 def test_the_dynamixel_gripper_on_the_simulated_servo_closes_confirms_and_opens(skill_path, tmp_path):
