@@ -1,4 +1,5 @@
-"""The skills: learning from demonstrations and the control law, in pure numpy/scipy.
+"""The skills: learning from demonstrations and the control law, in numpy/scipy
+(and one optional C extension for the control tick's arithmetic, ``kernels``).
 
 Imports nothing of reflexd's other layers and no device library.
 
@@ -24,6 +25,8 @@ Modules:
 * ``emg`` -- raw EMG to the muscle stiffness factor.
 * ``joint_reference`` -- a Cartesian reference to a joint reference.
 * ``impedance`` -- the time-delay-estimation adaptive impedance law.
+* ``kernels`` -- which arithmetic the joint reference and the law run: the
+  compiled extension ``_ckernels`` or their Python float code (the same bits).
 * ``_checks``, ``_fuzzy_kernels`` -- private helpers of the modules above.
 """
 

@@ -142,6 +142,13 @@ Decisions:
 No allocation per tick: every intermediate lives in buffers made in
 ``__init__``; :meth:`TdeImpedanceLaw.step` writes into them and returns the same
 :class:`LawTerms` object every call.
+
+Kernels. On the Touch's model (one with ``kernel_constants``) the per-tick
+arithmetic, M, C and G included, runs in the compiled kernel when it is built
+(:mod:`reflexd.skills.kernels`; its state, the previous tick and the torque
+ring, then lives in one float array), else, and for any other model, in the
+Python float code of :meth:`TdeImpedanceLaw.step`: the same expressions in the
+same order, so the same bits. A law picks one at construction and keeps it.
 """
 
 from __future__ import annotations
@@ -152,6 +159,8 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+
+from reflexd.skills import kernels
 
 __all__ = ["DynamicsModel", "ImpedanceGains", "LawTerms", "TdeImpedanceLaw", "JointPD"]
 
@@ -306,16 +315,15 @@ class LawTerms:
     """
 
     __slots__ = ("tau_nm", "tau_unclamped_nm", "tau_e_hat_nm", "k_imp_nm_s_rad", "r_rad_s",
-                 "e_rad", "ed_rad_s", "saturated", "v_lyapunov")
+                 "e_rad", "ed_rad_s", "saturated", "v_lyapunov", "buffer")
 
     def __init__(self) -> None:
-        self.tau_nm = np.zeros(3)
-        self.tau_unclamped_nm = np.zeros(3)
-        self.tau_e_hat_nm = np.zeros(3)
-        self.k_imp_nm_s_rad = np.zeros(3)
-        self.r_rad_s = np.zeros(3)
-        self.e_rad = np.zeros(3)
-        self.ed_rad_s = np.zeros(3)
+        #: (7, 3): the float terms' rows in one buffer (the compiled law writes it
+        #: whole): e, ed, r, tau_e_hat, k_imp, tau_unclamped, tau
+        self.buffer = b = np.zeros((7, 3))
+        self.e_rad, self.ed_rad_s, self.r_rad_s = b[0], b[1], b[2]
+        self.tau_e_hat_nm, self.k_imp_nm_s_rad = b[3], b[4]
+        self.tau_unclamped_nm, self.tau_nm = b[5], b[6]
         self.saturated = np.zeros(3, dtype=bool)
         self.v_lyapunov = 0.0
 
@@ -358,6 +366,7 @@ class TdeImpedanceLaw:
         if isinstance(delay_ticks, bool) or not isinstance(delay_ticks, int) or delay_ticks < 0:
             raise ValueError(f"delay_ticks must be an int >= 0, got {delay_ticks!r}")
         self.delay_ticks = delay_ticks
+        self._model = model
         # the torques written over the last 1 + delay_ticks ticks, oldest at _tau_i
         self._tau_ring = [(0.0, 0.0, 0.0)] * (delay_ticks + 1)
         self._tau_i = 0
@@ -365,7 +374,6 @@ class TdeImpedanceLaw:
         tmax = np.asarray(tau_max_nm, dtype=float)
         if tmax.shape != (3,) or not np.all(tmax > 0):
             raise ValueError(f"tau_max_nm must be 3 values > 0, got {tau_max_nm!r}")
-        self.model = model
         self.gains = gains
         self.period_s = float(period_s)
         # the per-tick arithmetic is on Python floats (module docstring: no
@@ -403,6 +411,36 @@ class TdeImpedanceLaw:
         self._qd_prev = (0.0, 0.0, 0.0)
         self._qdd_f = (0.0, 0.0, 0.0)
         self._have_prev = False
+        constants = getattr(model, "kernel_constants", None)
+        self._ck = kernels.compiled() if constants is not None else None
+        if self._ck is not None:
+            self._ctx = self._kernel_context(constants()["dynamics"])
+            self._ck_law = self._ck.law
+
+    @property
+    def model(self) -> DynamicsModel:
+        """The nominal model (fixed at construction: the compiled kernel holds its constants)."""
+        return self._model
+
+    @property
+    def kernel(self) -> str:
+        """``"c"`` when this law runs the compiled kernel, else ``"python"``."""
+        return "c" if self._ck is not None else "python"
+
+    def _kernel_context(self, dynamics: tuple[float, ...]) -> np.ndarray:
+        """The compiled kernel's float array: the gains, the model's constants, then the
+        state (previous M, C, G, qd, the filtered acceleration, the bound's low-pass, the
+        previous qdd_d, the ring's index, the tick count, whether a previous tick is
+        kept, the torque ring), in the layout of ``skills/ckernels.c``."""
+        kc = self._kc if self._kc is not None else (0.0, 0.0, 0.0)
+        params = (self._k, self._alpha_m, *self._ks, self._ge, self._phi, float(self._boundary),
+                  float(self._tde), *self._tmax, float(self._kc is not None), *kc, *self._kt, self._e_on,
+                  self._e_off, self._beta_b, self._alpha, self.period_s, float(self.delay_ticks))
+        if len(params) != 25 or len(dynamics) != 11:
+            raise ValueError("the compiled law's context has 25 gains and 11 model constants")
+        ctx = np.zeros(self._ck.LAW_STATE + 3 * (self.delay_ticks + 1))
+        ctx[:36] = (*params, *dynamics)
+        return ctx
 
     def _limit_external(self, th: tuple[float, float, float], stiffness: float,
                         e: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -454,6 +492,12 @@ class TdeImpedanceLaw:
 
     def reset(self) -> None:
         """Forget the previous tick."""
+        if self._ck is not None:
+            # the filtered acceleration, the bound's low-pass, ring index, tick count,
+            # the previous tick's flag and the ring (the rest is overwritten before use)
+            c = self._ctx
+            c[60:66] = 0.0
+            c[69:] = 0.0
         self._have_prev = False
         self._qdd_f = (0.0, 0.0, 0.0)
         self._ext_slow = (0.0, 0.0, 0.0)
@@ -480,6 +524,8 @@ class TdeImpedanceLaw:
         t = self.terms
         if not (math.isfinite(stiffness) and stiffness > 0):
             raise ValueError(f"stiffness must be finite and > 0, got {stiffness!r}")
+        if self._ck is not None:
+            return self._step_compiled(q, qd, q_des, qd_des, qdd_des, stiffness)
         nd = np.ndarray
         if (type(q) is nd and type(qd) is nd and type(q_des) is nd and type(qd_des) is nd
                 and type(qdd_des) is nd):
@@ -595,6 +641,29 @@ class TdeImpedanceLaw:
         self._ticks += 1
         self._have_prev = True
         return t
+
+
+    def _step_compiled(self, q: np.ndarray, qd: np.ndarray, q_des: np.ndarray, qd_des: np.ndarray,
+                       qdd_des: np.ndarray, stiffness: float) -> LawTerms:
+        """:meth:`step` in the compiled kernel (the same bits, the same errors)."""
+        t = self.terms
+        inputs = (q, qd, q_des, qd_des, qdd_des)
+        x = float(stiffness)
+        try:
+            v = self._ck_law(self._ctx, q, qd, q_des, qd_des, qdd_des, x, t.buffer, t.saturated)
+        except (TypeError, ValueError):  # an input that is not a contiguous float64 (3,): as one
+            inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in inputs)
+            if any(a.shape != (3,) for a in inputs):
+                shapes = [a.shape for a in inputs]
+                raise ValueError(f"the law's inputs must be (3,) each, got {shapes}") from None
+            v = self._ck_law(self._ctx, *inputs, x, t.buffer, t.saturated)
+        if type(v) is float:
+            t.v_lyapunov = v
+            return t
+        if v == 1:
+            _check_finite(tuple(zip(("q", "qd", "q_des", "qd_des", "qdd_des"), inputs, strict=True)))
+        t.v_lyapunov = v[1]
+        raise ValueError(f"the law produced a non-finite torque {t.tau_unclamped_nm!r}")
 
 
 def _floats3(a: np.ndarray) -> list[float]:

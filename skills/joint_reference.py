@@ -9,6 +9,12 @@ consistent. The IK is the arm's closed form (the Touch's elbow-up branch);
 a point it cannot reach raises ValueError from the model, and a Jacobian
 closer to singular than ``min_abs_det`` raises ValueError here: the caller
 (the control loop) must stop safely rather than command a huge joint rate.
+
+Kernels. For the Touch's model (one with ``kernel_constants``) the per-tick
+arithmetic runs in the compiled kernel when it is built (:mod:`reflexd.skills.kernels`),
+else, and for any other model, in the Python float code of :meth:`JointReference.step`:
+the same expressions, so the same bits. On a point the compiled kernel refuses
+the Python code runs, and raises with its message.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
+
+from reflexd.skills import kernels
 
 __all__ = ["KinematicModel", "JointReference"]
 
@@ -51,11 +59,41 @@ class JointReference:
     """
 
     def __init__(self, model: KinematicModel, min_abs_det: float = 1e-9) -> None:
-        self.model = model
+        self._model = model
         self.min_abs_det = float(min_abs_det)
-        self.q = np.zeros(3)
-        self.qd = np.zeros(3)
-        self.qdd = np.zeros(3)
+        # q, qd, qdd are the rows of one buffer, which the compiled kernel writes
+        self._out = np.zeros((3, 3))
+        self.q, self.qd, self.qdd = self._out[0], self._out[1], self._out[2]
+        self._rows = np.zeros((3, 3))
+        constants = getattr(model, "kernel_constants", None)
+        self._ck = kernels.compiled() if constants is not None else None
+        if self._ck is not None:
+            self._ctx = np.array([*constants()["kinematics"], self.min_abs_det], dtype=float)
+        self._ck_step = self._ck.joint_reference if self._ck is not None else None
+
+    @property
+    def model(self) -> KinematicModel:
+        """The arm's kinematics (fixed at construction: the compiled kernel holds its constants)."""
+        return self._model
+
+    @property
+    def kernel(self) -> str:
+        """``"c"`` when this reference runs the compiled kernel, else ``"python"``."""
+        return "c" if self._ck is not None else "python"
+
+    def step_rows(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`step` of a (3, 3) reference whose rows are position, velocity and
+        acceleration (the tick's reference stepper's output): the same result, with
+        the rows passed to the compiled kernel as they are."""
+        ck = self._ck_step
+        if ck is not None and type(rows) is np.ndarray:
+            try:
+                code = ck(self._ctx, rows, self._out)
+            except (TypeError, ValueError):  # not a C-contiguous float64 (3, 3): the general path
+                code = -1
+            if code == 0:
+                return self.q, self.qd, self.qdd
+        return self.step(rows[0], rows[1], rows[2])
 
     def step(self, p_m: np.ndarray, v_m_s: np.ndarray,
              a_m_s2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -70,7 +108,14 @@ class JointReference:
         determinant check this agrees with an LU solve to a few ulps times
         J's condition number, and costs a fraction of numpy's per-call time.
         """
-        m = self.model
+        ck = self._ck_step
+        if ck is not None:
+            rows = self._rows
+            rows[0], rows[1], rows[2] = p_m, v_m_s, a_m_s2
+            if ck(self._ctx, rows, self._out) == 0:
+                return self.q, self.qd, self.qdd
+            # refused (out of reach, singular, not finite): the Python code raises with the reason
+        m = self._model
         q = self.q
         fused = getattr(m, "ik_jacobian_rows", None)
         if fused is not None:

@@ -372,6 +372,8 @@ class Tick:
         self.joint_reference, self.reference, self.emg = joint_reference, reference, emg
         self.hold_between_tasks = bool(hold_between_tasks)
         self.record = TickRecord()
+        # a joint reference that takes the (3, 3) rows whole (JointReference.step_rows)
+        self._jr_rows = getattr(joint_reference, "step_rows", None)
         self._samples = SampleClock(arm.time_base, realtime=realtime)
         self._model = arm.model
         self._tau_max = np.asarray(arm.limits.tau_max_nm, dtype=float) * 0.999
@@ -440,7 +442,11 @@ class Tick:
                     x_sf, src = emg.x, StiffnessSource.EMG
                 else:
                     x_sf, src = emg.stiffness_map.safe_x, StiffnessSource.SAFE
-                q_d, qd_d, qdd_d = self.joint_reference.step(rows[0], rows[1], rows[2])
+                jr_rows = self._jr_rows
+                if jr_rows is not None:
+                    q_d, qd_d, qdd_d = jr_rows(rows)
+                else:
+                    q_d, qd_d, qdd_d = self.joint_reference.step(rows[0], rows[1], rows[2])
             else:
                 rows = None
                 x_sf, src = (1.0 if emg is None else emg.stiffness_map.safe_x), StiffnessSource.SAFE

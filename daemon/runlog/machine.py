@@ -30,6 +30,12 @@ under ``machine.``:
 * ``machine.numpy_simd``: the SIMD targets numpy's loops use: its baseline plus
   the dispatch targets enabled on this CPU.
 * ``machine.scipy``: scipy's version (its kernels are part of the skill's path).
+* ``machine.tick_formulas``: the revision of the control tick's formulas
+  (:data:`reflexd.skills.kernels.FORMULAS`): code, not machine, but it decides
+  the bits as the machine does, so it is compared with the machine's facts.
+* ``machine.tick_kernels``: which implementation of them ran, ``c`` or
+  ``python`` (:data:`reflexd.skills.kernels.KIND`). Recorded to explain, not
+  compared: both give the same bits.
 * ``machine.env``: the environment variables that steer those choices
   (``NPY_*CPU*``, ``OPENBLAS_*``, ``GOTO*``), ``NAME=value`` joined by ``; ``
   (empty when none is set). Recorded to explain, not compared: their effect
@@ -52,6 +58,8 @@ from pathlib import Path
 
 import numpy as np
 
+from reflexd.skills import kernels
+
 __all__ = ["DECIDING_KEYS", "ENV_KEY", "PREFIX", "UNKNOWN", "describe", "differences", "machine_facts"]
 
 PREFIX = "machine."
@@ -60,7 +68,7 @@ ENV_KEY = PREFIX + "env"
 #: the metadata keys whose equality lets a replay demand bit-identity
 DECIDING_KEYS = tuple(PREFIX + k for k in (
     "arch", "cpu_vendor", "cpu_model", "cpu_simd", "libc", "blas", "blas_core", "numpy_simd",
-    "scipy")) + ("numpy", "python")
+    "scipy", "tick_formulas")) + ("numpy", "python")
 
 _X86_SIMD = ("sse", "ssse3", "avx", "fma", "f16c", "amx")
 _CORENAME_SYMBOLS = tuple(f"{pre}openblas_get_corename{suf}" for pre in ("", "scipy_")
@@ -176,6 +184,7 @@ def machine_facts(environ: Mapping[str, str] | None = None) -> dict[str, str]:
     facts = {"arch": platform.machine() or UNKNOWN, **_cpu(_cpuinfo()),
              "libc": f"{libc} {libc_version}".strip() or UNKNOWN, "blas": _blas_build(),
              "blas_core": _blas_core(), "numpy_simd": _numpy_simd(), "scipy": _version("scipy"),
+             "tick_formulas": kernels.FORMULAS, "tick_kernels": kernels.KIND,
              "env": _steering_env(os.environ if environ is None else environ)}
     return {PREFIX + k: v for k, v in facts.items()}
 

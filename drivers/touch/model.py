@@ -254,7 +254,10 @@ class TouchModel:
         pz = r20 * bx + r21 * by + r22 * bz + tz
         l1, l2 = self._l1, self._l2
         hx, hz = -px, pz + l1
-        r = math.hypot(hx, hz)
+        # sqrt of the sum of squares, not math.hypot: Python's hypot is its own
+        # algorithm (not libm's), which compiled code could not reproduce to the
+        # bit; at the arm's scale (|h| ~ 0.1 m) the two agree within an ulp or two
+        r = math.sqrt(hx * hx + hz * hz)
         yv = py - l2
         c = (r * r + yv * yv - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
         ok = r >= 1e-9 and abs(c) <= 1.0 + 1e-12 and math.isfinite(c)
@@ -284,6 +287,19 @@ class TouchModel:
         c2, s3 = math.cos(q2), math.sin(q3)
         trig = (math.sin(q1), math.cos(q1), math.sin(q2), c2, s3, math.cos(q3), self._l1 * c2 + self._l2 * s3)
         return q, self._jacobian_trig_rows(trig), trig
+
+    def kernel_constants(self) -> dict[str, tuple[float, ...]]:
+        """The constants the compiled tick kernels (:mod:`reflexd.skills.kernels`)
+        compute this model with, as floats: ``kinematics`` (R_device_board row-major,
+        the device-frame offset t, l1, l2 and the IK's six joint-range bounds with
+        their tolerance: what :meth:`ik_jacobian_rows` and
+        :meth:`jacobian_dot_trig_rows` use) and ``dynamics`` (l1 and the lower body's
+        centre of mass and mass, then the constant pieces of M, C and G of
+        :meth:`dynamics_rows`: k11, a2, b3, m22, m33, k23, g2, g3)."""
+        R = tuple(x for row in self._R for x in row)
+        return {"kinematics": (*R, *self._t, self._l1, self._l2, *self._ik_limits),
+                "dynamics": (self._l1, self._c2, self._m2, self._k11, self._a2, self._b3, self._m22,
+                             self._m33, self._k23, self._g2, self._g3)}
 
     def jacobian(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad)."""
