@@ -189,7 +189,7 @@ STAGES = (
     ("arm read", SimArm, "read"),
     ("EMG poll", tick_module.EmgInput, "poll"),
     ("reference steppers (2)", DMPStepper, "step"),
-    ("joint reference", JointReference, "step"),
+    ("joint reference", JointReference, "step_rows"),
     ("law", TdeImpedanceLaw, "step"),
     ("supervisor check", Supervisor, "check"),
     ("write (check_torque + PyBullet)", SimArm, "write"),

@@ -1,6 +1,7 @@
-/* The control tick's two numeric kernels for the 3-joint Touch, compiled:
- * the joint reference (IK, J, dJ/dt and the two solves) and the TDE adaptive
- * impedance law (M, C, G, the estimate, its bound, the impedance term, the clamp).
+/* The control tick's numeric kernels, compiled: for the 3-joint Touch the joint
+ * reference (IK, J, dJ/dt and the two solves) and the TDE adaptive impedance law
+ * (M, C, G, the estimate, its bound, the impedance term, the clamp); and the DMP
+ * reference stepper's tick (d = 1 and 3).
  *
  * Built as the extension ``reflexd.skills._ckernels``; loaded through
  * ``reflexd.skills.kernels``, which falls back to the Python float kernels of
@@ -423,6 +424,87 @@ done_in:
     return result;
 }
 
+/* ------------------------------------------------------------- DMP stepper */
+
+/* ctx layout (doubles): d [0] (1 or 3), p11 [1], the last row of P [2..4], [Phi | Gam]
+ * row-major (2, 3) [5..10], R^T row-major [11..19], the origin [20..22], then the state
+ * x' [23..25] and v [26..28] (the first d of each). */
+enum { Z_D = 0, Z_P11 = 1, Z_P2 = 2, Z_PG = 5, Z_RT = 11, Z_ORG = 20, Z_X = 23, Z_V = 26, Z_SIZE = 29 };
+
+/* One tick of DMPStepper._step3 / _step1 on forcing row u; out (3, d). */
+static void dmp_step(double *c, const double *u, double *o)
+{
+    double a = c[Z_P2], b = c[Z_P2 + 1], cc = c[Z_P2 + 2], p11 = c[Z_P11];
+    const double *f = c + Z_PG, *rt = c + Z_RT, *org = c + Z_ORG;
+    double *xs = c + Z_X, *vs = c + Z_V;
+    if (c[Z_D] == 1.0) {
+        double x = xs[0], v = vs[0], r = rt[0];
+        o[0] = x * r + org[0];
+        o[1] = (v * p11) * r;
+        o[2] = (a * x + b * v + cc * u[0]) * r;
+        xs[0] = f[0] * x + f[1] * v + f[2] * u[0];
+        vs[0] = f[3] * x + f[4] * v + f[5] * u[0];
+        return;
+    }
+    double x0 = xs[0], x1 = xs[1], x2 = xs[2], v0 = vs[0], v1 = vs[1], v2 = vs[2];
+    double u0 = u[0], u1 = u[1], u2 = u[2];
+    double w0 = v0 * p11, w1 = v1 * p11, w2 = v2 * p11;
+    double y0 = a * x0 + b * v0 + cc * u0;
+    double y1 = a * x1 + b * v1 + cc * u1;
+    double y2 = a * x2 + b * v2 + cc * u2;
+    for (int j = 0; j < 3; j++) {
+        double r0 = rt[j], r1 = rt[3 + j], r2 = rt[6 + j];
+        o[j] = (x0 * r0 + x1 * r1 + x2 * r2) + org[j];
+        o[3 + j] = w0 * r0 + w1 * r1 + w2 * r2;
+        o[6 + j] = y0 * r0 + y1 * r1 + y2 * r2;
+    }
+    xs[0] = f[0] * x0 + f[1] * v0 + f[2] * u0;
+    xs[1] = f[0] * x1 + f[1] * v1 + f[2] * u1;
+    xs[2] = f[0] * x2 + f[1] * v2 + f[2] * u2;
+    vs[0] = f[3] * x0 + f[4] * v0 + f[5] * u0;
+    vs[1] = f[3] * x1 + f[4] * v1 + f[5] * u1;
+    vs[2] = f[3] * x2 + f[4] * v2 + f[5] * u2;
+}
+
+/* dmp_step(ctx, table, row, out) -> None: table (rows, d) C-contiguous float64, row < rows. */
+static PyObject *py_dmp_step(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    (void)self;
+    if (nargs != 4) {
+        PyErr_SetString(PyExc_TypeError, "dmp_step(ctx, table, row, out) takes 4 arguments");
+        return NULL;
+    }
+    Py_ssize_t row = PyLong_AsSsize_t(args[2]);
+    if (row == -1 && PyErr_Occurred())
+        return NULL;
+    Py_buffer vc, vt, vo;
+    if (get_buffer(args[0], &vc, Z_SIZE, 1, 1) < 0)
+        return NULL;
+    double *c = (double *)vc.buf;
+    Py_ssize_t d = c[Z_D] == 1.0 ? 1 : (c[Z_D] == 3.0 ? 3 : 0);
+    if (d == 0) {
+        PyBuffer_Release(&vc);
+        PyErr_SetString(PyExc_ValueError, "dmp_step: d must be 1 or 3");
+        return NULL;
+    }
+    if (row < 0 || get_buffer(args[1], &vt, (row + 1) * d, 0, 1) < 0) {
+        if (row < 0)
+            PyErr_SetString(PyExc_IndexError, "dmp_step: negative row");
+        PyBuffer_Release(&vc);
+        return NULL;
+    }
+    if (get_doubles(args[3], &vo, 3 * d, 1) < 0) {
+        PyBuffer_Release(&vt);
+        PyBuffer_Release(&vc);
+        return NULL;
+    }
+    dmp_step(c, (const double *)vt.buf + row * d, (double *)vo.buf);
+    PyBuffer_Release(&vo);
+    PyBuffer_Release(&vt);
+    PyBuffer_Release(&vc);
+    Py_RETURN_NONE;
+}
+
 /* ------------------------------------------------------------------ module */
 
 static PyMethodDef methods[] = {
@@ -430,6 +512,8 @@ static PyMethodDef methods[] = {
      "joint_reference(ctx, rows, out) -> 0 | 1 (unreachable) | 2 (singular)"},
     {"law", (PyCFunction)(void (*)(void))py_law, METH_FASTCALL,
      "law(ctx, q, qd, q_des, qd_des, qdd_des, stiffness, terms, saturated) -> V | 1 | (2, V)"},
+    {"dmp_step", (PyCFunction)(void (*)(void))py_dmp_step, METH_FASTCALL,
+     "dmp_step(ctx, table, row, out) -> None: one DMP stepper tick (d = 1 or 3)"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -445,7 +529,8 @@ PyMODINIT_FUNC PyInit__ckernels(void)
     if (m == NULL)
         return NULL;
     if (PyModule_AddIntConstant(m, "JR_SIZE", JR_SIZE) < 0 || PyModule_AddIntConstant(m, "LAW_STATE", S_RING) < 0
-            || PyModule_AddIntConstant(m, "TERMS_SIZE", T_SIZE) < 0) {
+            || PyModule_AddIntConstant(m, "TERMS_SIZE", T_SIZE) < 0
+            || PyModule_AddIntConstant(m, "DMP_SIZE", Z_SIZE) < 0) {
         Py_DECREF(m);
         return NULL;
     }

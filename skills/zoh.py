@@ -22,6 +22,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.signal import lfilter
 
+from reflexd.skills import kernels
 from reflexd.skills.frames import TaskFrame
 
 __all__ = ["ZohFilter", "DMPStepper", "StepperState", "ForcingSplice"]
@@ -117,7 +118,9 @@ class DMPStepper:
 
     For d = 1 and d = 3 (the stiffness and the tool path) the step is unrolled
     on Python floats (numpy's per-call cost is most of a step on so few
-    numbers); other d take the matrix products. The unrolled sums run in row
+    numbers), or runs the same expressions compiled when the kernels are built
+    (:mod:`reflexd.skills.kernels`; the same bits, and x', v then live in one
+    float array); other d take the matrix products. The unrolled sums run in row
     order, so the last bit may differ from a BLAS product's.
     """
 
@@ -161,6 +164,24 @@ class DMPStepper:
             self._org = self._origin.tolist()
             self._x = [0.0] * d
             self._v = [0.0] * d
+        ck = kernels.compiled() if self._unrolled else None
+        self._ck_step = ck.dmp_step if ck is not None else None
+        if ck is not None:
+            # the layout of skills/ckernels.c: d, p11, P's last row, [Phi | Gam], R^T, origin, x', v
+            ctx = np.zeros(ck.DMP_SIZE)
+            ctx[0], ctx[1], ctx[2:5] = d, self._p11, self._p2
+            ctx[5:11] = self._PG.ravel()
+            rt = np.zeros((3, 3))
+            rt[:d, :d] = self._RT
+            ctx[11:20] = rt.ravel()
+            ctx[20:20 + d] = self._origin
+            self._ctx = ctx
+            self._ctx_x, self._ctx_v = ctx[23:23 + d], ctx[26:26 + d]
+
+    @property
+    def kernel(self) -> str:
+        """``"c"`` when the step runs compiled, ``"python"`` otherwise."""
+        return "c" if self._ck_step is not None else "python"
 
     def reset(self) -> None:
         """Back to the start, at rest."""
@@ -168,11 +189,18 @@ class DMPStepper:
         if self._unrolled:
             self._x = [0.0] * self.d
             self._v = [0.0] * self.d
+        if self._ck_step is not None:
+            self._ctx[23:29] = 0.0
         self.k = 0
 
     def step(self) -> np.ndarray:
         """Reference at the current tick (3, d) and advance one tick."""
         k = self.k if self.k < self.n_steps else self.n_steps
+        ck = self._ck_step
+        if ck is not None:
+            ck(self._ctx, self._u, k, self._out)
+            self.k += 1
+            return self._out
         if self._unrolled:
             if self.d == 3:
                 self._step3(self._u_rows[k])
@@ -240,6 +268,8 @@ class DMPStepper:
     # -- re-planning (module docstring) ----------------------------------------
     def state(self) -> StepperState:
         """The state before the next tick (copies)."""
+        if self._ck_step is not None:
+            return StepperState(self.k, self._ctx_x.copy(), self._ctx_v.copy())
         if self._unrolled:
             return StepperState(self.k, np.array(self._x), np.array(self._v))
         return StepperState(self.k, self._S[0].copy(), self._S[1].copy())
@@ -281,7 +311,7 @@ class DMPStepper:
         retired = splice.retired
         retired[0] = self._u
         retired[1] = getattr(self, "_u_rows", None)
-        self._u = splice.table
+        self._u = splice.table if self._ck_step is None else np.ascontiguousarray(splice.table, dtype=float)
         self._u_rows = splice.rows
         self.n_steps = splice.n_steps
 

@@ -10,7 +10,8 @@ absence fails here unless ``REFLEXD_KERNELS=python`` asks for the Python kernels
 
 Also: the IK's one formula change (``math.hypot`` -> the square root of the sum
 of squares, which compiled code computes to the same bit) is within 1e-12
-relative of the old formula.
+relative of the old formula. And the DMP reference stepper's compiled tick
+(d = 1 and 3) against its Python floats, through a re-plan's splice.
 """
 
 from __future__ import annotations
@@ -28,9 +29,11 @@ from reflexd.drivers.touch.model import TouchModel
 from reflexd.sim_backend.arm import SimArm
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills import kernels
+from reflexd.skills.frames import TaskFrame
 from reflexd.skills.generalize import generalize, reference_steppers
 from reflexd.skills.impedance import ImpedanceGains, TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
+from reflexd.skills.zoh import DMPStepper
 
 TMAX = TOUCH_LIMITS.tau_max_nm
 L = 0.001
@@ -265,3 +268,38 @@ def test_closed_loop_on_the_simulated_arm_gives_the_same_bits(learned_skill, pla
     for f in ("tau_nm", "tau_unclamped_nm", "tau_e_hat_nm", "q_rad", "qd_rad_s", "p_m", "p_ref_m",
               "q_ref_rad", "qd_ref_rad_s", "stiffness", "v_lyapunov", "saturated"):
         np.testing.assert_array_equal(bits(getattr(new, f)), bits(getattr(ref, f)), err_msg=f)
+
+
+@pytest.mark.parametrize("frame", ["learned", "rotated"])
+def test_the_compiled_stepper_gives_the_python_bits_through_a_splice(learned_skill, frame, python_kernels):
+    g = generalize(learned_skill, np.array([0.04, 0.06, 0.005]), np.array([0.18, 0.04, 0.005]),
+                   np.array([0.10, 0.05, 0.04]), 0.9)
+    pairs = zip(reference_steppers(learned_skill, g), python_kernels(reference_steppers, learned_skill, g),
+                strict=True)
+    for c, p in pairs:
+        if frame == "rotated":  # a general task frame: every entry of R^T and the origin count
+            c, p = _rotated(c), python_kernels(_rotated, p)
+        assert (c.kernel, p.kernel) == ("c", "python") and c.d in (1, 3)
+        for k in range(c.n_steps // 2):
+            np.testing.assert_array_equal(bits(c.step()), bits(p.step()), err_msg=f"d={c.d} tick {k}")
+        sc, sp = c.state(), p.state()
+        assert sc.k == sp.k
+        np.testing.assert_array_equal(bits(np.stack([sc.x, sc.v])), bits(np.stack([sp.x, sp.v])))
+        # a re-plan swaps the forcing table at the current tick
+        rows = np.random.default_rng(1).normal(0, 50, (300, c.d))
+        c.replace_forcing(c.splice(c.k, rows))
+        p.replace_forcing(p.splice(p.k, rows))
+        for k in range(c.n_steps - c.k + 400):
+            np.testing.assert_array_equal(bits(c.step()), bits(p.step()), err_msg=f"d={c.d} after {k}")
+        assert c.done and p.done
+        c.reset()
+        p.reset()
+        for _ in range(50):
+            np.testing.assert_array_equal(bits(c.step()), bits(p.step()))
+
+
+def _rotated(st: DMPStepper) -> DMPStepper:
+    """A stepper like ``st`` in a task frame turned by a random rotation, its origin shifted."""
+    R = np.linalg.qr(np.random.default_rng(st.d).normal(size=(st.d, st.d)))[0]
+    fr = TaskFrame(st.frame.origin + 0.01, R, st.frame.length)
+    return DMPStepper(st._zf, st.forcing[:-1].copy(), st.forcing[-1].copy(), fr, st.tau_s, st.dt_s)
