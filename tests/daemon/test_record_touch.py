@@ -18,7 +18,10 @@ def record_once(tmp_path, stub: StubHD, lib, name: str, extra: list[str]):
     stub.touch_like()
     stub.set_state([0.0, 0.6, 0.6])
     cfg = tmp_path / "lab.toml"
-    cfg.write_text(f'[touch]\nlibrary = "{lib}"\n')
+    # a command timeout of 100 ms, not the default three servo periods: the test is about
+    # the gravity compensation, and on a loaded machine the recording loop may stall past
+    # 3 ms, when the servo tick rightly applies zero torque and the stylus sinks
+    cfg.write_text(f'[touch]\nlibrary = "{lib}"\ncommand_timeout_ms = 100.0\n')
     stop = threading.Event()
 
     def operator():
