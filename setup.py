@@ -1,14 +1,21 @@
 """Build of the C extensions: ``reflexd.drivers.touch._servo`` (the Touch's servo
-tick) and ``reflexd.skills._ckernels`` (the control tick's joint reference and law).
+tick), ``reflexd.skills._ckernels`` (the control tick's joint reference, law and
+DMP stepper) and ``reflexd.daemon.safety._cchecks`` (the supervisor's
+healthy-tick test).
 
 Everything else about the package is in pyproject.toml. The extensions need only
-a C compiler and the Python headers (``python3-dev``); they link no vendor library.
-``_ckernels`` is optional: where it does not build, the tick runs its Python float
-kernels (``reflexd.skills.kernels``). It is built without floating-point
-contraction and without gcc's built-in math functions, so that it computes
-the Python kernels' bits (no fused multiply-add, every sin/cos/pow a libm call).
+a C compiler, the Python headers (``python3-dev``) and, for the two tick
+extensions, numpy's headers (a build requirement: they read the arrays' data
+directly, without the buffer protocol's per-array record); they link no vendor
+library.
+``_ckernels`` and ``_cchecks`` are optional: where they do not build, the tick runs
+its Python float code (``reflexd.skills.kernels``). ``_ckernels`` is built without
+floating-point contraction and without gcc's built-in math functions, so that it
+computes the Python kernels' bits (no fused multiply-add, every sin/cos/pow a libm
+call); ``_cchecks`` only compares.
 """
 
+import numpy
 from setuptools import Extension, setup
 
 setup(ext_modules=[
@@ -21,8 +28,16 @@ setup(ext_modules=[
     Extension(
         "reflexd.skills._ckernels",
         sources=["skills/ckernels.c"],
+        include_dirs=[numpy.get_include()],
         extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11", "-ffp-contract=off", "-fno-builtin"],
         libraries=["m"],
+        optional=True,
+    ),
+    Extension(
+        "reflexd.daemon.safety._cchecks",
+        sources=["daemon/safety/checks.c"],
+        include_dirs=[numpy.get_include()],
+        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11"],
         optional=True,
     ),
 ])

@@ -25,34 +25,31 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
+#include <numpy/arrayobject.h>
 #include <math.h>
 #include <string.h>
 
 /* ---------------------------------------------------------------- buffers */
 
-/* A C-contiguous buffer of n doubles (at least n for a context, ``at_least``;
- * writable if asked), or -1 with a Python exception set. */
-static int get_buffer(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable, int at_least)
+/* The data of an aligned, C-contiguous, native float64 ndarray of n values (at
+ * least n for a context, ``at_least``; writable if asked), or NULL with TypeError
+ * set. Read straight from the array: no buffer export, so no allocation (numpy's
+ * buffer protocol keeps a small record per exported array) and no reference taken
+ * (the arguments are the caller's). */
+static double *doubles(PyObject *obj, npy_intp n, int writable, int at_least)
 {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, view, flags) < 0)
-        return -1;
-    const char *f = view->format;
-    if (f && (f[0] == '<' || f[0] == '=' || f[0] == '@'))
-        f++;
-    if (!f || strcmp(f, "d") != 0 || view->itemsize != sizeof(double)
-            || (at_least ? view->len < n * (Py_ssize_t)sizeof(double)
-                         : view->len != n * (Py_ssize_t)sizeof(double))) {
-        PyBuffer_Release(view);
-        PyErr_Format(PyExc_TypeError, "expected a contiguous float64 buffer of %zd values", n);
-        return -1;
+    if (PyArray_Check(obj)) {
+        PyArrayObject *a = (PyArrayObject *)obj;
+        npy_intp size = PyArray_SIZE(a);
+        if (PyArray_TYPE(a) == NPY_DOUBLE && PyArray_IS_C_CONTIGUOUS(a) && PyArray_ISALIGNED(a)
+                && PyArray_ISNOTSWAPPED(a) && (!writable || PyArray_ISWRITEABLE(a))
+                && (at_least ? size >= n : size == n))
+            return (double *)PyArray_DATA(a);
     }
-    return 0;
-}
-
-static inline int get_doubles(PyObject *obj, Py_buffer *view, Py_ssize_t n, int writable)
-{
-    return get_buffer(obj, view, n, writable, 0);
+    PyErr_Format(PyExc_TypeError, "expected a C-contiguous float64 array of %s%zd values%s",
+                 at_least ? "at least " : "", (Py_ssize_t)n, writable ? ", writable" : "");
+    return NULL;
 }
 
 /* Python's max(a, b) and min(a, b) for two floats: the first unless the second
@@ -172,23 +169,12 @@ static PyObject *py_joint_reference(PyObject *self, PyObject *const *args, Py_ss
         PyErr_SetString(PyExc_TypeError, "joint_reference(ctx, rows, out) takes 3 arguments");
         return NULL;
     }
-    Py_buffer vc, vr, vo;
-    if (get_buffer(args[0], &vc, JR_SIZE, 0, 1) < 0)
+    const double *c = doubles(args[0], JR_SIZE, 0, 1);
+    const double *rows = c ? doubles(args[1], 9, 0, 0) : NULL;
+    double *out = rows ? doubles(args[2], 9, 1, 0) : NULL;
+    if (out == NULL)
         return NULL;
-    if (get_doubles(args[1], &vr, 9, 0) < 0) {
-        PyBuffer_Release(&vc);
-        return NULL;
-    }
-    if (get_doubles(args[2], &vo, 9, 1) < 0) {
-        PyBuffer_Release(&vc);
-        PyBuffer_Release(&vr);
-        return NULL;
-    }
-    int code = joint_reference((const double *)vc.buf, (const double *)vr.buf, (double *)vo.buf);
-    PyBuffer_Release(&vo);
-    PyBuffer_Release(&vr);
-    PyBuffer_Release(&vc);
-    return PyLong_FromLong(code);
+    return PyLong_FromLong(joint_reference(c, rows, out));
 }
 
 /* --------------------------------------------------------------------- law */
@@ -382,46 +368,33 @@ static PyObject *py_law(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     double stiffness = PyFloat_AsDouble(args[6]);
     if (stiffness == -1.0 && PyErr_Occurred())
         return NULL;
-    Py_buffer vc, vin[5], vt, vs;
-    int got = 0;
-    PyObject *result = NULL;
-    if (get_buffer(args[0], &vc, S_RING + 3, 1, 1) < 0)
+    double *c = doubles(args[0], S_RING + 3, 1, 1);
+    if (c == NULL)
         return NULL;
-    for (; got < 5; got++)
-        if (get_doubles(args[1 + got], &vin[got], 3, 0) < 0)
-            goto done_in;
-    if (get_doubles(args[7], &vt, T_SIZE, 1) < 0)
-        goto done_in;
-    if (PyObject_GetBuffer(args[8], &vs, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0)
-        goto done_t;
-    if (!vs.format || strcmp(vs.format, "?") != 0 || vs.len < 3) {
-        PyErr_SetString(PyExc_TypeError, "saturated must be a contiguous bool buffer of 3 values");
-        goto done_s;
+    const double *in[5];
+    for (int i = 0; i < 5; i++)
+        if ((in[i] = doubles(args[1 + i], 3, 0, 0)) == NULL)
+            return NULL;
+    double *t = doubles(args[7], T_SIZE, 1, 0);
+    if (t == NULL)
+        return NULL;
+    PyArrayObject *sa = PyArray_Check(args[8]) ? (PyArrayObject *)args[8] : NULL;
+    if (sa == NULL || PyArray_TYPE(sa) != NPY_BOOL || PyArray_SIZE(sa) != 3 || !PyArray_IS_C_CONTIGUOUS(sa)
+            || !PyArray_ISWRITEABLE(sa)) {
+        PyErr_SetString(PyExc_TypeError, "saturated must be a writable C-contiguous bool array of 3 values");
+        return NULL;
     }
-    double *c = (double *)vc.buf;
-    Py_ssize_t need = (Py_ssize_t)((S_RING + 3 * ((int)c[P_DELAY] + 1)) * sizeof(double));
-    if (!(c[P_DELAY] >= 0.0) || vc.len < need) {
+    if (!(c[P_DELAY] >= 0.0) || PyArray_SIZE((PyArrayObject *)args[0]) < S_RING + 3 * ((npy_intp)c[P_DELAY] + 1)) {
         PyErr_SetString(PyExc_ValueError, "law: the context is shorter than its torque ring");
-        goto done_s;
+        return NULL;
     }
     double v = 0.0;
-    int code = law_step(c, vin[0].buf, vin[1].buf, vin[2].buf, vin[3].buf, vin[4].buf, stiffness,
-                        (double *)vt.buf, (unsigned char *)vs.buf, &v);
+    int code = law_step(c, in[0], in[1], in[2], in[3], in[4], stiffness, t, (unsigned char *)PyArray_DATA(sa), &v);
     if (code == 0)
-        result = PyFloat_FromDouble(v);
-    else if (code == 1)
-        result = PyLong_FromLong(1);
-    else
-        result = Py_BuildValue("(id)", code, v);
-done_s:
-    PyBuffer_Release(&vs);
-done_t:
-    PyBuffer_Release(&vt);
-done_in:
-    for (int i = 0; i < got; i++)
-        PyBuffer_Release(&vin[i]);
-    PyBuffer_Release(&vc);
-    return result;
+        return PyFloat_FromDouble(v);
+    if (code == 1)
+        return PyLong_FromLong(1);
+    return Py_BuildValue("(id)", code, v);
 }
 
 /* ------------------------------------------------------------- DMP stepper */
@@ -477,31 +450,19 @@ static PyObject *py_dmp_step(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_ssize_t row = PyLong_AsSsize_t(args[2]);
     if (row == -1 && PyErr_Occurred())
         return NULL;
-    Py_buffer vc, vt, vo;
-    if (get_buffer(args[0], &vc, Z_SIZE, 1, 1) < 0)
+    double *c = doubles(args[0], Z_SIZE, 1, 1);
+    if (c == NULL)
         return NULL;
-    double *c = (double *)vc.buf;
-    Py_ssize_t d = c[Z_D] == 1.0 ? 1 : (c[Z_D] == 3.0 ? 3 : 0);
-    if (d == 0) {
-        PyBuffer_Release(&vc);
-        PyErr_SetString(PyExc_ValueError, "dmp_step: d must be 1 or 3");
+    npy_intp d = c[Z_D] == 1.0 ? 1 : (c[Z_D] == 3.0 ? 3 : 0);
+    if (d == 0 || row < 0) {
+        PyErr_SetString(PyExc_ValueError, "dmp_step: d must be 1 or 3 and the row >= 0");
         return NULL;
     }
-    if (row < 0 || get_buffer(args[1], &vt, (row + 1) * d, 0, 1) < 0) {
-        if (row < 0)
-            PyErr_SetString(PyExc_IndexError, "dmp_step: negative row");
-        PyBuffer_Release(&vc);
+    const double *table = doubles(args[1], (row + 1) * d, 0, 1);
+    double *out = table ? doubles(args[3], 3 * d, 1, 0) : NULL;
+    if (out == NULL)
         return NULL;
-    }
-    if (get_doubles(args[3], &vo, 3 * d, 1) < 0) {
-        PyBuffer_Release(&vt);
-        PyBuffer_Release(&vc);
-        return NULL;
-    }
-    dmp_step(c, (const double *)vt.buf + row * d, (double *)vo.buf);
-    PyBuffer_Release(&vo);
-    PyBuffer_Release(&vt);
-    PyBuffer_Release(&vc);
+    dmp_step(c, table + row * d, out);
     Py_RETURN_NONE;
 }
 
@@ -525,6 +486,7 @@ static struct PyModuleDef module = {
 
 PyMODINIT_FUNC PyInit__ckernels(void)
 {
+    import_array();
     PyObject *m = PyModule_Create(&module);
     if (m == NULL)
         return NULL;

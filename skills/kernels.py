@@ -7,7 +7,8 @@ Touch model:
 
 * ``c``: the C extension ``reflexd.skills._ckernels`` (``skills/ckernels.c``),
   built by ``pip install`` with the package's other extension. One call per
-  kernel per tick, reading and writing the numpy buffers directly: about 1 us
+  kernel per tick, reading and writing the arrays' data directly (numpy's C API, no
+  buffer export, so no allocation): about 1 us
   each against 13-16 us for the Python kernels on this project's machine
   (``benchmarks/loop.py --lockstep-only``).
 * ``python``: the float kernels in those modules, plain Python on floats.

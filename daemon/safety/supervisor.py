@@ -37,7 +37,9 @@ hands its requests to the loop, which applies them between ticks).
 """
 from __future__ import annotations
 
+import importlib
 import math
+import os
 from collections import deque
 from typing import Any, NamedTuple
 
@@ -55,6 +57,7 @@ from reflexd.daemon.safety.types import (
 )
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.types import ArmState
+from reflexd.skills import kernels
 
 __all__ = ["Supervisor"]
 
@@ -78,6 +81,21 @@ def _g(x: float) -> str:
 
 def _nonfinite_word(x: float) -> str:
     return "NaN" if math.isnan(x) else "infinity"
+
+
+def _load_compiled_checks():
+    """The compiled healthy-tick test (``daemon/safety/checks.c``), or None when it is not
+    built or ``REFLEXD_KERNELS=python`` asks for the Python code (read once, at import)."""
+    if os.environ.get(kernels.ENV_VAR, "").strip().lower() == "python":
+        return None
+    try:
+        return importlib.import_module("reflexd.daemon.safety._cchecks")
+    except ImportError:
+        return None
+
+
+#: the compiled healthy-tick test's module, or None (then :meth:`Supervisor._passes` runs in Python)
+_COMPILED = _load_compiled_checks()
 
 
 def _floats3(a: np.ndarray) -> list[float]:
@@ -134,6 +152,9 @@ class Supervisor:
         self._qd_max_f = tuple(self._qd_max.tolist())
         self._ws_min_f = tuple(self._ws_min.tolist())
         self._ws_max_f = tuple(self._ws_max.tolist())
+        # the same limits for the compiled healthy-tick test (_passes)
+        self._limits12 = np.array([*self._tau_trip_f, *self._qd_max_f, *self._ws_min_f, *self._ws_max_f])
+        self._cpasses = _COMPILED.passes if _COMPILED is not None else None
         self._ramp_ns = config.stop_ramp_ns
         self._damping = config.damping_nm_s_rad
         self._arm_stale_ns = config.arm_stale_ns
@@ -395,11 +416,21 @@ class Supervisor:
     def _passes(self, now_ns: int, state: ArmState, tau_cmd_nm: np.ndarray, emg_last_ns: int | None) -> bool:
         """The healthy tick's fast path: True only when every check of :meth:`_find_trip`
         passes and none has anything to record (no EMG staleness change to warn of).
-        One call, the arrays read with ``tolist`` and every limit compared inline; False
+        One call, the arrays read with ``tolist`` and every limit compared inline (or the
+        same comparisons compiled, ``daemon/safety/checks.c``, when built); False
         (anything unusual: a failing check, an EMG change, inputs that are not (3,)
         float arrays, a sum of the values that overflows) sends the tick through
         :meth:`_find_trip`, which finds the trip or the event, so the outcome of a
         check is :meth:`_find_trip`'s whichever path it takes."""
+        cp = self._cpasses
+        if cp is not None:
+            try:
+                if not cp(self._limits12, state.q_rad, state.qd_rad_s, state.gimbal_rad, state.p_board_tool_m,
+                          tau_cmd_nm, self._state is not State.STOPPING):
+                    return False
+            except (AttributeError, TypeError, ValueError):
+                return False
+            return self._passes_timing(now_ns, emg_last_ns)
         try:
             q0, q1, q2 = state.q_rad.tolist()
             w0, w1, w2 = state.qd_rad_s.tolist()
@@ -411,8 +442,6 @@ class Supervisor:
         # a NaN or an infinity anywhere makes the sum non-finite (inf - inf is NaN)
         if not math.isfinite(q0 + q1 + q2 + w0 + w1 + w2 + g0 + g1 + g2 + p0 + p1 + p2 + t0 + t1 + t2):
             return False
-        if now_ns - self._sample_ns > self._arm_stale_ns:
-            return False
         a0, a1, a2 = self._tau_trip_f
         if abs(t0) > a0 or abs(t1) > a1 or abs(t2) > a2:
             return False
@@ -423,6 +452,13 @@ class Supervisor:
             (a0, a1, a2), (b0, b1, b2) = self._ws_min_f, self._ws_max_f
             if p0 < a0 or p1 < a1 or p2 < a2 or p0 > b0 or p1 > b1 or p2 > b2:
                 return False
+        return self._passes_timing(now_ns, emg_last_ns)
+
+    def _passes_timing(self, now_ns: int, emg_last_ns: int | None) -> bool:
+        """The fast path's checks on times and counts: a fresh arm sample, no EMG
+        staleness change, the overrun limits kept."""
+        if now_ns - self._sample_ns > self._arm_stale_ns:
+            return False
         if emg_last_ns is not None and (now_ns - emg_last_ns > self._emg_stale_ns) != self._emg_stale:
             return False
         cfg = self._cfg

@@ -303,3 +303,26 @@ def _rotated(st: DMPStepper) -> DMPStepper:
     R = np.linalg.qr(np.random.default_rng(st.d).normal(size=(st.d, st.d)))[0]
     fr = TaskFrame(st.frame.origin + 0.01, R, st.frame.length)
     return DMPStepper(st._zf, st.forcing[:-1].copy(), st.forcing[-1].copy(), fr, st.tau_s, st.dt_s)
+
+
+def test_the_compiled_kernels_allocate_nothing_on_fresh_input_arrays():
+    # a new array per tick, as an arm's sample brings, kept alive as the supervisor's
+    # ring keeps samples: reading it must leave nothing behind (no buffer export)
+    import tracemalloc
+    model = TouchModel()
+    law, jr = TdeImpedanceLaw(model, ImpedanceGains(), TMAX, L), JointReference(model)
+    inputs = list(law_inputs(np.random.default_rng(8), 2000, 0.003))
+    rows = [np.stack([model.fk(q), np.zeros(3), np.zeros(3)]) for q, *_ in inputs]
+    for i in range(200):  # warm up
+        law.step(*inputs[i])
+        jr.step_rows(rows[i])
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        for i in range(200, 2000):
+            law.step(*inputs[i])
+            jr.step_rows(rows[i])
+        after, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert after - before < 512, after - before
