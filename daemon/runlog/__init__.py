@@ -15,6 +15,8 @@ Modules:
 * ``machine`` -- the machine facts (CPU, BLAS core, numpy SIMD) each log records.
 * ``decode`` -- the writer's decoding: binary records to JSON messages.
 * ``writer`` -- the writer process and its files (:func:`run_writer`).
+* ``mcapfile`` -- the writer's MCAP file writer (mcap's records, a cheap
+  message path).
 * ``schemas`` -- the message schemas of reflexd's MCAP files (run logs and
   recordings): topics, JSON Schema, stamps.
 * ``readable`` -- an MCAP stream's records up to the first unreadable byte (a
