@@ -2,7 +2,7 @@
 
 Run::
 
-    OPENBLAS_NUM_THREADS=1 python benchmarks/logwriter.py [--ticks N] [--repeats R]
+    OPENBLAS_NUM_THREADS=1 python benchmarks/logwriter.py [--ticks N] [--repeats R] [--level L]
 
 1. ``Logger.put`` against the five ``log_*`` calls it replaced (the same bytes,
    ``tests/daemon/test_logger_put.py``), on a logger whose pipe this process
@@ -11,7 +11,20 @@ Run::
 2. The writer's work for the same byte stream, in this process: decoding the
    records and formatting their JSON (:class:`~reflexd.daemon.runlog.decode.Encoder`
    behind the writer's reader, into a sink that keeps nothing), then the whole
-   pipeline into an MCAP file (chunking, zstd) as the writer process runs it.
+   pipeline into an MCAP file (chunking, zstd at ``--level``, default the
+   writer's ``ZSTD_LEVEL``) as the writer process runs it, and the file's size
+   per tick.
+
+Where the writer's time goes (this 2-core machine, shared, best of 5 of 5000
+ticks, the code before and after in alternate runs): 82 us a tick before
+(decode + JSON 40 us; mcap's ``Writer.add_message`` about 6 us a message, zstd
+level 3 about 8 us a tick), about 30 us after: the common tick is unpacked
+and formatted at once (:meth:`~reflexd.daemon.runlog.decode.Encoder.encode_tick`,
+whose floor is CPython's shortest float repr, about 0.5 us for each of the
+tick's 42 floats), messages go into the chunk through
+:class:`~reflexd.daemon.runlog.mcapfile.ChunkedWriter` (one ``struct.pack``
+each) and chunks are zstd level 1 (a third of level 3's time, files no
+larger on these digits).
 
 Ticks are ``--ticks`` (5000) records of random values, no EMG, no events (the
 common tick). Each figure is the best of ``--repeats`` (5) passes, in us per
@@ -118,6 +131,9 @@ class _NullSink:
     def add(self, *args, **kwargs) -> None:
         pass
 
+    def add_tick(self, *args, **kwargs) -> None:
+        pass
+
 
 def writer_config(path: Path) -> writer_module.WriterConfig:
     return writer_module.WriterConfig(
@@ -126,10 +142,11 @@ def writer_config(path: Path) -> writer_module.WriterConfig:
         retain_bytes=None, min_free_bytes=None)
 
 
-def time_writer(chunks: list[bytes], repeats: int, folder: Path) -> tuple[float, float]:
-    """Best us per tick of the writer's decode + JSON alone, and of its whole pipeline to MCAP."""
+def time_writer(chunks: list[bytes], repeats: int, folder: Path) -> tuple[float, float, int]:
+    """Best us per tick of the writer's decode + JSON alone and of its whole pipeline to
+    MCAP, and the MCAP file's bytes."""
     encoder = Encoder(dict(enumerate(SUPERVISOR_STATE_NAMES)))
-    decode, whole = float("inf"), float("inf")
+    decode, whole, size = float("inf"), float("inf"), 0
     for i in range(repeats):
         reader = writer_module._Reader(encoder, _NullSink())  # type: ignore[arg-type]
         t0 = time.perf_counter_ns()
@@ -143,14 +160,18 @@ def time_writer(chunks: list[bytes], repeats: int, folder: Path) -> tuple[float,
             reader.feed(c)
         sink.close("close")
         whole = min(whole, (time.perf_counter_ns() - t0) / len(chunks) / 1e3)
-    return decode, whole
+        size = os.path.getsize(sink.files[0])
+    return decode, whole, size
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--ticks", type=int, default=5000, help="ticks per pass (5000)")
     ap.add_argument("--repeats", type=int, default=5, help="passes; the best is reported (5)")
+    ap.add_argument("--level", type=int, default=writer_module.ZSTD_LEVEL,
+                    help=f"zstd level of the chunks (the writer's: {writer_module.ZSTD_LEVEL})")
     args = ap.parse_args(argv)
+    writer_module.ZSTD_LEVEL = args.level
     if args.ticks < 1 or args.repeats < 1:
         ap.error("--ticks and --repeats must be >= 1")
     recs = records(args.ticks)
@@ -161,13 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     per_tick = len(stream) // args.ticks
     chunks = [stream[i * per_tick:(i + 1) * per_tick] for i in range(args.ticks)]
     with tempfile.TemporaryDirectory(prefix="reflexd-bench-") as tmp:
-        decode_us, whole_us = time_writer(chunks, args.repeats, Path(tmp))
+        decode_us, whole_us, size = time_writer(chunks, args.repeats, Path(tmp))
     rows = [
         ("control side: Logger.put (one pack_into + os.write)", f"{put_us:.1f}"),
         ("control side: the five log_* calls + flush_tick", f"{old_us:.1f}"),
         ("writer: decode + JSON (5 records)", f"{decode_us:.1f}"),
         ("writer: decode + JSON + MCAP (chunks, zstd, file)", f"{whole_us:.1f}"),
         ("writer-bound lockstep rate with the log, one free core (ticks/s)", f"{1e6 / whole_us:,.0f}"),
+        (f"MCAP file, zstd level {args.level} (bytes per tick)", f"{size / args.ticks:.0f}"),
     ]
     print("| per tick | us |")
     print("|---|---:|")

@@ -42,6 +42,7 @@ from reflexd.daemon.runlog.records import (
     SIM_OBJECT,
     STIFFNESS,
     STR_LEN,
+    TICK,
     TIMING,
 )
 from reflexd.daemon.runlog.schemas import (
@@ -58,7 +59,7 @@ from reflexd.daemon.runlog.schemas import (
 )
 from reflexd.drivers.errors import ProtocolError
 
-__all__ = ["TOPICS", "Encoder"]
+__all__ = ["TICK_TOPICS", "TOPICS", "Encoder"]
 
 _FIXED = {K_ARM_STATE: ARM_STATE, K_COMMAND: COMMAND, K_REFERENCE: REFERENCE,
           K_STIFFNESS: STIFFNESS, K_TIMING: TIMING, K_GRIPPER: GRIPPER, K_SIM_OBJECT: SIM_OBJECT,
@@ -70,6 +71,10 @@ TOPICS = (ARM_STATE_TOPIC, ARM_COMMAND_TOPIC, REFERENCE_TOPIC, EMG_RAW_TOPIC,
           EMG_STIFFNESS_TOPIC, LOOP_TIMING_TOPIC, EVENTS_TOPIC, GRIPPER_STATE_TOPIC, SIM_OBJECT_TOPIC)
 _TOPIC_OF = {K_ARM_STATE: 0, K_COMMAND: 1, K_REFERENCE: 2, K_EMG: 3, K_STIFFNESS: 4,
              K_TIMING: 5, K_EVENT: 6, K_GRIPPER: 7, K_SIM_OBJECT: 8}
+
+#: Topic indexes of the five messages of :meth:`Encoder.encode_tick`, in order
+TICK_TOPICS = (_TOPIC_OF[K_ARM_STATE], _TOPIC_OF[K_COMMAND], _TOPIC_OF[K_REFERENCE],
+               _TOPIC_OF[K_STIFFNESS], _TOPIC_OF[K_TIMING])
 
 _NS_PER_S = 1_000_000_000
 
@@ -116,6 +121,29 @@ def _slow(template: str) -> str:
 _ARM_SLOW, _COMMAND_SLOW, _REFERENCE_SLOW, _STIFFNESS_SLOW, _GRIPPER_SLOW, _SIM_OBJECT_SLOW = (
     _slow(t) for t in (_ARM_JSON, _COMMAND_JSON, _REFERENCE_JSON, _STIFFNESS_JSON, _GRIPPER_JSON,
                        _SIM_OBJECT_JSON))
+
+
+# The tick's five messages as one %-format, separated by newlines (JSON text of
+# these templates holds none: numbers, fixed keys and json.dumps'ed names), so
+# that one % and one encode format the tick and one split parts it.
+_TICK_JSON = "\n".join((_ARM_JSON, _COMMAND_JSON, _REFERENCE_JSON, _STIFFNESS_JSON, _TIMING_JSON))
+
+
+def _tick_layout() -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Where in a :data:`TICK` tuple the five records start, and their expected
+    headers in the order :meth:`Encoder.encode_tick` compares them (kind, length;
+    the first kind aside, which the caller checks)."""
+    starts, at = [], 0
+    for rec in (ARM_STATE, COMMAND, REFERENCE, STIFFNESS, TIMING):
+        starts.append(at)
+        at += len(rec.unpack(bytes(rec.size)))
+    heads = (ARM_STATE.size - HEADER.size, K_COMMAND, COMMAND.size - HEADER.size, K_REFERENCE,
+             REFERENCE.size - HEADER.size, K_STIFFNESS, STIFFNESS.size - HEADER.size, K_TIMING,
+             TIMING.size - HEADER.size)
+    return tuple(starts), heads
+
+
+(_A, _C, _R, _S, _T), _TICK_HEADS = _tick_layout()
 
 
 def _fmt(fast: str, slow: str, sec: int, nsec: int, vals: tuple[Any, ...],
@@ -197,6 +225,36 @@ class Encoder:
         else:
             data = self._event(buf, off, length, sec, nsec)
         return _TOPIC_OF[kind], stamp, data
+
+    def encode_tick(self, buf: bytearray, off: int) -> tuple[int, list[bytes]] | None:
+        """A whole tick at ``buf[off:]`` (:data:`TICK` bytes, the caller checked that
+        they are there and that the first record is ``K_ARM_STATE``) -> its stamp and
+        the five messages of :data:`TICK_TOPICS`, as :meth:`encode` would make them one
+        by one; or None when these bytes are not such a tick (other records follow
+        the arm state, the stamps differ or are negative) or hold what only
+        :meth:`encode` writes (a non-finite float, an unknown state or source code).
+
+        The common tick's fast path: one unpack, one format and one split for the
+        five records instead of five of each (``benchmarks/logwriter.py``).
+        """
+        v = TICK.unpack_from(buf, off)
+        if (v[_A + 1], v[_C], v[_C + 1], v[_R], v[_R + 1], v[_S], v[_S + 1], v[_T], v[_T + 1]) != _TICK_HEADS:
+            return None
+        stamp = v[_A + 2]
+        if stamp < 0 or not (stamp == v[_C + 2] == v[_R + 2] == v[_S + 2] == v[_T + 2]):
+            return None
+        state = self.states.get(v[_C + 21])
+        source = _SOURCES.get(v[_S + 5])
+        if state is None or source is None or not _finite(v):
+            return None
+        sec, nsec = divmod(stamp, _NS_PER_S)
+        text = _TICK_JSON % (
+            sec, nsec, *v[_A + 3:_C],
+            sec, nsec, *v[_C + 3:_C + 18], _BOOL[v[_C + 18]], _BOOL[v[_C + 19]], _BOOL[v[_C + 20]], state,
+            sec, nsec, *v[_R + 3:_S],
+            sec, nsec, v[_S + 3], v[_S + 4], source,
+            sec, nsec, *v[_T + 3:])
+        return stamp, text.encode().split(b"\n")
 
     @staticmethod
     def _emg(buf: bytearray, off: int, length: int) -> bytes:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import zstandard
@@ -160,6 +161,16 @@ class ChunkedWriter:
         chunk += _MESSAGE.pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), channel_id, sequence, log_time,
                                publish_time)
         chunk += data
+
+    def add_messages(self, log_time: int, channel_ids: Sequence[int], datas: Sequence[bytes],
+                     sequences: Sequence[int]) -> None:
+        """:meth:`add_message` for messages of one log time (= publish time), in order,
+        without a call per message."""
+        chunk, index, pack = self._chunk, self._index, _MESSAGE.pack
+        for cid, data, seq in zip(channel_ids, datas, sequences, strict=True):
+            index[cid] += (log_time, len(chunk))
+            chunk += pack(Opcode.MESSAGE, _MESSAGE_FIXED + len(data), cid, seq, log_time, log_time)
+            chunk += data
 
     def flush(self) -> None:
         """Close the open chunk, if it holds a message: compress it and write it with

@@ -66,6 +66,7 @@ from reflexd.daemon.runlog.records import (
     SIM_OBJECT,
     STIFFNESS,
     STR_LEN,
+    TICK,
     TIMING,
 )
 from reflexd.daemon.safety.types import Event, State
@@ -93,11 +94,9 @@ _SIM_OBJECT_LEN = SIM_OBJECT.size - HEADER.size
 _MAX_U32 = 0xFFFFFFFF
 
 #: The five fixed records of a tick (``/arm/state``, ``/arm/command``, ``/reference``,
-#: ``/emg/stiffness``, ``/loop/timing``) as one struct: their formats joined, so one
-#: ``pack_into`` writes exactly the bytes of the five ``log_*`` calls (little-endian,
-#: no padding between fields, so no padding between records either).
-_TICK = struct.Struct("<" + "".join(r.format.lstrip("<") for r in (ARM_STATE, COMMAND, REFERENCE,
-                                                                    STIFFNESS, TIMING)))
+#: ``/emg/stiffness``, ``/loop/timing``) as one struct, so one ``pack_into`` writes
+#: exactly the bytes of the five ``log_*`` calls (:data:`~reflexd.daemon.runlog.records.TICK`).
+_TICK = TICK
 _TICK_RECORDS = 5
 
 

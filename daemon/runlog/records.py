@@ -72,6 +72,7 @@ __all__ = [
     "STR_LEN",
     "SUPERVISOR_STATE_NAMES",
     "StiffnessSource",
+    "TICK",
     "TIMING",
 ]
 
@@ -97,6 +98,13 @@ TIMING = struct.Struct("<BIq5q")
 GRIPPER = struct.Struct("<BIqdd?BBqqdd?")
 SIM_OBJECT = struct.Struct("<BIq7d?")
 END = struct.Struct("<BIq")
+#: The five fixed records of a tick (``ARM_STATE``, ``COMMAND``, ``REFERENCE``,
+#: ``STIFFNESS``, ``TIMING``) as one struct: their formats joined (little-endian, no
+#: padding between fields, so none between records). The control side packs a tick
+#: with one ``pack_into`` of it and the writer unpacks one with one ``unpack_from``;
+#: the bytes are those of the five records one after the other.
+TICK = struct.Struct("<" + "".join(r.format.lstrip("<") for r in (ARM_STATE, COMMAND, REFERENCE,
+                                                                   STIFFNESS, TIMING)))
 #: Fixed part of the variable-size kinds (header included).
 EMG_HEAD = struct.Struct("<BIqII")
 EVENT_HEAD = struct.Struct("<BIqH")

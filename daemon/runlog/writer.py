@@ -88,11 +88,11 @@ from typing import Any
 
 import mcap
 import zstandard
-from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
-from reflexd.daemon.runlog.decode import TOPICS, Encoder
-from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ATTACHMENT, K_END
+from reflexd.daemon.runlog.decode import TICK_TOPICS, TOPICS, Encoder
+from reflexd.daemon.runlog.mcapfile import MESSAGE_HEAD_BYTES, ChunkedWriter
+from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ARM_STATE, K_ATTACHMENT, K_END, TICK
 from reflexd.daemon.runlog.schemas import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING, schema_data
 from reflexd.drivers.errors import ProtocolError
 
@@ -114,7 +114,11 @@ END_METADATA_NAME = "reflexd.end"
 RESERVED_METADATA_KEYS = frozenset({"format", "kind", "part", "config"})
 
 _READ_BYTES = 1 << 20
-_MESSAGE_OVERHEAD = 31  # bytes of an MCAP Message record around its data
+_MESSAGE_OVERHEAD = MESSAGE_HEAD_BYTES  # bytes of an MCAP Message record around its data
+#: zstd level of the chunks. Level 1 against mcap's default 3 on the common tick's
+#: JSON (benchmarks/logwriter.py): about a third of the compression time and
+#: files no larger (random-looking float digits leave level 3 little to find).
+ZSTD_LEVEL = 1
 #: Reserve for the end of a file: end metadata, summary (schemas, channels,
 #: statistics, indexes) and footer, bytes, beyond the chunk in flight.
 RESERVE_BASE_BYTES = 64 * 1024
@@ -342,7 +346,7 @@ class _Sink:
         self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
         self._f: _GuardedFile | None = None
-        self._w: Writer | None = None
+        self._w: ChunkedWriter | None = None
         self._folder = Path(cfg.path).parent
         below = self._below_floor()
         if below:
@@ -376,7 +380,7 @@ class _Sink:
         f = _GuardedFile(path, self._reserve)  # closed by _finish or abandon
         # The writer closes chunks itself (chunk_bytes / flush_interval_s), so it
         # knows where the chunk boundaries are and can rotate there.
-        w = Writer(f, chunk_size=1 << 62, compression=CompressionType.ZSTD)
+        w = ChunkedWriter(f, level=ZSTD_LEVEL)
         w.start(profile="", library=f"reflexd {__version__}")
         # Outside any chunk, right after the header: survives any truncation.
         w.add_metadata(METADATA_NAME, {**self.cfg.metadata, "part": str(self._part)})
@@ -445,6 +449,58 @@ class _Sink:
         self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
         if self._chunk_bytes >= self.cfg.chunk_bytes:
             self._close_chunk()
+
+    def add_tick(self, stamp_ns: int, topics: Sequence[int], datas: Sequence[bytes]) -> None:
+        """Append messages of one stamp (a tick's), in order: what :meth:`add` does for
+        each of them with ``tick=True``, with the per-tick checks done once."""
+        if self.stopped is not None:
+            self.discarded += len(datas)
+            return
+        if stamp_ns != self._last_ns:
+            if self._rotate_due or (self._rotate_ns is not None and self._first_ns is not None
+                                    and stamp_ns - self._first_ns >= self._rotate_ns):
+                self._finish("rotated")
+                if self.stopped is not None:
+                    self.discarded += len(datas)
+                    return
+                self._open(stamp_ns)
+            if self._first_ns is None:
+                self._first_ns = stamp_ns
+            self._last_ns = stamp_ns
+        w, seq, ids, limit = self._w, self._seq, self._ids, self.cfg.chunk_bytes
+        assert w is not None
+        n = len(datas)
+        size = sum(map(len, datas)) + n * _MESSAGE_OVERHEAD
+        if self._chunk_bytes + size < limit:  # no chunk closes within: all at once
+            if self._chunk_bytes == 0:
+                self._chunk_opened = time.monotonic()
+            self._chunk_bytes += size
+            seqs = [seq[t] for t in topics]
+            w.add_messages(stamp_ns, [ids[t] for t in topics], datas, seqs)
+            for t, k in zip(topics, seqs, strict=True):
+                seq[t] = (k + 1) & 0xFFFFFFFF
+            self.messages += n
+            self._file_messages += n
+            return
+        counted = 0  # messages already in self.messages
+        for i, (topic, data) in enumerate(zip(topics, datas, strict=True)):
+            k = seq[topic]
+            w.add_message(ids[topic], stamp_ns, data, stamp_ns, k)
+            seq[topic] = (k + 1) & 0xFFFFFFFF
+            if self._chunk_bytes == 0:
+                self._chunk_opened = time.monotonic()
+            self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
+            if self._chunk_bytes >= limit:
+                # counted before the close: a stop there writes the count in the end record
+                self.messages += i + 1 - counted
+                self._file_messages += i + 1 - counted
+                counted = i + 1
+                self._close_chunk()
+                if self.stopped is not None:  # the disk filled: the rest is discarded
+                    self.discarded += len(datas) - counted
+                    return
+        self.messages += n - counted
+        self._file_messages += n - counted
 
     def attach(self, stamp_ns: int, name: str, data: bytes) -> None:
         """An attachment in the current file (after the chunk open now)."""
@@ -567,7 +623,7 @@ class _Reader:
         buf = self.buf
         buf += data
         off, n = 0, len(buf)
-        hs = HEADER.size
+        hs, tick_size = HEADER.size, TICK.size
         enc, sink = self.encoder, self.sink
         while n - off >= hs:
             kind, length = HEADER.unpack_from(buf, off)
@@ -580,6 +636,15 @@ class _Reader:
                 self.ended = True
                 off += hs + length
                 break
+            if kind == K_ARM_STATE and n - off >= tick_size:
+                got = enc.encode_tick(buf, off)
+                if got is not None:  # a whole common tick: the fast path
+                    sink.add_tick(got[0], TICK_TOPICS, got[1])
+                    off += tick_size
+                    if sink.stopped is not None and self.on_stop is not None:
+                        self.on_stop(sink.stopped)
+                        self.on_stop = None
+                    continue
             if kind == K_ATTACHMENT:
                 self._attachment(buf, off, length)
             else:
