@@ -15,16 +15,18 @@ Run::
    writer's ``ZSTD_LEVEL``) as the writer process runs it, and the file's size
    per tick.
 
-Where the writer's time goes (this 2-core machine, shared, best of 5 of 5000
-ticks, the code before and after in alternate runs): 82 us a tick before
-(decode + JSON 40 us; mcap's ``Writer.add_message`` about 6 us a message, zstd
-level 3 about 8 us a tick), about 30 us after: the common tick is unpacked
-and formatted at once (:meth:`~reflexd.daemon.runlog.decode.Encoder.encode_tick`,
-whose floor is CPython's shortest float repr, about 0.5 us for each of the
-tick's 42 floats), messages go into the chunk through
-:class:`~reflexd.daemon.runlog.mcapfile.ChunkedWriter` (one ``struct.pack``
-each) and chunks are zstd level 1 (a third of level 3's time, files no
-larger on these digits).
+Where the writer's time goes (this 2-core machine, shared: the code before and
+after in alternate runs, the best of each): 84 us a tick before (decode + JSON
+42 us; mcap's ``Writer.add_message`` about 6 us a message; zstd level 3 about
+11 us), about 50 us after (decode + JSON 34 us, of which about 26 us are
+CPython's shortest float repr of the tick's 42 floats, the floor of a
+faithful spelling in the standard library; messages, chunks, zstd level 1 and
+the file about 16 us). The common tick is unpacked and formatted at once
+(:meth:`~reflexd.daemon.runlog.decode.Encoder.encode_tick`) and its messages go
+into the chunk through :class:`~reflexd.daemon.runlog.mcapfile.ChunkedWriter`
+(one ``struct.pack`` each); zstd level 1 takes under half of level 3's time on
+these digits and makes files no larger (the last row; ``--level 3`` for the
+other).
 
 Ticks are ``--ticks`` (5000) records of random values, no EMG, no events (the
 common tick). Each figure is the best of ``--repeats`` (5) passes, in us per

@@ -27,8 +27,12 @@ Pacing: the writer waits for data, reads all there is, then pauses
 ``read_interval_s`` (20 ms; only a signal ends the pause early) before it
 looks again, so a busy pipe wakes it about 50 times a second rather than at
 every tick: on this 2-core machine a wake-up per tick measurably slowed the
-control thread's hand-off. Throughput is about 50 000 messages/s (10 us each,
-most of it in mcap's Python ``add_message``), i.e. about 10 000 ticks/s.
+control thread's hand-off. Throughput is about 20 000 ticks/s of five messages
+on a free core (``benchmarks/logwriter.py``: about 50 us a tick, two thirds of it
+the tick's JSON, most of that CPython's float repr): the common tick is decoded
+and formatted at once (:meth:`Encoder.encode_tick`) and its messages appended to
+the chunk at once (:class:`~reflexd.daemon.runlog.mcapfile.ChunkedWriter`, not
+mcap's ``Writer``, whose ``add_message`` alone cost 6 us a message).
 
 Rotation is decided on the records' log time (deterministic in lockstep and
 replay): by size when the file has reached ``rotate_bytes`` at a chunk
