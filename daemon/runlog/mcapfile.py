@@ -189,20 +189,24 @@ class ChunkedWriter:
         out = bytearray(self._record(chunk))
         chunk_length = len(out)
         offsets = {}
-        counts = self._stats.channel_message_counts
-        n = 0
         for _, cid, ix in used:
             offsets[cid] = chunk_offset + len(out)
             size = 8 * len(ix)
             out += struct.pack(f"<BQHI{len(ix)}Q", Opcode.MESSAGE_INDEX, 6 + size, cid, size, *ix)
-            counts[cid] = counts.get(cid, 0) + len(ix) // 2
-            n += len(ix) // 2
+        # written before anything counts it (as mcap's writer does): a write that raises
+        # leaves the chunk open and the summary without it
+        self._stream.write(out)
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
             chunk_length=chunk_length, message_index_offsets=offsets,
             message_index_length=len(out) - chunk_length,
             compression="zstd", compressed_size=len(compressed), uncompressed_size=len(raw)))
         st = self._stats
+        counts = st.channel_message_counts
+        n = 0
+        for _, cid, ix in used:
+            counts[cid] = counts.get(cid, 0) + len(ix) // 2
+            n += len(ix) // 2
         st.message_start_time = start if st.message_count == 0 else min(start, st.message_start_time)
         st.message_end_time = max(end, st.message_end_time)
         st.message_count += n
@@ -210,7 +214,6 @@ class ChunkedWriter:
         self._chunk = bytearray()
         for ix in self._index:
             ix.clear()
-        self._stream.write(out)
 
     # ------------------------------------------------------------ the end
 

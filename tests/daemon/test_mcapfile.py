@@ -82,3 +82,37 @@ def test_other_level_reads_back() -> None:
     assert stats.message_start_time == min(s[1] for s in sent)
     records = list(StreamReader(io.BytesIO(buf.getvalue()), validate_crcs=True).records)
     assert sum(type(r).__name__ == "Message" for r in records) == len(sent)
+
+
+class _FailingOnce(io.BytesIO):
+    """A stream whose first write of more than ``limit`` bytes raises, writing nothing."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__()
+        self.limit, self.failed = limit, False
+
+    def write(self, data) -> int:  # type: ignore[override]
+        if not self.failed and len(data) > self.limit:
+            self.failed = True
+            raise OSError("injected")
+        return super().write(data)
+
+
+def test_a_chunk_whose_write_raises_stays_open() -> None:
+    """Nothing counts a chunk before it is written: written on the next flush, the file
+    holds every message once and its summary agrees."""
+    buf = _FailingOnce(limit=500)
+    w = ChunkedWriter(buf)
+    w.start()
+    cid = w.register_channel("/t", "json", w.register_schema("s", "jsonschema", b"{}"))
+    for i in range(50):
+        w.add_message(cid, i, b'{"i":%d}' % i, i, i)
+    with pytest.raises(OSError):
+        w.flush()
+    w.flush()
+    w.finish()
+    data = buf.getvalue()
+    got = [m.sequence for _, _, m in make_reader(io.BytesIO(data)).iter_messages()]
+    assert got == list(range(50))
+    stats = make_reader(io.BytesIO(data)).get_summary().statistics
+    assert (stats.message_count, stats.chunk_count) == (50, 1)
