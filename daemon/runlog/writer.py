@@ -120,8 +120,9 @@ RESERVED_METADATA_KEYS = frozenset({"format", "kind", "part", "config"})
 _READ_BYTES = 1 << 20
 _MESSAGE_OVERHEAD = MESSAGE_HEAD_BYTES  # bytes of an MCAP Message record around its data
 #: zstd level of the chunks. Level 1 against mcap's default 3 on the common tick's
-#: JSON (benchmarks/logwriter.py): about a third of the compression time and
-#: files no larger (random-looking float digits leave level 3 little to find).
+#: JSON (benchmarks/logwriter.py): under half the compression time (about 5 against
+#: 11 us a tick) and files about 4 % smaller (523 against 542 bytes a tick: the
+#: float digits leave level 3's longer search nothing to find).
 ZSTD_LEVEL = 1
 #: Reserve for the end of a file: end metadata, summary (schemas, channels,
 #: statistics, indexes) and footer, bytes, beyond the chunk in flight.
@@ -330,10 +331,11 @@ class _Sink:
     """The MCAP file being written, its chunks and its rotations.
 
     Lifecycle: the constructor reserves space and opens the first file (raises
-    OSError, having created nothing); :meth:`add` per message (may close a chunk,
-    may rotate); :meth:`tick` for the time-based chunk close; :meth:`close`
-    finishes the last file. After a stop for want of space (:attr:`stopped`) the
-    last file is finished and :meth:`add` discards.
+    OSError, having created nothing); :meth:`add` per message, or :meth:`add_tick`
+    for a tick's messages at once (may close a chunk, may rotate); :meth:`tick` for
+    the time-based chunk close; :meth:`close` finishes the last file. After a stop
+    for want of space (:attr:`stopped`) the last file is finished and :meth:`add`
+    and :meth:`add_tick` discard.
     """
 
     def __init__(self, cfg: WriterConfig) -> None:
