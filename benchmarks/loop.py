@@ -8,9 +8,10 @@ Run::
 1. A skill is learned once from the simulated demonstrator (3 trials per
    condition, seed 0) and saved to a temporary folder.
 2. ``realtime``: ``--duration-s`` (60 s; 10 s with ``--quick``) at 1 kHz with
-   the MCAP log on, the control socket on and a client thread of this process
-   asking ``status`` ``--socket-rate-hz`` times a second (50), so the loop
-   shares the GIL with a busy socket thread and a busy client. Reported from
+   the MCAP log on, the control socket on and a client process asking
+   ``status`` ``--socket-rate-hz`` times a second (50), so the loop shares the
+   GIL with a busy socket thread (the client is another program, as ``reflexd
+   status`` is, so it does not take the daemon's GIL). Reported from
    the pacer: period error (lateness of each tick's wake-up after its absolute
    deadline) p50/p99/p99.9/max and the worst stall, missed deadlines (ticks
    skipped), tick cost (wake-up to the end of the tick's work), log drops,
@@ -60,10 +61,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import multiprocessing  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import threading  # noqa: E402
 import time  # noqa: E402
 from importlib import metadata  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -100,41 +101,62 @@ GOAL_WRITE_P50_US = 20.0
 DEFAULT_OVERRUN_LIMIT = SupervisorConfig().max_consecutive_overruns
 
 
-class StatusHammer(threading.Thread):
-    """Asks the daemon's ``status`` over the control socket at a fixed rate
-    (one connection per request, as ``reflexd status`` does) until stopped."""
+class StatusHammer:
+    """Asks the daemon's ``status`` over the control socket at a fixed rate (one
+    connection per request, as ``reflexd status`` does) until stopped, from a
+    process of its own: a client is another program, so its Python must not take
+    the daemon's interpreter lock (a thread here did, and its GIL holds delayed
+    the loop). After :meth:`stop`: ``latencies_s``, ``errors`` (by exception
+    name), ``not_up`` (requests before the server was up or after it closed)."""
 
     def __init__(self, path: Path, rate_hz: float) -> None:
-        super().__init__(name="status-hammer", daemon=True)
         self.path = path
         self.period_s = 1.0 / rate_hz
-        self.stop_event = threading.Event()
+        ctx = multiprocessing.get_context("fork")  # before the run: no threads to copy yet
+        self._stop = ctx.Event()
+        self._results, child = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=self._run, args=(child,), name="status-hammer", daemon=True)
         self.latencies_s: list[float] = []
         self.errors: dict[str, int] = {}
         self.not_up = 0
-        self.last: dict | None = None
 
-    def run(self) -> None:
+    def start(self) -> None:
+        self._proc.start()
+
+    def _run(self, out) -> None:
+        latencies: list[float] = []
+        errors: dict[str, int] = {}
+        not_up = 0
         next_t = time.monotonic()
-        while not self.stop_event.is_set():
+        while not self._stop.is_set():
             next_t += self.period_s
             t = time.monotonic()
             try:
-                self.last = request(self.path, "status", timeout_s=1.0)
-                self.latencies_s.append(time.monotonic() - t)
+                request(self.path, "status", timeout_s=1.0)
+                latencies.append(time.monotonic() - t)
             except DaemonNotRunning:
-                self.not_up += 1  # before the server is up, or after it closed
+                not_up += 1  # before the server is up, or after it closed
             except ControlSocketError as exc:
-                name = type(exc).__name__
-                self.errors[name] = self.errors.get(name, 0) + 1
+                name = f"{type(exc).__name__} '{str(exc)[:60]}'"
+                errors[name] = errors.get(name, 0) + 1
             delay = next_t - time.monotonic()
             if delay < 0:  # fell behind: keep the rate, do not burst
                 next_t = time.monotonic()
-            self.stop_event.wait(max(0.0, delay))
+            self._stop.wait(max(0.0, delay))
+        out.send((latencies, errors, not_up))
 
     def stop(self) -> None:
-        self.stop_event.set()
-        self.join(5.0)
+        self._stop.set()
+        if self._results.poll(10.0):
+            self.latencies_s, self.errors, self.not_up = self._results.recv()
+        else:
+            self.errors["NoReport"] = 1
+        self._proc.join(5.0)
+
+
+def _failures(errors: dict[str, int]) -> str:
+    """`` (Name: n, ...)`` of the failed requests by exception, or nothing."""
+    return " (" + ", ".join(f"{k}: {v}" for k, v in sorted(errors.items())) + ")" if errors else ""
 
 
 def learn_skill(folder: Path) -> Path:
@@ -161,8 +183,8 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                                 "supervisor.max_consecutive_overruns": args.overrun_limit,
                                 # nor does a bad second: the measurement runs its full length
                                 "supervisor.max_overrun_fraction": 1.0})
-    # started before the run, so it is an ordinary thread (the loop's SCHED_FIFO
-    # and pinning are set on the loop's thread only)
+    # started before the run, as a process of its own (the loop's SCHED_FIFO and
+    # pinning are set on the loop's thread only)
     hammer = StatusHammer(sock, args.socket_rate_hz)
     hammer.start()
     t = time.monotonic()
@@ -419,9 +441,10 @@ def realtime_rows(rt: RunResult, rt_wall_s: float, hammer: StatusHammer,
         ("tick cost p99.9 / max", f"{us(t['tick_cost_p999_ns'])} / {us(t['tick_cost_max_ns'])}", "—"),
         ("log queue drops", str(rt.log_drops), check(rt.log_drops == 0, "0")),
         ("log written", f"{log_bytes / 1e6:.1f} MB in {len(rt.log_files)} file(s)", "—"),
-        ("socket status requests (other thread busy)",
+        ("socket status requests (a client process)",
          f"{len(hammer.latencies_s)} answered at {args.socket_rate_hz:g}/s, "
-         f"{sum(hammer.errors.values())} failed; reply p50 {pct(hammer.latencies_s, 50) * 1e3:.2f} ms, "
+         f"{sum(hammer.errors.values())} failed{_failures(hammer.errors)}; "
+         f"reply p50 {pct(hammer.latencies_s, 50) * 1e3:.2f} ms, "
          f"p99 {pct(hammer.latencies_s, 99) * 1e3:.2f} ms",
          check(not hammer.errors, "no failures")),
         ("SCHED_FIFO / mlockall", f"{steps['sched_fifo']['status']} / {steps['lock_memory']['status']}",
