@@ -342,6 +342,32 @@ def cmd_generalize(args: argparse.Namespace) -> int:
     return 0
 
 
+class _DemoSteps:
+    """The demo's numbered steps: :meth:`begin` prints ``[i/n] text`` and ends the step
+    before it, whose wall time (``time.perf_counter``) :meth:`describe` lists for the
+    summary, so a slow step shows where the demo's time goes."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.wall_s: list[float] = []
+        self._t: float | None = None
+
+    def begin(self, text: str) -> None:
+        self.end()
+        print(f"[{len(self.wall_s) + 1}/{self.n}] {text}", flush=True)
+        self._t = time.perf_counter()
+
+    def end(self) -> None:
+        """End the step under way (if any), keeping its wall time."""
+        if self._t is not None:
+            self.wall_s.append(time.perf_counter() - self._t)
+            self._t = None
+
+    def describe(self) -> str:
+        """``1: 12.3, 2: 4.5, ... s``: each ended step's wall time."""
+        return ", ".join(f"{i}: {w:.1f}" for i, w in enumerate(self.wall_s, 1)) + " s per step"
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from reflexd.daemon.recording.learn import learn_from_trials
     from reflexd.daemon.recording.trials import read_trials
@@ -353,20 +379,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir = out / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    steps = 7
-    print(f"[1/{steps}] recording an EMG calibration and demonstrations: the simulated demonstrator's "
-          f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
+    steps = _DemoSteps(7)
+    steps.begin("recording an EMG calibration and demonstrations: the simulated demonstrator's "
+                f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
     paths = _demo_record(rec_dir, args.trials, args.seed)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
-    print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
+    steps.begin("learning ordinary, reactive and stiffness skills ...")
     trials = read_trials(paths, include_calibration=True)
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
     skill_path = save_skill(skill, out / "skill.json")
     _print_curve(skill)
-    print(f"[3/{steps}] generalising to the paper's scenario "
-          f"(start {PAPER_START_CM} cm, goal {PAPER_GOAL_CM} cm, "
-          f"{PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at {PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
+    steps.begin(f"generalising to the paper's scenario (start {PAPER_START_CM} cm, "
+                f"goal {PAPER_GOAL_CM} cm, {PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at "
+                f"{PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
     start = np.array(PAPER_START_CM) / 100
     goal = np.array(PAPER_GOAL_CM) / 100
     obstacle = np.array(PAPER_OBSTACLE_CM) / 100
@@ -374,19 +400,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     g = _generalize(skill, start, goal, obstacle, strategy, args)
     csv = write_reference_csv(out / "reference.csv", g)
     _summary(g)
-    print(f"[4/{steps}] plotting ...")
+    steps.begin("plotting ...")
     fig = out / "generalization.png"
     _plot(fig, skill, g, obstacle, strategy, args, start, goal)
     from reflexd.daemon.cli.plots import plot_stiffness_cases
 
     stiffness_fig = plot_stiffness_cases(out / "stiffness.png", skill, trials)
-    print(f"[5/{steps}] running the daemon in lockstep on the simulated arm and armband ...")
+    steps.begin("running the daemon in lockstep on the simulated arm and armband ...")
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
     print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
     pp_log = out / "pick_place.mcap"
-    pp_result, pp = _demo_pick_place_step(f"[6/{steps}]", skill, skill_path, pp_log)
-    print(f"[7/{steps}] plotting the runs ...")
+    pp_result, pp = _demo_pick_place_step(steps, skill, skill_path, pp_log)
+    steps.begin("plotting the runs ...")
     from reflexd.daemon.cli.plots import plot_run, read_run_log
 
     pp_fig = _demo_pick_place_figure(out / "pick_place.png", skill, pp_log, pp)
@@ -396,28 +422,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # the motion only: after the task the stop ramp hands the arm to gravity
     run_fig = plot_run(out / "run.png", {k: v[:n] for k, v in log_arrays.items()})
     err = np.linalg.norm(log_arrays["p"][:n] - log_arrays["p_ref"][:n], axis=1) * 1e3
-    ordinary = [t for t in trials if t.label.kind == "ordinary"]
-    rep = skill.ordinary.rollout()
-    print()
-    print("| result | value |")
-    print("|---|---|")
-    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
-    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
-          f"({len(ordinary)} demonstrations) |")
-    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
-          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
-    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
-    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
-    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
-    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
-    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
+    _print_skill_rows(trials, size, skill, g)
     print(f"| run: tracking error (RMSE / max) | {np.sqrt(np.mean(err**2)):.3f} / {err.max():.3f} mm |")
     print(f"| run: tick cost (median / p99) | {np.median(log_arrays['cost']):.0f} / "
           f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
     print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
     print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
     _print_pick_place_rows(pp)
-    print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
+    steps.end()
+    print(f"| wall time | {time.perf_counter() - t0:.1f} s ({steps.describe()}) |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
           f"{stiffness_fig}, {run_fig}, {pp_fig}, run logs {run_log}, {pp_log} (open them in Foxglove)")
@@ -485,13 +498,32 @@ def _demo_pick_place(skill, skill_path: Path, log_path: Path):
         "announced": announced}
 
 
-def _demo_pick_place_step(step: str, skill, skill_path: Path, pp_log: Path):
-    print(f"{step} pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
-          f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when the "
-          f"carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
+def _demo_pick_place_step(steps: _DemoSteps, skill, skill_path: Path, pp_log: Path):
+    steps.begin(f"pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
+                f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when "
+                f"the carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
     pp_result, pp = _demo_pick_place(skill, skill_path, pp_log)
     print(f"      ended in {pp_result.state.value}: {pp_result.reason}")
     return pp_result, pp
+
+
+def _print_skill_rows(trials: list, size: int, skill, g) -> None:
+    """The head of the demo's summary table: the recordings, the skill, the generalised path."""
+    ordinary = [t for t in trials if t.label.kind == "ordinary"]
+    rep = skill.ordinary.rollout()
+    print()
+    print("| result | value |")
+    print("|---|---|")
+    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
+    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
+          f"({len(ordinary)} demonstrations) |")
+    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
+          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
+    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
+    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
+    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
+    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
+    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
 
 
 def _print_pick_place_rows(pp: dict) -> None:
