@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -382,7 +384,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     steps = _DemoSteps(7)
     steps.begin("recording an EMG calibration and demonstrations: the simulated demonstrator's "
                 f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
-    paths = _demo_record(rec_dir, args.trials, args.seed)
+    paths = _demo_record(rec_dir, args.trials, args.seed, args.jobs)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
     steps.begin("learning ordinary, reactive and stiffness skills ...")
@@ -544,32 +546,79 @@ def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
                                  "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
 
 
-def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
-    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
-    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
-    an armband, here the simulated arm played by the simulated demonstrator."""
+def _demo_record_job(job: tuple[Path, Any, int, int]) -> tuple[str, list[Path]]:
+    """One recording session of the demo: the EMG calibration (``label`` None) or
+    ``trials`` demonstrations of ``label``; returns (the line to print, the paths).
+
+    A session is a function of (label, trials, seed) alone (its own simulated arm,
+    hand and armband, seeded with ``seed``; its files named by its condition), so the
+    sessions may run in any order, in any process, and record the same files."""
     from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
     from reflexd.daemon.recording.record import RecordSettings, record
-    from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
+    from reflexd.sim_backend.demonstrator.config import obstacle_for
 
+    rec_dir, label, trials, seed = job
+    if label is None:  # the documented way: calibrate the EMG first (rest, then maximal contractions)
+        return (f"      {'calibration':<22} rest and 3 maximal contractions",
+                [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)])
+    obstacle = obstacle_for(label)
+    plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
+    settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
+                              start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
+                              synthetic=True, meta=plant.meta, clock="lockstep",
+                              timeout_s=plant.duration_s + 2.0)
+    result = record(plant.arm, plant.emg, settings)
+    if len(result.paths) != trials:
+        raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials ({result.reason})")
+    return f"      {label.key:<22} {len(result.paths)} trials", result.paths
+
+
+def _demo_workers(n_jobs: int, requested: int | None) -> int:
+    """Processes for the demo's recording sessions: ``--jobs``, else one per CPU this
+    process may run on, at most 2 (and at most one per session). Two halve the
+    recording's wall time on a 2-core machine; more would only contend for the cores."""
+    if requested is not None:
+        if requested < 1:
+            raise CliError(f"--jobs: need at least 1 process, got {requested}")
+        return min(requested, n_jobs)
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(2, cpus, n_jobs))
+
+
+def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None) -> list[Path]:
+    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
+    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
+    an armband, here the simulated arm played by the simulated demonstrator.
+
+    The 14 sessions are independent (:func:`_demo_record_job`) and run in
+    :func:`_demo_workers` processes (forked where this process has no other thread,
+    else spawned); the recordings are the same files as one process records, bit for
+    bit, and are listed (and printed) in the sessions' order whatever order they end in."""
+    import multiprocessing
+    from concurrent.futures import Executor, ProcessPoolExecutor
+
+    from reflexd.sim_backend.demonstrator.config import condition_labels
+
+    todo = [(rec_dir, label, trials, seed) for label in (None, *condition_labels())]
+    workers = _demo_workers(len(todo), jobs)
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
-    # the documented way: calibrate the EMG first (rest, then maximal contractions)
-    paths: list[Path] = [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)]
-    print(f"      {'calibration':<22} rest and 3 maximal contractions")
-    for label in condition_labels():
-        obstacle = obstacle_for(label)
-        plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
-        settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
-                                  start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
-                                  synthetic=True, meta=plant.meta, clock="lockstep",
-                                  timeout_s=plant.duration_s + 2.0)
-        result = record(plant.arm, plant.emg, settings)
-        if len(result.paths) != trials:
-            raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials "
-                           f"({result.reason})")
-        paths += result.paths
-        print(f"      {label.key:<22} {len(result.paths)} trials")
+    paths: list[Path] = []
+    pool: Executor | None = None
+    if workers > 1:
+        single = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if single else "spawn")
+        pool = ProcessPoolExecutor(workers, mp_context=ctx)
+    try:
+        for line, got in (pool.map if pool is not None else map)(_demo_record_job, todo):
+            print(line, flush=True)
+            paths += got
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return paths
 
 
@@ -818,6 +867,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--jobs", type=int, default=None,
+                   help="processes recording the demonstrations (default: one per CPU, at most 2; "
+                        "the recordings are the same for any number)")
     s.set_defaults(func=cmd_demo)
 
 
