@@ -132,6 +132,18 @@ def _round_half_even(x: float) -> float:
     return math.copysign(round(x), x)
 
 
+def _signed_permutation(R: list[list[float]]) -> tuple[tuple[int, float], ...] | None:
+    """``((column, sign), ...)`` of each row of a rotation whose rows each hold one ±1 and
+    two zeros (an axis map), or None for any other rotation."""
+    out = []
+    for row in R:
+        nz = [(j, v) for j, v in enumerate(row) if v != 0.0]
+        if len(nz) != 1 or abs(nz[0][1]) != 1.0:
+            return None
+        out.append(nz[0])
+    return tuple(out)
+
+
 class SimArm(TouchModelArm):
     """The simulated Touch (module docstring).
 
@@ -173,6 +185,7 @@ class SimArm(TouchModelArm):
         self._hand = cfg.hand
         self._R_device_board = cfg.board_placement.R_device_board
         self._R_db = self._R_device_board.tolist()
+        self._R_perm = _signed_permutation(self._R_db)
         self._t_db = [float(x) for x in cfg.board_placement.p_device_board_m]
         self._cid: int | None = None
         self._body = -1
@@ -183,6 +196,7 @@ class SimArm(TouchModelArm):
         self._q_true = [0.0, 0.0, 0.0]
         self._qd_true = [0.0, 0.0, 0.0]
         self._q_meas = [0.0, 0.0, 0.0]
+        self._p_true: list[float] | None = None  # the true tool point of the sample, if known
         self._state: ArmState | None = None
 
     # -- lifecycle hooks -------------------------------------------------------
@@ -297,16 +311,26 @@ class SimArm(TouchModelArm):
         call and the kinematics of the tip, and lasts one step.
         """
         q_true = np.array(self._q_true)
-        p_board = self._model.fk(q_true)
+        # with an ideal sensor the sample's tool point is the true one (fk of the same array)
+        p_board = self._p_true if self._p_true is not None else self._model.fk(q_true).tolist()
         force = (self._push_dev_n if self._push_steps[0] <= self._step < self._push_steps[1]
                  else [0.0, 0.0, 0.0])
         if self._hand is not None:
-            v_board = self._model.jacobian(q_true) @ np.array(self._qd_true)
-            f_hand = self._R_device_board @ self._hand.force_board_n(
-                (self._step + 1) * self._period_s, p_board, v_board)
-            force = (np.asarray(force) + f_hand).tolist()
-        p.applyExternalForce(self._body, self._tip, force, self._tip_device(p_board.tolist()),
+            # J @ qd stays numpy's (its BLAS may fuse the multiply-adds); the rest in floats
+            v_board = (self._model.jacobian(q_true) @ np.array(self._qd_true)).tolist()
+            f_hand = self._board_to_device_vector(self._hand.force_board_n(
+                (self._step + 1) * self._period_s, p_board, v_board).tolist())
+            force = [force[0] + f_hand[0], force[1] + f_hand[1], force[2] + f_hand[2]]
+        p.applyExternalForce(self._body, self._tip, force, self._tip_device(p_board),
                              p.WORLD_FRAME, cid)
+
+    def _board_to_device_vector(self, v_board: list[float]) -> list[float]:
+        """``R_device_board @ v`` of one vector, in plain floats, when R is a signed
+        permutation (the fixed axis map; see :meth:`_tip_device`: the array product's
+        bits); numpy's product otherwise."""
+        if self._R_perm is None:
+            return (self._R_device_board @ np.array(v_board)).tolist()
+        return [s * v_board[j] for j, s in self._R_perm]
 
     def _tip_device(self, p_board: list[float]) -> list[float]:
         """``BoardPlacement.board_to_device`` of one point, in plain floats.
@@ -343,7 +367,9 @@ class SimArm(TouchModelArm):
         step = self._step
         stamp_ns = int(round(step * 1e9 / self._rate_hz))
         buttons = 0 if self._hand is None else self._hand.buttons(step * self._period_s)
-        self._state = ArmState.trusted(stamp_ns, q, qd, np.zeros(3), buttons, self._model.fk(q))
+        p_board = self._model.fk(q)
+        self._p_true = p_board.tolist() if self._ideal_sensor else None
+        self._state = ArmState.trusted(stamp_ns, q, qd, np.zeros(3), buttons, p_board)
 
     def _measure(self, q_true: list[float], first: bool) -> tuple[np.ndarray, np.ndarray]:
         """The non-ideal sensor: noise, encoder quantisation, differentiated velocity.

@@ -99,13 +99,20 @@ class PassiveLaw:
     compensation ``tau = clip(G(q), -tau_max, tau_max)``, or zero torque.
 
     The desired motion and the stiffness are ignored. ``tau_unclamped_nm`` holds
-    G(q) before the clip; the other terms stay zero. No allocation per call.
+    G(q) before the clip; the other terms stay zero. No array is allocated per call.
+
+    The clip and the saturation flags are worked out on the three floats of G(q)
+    (``min(max(g, -m), m)`` and ``!=``), then written into the terms: the same
+    numbers as ``np.clip`` and ``np.not_equal`` bit for bit (a NaN stays NaN and
+    counts as saturated, as there), at a fraction of the cost of two ufunc calls
+    with ``out`` on (3,) arrays, which a recording pays on every tick.
     """
 
     def __init__(self, model: ArmModel, tau_max_nm: np.ndarray, *, gravity_compensation: bool = True) -> None:
         self._model = model
         self._tau_max = np.asarray(tau_max_nm, dtype=float).copy()
         self._neg = -self._tau_max
+        self._limits = [(-m, m) for m in self._tau_max.tolist()]
         self._gravity = bool(gravity_compensation)
         self._terms = LawTerms()
 
@@ -113,9 +120,13 @@ class PassiveLaw:
              qdd_des: np.ndarray, stiffness: float) -> LawTerms:
         t = self._terms
         if self._gravity:
-            self._model.gravity(q, out=t.tau_unclamped_nm)
-            np.clip(t.tau_unclamped_nm, self._neg, self._tau_max, out=t.tau_nm)
-            np.not_equal(t.tau_nm, t.tau_unclamped_nm, out=t.saturated)
+            g = t.tau_unclamped_nm
+            self._model.gravity(q, out=g)
+            g0, g1, g2 = g.tolist()
+            (lo0, hi0), (lo1, hi1), (lo2, hi2) = self._limits
+            c0, c1, c2 = min(max(g0, lo0), hi0), min(max(g1, lo1), hi1), min(max(g2, lo2), hi2)
+            t.tau_nm[:] = (c0, c1, c2)
+            t.saturated[:] = (c0 != g0, c1 != g1, c2 != g2)
         return t
 
     def reset(self) -> None:

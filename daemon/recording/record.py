@@ -278,17 +278,22 @@ class RecordResult:
 # ---------------------------------------------------------------- the loop
 
 class _Buffer:
-    """Arm samples and EMG batches of one trial, on the loop-relative time base (ns)."""
+    """Arm samples and EMG batches of one trial, on the loop-relative time base (ns).
+
+    A sample's vectors are kept as lists of Python floats (``tolist``: a copy, as the
+    backend may reuse its arrays), which :func:`_make_trial` stacks into float64
+    arrays: the same values as keeping a float64 copy of each array, for less than
+    half the cost per sample."""
 
     __slots__ = ("stamps", "q", "qd", "gimbal", "buttons", "p", "emg", "gripper", "end_ns", "write_at_ns")
 
     def __init__(self) -> None:
         self.stamps: list[int] = []
-        self.q: list[np.ndarray] = []
-        self.qd: list[np.ndarray] = []
-        self.gimbal: list[np.ndarray] = []
+        self.q: list[list[float]] = []
+        self.qd: list[list[float]] = []
+        self.gimbal: list[list[float]] = []
         self.buttons: list[int] = []
-        self.p: list[np.ndarray] = []
+        self.p: list[list[float]] = []
         self.emg: list[EmgBatch] = []
         self.gripper: list[tuple[int, float, float, float, float]] = []  # (t_ns, position, current, ...)
         self.end_ns = 0
@@ -296,15 +301,22 @@ class _Buffer:
 
     def add(self, t_ns: int, s: ArmState) -> None:
         self.stamps.append(t_ns)
-        self.q.append(np.array(s.q_rad, dtype=float))
-        self.qd.append(np.array(s.qd_rad_s, dtype=float))
-        self.gimbal.append(np.array(s.gimbal_rad, dtype=float))
+        self.q.append(_floats(s.q_rad))
+        self.qd.append(_floats(s.qd_rad_s))
+        self.gimbal.append(_floats(s.gimbal_rad))
         self.buttons.append(int(s.buttons))
-        self.p.append(np.array(s.p_board_tool_m, dtype=float))
+        self.p.append(_floats(s.p_board_tool_m))
 
     def drop_last(self) -> None:
         for a in (self.stamps, self.q, self.qd, self.gimbal, self.buttons, self.p):
             a.pop()
+
+
+def _floats(v: np.ndarray) -> list[float]:
+    """A sample's (3,) vector as a list of Python floats (a copy)."""
+    if type(v) is np.ndarray and v.dtype == np.float64:
+        return v.tolist()
+    return np.asarray(v, dtype=float).tolist()
 
 
 def _condition_prefix(label: TrialLabel) -> str:
@@ -335,7 +347,7 @@ def _make_trial(buf: _Buffer, settings: RecordSettings | _TrialFacts, trial_id: 
     stamps = np.array(buf.stamps, dtype=np.int64)
     t0 = int(stamps[0])
     t_s = (stamps - t0) / 1e9
-    p = np.array(buf.p)
+    p = np.array(buf.p, dtype=float)
     if buf.emg:
         e_stamps = np.concatenate([b.stamp_ns for b in buf.emg]).astype(np.int64)
         e_samples = np.concatenate([b.samples for b in buf.emg]).astype(np.int8)
@@ -355,7 +367,8 @@ def _make_trial(buf: _Buffer, settings: RecordSettings | _TrialFacts, trial_id: 
     start = np.array(settings.start_board_m) if settings.start_board_m is not None else p[0].copy()
     goal = np.array(settings.goal_board_m) if settings.goal_board_m is not None else p[-1].copy()
     return Trial(trial_id=trial_id, label=settings.label, t_s=t_s, p_board_tool_m=p,
-                 q_rad=np.array(buf.q), qd_rad_s=np.array(buf.qd), gimbal_rad=np.array(buf.gimbal),
+                 q_rad=np.array(buf.q, dtype=float), qd_rad_s=np.array(buf.qd, dtype=float),
+                 gimbal_rad=np.array(buf.gimbal, dtype=float),
                  buttons=np.array(buf.buttons, dtype=np.int64), emg_t_s=emg_t, emg=emg,
                  start_board_m=start, goal_board_m=goal, obstacle=settings.obstacle,
                  synthetic=bool(settings.synthetic), t0_ns=origin_ns + t0, meta=meta,

@@ -99,6 +99,16 @@ HAND_LIFT_M = 0.004
 _DEMO = DemoConfig()
 
 
+def _three(x: Sequence[float] | np.ndarray) -> list[float]:
+    """Three numbers as a list of Python floats (raises ValueError for another shape)."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (3,):
+        return x.tolist()
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,):
+        raise ValueError(f"expected 3 numbers, got shape {a.shape}")
+    return a.tolist()
+
+
 class HandTrial:
     """Where one demonstration sits in a hand's script.
 
@@ -230,6 +240,12 @@ class SimHand:
         self._a = np.concatenate(act)
         for a in (self._p, self._v, self._b, self._a):
             a.setflags(write=False)
+        # The script again as Python floats and ints, for the per-step calls (the arm asks
+        # for a force and the buttons every physics step): the same numbers, read
+        # without making a numpy scalar or array per step.
+        self._p_rows: list[list[float]] = self._p.tolist()
+        self._v_rows: list[list[float]] = self._v.tolist()
+        self._b_list: list[int] = self._b.tolist()
         self._n = p.shape[0]
         self._rate = 1.0 / dt
         self.trials: tuple[HandTrial, ...] = tuple(trials)
@@ -273,7 +289,7 @@ class SimHand:
         """Stylus button bitmask at sim time ``t_s`` (the nearest script sample's)."""
         x = float(t_s) * self._rate
         i = min(max(int(math.floor(x + 0.5)), 0), self._n - 1)
-        return int(self._b[i])
+        return self._b_list[i]
 
     def activation_profile(self) -> tuple[np.ndarray, np.ndarray]:
         """(times_s, values) of the operator's muscle activation over the script, on its
@@ -282,12 +298,46 @@ class SimHand:
         return np.arange(self._n) * self.period_s, self._a.copy()
 
     # -- the finger ----------------------------------------------------------------
-    def force_board_n(self, t_s: float, p_board_m: np.ndarray, v_board_m_s: np.ndarray) -> np.ndarray:
+    def force_board_n(self, t_s: float, p_board_m: Sequence[float] | np.ndarray,
+                      v_board_m_s: Sequence[float] | np.ndarray) -> np.ndarray:
         """(3,) force of the hand on the tool tip, N, board frame, at sim time ``t_s``, for the
-        tip's true position ``p_board_m`` (m) and velocity ``v_board_m_s`` (m/s)."""
+        tip's true position ``p_board_m`` (m) and velocity ``v_board_m_s`` (m/s) (arrays or
+        sequences of 3 numbers).
+
+        ``F = K (p_t - p) + D (v_t - v)``, bounded to ``F_max`` in magnitude. Worked out
+        on Python floats (this is the simulated arm's call on every physics step, where
+        (3,) array arithmetic costs several times the arithmetic itself), with the IEEE
+        operations of the array expressions :meth:`_force_array` evaluates, element by
+        element in their order: the interpolation ``(1 - f) p_i + f p_(i+1)``, then the
+        spring and the damper. So the force is that of the array arithmetic bit for
+        bit. Only the bound is decided on ``Fx² + Fy² + Fz²``: a force within a
+        relative 1e-9 of ``F_max`` or beyond it (a demonstration never comes near) is
+        left to :meth:`_force_array`, whose norm and scaling are then the ones used.
+        """
+        p = _three(p_board_m)
+        v = _three(v_board_m_s)
+        i, f = self._index(float(t_s))
+        p0, v0 = self._p_rows[i], self._v_rows[i]
+        if f == 0.0:
+            (px, py, pz), (vx, vy, vz) = p0, v0
+        else:
+            p1, v1 = self._p_rows[i + 1], self._v_rows[i + 1]
+            g = 1.0 - f
+            px, py, pz = g * p0[0] + f * p1[0], g * p0[1] + f * p1[1], g * p0[2] + f * p1[2]
+            vx, vy, vz = g * v0[0] + f * v1[0], g * v0[1] + f * v1[1], g * v0[2] + f * v1[2]
+        k, d = self.stiffness_n_m, self.damping_n_s_m
+        fx = k * (px - p[0]) + d * (vx - v[0])
+        fy = k * (py - p[1]) + d * (vy - v[1])
+        fz = k * (pz - p[2]) + d * (vz - v[2])
+        bound = self.max_force_n * (1.0 - 1e-9)
+        if not fx * fx + fy * fy + fz * fz < bound * bound:  # near or over the bound, or NaN
+            return self._force_array(t_s, np.array(p), np.array(v))
+        return np.array([fx, fy, fz])
+
+    def _force_array(self, t_s: float, p_board_m: np.ndarray, v_board_m_s: np.ndarray) -> np.ndarray:
+        """:meth:`force_board_n` in array arithmetic (its reference, and its bounded case)."""
         p_t, v_t = self.target(t_s)
-        f = (self.stiffness_n_m * (p_t - np.asarray(p_board_m, dtype=float))
-             + self.damping_n_s_m * (v_t - np.asarray(v_board_m_s, dtype=float)))
+        f = self.stiffness_n_m * (p_t - p_board_m) + self.damping_n_s_m * (v_t - v_board_m_s)
         norm = float(np.linalg.norm(f))
         if norm > self.max_force_n:
             f *= self.max_force_n / norm
