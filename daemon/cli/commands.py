@@ -253,18 +253,21 @@ def _summary(g) -> None:
         print(f"  note: {n}")
 
 
-def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
+def _plot(path, skill, g, obstacle, strategy, args_like, start, goal, demos: list | None = None) -> None:
+    """The generalisation figure; ``demos``: the skill's demonstrations (without its
+    calibration), already read, else read from the skill's recordings if they exist."""
     from reflexd.daemon.cli.plots import plot_generalization
     from reflexd.daemon.recording.decode import RecordingError
     from reflexd.daemon.recording.trials import read_trials
 
-    demos = []
     recs = [Path(p) for p in skill.provenance.get("recordings", [])]
-    if recs and all(p.exists() for p in recs):
-        try:
-            demos = read_trials(recs)
-        except RecordingError as e:
-            log.warning("demonstrations not drawn: %s", e)
+    if demos is None:
+        demos = []
+        if recs and all(p.exists() for p in recs):
+            try:
+                demos = read_trials(recs)
+            except RecordingError as e:
+                log.warning("demonstrations not drawn: %s", e)
     variants, low_tall = [], []
     if obstacle is not None:
         for name, val in sorted(skill.strategy_map.items()):
@@ -371,8 +374,8 @@ class _DemoSteps:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    from reflexd.daemon.recording.calibration import is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
-    from reflexd.daemon.recording.trials import read_trials
     from reflexd.skills.skill import LearnConfig
     from reflexd.skills.skillfile import save_skill, skill_hash
 
@@ -384,11 +387,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     steps = _DemoSteps(7)
     steps.begin("recording an EMG calibration and demonstrations: the simulated demonstrator's "
                 f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
-    paths = _demo_record(rec_dir, args.trials, args.seed, args.jobs)
+    paths, trials = _demo_record(rec_dir, args.trials, args.seed, args.jobs)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
     steps.begin("learning ordinary, reactive and stiffness skills ...")
-    trials = read_trials(paths, include_calibration=True)
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
     skill_path = save_skill(skill, out / "skill.json")
     _print_curve(skill)
@@ -404,7 +406,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _summary(g)
     steps.begin("plotting ...")
     fig = out / "generalization.png"
-    _plot(fig, skill, g, obstacle, strategy, args, start, goal)
+    demos = [t for t in trials if not is_calibration(t)]  # as the figure reads the skill's recordings
+    _plot(fig, skill, g, obstacle, strategy, args, start, goal, demos=demos)
     from reflexd.daemon.cli.plots import plot_stiffness_cases
 
     stiffness_fig = plot_stiffness_cases(out / "stiffness.png", skill, trials)
@@ -546,18 +549,26 @@ def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
                                  "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
 
 
-def _demo_record_job(job: tuple[Path, Any, int, int]) -> tuple[str, list[Path]]:
+def _demo_record_job(job: tuple[Path, Any, int, int]) -> tuple[str, list[Path], list]:
     """One recording session of the demo: the EMG calibration (``label`` None) or
-    ``trials`` demonstrations of ``label``; returns (the line to print, the paths).
+    ``trials`` demonstrations of ``label``; returns (the line to print, the paths, the
+    trials read back from them with :func:`~reflexd.daemon.recording.trials.read_trials`,
+    as ``reflexd learn`` reads them).
 
     A session is a function of (label, trials, seed) alone (its own simulated arm,
     hand and armband, seeded with ``seed``; its files named by its condition), so the
     sessions may run in any order, in any process, and record the same files."""
+    from reflexd.daemon.recording.trials import read_trials
+
+    line, paths = _demo_session(*job)
+    return line, paths, read_trials(paths, include_calibration=True)
+
+
+def _demo_session(rec_dir: Path, label, trials: int, seed: int) -> tuple[str, list[Path]]:
     from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
     from reflexd.daemon.recording.record import RecordSettings, record
     from reflexd.sim_backend.demonstrator.config import obstacle_for
 
-    rec_dir, label, trials, seed = job
     if label is None:  # the documented way: calibrate the EMG first (rest, then maximal contractions)
         return (f"      {'calibration':<22} rest and 3 maximal contractions",
                 [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)])
@@ -588,15 +599,17 @@ def _demo_workers(n_jobs: int, requested: int | None) -> int:
     return max(1, min(2, cpus, n_jobs))
 
 
-def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None) -> list[Path]:
+def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None) -> tuple[list[Path], list]:
     """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
     (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
-    an armband, here the simulated arm played by the simulated demonstrator.
+    an armband, here the simulated arm played by the simulated demonstrator. Returns the
+    recordings' paths and their trials read back (the calibration first).
 
     The 14 sessions are independent (:func:`_demo_record_job`) and run in
     :func:`_demo_workers` processes (forked where this process has no other thread,
-    else spawned); the recordings are the same files as one process records, bit for
-    bit, and are listed (and printed) in the sessions' order whatever order they end in."""
+    else spawned), each reading its own recordings back; the recordings are the same
+    files as one process records, bit for bit, and are listed (and printed) in the
+    sessions' order whatever order they end in."""
     import multiprocessing
     from concurrent.futures import Executor, ProcessPoolExecutor
 
@@ -607,19 +620,21 @@ def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None)
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
     paths: list[Path] = []
+    read: list = []
     pool: Executor | None = None
     if workers > 1:
         single = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context("fork" if single else "spawn")
         pool = ProcessPoolExecutor(workers, mp_context=ctx)
     try:
-        for line, got in (pool.map if pool is not None else map)(_demo_record_job, todo):
+        for line, got, got_trials in (pool.map if pool is not None else map)(_demo_record_job, todo):
             print(line, flush=True)
             paths += got
+            read += got_trials
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    return paths
+    return paths, read
 
 
 def _demo_run(skill, skill_path: Path, run_log: Path, g):
