@@ -495,7 +495,7 @@ def _demo_pick_place(skill, skill_path: Path, log_path: Path):
                  if "obstacle announced" in times and "obstacle reaction" in times else "-")
     obj = extras["object_p"]
     return result, {
-        "extras": extras, "start_m": start, "goal_m": goal, "size_m": float(hi[0] - lo[0]),
+        "log": log, "extras": extras, "start_m": start, "goal_m": goal, "size_m": float(hi[0] - lo[0]),
         "placed_error_mm": float(np.linalg.norm(obj[-1, :2] - goal[:2]) * 1e3) if len(obj) else float("nan"),
         "clearance_mm": float(box_clearance(log["p"], lo, hi).min() * 1e3),
         "carry_rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
@@ -541,9 +541,10 @@ def _print_pick_place_rows(pp: dict) -> None:
 
 
 def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
-    from reflexd.daemon.cli.plots import plot_pick_place, read_run_log
+    """The pick and place figure, from the run log ``pp_log`` as :func:`_demo_pick_place` read it."""
+    from reflexd.daemon.cli.plots import plot_pick_place
 
-    return plot_pick_place(path, read_run_log(pp_log), pp["extras"], start_m=pp["start_m"],
+    return plot_pick_place(path, pp["log"], pp["extras"], start_m=pp["start_m"],
                            goal_m=pp["goal_m"], obstacle_size_m=pp["size_m"], board_size_m=skill.board_size_m,
                            title=f"reflexd — pick and place, {DEMO_PAYLOAD_KG * 1e3:.0f} g payload, "
                                  "obstacle announced mid-motion (the paper's Fig. 11 analogue)")

@@ -101,6 +101,9 @@ _DEMO = DemoConfig()
 
 def _three(x: Sequence[float] | np.ndarray) -> list[float]:
     """Three numbers as a list of Python floats (raises ValueError for another shape)."""
+    if type(x) is list and len(x) == 3 and type(x[0]) is float and type(x[1]) is float \
+            and type(x[2]) is float:
+        return x  # read only
     if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (3,):
         return x.tolist()
     a = np.asarray(x, dtype=float)
