@@ -373,6 +373,51 @@ class _DemoSteps:
         return ", ".join(f"{i}: {w:.1f}" for i, w in enumerate(self.wall_s, 1)) + " s per step"
 
 
+def _demo_figures(fig: Path, stiffness_fig: Path, skill, g, obstacle, strategy, args, start, goal,
+                  demos: list, trials: list) -> None:
+    """The demo's step 4: the generalisation figure and the stiffness cases."""
+    from reflexd.daemon.cli.plots import plot_stiffness_cases
+
+    _plot(fig, skill, g, obstacle, strategy, args, start, goal, demos=demos)
+    plot_stiffness_cases(stiffness_fig, skill, trials)
+
+
+class _Background:
+    """``fn(*args)`` in a forked child process, or at once in this one.
+
+    The child is forked only where that is safe and asked for (``fork``, a platform
+    with fork, and no other thread in this process, whose state the child would
+    copy half-way); it shares the arguments as they are (nothing is pickled) and
+    gives nothing back but its exit status, so ``fn`` must leave its results in
+    files. :meth:`wait` joins it; if it failed, ``fn`` runs again here, so that its
+    result (or its error, raised as it would be inline) is this process's own.
+    The demo draws its first figures this way while the daemon runs (they take
+    seconds of matplotlib, and the runs use one core of two)."""
+
+    def __init__(self, fn: Any, args: tuple, *, fork: bool) -> None:
+        import multiprocessing
+
+        self._fn, self._args = fn, args
+        self._proc = None
+        if fork and threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods():
+            sys.stdout.flush()  # else the child would print this process's pending output again
+            sys.stderr.flush()
+            self._proc = multiprocessing.get_context("fork").Process(target=fn, args=args)
+            self._proc.start()
+        else:
+            fn(*args)
+
+    def wait(self) -> None:
+        """Wait for the child (if any); run ``fn`` here if it did not succeed."""
+        if self._proc is None:
+            return
+        self._proc.join()
+        if self._proc.exitcode != 0:
+            log.warning("the background process exited with %s: running it here", self._proc.exitcode)
+            self._fn(*self._args)
+        self._proc = None
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from reflexd.daemon.recording.calibration import is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
@@ -405,12 +450,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     csv = write_reference_csv(out / "reference.csv", g)
     _summary(g)
     steps.begin("plotting ...")
-    fig = out / "generalization.png"
+    fig, stiffness_fig = out / "generalization.png", out / "stiffness.png"
     demos = [t for t in trials if not is_calibration(t)]  # as the figure reads the skill's recordings
-    _plot(fig, skill, g, obstacle, strategy, args, start, goal, demos=demos)
-    from reflexd.daemon.cli.plots import plot_stiffness_cases
-
-    stiffness_fig = plot_stiffness_cases(out / "stiffness.png", skill, trials)
+    plots = _Background(_demo_figures, (fig, stiffness_fig, skill, g, obstacle, strategy, args, start, goal,
+                                        demos, trials), fork=args.jobs != 1)
     steps.begin("running the daemon in lockstep on the simulated arm and armband ...")
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
@@ -434,6 +477,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
     print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
     _print_pick_place_rows(pp)
+    plots.wait()
     steps.end()
     print(f"| wall time | {time.perf_counter() - t0:.1f} s ({steps.describe()}) |")
     print()
@@ -624,6 +668,9 @@ def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None)
     read: list = []
     pool: Executor | None = None
     if workers > 1:
+        # imported before the workers fork, so that they share it (and PyBullet's banner prints once)
+        import reflexd.sim_backend.arm  # noqa: F401
+
         single = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
         ctx = multiprocessing.get_context("fork" if single else "spawn")
         pool = ProcessPoolExecutor(workers, mp_context=ctx)
