@@ -326,8 +326,10 @@ class SimArm(TouchModelArm):
 
     def _board_to_device_vector(self, v_board: list[float]) -> list[float]:
         """``R_device_board @ v`` of one vector, in plain floats, when R is a signed
-        permutation (the fixed axis map; see :meth:`_tip_device`: the array product's
-        bits); numpy's product otherwise."""
+        permutation (the fixed axis map): each component is ``±v_j``, the one product
+        of the row that is not with a zero, so it equals the array product (whose other
+        two terms add zeros) for finite vectors, up to the sign of a zero component,
+        which no force on the tip can tell. numpy's product for any other rotation."""
         if self._R_perm is None:
             return (self._R_device_board @ np.array(v_board)).tolist()
         return [s * v_board[j] for j, s in self._R_perm]
