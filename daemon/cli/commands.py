@@ -596,37 +596,48 @@ def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
 
 def _demo_record_job(job: tuple[Path, Any, int, int]) -> tuple[str, list[Path], list]:
     """One recording session of the demo: the EMG calibration (``label`` None) or
-    ``trials`` demonstrations of ``label``; returns (the line to print, the paths, the
-    trials read back from them with :func:`~reflexd.daemon.recording.trials.read_trials`,
-    as ``reflexd learn`` reads them).
+    ``trials`` demonstrations of ``label``; returns (the line to print, the recordings'
+    paths, their trials).
+
+    The trials are the recorder's own, the ones it wrote: a recording holds every
+    sample bit for bit (shortest-repr JSON numbers) with the trial's label, task and
+    metadata, so :func:`~reflexd.daemon.recording.trials.read_trial` of the file gives
+    back equal trials (tests/daemon/test_demo_record.py checks it on the demo's own
+    sessions). Learning from them spares reading the 66 files back (6 s of CPU).
 
     A session is a function of (label, trials, seed) alone (its own simulated arm,
     hand and armband, seeded with ``seed``; its files named by its condition), so the
     sessions may run in any order, in any process, and record the same files."""
-    from reflexd.daemon.recording.trials import read_trials
-
-    line, paths = _demo_session(*job)
-    return line, paths, read_trials(paths, include_calibration=True)
-
-
-def _demo_session(rec_dir: Path, label, trials: int, seed: int) -> tuple[str, list[Path]]:
-    from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
-    from reflexd.daemon.recording.record import RecordSettings, record
+    from reflexd.daemon.cli.record import build_sim_calibration_plant, build_sim_plant
+    from reflexd.daemon.recording.record import (
+        CalibrationProtocol,
+        RecordError,
+        RecordSettings,
+        record,
+        record_calibration,
+    )
     from reflexd.sim_backend.demonstrator.config import obstacle_for
 
+    rec_dir, label, trials, seed = job
     if label is None:  # the documented way: calibrate the EMG first (rest, then maximal contractions)
-        return (f"      {'calibration':<22} rest and 3 maximal contractions",
-                [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)])
+        protocol = CalibrationProtocol()
+        cal = build_sim_calibration_plant(protocol, seed)
+        done = record_calibration(cal.arm, cal.emg, protocol, rec_dir / "calibration-000.mcap",
+                                  clock_kind="lockstep", meta=cal.meta, synthetic=True)
+        if done.path is None or done.trial is None:
+            raise RecordError(f"the simulated calibration did not complete ({done.reason})")
+        return f"      {'calibration':<22} rest and 3 maximal contractions", [done.path], [done.trial]
     obstacle = obstacle_for(label)
     plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
     settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
                               start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
                               synthetic=True, meta=plant.meta, clock="lockstep",
                               timeout_s=plant.duration_s + 2.0)
-    result = record(plant.arm, plant.emg, settings)
+    recorded: list = []
+    result = record(plant.arm, plant.emg, settings, on_trial=lambda _path, trial: recorded.append(trial))
     if len(result.paths) != trials:
         raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials ({result.reason})")
-    return f"      {label.key:<22} {len(result.paths)} trials", result.paths
+    return f"      {label.key:<22} {len(result.paths)} trials", result.paths, recorded
 
 
 def _demo_workers(n_jobs: int, requested: int | None) -> int:
@@ -648,11 +659,11 @@ def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None)
     """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
     (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
     an armband, here the simulated arm played by the simulated demonstrator. Returns the
-    recordings' paths and their trials read back (the calibration first).
+    recordings' paths and their trials (the calibration first).
 
     The 14 sessions are independent (:func:`_demo_record_job`) and run in
     :func:`_demo_workers` processes (forked where this process has no other thread,
-    else spawned), each reading its own recordings back; the recordings are the same
+    else spawned); the recordings are the same
     files as one process records, bit for bit, and are listed (and printed) in the
     sessions' order whatever order they end in."""
     import multiprocessing

@@ -1,11 +1,15 @@
-"""The demo's recording sessions give the same recordings in one process or in two."""
+"""The demo's recording sessions give the same recordings in one process or in two, and the
+trials they return are the ones the recordings hold."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from reflexd.daemon.cli import commands
 from reflexd.daemon.cli.commands import main
+from reflexd.daemon.recording.trials import read_trials
 from reflexd.sim_backend.demonstrator import config
 
 
@@ -29,11 +33,24 @@ def test_the_demo_records_the_same_files_in_one_process_or_two(tmp_path, monkeyp
     assert [p.name for p in paths2] == names
     for a, b in zip(paths1, paths2, strict=True):
         assert a.read_bytes() == b.read_bytes(), a.name
-    # the trials read back come with them, in the same order
+    # the recorder's trials come with them, in the same order, and are what the files hold
     assert [t.trial_id for t in trials1] == [t.trial_id for t in trials2] == [n[:-5] for n in names]
     for a, b in zip(trials1, trials2, strict=True):
-        np.testing.assert_array_equal(a.p_board_tool_m, b.p_board_tool_m)
-        np.testing.assert_array_equal(a.emg, b.emg)
+        assert_same_trial(a, b)
+    for a, b in zip(trials2, read_trials(paths2, include_calibration=True), strict=True):
+        assert_same_trial(a, b)
+
+
+def assert_same_trial(a, b) -> None:
+    """Every field equal, arrays bit for bit and of the same dtype."""
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), f.name
+        elif dataclasses.is_dataclass(x):
+            assert_same_trial(x, y)
+        else:
+            assert x == y, f.name
 
 
 def test_demo_refuses_no_processes(tmp_path, capsys):
