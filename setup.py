@@ -1,18 +1,17 @@
 """Build of the C extensions: ``reflexd.drivers.touch._servo`` (the Touch's servo
 tick), ``reflexd.skills._ckernels`` (the control tick's joint reference, law and
-DMP stepper) and ``reflexd.daemon.safety._cchecks`` (the supervisor's
-healthy-tick test).
+DMP stepper), ``reflexd.drivers.touch._cmodel`` (the Touch model's sample arrays)
+and ``reflexd.daemon.safety._cchecks`` (the supervisor's healthy-tick test).
 
 Everything else about the package is in pyproject.toml. The extensions need only
-a C compiler, the Python headers (``python3-dev``) and, for the two tick
-extensions, numpy's headers (a build requirement: they read the arrays' data
-directly, without the buffer protocol's per-array record); they link no vendor
-library.
-``_ckernels`` and ``_cchecks`` are optional: where they do not build, the tick runs
-its Python float code (``reflexd.skills.kernels``). ``_ckernels`` is built without
-floating-point contraction and without gcc's built-in math functions, so that it
-computes the Python kernels' bits (no fused multiply-add, every sin/cos/pow a libm
-call); ``_cchecks`` only compares.
+a C compiler, the Python headers (``python3-dev``) and, for the last three,
+numpy's headers (a build requirement: they read and make arrays through numpy's
+C API, without the buffer protocol's per-array record); they link no vendor
+library. The last three are optional: where they do not build, the tick runs its
+Python float code (``reflexd.compiled``). ``_ckernels`` and ``_cmodel`` are built
+without floating-point contraction and without gcc's built-in math functions, so
+that they compute the Python code's bits (no fused multiply-add, every
+sin/cos/pow a libm call); ``_cchecks`` only compares.
 """
 
 import numpy
@@ -28,6 +27,14 @@ setup(ext_modules=[
     Extension(
         "reflexd.skills._ckernels",
         sources=["skills/ckernels.c"],
+        include_dirs=[numpy.get_include()],
+        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11", "-ffp-contract=off", "-fno-builtin"],
+        libraries=["m"],
+        optional=True,
+    ),
+    Extension(
+        "reflexd.drivers.touch._cmodel",
+        sources=["drivers/touch/cmodel.c"],
         include_dirs=[numpy.get_include()],
         extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11", "-ffp-contract=off", "-fno-builtin"],
         libraries=["m"],

@@ -3,8 +3,8 @@
 Layers, each importing only those below it:
 
 * :mod:`reflexd.skills` -- the learning and control mathematics (DMPs, broad
-  learning, fuzzy generalisation, EMG stiffness, the TDE impedance law); pure
-  numpy/scipy.
+  learning, fuzzy generalisation, EMG stiffness, the TDE impedance law);
+  numpy/scipy, with the tick's kernels also compiled.
 * :mod:`reflexd.drivers` -- the device interfaces (arm, EMG, gripper, joint
   actuator), their value types and errors, and the hardware backends.
 * :mod:`reflexd.sim_backend` -- simulated devices (PyBullet arm, MYO armband)
@@ -19,6 +19,9 @@ Modules of this package itself, usable from every layer:
 * ``checks`` -- the value checks every layer shares (finite numbers and their
   ranges, 3-vectors, matrices, string lists), each raising ``ValueError``
   that names the value.
+* ``compiled`` -- :func:`~reflexd.compiled.load`, the optional C kernels of the
+  control tick (the same bits as their Python code) and ``REFLEXD_KERNELS=python``,
+  which turns them off.
 
 ``import reflexd`` imports none of the layers; each is imported on first use
 (``reflexd.skills`` after a bare ``import reflexd`` works). No layer's package

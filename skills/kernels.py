@@ -38,14 +38,14 @@ which decides the bits as the machine's own facts do.
 
 from __future__ import annotations
 
-import importlib
-import os
 from types import ModuleType
+
+from reflexd import compiled as _compiled_modules
 
 __all__ = ["ENV_VAR", "FORMULAS", "KIND", "compiled"]
 
 #: the environment variable that forces the Python kernels (value ``python``)
-ENV_VAR = "REFLEXD_KERNELS"
+ENV_VAR = _compiled_modules.ENV_VAR
 
 #: The revision of the tick's formulas, which both kernels compute. Raised when a
 #: formula changes the bits (a replay then compares within a tolerance): "2" takes
@@ -53,18 +53,7 @@ ENV_VAR = "REFLEXD_KERNELS"
 #: (logs that record no revision computed it with ``math.hypot``).
 FORMULAS = "2"
 
-
-def _load() -> ModuleType | None:
-    """The compiled kernels' module, or None (not built, or refused by ``REFLEXD_KERNELS``)."""
-    if os.environ.get(ENV_VAR, "").strip().lower() == "python":
-        return None
-    try:
-        return importlib.import_module("reflexd.skills._ckernels")
-    except ImportError:
-        return None
-
-
-_MODULE = _load()
+_MODULE = _compiled_modules.load("reflexd.skills._ckernels")
 
 #: ``"c"`` when the compiled kernels run, else ``"python"``
 KIND = "c" if _MODULE is not None else "python"

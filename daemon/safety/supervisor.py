@@ -37,14 +37,13 @@ hands its requests to the loop, which applies them between ticks).
 """
 from __future__ import annotations
 
-import importlib
 import math
-import os
 from collections import deque
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from reflexd import compiled
 from reflexd.daemon.safety.types import (
     MONITORED,
     NS_PER_MS,
@@ -57,7 +56,6 @@ from reflexd.daemon.safety.types import (
 )
 from reflexd.drivers.arm import ArmLimits
 from reflexd.drivers.types import ArmState
-from reflexd.skills import kernels
 
 __all__ = ["Supervisor"]
 
@@ -83,19 +81,8 @@ def _nonfinite_word(x: float) -> str:
     return "NaN" if math.isnan(x) else "infinity"
 
 
-def _load_compiled_checks():
-    """The compiled healthy-tick test (``daemon/safety/checks.c``), or None when it is not
-    built or ``REFLEXD_KERNELS=python`` asks for the Python code (read once, at import)."""
-    if os.environ.get(kernels.ENV_VAR, "").strip().lower() == "python":
-        return None
-    try:
-        return importlib.import_module("reflexd.daemon.safety._cchecks")
-    except ImportError:
-        return None
-
-
 #: the compiled healthy-tick test's module, or None (then :meth:`Supervisor._passes` runs in Python)
-_COMPILED = _load_compiled_checks()
+_COMPILED = compiled.load("reflexd.daemon.safety._cchecks")
 
 
 def _floats3(a: np.ndarray) -> list[float]:

@@ -74,9 +74,11 @@ for finiteness (NaN in gives NaN out); the arm's ``write`` refuses it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
+from reflexd import compiled
 from reflexd.drivers.touch import kinematics as tk
 from reflexd.drivers.touch.inertia import DEFAULT_INERTIA, TouchInertia, touch_limits
 from reflexd.drivers.touch.kinematics import (
@@ -90,6 +92,9 @@ __all__ = ["GRAVITY_M_S2", "TouchModel"]
 
 #: Standard gravity, m/s² (the device frame's −y).
 GRAVITY_M_S2 = 9.81
+
+#: the compiled sample arrays (``drivers/touch/cmodel.c``), or None (then Python)
+_CMODEL = compiled.load("reflexd.drivers.touch._cmodel")
 
 
 def _floats3(a: np.ndarray, name: str) -> list[float]:
@@ -195,6 +200,8 @@ class TouchModel:
             geometry.base_limits_rad[0] - tol, geometry.base_limits_rad[1] + tol,
             geometry.shoulder_limits_rad[0] - tol, geometry.shoulder_limits_rad[1] + tol,
             geometry.elbow_limits_rad[0] - tol, geometry.elbow_limits_rad[1] + tol))
+        # R row-major, t, l1, l2: what the compiled sample_arrays computes fk with
+        self._sample_ctx = np.array([*(x for row in self._R for x in row), *self._t, l1, l2])
 
     # -- construction ----------------------------------------------------------
     def scaled(self, mass_scale: float, inertia_scale: float) -> TouchModel:
@@ -214,6 +221,20 @@ class TouchModel:
         return self._c2
 
     # -- kinematics (board frame) ------------------------------------------------
+    def sample_arrays(self, q_rad: Sequence[float], qd_rad_s: Sequence[float]
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A simulated sample's arrays from floats: ``(q, qd, gimbal, p)``, four new (3,)
+        float64 arrays, q and qd of the given values, gimbal zero, ``p = fk(q)``. In
+        the compiled kernel when it is built (``drivers/touch/cmodel.c``: one call for
+        the four arrays and fk's expressions, the same bits), else four arrays and
+        :meth:`fk`."""
+        ck = _CMODEL
+        if ck is not None:
+            return ck.state_arrays(self._sample_ctx, q_rad[0], q_rad[1], q_rad[2],
+                                   qd_rad_s[0], qd_rad_s[1], qd_rad_s[2])
+        q = np.array(q_rad, dtype=float)
+        return q, np.array(qd_rad_s, dtype=float), np.zeros(3), self.fk(q)
+
     def fk(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Tool position in the board frame (3,), m, of joint angles (3,), rad."""
         q1, q2, q3 = _floats3(q_rad, "q_rad")
