@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -251,18 +253,21 @@ def _summary(g) -> None:
         print(f"  note: {n}")
 
 
-def _plot(path, skill, g, obstacle, strategy, args_like, start, goal) -> None:
+def _plot(path, skill, g, obstacle, strategy, args_like, start, goal, demos: list | None = None) -> None:
+    """The generalisation figure; ``demos``: the skill's demonstrations (without its
+    calibration), already read, else read from the skill's recordings if they exist."""
     from reflexd.daemon.cli.plots import plot_generalization
     from reflexd.daemon.recording.decode import RecordingError
     from reflexd.daemon.recording.trials import read_trials
 
-    demos = []
     recs = [Path(p) for p in skill.provenance.get("recordings", [])]
-    if recs and all(p.exists() for p in recs):
-        try:
-            demos = read_trials(recs)
-        except RecordingError as e:
-            log.warning("demonstrations not drawn: %s", e)
+    if demos is None:
+        demos = []
+        if recs and all(p.exists() for p in recs):
+            try:
+                demos = read_trials(recs)
+            except RecordingError as e:
+                log.warning("demonstrations not drawn: %s", e)
     variants, low_tall = [], []
     if obstacle is not None:
         for name, val in sorted(skill.strategy_map.items()):
@@ -342,9 +347,80 @@ def cmd_generalize(args: argparse.Namespace) -> int:
     return 0
 
 
+class _DemoSteps:
+    """The demo's numbered steps: :meth:`begin` prints ``[i/n] text`` and ends the step
+    before it, whose wall time (``time.perf_counter``) :meth:`describe` lists for the
+    summary, so a slow step shows where the demo's time goes."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.wall_s: list[float] = []
+        self._t: float | None = None
+
+    def begin(self, text: str) -> None:
+        self.end()
+        print(f"[{len(self.wall_s) + 1}/{self.n}] {text}", flush=True)
+        self._t = time.perf_counter()
+
+    def end(self) -> None:
+        """End the step under way (if any), keeping its wall time."""
+        if self._t is not None:
+            self.wall_s.append(time.perf_counter() - self._t)
+            self._t = None
+
+    def describe(self) -> str:
+        """``1: 12.3, 2: 4.5, ... s``: each ended step's wall time."""
+        return ", ".join(f"{i}: {w:.1f}" for i, w in enumerate(self.wall_s, 1)) + " s per step"
+
+
+def _demo_figures(fig: Path, stiffness_fig: Path, skill, g, obstacle, strategy, args, start, goal,
+                  demos: list, trials: list) -> None:
+    """The demo's step 4: the generalisation figure and the stiffness cases."""
+    from reflexd.daemon.cli.plots import plot_stiffness_cases
+
+    _plot(fig, skill, g, obstacle, strategy, args, start, goal, demos=demos)
+    plot_stiffness_cases(stiffness_fig, skill, trials)
+
+
+class _Background:
+    """``fn(*args)`` in a forked child process, or at once in this one.
+
+    The child is forked only where that is safe and asked for (``fork``, a platform
+    with fork, and no other thread in this process, whose state the child would
+    copy half-way); it shares the arguments as they are (nothing is pickled) and
+    gives nothing back but its exit status, so ``fn`` must leave its results in
+    files. :meth:`wait` joins it; if it failed, ``fn`` runs again here, so that its
+    result (or its error, raised as it would be inline) is this process's own.
+    The demo draws its first figures this way while the daemon runs (they take
+    seconds of matplotlib, and the runs use one core of two)."""
+
+    def __init__(self, fn: Any, args: tuple, *, fork: bool) -> None:
+        import multiprocessing
+
+        self._fn, self._args = fn, args
+        self._proc = None
+        if fork and threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods():
+            sys.stdout.flush()  # else the child would print this process's pending output again
+            sys.stderr.flush()
+            self._proc = multiprocessing.get_context("fork").Process(target=fn, args=args)
+            self._proc.start()
+        else:
+            fn(*args)
+
+    def wait(self) -> None:
+        """Wait for the child (if any); run ``fn`` here if it did not succeed."""
+        if self._proc is None:
+            return
+        self._proc.join()
+        if self._proc.exitcode != 0:
+            log.warning("the background process exited with %s: running it here", self._proc.exitcode)
+            self._fn(*self._args)
+        self._proc = None
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
+    from reflexd.daemon.recording.calibration import is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
-    from reflexd.daemon.recording.trials import read_trials
     from reflexd.skills.skill import LearnConfig
     from reflexd.skills.skillfile import save_skill, skill_hash
 
@@ -353,20 +429,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
     rec_dir = out / "recordings"
     rec_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    steps = 7
-    print(f"[1/{steps}] recording an EMG calibration and demonstrations: the simulated demonstrator's "
-          f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
-    paths = _demo_record(rec_dir, args.trials, args.seed)
+    steps = _DemoSteps(7)
+    steps.begin("recording an EMG calibration and demonstrations: the simulated demonstrator's "
+                f"hand on the simulated arm, with the simulated armband (seed {args.seed}) ...")
+    paths, trials = _demo_record(rec_dir, args.trials, args.seed, args.jobs)
     size = sum(p.stat().st_size for p in paths)
     print(f"      {len(paths)} recordings, {size / 1e6:.1f} MB in {rec_dir}/")
-    print(f"[2/{steps}] learning ordinary, reactive and stiffness skills ...")
-    trials = read_trials(paths, include_calibration=True)
+    steps.begin("learning ordinary, reactive and stiffness skills ...")
     skill = learn_from_trials(trials, LearnConfig(seed=args.seed), sources=[str(p) for p in paths])
     skill_path = save_skill(skill, out / "skill.json")
     _print_curve(skill)
-    print(f"[3/{steps}] generalising to the paper's scenario "
-          f"(start {PAPER_START_CM} cm, goal {PAPER_GOAL_CM} cm, "
-          f"{PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at {PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
+    steps.begin(f"generalising to the paper's scenario (start {PAPER_START_CM} cm, "
+                f"goal {PAPER_GOAL_CM} cm, {PAPER_OBSTACLE_CM[2]:.0f} cm obstacle at "
+                f"{PAPER_OBSTACLE_CM[:2]} cm, {PAPER_STRATEGY}) ...")
     start = np.array(PAPER_START_CM) / 100
     goal = np.array(PAPER_GOAL_CM) / 100
     obstacle = np.array(PAPER_OBSTACLE_CM) / 100
@@ -374,19 +449,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     g = _generalize(skill, start, goal, obstacle, strategy, args)
     csv = write_reference_csv(out / "reference.csv", g)
     _summary(g)
-    print(f"[4/{steps}] plotting ...")
-    fig = out / "generalization.png"
-    _plot(fig, skill, g, obstacle, strategy, args, start, goal)
-    from reflexd.daemon.cli.plots import plot_stiffness_cases
-
-    stiffness_fig = plot_stiffness_cases(out / "stiffness.png", skill, trials)
-    print(f"[5/{steps}] running the daemon in lockstep on the simulated arm and armband ...")
+    steps.begin("plotting ...")
+    fig, stiffness_fig = out / "generalization.png", out / "stiffness.png"
+    demos = [t for t in trials if not is_calibration(t)]  # as the figure reads the skill's recordings
+    plots = _Background(_demo_figures, (fig, stiffness_fig, skill, g, obstacle, strategy, args, start, goal,
+                                        demos, trials), fork=args.jobs != 1)
+    steps.begin("running the daemon in lockstep on the simulated arm and armband ...")
     run_log = out / "run.mcap"
     result, run_stats = _demo_run(skill, skill_path, run_log, g)
     print(f"      run ended in {result.state.value}: {result.reason} ({result.ticks} ticks)")
     pp_log = out / "pick_place.mcap"
-    pp_result, pp = _demo_pick_place_step(f"[6/{steps}]", skill, skill_path, pp_log)
-    print(f"[7/{steps}] plotting the runs ...")
+    pp_result, pp = _demo_pick_place_step(steps, skill, skill_path, pp_log)
+    steps.begin("plotting the runs ...")
     from reflexd.daemon.cli.plots import plot_run, read_run_log
 
     pp_fig = _demo_pick_place_figure(out / "pick_place.png", skill, pp_log, pp)
@@ -396,28 +470,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # the motion only: after the task the stop ramp hands the arm to gravity
     run_fig = plot_run(out / "run.png", {k: v[:n] for k, v in log_arrays.items()})
     err = np.linalg.norm(log_arrays["p"][:n] - log_arrays["p_ref"][:n], axis=1) * 1e3
-    ordinary = [t for t in trials if t.label.kind == "ordinary"]
-    rep = skill.ordinary.rollout()
-    print()
-    print("| result | value |")
-    print("|---|---|")
-    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
-    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
-          f"({len(ordinary)} demonstrations) |")
-    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
-          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
-    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
-    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
-    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
-    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
-    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
+    _print_skill_rows(trials, size, skill, g)
     print(f"| run: tracking error (RMSE / max) | {np.sqrt(np.mean(err**2)):.3f} / {err.max():.3f} mm |")
     print(f"| run: tick cost (median / p99) | {np.median(log_arrays['cost']):.0f} / "
           f"{np.percentile(log_arrays['cost'], 99):.0f} us |")
     print(f"| run: ticks, lockstep rate | {result.ticks}, {run_stats['ticks_per_s']:.0f} ticks/s |")
     print(f"| run: log | {run_log.stat().st_size / 1e6:.1f} MB, {result.log_drops} records dropped |")
     _print_pick_place_rows(pp)
-    print(f"| wall time | {time.perf_counter() - t0:.1f} s |")
+    plots.wait()
+    steps.end()
+    print(f"| wall time | {time.perf_counter() - t0:.1f} s ({steps.describe()}) |")
     print()
     print(f"skill {skill_path} (sha256 {skill_hash(skill)[:12]}), reference {csv}, figures {fig}, "
           f"{stiffness_fig}, {run_fig}, {pp_fig}, run logs {run_log}, {pp_log} (open them in Foxglove)")
@@ -477,7 +539,7 @@ def _demo_pick_place(skill, skill_path: Path, log_path: Path):
                  if "obstacle announced" in times and "obstacle reaction" in times else "-")
     obj = extras["object_p"]
     return result, {
-        "extras": extras, "start_m": start, "goal_m": goal, "size_m": float(hi[0] - lo[0]),
+        "log": log, "extras": extras, "start_m": start, "goal_m": goal, "size_m": float(hi[0] - lo[0]),
         "placed_error_mm": float(np.linalg.norm(obj[-1, :2] - goal[:2]) * 1e3) if len(obj) else float("nan"),
         "clearance_mm": float(box_clearance(log["p"], lo, hi).min() * 1e3),
         "carry_rmse_mm": float(np.sqrt(np.mean(err ** 2))) if err.size else float("nan"),
@@ -485,13 +547,32 @@ def _demo_pick_place(skill, skill_path: Path, log_path: Path):
         "announced": announced}
 
 
-def _demo_pick_place_step(step: str, skill, skill_path: Path, pp_log: Path):
-    print(f"{step} pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
-          f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when the "
-          f"carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
+def _demo_pick_place_step(steps: _DemoSteps, skill, skill_path: Path, pp_log: Path):
+    steps.begin(f"pick and place with an unknown {DEMO_PAYLOAD_KG * 1e3:.0f} g payload; an obstacle "
+                f"{DEMO_LATE_OBSTACLE_CM[2]:.0f} cm tall at {DEMO_LATE_OBSTACLE_CM[:2]} cm is announced when "
+                f"the carry has run {DEMO_ANNOUNCE_FRAC:.0%} of its path ...")
     pp_result, pp = _demo_pick_place(skill, skill_path, pp_log)
     print(f"      ended in {pp_result.state.value}: {pp_result.reason}")
     return pp_result, pp
+
+
+def _print_skill_rows(trials: list, size: int, skill, g) -> None:
+    """The head of the demo's summary table: the recordings, the skill, the generalised path."""
+    ordinary = [t for t in trials if t.label.kind == "ordinary"]
+    rep = skill.ordinary.rollout()
+    print()
+    print("| result | value |")
+    print("|---|---|")
+    print(f"| recordings | {len(trials)} ({size / 1e6:.1f} MB) |")
+    print(f"| ordinary skill: nominal duration | {skill.ordinary.duration_s:.3f} s "
+          f"({len(ordinary)} demonstrations) |")
+    print(f"| reactive skill: enhancement groups | {len(skill.basis.groups)} "
+          f"(path RMSE {skill.curve[-1].path_rmse_m * 1e3:.3f} mm) |")
+    print(f"| generalised path: goal error | {g.goal_error_m * 1e3:.3f} mm |")
+    print(f"| generalised path: clearance | {g.clearance_m * 1e3:.1f} mm |")
+    print(f"| generalised peak stiffness | {g.stiffness.max():.3f} |")
+    end_err_mm = np.linalg.norm(rep.x[-1] - skill.ordinary.goal) * 1e3
+    print(f"| ordinary reproduction end error | {end_err_mm:.3f} mm |")
 
 
 def _print_pick_place_rows(pp: dict) -> None:
@@ -504,41 +585,104 @@ def _print_pick_place_rows(pp: dict) -> None:
 
 
 def _demo_pick_place_figure(path: Path, skill, pp_log: Path, pp: dict) -> Path:
-    from reflexd.daemon.cli.plots import plot_pick_place, read_run_log
+    """The pick and place figure, from the run log ``pp_log`` as :func:`_demo_pick_place` read it."""
+    from reflexd.daemon.cli.plots import plot_pick_place
 
-    return plot_pick_place(path, read_run_log(pp_log), pp["extras"], start_m=pp["start_m"],
+    return plot_pick_place(path, pp["log"], pp["extras"], start_m=pp["start_m"],
                            goal_m=pp["goal_m"], obstacle_size_m=pp["size_m"], board_size_m=skill.board_size_m,
                            title=f"reflexd — pick and place, {DEMO_PAYLOAD_KG * 1e3:.0f} g payload, "
                                  "obstacle announced mid-motion (the paper's Fig. 11 analogue)")
 
 
-def _demo_record(rec_dir: Path, trials: int, seed: int) -> list[Path]:
-    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
-    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
-    an armband, here the simulated arm played by the simulated demonstrator."""
+def _demo_record_job(job: tuple[Path, Any, int, int]) -> tuple[str, list[Path], list]:
+    """One recording session of the demo: the EMG calibration (``label`` None) or
+    ``trials`` demonstrations of ``label``; returns (the line to print, the paths, the
+    trials read back from them with :func:`~reflexd.daemon.recording.trials.read_trials`,
+    as ``reflexd learn`` reads them).
+
+    A session is a function of (label, trials, seed) alone (its own simulated arm,
+    hand and armband, seeded with ``seed``; its files named by its condition), so the
+    sessions may run in any order, in any process, and record the same files."""
+    from reflexd.daemon.recording.trials import read_trials
+
+    line, paths = _demo_session(*job)
+    return line, paths, read_trials(paths, include_calibration=True)
+
+
+def _demo_session(rec_dir: Path, label, trials: int, seed: int) -> tuple[str, list[Path]]:
     from reflexd.daemon.cli.record import build_sim_plant, record_sim_calibration
     from reflexd.daemon.recording.record import RecordSettings, record
-    from reflexd.sim_backend.demonstrator.config import condition_labels, obstacle_for
+    from reflexd.sim_backend.demonstrator.config import obstacle_for
 
+    if label is None:  # the documented way: calibrate the EMG first (rest, then maximal contractions)
+        return (f"      {'calibration':<22} rest and 3 maximal contractions",
+                [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)])
+    obstacle = obstacle_for(label)
+    plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
+    settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
+                              start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
+                              synthetic=True, meta=plant.meta, clock="lockstep",
+                              timeout_s=plant.duration_s + 2.0)
+    result = record(plant.arm, plant.emg, settings)
+    if len(result.paths) != trials:
+        raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials ({result.reason})")
+    return f"      {label.key:<22} {len(result.paths)} trials", result.paths
+
+
+def _demo_workers(n_jobs: int, requested: int | None) -> int:
+    """Processes for the demo's recording sessions: ``--jobs``, else one per CPU this
+    process may run on, at most 2 (and at most one per session). Two halve the
+    recording's wall time on a 2-core machine; more would only contend for the cores."""
+    if requested is not None:
+        if requested < 1:
+            raise CliError(f"--jobs: need at least 1 process, got {requested}")
+        return min(requested, n_jobs)
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(2, cpus, n_jobs))
+
+
+def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None) -> tuple[list[Path], list]:
+    """Record an EMG calibration, then ``trials`` demonstrations of each Table I condition
+    (and ordinary ones) the way a user records them: button-cut trials from a passive arm and
+    an armband, here the simulated arm played by the simulated demonstrator. Returns the
+    recordings' paths and their trials read back (the calibration first).
+
+    The 14 sessions are independent (:func:`_demo_record_job`) and run in
+    :func:`_demo_workers` processes (forked where this process has no other thread,
+    else spawned), each reading its own recordings back; the recordings are the same
+    files as one process records, bit for bit, and are listed (and printed) in the
+    sessions' order whatever order they end in."""
+    import multiprocessing
+    from concurrent.futures import Executor, ProcessPoolExecutor
+
+    from reflexd.sim_backend.demonstrator.config import condition_labels
+
+    todo = [(rec_dir, label, trials, seed) for label in (None, *condition_labels())]
+    workers = _demo_workers(len(todo), jobs)
     for old in rec_dir.glob("*.mcap"):
         old.unlink()  # a demo folder is the demo's own: start it afresh
-    # the documented way: calibrate the EMG first (rest, then maximal contractions)
-    paths: list[Path] = [record_sim_calibration(rec_dir / "calibration-000.mcap", seed)]
-    print(f"      {'calibration':<22} rest and 3 maximal contractions")
-    for label in condition_labels():
-        obstacle = obstacle_for(label)
-        plant = build_sim_plant(label, trials, seed, obstacle=obstacle, emg=True)
-        settings = RecordSettings(label=label, out_dir=rec_dir, trials=trials, obstacle=obstacle,
-                                  start_board_m=plant.start_board_m, goal_board_m=plant.goal_board_m,
-                                  synthetic=True, meta=plant.meta, clock="lockstep",
-                                  timeout_s=plant.duration_s + 2.0)
-        result = record(plant.arm, plant.emg, settings)
-        if len(result.paths) != trials:
-            raise CliError(f"recording {label.key}: {len(result.paths)} of {trials} trials "
-                           f"({result.reason})")
-        paths += result.paths
-        print(f"      {label.key:<22} {len(result.paths)} trials")
-    return paths
+    paths: list[Path] = []
+    read: list = []
+    pool: Executor | None = None
+    if workers > 1:
+        # imported before the workers fork, so that they share it (and PyBullet's banner prints once)
+        import reflexd.sim_backend.arm  # noqa: F401
+
+        single = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+        ctx = multiprocessing.get_context("fork" if single else "spawn")
+        pool = ProcessPoolExecutor(workers, mp_context=ctx)
+    try:
+        for line, got, got_trials in (pool.map if pool is not None else map)(_demo_record_job, todo):
+            print(line, flush=True)
+            paths += got
+            read += got_trials
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    return paths, read
 
 
 def _demo_run(skill, skill_path: Path, run_log: Path, g):
@@ -786,6 +930,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--jobs", type=int, default=None,
+                   help="processes recording the demonstrations (default: one per CPU, at most 2; "
+                        "the recordings are the same for any number)")
     s.set_defaults(func=cmd_demo)
 
 
