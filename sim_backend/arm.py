@@ -363,20 +363,21 @@ class SimArm(TouchModelArm):
         qd_true = [s1[_JOINT_STATE_VELOCITY], v2, v2 + s3[_JOINT_STATE_VELOCITY]]
         self._q_true, self._qd_true = q_true, qd_true
         if self._ideal_sensor:
-            q, qd = np.array(q_true), np.array(qd_true)
+            q_meas, qd_meas = q_true, qd_true
         else:
-            q, qd = self._measure(q_true, first)
+            q_meas, qd_meas = self._measure(q_true, first)
         step = self._step
         stamp_ns = int(round(step * 1e9 / self._rate_hz))
         buttons = 0 if self._hand is None else self._hand.buttons(step * self._period_s)
-        p_board = self._model.fk(q)
+        # the sample's four arrays and its tool point fk(q) in one call (TouchModel.sample_arrays)
+        q, qd, gimbal, p_board = self._model.sample_arrays(q_meas, qd_meas)
         self._p_true = p_board.tolist() if self._ideal_sensor else None
-        self._state = ArmState.trusted(stamp_ns, q, qd, np.zeros(3), buttons, p_board)
+        self._state = ArmState.trusted(stamp_ns, q, qd, gimbal, buttons, p_board)
 
-    def _measure(self, q_true: list[float], first: bool) -> tuple[np.ndarray, np.ndarray]:
+    def _measure(self, q_true: list[float], first: bool) -> tuple[list[float], list[float]]:
         """The non-ideal sensor: noise, encoder quantisation, differentiated velocity.
 
-        Returns the measured (q, qd), (3,) arrays each. Per element, the same
+        Returns the measured (q, qd), three floats each. Per element, the same
         operations as ``q + noise · n``, ``np.round(q / res) · res``,
         ``(q − q_prev) / dt`` and the filter, so the values equal the array
         arithmetic's bit for bit (the rounding keeps numpy's signed zero).
@@ -402,7 +403,7 @@ class SimArm(TouchModelArm):
                 f = self._qd_meas
                 qd = [f[0] + a * (qd[0] - f[0]), f[1] + a * (qd[1] - f[1]), f[2] + a * (qd[2] - f[2])]
         self._q_meas, self._qd_meas = q, qd
-        return np.array(q), np.array(qd)
+        return q, qd
 
     # -- sim-only diagnostics (never for a controller) ---------------------------
     def contact_force_n(self) -> float:
