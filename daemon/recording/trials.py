@@ -46,7 +46,6 @@ from typing import Any
 import mcap
 import numpy as np
 from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.writer import CompressionType, Writer
 
 from reflexd import __version__
 from reflexd.daemon.recording.decode import (
@@ -59,6 +58,7 @@ from reflexd.daemon.recording.decode import (
     parse_emg,
     parse_gripper,
 )
+from reflexd.daemon.runlog.mcapfile import ChunkedWriter
 from reflexd.daemon.runlog.readable import ReadableRecords
 from reflexd.daemon.runlog.schemas import (
     ARM_STATE_TOPIC,
@@ -214,7 +214,10 @@ def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
         OSError: the file cannot be written.
     """
     with open(p, "wb") as f:
-        w = Writer(f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        # the run log's chunk writer (one struct.pack a message; mcap's Writer spends
+        # about 6 us building each), chunking as mcap's Writer does at its zstd level:
+        # the same bytes
+        w = ChunkedWriter(f, level=3)
         w.start(profile="", library=f"reflexd {__version__}")
         # Outside any chunk, right after the header: survives any truncation
         # that leaves the trial readable.
@@ -227,8 +230,11 @@ def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
             ids[topic] = w.register_channel(topic, MESSAGE_ENCODING, sid)
         w.add_message(ids[DEMO_TRIAL_TOPIC], t0, demo, t0, 0)
         w.flush()  # a chunk of its own: the trial's label survives even an early cut
+        add = w.add_message
         for ns, topic, seq, data in msgs:
-            w.add_message(ids[topic], ns, data, ns, seq)
+            add(ids[topic], ns, data, ns, seq)
+            if w.open_chunk_bytes > chunk_size:
+                w.flush()
         w.finish()
         f.flush()
         os.fsync(f.fileno())  # a demonstration is expensive to repeat

@@ -153,6 +153,12 @@ class ChunkedWriter:
 
     # ------------------------------------------------------------ messages and chunks
 
+    @property
+    def open_chunk_bytes(self) -> int:
+        """Bytes of records in the open chunk, uncompressed (mcap's chunk builder's
+        ``count``: flushing once it exceeds a chunk size chunks as mcap's writer does)."""
+        return len(self._chunk)
+
     def add_message(self, channel_id: int, log_time: int, data: bytes, publish_time: int,
                     sequence: int = 0) -> None:
         """Append one message to the open chunk (no I/O)."""

@@ -116,3 +116,41 @@ def test_a_chunk_whose_write_raises_stays_open() -> None:
     assert got == list(range(50))
     stats = make_reader(io.BytesIO(data)).get_summary().statistics
     assert (stats.message_count, stats.chunk_count) == (50, 1)
+
+
+def test_a_recording_is_written_as_mcaps_writer_writes_it(tmp_path, monkeypatch):
+    # recordings go through ChunkedWriter, flushed when the open chunk passes the chunk
+    # size: the bytes of mcap's Writer with its own chunking
+    import mcap.writer as mcap_writer
+
+    from reflexd.daemon.recording import trials as trials_module
+    from reflexd.sim_backend.demonstrator.trials import synthesize
+
+    trial = next(iter(synthesize(trials_per_condition=1, seed=3)))
+    ours = trials_module.write_trial(tmp_path / "ours.mcap", trial, chunk_size=50_000)
+
+    def with_mcaps_writer(p, trial_id, t0, demo, msgs, chunk_size, kind):
+        with open(p, "wb") as f:
+            w = mcap_writer.Writer(f, chunk_size=chunk_size, compression=mcap_writer.CompressionType.ZSTD)
+            w.start(profile="", library=f"reflexd {trials_module.__version__}")
+            w.add_metadata(trials_module.METADATA_NAME, {
+                "format": str(trials_module.RECORDING_FORMAT), "kind": kind, "trial_id": trial_id,
+                **trials_module._versions()})
+            ids = {}
+            present = {topic for _, topic, _, _ in msgs}
+            optional = tuple(t for t in trials_module._OPTIONAL_TOPICS if t in present)
+            for topic in trials_module._TOPICS + optional:
+                sid = w.register_schema(trials_module.CHANNELS[topic][0], trials_module.SCHEMA_ENCODING,
+                                        trials_module.schema_data(topic))
+                ids[topic] = w.register_channel(topic, trials_module.MESSAGE_ENCODING, sid)
+            w.add_message(ids[trials_module.DEMO_TRIAL_TOPIC], t0, demo, t0, 0)
+            w.flush()
+            for ns, topic, seq, data in msgs:
+                w.add_message(ids[topic], ns, data, ns, seq)
+            w.finish()
+
+    monkeypatch.setattr(trials_module, "_write_mcap", with_mcaps_writer)
+    theirs = trials_module.write_trial(tmp_path / "theirs.mcap", trial, chunk_size=50_000)
+    a, b = ours.read_bytes(), theirs.read_bytes()
+    assert len(a) > 100_000 and a.count(b"\x06") > 5  # several chunks (opcode 0x06)
+    assert a == b
