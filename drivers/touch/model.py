@@ -323,7 +323,13 @@ class TouchModel:
                              self._m33, self._k23, self._g2, self._g3)}
 
     def jacobian(self, q_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad)."""
+        """(3, 3) d p_board / d q: row i board axis i (m), column j joint j (per rad).
+        A new array (``out`` None) comes from the compiled kernel when it is built
+        (``drivers/touch/cmodel.c``, the same expressions, so the same bits)."""
+        ck = _CMODEL
+        if ck is not None and out is None:
+            q1, q2, q3 = _floats3(q_rad, "q_rad")
+            return ck.jacobian(self._sample_ctx, q1, q2, q3)
         return _write33(self.jacobian_rows(q_rad), out)
 
     def jacobian_rows(self, q_rad: np.ndarray) -> list[list[float]]:

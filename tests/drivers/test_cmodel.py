@@ -56,3 +56,21 @@ def test_the_compiled_sample_arrays_take_python_and_numpy_numbers():
     np.testing.assert_array_equal(a[1], [0.0, 1.0, 2.0])
     with pytest.raises(TypeError):
         model.sample_arrays(["x", 0.6, 0.5], [0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("model", [TouchModel(), TouchModel(gripper=True),
+                                   TouchModel(placement=BoardPlacement(p_device_board_m=(-0.1, 0.07, 0.11)))],
+                         ids=["plain", "gripper", "placed"])
+def test_the_compiled_jacobian_is_the_python_bits(model, monkeypatch):
+    rng = np.random.default_rng(6)
+    for _ in range(3000):
+        q = rng.uniform([-1.0, -0.2, -0.5], [1.0, 1.6, 1.5])
+        got = model.jacobian(q)
+        with monkeypatch.context() as m:
+            m.setattr(model_module, "_CMODEL", None)
+            want = model.jacobian(q)
+        assert got.shape == (3, 3) and got.flags.c_contiguous and got is not model.jacobian(q)
+        np.testing.assert_array_equal(bits(got), bits(want))
+        out = np.empty((3, 3))  # an out= array takes the Python code, the same bits
+        assert model.jacobian(q, out=out) is out
+        np.testing.assert_array_equal(bits(out), bits(want))
