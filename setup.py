@@ -11,40 +11,28 @@ library. The last three are optional: where they do not build, the tick runs its
 Python float code (``reflexd.compiled``). ``_ckernels`` and ``_cmodel`` are built
 without floating-point contraction and without gcc's built-in math functions, so
 that they compute the Python code's bits (no fused multiply-add, every
-sin/cos/pow a libm call); ``_cchecks`` only compares.
+sin/cos/pow a libm call); ``_cchecks`` only compares, and is built the same way.
 """
 
 import numpy
 from setuptools import Extension, setup
 
+_WARNINGS = ["-O2", "-Wall", "-Wextra", "-std=gnu11"]
+#: the Python code's bits: no fused multiply-add, every math function a libm call
+_EXACT_MATH = ["-ffp-contract=off", "-fno-builtin"]
+
+
+def _tick_extension(name: str, source: str) -> Extension:
+    """One of the control tick's optional extensions (numpy's C API, the shared header)."""
+    return Extension(name, sources=[source], include_dirs=[numpy.get_include(), "reflexd/csrc"],
+                     depends=["reflexd/csrc/rx_kernels.h"], extra_compile_args=_WARNINGS + _EXACT_MATH,
+                     libraries=["m"], optional=True)
+
+
 setup(ext_modules=[
-    Extension(
-        "reflexd.drivers.touch._servo",
-        sources=["drivers/touch/servo_shim.c"],
-        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11"],
-        libraries=["m"],
-    ),
-    Extension(
-        "reflexd.skills._ckernels",
-        sources=["skills/ckernels.c"],
-        include_dirs=[numpy.get_include()],
-        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11", "-ffp-contract=off", "-fno-builtin"],
-        libraries=["m"],
-        optional=True,
-    ),
-    Extension(
-        "reflexd.drivers.touch._cmodel",
-        sources=["drivers/touch/cmodel.c"],
-        include_dirs=[numpy.get_include()],
-        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11", "-ffp-contract=off", "-fno-builtin"],
-        libraries=["m"],
-        optional=True,
-    ),
-    Extension(
-        "reflexd.daemon.safety._cchecks",
-        sources=["daemon/safety/checks.c"],
-        include_dirs=[numpy.get_include()],
-        extra_compile_args=["-O2", "-Wall", "-Wextra", "-std=gnu11"],
-        optional=True,
-    ),
+    Extension("reflexd.drivers.touch._servo", sources=["drivers/touch/servo_shim.c"],
+              extra_compile_args=_WARNINGS, libraries=["m"]),
+    _tick_extension("reflexd.skills._ckernels", "skills/ckernels.c"),
+    _tick_extension("reflexd.drivers.touch._cmodel", "drivers/touch/cmodel.c"),
+    _tick_extension("reflexd.daemon.safety._cchecks", "daemon/safety/checks.c"),
 ])

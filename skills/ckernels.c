@@ -30,32 +30,7 @@
 #include <math.h>
 #include <string.h>
 
-/* ---------------------------------------------------------------- buffers */
-
-/* The data of an aligned, C-contiguous, native float64 ndarray of n values (at
- * least n for a context, ``at_least``; writable if asked), or NULL with TypeError
- * set. Read straight from the array: no buffer export, so no allocation (numpy's
- * buffer protocol keeps a small record per exported array) and no reference taken
- * (the arguments are the caller's). */
-static double *doubles(PyObject *obj, npy_intp n, int writable, int at_least)
-{
-    if (PyArray_Check(obj)) {
-        PyArrayObject *a = (PyArrayObject *)obj;
-        npy_intp size = PyArray_SIZE(a);
-        if (PyArray_TYPE(a) == NPY_DOUBLE && PyArray_IS_C_CONTIGUOUS(a) && PyArray_ISALIGNED(a)
-                && PyArray_ISNOTSWAPPED(a) && (!writable || PyArray_ISWRITEABLE(a))
-                && (at_least ? size >= n : size == n))
-            return (double *)PyArray_DATA(a);
-    }
-    PyErr_Format(PyExc_TypeError, "expected a C-contiguous float64 array of %s%zd values%s",
-                 at_least ? "at least " : "", (Py_ssize_t)n, writable ? ", writable" : "");
-    return NULL;
-}
-
-/* Python's max(a, b) and min(a, b) for two floats: the first unless the second
- * compares greater (resp. less). */
-static inline double py_max(double a, double b) { return (b > a) ? b : a; }
-static inline double py_min(double a, double b) { return (b < a) ? b : a; }
+#include "rx_kernels.h"
 
 /* ---------------------------------------------------------- joint reference */
 
@@ -63,25 +38,7 @@ static inline double py_min(double a, double b) { return (b < a) ? b : a; }
  * device-frame offset t [9..11], l1 [12], l2 [13], the IK's joint ranges with
  * their tolerance (base lo, hi, shoulder lo, hi, elbow lo, hi) [14..19],
  * min |det J| [20]. */
-enum { JR_R = 0, JR_T = 9, JR_L1 = 12, JR_L2 = 13, JR_LIM = 14, JR_MINDET = 20, JR_SIZE = 21 };
-
-/* R^T j for a device-frame 3x3 j (row-major), into o (row-major). */
-static inline void rotate_rows(const double *R, const double *j, double *o)
-{
-    /* (a, b, c), (d, e, f), (g, h, i) = R^T */
-    double a = R[0], b = R[3], c = R[6];
-    double d = R[1], e = R[4], f = R[7];
-    double g = R[2], h = R[5], i = R[8];
-    o[0] = a * j[0] + b * j[3] + c * j[6];
-    o[1] = a * j[1] + b * j[4] + c * j[7];
-    o[2] = a * j[2] + b * j[5] + c * j[8];
-    o[3] = d * j[0] + e * j[3] + f * j[6];
-    o[4] = d * j[1] + e * j[4] + f * j[7];
-    o[5] = d * j[2] + e * j[5] + f * j[8];
-    o[6] = g * j[0] + h * j[3] + i * j[6];
-    o[7] = g * j[1] + h * j[4] + i * j[7];
-    o[8] = g * j[2] + h * j[5] + i * j[8];
-}
+enum { JR_R = RX_R, JR_T = RX_T, JR_L1 = RX_L1, JR_L2 = RX_L2, JR_LIM = 14, JR_MINDET = 20, JR_SIZE = 21 };
 
 /* The kernel proper: 0 when out holds q, qd, qdd; 1 when the point is not
  * reachable (out untouched); 2 when |det J| is below the limit (q written). */
@@ -100,7 +57,7 @@ static int joint_reference(const double *c, const double *pva, double *out)
     if (!(r >= 1e-9 && fabs(cc) <= 1.0 + 1e-12 && isfinite(cc)))
         return 1;
     double q1 = atan2(hx, hz);
-    double delta = -acos(py_min(1.0, py_max(-1.0, cc)));
+    double delta = -acos(rx_py_min(1.0, rx_py_max(-1.0, cc)));
     double q2 = atan2(yv, r) - atan2(l2 * sin(delta), l1 + l2 * cos(delta));
     double q3 = q2 + delta + 0.5 * M_PI;
     double el = q3 - q2;
@@ -111,14 +68,9 @@ static int joint_reference(const double *c, const double *pva, double *out)
     out[1] = q2;
     out[2] = q3;
     /* the sines of q, once for both Jacobians */
-    double c2 = cos(q2), s3 = sin(q3);
-    double s1 = sin(q1), c1 = cos(q1), s2 = sin(q2), c3 = cos(q3);
-    double rr = l1 * c2 + l2 * s3;
-    double jd[9] = {-rr * c1, l1 * s2 * s1, -l2 * c3 * s1,
-                    0.0, l1 * c2, l2 * s3,
-                    -rr * s1, -l1 * s2 * c1, l2 * c3 * c1};
-    double J[9];
-    rotate_rows(R, jd, J);
+    double trig[7], J[9];
+    rx_touch_trig(c, q1, q2, q3, trig);
+    rx_touch_jacobian(c, trig, J);
     double j00 = J[0], j01 = J[1], j02 = J[2], j10 = J[3], j11 = J[4], j12 = J[5];
     double j20 = J[6], j21 = J[7], j22 = J[8];
     double k00 = j11 * j22 - j12 * j21;
@@ -141,15 +93,8 @@ static int joint_reference(const double *c, const double *pva, double *out)
     out[4] = x1;
     out[5] = x2;
     /* dJ/dt along qd = x */
-    double w1 = x0, w2 = x1, w3 = x2;
-    double rd = -l1 * s2 * w2 + l2 * c3 * w3;
-    double dd[9] = {-rd * c1 + rr * s1 * w1, l1 * (c2 * s1 * w2 + s2 * c1 * w1),
-                    l2 * (s3 * s1 * w3 - c3 * c1 * w1),
-                    0.0, -l1 * s2 * w2, l2 * c3 * w3,
-                    -rd * s1 - rr * c1 * w1, -l1 * (c2 * c1 * w2 - s2 * s1 * w1),
-                    -l2 * (s3 * c1 * w3 + c3 * s1 * w1)};
     double D[9];
-    rotate_rows(R, dd, D);
+    rx_touch_jacobian_dot(c, trig, x0, x1, x2, D);
     double a0 = pva[6], a1 = pva[7], a2 = pva[8];
     b0 = a0 - (D[0] * x0 + D[1] * x1 + D[2] * x2);
     b1 = a1 - (D[3] * x0 + D[4] * x1 + D[5] * x2);
@@ -169,9 +114,9 @@ static PyObject *py_joint_reference(PyObject *self, PyObject *const *args, Py_ss
         PyErr_SetString(PyExc_TypeError, "joint_reference(ctx, rows, out) takes 3 arguments");
         return NULL;
     }
-    const double *c = doubles(args[0], JR_SIZE, 0, 1);
-    const double *rows = c ? doubles(args[1], 9, 0, 0) : NULL;
-    double *out = rows ? doubles(args[2], 9, 1, 0) : NULL;
+    const double *c = rx_doubles(args[0], JR_SIZE, 0, 1);
+    const double *rows = c ? rx_doubles(args[1], 9, 0, 0) : NULL;
+    double *out = rows ? rx_doubles(args[2], 9, 1, 0) : NULL;
     if (out == NULL)
         return NULL;
     return PyLong_FromLong(joint_reference(c, rows, out));
@@ -200,16 +145,16 @@ static inline void impedance(double ri, double kx, double ge, double phi, int bo
     double ai = fabs(ri), mag;
     if (boundary) {
         double floor_ = (ai >= phi) ? ge : ge * ai / phi;
-        mag = py_max(kx * ai, floor_);
+        mag = rx_py_max(kx * ai, floor_);
     } else {
-        mag = py_max(kx * ai, ge);
+        mag = rx_py_max(kx * ai, ge);
     }
     double t = (double)((ri > 0) - (ri < 0)) * mag;
     *ti = t;
     if (ri != 0.0)
         *ki = t / ri;
     else
-        *ki = boundary ? py_max(kx, ge / phi) : kx;
+        *ki = boundary ? rx_py_max(kx, ge / phi) : kx;
 }
 
 /* The estimate th with its slow external part bounded (TdeImpedanceLaw._limit_external). */
@@ -368,14 +313,14 @@ static PyObject *py_law(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     double stiffness = PyFloat_AsDouble(args[6]);
     if (stiffness == -1.0 && PyErr_Occurred())
         return NULL;
-    double *c = doubles(args[0], S_RING + 3, 1, 1);
+    double *c = rx_doubles(args[0], S_RING + 3, 1, 1);
     if (c == NULL)
         return NULL;
     const double *in[5];
     for (int i = 0; i < 5; i++)
-        if ((in[i] = doubles(args[1 + i], 3, 0, 0)) == NULL)
+        if ((in[i] = rx_doubles(args[1 + i], 3, 0, 0)) == NULL)
             return NULL;
-    double *t = doubles(args[7], T_SIZE, 1, 0);
+    double *t = rx_doubles(args[7], T_SIZE, 1, 0);
     if (t == NULL)
         return NULL;
     PyArrayObject *sa = PyArray_Check(args[8]) ? (PyArrayObject *)args[8] : NULL;
@@ -450,7 +395,7 @@ static PyObject *py_dmp_step(PyObject *self, PyObject *const *args, Py_ssize_t n
     Py_ssize_t row = PyLong_AsSsize_t(args[2]);
     if (row == -1 && PyErr_Occurred())
         return NULL;
-    double *c = doubles(args[0], Z_SIZE, 1, 1);
+    double *c = rx_doubles(args[0], Z_SIZE, 1, 1);
     if (c == NULL)
         return NULL;
     npy_intp d = c[Z_D] == 1.0 ? 1 : (c[Z_D] == 3.0 ? 3 : 0);
@@ -458,8 +403,8 @@ static PyObject *py_dmp_step(PyObject *self, PyObject *const *args, Py_ssize_t n
         PyErr_SetString(PyExc_ValueError, "dmp_step: d must be 1 or 3 and the row >= 0");
         return NULL;
     }
-    const double *table = doubles(args[1], (row + 1) * d, 0, 1);
-    double *out = table ? doubles(args[3], 3 * d, 1, 0) : NULL;
+    const double *table = rx_doubles(args[1], (row + 1) * d, 0, 1);
+    double *out = table ? rx_doubles(args[3], 3 * d, 1, 0) : NULL;
     if (out == NULL)
         return NULL;
     dmp_step(c, table + row * d, out);

@@ -16,19 +16,7 @@
 #include <numpy/arrayobject.h>
 #include <math.h>
 
-/* The data of an aligned, C-contiguous, native float64 ndarray of exactly n values, or
- * NULL with TypeError set (read straight from the array: no buffer export, no allocation). */
-static const double *doubles(PyObject *obj, npy_intp n)
-{
-    if (PyArray_Check(obj)) {
-        PyArrayObject *a = (PyArrayObject *)obj;
-        if (PyArray_TYPE(a) == NPY_DOUBLE && PyArray_IS_C_CONTIGUOUS(a) && PyArray_ISALIGNED(a)
-                && PyArray_ISNOTSWAPPED(a) && PyArray_SIZE(a) == n)
-            return (const double *)PyArray_DATA(a);
-    }
-    PyErr_Format(PyExc_TypeError, "expected a C-contiguous float64 array of %zd values", (Py_ssize_t)n);
-    return NULL;
-}
+#include "rx_kernels.h"
 
 static int healthy(const double *lim, const double *q, const double *w, const double *g, const double *p,
                    const double *t, int workspace)
@@ -58,7 +46,7 @@ static PyObject *py_passes(PyObject *self, PyObject *const *args, Py_ssize_t nar
         return NULL;
     const double *v[6];
     for (int i = 0; i < 6; i++)
-        if ((v[i] = doubles(args[i], i == 0 ? 12 : 3)) == NULL)
+        if ((v[i] = rx_doubles(args[i], i == 0 ? 12 : 3, 0, 0)) == NULL)
             return NULL;
     return PyBool_FromLong(healthy(v[0], v[1], v[2], v[3], v[4], v[5], workspace));
 }
