@@ -26,8 +26,9 @@ start and end it) and its rests. Between trials the hand rests, brings the
 tool back along the trial's own path played backwards (collision-free by
 construction: it is the demonstrated path, which clears the obstacle), moves
 it in a minimum-jerk transfer to the next trial's (jittered) start, and rests
-again; no button is pressed outside the trials. Every segment starts and ends
-at rest, so the script's position is continuous and its velocity (central
+again; no button is pressed outside the trials. The return goes twice as fast
+as the demonstration by default (``return_speed``). Every segment starts and
+ends at rest, so the script's position is continuous and its velocity (central
 differences of the script) is smooth.
 
 Lift. The simulated tip is a 3 mm ball centred on the tool point
@@ -137,6 +138,18 @@ class HandTrial:
                 f"samples={self.samples})")
 
 
+def _reversed_at(path: np.ndarray, speed: float) -> np.ndarray:
+    """``path`` (T, 3) backwards, ``speed`` times as fast: samples at the same period
+    along the reversed path, linearly interpolated between its samples (at speed 1
+    exactly ``path[::-1]``, at speed 2 every second sample), ending on ``path[0]``."""
+    n = path.shape[0]
+    m = max(2, int(round((n - 1) / speed)) + 1) if n > 1 else 1
+    if m >= n:
+        return path[::-1].copy()
+    u = np.linspace(n - 1.0, 0.0, m)
+    return np.column_stack([np.interp(u, np.arange(n), path[:, j]) for j in range(path.shape[1])])
+
+
 def _positive(name: str, v: float, *, zero_ok: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise ValueError(f"SimHand.{name} must be a number, got {v!r}")
@@ -159,6 +172,11 @@ class SimHand:
         rest_s: hold after a trial and again before the next one, s.
         transfer_s: duration of the move between two trials' starts, s.
         tail_s: hold after the last trial, s.
+        return_speed: how much faster than it demonstrated the hand goes back along the
+            trial's path after it (> 0; default 2: a person brings the stylus back
+            without the care of the demonstration, and the return is about a third of
+            a simulated session, so it sets how long recording takes). The rest
+            before the next trial lets the arm settle at its start either way.
         rest_activation: muscle activation outside the trials (default the
             demonstrator's rest level).
 
@@ -170,7 +188,7 @@ class SimHand:
                  stiffness_n_m: float = HAND_STIFFNESS_N_M, damping_n_s_m: float = HAND_DAMPING_N_S_M,
                  max_force_n: float = HAND_MAX_FORCE_N, lead_in_s: float = 0.5,
                  rest_s: float = 0.4, transfer_s: float = 0.4, tail_s: float = 0.5,
-                 rest_activation: float = _DEMO.emg_rest_level) -> None:
+                 return_speed: float = 2.0, rest_activation: float = _DEMO.emg_rest_level) -> None:
         motions = list(motions)
         if not motions or not all(isinstance(m, DemoMotion) for m in motions):
             raise ValueError("SimHand.motions must be a non-empty sequence of DemoMotion")
@@ -185,6 +203,7 @@ class SimHand:
         durations = {name: _positive(name, v, zero_ok=True) for name, v in
                      (("lead_in_s", lead_in_s), ("rest_s", rest_s), ("transfer_s", transfer_s),
                       ("tail_s", tail_s))}
+        speed = _positive("return_speed", return_speed)
         ra = _positive("rest_activation", rest_activation, zero_ok=True)
         if ra > 1:
             raise ValueError(f"SimHand.rest_activation must be in [0, 1], got {ra!r}")
@@ -225,7 +244,7 @@ class SimHand:
             if i + 1 == len(motions):
                 break
             hold(path[-1], durations["rest_s"])
-            add(path[::-1].copy())  # back along the demonstrated (collision-free) path
+            add(_reversed_at(path, speed))  # back along the demonstrated (collision-free) path
             nxt = np.asarray(motions[i + 1].hand_board_m[0], dtype=float)
             n_tr = n_of(durations["transfer_s"])
             if n_tr > 1:

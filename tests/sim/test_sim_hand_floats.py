@@ -105,3 +105,29 @@ def test_the_passive_law_is_np_clip_bit_for_bit() -> None:
     zero = PassiveLaw(model, tau_max, gravity_compensation=False)
     t = zero.step(np.array([0.1, 0.7, 1.1]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), 1.0)
     assert not t.tau_nm.any() and not t.saturated.any()
+
+
+def test_the_return_goes_back_along_the_path_faster_and_the_trials_are_played_the_same():
+    from reflexd.sim_backend.demonstrator import hand as hand_module
+    from reflexd.sim_backend.demonstrator.config import DemoConfig, condition_labels
+
+    motions = synthesize_condition(list(condition_labels())[3], 3, 0, DemoConfig(), None)
+    slow, fast = SimHand(motions, return_speed=1.0), SimHand(motions)
+    path = np.asarray(motions[0].hand_board_m)
+    back = hand_module._reversed_at(path, 2.0)
+    assert abs(back.shape[0] - (path.shape[0] + 1) / 2) <= 1  # half the samples
+    np.testing.assert_array_equal(back[0], path[-1])
+    np.testing.assert_array_equal(back[-1], path[0])
+    odd = path[: path.shape[0] - (path.shape[0] - 1) % 2]  # an odd count: exactly every second sample
+    np.testing.assert_array_equal(hand_module._reversed_at(odd, 2.0), odd[::-1][::2])
+    np.testing.assert_array_equal(hand_module._reversed_at(path, 1.0), path[::-1])
+    # the trials are played from their own starts as before; only the returns are shorter
+    saved = sum(np.asarray(m.hand_board_m).shape[0] for m in motions[:-1]) // 2
+    assert abs((slow._p.shape[0] - fast._p.shape[0]) - saved) <= len(motions)
+    for a, b in zip(slow.trials, fast.trials, strict=True):
+        np.testing.assert_array_equal(slow._p[a.first_sample:a.first_sample + a.samples],
+                                      fast._p[b.first_sample:b.first_sample + b.samples])
+        np.testing.assert_array_equal(slow._b[a.first_sample:a.first_sample + a.samples],
+                                      fast._b[b.first_sample:b.first_sample + b.samples])
+    with pytest.raises(ValueError, match="return_speed"):
+        SimHand(motions, return_speed=0.0)
