@@ -384,6 +384,12 @@ class ControlSocketServer:
         self._thread.start()
         log.info("control socket listening on %s", self.path)
 
+    @property
+    def thread_native_id(self) -> int | None:
+        """The server thread's native id (``threading.get_native_id()`` in it), None
+        before :meth:`start`: for the loop's priority ceiling."""
+        return None if self._thread is None else self._thread.native_id
+
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the thread, close every connection and remove the socket file.
 

@@ -5,6 +5,8 @@ Modules:
 * ``clock`` -- the clocks (real time, lockstep, fake) and the fixed-rate pacer.
 * ``realtime`` -- asks the OS for real-time treatment of the control thread
   and reports what it granted.
+* ``gil_ceiling`` -- the threads that share the loop's interpreter lock run at
+  SCHED_FIFO just below it, so no ordinary process can hold the loop up through them.
 * ``tick`` -- the control tick every entry point steps: read, reference,
   stiffness, joint reference, law, supervisor, write (:class:`Tick`), and the
   record it fills for the log (:class:`TickRecord`).

@@ -27,6 +27,7 @@ import logging
 import threading
 from dataclasses import dataclass
 
+from reflexd.daemon.loop import gil_ceiling
 from reflexd.drivers.errors import ReflexdError
 from reflexd.drivers.gripper import Gripper, GripperState
 
@@ -150,6 +151,7 @@ class GripperLink:
 
     def _work(self) -> None:
         """The worker: one transaction a period until close()."""
+        gil_ceiling.join()  # it shares the loop's interpreter lock
         while not self._stop.is_set():
             try:
                 self._cycle()

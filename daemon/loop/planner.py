@@ -40,6 +40,7 @@ from typing import Any
 
 from reflexd.daemon.control.protocol import PLAN_TIME_LIMIT_S, CommandRefused, Peer
 from reflexd.daemon.control.server import Deferred
+from reflexd.daemon.loop import gil_ceiling
 
 __all__ = ["MAX_SKILL_BYTES", "Job", "Planner", "read_skill_file"]
 
@@ -163,6 +164,7 @@ class Planner:
             return job
 
     def _work(self, job: Job, work: Callable[[], Any]) -> None:
+        gil_ceiling.join()  # it shares the loop's interpreter lock
         try:
             result = work()
         except Exception as e:  # RecursionError and MemoryError too: refused, the daemon goes on

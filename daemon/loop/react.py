@@ -78,6 +78,7 @@ import numpy as np
 
 from reflexd.daemon.control.protocol import PLAN_TIME_LIMIT_S, CommandRefused, Peer
 from reflexd.daemon.control.server import Deferred
+from reflexd.daemon.loop import gil_ceiling
 from reflexd.daemon.loop.tick import Reference, Tick
 from reflexd.daemon.runlog.logger import Logger
 from reflexd.daemon.safety.supervisor import Supervisor
@@ -424,6 +425,7 @@ class ObstacleReactor:
     # -- the worker --------------------------------------------------------------
     def _work(self, job: _Job, states: Any) -> None:
         """On the worker thread: the re-plan and its checks; ``finished`` set last."""
+        gil_ceiling.join()  # it holds the loop's interpreter lock for tens of ms
         self._spent.clear()  # the earlier jobs' retired tables are freed here, off the loop
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, WORKER_SWITCH_INTERVAL_S))

@@ -95,6 +95,7 @@ from reflexd.daemon.control.access import PeerAccess
 from reflexd.daemon.control.protocol import CommandRefused, Peer
 from reflexd.daemon.control.sdnotify import Notifier
 from reflexd.daemon.control.server import AuditRecord, ControlSocketServer, Deferred
+from reflexd.daemon.loop import gil_ceiling
 from reflexd.daemon.loop.clock import Pacer
 from reflexd.daemon.loop.gripper_setup import build_pick_place
 from reflexd.daemon.loop.planner import Job, Planner, read_skill_file
@@ -855,6 +856,11 @@ class Runner:
             r.rt_report = apply_realtime(RealtimePolicy(fifo_priority=run.realtime_fifo_priority,
                                                         lock_memory=run.lock_memory, cpu=run.realtime_cpu))
             r.rt_report.log(log)
+            if r.rt_report.step("sched_fifo").applied:
+                # the threads sharing the interpreter lock run just below the loop (gil_ceiling)
+                gil_ceiling.set_loop_priority(run.realtime_fifo_priority)
+                if r.server is not None:
+                    gil_ceiling.join(r.server.thread_native_id)
         if r.device_arm:
             # the setup above (the GC freeze above all) may have held the GIL for tens
             # of ms, so the device thread's latest sample is old: start on a fresh one
@@ -1084,6 +1090,7 @@ class Runner:
                 else:
                     r.logger.close(LOG_CLOSE_S)
             if r.rt_report is not None:
+                gil_ceiling.set_loop_priority(None)
                 undo_realtime(r.rt_report)
             r.notifier.close()
 

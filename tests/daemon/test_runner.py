@@ -166,6 +166,50 @@ def test_control_socket_during_a_realtime_run(skill_path, tmp_path):
     assert not sock.exists()
 
 
+def _fifo_permitted() -> bool:
+    import os
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (OSError, AttributeError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not _fifo_permitted(), reason="SCHED_FIFO refused here (needs root or CAP_SYS_NICE)")
+def test_in_a_fifo_run_the_control_socket_thread_runs_just_below_the_loop(skill_path, tmp_path):
+    import os
+
+    from reflexd.daemon.loop import gil_ceiling
+
+    sock = tmp_path / "reflexd.sock"
+    cfg = config(skill_path, **{"run.clock": "realtime", "run.socket": str(sock), "run.duration_s": 20.0,
+                                "run.realtime_fifo_priority": 60, "run.lock_memory": False})
+    runner = Runner(cfg)
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault("r", runner.run()))
+    th.start()
+    try:
+        deadline = time.monotonic() + 10
+        status = None
+        while time.monotonic() < deadline:
+            if sock.exists():
+                status = request(sock, "status")
+                if status.get("state") == "RUNNING":
+                    break
+            time.sleep(0.01)
+        assert status is not None and status["state"] == "RUNNING"
+        server = [t for t in threading.enumerate() if t.name == "reflexd-control-socket"]
+        assert len(server) == 1
+        reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+        assert os.sched_getscheduler(server[0].native_id) & ~reset == os.SCHED_FIFO
+        assert os.sched_getparam(server[0].native_id).sched_priority == 60 - gil_ceiling.BELOW_LOOP
+        request(sock, "stop")
+    finally:
+        th.join(30)
+    assert out["r"].reason == "stop requested" and gil_ceiling.ceiling() is None
+
+
 def test_sigterm_ends_the_run_cleanly_and_finishes_the_log(skill_path, tmp_path):
     import signal
     import subprocess
