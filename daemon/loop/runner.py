@@ -112,6 +112,7 @@ from reflexd.daemon.loop.setup import (
 )
 from reflexd.daemon.loop.tick import EmgInput, Reference, Tick, TickRecord
 from reflexd.daemon.runlog.logger import Logger, check_log_target
+from reflexd.daemon.runlog.scene import TASK_ATTACHMENT, SceneGeometry, task_document
 from reflexd.daemon.safety.instance import InstanceLock
 from reflexd.daemon.safety.latch import StopLatch, StopLatched
 from reflexd.daemon.safety.supervisor import Supervisor
@@ -354,6 +355,7 @@ class _Plan:
     strategy: float | None
     pick_place: bool = False
     skill: Skill | None = None
+    scene: bytes = b""  # the task's 3D scene for the log (made where the plan is, off the control thread)
 
     def started_detail(self, ticks: int) -> dict[str, str]:
         """The ``task started`` event's detail: the floats as JSON (``repr``: they read
@@ -705,8 +707,11 @@ class Runner:
         g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
+        sim_obstacles = self.config.sim.obstacles_m if self.config.run.arm == "sim" else ()
+        scene = task_document(skill.board_size_m, skill.obstacle_size_m, start, goal, obstacle, g.x,
+                              other_obstacles_m=sim_obstacles or ())
         return _Plan(g, Reference(pos, stiff, g.t_s.shape[0]), sha, start, goal, obstacle, strategy,
-                     pick_place, skill)
+                     pick_place, skill, scene)
 
     def _react_follow(self, plan: _Plan) -> None:
         """The obstacle reactor learns what the task that starts was planned from."""
@@ -799,10 +804,12 @@ class Runner:
                  device_arm=realtime and arm.time_base is TimeBase.MONOTONIC,
                  max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)))
         r.grip = grip
-        r.logger = self._start_log(realtime)  # last: nothing after it can fail and leave a writer behind
+        # last: nothing after it can fail and leave a writer behind
+        scene = SceneGeometry.from_model(arm.model) if hasattr(arm.model, "kernel_constants") else None
+        r.logger = self._start_log(realtime, scene)
         return r
 
-    def _start_log(self, realtime: bool) -> Logger | None:
+    def _start_log(self, realtime: bool, scene: SceneGeometry | None = None) -> Logger | None:
         """The log (None without ``run.log``): its limits per
         :meth:`~reflexd.daemon.config.sections.RunConfig.log_limits` (a serving daemon
         rotates, keeps a bounded history and a free-space floor by default); an existing
@@ -823,7 +830,7 @@ class Runner:
             # lockstep runs as fast as the writer keeps up: wait rather than drop
             block_when_full=not realtime,
             # a loop pinned to a CPU keeps it to itself: the writer runs on the others
-            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None)
+            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None, scene=scene)
 
     def _open(self, r: _Run, plan: _Plan) -> None:
         """Open the devices in a safe order and start the loop's clock (module docstring)."""
@@ -868,6 +875,7 @@ class Runner:
         r.loop_t0_ns = time.perf_counter_ns()
         t0 = r.clock.now_ns()
         if not self.serve:
+            self._log_scene(r, plan, t0)
             r.tick.start(t0)  # armed and RUNNING from the first tick
         elif r.tick.emg is not None:
             r.tick.emg.start(t0)  # IDLE: the supervisor stays unarmed until a task comes
@@ -1026,6 +1034,7 @@ class Runner:
             return
         self._follow(r, plan)
         self._react_follow(plan)
+        self._log_scene(r, plan, now_ns)
         r.ticks_at_start = r.ticks
         r.reason = None
         r.in_task = True
@@ -1050,6 +1059,13 @@ class Runner:
         if r.grip is not None:
             r.grip.stand_aside()
         r.tick.follow(plan.reference)
+
+    @staticmethod
+    def _log_scene(r: _Run, plan: _Plan, now_ns: int) -> None:
+        """The task's 3D scene to the log's writer, once per task, on the reliable path
+        (its bytes were made with the plan, off the control thread when served)."""
+        if r.logger is not None and plan.scene:
+            r.logger.attach(TASK_ATTACHMENT, plan.scene, now_ns)
 
     def _end_task(self, r: _Run, now_ns: int, reason: str) -> None:
         """A serving daemon's task is over (back in IDLE, or in FAULT or ESTOP): a

@@ -17,6 +17,9 @@ Modules:
 * ``writer`` -- the writer process and its files (:func:`run_writer`).
 * ``mcapfile`` -- the writer's MCAP file writer (mcap's records, a cheap
   message path).
+* ``scene`` -- the writer's 3D scene: Foxglove transforms and scene entities of
+  the arm, the board, the obstacle and the paths.
+* ``foxglove`` -- Foxglove's ``FrameTransforms`` and ``SceneUpdate`` JSON Schemas.
 * ``schemas`` -- the message schemas of reflexd's MCAP files (run logs and
   recordings): topics, JSON Schema, stamps.
 * ``readable`` -- an MCAP stream's records up to the first unreadable byte (a

@@ -83,6 +83,7 @@ import numpy as np
 from reflexd.daemon.runlog.machine import machine_facts
 from reflexd.daemon.runlog.pack import RELIABLE_QUEUE_BYTES, TickPath
 from reflexd.daemon.runlog.records import SUPERVISOR_STATE_NAMES
+from reflexd.daemon.runlog.scene import SceneGeometry
 from reflexd.daemon.runlog.writer import (
     LOG_FORMAT,
     RESERVED_METADATA_KEYS,
@@ -427,7 +428,7 @@ class Logger(TickPath):
               attachments: Mapping[str, bytes], *, rotate_bytes: int | None = None,
               rotate_s: float | None = None, queue_bytes: int = DEFAULT_QUEUE_BYTES,
               batch_bytes: int = DEFAULT_BATCH_BYTES, chunk_bytes: int = 256 * 1024,
-              flush_interval_s: float = 0.5, t0_ns: int = 0,
+              flush_interval_s: float = 0.5, t0_ns: int = 0, scene: SceneGeometry | None = None,
               state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
               overwrite: bool = False, block_when_full: bool = False, start_timeout_s: float = 10.0,
               context: str = "exec", writer_cpus: set[int] | None = None, retain_bytes: int | None = None,
@@ -466,8 +467,8 @@ class Logger(TickPath):
                 one) while all parts exceed this, bytes (None: keep every part).
             min_free_bytes: stop writing and finish the file below this much free space,
                 bytes (None: no floor; a full disk is still handled by the writer's reserve).
-            make_parents: create ``path``'s missing folders (removed again by
-                :meth:`discard`, or when the writer cannot start).
+            make_parents: create ``path``'s missing folders (removed by :meth:`discard` or a failed start).
+            scene: the arm's kinematics: the 3D scene's channels (module ``scene``).
 
         Blocks until the writer has opened the first file (typically a few
         hundred ms for the spawn). When it cannot, nothing is left behind.
@@ -494,7 +495,7 @@ class Logger(TickPath):
             attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
             rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
             cpus=None if writer_cpus is None else frozenset(writer_cpus),
-            retain_bytes=retain_bytes, min_free_bytes=min_free_bytes)
+            retain_bytes=retain_bytes, min_free_bytes=min_free_bytes, scene=scene)
         made = _make_parents(p) if make_parents else None
         try:
             proc, wfd, status_r, got = _spawn_writer(cfg, queue_bytes, context)

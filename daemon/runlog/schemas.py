@@ -29,6 +29,13 @@ from __future__ import annotations
 import json
 from typing import Any
 
+from reflexd.daemon.runlog.foxglove import (
+    FRAME_TRANSFORMS_NAME,
+    FRAME_TRANSFORMS_SCHEMA,
+    SCENE_UPDATE_NAME,
+    SCENE_UPDATE_SCHEMA,
+)
+
 __all__ = [
     "ARM_COMMAND_TOPIC",
     "ARM_STATE_TOPIC",
@@ -41,9 +48,13 @@ __all__ = [
     "LOOP_TIMING_TOPIC",
     "MESSAGE_ENCODING",
     "REFERENCE_TOPIC",
+    "SCENE_ARM_TOPIC",
+    "SCENE_PATH_TOPIC",
+    "SCENE_TASK_TOPIC",
     "SCHEMA_ENCODING",
     "SIM_OBJECT_TOPIC",
     "STIFFNESS_SOURCES",
+    "TF_TOPIC",
     "TIME_SCHEMA",
     "known_schema_names",
     "register",
@@ -70,6 +81,11 @@ LOOP_TIMING_TOPIC = "/loop/timing"
 EVENTS_TOPIC = "/events"
 GRIPPER_STATE_TOPIC = "/gripper/state"
 SIM_OBJECT_TOPIC = "/sim/object"
+# the 3D scene's channels (Foxglove's schemas; made by the writer, reflexd.daemon.runlog.scene)
+TF_TOPIC = "/tf"
+SCENE_ARM_TOPIC = "/scene/arm"
+SCENE_TASK_TOPIC = "/scene/task"
+SCENE_PATH_TOPIC = "/scene/path"
 
 #: Where the stiffness of a tick came from (``/emg/stiffness`` field ``source``).
 STIFFNESS_SOURCES = ("emg", "skill", "safe")
@@ -334,3 +350,7 @@ register(REFERENCE_TOPIC, "reflexd.Reference", REFERENCE_SCHEMA)
 register(EMG_STIFFNESS_TOPIC, "reflexd.Stiffness", EMG_STIFFNESS_SCHEMA)
 register(LOOP_TIMING_TOPIC, "reflexd.LoopTiming", LOOP_TIMING_SCHEMA)
 register(EVENTS_TOPIC, "reflexd.Event", EVENT_SCHEMA)
+register(TF_TOPIC, FRAME_TRANSFORMS_NAME, FRAME_TRANSFORMS_SCHEMA)
+register(SCENE_ARM_TOPIC, SCENE_UPDATE_NAME, SCENE_UPDATE_SCHEMA)
+register(SCENE_TASK_TOPIC, SCENE_UPDATE_NAME, SCENE_UPDATE_SCHEMA)
+register(SCENE_PATH_TOPIC, SCENE_UPDATE_NAME, SCENE_UPDATE_SCHEMA)

@@ -97,6 +97,7 @@ from reflexd import __version__
 from reflexd.daemon.runlog.decode import TICK_TOPICS, TOPICS, Encoder
 from reflexd.daemon.runlog.mcapfile import MESSAGE_HEAD_BYTES, ChunkedWriter
 from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ARM_STATE, K_ATTACHMENT, K_END, TICK
+from reflexd.daemon.runlog.scene import SCENE_TOPICS, TASK_ATTACHMENT, SceneBuilder, SceneGeometry
 from reflexd.daemon.runlog.schemas import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING, schema_data
 from reflexd.drivers.errors import ProtocolError
 
@@ -160,6 +161,8 @@ class WriterConfig:
         min_free_bytes: stop writing and finish the file when the filesystem has
             less free space than this, bytes (None: no floor; the reserve still
             covers ``ENOSPC``).
+        scene: the arm's kinematic constants for the 3D scene's channels
+            (:mod:`reflexd.daemon.runlog.scene`), or None: no scene channels.
     """
 
     path: str
@@ -175,6 +178,7 @@ class WriterConfig:
     cpus: frozenset[int] | None = None
     retain_bytes: int | None = None
     min_free_bytes: int | None = None
+    scene: SceneGeometry | None = None
 
 
 @dataclass(frozen=True)
@@ -348,7 +352,10 @@ class _Sink:
         self.control_drops = -1
         self.stopped: str | None = None  # why the writer stopped early (disk full)
         self._chunks = 0
-        self._seq = [0] * len(TOPICS)
+        # the scene's channels (if any) come after the log's own
+        self.topics = TOPICS + (SCENE_TOPICS if cfg.scene is not None else ())
+        self.on_open: Callable[[], None] | None = None  # told when a file (part) is opened
+        self._seq = [0] * len(self.topics)
         self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
         self._f: _GuardedFile | None = None
@@ -393,7 +400,7 @@ class _Sink:
         for name, data in self.cfg.attachments.items():
             w.add_attachment(t_ns, t_ns, name, _media_type(name), data)
         self._ids = []
-        for topic in TOPICS:
+        for topic in self.topics:
             sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
             self._ids.append(w.register_channel(topic, MESSAGE_ENCODING, sid))
         self._f, self._w = f, w
@@ -406,6 +413,8 @@ class _Sink:
         self._chunk_bytes = 0
         self._chunk_opened = 0.0
         self._rotate_due = False
+        if self.on_open is not None:
+            self.on_open()
 
     def _retain(self) -> None:
         """Delete the oldest parts, never the live one, while all exceed ``retain_bytes``."""
@@ -612,12 +621,26 @@ class _Reader:
     """Reassembles records from pipe reads and feeds them to the encoder and the sink."""
 
     def __init__(self, encoder: Encoder, sink: _Sink,
-                 on_stop: Callable[[str], None] | None = None) -> None:
+                 on_stop: Callable[[str], None] | None = None, scene: SceneBuilder | None = None) -> None:
         self.encoder = encoder
         self.sink = sink
         self.buf = bytearray()
         self.ended = False
         self.on_stop = on_stop  # told once, at once, when the sink stops for want of space
+        self.scene = scene
+        if scene is not None:
+            sink.on_open = scene.new_file
+
+    def _scene(self, buf: bytearray, off: int, stamp_ns: int) -> None:
+        """The scene's messages due at the arm state at ``buf[off:]`` (its caller checked
+        that the scene is on; due is one comparison, the work 50 times a second)."""
+        scene = self.scene
+        assert scene is not None
+        nxt = scene.next_ns
+        if nxt is None or stamp_ns >= nxt:
+            base, sink = len(TOPICS), self.sink
+            for t, stamp, data in scene.arm_record(buf, off):
+                sink.add(base + t, stamp, data)
 
     def feed(self, data: bytes) -> None:
         """Consume bytes; sets :attr:`ended` at the end marker.
@@ -630,7 +653,7 @@ class _Reader:
         buf += data
         off, n = 0, len(buf)
         hs, tick_size = HEADER.size, TICK.size
-        enc, sink = self.encoder, self.sink
+        enc, sink, scene = self.encoder, self.sink, self.scene
         while n - off >= hs:
             kind, length = HEADER.unpack_from(buf, off)
             if n - off - hs < length:
@@ -646,6 +669,8 @@ class _Reader:
                 got = enc.encode_tick(buf, off)
                 if got is not None:  # a whole common tick: the fast path
                     sink.add_tick(got[0], TICK_TOPICS, got[1])
+                    if scene is not None:
+                        self._scene(buf, off, got[0])
                     off += tick_size
                     if sink.stopped is not None and self.on_stop is not None:
                         self.on_stop(sink.stopped)
@@ -659,6 +684,8 @@ class _Reader:
                     sink.invalid += 1
                 else:
                     sink.add(*msg, tick=msg[0] != _EVENTS)
+                    if kind == K_ARM_STATE and scene is not None:
+                        self._scene(buf, off, msg[1])
             off += hs + length
             if sink.stopped is not None and self.on_stop is not None:
                 self.on_stop(sink.stopped)
@@ -677,7 +704,16 @@ class _Reader:
         if stamp < 0:
             self.sink.invalid += 1
             return
-        self.sink.attach(stamp, name, bytes(buf[off + hs + n_name:end]))
+        data = bytes(buf[off + hs + n_name:end])
+        if name == TASK_ATTACHMENT and self.scene is not None:  # a task's scene: messages, not a file
+            try:
+                msgs = self.scene.task(stamp, data)
+            except ValueError as e:
+                raise ProtocolError("log pipe", str(e)) from None
+            for t, s, d in msgs:
+                self.sink.add(len(TOPICS) + t, s, d, tick=False)
+            return
+        self.sink.attach(stamp, name, data)
 
 
 def _send(status: Connection, msg: tuple[Any, ...]) -> None:
@@ -745,7 +781,8 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
         return 1
     _send(status, ("ready", sink.files[0]))
     encoder = Encoder(cfg.state_names)
-    reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)))
+    scene = None if cfg.scene is None else SceneBuilder(cfg.scene)
+    reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)), scene)
     # Two waits: for data (or a signal) when the pipe is empty, then, after a
     # read, a pause of read_interval_s during which only a signal wakes us. The
     # control thread's writes then mostly find no reader waiting, so they wake
