@@ -176,3 +176,16 @@ def test_a_log_without_scene_geometry_has_no_scene_channels(tmp_path):
     assert summary is not None
     topics = {c.topic for c in summary.channels.values()}
     assert topics.isdisjoint(SCHEMA_NAMES)
+
+
+def test_the_documentation_renders_the_logged_scene(run_log, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "docs" / "foxglove" / "render_scene.py"
+    spec = importlib.util.spec_from_file_location("render_scene", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path / "scene.png"
+    assert mod.main([str(run_log), str(out), "--poses", "2"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
