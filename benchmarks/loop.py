@@ -44,6 +44,13 @@ obstacle (10, 5, 4) cm, strategy left-forward. With ``run.duration_s`` given
 the run lasts exactly that many ticks (about 3.5 s of movement, then the
 reference holds the goal), then ramps to a stop.
 
+5. ``--live`` (instead of the above): realtime runs of ``--duration-s`` with the
+   log on, ``--repeats`` times each, alternating: without the live view, with it
+   and no client, and with a client in a process of its own that subscribes to
+   every channel (``reflexd run --live``; the client counts what it receives).
+   Reported per variant: missed deadlines (best and median of the repeats),
+   period error p99, log drops, and the messages the client received.
+
 Prints a Markdown table ``metric | value | goal``, the stage table
 ``stage | p50 | p99 | goal`` and lines on the machine and the realtime steps
 (``--lockstep-only``: the lockstep runs and the stage table only). A
@@ -450,6 +457,103 @@ def lockstep_rows(ls_log: list[RunResult], ls_nolog: list[RunResult]) -> list[tu
     return rows
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def live_client(port: int) -> int:
+    """The benchmark's viewer (``--live-client PORT``, a process of its own): connects
+    when the run's server is up, subscribes to every channel, reads until the server
+    closes, then prints ``{topic: messages}`` as JSON."""
+    import struct
+
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"],
+                         compression=None, max_size=None, open_timeout=5)
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+    subs: dict[int, str] = {}
+    counts: dict[str, int] = {}
+    with ws:
+        while True:
+            try:
+                m = ws.recv()
+            except ConnectionClosed:
+                break
+            if isinstance(m, str):
+                d = json.loads(m)
+                if d.get("op") == "advertise":
+                    new = []
+                    for c in d["channels"]:
+                        subs[len(subs) + 1] = c["topic"]
+                        new.append({"id": len(subs), "channelId": c["id"]})
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                continue
+            topic = subs[struct.unpack_from("<I", m, 1)[0]]
+            counts[topic] = counts.get(topic, 0) + 1
+    print(json.dumps(counts))
+    return 0
+
+
+def live_runs(skill_path: Path, folder: Path, args: argparse.Namespace) -> list[tuple[str, str, str]]:
+    """Realtime runs without the live view, with it, and with a subscribed client (alternating)."""
+    import subprocess
+
+    variants = ("no live view", "live view, no client", "live view, a client subscribed to all")
+    results: dict[str, list[RunResult]] = {v: [] for v in variants}
+    received: list[dict[str, int]] = []
+    for _ in range(args.repeats):
+        for v in variants:
+            port = free_port()
+            over = {"run.clock": "realtime", "run.duration_s": args.duration_s, "run.pacing": args.pacing,
+                    "run.spin_margin_us": args.spin_margin_us, "run.log": str(folder / "live.mcap"),
+                    "run.log_overwrite": True, "run.realtime_cpu": args.cpu,
+                    "run.lock_memory": not args.no_lock_memory,
+                    "run.realtime_fifo_priority": None if args.no_fifo else 80,
+                    "supervisor.max_consecutive_overruns": args.overrun_limit,
+                    "supervisor.max_overrun_fraction": 1.0}
+            if v != variants[0]:
+                over["live.address"] = f"127.0.0.1:{port}"
+            client = None
+            if v == variants[2]:
+                client = subprocess.Popen([sys.executable, __file__, "--live-client", str(port)],
+                                          stdout=subprocess.PIPE, text=True)
+            print(f"  {v} ...", file=sys.stderr, flush=True)
+            results[v].append(Runner(config(skill_path, **over), serve_socket=False).run())
+            if client is not None:
+                out, _ = client.communicate(timeout=60)
+                received.append(json.loads(out.strip().splitlines()[-1]))
+    rows = []
+    for v in variants:
+        runs = results[v]
+        missed = [100.0 * float(r.timing["missed_fraction"]) for r in runs]
+        p99 = [float(r.timing["lateness_p99_ns"]) for r in runs]
+        rows.append((f"{v}: missed deadlines, best / median of {len(runs)}",
+                     f"{min(missed):.3f} % / {float(np.median(missed)):.3f} %; period error p99 best "
+                     f"{us(min(p99))}, median {us(float(np.median(p99)))}; log drops "
+                     f"{max(r.log_drops for r in runs)}", check(min(missed) <= GOAL_MISSED_PCT,
+                                                                 f"≤ {GOAL_MISSED_PCT:g} %")))
+    if received:
+        arm = [c.get("/arm/state", 0) for c in received]
+        ticks = [int(r.timing["ticks"]) for r in results[variants[2]]]
+        rows.append(("client received (per run)", f"/arm/state {min(arm)}-{max(arm)} of "
+                     f"{min(ticks)}-{max(ticks)} ticks; /tf {min(c.get('/tf', 0) for c in received)}; "
+                     f"all topics {min(sum(c.values()) for c in received)} messages at least", "—"))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -472,7 +576,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="lockstep runs of each kind (best and median reported; 3)")
     ap.add_argument("--lockstep-only", action="store_true",
                     help="skip the realtime run: the lockstep runs and the stage table only")
+    ap.add_argument("--live", action="store_true",
+                    help="only the live view's runs: missed deadlines without it, with it, with a client")
+    ap.add_argument("--live-client", type=int, metavar="PORT", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.live_client is not None:
+        return live_client(args.live_client)
     if args.repeats < 1:
         ap.error("--repeats must be >= 1")
     if args.duration_s is None:
@@ -490,6 +599,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {time.monotonic() - t:.1f} s", file=sys.stderr, flush=True)
         rows: list[tuple[str, str, str]] = []
         rt = None
+        if args.live:
+            print(f"live view runs of {args.duration_s:g} s, {args.repeats} of each ...", file=sys.stderr,
+                  flush=True)
+            rows = live_runs(skill_path, folder, args)
+            print("| metric | value | goal |")
+            print("|---|---|---|")
+            for row in rows:
+                print("| " + " | ".join(row) + " |")
+            print()
+            print(machine(load_before))
+            return 0
         if not args.lockstep_only:
             print(f"realtime run of {args.duration_s:g} s ...", file=sys.stderr, flush=True)
             rt, hammer, rt_wall_s = realtime_run(skill_path, folder, args)

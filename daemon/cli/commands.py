@@ -578,7 +578,7 @@ def _run_config(args: argparse.Namespace):
                       ("duration_s", "run.duration_s"), ("log", "run.log"),
                       ("socket", "run.socket"), ("state_dir", "run.state_dir"),
                       ("strategy", "task.strategy"), ("gripper", "gripper.backend"),
-                      ("payload_kg", "gripper.payload_kg")):
+                      ("payload_kg", "gripper.payload_kg"), ("live", "live.address")):
         v = getattr(args, flag, None)
         if v is not None:
             over[key] = v
@@ -809,6 +809,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--rate-hz", type=float)
     s.add_argument("--duration-s", type=float)
     s.add_argument("--log", help="MCAP log file (an existing one is refused without --overwrite)")
+    s.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the log's channels to Foxglove live (WebSocket, host 127.0.0.1 unless given; "
+                        "live.address; needs --log)")
     s.add_argument("--overwrite", action="store_true",
                    help="replace an existing log and its rotated parts (run.log_overwrite); "
                         "never the skill or the configuration file")

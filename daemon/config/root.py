@@ -29,6 +29,7 @@ or of the component a section is derived from)::
                   closed_rad, grip_current_a, grasp_min_gap_rad, grasp_current_fraction,
                   drop_margin_rad, grasp_timeout_s, release_timeout_s, settle_timeout_s,
                   settle_error_m, on_drop, on_gripper_error, poll_hz  (GripperSection)
+    [live]        address                       (LiveConfig: the live view, needs run.log)
 
 Rules:
 
@@ -74,6 +75,7 @@ from reflexd.daemon.config.gripper import GripperSection
 from reflexd.daemon.config.sections import (
     ControlConfig,
     ControllerConfig,
+    LiveConfig,
     RunConfig,
     SimSection,
     SupervisorSection,
@@ -99,7 +101,7 @@ _CM_PER_M = 100.0
 
 
 _Section = (RunConfig | TaskConfig | ControllerConfig | ControlConfig | SupervisorSection | SimSection
-            | TouchSection | MyoSection | GripperSection)
+            | TouchSection | MyoSection | GripperSection | LiveConfig)
 _SECTIONS: dict[str, type[Any]] = {
     "run": RunConfig,
     "task": TaskConfig,
@@ -110,6 +112,7 @@ _SECTIONS: dict[str, type[Any]] = {
     "touch": TouchSection,
     "myo": MyoSection,
     "gripper": GripperSection,
+    "live": LiveConfig,
 }
 
 
@@ -180,8 +183,8 @@ class Config:
     """The whole configuration (:func:`load_config`, :func:`parse_config`).
 
     Attributes:
-        run, task, controller, control, supervisor, sim, touch, myo, gripper: one frozen
-            dataclass per section.
+        run, task, controller, control, supervisor, sim, touch, myo, gripper, live: one
+            frozen dataclass per section.
     """
 
     run: RunConfig = field(default_factory=RunConfig)
@@ -193,6 +196,7 @@ class Config:
     touch: TouchSection = field(default_factory=TouchSection)
     myo: MyoSection = field(default_factory=MyoSection)
     gripper: GripperSection = field(default_factory=GripperSection)
+    live: LiveConfig = field(default_factory=LiveConfig)
 
     def __post_init__(self) -> None:
         for name, cls in _SECTIONS.items():
@@ -245,6 +249,9 @@ class Config:
                 if value is not None:
                     raise ConfigError(f"run.{key}", f"is {spell(value)} but run.log is none "
                                                     "(give a log file)")
+            if self.live.address is not None:
+                raise ConfigError("live.address", f"is {spell(self.live.address)} but run.log is none (the "
+                                                  "live view is served by the log's writer: give a log file)")
         return self
 
     def _check_clock_suits_the_arm(self) -> None:

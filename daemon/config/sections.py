@@ -45,6 +45,7 @@ from reflexd.daemon.config.values import (
 )
 from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
 from reflexd.daemon.loop.clock import Pacing
+from reflexd.daemon.runlog.live import parse_address
 from reflexd.daemon.safety.types import SupervisorConfig
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.skills.impedance import ImpedanceGains
@@ -462,6 +463,38 @@ class ControlConfig:
         set_field(self, "requests_per_s", check_number("control.requests_per_s", self.requests_per_s))
         set_field(self, "burst", check_integer("control.burst", self.burst, Bounds(ge=1)))
         set_field(self, "max_clients", check_integer("control.max_clients", self.max_clients, MAX_CLIENTS))
+
+
+@dataclass(frozen=True)
+class LiveConfig:
+    """``[live]``: the live view, the run log's channels served to Foxglove over its
+    WebSocket protocol by the log's writer process (:mod:`reflexd.daemon.runlog.live`).
+
+    Attributes:
+        address: ``"[HOST:]PORT"`` to listen on (host 127.0.0.1 when only a port is
+            given; port 0 picks a free one), stored as ``HOST:PORT``; None: no live
+            view. It needs ``run.log``: the server is the writer's.
+    """
+
+    SECTION: ClassVar[str] = "live"
+    OPTIONAL_KEYS: ClassVar[frozenset[str]] = frozenset({"address"})
+    PATH_KEYS: ClassVar[frozenset[str]] = frozenset()
+
+    address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.address is None:
+            return
+        try:
+            host, port = parse_address(self.address)  # type: ignore[arg-type]
+        except ValueError as e:
+            raise ConfigError("live.address", str(e)) from None
+        set_field(self, "address", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
+
+    @property
+    def host_port(self) -> tuple[str, int] | None:
+        """(host, port), or None without a live view."""
+        return None if self.address is None else parse_address(self.address)
 
 
 #: ``supervisor.overrun_window_ticks``: the supervisor keeps one entry per tick of

@@ -819,7 +819,7 @@ class Runner:
             return None
         assert self._skill is not None
         limits = run.log_limits(self.serve)
-        return Logger.start(
+        lg = Logger.start(
             run.log, self.config.to_toml(),
             {"skill_sha256": self._skill_pair[1], "arm": run.arm, "emg": run.emg,
              "clock": run.clock.value, "serve": str(self.serve).lower()},
@@ -830,7 +830,12 @@ class Runner:
             # lockstep runs as fast as the writer keeps up: wait rather than drop
             block_when_full=not realtime,
             # a loop pinned to a CPU keeps it to itself: the writer runs on the others
-            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None, scene=scene)
+            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None, scene=scene,
+            live=self.config.live.host_port)
+        if lg.live_address is not None:  # a warning: shown by default, and the server has no authentication
+            log.warning("live view on ws://%s (Foxglove: Open connection, Foxglove WebSocket); it has no "
+                        "authentication: whoever reaches the port sees the run", lg.live_address)
+        return lg
 
     def _open(self, r: _Run, plan: _Plan) -> None:
         """Open the devices in a safe order and start the loop's clock (module docstring)."""

@@ -19,6 +19,7 @@ Modules:
   message path).
 * ``scene`` -- the writer's 3D scene: Foxglove transforms and scene entities of
   the arm, the board, the obstacle and the paths.
+* ``live`` -- the live view: the writer's Foxglove WebSocket server.
 * ``foxglove`` -- Foxglove's ``FrameTransforms`` and ``SceneUpdate`` JSON Schemas.
 * ``schemas`` -- the message schemas of reflexd's MCAP files (run logs and
   recordings): topics, JSON Schema, stamps.

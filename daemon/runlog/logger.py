@@ -276,7 +276,9 @@ def _check_limits(retain_bytes: int | None, min_free_bytes: int | None) -> None:
             raise ValueError(f"{name} must be an int >= 0 or None, got {v!r}")
 
 
-def _check_context(context: str) -> None:
+def _check_context(context: str, config_text: object) -> None:
+    if not isinstance(config_text, str):
+        raise ValueError("config_text must be a string")
     if context not in ("exec", "spawn", "forkserver"):
         raise ValueError(f"context must be 'exec', 'spawn' or 'forkserver', got {context!r} "
                          "(fork would copy PyBullet, threads and locks into the writer)")
@@ -356,14 +358,15 @@ def _spawn_writer(cfg: WriterConfig, queue_bytes: int, context: str) -> tuple[An
     return proc, wfd, status_r, got
 
 
-def _await_ready(proc: Any, wfd: int, status_r: Connection, p: Path, timeout_s: float) -> None:
-    """Wait for the writer to report the file open; on anything else stop it and raise."""
+def _await_ready(proc: Any, wfd: int, status_r: Connection, p: Path, timeout_s: float) -> str | None:
+    """Wait for the writer to report the file open (returns the live view's address, if
+    it serves one); on anything else stop it and raise."""
     try:
         msg = status_r.recv() if status_r.poll(timeout_s) else None
     except EOFError:
         msg = ("died",)
     if msg is not None and msg[0] == "ready":
-        return
+        return msg[2]
     os.close(wfd)
     status_r.close()
     proc.join(_KILL_GRACE_S)
@@ -391,10 +394,11 @@ class Logger(TickPath):
                  "_n", "_nrec", "_rem", "_rem_view", "_rem_off", "_rem_len", "_drops",
                  "_bytes_sent", "_records_sent", "_partial_writes", "_emg_lost", "_dead",
                  "_summary", "_block", "_rem_own", "_reliable", "_reliable_bytes", "_reliable_cap",
-                 "_stamp", "_problem", "_made")
+                 "_stamp", "_problem", "_made", "_live")
 
     def __init__(self, proc: Any, fd: int, status: Connection, path: Path, queue_bytes: int,
-                 batch_bytes: int, block_when_full: bool, made: Path | None = None) -> None:
+                 batch_bytes: int, block_when_full: bool, made: Path | None = None,
+                 live: str | None = None) -> None:
         """Internal: use :meth:`start`."""
         self._proc = proc
         self._fd = fd
@@ -415,6 +419,7 @@ class Logger(TickPath):
         self._stamp = 0  # the latest tick's stamp (log_timing), for attach
         self._problem: str | None = None
         self._made = made  # the topmost folder start() created
+        self._live = live  # the live view's HOST:PORT
         logger.info("logging to %s (writer pid %d, pipe %d bytes)", path, proc.pid, queue_bytes)
         self._drops = self._bytes_sent = self._records_sent = self._partial_writes = self._emg_lost = 0
         self._block = block_when_full
@@ -429,6 +434,7 @@ class Logger(TickPath):
               rotate_s: float | None = None, queue_bytes: int = DEFAULT_QUEUE_BYTES,
               batch_bytes: int = DEFAULT_BATCH_BYTES, chunk_bytes: int = 256 * 1024,
               flush_interval_s: float = 0.5, t0_ns: int = 0, scene: SceneGeometry | None = None,
+              live: tuple[str, int] | None = None,
               state_names: Sequence[str] | Mapping[int, str] = SUPERVISOR_STATE_NAMES,
               overwrite: bool = False, block_when_full: bool = False, start_timeout_s: float = 10.0,
               context: str = "exec", writer_cpus: set[int] | None = None, retain_bytes: int | None = None,
@@ -469,6 +475,7 @@ class Logger(TickPath):
                 bytes (None: no floor; a full disk is still handled by the writer's reserve).
             make_parents: create ``path``'s missing folders (removed by :meth:`discard` or a failed start).
             scene: the arm's kinematics: the 3D scene's channels (module ``scene``).
+            live: (host, port) to serve the live view on (module ``live``; port 0: any).
 
         Blocks until the writer has opened the first file (typically a few
         hundred ms for the spawn). When it cannot, nothing is left behind.
@@ -480,9 +487,7 @@ class Logger(TickPath):
                 is not room for its reserve or above ``min_free_bytes`` (``ENOSPC``).
             LogWriterError: the writer died or did not answer within ``start_timeout_s``.
         """
-        _check_context(context)
-        if not isinstance(config_text, str):
-            raise ValueError("config_text must be a string")
+        _check_context(context, config_text)
         md = _checked_metadata(metadata)
         atts = _checked_attachments(attachments)
         _check_sizes(rotate_bytes, rotate_s, batch_bytes, queue_bytes, chunk_bytes, flush_interval_s, t0_ns)
@@ -495,15 +500,15 @@ class Logger(TickPath):
             attachments=atts, state_names=names, t0_ns=t0_ns, rotate_bytes=rotate_bytes,
             rotate_s=rotate_s, chunk_bytes=chunk_bytes, flush_interval_s=flush_interval_s,
             cpus=None if writer_cpus is None else frozenset(writer_cpus),
-            retain_bytes=retain_bytes, min_free_bytes=min_free_bytes, scene=scene)
+            retain_bytes=retain_bytes, min_free_bytes=min_free_bytes, scene=scene, live=live)
         made = _make_parents(p) if make_parents else None
         try:
             proc, wfd, status_r, got = _spawn_writer(cfg, queue_bytes, context)
-            _await_ready(proc, wfd, status_r, p, start_timeout_s)
+            address = _await_ready(proc, wfd, status_r, p, start_timeout_s)
         except BaseException:
             _remove_made(p, made)
             raise
-        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full, made)
+        return cls(proc, wfd, status_r, p, got, batch_bytes, block_when_full, made, address)
 
     def close(self, timeout_s: float = 5.0) -> WriterSummary | None:
         """Hand off what is left plus the end marker, and wait for the writer to finish.
@@ -631,6 +636,11 @@ class Logger(TickPath):
     def path(self) -> Path:
         """The log's first file."""
         return self._path
+
+    @property
+    def live_address(self) -> str | None:
+        """``HOST:PORT`` the writer serves the live view on (None: no live view)."""
+        return self._live
 
     @property
     def drops(self) -> int:

@@ -95,6 +95,7 @@ import zstandard
 
 from reflexd import __version__
 from reflexd.daemon.runlog.decode import TICK_TOPICS, TOPICS, Encoder
+from reflexd.daemon.runlog.live import LiveServer
 from reflexd.daemon.runlog.mcapfile import MESSAGE_HEAD_BYTES, ChunkedWriter
 from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ARM_STATE, K_ATTACHMENT, K_END, TICK
 from reflexd.daemon.runlog.scene import SCENE_TOPICS, TASK_ATTACHMENT, SceneBuilder, SceneGeometry
@@ -163,6 +164,8 @@ class WriterConfig:
             covers ``ENOSPC``).
         scene: the arm's kinematic constants for the 3D scene's channels
             (:mod:`reflexd.daemon.runlog.scene`), or None: no scene channels.
+        live: (host, port) of the live view's WebSocket server
+            (:mod:`reflexd.daemon.runlog.live`; port 0: a free one), or None.
     """
 
     path: str
@@ -179,6 +182,7 @@ class WriterConfig:
     retain_bytes: int | None = None
     min_free_bytes: int | None = None
     scene: SceneGeometry | None = None
+    live: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -355,6 +359,7 @@ class _Sink:
         # the scene's channels (if any) come after the log's own
         self.topics = TOPICS + (SCENE_TOPICS if cfg.scene is not None else ())
         self.on_open: Callable[[], None] | None = None  # told when a file (part) is opened
+        self.live: LiveServer | None = None  # gets every message too (the live view)
         self._seq = [0] * len(self.topics)
         self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
@@ -438,6 +443,8 @@ class _Sink:
         ``tick=False`` (events): the message neither rotates the file nor counts
         for the rotation's timing, since it may arrive between the records of a tick.
         """
+        if self.live is not None:
+            self.live.publish(topic, stamp_ns, data)
         if self.stopped is not None:
             self.discarded += 1
             return
@@ -468,6 +475,8 @@ class _Sink:
     def add_tick(self, stamp_ns: int, topics: Sequence[int], datas: Sequence[bytes]) -> None:
         """Append messages of one stamp (a tick's), in order: what :meth:`add` does for
         each of them with ``tick=True``, with the per-tick checks done once."""
+        if self.live is not None:
+            self.live.publish_many(stamp_ns, topics, datas)
         if self.stopped is not None:
             self.discarded += len(datas)
             return
@@ -774,12 +783,9 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
         except OSError as e:
             logger.warning("log writer: cannot run on CPUs %s (%s)", sorted(cfg.cpus), e)
     os.set_blocking(fd, False)
-    try:
-        sink = _Sink(cfg)
-    except OSError as e:
-        _send(status, ("error", e.errno or errno.EIO, e.strerror or str(e), e.filename))
+    sink = _open_sink(cfg, status)
+    if sink is None:
         return 1
-    _send(status, ("ready", sink.files[0]))
     encoder = Encoder(cfg.state_names)
     scene = None if cfg.scene is None else SceneBuilder(cfg.scene)
     reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)), scene)
@@ -835,7 +841,37 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
     signal.set_wakeup_fd(-1)
     os.close(wake_r)
     os.close(wake_w)
+    if sink.live is not None:
+        sink.live.close()
     return code
+
+
+def _open_sink(cfg: WriterConfig, status: Connection) -> _Sink | None:
+    """The live view's server if any (first: a refused address leaves no file behind),
+    then the sink with its first file; tells the control side ``ready`` (with the live
+    view's address) or ``error`` (then None)."""
+    live = None
+    try:
+        live = _start_live(cfg)
+        sink = _Sink(cfg)
+    except OSError as e:
+        if live is not None:
+            live.close()
+        _send(status, ("error", e.errno or errno.EIO, e.strerror or str(e), e.filename))
+        return None
+    sink.live = live
+    _send(status, ("ready", sink.files[0], None if live is None else live.address))
+    return sink
+
+
+def _start_live(cfg: WriterConfig) -> LiveServer | None:
+    """The live view's server on every channel of the log (None without ``cfg.live``)."""
+    if cfg.live is None:
+        return None
+    topics = TOPICS + (SCENE_TOPICS if cfg.scene is not None else ())
+    channels = [(t, CHANNELS[t][0], schema_data(t)) for t in topics]
+    latched = [topics.index(t) for t in ("/scene/arm", "/scene/task") if t in topics]
+    return LiveServer(cfg.live[0], cfg.live[1], channels, latched)
 
 
 def _read_available(fd: int, reader: _Reader) -> bool:
