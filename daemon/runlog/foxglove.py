@@ -7,14 +7,16 @@ are spelled here exactly as Foxglove publishes them (its ``foxglove-schemas`` JS
 Schemas). The dicts are written out here rather than loaded from a package: the log
 needs no plugin and the writer process no further dependency.
 
-Two departures from the published files, neither of which changes what Foxglove
+Three departures from the published files, none of which changes what Foxglove
 reads: each object lists its fields in ``required`` (the writer always writes every
-one of them, and a test validating the messages should notice one missing), and the
+one of them, and a test validating the messages should notice one missing); the
 primitives the scene does not use (triangle lists, text, models) are left out of
-:data:`SCENE_UPDATE_SCHEMA`; Foxglove reads the primitive arrays it finds and treats
-a missing one as empty. Enumerations (``LinePrimitive.type``,
-``SceneEntityDeletion.type``) are ``oneOf`` numeric constants as in the originals
-(the only ``oneOf`` Foxglove's JSON Schema reader accepts).
+:data:`SCENE_UPDATE_SCHEMA` (Foxglove reads the primitive arrays it finds and treats
+a missing one as empty); and the two enumerations (``LinePrimitive.type``,
+``SceneEntityDeletion.type``) are integers bounded to their values, named in the
+description, instead of the originals' ``oneOf`` of constants, so that every schema
+of the log stays within the plain constructs the project's schemas keep to
+(``tests/daemon/test_recordings.py``: one ``type`` per property, no ``oneOf``).
 """
 
 from __future__ import annotations
@@ -78,8 +80,9 @@ def _array(items: dict[str, Any], description: str) -> dict[str, Any]:
 
 
 def _enum(title: str, description: str, values: tuple[tuple[str, int, str], ...]) -> dict[str, Any]:
-    return {"title": title, "description": description,
-            "oneOf": [{"title": name, "const": v, "description": d} for name, v, d in values]}
+    names = "; ".join(f"{v} {name}: {d}" for name, v, d in values)
+    return {"title": title, "type": "integer", "minimum": min(v for _, v, _ in values),
+            "maximum": max(v for _, v, _ in values), "description": f"{description} ({names})"}
 
 
 _FRAME_TRANSFORM = _obj("foxglove.FrameTransform", "A transform between two reference frames in 3D space", {
