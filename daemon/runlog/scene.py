@@ -45,6 +45,12 @@ one message; it is cleared at each task and keeps the last :data:`PATH_POINTS`
 points (a minute) while a serving daemon holds between tasks. What it costs is
 measured in the README ("Running the controller", the 3D scene).
 
+An obstacle announced during a task (the ``/events`` ``obstacle announced`` the
+writer already decodes, :mod:`reflexd.daemon.loop.react`) is added to
+``/scene/task`` as a box of its own colour (``announced_obstacles``), the scene
+republished at once; the planned path stays the one the task started with (the
+re-planned reference is in ``/reference``, the tool's path in ``/scene/path``).
+
 The task scene: the control side attaches a JSON document named
 :data:`TASK_ATTACHMENT` (:func:`task_document`) through the log's reliable path when
 a task starts (planned on the worker thread of a serving daemon, so the control
@@ -239,6 +245,8 @@ class SceneBuilder:
         self._next_path: int | None = None
         self._path: deque[tuple[float, float, float]] = deque(maxlen=PATH_POINTS)
         self._task: bytes | None = None  # the last /scene/task message, repeated in each file
+        self._doc: dict[str, Any] | None = None  # the task's document
+        self._announced: list[tuple[float, float, float]] = []  # obstacles announced during the task
         self._task_in_file = False  # the current file has it already
         self._new_file = True
 
@@ -293,17 +301,35 @@ class SceneBuilder:
         """
         try:
             doc = json.loads(document)
-            msg = self._task_entities(stamp_ns, doc)
+            msg = self._task_entities(stamp_ns, doc, [])
         except (ValueError, KeyError, TypeError, IndexError) as e:
             raise ValueError(f"{TASK_ATTACHMENT}: not a task scene ({e})") from None
-        self._task = msg
+        self._task, self._doc, self._announced = msg, doc, []
         self._task_in_file = True
         self._path.clear()
         self._next_sample = None
         return [(_TASK, stamp_ns, msg), (_PATH, stamp_ns, _update([], [_delete_all(stamp_ns)]))]
 
+    def event(self, stamp_ns: int, data: bytes) -> list[tuple[int, int, bytes]]:
+        """An ``/events`` message: an ``obstacle announced`` adds its box to the task's
+        scene (republished); any other event, or one before a task, changes nothing."""
+        if b'"obstacle announced"' not in data or self._doc is None:
+            return []
+        try:
+            ev = json.loads(data)
+            if ev.get("reason") != "obstacle announced":
+                return []
+            x, y, h = (float(v) for v in json.loads(ev["detail"]["obstacle_m"]))
+        except (ValueError, KeyError, TypeError):
+            return []  # not one the reactor wrote: nothing to draw
+        self._announced.append((x, y, h))
+        self._task = self._task_entities(stamp_ns, self._doc, self._announced)
+        self._task_in_file = True
+        return [(_TASK, stamp_ns, self._task)]
+
     @staticmethod
-    def _task_entities(stamp_ns: int, doc: dict[str, Any]) -> bytes:
+    def _task_entities(stamp_ns: int, doc: dict[str, Any], announced: list[tuple[float, float, float]]
+                       ) -> bytes:
         bx, by = (float(v) for v in doc["board_size_m"])
         s = float(doc["obstacle_size_m"])
         task_box = [] if doc["obstacle_m"] is None else [doc["obstacle_m"]]
@@ -316,6 +342,8 @@ class SceneBuilder:
             _entity(stamp_ns, "board", "board", cubes=[_cube(bx / 2, by / 2, -0.0025, bx, by, 0.005,
                                                              _rgba(0.80, 0.70, 0.52))]),
             _entity(stamp_ns, "board", "obstacles", cubes=obstacles),
+            _entity(stamp_ns, "board", "announced_obstacles", cubes=[
+                _cube(x, y, h / 2, s, s, h, _rgba(0.9, 0.45, 0.05, 0.8)) for x, y, h in announced]),
             _entity(stamp_ns, "board", "planned_path", lines=[_line(path, _rgba(0.12, 0.47, 0.71), 2.5)]),
             _entity(stamp_ns, "board", "start_goal", spheres=[
                 _sphere(*(float(v) for v in start), 0.006, _rgba(0.17, 0.63, 0.17)),

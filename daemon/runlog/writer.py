@@ -693,8 +693,12 @@ class _Reader:
                     sink.invalid += 1
                 else:
                     sink.add(*msg, tick=msg[0] != _EVENTS)
-                    if kind == K_ARM_STATE and scene is not None:
-                        self._scene(buf, off, msg[1])
+                    if scene is not None:
+                        if kind == K_ARM_STATE:
+                            self._scene(buf, off, msg[1])
+                        elif msg[0] == _EVENTS:
+                            for t, stamp, data in scene.event(msg[1], msg[2]):
+                                sink.add(len(TOPICS) + t, stamp, data, tick=False)
             off += hs + length
             if sink.stopped is not None and self.on_stop is not None:
                 self.on_stop(sink.stopped)

@@ -189,3 +189,32 @@ def test_the_documentation_renders_the_logged_scene(run_log, tmp_path):
     out = tmp_path / "scene.png"
     assert mod.main([str(run_log), str(out), "--poses", "2"]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_an_obstacle_announced_during_the_task_joins_the_scene(tmp_path, learned_skill):
+    from reflexd.daemon.loop.react import ScriptedObstacle
+    from reflexd.daemon.loop.runner import TaskScript
+
+    skill = tmp_path / "skill.json"
+    save_skill(learned_skill, skill)
+    log = tmp_path / "run.mcap"
+    obstacle = (0.135, 0.0475, 0.04)  # 65 % along the paper's start -> goal line
+    cfg = Config().with_overrides(**{
+        "run.skill": str(skill), "run.emg": "none", "run.log": str(log), "task.start_cm": (4.0, 6.0, 0.5),
+        "task.goal_cm": (18.0, 4.0, 0.5), "sim.obstacles_m": [list(obstacle)]})
+    script = TaskScript([ScriptedObstacle(300, obstacle, 0.9, 400)])
+    result = Runner(cfg, serve_socket=False, script=script).run()
+    assert result.reason == "task done"
+    _, msgs = read(log)
+    tasks = msgs["/scene/task"]
+    assert len(tasks) == 2
+    first, second = ({e["id"]: e for e in m["entities"]} for _, m in tasks)
+    assert first["announced_obstacles"]["cubes"] == []
+    (box,) = second["announced_obstacles"]["cubes"]
+    c = box["pose"]["position"]
+    assert (c["x"], c["y"], c["z"]) == pytest.approx((0.135, 0.0475, 0.02), abs=1e-12)
+    announced = [t for t, m in msgs["/events"] if m["reason"] == "obstacle announced"]
+    assert tasks[1][0] == announced[0]
+    # the simulation's own cube is drawn from the start
+    (sim_box,) = first["obstacles"]["cubes"]
+    assert sim_box["pose"]["position"]["x"] == pytest.approx(0.135)
