@@ -95,8 +95,10 @@ import zstandard
 
 from reflexd import __version__
 from reflexd.daemon.runlog.decode import TICK_TOPICS, TOPICS, Encoder
+from reflexd.daemon.runlog.live import LiveServer
 from reflexd.daemon.runlog.mcapfile import MESSAGE_HEAD_BYTES, ChunkedWriter
 from reflexd.daemon.runlog.records import ATTACHMENT_HEAD, END, HEADER, K_ARM_STATE, K_ATTACHMENT, K_END, TICK
+from reflexd.daemon.runlog.scene import SCENE_TOPICS, TASK_ATTACHMENT, SceneBuilder, SceneGeometry
 from reflexd.daemon.runlog.schemas import CHANNELS, MESSAGE_ENCODING, SCHEMA_ENCODING, schema_data
 from reflexd.drivers.errors import ProtocolError
 
@@ -160,6 +162,10 @@ class WriterConfig:
         min_free_bytes: stop writing and finish the file when the filesystem has
             less free space than this, bytes (None: no floor; the reserve still
             covers ``ENOSPC``).
+        scene: the arm's kinematic constants for the 3D scene's channels
+            (:mod:`reflexd.daemon.runlog.scene`), or None: no scene channels.
+        live: (host, port) of the live view's WebSocket server
+            (:mod:`reflexd.daemon.runlog.live`; port 0: a free one), or None.
     """
 
     path: str
@@ -175,6 +181,8 @@ class WriterConfig:
     cpus: frozenset[int] | None = None
     retain_bytes: int | None = None
     min_free_bytes: int | None = None
+    scene: SceneGeometry | None = None
+    live: tuple[str, int] | None = None
 
 
 @dataclass(frozen=True)
@@ -348,7 +356,11 @@ class _Sink:
         self.control_drops = -1
         self.stopped: str | None = None  # why the writer stopped early (disk full)
         self._chunks = 0
-        self._seq = [0] * len(TOPICS)
+        # the scene's channels (if any) come after the log's own
+        self.topics = TOPICS + (SCENE_TOPICS if cfg.scene is not None else ())
+        self.on_open: Callable[[], None] | None = None  # told when a file (part) is opened
+        self.live: LiveServer | None = None  # gets every message too (the live view)
+        self._seq = [0] * len(self.topics)
         self._rotate_ns = None if cfg.rotate_s is None else int(cfg.rotate_s * 1_000_000_000)
         self._part = -1
         self._f: _GuardedFile | None = None
@@ -393,7 +405,7 @@ class _Sink:
         for name, data in self.cfg.attachments.items():
             w.add_attachment(t_ns, t_ns, name, _media_type(name), data)
         self._ids = []
-        for topic in TOPICS:
+        for topic in self.topics:
             sid = w.register_schema(CHANNELS[topic][0], SCHEMA_ENCODING, schema_data(topic))
             self._ids.append(w.register_channel(topic, MESSAGE_ENCODING, sid))
         self._f, self._w = f, w
@@ -406,6 +418,8 @@ class _Sink:
         self._chunk_bytes = 0
         self._chunk_opened = 0.0
         self._rotate_due = False
+        if self.on_open is not None:
+            self.on_open()
 
     def _retain(self) -> None:
         """Delete the oldest parts, never the live one, while all exceed ``retain_bytes``."""
@@ -429,6 +443,8 @@ class _Sink:
         ``tick=False`` (events): the message neither rotates the file nor counts
         for the rotation's timing, since it may arrive between the records of a tick.
         """
+        if self.live is not None:
+            self.live.publish(topic, stamp_ns, data)
         if self.stopped is not None:
             self.discarded += 1
             return
@@ -459,6 +475,8 @@ class _Sink:
     def add_tick(self, stamp_ns: int, topics: Sequence[int], datas: Sequence[bytes]) -> None:
         """Append messages of one stamp (a tick's), in order: what :meth:`add` does for
         each of them with ``tick=True``, with the per-tick checks done once."""
+        if self.live is not None:
+            self.live.publish_many(stamp_ns, topics, datas)
         if self.stopped is not None:
             self.discarded += len(datas)
             return
@@ -612,12 +630,26 @@ class _Reader:
     """Reassembles records from pipe reads and feeds them to the encoder and the sink."""
 
     def __init__(self, encoder: Encoder, sink: _Sink,
-                 on_stop: Callable[[str], None] | None = None) -> None:
+                 on_stop: Callable[[str], None] | None = None, scene: SceneBuilder | None = None) -> None:
         self.encoder = encoder
         self.sink = sink
         self.buf = bytearray()
         self.ended = False
         self.on_stop = on_stop  # told once, at once, when the sink stops for want of space
+        self.scene = scene
+        if scene is not None:
+            sink.on_open = scene.new_file
+
+    def _scene(self, buf: bytearray, off: int, stamp_ns: int) -> None:
+        """The scene's messages due at the arm state at ``buf[off:]`` (its caller checked
+        that the scene is on; due is one comparison, the work 50 times a second)."""
+        scene = self.scene
+        assert scene is not None
+        nxt = scene.next_ns
+        if nxt is None or stamp_ns >= nxt:
+            base, sink = len(TOPICS), self.sink
+            for t, stamp, data in scene.arm_record(buf, off):
+                sink.add(base + t, stamp, data)
 
     def feed(self, data: bytes) -> None:
         """Consume bytes; sets :attr:`ended` at the end marker.
@@ -630,7 +662,7 @@ class _Reader:
         buf += data
         off, n = 0, len(buf)
         hs, tick_size = HEADER.size, TICK.size
-        enc, sink = self.encoder, self.sink
+        enc, sink, scene = self.encoder, self.sink, self.scene
         while n - off >= hs:
             kind, length = HEADER.unpack_from(buf, off)
             if n - off - hs < length:
@@ -646,6 +678,8 @@ class _Reader:
                 got = enc.encode_tick(buf, off)
                 if got is not None:  # a whole common tick: the fast path
                     sink.add_tick(got[0], TICK_TOPICS, got[1])
+                    if scene is not None:
+                        self._scene(buf, off, got[0])
                     off += tick_size
                     if sink.stopped is not None and self.on_stop is not None:
                         self.on_stop(sink.stopped)
@@ -659,6 +693,12 @@ class _Reader:
                     sink.invalid += 1
                 else:
                     sink.add(*msg, tick=msg[0] != _EVENTS)
+                    if scene is not None:
+                        if kind == K_ARM_STATE:
+                            self._scene(buf, off, msg[1])
+                        elif msg[0] == _EVENTS:
+                            for t, stamp, data in scene.event(msg[1], msg[2]):
+                                sink.add(len(TOPICS) + t, stamp, data, tick=False)
             off += hs + length
             if sink.stopped is not None and self.on_stop is not None:
                 self.on_stop(sink.stopped)
@@ -677,7 +717,16 @@ class _Reader:
         if stamp < 0:
             self.sink.invalid += 1
             return
-        self.sink.attach(stamp, name, bytes(buf[off + hs + n_name:end]))
+        data = bytes(buf[off + hs + n_name:end])
+        if name == TASK_ATTACHMENT and self.scene is not None:  # a task's scene: messages, not a file
+            try:
+                msgs = self.scene.task(stamp, data)
+            except ValueError as e:
+                raise ProtocolError("log pipe", str(e)) from None
+            for t, s, d in msgs:
+                self.sink.add(len(TOPICS) + t, s, d, tick=False)
+            return
+        self.sink.attach(stamp, name, data)
 
 
 def _send(status: Connection, msg: tuple[Any, ...]) -> None:
@@ -738,14 +787,12 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
         except OSError as e:
             logger.warning("log writer: cannot run on CPUs %s (%s)", sorted(cfg.cpus), e)
     os.set_blocking(fd, False)
-    try:
-        sink = _Sink(cfg)
-    except OSError as e:
-        _send(status, ("error", e.errno or errno.EIO, e.strerror or str(e), e.filename))
+    sink = _open_sink(cfg, status)
+    if sink is None:
         return 1
-    _send(status, ("ready", sink.files[0]))
     encoder = Encoder(cfg.state_names)
-    reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)))
+    scene = None if cfg.scene is None else SceneBuilder(cfg.scene)
+    reader = _Reader(encoder, sink, lambda why: _send(status, ("stopped", why)), scene)
     # Two waits: for data (or a signal) when the pipe is empty, then, after a
     # read, a pause of read_interval_s during which only a signal wakes us. The
     # control thread's writes then mostly find no reader waiting, so they wake
@@ -798,7 +845,37 @@ def _run(fd: int, status: Connection, cfg: WriterConfig) -> int:
     signal.set_wakeup_fd(-1)
     os.close(wake_r)
     os.close(wake_w)
+    if sink.live is not None:
+        sink.live.close()
     return code
+
+
+def _open_sink(cfg: WriterConfig, status: Connection) -> _Sink | None:
+    """The live view's server if any (first: a refused address leaves no file behind),
+    then the sink with its first file; tells the control side ``ready`` (with the live
+    view's address) or ``error`` (then None)."""
+    live = None
+    try:
+        live = _start_live(cfg)
+        sink = _Sink(cfg)
+    except OSError as e:
+        if live is not None:
+            live.close()
+        _send(status, ("error", e.errno or errno.EIO, e.strerror or str(e), e.filename))
+        return None
+    sink.live = live
+    _send(status, ("ready", sink.files[0], None if live is None else live.address))
+    return sink
+
+
+def _start_live(cfg: WriterConfig) -> LiveServer | None:
+    """The live view's server on every channel of the log (None without ``cfg.live``)."""
+    if cfg.live is None:
+        return None
+    topics = TOPICS + (SCENE_TOPICS if cfg.scene is not None else ())
+    channels = [(t, CHANNELS[t][0], schema_data(t)) for t in topics]
+    latched = [topics.index(t) for t in ("/scene/arm", "/scene/task") if t in topics]
+    return LiveServer(cfg.live[0], cfg.live[1], channels, latched)
 
 
 def _read_available(fd: int, reader: _Reader) -> bool:
