@@ -82,16 +82,37 @@ def _check_trials(n: int) -> None:
         raise CliError(f"--trials: need at least 1 trial per condition, got {n}")
 
 
+def refuse_existing(paths: Sequence[Path], what: str = "recording") -> None:
+    """CliError naming the first of ``paths`` that exists (and how many do), suggesting
+    ``--overwrite``; nothing when none does.
+
+    The commands that write files under fixed names (``synth``'s ``CONDITION-NNN.mcap``,
+    ``record --calibrate -o FILE``) refuse before they start rather than number the
+    files anew: the names are the trials' ids (the recordings hold them), a second
+    ``synth`` into the folder would otherwise silently replace the demonstrations
+    ``reflexd record`` put there, and the refusal costs the user one flag.
+    """
+    taken = [p for p in paths if p.exists()]
+    if taken:
+        more = f" (and {len(taken) - 1} more of the {len(paths)} to write)" if len(taken) > 1 else ""
+        raise CliError(f"{taken[0]}: a {what} exists there{more}; nothing was written: "
+                       "pass --overwrite to replace, or write to another folder")
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from reflexd.daemon.recording.trials import write_trial
+    from reflexd.sim_backend.demonstrator.config import condition_labels
     from reflexd.sim_backend.demonstrator.trials import synthesize
 
     _check_trials(args.trials)
     out = Path(args.out)
+    if not args.overwrite:  # the names synthesize gives its trials
+        refuse_existing([out / f"{label.key.replace('/', '-')}-{k:03d}.mcap"
+                         for label in condition_labels() for k in range(args.trials)])
     out.mkdir(parents=True, exist_ok=True)
     trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
     for t in trials:
-        write_trial(out / f"{t.trial_id}.mcap", t)
+        write_trial(out / f"{t.trial_id}.mcap", t, overwrite=args.overwrite)
     print(f"wrote {len(trials)} synthetic recordings to {out}/")
     return 0
 
@@ -888,6 +909,9 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace recordings of the same names in the folder (default: refuse, "
+                        "writing nothing)")
     s.set_defaults(func=cmd_synth)
 
 

@@ -246,6 +246,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                                    pause_s=args.pause_s)
     clock = args.clock or ("realtime" if arm_runs_in_real_time(args.arm) else "lockstep")
     path = calibration_path(Path(args.out))
+    if path.exists() and not args.overwrite:  # refused before the operator's 36 s, not after
+        raise RecordError(f"{path}: a recording exists there; nothing was recorded: pass --overwrite "
+                          "to replace it, or give another -o")
     meta: dict[str, str] = {}
     if args.arm == "sim":
         if args.emg != "sim":
@@ -364,6 +367,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="record the gripper's state with the trials (sim: a simulated gripper on the "
                         "simulated arm; dynamixel: [gripper] of --config, or --gripper-port)")
     s.add_argument("--gripper-port", help="the Dynamixel gripper's serial port")
+    s.add_argument("--overwrite", action="store_true",
+                   help="with --calibrate -o FILE.mcap: replace FILE (default: refuse before recording); "
+                        "trials in a folder never replace a file: their numbers continue after the "
+                        "condition's recordings there")
     s.add_argument("--timeout-s", type=float, default=None,
                    help="end the session after this long, s (default: none; with --arm sim the "
                         "simulated operator's script length)")

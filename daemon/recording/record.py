@@ -21,7 +21,8 @@ trials at the stylus button 1 (bit 0 of ``ArmState.buttons``):
 Each trial is written as it completes with
 :func:`~reflexd.daemon.recording.trials.write_trial` to ``OUT/<condition>-NNN.mcap``
 (e.g. ``long-tall-left-000.mcap``; numbering continues after the files of the
-condition already in ``OUT``), with the label, the obstacle (from
+condition already in ``OUT``, and a name taken meanwhile is skipped: a recorder
+never replaces a recording), with the label, the obstacle (from
 ``--obstacle`` or, for the standard conditions of Table I, the simulated
 demonstrator's positions), the nominal start and goal (the demonstrator's
 task with ``--arm sim``, else the trial's first and last tool positions) and
@@ -436,10 +437,15 @@ class _Session:
     def finish(self, buf: _Buffer, origin_ns: int) -> None:
         from reflexd.daemon.recording.trials import write_trial
 
-        trial_id = f"{self.prefix}-{self.index:03d}"
         meta = {**self.base_meta, "session_trial_index": str(len(self.paths))}
-        trial = _make_trial(buf, self.settings, trial_id, origin_ns, meta)
-        path = write_trial(self.settings.out_dir / f"{trial_id}.mcap", trial)
+        while True:  # numbered free names: a file that appeared since the last one is skipped, never replaced
+            trial_id = f"{self.prefix}-{self.index:03d}"
+            trial = _make_trial(buf, self.settings, trial_id, origin_ns, meta)
+            try:
+                path = write_trial(self.settings.out_dir / f"{trial_id}.mcap", trial, overwrite=False)
+                break
+            except FileExistsError:
+                self.index += 1
         self.index += 1
         self.paths.append(path)
         log.info("recorded %s: %.3f s, %d arm and %d EMG samples", path, float(trial.t_s[-1]),

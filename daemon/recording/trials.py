@@ -207,13 +207,20 @@ def _sample_messages(c: _Checked, dumps: Callable[[Any], str]) -> list[tuple[int
 
 
 def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
-                msgs: list[tuple[int, str, int, bytes]], chunk_size: int, kind: str) -> None:
-    """Write the recording's MCAP file at ``p`` and fsync it.
+                msgs: list[tuple[int, str, int, bytes]], chunk_size: int, kind: str,
+                overwrite: bool = True) -> None:
+    """Write the recording's MCAP file at ``p`` and fsync it (``overwrite`` False: create
+    it exclusively, so an existing file is never touched).
 
     Raises:
+        FileExistsError: ``p`` exists and ``overwrite`` is False.
         OSError: the file cannot be written.
     """
-    with open(p, "wb") as f:
+    try:
+        f = open(p, "wb" if overwrite else "xb")
+    except FileExistsError:
+        raise FileExistsError(f"{p}: a recording exists there; it is not replaced") from None
+    with f:
         # the run log's chunk writer (one struct.pack a message; mcap's Writer spends
         # about 6 us building each), chunking as mcap's Writer does at its zstd level:
         # the same bytes
@@ -240,8 +247,9 @@ def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
         os.fsync(f.fileno())  # a demonstration is expensive to repeat
 
 
-def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK_SIZE) -> Path:
-    """Write ``trial`` as one MCAP file at ``path`` (overwriting it) and return the path.
+def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK_SIZE,
+                overwrite: bool = True) -> Path:
+    """Write ``trial`` as one MCAP file at ``path`` and return the path.
 
     Args:
         path: destination file (conventionally ``*.mcap``); written in place,
@@ -250,10 +258,17 @@ def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK
         trial: the trial; float arrays must be finite, ``emg`` within int8,
             ``buttons`` non-negative integers, ``t0_ns + t_s * 1e9 >= 0``.
         chunk_size: uncompressed bytes per zstd chunk (the most a truncation loses).
+        overwrite: replace an existing file at ``path`` (the default, for the
+            library's callers that own their paths); False creates the file
+            exclusively (``O_EXCL``), so a recording already there is never
+            replaced, even by a writer racing this one: what the commands that
+            write recordings use (``reflexd synth`` without ``--overwrite``,
+            ``reflexd record``'s numbered trials).
 
     Raises:
         RecordingError: the trial cannot be represented (checked before the file
             is opened, so no file is left behind).
+        FileExistsError: ``path`` exists and ``overwrite`` is False (nothing written).
         OSError: the file cannot be written.
     """
     p = Path(path)
@@ -262,7 +277,7 @@ def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK
     demo = dumps(_demo_message(p, trial, checked)).encode()
     msgs = _sample_messages(checked, dumps)
     kind = "calibration" if trial.label.kind == "calibration" else "demonstration"
-    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size, kind)
+    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size, kind, overwrite)
     return p
 
 
