@@ -41,9 +41,10 @@ Run::
    ``--repeats`` runs of each, figures from the run with the lowest p50.
 
 The task is the paper's scenario: start (4, 6, 0.5) cm, goal (18, 4, 0.5) cm,
-obstacle (10, 5, 4) cm, strategy left-forward. With ``run.duration_s`` given
-the run lasts exactly that many ticks (about 3.5 s of movement, then the
-reference holds the goal), then ramps to a stop.
+obstacle (10, 5, 4) cm, strategy left-forward. Every run asks for a hold of the
+goal as long as its duration (``run.hold_s``; ``run.duration_s`` alone only bounds a
+run, which would end with the 3.5 s task), so it lasts exactly ``run.duration_s``'s
+ticks (about 3.5 s of movement, then the goal held), then ramps to a stop.
 
 5. ``--live`` (instead of the above): realtime runs of ``--duration-s`` with the
    log on, ``--repeats`` times each, alternating: without the live view, with it
@@ -182,6 +183,7 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                  ) -> tuple[RunResult, StatusHammer, float]:
     sock = folder / "reflexd.sock"
     cfg = config(skill_path, **{"run.clock": "realtime", "run.duration_s": args.duration_s,
+                                "run.hold_s": args.duration_s,  # the duration bounds the hold
                                 "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
                                 "run.log": str(folder / "realtime.mcap"),
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
@@ -204,7 +206,8 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
 
 def lockstep_run(skill_path: Path, folder: Path, duration_s: float, log: bool,
                  name: str = "lockstep.mcap") -> RunResult:
-    over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s}
+    over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s,
+                               "run.hold_s": duration_s}  # the full duration, the goal held after the task
     if log:
         over["run.log"] = str(folder / name)
         over["run.log_overwrite"] = True

@@ -751,7 +751,7 @@ def _run_config(args: argparse.Namespace):
     over: dict[str, object] = {}
     for flag, key in (("arm", "run.arm"), ("emg", "run.emg"), ("skill", "run.skill"),
                       ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
-                      ("duration_s", "run.duration_s"), ("log", "run.log"),
+                      ("duration_s", "run.duration_s"), ("hold_s", "run.hold_s"), ("log", "run.log"),
                       ("socket", "run.socket"), ("state_dir", "run.state_dir"),
                       ("strategy", "task.strategy"), ("gripper", "gripper.backend"),
                       ("payload_kg", "gripper.payload_kg"), ("live", "live.address")):
@@ -989,7 +989,12 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                    help="realtime: the wall clock paces the loop; lockstep: simulated time; "
                         "device: the arm's servo loop (touch)")
     s.add_argument("--rate-hz", type=float)
-    s.add_argument("--duration-s", type=float)
+    s.add_argument("--duration-s", type=float,
+                   help="the most the run lasts, s (run.duration_s): it ends when the task ends "
+                        "or at this duration, whichever is first (default: no bound)")
+    s.add_argument("--hold-s", type=float,
+                   help="hold the task's end (the goal) this long after the task, s, before the "
+                        "run stops (run.hold_s; default 0: the run ends with its task)")
     s.add_argument("--log", help="MCAP log file (an existing one is refused without --overwrite)")
     s.add_argument("--live", metavar="[HOST:]PORT",
                    help="serve the log's channels to Foxglove live (WebSocket, host 127.0.0.1 unless given; "

@@ -4,7 +4,7 @@ Sections and keys (units in the names; defaults in the dataclasses of
 :mod:`reflexd.daemon.config.sections` and :mod:`reflexd.daemon.config.devices`,
 or of the component a section is derived from)::
 
-    [run]         arm, emg, skill, clock, rate_hz, duration_s, pacing, spin_margin_us,
+    [run]         arm, emg, skill, clock, rate_hz, duration_s, hold_s, pacing, spin_margin_us,
                   log, log_required, log_rotate_mb, log_rotate_s, socket,
                   realtime_fifo_priority, realtime_cpu, lock_memory
     [task]        start_m | start_cm, goal_m | goal_cm, obstacle_m | obstacle_cm,

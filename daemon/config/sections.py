@@ -73,6 +73,8 @@ RATE_HZ = Bounds(ge=1.0, le=10_000.0)
 #: ``run.duration_s``, s: up to a day; a daemon that runs longer serves its tasks
 #: (``--serve``) and is ended by a stop, not by a duration.
 DURATION_S = Bounds(gt=0.0, le=86_400.0)
+#: ``run.hold_s``, s: a hold of the goal after the task, bounded as a run is
+HOLD_S = Bounds(ge=0.0, le=86_400.0)
 
 
 def _in_range(key: str, v: float | None, bounds: Bounds) -> float | None:
@@ -125,7 +127,13 @@ class RunConfig:
         skill: skill file (JSON); required by ``reflexd run`` (:meth:`Config.check_for_run`).
         clock: :class:`ClockKind`, ``lockstep`` or ``realtime``.
         rate_hz: control rate, Hz, in [1, 10000] (:data:`RATE_HZ` says why).
-        duration_s: run length, s, in (0, 86400] (:data:`DURATION_S`), or None: until the task ends.
+        duration_s: the most the run lasts, s, in (0, 86400] (:data:`DURATION_S`), or None: no
+            bound. An upper bound, never an extension: the run ends when its task ends
+            (and ``hold_s`` has passed) or when the duration is reached, whichever is first.
+        hold_s: how long the arm holds the task's end (the goal) once the task is done
+            before the run stops, s, in [0, 86400] (default 0: the run ends with its task;
+            a serving daemon holds after each task). A hold is asked for, never implied
+            by a long ``duration_s``.
         pacing: :class:`~reflexd.daemon.loop.clock.Pacing` of a realtime tick, ``sleep`` or ``spin``.
         spin_margin_us: with ``spin`` pacing, how long before each deadline the
             sleep ends and the busy-wait begins, us (>= 0). A wider margin
@@ -168,6 +176,7 @@ class RunConfig:
     clock: ClockKind = ClockKind.LOCKSTEP
     rate_hz: float = 1000.0
     duration_s: float | None = None
+    hold_s: float = 0.0
     pacing: Pacing = Pacing.SLEEP
     spin_margin_us: float = 200.0
     log: Path | None = None
@@ -193,6 +202,8 @@ class RunConfig:
                   _in_range("run.rate_hz", check_number("run.rate_hz", self.rate_hz), RATE_HZ))
         set_field(self, "duration_s", _in_range(
             "run.duration_s", check_number("run.duration_s", self.duration_s, optional=True), DURATION_S))
+        set_field(self, "hold_s", _in_range(
+            "run.hold_s", check_number("run.hold_s", self.hold_s, NONNEGATIVE), HOLD_S))
         set_field(self, "pacing", check_enum("run.pacing", self.pacing, Pacing))
         set_field(self, "spin_margin_us",
                   check_number("run.spin_margin_us", self.spin_margin_us, NONNEGATIVE))

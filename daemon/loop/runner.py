@@ -28,10 +28,12 @@ reference, releases at the goal, and the task is done once the object is placed.
 
 State machine. A run starts RUNNING the configured ``[task]``. RUNNING ends in
 a stop (a request, a signal, the duration, the task done) whose ramp leads to
-IDLE, which ends the run. A serving daemon (``serve=True``, the service's mode)
-starts IDLE instead and never runs the configured task by itself: it holds the
-arm against gravity and takes tasks and skills only over the socket
-(``task``, ``load``), returning to that hold after each, until a stop. The
+IDLE, which ends the run. The task is done when its reference is used up (a pick
+and place: the object placed) and ``run.hold_s`` (default 0) has passed holding
+its end; ``run.duration_s`` only bounds the run, it never extends it. A serving
+daemon (``serve=True``, the service's mode) starts IDLE instead and never runs
+the configured task by itself: it holds the arm against gravity and takes tasks
+and skills only over the socket (``task``, ``load``), returning to that hold after each, until a stop. The
 configured task only places the simulated arm and is checked before anything
 opens; a ``task`` request names its own start and goal. So a restart of the
 service cannot move the arm. FAULT and ESTOP are latched in the state directory
@@ -387,6 +389,8 @@ class _Run:
     realtime: bool
     device_arm: bool
     max_ticks: int | None
+    hold_ticks: int = 0  # ``run.hold_s`` in ticks: how long the task's end is held
+    done_at: int | None = None  # the tick count at which the current task was first done
     server: ControlSocketServer | None = None
     rt_report: RealtimeReport | None = None
     ticks: int = 0
@@ -803,7 +807,8 @@ class Runner:
                  # an arm sampling on its own thread is a device: where the operator left
                  # it, holding its last command between servo ticks
                  device_arm=realtime and arm.time_base is TimeBase.MONOTONIC,
-                 max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)))
+                 max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)),
+                 hold_ticks=int(round(run.hold_s * run.rate_hz)))
         r.grip = grip
         # last: nothing after it can fail and leave a writer behind
         scene = SceneGeometry.from_model(arm.model) if hasattr(arm.model, "kernel_constants") else None
@@ -995,7 +1000,7 @@ class Runner:
                 r.reason = self._stop_reason
             elif r.max_ticks is not None and r.ticks >= r.max_ticks:
                 r.reason = DURATION_REACHED
-            elif r.max_ticks is None and self._task_done(r, reference):
+            elif self._held_after_task(r, reference):
                 r.reason = TASK_DONE
             else:
                 return True
@@ -1047,10 +1052,21 @@ class Runner:
         self._react_follow(plan)
         self._log_scene(r, plan, now_ns)
         r.ticks_at_start = r.ticks
+        r.done_at = None
         r.reason = None
         r.in_task = True
         if logger is not None:
             logger.log_event(now_ns, "info", reason=TASK_STARTED, detail=plan.started_detail(r.ticks))
+
+    def _held_after_task(self, r: _Run, reference: Reference | None) -> bool:
+        """The task is done and its end has been held ``run.hold_s`` (0 by default: the
+        tick it is done). ``run.duration_s`` is only an upper bound (checked before), so
+        a run never outlasts its task by more than the hold asked for."""
+        if r.done_at is None:
+            if not self._task_done(r, reference):
+                return False
+            r.done_at = r.ticks
+        return r.ticks - r.done_at >= r.hold_ticks
 
     @staticmethod
     def _task_done(r: _Run, reference: Reference | None) -> bool:

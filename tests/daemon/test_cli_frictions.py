@@ -56,3 +56,45 @@ def test_record_calibrate_refuses_an_existing_file_before_recording(tmp_path: Pa
     assert main(["record", "--calibrate", "--arm", "sim", "-o", str(p)]) == 2
     err = capsys.readouterr().err
     assert str(p) in err and "--overwrite" in err and p.read_bytes() == b"keep"
+
+
+# ---------------------------------------------------------------- 2. --duration-s an upper bound
+
+@pytest.fixture(scope="module")
+def skill_path(tmp_path_factory, learned_skill) -> Path:
+    from reflexd.skills.skillfile import save_skill
+
+    p = tmp_path_factory.mktemp("fric") / "skill.json"
+    save_skill(learned_skill, p)
+    return p
+
+
+def _run(skill_path: Path, capsys, *extra: str) -> tuple[str, int]:
+    import re
+
+    capsys.readouterr()
+    assert main(["run", "--skill", str(skill_path), "--start", "4,6,0.5", "--goal", "18,4,0.5",
+                 "--unit", "cm", "--no-socket", "--emg", "none", *extra]) == 0
+    m = re.search(r"run ended in IDLE: (.+?) \((\d+) ticks", capsys.readouterr().out)
+    assert m, "no run summary"
+    return m.group(1), int(m.group(2))
+
+
+def test_a_long_duration_does_not_extend_the_run(skill_path: Path, capsys) -> None:
+    reason, plain = _run(skill_path, capsys)
+    assert reason == "task done" and plain < 10_000
+    reason, bounded = _run(skill_path, capsys, "--duration-s", "60")
+    assert (reason, bounded) == ("task done", plain)  # not 60 000 ticks of holding the goal
+    reason, held = _run(skill_path, capsys, "--duration-s", "60", "--hold-s", "0.25")
+    assert (reason, held) == ("task done", plain + 250)  # the hold is asked for
+    reason, short = _run(skill_path, capsys, "--duration-s", "0.5", "--hold-s", "5")
+    assert (reason, short) == ("duration reached", 500 + 200)  # the bound wins; then the 200 ms ramp
+
+
+def test_hold_s_is_a_checked_key(tmp_path: Path) -> None:
+    from reflexd.daemon.config.root import Config
+    from reflexd.daemon.config.values import ConfigError
+
+    assert Config().run.hold_s == 0.0
+    with pytest.raises(ConfigError, match="run.hold_s"):
+        Config().with_overrides(**{"run.hold_s": -1.0})

@@ -51,7 +51,8 @@ def test_touch_and_myo_stand_ins_run_the_daemon_through_a_link_loss(stub_path, s
     log = tmp_path / "run.mcap"
     cfg = Config().with_overrides(**{
         "run.arm": "touch", "run.emg": "myo", "run.clock": clock, "run.skill": str(skill_path),
-        "run.duration_s": 3.0, "run.log": str(log), "run.realtime_fifo_priority": None,
+        # 3 s whatever the task: its goal held after it (run.hold_s), through the link loss
+        "run.duration_s": 3.0, "run.hold_s": 3.0, "run.log": str(log), "run.realtime_fifo_priority": None,
         "run.lock_memory": False, "touch.library": str(stub_path),
         "task.start_cm": START_CM, "task.goal_cm": GOAL_CM,
         # the stub's sensors are ideal: the acceleration filter can be wide
