@@ -107,7 +107,39 @@ _AXES = ("x", "y", "z")
 class GeneralizationError(ValueError):
     """A task the skill cannot generalise to (outside the demonstrated range,
     off the board, outside the workspace, or no clearance on either side of the
-    obstacle); the message says which input or which point, and why."""
+    obstacle); the message says which input or which point, and why.
+
+    The remedy is data as well as words, so that each front end names it in its
+    own terms: ``reason`` is what is wrong, ``advice`` what the user can change
+    (``"move the obstacle"``, or None) and ``override`` the keyword of
+    :func:`generalize` that accepts the task anyway (``"extrapolate"``, or None
+    when nothing does). ``str(e)`` is the Python API's wording (``pass
+    extrapolate=True``); :meth:`describe` puts another name in, as the command
+    line does (``describe("--extrapolate")``) or none (a run, which never
+    extrapolates).
+    """
+
+    def __init__(self, reason: str, *, advice: str | None = None, override: str | None = None) -> None:
+        self.reason, self.advice, self.override = reason, advice, override
+        super().__init__(self.describe(f"{override}=True" if override else None))
+
+    def describe(self, override_as: str | None = None, *, why_not: str = "") -> str:
+        """The message with the override named ``override_as`` (e.g. ``"--extrapolate"``;
+        None leaves it out, adding ``why_not`` instead, e.g. ``"a run does not
+        extrapolate"``)."""
+        verb = "generalise anyway" if self.advice is None else None
+        if self.override is not None and override_as is not None:
+            tail = f"pass {override_as} to {verb}" if verb else f"{self.advice} or pass {override_as}"
+        else:
+            tail = "; ".join(t for t in (self.advice, why_not) if t)
+        return f"{self.reason}; {tail}" if tail else self.reason
+
+    def __reduce__(self):  # picklable with its fields (a planner thread's error crosses as data)
+        return (_rebuild_error, (type(self), self.reason, self.advice, self.override))
+
+
+def _rebuild_error(cls: type, reason: str, advice: str | None, override: str | None) -> GeneralizationError:
+    return cls(reason, advice=advice, override=override)
 
 
 class ReactionTooLate(GeneralizationError):
@@ -246,7 +278,7 @@ def _ordinary_result(skill: Skill, start, goal, tau: float, dt_s: float, notes: 
     if where is not None:
         msg = f"the ordinary path {where}"
         if not extrapolate:
-            raise GeneralizationError(msg + "; move the start or goal inward on the board")
+            raise GeneralizationError(msg, advice="move the start or goal inward on the board")
         notes.append("extrapolating: " + msg)
     T = ro.t_s.shape[0]
     return Generalized(ro.t_s, ro.x, ro.xd, ro.xdd, rk.x[:, 0], ro.x, rk.x[:, 0],
@@ -373,7 +405,7 @@ def generalize(
                    + (" (fraction of the path length)" if name == "distance" else "")
                    + (" m" if name == "height" else ""))
             if not extrapolate:
-                raise GeneralizationError(msg + "; pass extrapolate=True to generalise anyway")
+                raise GeneralizationError(msg, override="extrapolate")
             notes.append("extrapolating: " + msg)
 
     info = skill.rules.blend_weights(x_in)
@@ -405,7 +437,7 @@ def generalize(
             msg = (f"the obstacle is too close to the start for the learned reaction "
                    f"({before.max() * 1e3:.1f} mm of it would fall before the movement starts)")
         if not extrapolate:
-            raise ReactionTooLate(msg + "; move the obstacle or pass extrapolate=True")
+            raise ReactionTooLate(msg, advice="move the obstacle", override="extrapolate")
         notes.append(msg)
     # The reaction may run on past the ordinary duration (an obstacle near the
     # goal): the reference is extended until it has ended, then settles.

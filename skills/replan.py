@@ -246,10 +246,10 @@ def replan(skill: Skill, task: PlannedTask, position: DMPStepper, stiffness: DMP
         g = generalize(skill, task.start, task.goal, obs, strategy, duration_s=task.duration_s,
                        dt_s=task.dt_s, react_from_s=k_swap * task.dt_s, clamp_distance=True,
                        workspace_m=workspace_m)
-    except ReactionTooLate as e:
-        raise ReplanRefused("too_late", str(e)) from None
+    except ReactionTooLate as e:  # a re-plan has no extrapolate: the remedy without it
+        raise ReplanRefused("too_late", e.describe()) from None
     except GeneralizationError as e:
-        raise ReplanRefused("refused", str(e)) from None
+        raise ReplanRefused("refused", e.describe()) from None
     n = max(position.n_steps, task.extra_forcing.shape[0], g.t_s.shape[0], k_swap + 1)
     extra = _pad(task.extra_forcing, n) + _pad(g.extra_forcing, n)
     extra_k = _pad(task.extra_forcing_stiffness, n) + _pad(g.extra_forcing_stiffness, n)

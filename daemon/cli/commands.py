@@ -357,7 +357,12 @@ def cmd_generalize(args: argparse.Namespace) -> int:
                            "(a number or left, forward, right, left-forward, ...)")
         strategy = parse_strategy(args.strategy, skill.strategy_map)
     _check_sampling(args)
-    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    from reflexd.skills.generalize import GeneralizationError
+
+    try:
+        g = _generalize(skill, start, goal, obstacle, strategy, args)
+    except GeneralizationError as e:  # the remedy in the command line's words
+        raise CliError(e.describe("--extrapolate")) from None
     _check_workspace(g, args.extrapolate)
     write_reference_csv(Path(args.out), g)
     _summary(g)

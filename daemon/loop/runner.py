@@ -124,7 +124,13 @@ from reflexd.daemon.safety.workspace import check_reference_inside
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import TimeBase
-from reflexd.skills.generalize import Generalized, generalize, reference_steppers, strategy_value
+from reflexd.skills.generalize import (
+    GeneralizationError,
+    Generalized,
+    generalize,
+    reference_steppers,
+    strategy_value,
+)
 from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.replan import PlannedTask
@@ -178,6 +184,9 @@ TASK_DONE = "task done"
 #: ... or ``run.duration_s`` (every other reason of a RUNNING -> STOPPING transition
 #: is a stop from outside: a request, a signal, the log)
 DURATION_REACHED = "duration reached"
+#: what a refused task's message says where the Python API says ``pass extrapolate=True``:
+#: a run, a ``[task]`` and a socket ``task`` have no such option
+RUN_NEVER_EXTRAPOLATES = "a run never extrapolates (reflexd generalize --extrapolate shows such a path)"
 #: the reason of the ESTOP transition an ``estop`` request makes
 ESTOP_REQUESTED = "estop requested over the control socket"
 #: the ``/events`` reasons of a serving daemon's tasks (:meth:`Runner._start_task`)
@@ -709,7 +718,10 @@ class Runner:
         if pick_place and not self.config.gripper.enabled:
             raise ValueError('pick_place: needs a gripper (gripper.backend "sim" or "dynamixel", '
                              'reflexd run --gripper)')
-        g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        try:
+            g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        except GeneralizationError as e:  # its remedy in a run's terms: no extrapolate=True here
+            raise GeneralizationError(e.describe(why_not=RUN_NEVER_EXTRAPOLATES)) from None
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
         sim_obstacles = self.config.sim.obstacles_m if self.config.run.arm == "sim" else ()

@@ -329,7 +329,7 @@ class TouchArm(TouchModelArm):
         msg = f"the device needs calibration (status 0x{status:04x}): {how}"
         if self.config.require_calibration:
             raise hd.CalibrationRequired(self.name, msg, status)
-        _log.warning("%s: %s; going on uncalibrated (require_calibration=False)", self.name, msg)
+        _log.warning("%s: %s; going on uncalibrated (touch.require_calibration = false)", self.name, msg)
 
     def _close(self) -> None:
         shim = self._shim

@@ -98,3 +98,40 @@ def test_hold_s_is_a_checked_key(tmp_path: Path) -> None:
     assert Config().run.hold_s == 0.0
     with pytest.raises(ConfigError, match="run.hold_s"):
         Config().with_overrides(**{"run.hold_s": -1.0})
+
+
+# ---------------------------------------------------------------- 3. messages in the CLI's words
+
+TALL = ["--start", "4,6,0.5", "--goal", "18,4,0.5", "--obstacle", "10,5,12", "--strategy", "left",
+        "--unit", "cm"]
+
+
+def test_the_python_api_keeps_its_wording_with_the_remedy_as_data(learned_skill) -> None:
+    import numpy as np
+
+    from reflexd.skills.generalize import GeneralizationError, ReactionTooLate, generalize
+
+    with pytest.raises(GeneralizationError) as info:
+        generalize(learned_skill, np.array([0.04, 0.06, 0.005]), np.array([0.18, 0.04, 0.005]),
+                   np.array([0.10, 0.05, 0.12]), 1.0)
+    e = info.value
+    assert str(e).endswith("; pass extrapolate=True to generalise anyway")
+    assert e.override == "extrapolate" and e.reason.startswith("height 0.12") and "pass" not in e.reason
+    assert e.describe("--extrapolate").endswith("; pass --extrapolate to generalise anyway")
+    late = ReactionTooLate("too close", advice="move the obstacle", override="extrapolate")
+    assert str(late) == "too close; move the obstacle or pass extrapolate=True"
+    assert late.describe() == "too close; move the obstacle"
+
+
+def test_generalize_names_the_flag(skill_path: Path, tmp_path: Path, capsys) -> None:
+    assert main(["generalize", str(skill_path), *TALL, "--out", str(tmp_path / "r.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "pass --extrapolate to generalise anyway" in err and "extrapolate=True" not in err
+    out = str(tmp_path / "r.csv")
+    assert main(["generalize", str(skill_path), *TALL, "--out", out, "--extrapolate"]) == 0
+
+
+def test_run_says_it_never_extrapolates(skill_path: Path, capsys) -> None:
+    assert main(["run", "--skill", str(skill_path), *TALL, "--no-socket", "--emg", "none"]) == 2
+    err = capsys.readouterr().err
+    assert "height 0.12" in err and "a run never extrapolates" in err and "extrapolate=True" not in err
