@@ -901,9 +901,24 @@ def _reset_latch(state_dir: str | None) -> int:
 # ---------------------------------------------------------------------------
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every command's help: an option whose help does not state its default gets
+    ``(default: X)``, unless its default is None or False (a flag off, a value taken
+    from the configuration, which the help then names). Chosen over
+    :class:`argparse.ArgumentDefaultsHelpFormatter`, which would print ``(default:
+    None)`` for the configuration's options and repeat the defaults the helps state."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (action.option_strings and "default" not in text and "%(default)" not in text
+                and action.default not in (None, False, argparse.SUPPRESS)):
+            text += " (default: %(default)s)"
+        return text
+
+
 def _task_flags(s: argparse.ArgumentParser, required: bool) -> None:
-    s.add_argument("--start", required=required, help="X,Y,Z")
-    s.add_argument("--goal", required=required, help="X,Y,Z")
+    s.add_argument("--start", required=required, help="X,Y,Z of the start, board frame (in --unit)")
+    s.add_argument("--goal", required=required, help="X,Y,Z of the goal, board frame (in --unit)")
     s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
     s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
     s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
@@ -913,7 +928,7 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("synth", help="write simulated demonstrations as recordings")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated demonstrator")
     s.add_argument("--overwrite", action="store_true",
                    help="replace recordings of the same names in the folder (default: refuse, "
                         "writing nothing)")
@@ -929,10 +944,13 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
                         "learning from scratch (the settings below stay the skill's)")
     s.add_argument("--max-groups", type=int, default=20, action=_ExplicitFlag,
                    help="cap on enhancement groups")
-    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf", action=_ExplicitFlag)
+    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf", action=_ExplicitFlag,
+                   help="normalisation of the reactive basis: rbf, or paper (the paper's form as "
+                        "printed; docs/method.md)")
     s.add_argument("--rank", type=int, default=None, action=_ExplicitFlag,
                    help="style rank (default: by energy)")
-    s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag)
+    s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag,
+                   help="basis functions of the ordinary and stiffness DMPs")
     s.add_argument("--seed", type=int, default=0, action=_ExplicitFlag,
                    help="seed of the enhancement nodes")
     s.add_argument("--calibration", nargs="+", metavar="CALIB",
@@ -949,11 +967,7 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
 def _add_generalize(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("generalize", help="generalise a skill to a new task")
     s.add_argument("skill", help="skill file (JSON)")
-    s.add_argument("--start", required=True, help="X,Y,Z")
-    s.add_argument("--goal", required=True, help="X,Y,Z")
-    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
-    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
-    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
+    _task_flags(s, required=True)
     s.add_argument("--duration-s", type=float, default=None,
                    help="movement duration, s (default: the demonstrated speed)")
     s.add_argument("--dt-s", type=float, default=0.001, help="sample period, s (default 0.001)")
@@ -969,7 +983,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("demo", help="synthesise, learn, generalise and plot the paper's scenario")
     s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated demonstrator and devices")
     s.add_argument("--jobs", type=int, default=None,
                    help="processes recording the demonstrations (default: one per CPU, at most 2; "
                         "the recordings are the same for any number)")
@@ -985,22 +999,31 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                               "or an error ended its loop; 2 refused at start (usage, "
                               "configuration, a latched stop, a device or socket that cannot "
                               "be set up)")
-    s.add_argument("--config", help="TOML configuration (flags override it)")
-    s.add_argument("--arm", help="arm backend (sim)")
-    s.add_argument("--emg", help="EMG backend (sim, or none)")
-    s.add_argument("--skill", help="skill file (JSON)")
+    from reflexd.daemon.config.sections import RunConfig
+    from reflexd.daemon.loop.backends import backend_names
+
+    d = RunConfig()
+    s.add_argument("--config", help="TOML configuration (flags override it; default: none, the "
+                                    "defaults below)")
+    s.add_argument("--arm", help=f"arm backend: {backend_names('arm')} (run.arm; default {d.arm}; a "
+                                 "device arm runs on the realtime clock)")
+    s.add_argument("--emg", help=f"EMG backend: {backend_names('emg')}, or none: the stiffness from "
+                                 f"the skill (run.emg; default {d.emg})")
+    s.add_argument("--skill", help="skill file (JSON; run.skill, required here or in --config)")
     _task_flags(s, required=False)
     s.add_argument("--clock", choices=("realtime", "lockstep", "device"),
                    help="realtime: the wall clock paces the loop; lockstep: simulated time; "
-                        "device: the arm's servo loop (touch)")
-    s.add_argument("--rate-hz", type=float)
+                        f"device: the arm's servo loop (touch) (run.clock; default {d.clock.value})")
+    s.add_argument("--rate-hz", type=float,
+                   help=f"control rate, Hz, in [1, 10000] (run.rate_hz; default {d.rate_hz:g})")
     s.add_argument("--duration-s", type=float,
                    help="the most the run lasts, s (run.duration_s): it ends when the task ends "
                         "or at this duration, whichever is first (default: no bound)")
     s.add_argument("--hold-s", type=float,
                    help="hold the task's end (the goal) this long after the task, s, before the "
                         "run stops (run.hold_s; default 0: the run ends with its task)")
-    s.add_argument("--log", help="MCAP log file (an existing one is refused without --overwrite)")
+    s.add_argument("--log", help="MCAP log file (run.log; default: none, no log; an existing one is "
+                                 "refused without --overwrite)")
     s.add_argument("--live", metavar="[HOST:]PORT",
                    help="serve the log's channels to Foxglove live (WebSocket, host 127.0.0.1 unless given; "
                         "live.address; needs --log)")
@@ -1016,12 +1039,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                                        "(default: $STATE_DIRECTORY, else $XDG_STATE_HOME/reflexd, "
                                        "else ~/.local/state/reflexd)")
     s.add_argument("--gripper", choices=("none", "sim", "dynamixel"),
-                   help="the gripper on the tip (gripper.backend); sim also simulates the arm's gripper "
-                        "variant")
+                   help="the gripper on the tip (gripper.backend; default none); sim also simulates the "
+                        "arm's gripper variant")
     s.add_argument("--pick-place", action="store_true",
                    help="the task is a pick and place: grasp at the start, carry, place at the goal "
                         "(task.pick_place; needs a gripper)")
-    s.add_argument("--payload-kg", type=float, help="the simulated object's mass, kg (gripper.payload_kg)")
+    s.add_argument("--payload-kg", type=float,
+                   help="the simulated object's mass, kg (gripper.payload_kg; default: the section's)")
     s.add_argument("--serve", action="store_true",
                    help="the service's mode: start IDLE, holding the arm against gravity, and "
                         "run only the tasks and skills sent over the control socket "
@@ -1063,6 +1087,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "generalise them to new tasks.")
     p.add_argument("--version", action="version", version=f"reflexd {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    p.formatter_class = HelpFormatter
     sub = p.add_subparsers(dest="command", required=True)
     _add_synth(sub)
     _add_learn(sub)
@@ -1078,6 +1103,8 @@ def build_parser() -> argparse.ArgumentParser:
     register_replay(sub)
     register_devices(sub)
     _add_client_commands(sub)
+    for s in sub.choices.values():  # every command's help states its defaults (HelpFormatter)
+        s.formatter_class = HelpFormatter
     return p
 
 

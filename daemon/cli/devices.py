@@ -164,14 +164,18 @@ def cmd_devices(args: argparse.Namespace) -> int:
 def register(subparsers: Any) -> argparse.ArgumentParser:
     s = subparsers.add_parser("devices", help="what is attached and what is missing")
     s.add_argument("--config", help="TOML configuration: the devices it names are required")
-    s.add_argument("--arm", help="require this arm backend (e.g. touch)")
-    s.add_argument("--emg", help="require this EMG backend (e.g. myo)")
+    from reflexd.daemon.loop.backends import backend_names
+
+    s.add_argument("--arm", help=f"require this arm backend: {backend_names('arm')} (default: those "
+                                 "--config names)")
+    s.add_argument("--emg", help=f"require this EMG backend: {backend_names('emg')} (default: those "
+                                 "--config names)")
     s.add_argument("--myo-address", help="the MYO's MAC address (default: any advertising)")
     s.add_argument("--gripper", choices=("none", "sim", "dynamixel"),
                    help="require this gripper backend (gripper.backend)")
     s.add_argument("--gripper-port", help="serial port of the Dynamixel gripper: ping its servo")
     s.add_argument("--can", metavar="INTERFACE:CHANNEL",
                    help="probe this CAN bus and its motor id 1 (sends exit-motor-mode)")
-    s.add_argument("--scan-s", type=float, default=4.0, help="BLE scan time, s (4)")
+    s.add_argument("--scan-s", type=float, default=4.0, help="BLE scan time, s")
     s.set_defaults(func=cmd_devices)
     return s

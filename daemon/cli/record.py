@@ -345,9 +345,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description="Record demonstrations, one recording per trial. The arm is held passive "
                     "(gravity compensation); stylus button 1 starts a trial and ends it. "
                     "With --arm sim the simulated operator demonstrates on the simulated arm.")
-    s.add_argument("--arm", default="sim", help="arm backend: sim, or a device backend (default sim)")
+    from reflexd.daemon.loop.backends import backend_names
+
+    s.add_argument("--arm", default="sim", help=f"arm backend: {backend_names('arm')} (default sim)")
     s.add_argument("--config", help="TOML configuration: the device sections [touch] and [myo]")
-    s.add_argument("--emg", default="sim", help="EMG backend: sim, a device backend, or none (default sim)")
+    s.add_argument("--emg", default="sim",
+                   help=f"EMG backend: {backend_names('emg')}, or none (default sim)")
     s.add_argument("--label",
                    help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left' "
                         "(required unless --calibrate)")

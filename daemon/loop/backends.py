@@ -36,6 +36,7 @@ __all__ = [
     "actuator_backend",
     "arm_backend",
     "arm_runs_in_real_time",
+    "backend_names",
     "emg_backend",
     "gripper_backend",
 ]
@@ -92,6 +93,12 @@ def arm_runs_in_real_time(name: str) -> bool:
     False for a simulated arm and for a name no backend has (the configuration
     refuses that one with the valid names). Imports the backend's module."""
     return name in ARM_BACKENDS and arm_backend(name).time_base is TimeBase.MONOTONIC
+
+
+def backend_names(kind: str) -> str:
+    """``"sim, touch"``: the names of the ``kind`` (``"arm"``, ``"emg"``) backends, for
+    the command line's ``--arm`` and ``--emg`` helps (so they list every backend there is)."""
+    return ", ".join(sorted({"arm": ARM_BACKENDS, "emg": EMG_BACKENDS}[kind]))
 
 
 def emg_backend(name: str) -> type[Emg]:

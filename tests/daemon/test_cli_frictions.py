@@ -135,3 +135,58 @@ def test_run_says_it_never_extrapolates(skill_path: Path, capsys) -> None:
     assert main(["run", "--skill", str(skill_path), *TALL, "--no-socket", "--emg", "none"]) == 2
     err = capsys.readouterr().err
     assert "height 0.12" in err and "a run never extrapolates" in err and "extrapolate=True" not in err
+
+
+# ---------------------------------------------------------------- 4. --help complete
+
+def _subcommands():
+    import argparse
+
+    from reflexd.daemon.cli.commands import build_parser
+
+    p = build_parser()
+    sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices
+
+
+def test_every_option_of_every_command_has_help_and_shows_its_default() -> None:
+    import argparse
+
+    missing, no_default = [], []
+    for name, sp in _subcommands().items():
+        text = " ".join(sp.format_help().split())
+        fmt = sp._get_formatter()
+        for a in sp._actions:
+            if isinstance(a, argparse._HelpAction):
+                continue
+            flag = a.option_strings[0] if a.option_strings else a.dest
+            if not (a.help or "").strip():
+                missing.append(f"{name} {flag}")
+                continue
+            shown = fmt._expand_help(a)  # the option's help as printed
+            d = a.default
+            if a.option_strings and d not in (None, False, argparse.SUPPRESS):
+                value = f"{d:g}" if isinstance(d, float) else str(d)
+                if "default" not in shown or value not in shown:
+                    no_default.append(f"{name} {flag}: {shown}")
+            if a.choices is not None and a.option_strings:
+                assert "{" + ",".join(map(str, a.choices)) + "}" in text, (name, flag)
+    assert not missing, f"options without help: {missing}"
+    assert not no_default, f"options whose default is not shown: {no_default}"
+
+
+@pytest.mark.parametrize("command", ["run", "record", "devices"])
+def test_the_backend_flags_name_every_backend(command: str) -> None:
+    from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
+
+    sp = _subcommands()[command]
+    helps = {a.option_strings[0]: a.help for a in sp._actions if a.option_strings}
+    assert all(name in helps["--arm"] for name in ARM_BACKENDS), helps["--arm"]
+    assert all(name in helps["--emg"] for name in EMG_BACKENDS), helps["--emg"]
+
+
+def test_run_help_lists_the_rate_and_its_default(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "control rate, Hz" in out and "default 1000" in out and "sim, touch" in out
