@@ -13,6 +13,8 @@ Modules:
 * ``gripper`` -- the simulated gripper on the arm's tip, with an object to
   pick (:class:`SimGripper`).
 * ``gripper_config`` -- its configuration (:class:`SimGripperConfig`).
+* ``pybullet_import`` -- the ``pybullet`` module for ``arm`` and ``gripper``,
+  imported without the build banner it prints on stdout.
 * ``emg`` -- the simulated armband: raw EMG as the host receives it over BLE
   (:class:`SimEmg`).
 * ``emg_config`` -- its configuration (:class:`SimEmgConfig`).

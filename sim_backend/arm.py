@@ -91,7 +91,6 @@ import math
 from importlib.resources import as_file
 
 import numpy as np
-import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from reflexd.checks import config_or_default
@@ -101,6 +100,9 @@ from reflexd.drivers.touch.model import GRAVITY_M_S2
 from reflexd.drivers.touch.model_arm import TouchModelArm
 from reflexd.drivers.types import ArmState, Obstacle, TimeBase
 from reflexd.sim_backend.arm_config import SimArmConfig
+from reflexd.sim_backend.pybullet_import import load as _load_pybullet
+
+p = _load_pybullet()  # the pybullet module, without its build banner on stdout
 
 __all__ = ["SimArm"]
 

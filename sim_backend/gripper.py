@@ -69,7 +69,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from reflexd.checks import config_or_default
@@ -78,6 +77,9 @@ from reflexd.drivers.gripper import Gripper, GripperLimits, GripperState
 from reflexd.drivers.touch.model import GRAVITY_M_S2
 from reflexd.sim_backend.arm import SimArm
 from reflexd.sim_backend.gripper_config import SimGripperConfig
+from reflexd.sim_backend.pybullet_import import load as _load_pybullet
+
+p = _load_pybullet()  # the pybullet module, without its build banner on stdout
 
 __all__ = ["MIN_BODY_KG", "SimGripper"]
 

@@ -190,3 +190,32 @@ def test_run_help_lists_the_rate_and_its_default(capsys) -> None:
         main(["run", "--help"])
     out = " ".join(capsys.readouterr().out.split())
     assert "control rate, Hz" in out and "default 1000" in out and "sim, touch" in out
+
+
+# ---------------------------------------------------------------- 5. no PyBullet banner
+
+def test_synth_prints_no_pybullet_banner(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    code = "import sys; from reflexd.daemon.cli.commands import main; sys.exit(main(sys.argv[1:]))"
+    r = subprocess.run([sys.executable, "-c", code, "synth", "--out", str(tmp_path / "d"), "--trials", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "pybullet build time" not in r.stdout + r.stderr
+    assert "wrote 13 synthetic recordings" in r.stdout
+    # the import is what printed it: a plain import still does (so the test can fail)
+    plain = subprocess.run([sys.executable, "-c", "import pybullet"], capture_output=True, text=True,
+                           timeout=60)
+    assert "pybullet build time" in plain.stdout + plain.stderr
+
+
+def test_only_the_banner_is_dropped(capfd) -> None:
+    import os
+
+    from reflexd.sim_backend.pybullet_import import _without_banner
+
+    with _without_banner(2, __import__("sys").stderr):
+        os.write(2, b"pybullet build time: Jan 1 2000\nsomething went wrong\n")
+    err = capfd.readouterr().err
+    assert "something went wrong" in err and "pybullet build time" not in err
