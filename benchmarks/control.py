@@ -53,6 +53,7 @@ import sys  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from reflexd.daemon.cli.progress import progress, write  # noqa: E402
 from reflexd.daemon.loop.closed_loop import run_closed_loop  # noqa: E402
 from reflexd.daemon.recording.learn import learn_from_trials  # noqa: E402
 from reflexd.drivers.touch.inertia import TOUCH_LIMITS  # noqa: E402
@@ -282,24 +283,30 @@ def main() -> int:
     timing = None
     results: dict[tuple[str, str, str], dict] = {}
     ideal_gains = None
+    # a bar over the tunings and the runs (stderr, a terminal only); the table goes
+    # through write() so the bar does not break its lines
+    bar = progress(total=len(SENSING) * (1 + len(plants(g)) * len(CONTROLLERS)), desc="tuning", unit="run")
     for sensing, extra in SENSING.items():
         configs = {k: dataclasses.replace(v, **extra) for k, v in plants(g).items()}
+        bar.set_description(f"{sensing}: tuning")
         tde_gains, pd_gains = tune(skill, g, configs["nominal"], args.quick)
+        bar.update(1)
         ideal_gains = ideal_gains or (tde_gains, pd_gains)
-        print(f"### {sensing}")
-        print()
-        print("| plant | controller | " + " | ".join(cols) + " |")
-        print("|---|---|" + "---:|" * len(cols))
+        write(f"### {sensing}\n")
+        write("| plant | controller | " + " | ".join(cols) + " |")
+        write("|---|---|" + "---:|" * len(cols))
         for plant, cfg in configs.items():
             for ctrl in CONTROLLERS:
+                bar.set_description(f"{sensing}: {plant} {ctrl}")
                 gains = pd_gains if ctrl == "pd" else tde_gains
                 want_time = timing is None and plant == "nominal" and ctrl == "tde"
                 m = run(skill, g, cfg, ctrl, gains, timing=want_time)
+                bar.update(1)
                 if "tick_us" in m:
                     timing = (m.pop("tick_us"), m.pop("step_us"))
                 results[(sensing, plant, ctrl)] = m
-                print(f"| {plant} | {ctrl} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
-        print()
+                write(f"| {plant} | {ctrl} | " + " | ".join(f"{m[c]:.3f}" for c in cols) + " |")
+        write("")
         print(f"Tuned on the nominal plant: tde/ct k = {tde_gains.k_per_s:g} 1/s, "
               f"k_s = {tde_gains.ks_nm_s_rad} N m s/rad, acceleration filter "
               f"{tde_gains.accel_cutoff_hz:g} Hz, inertia gain {tde_gains.inertia_gain:g} (tde), "
@@ -307,6 +314,7 @@ def main() -> int:
               f"pd kp = {np.round(pd_gains[0], 3).tolist()} N m/rad, "
               f"kd = {np.round(pd_gains[1], 4).tolist()} N m s/rad.")
         print()
+    bar.close()
     print(f"Reference: the paper's generalised scenario, {g.t_s.shape[0]} ticks at 1 kHz.")
     if timing is not None:
         tick, step = timing

@@ -80,6 +80,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
+from reflexd.daemon.cli.progress import progress
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
@@ -643,15 +644,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lockstep runs of {args.lockstep_s:g} s, {args.repeats} of each ...", file=sys.stderr,
               flush=True)
         ls_log, ls_nolog = [], []
-        for _ in range(args.repeats):
+        for _ in progress(range(args.repeats), desc="lockstep runs", unit="pair"):
             ls_log.append(lockstep_run(skill_path, folder, args.lockstep_s, log=True))
             ls_nolog.append(lockstep_run(skill_path, folder, args.lockstep_s, log=False))
         rows += lockstep_rows(ls_log, ls_nolog)
         print("staged lockstep runs ...", file=sys.stderr, flush=True)
         controller_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=False)
-                           for _ in range(args.repeats)]
+                           for _ in progress(range(args.repeats), desc="one shim", unit="run")]
         stage_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=True)
-                      for _ in range(args.repeats)]
+                      for _ in progress(range(args.repeats), desc="every stage", unit="run")]
         stages = stage_rows(stage_runs, controller_runs, shim_overhead_ns())
 
     print("| metric | value | goal |")

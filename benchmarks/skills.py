@@ -88,6 +88,7 @@ import bench_bls  # from the benchmarks folder, put on sys.path above
 import bench_fuzzy_emg
 import handwriting
 
+from reflexd.daemon.cli.progress import progress
 from reflexd.daemon.recording.learn import learn_from_trials
 from reflexd.daemon.recording.update import update_from_trials
 from reflexd.sim_backend.demonstrator.trials import synthesize
@@ -615,14 +616,20 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     cfg = Settings.make(args.quick)
 
+    bar = progress(total=7, desc="DMP", unit="bench")
     dmp = bench_dmp(cfg)
     with contextlib.redirect_stdout(sys.stderr):  # keep stdout to the table
-        fuzzy = bench_fuzzy_emg.bench_fuzzy()
-        emg = bench_fuzzy_emg.bench_emg()
-        bls = bench_bls.bench_bls(repeats=cfg.bls_repeats)
-        gen = bench_generalize(cfg)
-        upd = bench_update(cfg)
-        quality = generalization_quality(cfg.quick)
+        results = [dmp]
+        for name, bench in (("fuzzy", bench_fuzzy_emg.bench_fuzzy), ("EMG", bench_fuzzy_emg.bench_emg),
+                            ("BLS", lambda: bench_bls.bench_bls(repeats=cfg.bls_repeats)),
+                            ("generalize", lambda: bench_generalize(cfg)),
+                            ("update", lambda: bench_update(cfg)),
+                            ("quality", lambda: generalization_quality(cfg.quick))):
+            bar.update(1)
+            bar.set_description(name)
+            results.append(bench())
+    bar.close()
+    dmp, fuzzy, emg, bls, gen, upd, quality = results
     rows = dmp_rows(dmp) + other_rows(fuzzy, bls, emg, gen) + update_rows(upd)
     machine = machine_info(cfg)
 

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from reflexd import __version__
+from reflexd.daemon.cli.progress import progress
 
 log = logging.getLogger("reflexd")
 
@@ -111,7 +112,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
                          for label in condition_labels() for k in range(args.trials)])
     out.mkdir(parents=True, exist_ok=True)
     trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
-    for t in trials:
+    for t in progress(trials, desc="writing", unit="recording"):  # the writes are most of the time
         write_trial(out / f"{t.trial_id}.mcap", t, overwrite=args.overwrite)
     print(f"wrote {len(trials)} synthetic recordings to {out}/")
     return 0
@@ -132,14 +133,14 @@ def cmd_learn(args: argparse.Namespace) -> int:
         return _cmd_learn_update(args)
     from reflexd.daemon.recording.calibration import calibration_from_recordings, is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
-    from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.daemon.recording.trials import find_recordings
     from reflexd.skills.skill import LearnConfig
     from reflexd.skills.skillfile import save_skill, skill_hash
 
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths, include_calibration=True)
+    trials = _read_with_progress(paths)
     if args.calibration:  # the flag's calibration replaces any among the recordings
         _, calibrations = calibration_from_recordings(args.calibration)
         trials = [t for t in trials if not is_calibration(t)] + calibrations
@@ -161,6 +162,15 @@ def cmd_learn(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_with_progress(paths: Sequence[Path]) -> list:
+    """Every recording of ``paths`` read (calibrations included), one file at a time
+    under a progress bar: reading is most of ``learn``'s time (about 85 ms a recording)."""
+    from reflexd.daemon.recording.trials import read_trials
+
+    return [t for p in progress(paths, desc="reading", unit="recording")
+            for t in read_trials([p], include_calibration=True)]
+
+
 #: ``learn`` flag -> LearnConfig field, for the flags an update must not change
 _LEARN_FLAGS = {"max_groups": "--max-groups", "normalise": "--normalise", "rank": "--rank",
                 "n_basis": "--n-basis", "seed": "--seed"}
@@ -178,7 +188,7 @@ class _ExplicitFlag(argparse.Action):
 def _cmd_learn_update(args: argparse.Namespace) -> int:
     """``reflexd learn RECORDINGS --update SKILL -o OUT``: the recordings' reactive
     trials added to SKILL (:mod:`reflexd.daemon.recording.update`), written to OUT."""
-    from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.daemon.recording.trials import find_recordings
     from reflexd.daemon.recording.update import update_from_trials
     from reflexd.skills.skillfile import load_skill, save_skill, skill_hash
 
@@ -196,7 +206,7 @@ def _cmd_learn_update(args: argparse.Namespace) -> int:
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths, include_calibration=True)
+    trials = _read_with_progress(paths)
     calibration, emg_source, trials = _update_calibration(args, trials)
     try:
         updated = update_from_trials(skill, trials, calibration=calibration, sources=[str(p) for p in paths])

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from reflexd.daemon.cli.progress import progress, write
 from reflexd.daemon.recording.record import (
     CalibrationProtocol,
     RecordError,
@@ -212,9 +213,16 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"recording {args.trials} trial(s) of {label.key}: press button 1 to start "
               "a trial and again to end it (Ctrl-C to stop)")
     t0 = time.perf_counter()
-    result = record(arm, emg, settings, gripper=_gripper(args, arm),
-                    on_trial=lambda p, t: print(f"  {p} ({t.t_s[-1]:.2f} s, "
-                                                f"{t.emg_t_s.shape[0]} EMG samples)"))
+    bar = progress(total=args.trials, desc=label.key, unit="trial")
+
+    def on_trial(p: Path, t: Any) -> None:
+        write(f"  {p} ({t.t_s[-1]:.2f} s, {t.emg_t_s.shape[0]} EMG samples)")
+        bar.update(1)
+
+    try:
+        result = record(arm, emg, settings, gripper=_gripper(args, arm), on_trial=on_trial)
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     extra = f", {result.ignored_presses} short press(es) ignored" if result.ignored_presses else ""
     print(f"{len(result.paths)} recording(s) of {label.key} in {settings.out_dir}/ "

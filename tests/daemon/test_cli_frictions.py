@@ -219,3 +219,49 @@ def test_only_the_banner_is_dropped(capfd) -> None:
         os.write(2, b"pybullet build time: Jan 1 2000\nsomething went wrong\n")
     err = capfd.readouterr().err
     assert "something went wrong" in err and "pybullet build time" not in err
+
+
+# ---------------------------------------------------------------- 6. progress bars, quiet off a terminal
+
+class _Terminal:
+    """A text stream that says it is a terminal, and keeps what is written to it."""
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, s: str) -> int:
+        self.text += s
+        return len(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_a_bar_is_drawn_only_on_a_terminal() -> None:
+    import io
+
+    from reflexd.daemon.cli.progress import progress
+
+    pipe = io.StringIO()
+    assert list(progress(range(7), desc="reading", file=pipe)) == list(range(7))
+    assert pipe.getvalue() == ""
+    term = _Terminal()
+    assert list(progress(range(7), desc="reading", file=term)) == list(range(7))
+    assert "reading:" in term.text and "/7 [" in term.text  # the same call draws on a terminal
+
+
+def test_synth_and_learn_print_no_bar_when_stderr_is_not_a_terminal(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    code = "import sys; from reflexd.daemon.cli.commands import main; sys.exit(main(sys.argv[1:]))"
+    out = tmp_path / "d"
+    for argv in (["synth", "--out", str(out), "--trials", "1"],
+                 ["learn", str(out), "-o", str(tmp_path / "s.json")]):
+        r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        assert "%|" not in r.stderr and "recording/s" not in r.stderr and "\r" not in r.stderr, r.stderr
+        assert "%|" not in r.stdout
