@@ -14,6 +14,8 @@ Modules:
 * ``devices`` -- ``reflexd devices``: what is attached and what is missing.
 * ``replay`` -- ``reflexd replay``: a run log's inputs through the controller
   again, its commands compared with the logged ones.
+* ``progress`` -- the long steps' progress bars (tqdm, on stderr when it is a
+  terminal).
 * ``plots`` -- paper-like figures of a generalised skill (matplotlib, imported
   when drawing).
 """
