@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from reflexd import __version__
-from reflexd.daemon.cli.progress import progress
+from reflexd.daemon.cli.progress import progress, write
 
 log = logging.getLogger("reflexd")
 
@@ -722,8 +722,9 @@ def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None)
         ctx = multiprocessing.get_context("fork" if single else "spawn")
         pool = ProcessPoolExecutor(workers, mp_context=ctx)
     try:
-        for line, got, got_trials in (pool.map if pool is not None else map)(_demo_record_job, todo):
-            print(line, flush=True)
+        for line, got, got_trials in progress((pool.map if pool is not None else map)(_demo_record_job, todo),
+                                              total=len(todo), desc="recording", unit="session"):
+            write(line)  # under the bar
             paths += got
             read += got_trials
     finally:
