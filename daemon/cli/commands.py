@@ -1107,11 +1107,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
 
     from reflexd.daemon.cli.devices import register as register_devices
+    from reflexd.daemon.cli.plots import register as register_plot
     from reflexd.daemon.cli.record import register as register_record
     from reflexd.daemon.cli.replay import register as register_replay
 
     register_record(sub)
     register_replay(sub)
+    register_plot(sub)
     register_devices(sub)
     _add_client_commands(sub)
     for s in sub.choices.values():  # every command's help states its defaults (HelpFormatter)

@@ -17,8 +17,8 @@ from reflexd.drivers.types import Trial
 from reflexd.skills.generalize import Generalized
 from reflexd.skills.skill import Skill
 
-__all__ = ["plot_generalization", "plot_pick_place", "plot_stiffness_cases", "read_run_extras",
-           "PlotUnavailable"]
+__all__ = ["generalization_figure", "plot_generalization", "plot_pick_place", "plot_recording", "plot_run",
+           "plot_stiffness_cases", "read_run_extras", "read_run_log", "run_figure", "PlotUnavailable"]
 
 
 class PlotUnavailable(RuntimeError):
@@ -41,6 +41,11 @@ def _box(ax, xyh: np.ndarray, size: float, **kw) -> None:
 
     h = size / 2
     ax.add_patch(Rectangle(((xyh[0] - h) * 100, (xyh[1] - h) * 100), size * 100, size * 100, **kw))
+
+
+def _legend_below(ax, ncol: int = 3) -> None:
+    """The legend under the axes, so that it covers no path, start or goal."""
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=ncol, frameon=False)
 
 
 def _board_panel(ax, plt, skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarray | None,
@@ -69,28 +74,43 @@ def _board_panel(ax, plt, skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarr
     ax.set_xlabel("x (cm)")
     ax.set_ylabel("y (cm)")
     ax.set_title("(a) paths on the board")
-    ax.legend(fontsize=7, loc="upper left")
+    _legend_below(ax)
 
 
 def _side_panel(ax, plt, skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarray | None,
                 variants: Sequence[tuple[str, Generalized]]) -> None:
-    """(b) height along the straight line from start to goal, with the obstacle's profile."""
+    """(b) the view along the path, start to goal: the lateral offset from the
+    start-goal line against the height, with the obstacle's cross-section. A view
+    from the side (height along the path) would hide the lateral clearance, which
+    is how most reactions pass; here both show. The stretch of each path beside the
+    obstacle (its along-path extent) is drawn bold, the rest faint."""
     ex = (g.goal - g.start)[:2]
     ex = ex / np.linalg.norm(ex)
-    along = lambda x: ((x[:, :2] - g.start[:2]) @ ex) * 100  # noqa: E731
-    ax.plot(along(g.x_ordinary), g.x_ordinary[:, 2] * 100, color="tab:blue", lw=2, label="ordinary")
-    for _name, v in variants:
-        ax.plot(along(v.x), v.x[:, 2] * 100, color="0.5", lw=1, ls="--")
-    ax.plot(along(g.x), g.x[:, 2] * 100, color="tab:red", lw=2, label="generalised")
+    ey = np.array([-ex[1], ex[0]])  # to the left of the direction of motion
+    s = skill.obstacle_size_m
     if obstacle_xyh_m is not None:
-        p_o = float((obstacle_xyh_m[:2] - g.start[:2]) @ ex) * 100
-        s = skill.obstacle_size_m * 100
-        ax.add_patch(plt.Rectangle((p_o - s / 2, 0), s, obstacle_xyh_m[2] * 100, color="k", alpha=0.35))
-    ax.set_xlabel("distance along the path (cm)")
+        p_o = float((obstacle_xyh_m[:2] - g.start[:2]) @ ex)
+        y_o = float((obstacle_xyh_m[:2] - g.start[:2]) @ ey)
+        half = s / 2 * (abs(ex[0]) + abs(ex[1]))  # the box's half extent along the path (axis-aligned box)
+        lat = s / 2 * (abs(ey[0]) + abs(ey[1]))
+        ax.add_patch(plt.Rectangle(((y_o - lat) * 100, 0), 2 * lat * 100, obstacle_xyh_m[2] * 100,
+                                   color="k", alpha=0.35, label=f"obstacle {obstacle_xyh_m[2] * 100:.0f} cm"))
+    for x, color, lw, label in [(g.x_ordinary, "tab:blue", 2, "ordinary"),
+                                *[(v.x, "0.5", 1, None) for _, v in variants],
+                                (g.x, "tab:red", 2, "generalised")]:
+        d = x[:, :2] - g.start[:2]
+        y_cm, z_cm = d @ ey * 100, x[:, 2] * 100
+        ax.plot(y_cm, z_cm, color=color, lw=0.6, alpha=0.4)
+        if obstacle_xyh_m is not None:
+            beside = np.abs(d @ ex - p_o) <= half
+            y_cm, z_cm = np.where(beside, y_cm, np.nan), np.where(beside, z_cm, np.nan)
+        ax.plot(y_cm, z_cm, color=color, lw=lw, ls="-" if label else "--", marker="o" if label else None,
+                ms=3, label=label)
+    ax.set_xlabel("lateral offset from the start-goal line (cm, + = left)")
     ax.set_ylabel("height z (cm)")
-    ax.set_title(f"(b) side view — clearance {g.clearance_m * 1e3:.1f} mm")
-    ax.set_aspect("equal")
-    ax.legend(fontsize=7)
+    ax.set_title(f"(b) view along the path — clearance {g.clearance_m * 1e3:.1f} mm")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(fontsize=7, loc="upper right")
 
 
 def _stiffness_panel(ax, g: Generalized, low_tall: Sequence[tuple[str, Generalized]]) -> None:
@@ -116,8 +136,9 @@ def _curve_panel(ax, skill: Skill) -> None:
         tag = "" if len(stages) == 1 else (" learn" if n == 0 else f" update {n}")
         ax.semilogy(gr, [p.path_rmse_m * 1e3 for p in pts], "o-", label=f"path RMSE (mm){tag}")
         ax.semilogy(gr, [p.forcing_rel_rmse for p in pts], "s--", label=f"forcing error (rel.){tag}")
+    ax.set_xlabel("enhancement groups")
+    ax.set_ylabel("error: path RMSE (mm), forcing (relative)")
     if stages:
-        ax.set_xlabel("enhancement groups")
         ax.legend(fontsize=7)
     ax.set_title("(d) reactive learning curve")
 
@@ -134,6 +155,17 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     ``variants`` are other strategies to draw in grey (Fig. 9c); ``low_tall``
     the same task with the low and tall obstacle for the stiffness panel (Fig. 9d).
     """
+    fig = generalization_figure(skill, g, obstacle_xyh_m, demos, variants, low_tall)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    _mpl().close(fig)
+    return path
+
+
+def generalization_figure(skill: Skill, g: Generalized, obstacle_xyh_m: np.ndarray | None,
+                          demos: Sequence[Trial] = (), variants: Sequence[tuple[str, Generalized]] = (),
+                          low_tall: Sequence[tuple[str, Generalized]] = ()) -> Any:
+    """:func:`plot_generalization`'s figure, not yet saved (the caller closes it)."""
     plt = _mpl()
     fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
     _board_panel(axs[0, 0], plt, skill, g, obstacle_xyh_m, demos, variants)
@@ -143,10 +175,7 @@ def plot_generalization(path: str | Path, skill: Skill, g: Generalized,
     fig.suptitle("reflexd — generalised skill" + (" (synthetic demonstrations)"
                                                  if skill.provenance.get("synthetic") else ""))
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return fig
 
 
 def stiffness_cases(skill: Skill, trials: Sequence[Trial], n: int = 200
@@ -224,9 +253,55 @@ def plot_stiffness_cases(path: str | Path, skill: Skill, trials: Sequence[Trial]
     return path
 
 
+def _run_task(reader: Any) -> dict[str, np.ndarray]:
+    """The obstacles a run log knows (its configured ``[task]`` one, the simulated
+    world's, those of the tasks served and those announced during the run, each once)
+    as ``obstacles_m`` (k, 3), with ``obstacle_size_m`` and ``board_size_m`` from the
+    skill it attaches (2 cm and the paper's board when it attaches none)."""
+    import json
+    import tomllib
+
+    found: list[tuple[float, float, float]] = []
+
+    def add(v: Any) -> None:
+        if isinstance(v, list | tuple) and len(v) == 3:
+            t = tuple(round(float(x), 9) for x in v)
+            if t not in found:
+                found.append(t)
+
+    size, board = 0.02, (0.21, 0.13)
+    for m in reader.iter_metadata():
+        if m.name == "reflexd" and "config" in m.metadata:
+            cfg = tomllib.loads(m.metadata["config"])
+            if m.metadata.get("serve") != "true":
+                add(cfg.get("task", {}).get("obstacle_m"))
+            for o in cfg.get("sim", {}).get("obstacles_m", []):
+                add(o)
+    for a in reader.iter_attachments():
+        if a.name.endswith(".json"):
+            try:
+                d = json.loads(a.data)
+                size, board = float(d["obstacle_size_m"]), tuple(d["board_size_m"])
+            except (ValueError, KeyError, TypeError):
+                pass
+            break
+    for _, _, m in reader.iter_messages(topics=["/events"]):
+        detail = json.loads(m.data).get("detail", {})
+        if detail.get("obstacle_m", "none") != "none":
+            try:
+                add(json.loads(detail["obstacle_m"]))
+            except ValueError:
+                pass
+    return {"obstacles_m": np.asarray(found, dtype=float).reshape(-1, 3),
+            "obstacle_size_m": np.array([size]), "board_size_m": np.asarray(board, dtype=float)}
+
+
 def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
-    """Arrays of a daemon run log for plotting: t_s, p, p_ref (n, 3), tau (n, 3),
-    stiffness (n,), source (n,), tick_cost_us (n,), lateness_us (n,)."""
+    """Arrays of a daemon run log for plotting: the columns below (``t_arm``, ``p``
+    (n, 3); ``t_ref``, ``p_ref`` (n, 3); ``t_cmd``, ``tau`` (n, 3); ``t_k``, ``k``,
+    ``src`` (the stiffness and its source); ``t_tm``, ``cost``, ``late`` (tick cost
+    and lateness, us)) and :func:`_run_task`'s ``obstacles_m``, ``obstacle_size_m``,
+    ``board_size_m``."""
     import json
 
     from mcap.reader import make_reader
@@ -251,47 +326,205 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
             cols[t_col].append(m.log_time * 1e-9)
             for name, value in fields:
                 cols[name].append(value(d))
-    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+        f.seek(0)
+        task = _run_task(make_reader(f))
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()} | task
+
+
+def _run_path_panel(ax, plt, log: dict[str, np.ndarray], n: int) -> None:
+    """(a) the planned and the real tool path on the board, the obstacles, start and goal."""
+    size = float(log.get("obstacle_size_m", [0.02])[0])
+    if "board_size_m" in log:
+        bx, by = log["board_size_m"]
+        ax.add_patch(plt.Rectangle((0, 0), bx * 100, by * 100, fill=False, lw=1.2, color="k"))
+    for i, o in enumerate(log.get("obstacles_m", np.zeros((0, 3)))):
+        _box(ax, o, size, color="k", alpha=0.35, label=f"obstacle {o[2] * 100:.0f} cm" if i == 0 else None)
+    ax.plot(log["p_ref"][:n, 0] * 100, log["p_ref"][:n, 1] * 100, "k--", lw=1, label="planned")
+    ax.plot(log["p"][:n, 0] * 100, log["p"][:n, 1] * 100, color="tab:red", lw=1.5, label="real")
+    if n:
+        ax.plot(*(log["p_ref"][0, :2] * 100), "go", label="start")
+        ax.plot(*(log["p_ref"][n - 1, :2] * 100), "k*", ms=11, label="goal")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.set_title("(a) planned and real path")
+    _legend_below(ax)
+
+
+def _tick_cost_panel(ax, cost_us: np.ndarray) -> None:
+    """(f) the tick cost histogram, log-spaced bins on log axes: the bulk and the rare
+    slow ticks (hundreds of times the median) both show."""
+    cost = cost_us[np.isfinite(cost_us) & (cost_us > 0)]
+    if cost.size:
+        ax.hist(cost, bins=np.geomspace(cost.min(), cost.max() * 1.0001, 60), color="tab:gray")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(f"(f) loop: median {np.median(cost):.0f} us, p99 {np.percentile(cost, 99):.0f} us")
+    else:
+        ax.set_title("(f) loop: no timing logged")
+    ax.set_xlabel("tick cost (us)")
+    ax.set_ylabel("ticks")
 
 
 def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> Path:
-    """The run on the simulated arm (the paper's Fig. 11 analogue): tracking,
-    joint torques, stiffness, loop timing."""
+    """The run figure (the paper's Fig. 11 analogue) from :func:`read_run_log`'s arrays:
+    (a) the planned and real tool path on the board with the obstacles, start and
+    goal; (b) the tracking error over time (its own panel: an inset would cover the
+    path's end); (c) the joint torques; (d) the stiffness the controller used; (e) the
+    height along the start-goal line with the obstacles' profile; (f) the tick cost
+    histogram on log scales."""
+    fig = run_figure(log, title)
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    _mpl().close(fig)
+    return path
+
+
+def run_figure(log: dict[str, np.ndarray], title: str = "") -> Any:
+    """:func:`plot_run`'s figure, not yet saved (the caller closes it)."""
     plt = _mpl()
-    fig, axs = plt.subplots(2, 2, figsize=(12, 8))
+    fig, axs = plt.subplots(3, 2, figsize=(12, 12))
     n = min(len(log["p"]), len(log["p_ref"]))
-    err_mm = np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1) * 1e3
-    ax = axs[0, 0]
-    ax.plot(log["p_ref"][:n, 0] * 100, log["p_ref"][:n, 1] * 100, "k--", lw=1, label="reference")
-    ax.plot(log["p"][:n, 0] * 100, log["p"][:n, 1] * 100, color="tab:red", lw=1.5, label="arm")
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (cm)")
-    ax.set_ylabel("y (cm)")
-    ax2 = ax.inset_axes([0.58, 0.08, 0.38, 0.3])
-    ax2.plot(log["t_arm"][:n], err_mm, lw=0.8)
-    ax2.set_title("tracking error (mm)", fontsize=7)
-    ax2.tick_params(labelsize=6)
-    ax.legend(fontsize=7, loc="upper left")
-    ax.set_title("(a) planned and real path")
+    _run_path_panel(axs[0, 0], plt, log, n)
     ax = axs[0, 1]
+    ax.plot(log["t_arm"][:n], np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1) * 1e3, lw=0.8)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("tracking error |p - p_ref| (mm)")
+    ax.set_title("(b) tracking error")
+    ax = axs[1, 0]
     for j in range(3):
         ax.plot(log["t_cmd"], log["tau"][:, j] * 1e3, lw=0.8, label=f"joint {j + 1}")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("torque (mN m)")
-    ax.set_title("(b) joint torques")
+    ax.set_title("(c) joint torques")
     ax.legend(fontsize=7)
-    ax = axs[1, 0]
+    ax = axs[1, 1]
     ax.plot(log["t_k"], log["k"], color="tab:purple")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("stiffness factor X^sf")
-    ax.set_title("(c) stiffness used by the controller")
-    ax = axs[1, 1]
-    ax.hist(log["cost"], bins=60, color="tab:gray")
-    ax.set_xlabel("tick cost (us)")
-    ax.set_ylabel("ticks")
-    ax.set_title(f"(d) loop: median {np.median(log['cost']):.0f} us, "
-                 f"p99 {np.percentile(log['cost'], 99):.0f} us")
+    ax.set_title("(d) stiffness used by the controller")
+    _run_height_panel(axs[2, 0], plt, log, n)
+    _tick_cost_panel(axs[2, 1], log["cost"])
     fig.suptitle(title or "reflexd — run on the simulated arm")
+    fig.tight_layout()
+    return fig
+
+
+def _run_height_panel(ax, plt, log: dict[str, np.ndarray], n: int) -> None:
+    """(e) the height of the planned and real path along the start-goal line, with the
+    obstacles' profile (their extent along the line and their height)."""
+    ax.set_xlabel("distance along the start-goal line (cm)")
+    ax.set_ylabel("height z (cm)")
+    ax.set_title("(e) side view")
+    if n < 2:
+        return
+    start = log["p_ref"][0]
+    ex = _along(start, log["p_ref"][n - 1])
+    _obstacle_profiles(ax, plt, start, ex, log.get("obstacles_m", np.zeros((0, 3))),
+                       float(log.get("obstacle_size_m", [0.02])[0]))
+    for x, style, label in ((log["p_ref"][:n], dict(color="k", ls="--", lw=1), "planned"),
+                            (log["p"][:n], dict(color="tab:red", lw=1.5), "real")):
+        ax.plot((x[:, :2] - start[:2]) @ ex * 100, x[:, 2] * 100, label=label, **style)
+    ax.legend(fontsize=7)
+
+
+def _along(start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """The unit vector from ``start`` to ``goal`` on the board (x, y)."""
+    ex = (np.asarray(goal, float) - np.asarray(start, float))[:2]
+    return ex / (np.linalg.norm(ex) or 1.0)
+
+
+def _obstacle_profiles(ax, plt, start: np.ndarray, ex: np.ndarray, obstacles: np.ndarray,
+                       size: float) -> None:
+    """The obstacles' side profiles on a height-along-the-line axes: their extent along
+    the line ``start + s ex`` (of the axis-aligned box) and their height, cm."""
+    half = size / 2 * (abs(ex[0]) + abs(ex[1]))
+    for i, o in enumerate(obstacles):
+        p_o = float((o[:2] - start[:2]) @ ex)
+        ax.add_patch(plt.Rectangle(((p_o - half) * 100, 0), 2 * half * 100, o[2] * 100, color="k", alpha=0.35,
+                                   label="obstacle" if i == 0 else None))
+
+
+def _recording_path_panels(axs, plt, trial: Trial, board: tuple[float, float]) -> None:
+    """(a) the recording's tool path on the board with start, goal and obstacle;
+    (b) its height along the start-goal line."""
+    p = trial.p_board_tool_m
+    size = trial.obstacle.size_m if trial.obstacle is not None else 0.02
+    obstacles = np.zeros((0, 3))
+    if trial.obstacle is not None:
+        o = trial.obstacle
+        obstacles = np.array([[o.p_board_m[0], o.p_board_m[1], o.height_m]])
+    start, goal = np.asarray(trial.start_board_m, float), np.asarray(trial.goal_board_m, float)
+    ax = axs[0]
+    ax.add_patch(plt.Rectangle((0, 0), board[0] * 100, board[1] * 100, fill=False, lw=1.2, color="k"))
+    for ob in obstacles:
+        _box(ax, ob, size, color="k", alpha=0.35, label=f"obstacle {ob[2] * 100:.0f} cm")
+    ax.plot(p[:, 0] * 100, p[:, 1] * 100, color="tab:red", lw=1.5, label="tool path")
+    ax.plot(*(start[:2] * 100), "go", label="start")
+    ax.plot(*(goal[:2] * 100), "k*", ms=11, label="goal")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.set_title("(a) path on the board")
+    _legend_below(ax, ncol=4)
+    ax = axs[1]
+    ex = _along(start, goal)
+    _obstacle_profiles(ax, plt, start, ex, obstacles, size)
+    ax.plot((p[:, :2] - start[:2]) @ ex * 100, p[:, 2] * 100, color="tab:red", lw=1.5)
+    ax.set_xlabel("distance along the start-goal line (cm)")
+    ax.set_ylabel("height z (cm)")
+    ax.set_title("(b) side view")
+
+
+def _recording_emg_panels(axs, trial: Trial, skill: Skill | None) -> None:
+    """(c) the EMG envelope of each channel; (d) the stiffness factor from the EMG
+    (:func:`plot_recording` says with which calibration)."""
+    from reflexd.drivers.types import EMG_RATE_HZ
+    from reflexd.skills.emg import envelopes_offline, estimate_calibration, stiffness_offline
+    from reflexd.skills.emg_calibration import EmgCalibration, StiffnessMap
+
+    has_emg = trial.emg.shape[0] >= 16
+    ax = axs[0]
+    if has_emg:
+        env = envelopes_offline(trial.emg, EMG_RATE_HZ)
+        for c in range(env.shape[1]):
+            ax.plot(trial.emg_t_s, env[:, c], lw=0.7, label=f"ch {c}")
+        ax.legend(fontsize=6, ncol=4)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("EMG envelope (int8 counts)")
+    ax.set_title("(c) EMG" + ("" if has_emg else ": none recorded"))
+    ax = axs[1]
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("stiffness factor X^sf")
+    if not has_emg:
+        ax.set_title("(d) stiffness: no EMG")
+        return
+    emg = (skill.emg or {}) if skill is not None else {}
+    if "calibration" in emg and "map" in emg:
+        cal, smap = EmgCalibration.from_dict(emg["calibration"]), StiffnessMap.from_dict(emg["map"])
+        how = "the skill's calibration"
+    else:
+        cal, smap = estimate_calibration([trial.emg], EMG_RATE_HZ), StiffnessMap()
+        how = "this recording's own levels"
+    ax.plot(trial.emg_t_s, stiffness_offline(trial.emg, EMG_RATE_HZ, cal, smap), color="tab:purple")
+    ax.set_title(f"(d) stiffness from the EMG ({how})")
+
+
+def plot_recording(path: str | Path, trial: Trial, skill: Skill | None = None, title: str = "") -> Path:
+    """The figure of one recording: (a) the tool path on the board with the task's
+    start, goal and obstacle; (b) its height along the start-goal line; (c) the EMG
+    envelope of each channel; (d) the stiffness factor from the EMG.
+
+    The stiffness uses ``skill``'s EMG calibration and map when given (what that
+    skill learned with); without one, this recording's own 5th / 99.5th percentile
+    levels and the default map (said in the panel's title): a shape, not a scale
+    to compare across recordings."""
+    plt = _mpl()
+    fig, axs = plt.subplots(2, 2, figsize=(12, 8.5))
+    _recording_path_panels(axs[0], plt, trial, skill.board_size_m if skill is not None else (0.21, 0.13))
+    _recording_emg_panels(axs[1], trial, skill)
+    fig.suptitle(title or f"reflexd — recording {trial.trial_id} ({trial.label.key}"
+                 + (", synthetic)" if trial.synthetic else ")"))
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
@@ -412,3 +645,65 @@ def plot_pick_place(path: str | Path, log: dict[str, np.ndarray], extras: dict[s
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# ---------------------------------------------------------------- reflexd plot
+
+def _mcap_kind(path: Path) -> str:
+    """``"run"`` (a daemon's run log), ``"demonstration"`` or ``"calibration"`` (a
+    recording): the ``kind`` of the file's ``reflexd`` metadata record.
+
+    Raises:
+        ValueError: not a readable MCAP file, or one reflexd did not write.
+    """
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            for m in make_reader(f).iter_metadata():
+                if m.name == "reflexd" and "kind" in m.metadata:
+                    return m.metadata["kind"]
+    except (McapError, EOFError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable MCAP file ({e})") from None
+    raise ValueError(f"{path}: neither a reflexd run log nor a recording (no 'reflexd' metadata)")
+
+
+def cmd_plot(args: Any) -> int:
+    """``reflexd plot LOG_OR_RECORDING [--out PNG] [--skill SKILL]``: the run figure of a
+    run log (:func:`plot_run`) or the figure of a recording (:func:`plot_recording`)."""
+    src = Path(args.file)
+    if not src.is_file():
+        raise ValueError(f"{src}: no such file")
+    out = Path(args.out) if args.out else src.with_suffix(".png")
+    if out.resolve() == src.resolve():
+        raise ValueError(f"--out {out}: that is the input")
+    skill = None
+    if args.skill:
+        from reflexd.skills.skillfile import load_skill
+
+        skill = load_skill(args.skill)
+    kind = _mcap_kind(src)
+    if kind == "run":
+        plot_run(out, read_run_log(src), title=f"reflexd — run log {src.name}")
+    else:
+        from reflexd.daemon.recording.trials import read_trial
+
+        plot_recording(out, read_trial(src), skill)
+    print(f"figure written to {out}")
+    return 0
+
+
+def register(subparsers: Any) -> Any:
+    """Add ``reflexd plot`` to ``subparsers``."""
+    s = subparsers.add_parser(
+        "plot", help="draw a run log or a recording (PNG)",
+        description="Draw a run log (reflexd run --log): the planned and real path with the obstacles, "
+                    "start and goal, tracking error, torques, stiffness, side view and loop timing; or "
+                    "a recording (reflexd record, synth): its path, EMG and stiffness.")
+    s.add_argument("file", metavar="LOG_OR_RECORDING", help="a run log or a recording (*.mcap)")
+    s.add_argument("--out", "-o", help="figure to write (PNG; default: the input's name with .png)")
+    s.add_argument("--skill", help="a recording's stiffness with this skill's EMG calibration and map "
+                                   "(default: the recording's own levels)")
+    s.set_defaults(func=cmd_plot)
+    return s

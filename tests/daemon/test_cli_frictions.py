@@ -265,3 +265,83 @@ def test_synth_and_learn_print_no_bar_when_stderr_is_not_a_terminal(tmp_path: Pa
         assert r.returncode == 0, r.stderr
         assert "%|" not in r.stderr and "recording/s" not in r.stderr and "\r" not in r.stderr, r.stderr
         assert "%|" not in r.stdout
+
+
+# ---------------------------------------------------------------- 7. reflexd plot and the figures
+
+@pytest.fixture(scope="module")
+def short_run_log(skill_path: Path, tmp_path_factory) -> Path:
+    log = tmp_path_factory.mktemp("plot") / "run.mcap"
+    assert main(["run", "--skill", str(skill_path), "--start", "4,6,0.5", "--goal", "18,4,0.5",
+                 "--obstacle", "10,5,4", "--strategy", "left-forward", "--unit", "cm", "--no-socket",
+                 "--emg", "none", "--duration-s", "0.5", "--log", str(log)]) == 0
+    return log
+
+
+def _png(path: Path) -> bool:
+    return path.is_file() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_plot_draws_a_run_log(short_run_log: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run.png"
+    assert main(["plot", str(short_run_log), "--out", str(out)]) == 0
+    assert _png(out) and str(out) in capsys.readouterr().out
+
+
+def test_plot_draws_a_recording(tmp_path: Path, skill_path: Path) -> None:
+    assert main(["synth", "--out", str(tmp_path / "d"), "--trials", "1"]) == 0
+    rec = tmp_path / "d" / "long-tall-left-000.mcap"
+    assert main(["plot", str(rec)]) == 0  # default: next to it
+    assert _png(rec.with_suffix(".png"))
+    out = tmp_path / "with-skill.png"
+    assert main(["plot", str(rec), "--skill", str(skill_path), "-o", str(out)]) == 0 and _png(out)
+
+
+def test_plot_refuses_what_it_cannot_draw(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "x.mcap"
+    bad.write_bytes(b"not an mcap file")
+    assert main(["plot", str(bad)]) == 2
+    assert "x.mcap" in capsys.readouterr().err
+    assert main(["plot", str(tmp_path / "missing.mcap")]) == 2
+
+
+def _unlabelled(fig) -> list[str]:
+    return [ax.get_title() or "?" for ax in fig.axes if not (ax.get_xlabel() and ax.get_ylabel())]
+
+
+def test_the_run_figure_is_labelled_and_shows_the_task(short_run_log: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    from reflexd.daemon.cli.plots import read_run_log, run_figure
+
+    log = read_run_log(short_run_log)
+    assert log["obstacles_m"].tolist() == [[0.1, 0.05, 0.04]]  # from the logged [task]
+    fig = run_figure(log)
+    try:
+        assert len(fig.axes) == 6 and not _unlabelled(fig)  # no inset: every axes is a panel
+        path_ax = fig.axes[0]
+        labels = path_ax.get_legend_handles_labels()[1]
+        assert {"planned", "real", "start", "goal"} <= set(labels)
+        assert any(lab.startswith("obstacle") for lab in labels)
+        hist = fig.axes[5]
+        assert hist.get_yscale() == "log" and hist.get_xscale() == "log"
+    finally:
+        plt.close(fig)
+
+
+def test_the_generalization_figure_is_labelled_and_shows_the_lateral_clearance(learned_skill) -> None:
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from reflexd.daemon.cli.plots import generalization_figure
+    from reflexd.skills.generalize import generalize
+
+    obstacle = np.array([0.10, 0.05, 0.04])
+    g = generalize(learned_skill, np.array([0.04, 0.06, 0.0]), np.array([0.18, 0.04, 0.0]), obstacle, 0.9)
+    fig = generalization_figure(learned_skill, g, obstacle)
+    try:
+        assert not _unlabelled(fig)  # the learning curve's y axis too
+        side = fig.axes[1]
+        assert "lateral" in side.get_xlabel()
+    finally:
+        plt.close(fig)
