@@ -206,21 +206,23 @@ def _sample_messages(c: _Checked, dumps: Callable[[Any], str]) -> list[tuple[int
     return msgs
 
 
-def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
-                msgs: list[tuple[int, str, int, bytes]], chunk_size: int, kind: str,
-                overwrite: bool = True) -> None:
-    """Write the recording's MCAP file at ``p`` and fsync it (``overwrite`` False: create
-    it exclusively, so an existing file is never touched).
-
-    Raises:
-        FileExistsError: ``p`` exists and ``overwrite`` is False.
-        OSError: the file cannot be written.
-    """
+def _claim(p: Path) -> None:
+    """Create ``p`` empty and exclusively (``O_EXCL``): the name is this writer's, even
+    against a writer racing it; FileExistsError naming it when a file is there."""
     try:
-        f = open(p, "wb" if overwrite else "xb")
+        os.close(os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     except FileExistsError:
         raise FileExistsError(f"{p}: a recording exists there; it is not replaced") from None
-    with f:
+
+
+def _write_mcap(p: Path, trial_id: str, t0: int, demo: bytes,
+                msgs: list[tuple[int, str, int, bytes]], chunk_size: int, kind: str) -> None:
+    """Write the recording's MCAP file at ``p`` and fsync it.
+
+    Raises:
+        OSError: the file cannot be written.
+    """
+    with open(p, "wb") as f:
         # the run log's chunk writer (one struct.pack a message; mcap's Writer spends
         # about 6 us building each), chunking as mcap's Writer does at its zstd level:
         # the same bytes
@@ -277,7 +279,9 @@ def write_trial(path: PathLike, trial: Trial, *, chunk_size: int = DEFAULT_CHUNK
     demo = dumps(_demo_message(p, trial, checked)).encode()
     msgs = _sample_messages(checked, dumps)
     kind = "calibration" if trial.label.kind == "calibration" else "demonstration"
-    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size, kind, overwrite)
+    if not overwrite:
+        _claim(p)
+    _write_mcap(p, str(trial.trial_id), int(trial.t0_ns), demo, msgs, chunk_size, kind)
     return p
 
 
