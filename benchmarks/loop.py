@@ -545,6 +545,7 @@ def live_runs(skill_path: Path, folder: Path, args: argparse.Namespace) -> list[
         for v in variants:
             port = free_port()
             over = {"run.clock": "realtime", "run.duration_s": args.duration_s, "run.pacing": args.pacing,
+                    "run.hold_s": args.duration_s,  # the full duration: the goal held after the task
                     "run.spin_margin_us": args.spin_margin_us, "run.log": str(folder / "live.mcap"),
                     "run.log_overwrite": True, "run.realtime_cpu": args.cpu,
                     "run.lock_memory": not args.no_lock_memory,
