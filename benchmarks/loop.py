@@ -41,9 +41,10 @@ Run::
    ``--repeats`` runs of each, figures from the run with the lowest p50.
 
 The task is the paper's scenario: start (4, 6, 0.5) cm, goal (18, 4, 0.5) cm,
-obstacle (10, 5, 4) cm, strategy left-forward. With ``run.duration_s`` given
-the run lasts exactly that many ticks (about 3.5 s of movement, then the
-reference holds the goal), then ramps to a stop.
+obstacle (10, 5, 4) cm, strategy left-forward. Every run asks for a hold of the
+goal as long as its duration (``run.hold_s``; ``run.duration_s`` alone only bounds a
+run, which would end with the 3.5 s task), so it lasts exactly ``run.duration_s``'s
+ticks (about 3.5 s of movement, then the goal held), then ramps to a stop.
 
 5. ``--live`` (instead of the above): realtime runs of ``--duration-s`` with the
    log on, ``--repeats`` times each, alternating: without the live view, with it
@@ -79,6 +80,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 
+from reflexd.daemon.cli.progress import progress
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.control.client import request
 from reflexd.daemon.control.protocol import ControlSocketError, DaemonNotRunning
@@ -182,6 +184,7 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                  ) -> tuple[RunResult, StatusHammer, float]:
     sock = folder / "reflexd.sock"
     cfg = config(skill_path, **{"run.clock": "realtime", "run.duration_s": args.duration_s,
+                                "run.hold_s": args.duration_s,  # the duration bounds the hold
                                 "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
                                 "run.log": str(folder / "realtime.mcap"),
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
@@ -204,7 +207,8 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
 
 def lockstep_run(skill_path: Path, folder: Path, duration_s: float, log: bool,
                  name: str = "lockstep.mcap") -> RunResult:
-    over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s}
+    over: dict[str, object] = {"run.clock": "lockstep", "run.duration_s": duration_s,
+                               "run.hold_s": duration_s}  # the full duration, the goal held after the task
     if log:
         over["run.log"] = str(folder / name)
         over["run.log_overwrite"] = True
@@ -541,6 +545,7 @@ def live_runs(skill_path: Path, folder: Path, args: argparse.Namespace) -> list[
         for v in variants:
             port = free_port()
             over = {"run.clock": "realtime", "run.duration_s": args.duration_s, "run.pacing": args.pacing,
+                    "run.hold_s": args.duration_s,  # the full duration: the goal held after the task
                     "run.spin_margin_us": args.spin_margin_us, "run.log": str(folder / "live.mcap"),
                     "run.log_overwrite": True, "run.realtime_cpu": args.cpu,
                     "run.lock_memory": not args.no_lock_memory,
@@ -640,15 +645,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"lockstep runs of {args.lockstep_s:g} s, {args.repeats} of each ...", file=sys.stderr,
               flush=True)
         ls_log, ls_nolog = [], []
-        for _ in range(args.repeats):
+        for _ in progress(range(args.repeats), desc="lockstep runs", unit="pair"):
             ls_log.append(lockstep_run(skill_path, folder, args.lockstep_s, log=True))
             ls_nolog.append(lockstep_run(skill_path, folder, args.lockstep_s, log=False))
         rows += lockstep_rows(ls_log, ls_nolog)
         print("staged lockstep runs ...", file=sys.stderr, flush=True)
         controller_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=False)
-                           for _ in range(args.repeats)]
+                           for _ in progress(range(args.repeats), desc="one shim", unit="run")]
         stage_runs = [staged_run(skill_path, folder, args.lockstep_s, every_stage=True)
-                      for _ in range(args.repeats)]
+                      for _ in progress(range(args.repeats), desc="every stage", unit="run")]
         stages = stage_rows(stage_runs, controller_runs, shim_overhead_ns())
 
     print("| metric | value | goal |")

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from reflexd import __version__
+from reflexd.daemon.cli.progress import progress, write
 
 log = logging.getLogger("reflexd")
 
@@ -82,16 +83,37 @@ def _check_trials(n: int) -> None:
         raise CliError(f"--trials: need at least 1 trial per condition, got {n}")
 
 
+def refuse_existing(paths: Sequence[Path], what: str = "recording") -> None:
+    """CliError naming the first of ``paths`` that exists (and how many do), suggesting
+    ``--overwrite``; nothing when none does.
+
+    The commands that write files under fixed names (``synth``'s ``CONDITION-NNN.mcap``,
+    ``record --calibrate -o FILE``) refuse before they start rather than number the
+    files anew: the names are the trials' ids (the recordings hold them), a second
+    ``synth`` into the folder would otherwise silently replace the demonstrations
+    ``reflexd record`` put there, and the refusal costs the user one flag.
+    """
+    taken = [p for p in paths if p.exists()]
+    if taken:
+        more = f" (and {len(taken) - 1} more of the {len(paths)} to write)" if len(taken) > 1 else ""
+        raise CliError(f"{taken[0]}: a {what} exists there{more}; nothing was written: "
+                       "pass --overwrite to replace, or write to another folder")
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from reflexd.daemon.recording.trials import write_trial
+    from reflexd.sim_backend.demonstrator.config import condition_labels
     from reflexd.sim_backend.demonstrator.trials import synthesize
 
     _check_trials(args.trials)
     out = Path(args.out)
+    if not args.overwrite:  # the names synthesize gives its trials
+        refuse_existing([out / f"{label.key.replace('/', '-')}-{k:03d}.mcap"
+                         for label in condition_labels() for k in range(args.trials)])
     out.mkdir(parents=True, exist_ok=True)
     trials = synthesize(trials_per_condition=args.trials, seed=args.seed)
-    for t in trials:
-        write_trial(out / f"{t.trial_id}.mcap", t)
+    for t in progress(trials, desc="writing", unit="recording"):  # the writes are most of the time
+        write_trial(out / f"{t.trial_id}.mcap", t, overwrite=args.overwrite)
     print(f"wrote {len(trials)} synthetic recordings to {out}/")
     return 0
 
@@ -111,14 +133,14 @@ def cmd_learn(args: argparse.Namespace) -> int:
         return _cmd_learn_update(args)
     from reflexd.daemon.recording.calibration import calibration_from_recordings, is_calibration
     from reflexd.daemon.recording.learn import learn_from_trials
-    from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.daemon.recording.trials import find_recordings
     from reflexd.skills.skill import LearnConfig
     from reflexd.skills.skillfile import save_skill, skill_hash
 
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths, include_calibration=True)
+    trials = _read_with_progress(paths)
     if args.calibration:  # the flag's calibration replaces any among the recordings
         _, calibrations = calibration_from_recordings(args.calibration)
         trials = [t for t in trials if not is_calibration(t)] + calibrations
@@ -140,6 +162,15 @@ def cmd_learn(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_with_progress(paths: Sequence[Path]) -> list:
+    """Every recording of ``paths`` read (calibrations included), one file at a time
+    under a progress bar: reading is most of ``learn``'s time (about 85 ms a recording)."""
+    from reflexd.daemon.recording.trials import read_trials
+
+    return [t for p in progress(paths, desc="reading", unit="recording")
+            for t in read_trials([p], include_calibration=True)]
+
+
 #: ``learn`` flag -> LearnConfig field, for the flags an update must not change
 _LEARN_FLAGS = {"max_groups": "--max-groups", "normalise": "--normalise", "rank": "--rank",
                 "n_basis": "--n-basis", "seed": "--seed"}
@@ -157,7 +188,7 @@ class _ExplicitFlag(argparse.Action):
 def _cmd_learn_update(args: argparse.Namespace) -> int:
     """``reflexd learn RECORDINGS --update SKILL -o OUT``: the recordings' reactive
     trials added to SKILL (:mod:`reflexd.daemon.recording.update`), written to OUT."""
-    from reflexd.daemon.recording.trials import find_recordings, read_trials
+    from reflexd.daemon.recording.trials import find_recordings
     from reflexd.daemon.recording.update import update_from_trials
     from reflexd.skills.skillfile import load_skill, save_skill, skill_hash
 
@@ -175,7 +206,7 @@ def _cmd_learn_update(args: argparse.Namespace) -> int:
     paths = find_recordings(args.recordings)
     if not paths:
         raise CliError("no recordings (*.mcap) found in " + " ".join(args.recordings))
-    trials = read_trials(paths, include_calibration=True)
+    trials = _read_with_progress(paths)
     calibration, emg_source, trials = _update_calibration(args, trials)
     try:
         updated = update_from_trials(skill, trials, calibration=calibration, sources=[str(p) for p in paths])
@@ -336,7 +367,12 @@ def cmd_generalize(args: argparse.Namespace) -> int:
                            "(a number or left, forward, right, left-forward, ...)")
         strategy = parse_strategy(args.strategy, skill.strategy_map)
     _check_sampling(args)
-    g = _generalize(skill, start, goal, obstacle, strategy, args)
+    from reflexd.skills.generalize import GeneralizationError
+
+    try:
+        g = _generalize(skill, start, goal, obstacle, strategy, args)
+    except GeneralizationError as e:  # the remedy in the command line's words
+        raise CliError(e.describe("--extrapolate")) from None
     _check_workspace(g, args.extrapolate)
     write_reference_csv(Path(args.out), g)
     _summary(g)
@@ -686,8 +722,9 @@ def _demo_record(rec_dir: Path, trials: int, seed: int, jobs: int | None = None)
         ctx = multiprocessing.get_context("fork" if single else "spawn")
         pool = ProcessPoolExecutor(workers, mp_context=ctx)
     try:
-        for line, got, got_trials in (pool.map if pool is not None else map)(_demo_record_job, todo):
-            print(line, flush=True)
+        for line, got, got_trials in progress((pool.map if pool is not None else map)(_demo_record_job, todo),
+                                              total=len(todo), desc="recording", unit="session"):
+            write(line)  # under the bar
             paths += got
             read += got_trials
     finally:
@@ -730,7 +767,7 @@ def _run_config(args: argparse.Namespace):
     over: dict[str, object] = {}
     for flag, key in (("arm", "run.arm"), ("emg", "run.emg"), ("skill", "run.skill"),
                       ("clock", "run.clock"), ("rate_hz", "run.rate_hz"),
-                      ("duration_s", "run.duration_s"), ("log", "run.log"),
+                      ("duration_s", "run.duration_s"), ("hold_s", "run.hold_s"), ("log", "run.log"),
                       ("socket", "run.socket"), ("state_dir", "run.state_dir"),
                       ("strategy", "task.strategy"), ("gripper", "gripper.backend"),
                       ("payload_kg", "gripper.payload_kg"), ("live", "live.address")):
@@ -875,9 +912,24 @@ def _reset_latch(state_dir: str | None) -> int:
 # ---------------------------------------------------------------------------
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Every command's help: an option whose help does not state its default gets
+    ``(default: X)``, unless its default is None or False (a flag off, a value taken
+    from the configuration, which the help then names). Chosen over
+    :class:`argparse.ArgumentDefaultsHelpFormatter`, which would print ``(default:
+    None)`` for the configuration's options and repeat the defaults the helps state."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if (action.option_strings and "default" not in text and "%(default)" not in text
+                and action.default not in (None, False, argparse.SUPPRESS)):
+            text += " (default: %(default)s)"
+        return text
+
+
 def _task_flags(s: argparse.ArgumentParser, required: bool) -> None:
-    s.add_argument("--start", required=required, help="X,Y,Z")
-    s.add_argument("--goal", required=required, help="X,Y,Z")
+    s.add_argument("--start", required=required, help="X,Y,Z of the start, board frame (in --unit)")
+    s.add_argument("--goal", required=required, help="X,Y,Z of the goal, board frame (in --unit)")
     s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
     s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
     s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
@@ -887,7 +939,10 @@ def _add_synth(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("synth", help="write simulated demonstrations as recordings")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated demonstrator")
+    s.add_argument("--overwrite", action="store_true",
+                   help="replace recordings of the same names in the folder (default: refuse, "
+                        "writing nothing)")
     s.set_defaults(func=cmd_synth)
 
 
@@ -900,10 +955,13 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
                         "learning from scratch (the settings below stay the skill's)")
     s.add_argument("--max-groups", type=int, default=20, action=_ExplicitFlag,
                    help="cap on enhancement groups")
-    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf", action=_ExplicitFlag)
+    s.add_argument("--normalise", choices=("rbf", "paper"), default="rbf", action=_ExplicitFlag,
+                   help="normalisation of the reactive basis: rbf, or paper (the paper's form as "
+                        "printed; docs/method.md)")
     s.add_argument("--rank", type=int, default=None, action=_ExplicitFlag,
                    help="style rank (default: by energy)")
-    s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag)
+    s.add_argument("--n-basis", type=int, default=50, action=_ExplicitFlag,
+                   help="basis functions of the ordinary and stiffness DMPs")
     s.add_argument("--seed", type=int, default=0, action=_ExplicitFlag,
                    help="seed of the enhancement nodes")
     s.add_argument("--calibration", nargs="+", metavar="CALIB",
@@ -920,11 +978,7 @@ def _add_learn(sub: argparse._SubParsersAction) -> None:
 def _add_generalize(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("generalize", help="generalise a skill to a new task")
     s.add_argument("skill", help="skill file (JSON)")
-    s.add_argument("--start", required=True, help="X,Y,Z")
-    s.add_argument("--goal", required=True, help="X,Y,Z")
-    s.add_argument("--obstacle", help="X,Y,HEIGHT of the obstacle (omit for none)")
-    s.add_argument("--strategy", help="a number, or left|forward|right, or e.g. left-forward")
-    s.add_argument("--unit", choices=("m", "cm"), default="m", help="unit of the coordinates")
+    _task_flags(s, required=True)
     s.add_argument("--duration-s", type=float, default=None,
                    help="movement duration, s (default: the demonstrated speed)")
     s.add_argument("--dt-s", type=float, default=0.001, help="sample period, s (default 0.001)")
@@ -940,7 +994,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("demo", help="synthesise, learn, generalise and plot the paper's scenario")
     s.add_argument("--out", default="reflexd-demo", help="output folder (default ./reflexd-demo)")
     s.add_argument("--trials", type=int, default=5, help="trials per condition (default 5)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="seed of the simulated demonstrator and devices")
     s.add_argument("--jobs", type=int, default=None,
                    help="processes recording the demonstrations (default: one per CPU, at most 2; "
                         "the recordings are the same for any number)")
@@ -956,17 +1010,31 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                               "or an error ended its loop; 2 refused at start (usage, "
                               "configuration, a latched stop, a device or socket that cannot "
                               "be set up)")
-    s.add_argument("--config", help="TOML configuration (flags override it)")
-    s.add_argument("--arm", help="arm backend (sim)")
-    s.add_argument("--emg", help="EMG backend (sim, or none)")
-    s.add_argument("--skill", help="skill file (JSON)")
+    from reflexd.daemon.config.sections import RunConfig
+    from reflexd.daemon.loop.backends import backend_names
+
+    d = RunConfig()
+    s.add_argument("--config", help="TOML configuration (flags override it; default: none, the "
+                                    "defaults below)")
+    s.add_argument("--arm", help=f"arm backend: {backend_names('arm')} (run.arm; default {d.arm}; a "
+                                 "device arm runs on the realtime clock)")
+    s.add_argument("--emg", help=f"EMG backend: {backend_names('emg')}, or none: the stiffness from "
+                                 f"the skill (run.emg; default {d.emg})")
+    s.add_argument("--skill", help="skill file (JSON; run.skill, required here or in --config)")
     _task_flags(s, required=False)
     s.add_argument("--clock", choices=("realtime", "lockstep", "device"),
                    help="realtime: the wall clock paces the loop; lockstep: simulated time; "
-                        "device: the arm's servo loop (touch)")
-    s.add_argument("--rate-hz", type=float)
-    s.add_argument("--duration-s", type=float)
-    s.add_argument("--log", help="MCAP log file (an existing one is refused without --overwrite)")
+                        f"device: the arm's servo loop (touch) (run.clock; default {d.clock.value})")
+    s.add_argument("--rate-hz", type=float,
+                   help=f"control rate, Hz, in [1, 10000] (run.rate_hz; default {d.rate_hz:g})")
+    s.add_argument("--duration-s", type=float,
+                   help="the most the run lasts, s (run.duration_s): it ends when the task ends "
+                        "or at this duration, whichever is first (default: no bound)")
+    s.add_argument("--hold-s", type=float,
+                   help="hold the task's end (the goal) this long after the task, s, before the "
+                        "run stops (run.hold_s; default 0: the run ends with its task)")
+    s.add_argument("--log", help="MCAP log file (run.log; default: none, no log; an existing one is "
+                                 "refused without --overwrite)")
     s.add_argument("--live", metavar="[HOST:]PORT",
                    help="serve the log's channels to Foxglove live (WebSocket, host 127.0.0.1 unless given; "
                         "live.address; needs --log)")
@@ -982,12 +1050,13 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
                                        "(default: $STATE_DIRECTORY, else $XDG_STATE_HOME/reflexd, "
                                        "else ~/.local/state/reflexd)")
     s.add_argument("--gripper", choices=("none", "sim", "dynamixel"),
-                   help="the gripper on the tip (gripper.backend); sim also simulates the arm's gripper "
-                        "variant")
+                   help="the gripper on the tip (gripper.backend; default none); sim also simulates the "
+                        "arm's gripper variant")
     s.add_argument("--pick-place", action="store_true",
                    help="the task is a pick and place: grasp at the start, carry, place at the goal "
                         "(task.pick_place; needs a gripper)")
-    s.add_argument("--payload-kg", type=float, help="the simulated object's mass, kg (gripper.payload_kg)")
+    s.add_argument("--payload-kg", type=float,
+                   help="the simulated object's mass, kg (gripper.payload_kg; default: the section's)")
     s.add_argument("--serve", action="store_true",
                    help="the service's mode: start IDLE, holding the arm against gravity, and "
                         "run only the tasks and skills sent over the control socket "
@@ -1029,6 +1098,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "generalise them to new tasks.")
     p.add_argument("--version", action="version", version=f"reflexd {__version__}")
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    p.formatter_class = HelpFormatter
     sub = p.add_subparsers(dest="command", required=True)
     _add_synth(sub)
     _add_learn(sub)
@@ -1037,13 +1107,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
 
     from reflexd.daemon.cli.devices import register as register_devices
+    from reflexd.daemon.cli.plots import register as register_plot
     from reflexd.daemon.cli.record import register as register_record
     from reflexd.daemon.cli.replay import register as register_replay
 
     register_record(sub)
     register_replay(sub)
+    register_plot(sub)
     register_devices(sub)
     _add_client_commands(sub)
+    for s in sub.choices.values():  # every command's help states its defaults (HelpFormatter)
+        s.formatter_class = HelpFormatter
     return p
 
 

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from reflexd.daemon.cli.progress import progress, write
 from reflexd.daemon.recording.record import (
     CalibrationProtocol,
     RecordError,
@@ -212,9 +213,16 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"recording {args.trials} trial(s) of {label.key}: press button 1 to start "
               "a trial and again to end it (Ctrl-C to stop)")
     t0 = time.perf_counter()
-    result = record(arm, emg, settings, gripper=_gripper(args, arm),
-                    on_trial=lambda p, t: print(f"  {p} ({t.t_s[-1]:.2f} s, "
-                                                f"{t.emg_t_s.shape[0]} EMG samples)"))
+    bar = progress(total=args.trials, desc=label.key, unit="trial")
+
+    def on_trial(p: Path, t: Any) -> None:
+        write(f"  {p} ({t.t_s[-1]:.2f} s, {t.emg_t_s.shape[0]} EMG samples)")
+        bar.update(1)
+
+    try:
+        result = record(arm, emg, settings, gripper=_gripper(args, arm), on_trial=on_trial)
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     extra = f", {result.ignored_presses} short press(es) ignored" if result.ignored_presses else ""
     print(f"{len(result.paths)} recording(s) of {label.key} in {settings.out_dir}/ "
@@ -246,6 +254,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                                    pause_s=args.pause_s)
     clock = args.clock or ("realtime" if arm_runs_in_real_time(args.arm) else "lockstep")
     path = calibration_path(Path(args.out))
+    if path.exists() and not args.overwrite:  # refused before the operator's 36 s, not after
+        raise RecordError(f"{path}: a recording exists there; nothing was recorded: pass --overwrite "
+                          "to replace it, or give another -o")
     meta: dict[str, str] = {}
     if args.arm == "sim":
         if args.emg != "sim":
@@ -342,9 +353,12 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
         description="Record demonstrations, one recording per trial. The arm is held passive "
                     "(gravity compensation); stylus button 1 starts a trial and ends it. "
                     "With --arm sim the simulated operator demonstrates on the simulated arm.")
-    s.add_argument("--arm", default="sim", help="arm backend: sim, or a device backend (default sim)")
+    from reflexd.daemon.loop.backends import backend_names
+
+    s.add_argument("--arm", default="sim", help=f"arm backend: {backend_names('arm')} (default sim)")
     s.add_argument("--config", help="TOML configuration: the device sections [touch] and [myo]")
-    s.add_argument("--emg", default="sim", help="EMG backend: sim, a device backend, or none (default sim)")
+    s.add_argument("--emg", default="sim",
+                   help=f"EMG backend: {backend_names('emg')}, or none (default sim)")
     s.add_argument("--label",
                    help="condition: 'ordinary' or e.g. 'distance=long,height=tall,direction=left' "
                         "(required unless --calibrate)")
@@ -364,6 +378,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
                    help="record the gripper's state with the trials (sim: a simulated gripper on the "
                         "simulated arm; dynamixel: [gripper] of --config, or --gripper-port)")
     s.add_argument("--gripper-port", help="the Dynamixel gripper's serial port")
+    s.add_argument("--overwrite", action="store_true",
+                   help="with --calibrate -o FILE.mcap: replace FILE (default: refuse before recording); "
+                        "trials in a folder never replace a file: their numbers continue after the "
+                        "condition's recordings there")
     s.add_argument("--timeout-s", type=float, default=None,
                    help="end the session after this long, s (default: none; with --arm sim the "
                         "simulated operator's script length)")

@@ -28,10 +28,12 @@ reference, releases at the goal, and the task is done once the object is placed.
 
 State machine. A run starts RUNNING the configured ``[task]``. RUNNING ends in
 a stop (a request, a signal, the duration, the task done) whose ramp leads to
-IDLE, which ends the run. A serving daemon (``serve=True``, the service's mode)
-starts IDLE instead and never runs the configured task by itself: it holds the
-arm against gravity and takes tasks and skills only over the socket
-(``task``, ``load``), returning to that hold after each, until a stop. The
+IDLE, which ends the run. The task is done when its reference is used up (a pick
+and place: the object placed) and ``run.hold_s`` (default 0) has passed holding
+its end; ``run.duration_s`` only bounds the run, it never extends it. A serving
+daemon (``serve=True``, the service's mode) starts IDLE instead and never runs
+the configured task by itself: it holds the arm against gravity and takes tasks
+and skills only over the socket (``task``, ``load``), returning to that hold after each, until a stop. The
 configured task only places the simulated arm and is checked before anything
 opens; a ``task`` request names its own start and goal. So a restart of the
 service cannot move the arm. FAULT and ESTOP are latched in the state directory
@@ -122,7 +124,13 @@ from reflexd.daemon.safety.workspace import check_reference_inside
 from reflexd.drivers.arm import Arm
 from reflexd.drivers.emg import Emg
 from reflexd.drivers.types import TimeBase
-from reflexd.skills.generalize import Generalized, generalize, reference_steppers, strategy_value
+from reflexd.skills.generalize import (
+    GeneralizationError,
+    Generalized,
+    generalize,
+    reference_steppers,
+    strategy_value,
+)
 from reflexd.skills.impedance import TdeImpedanceLaw
 from reflexd.skills.joint_reference import JointReference
 from reflexd.skills.replan import PlannedTask
@@ -176,6 +184,9 @@ TASK_DONE = "task done"
 #: ... or ``run.duration_s`` (every other reason of a RUNNING -> STOPPING transition
 #: is a stop from outside: a request, a signal, the log)
 DURATION_REACHED = "duration reached"
+#: what a refused task's message says where the Python API says ``pass extrapolate=True``:
+#: a run, a ``[task]`` and a socket ``task`` have no such option
+RUN_NEVER_EXTRAPOLATES = "a run never extrapolates (reflexd generalize --extrapolate shows such a path)"
 #: the reason of the ESTOP transition an ``estop`` request makes
 ESTOP_REQUESTED = "estop requested over the control socket"
 #: the ``/events`` reasons of a serving daemon's tasks (:meth:`Runner._start_task`)
@@ -387,6 +398,8 @@ class _Run:
     realtime: bool
     device_arm: bool
     max_ticks: int | None
+    hold_ticks: int = 0  # ``run.hold_s`` in ticks: how long the task's end is held
+    done_at: int | None = None  # the tick count at which the current task was first done
     server: ControlSocketServer | None = None
     rt_report: RealtimeReport | None = None
     ticks: int = 0
@@ -705,7 +718,10 @@ class Runner:
         if pick_place and not self.config.gripper.enabled:
             raise ValueError('pick_place: needs a gripper (gripper.backend "sim" or "dynamixel", '
                              'reflexd run --gripper)')
-        g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        try:
+            g = generalize(skill, start, goal, obstacle, strategy, dt_s=self._period_s)
+        except GeneralizationError as e:  # its remedy in a run's terms: no extrapolate=True here
+            raise GeneralizationError(e.describe(why_not=RUN_NEVER_EXTRAPOLATES)) from None
         check_reference_inside(g.t_s, g.x, self._supervisor_settings)
         pos, stiff = reference_steppers(skill, g)
         sim_obstacles = self.config.sim.obstacles_m if self.config.run.arm == "sim" else ()
@@ -803,7 +819,8 @@ class Runner:
                  # an arm sampling on its own thread is a device: where the operator left
                  # it, holding its last command between servo ticks
                  device_arm=realtime and arm.time_base is TimeBase.MONOTONIC,
-                 max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)))
+                 max_ticks=None if run.duration_s is None else int(round(run.duration_s * run.rate_hz)),
+                 hold_ticks=int(round(run.hold_s * run.rate_hz)))
         r.grip = grip
         # last: nothing after it can fail and leave a writer behind
         scene = SceneGeometry.from_model(arm.model) if hasattr(arm.model, "kernel_constants") else None
@@ -995,7 +1012,7 @@ class Runner:
                 r.reason = self._stop_reason
             elif r.max_ticks is not None and r.ticks >= r.max_ticks:
                 r.reason = DURATION_REACHED
-            elif r.max_ticks is None and self._task_done(r, reference):
+            elif self._held_after_task(r, reference):
                 r.reason = TASK_DONE
             else:
                 return True
@@ -1047,10 +1064,21 @@ class Runner:
         self._react_follow(plan)
         self._log_scene(r, plan, now_ns)
         r.ticks_at_start = r.ticks
+        r.done_at = None
         r.reason = None
         r.in_task = True
         if logger is not None:
             logger.log_event(now_ns, "info", reason=TASK_STARTED, detail=plan.started_detail(r.ticks))
+
+    def _held_after_task(self, r: _Run, reference: Reference | None) -> bool:
+        """The task is done and its end has been held ``run.hold_s`` (0 by default: the
+        tick it is done). ``run.duration_s`` is only an upper bound (checked before), so
+        a run never outlasts its task by more than the hold asked for."""
+        if r.done_at is None:
+            if not self._task_done(r, reference):
+                return False
+            r.done_at = r.ticks
+        return r.ticks - r.done_at >= r.hold_ticks
 
     @staticmethod
     def _task_done(r: _Run, reference: Reference | None) -> bool:
