@@ -163,6 +163,15 @@ class StatusHammer:
         self._proc.join(5.0)
 
 
+def _print_table(header: tuple[str, ...], rule: str, rows) -> None:
+    """A markdown table of ``rows`` (tuples of cells), then a blank line."""
+    print("| " + " | ".join(header) + " |")
+    print(rule)
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+    print()
+
+
 def _failures(errors: dict[str, int]) -> str:
     """`` (Name: n, ...)`` of the failed requests by exception, or nothing."""
     return " (" + ", ".join(f"{k}: {v}" for k, v in sorted(errors.items())) + ")" if errors else ""
@@ -630,12 +639,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.live:
             print(f"live view runs of {args.duration_s:g} s, {args.repeats} of each ...", file=sys.stderr,
                   flush=True)
-            rows = live_runs(skill_path, folder, args)
-            print("| metric | value | goal |")
-            print("|---|---|---|")
-            for row in rows:
-                print("| " + " | ".join(row) + " |")
-            print()
+            _print_table(("metric", "value", "goal"), "|---|---|---|", live_runs(skill_path, folder, args))
             print(machine(load_before))
             return 0
         if not args.lockstep_only:
@@ -656,20 +660,12 @@ def main(argv: list[str] | None = None) -> int:
                       for _ in progress(range(args.repeats), desc="every stage", unit="run")]
         stages = stage_rows(stage_runs, controller_runs, shim_overhead_ns())
 
-    print("| metric | value | goal |")
-    print("|---|---|---|")
-    for row in rows:
-        print("| " + " | ".join(row) + " |")
-    print()
+    _print_table(("metric", "value", "goal"), "|---|---|---|", rows)
     print(f"Stages of the lockstep tick, log on ({args.lockstep_s:g} s of simulated time, "
           "p50 / p99 per tick, "
           f"{args.repeats} repeats; OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}):")
     print()
-    print("| stage | p50 | p99 | goal |")
-    print("|---|---:|---:|---|")
-    for row in stages:
-        print("| " + " | ".join(row) + " |")
-    print()
+    _print_table(("stage", "p50", "p99", "goal"), "|---|---:|---:|---|", stages)
     print(machine(load_before))
     if rt is not None:
         steps = rt.timing["realtime"]
