@@ -298,7 +298,8 @@ def _run_task(reader: Any) -> dict[str, np.ndarray]:
 
 def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
     """Arrays of a daemon run log for plotting: the columns below (``t_arm``, ``p``
-    (n, 3); ``t_ref``, ``p_ref`` (n, 3); ``t_cmd``, ``tau`` (n, 3); ``t_k``, ``k``,
+    (n, 3); ``t_ref``, ``p_ref`` (n, 3); ``t_cmd``, ``tau`` (n, 3), ``running`` (1 while
+    the supervisor was RUNNING, 0 in its stop ramp and after); ``t_k``, ``k``,
     ``src`` (the stiffness and its source); ``t_tm``, ``cost``, ``late`` (tick cost
     and lateness, us)) and :func:`_run_task`'s ``obstacles_m``, ``obstacle_size_m``,
     ``board_size_m``."""
@@ -311,7 +312,8 @@ def read_run_log(path: str | Path) -> dict[str, np.ndarray]:
     wanted: dict[str, tuple[str, tuple[tuple[str, Callable[[dict], Any]], ...]]] = {
         "/arm/state": ("t_arm", (("p", lambda d: d["p_board_tool_m"]),)),
         "/reference": ("t_ref", (("p_ref", lambda d: d["p_board_m"]),)),
-        "/arm/command": ("t_cmd", (("tau", lambda d: d["tau_nm"]),)),
+        "/arm/command": ("t_cmd", (("tau", lambda d: d["tau_nm"]),
+                                   ("running", lambda d: d.get("supervisor_state") == "RUNNING"))),
         "/emg/stiffness": ("t_k", (("k", lambda d: d["stiffness"]),
                                    ("src", lambda d: src_code.get(d["source"], -1)))),
         "/loop/timing": ("t_tm", (("cost", lambda d: d["tick_cost_ns"] / 1e3),
@@ -371,7 +373,8 @@ def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> P
     (a) the planned and real tool path on the board with the obstacles, start and
     goal; (b) the tracking error over time (its own panel: an inset would cover the
     path's end); (c) the joint torques; (d) the stiffness the controller used; (e) the
-    height along the start-goal line with the obstacles' profile; (f) the tick cost
+    view along the path (lateral offset against height) with the obstacles'
+    cross-sections; (f) the tick cost
     histogram on log scales."""
     fig = run_figure(log, title)
     path = Path(path)
@@ -380,29 +383,54 @@ def plot_run(path: str | Path, log: dict[str, np.ndarray], title: str = "") -> P
     return path
 
 
+def _task_ticks(log: dict[str, np.ndarray]) -> tuple[int, float | None]:
+    """How many leading ticks of the paths to draw, and when the task's motion ended
+    (s, or None): the path panels stop where the supervisor left RUNNING (its stop
+    ramp lets the arm go, and what it does then is not tracking); the time panels
+    shade what follows."""
+    n = min(len(log["p"]), len(log["p_ref"]))
+    running = log.get("running")
+    if running is None or not len(running) or not running.any():
+        return n, None
+    last = int(np.flatnonzero(running > 0.5)[-1])
+    if last + 1 >= len(running):
+        return n, None
+    return min(n, last + 1), float(log["t_cmd"][last + 1])
+
+
+def _shade_stop(ax, t_end: float | None) -> None:
+    """Shade a time panel from the end of the task's motion on (the stop ramp and after)."""
+    if t_end is not None:
+        ax.axvspan(t_end, ax.get_xlim()[1], color="0.85", zorder=0, label="stop ramp")
+
+
 def run_figure(log: dict[str, np.ndarray], title: str = "") -> Any:
-    """:func:`plot_run`'s figure, not yet saved (the caller closes it)."""
+    """:func:`plot_run`'s figure, not yet saved (the caller closes it). The path panels
+    end where the task's motion ended (:func:`_task_ticks`); the time panels shade the
+    stop after it."""
     plt = _mpl()
     fig, axs = plt.subplots(3, 2, figsize=(12, 12))
-    n = min(len(log["p"]), len(log["p_ref"]))
+    n, t_end = _task_ticks(log)
     _run_path_panel(axs[0, 0], plt, log, n)
     ax = axs[0, 1]
     ax.plot(log["t_arm"][:n], np.linalg.norm(log["p"][:n] - log["p_ref"][:n], axis=1) * 1e3, lw=0.8)
     ax.set_xlabel("t (s)")
     ax.set_ylabel("tracking error |p - p_ref| (mm)")
-    ax.set_title("(b) tracking error")
+    ax.set_title("(b) tracking error (while RUNNING)")
     ax = axs[1, 0]
     for j in range(3):
         ax.plot(log["t_cmd"], log["tau"][:, j] * 1e3, lw=0.8, label=f"joint {j + 1}")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("torque (mN m)")
     ax.set_title("(c) joint torques")
+    _shade_stop(ax, t_end)
     ax.legend(fontsize=7)
     ax = axs[1, 1]
     ax.plot(log["t_k"], log["k"], color="tab:purple")
     ax.set_xlabel("t (s)")
     ax.set_ylabel("stiffness factor X^sf")
     ax.set_title("(d) stiffness used by the controller")
+    _shade_stop(ax, t_end)
     _run_height_panel(axs[2, 0], plt, log, n)
     _tick_cost_panel(axs[2, 1], log["cost"])
     fig.suptitle(title or "reflexd — run on the simulated arm")
@@ -411,20 +439,38 @@ def run_figure(log: dict[str, np.ndarray], title: str = "") -> Any:
 
 
 def _run_height_panel(ax, plt, log: dict[str, np.ndarray], n: int) -> None:
-    """(e) the height of the planned and real path along the start-goal line, with the
-    obstacles' profile (their extent along the line and their height)."""
-    ax.set_xlabel("distance along the start-goal line (cm)")
+    """(e) the view along the path, start to goal: the planned and real path's lateral
+    offset from the start-goal line against the height, with each obstacle's
+    cross-section; the stretch of the path beside an obstacle (within its extent along
+    the line) is drawn bold, the rest faint. A side view (height along the line) would
+    draw the path through a box it passes beside."""
+    ax.set_xlabel("lateral offset from the start-goal line (cm, + = left)")
     ax.set_ylabel("height z (cm)")
-    ax.set_title("(e) side view")
+    ax.set_title("(e) view along the path")
     if n < 2:
         return
     start = log["p_ref"][0]
     ex = _along(start, log["p_ref"][n - 1])
-    _obstacle_profiles(ax, plt, start, ex, log.get("obstacles_m", np.zeros((0, 3))),
-                       float(log.get("obstacle_size_m", [0.02])[0]))
-    for x, style, label in ((log["p_ref"][:n], dict(color="k", ls="--", lw=1), "planned"),
-                            (log["p"][:n], dict(color="tab:red", lw=1.5), "real")):
-        ax.plot((x[:, :2] - start[:2]) @ ex * 100, x[:, 2] * 100, label=label, **style)
+    ey = np.array([-ex[1], ex[0]])
+    size = float(log.get("obstacle_size_m", [0.02])[0])
+    beside = np.zeros(n, dtype=bool)
+    along = (log["p_ref"][:n, :2] - start[:2]) @ ex
+    for i, o in enumerate(log.get("obstacles_m", np.zeros((0, 3)))):
+        d = np.asarray(o[:2], float) - start[:2]
+        half = size / 2 * (abs(ex[0]) + abs(ex[1]))
+        lat = size / 2 * (abs(ey[0]) + abs(ey[1]))
+        ax.add_patch(plt.Rectangle((float(d @ ey - lat) * 100, 0), 2 * lat * 100, float(o[2]) * 100,
+                                   color="k", alpha=0.35,
+                                   label=f"obstacle {o[2] * 100:.0f} cm" if i == 0 else None))
+        beside |= np.abs(along - float(d @ ex)) <= half
+    paths = ((log["p_ref"][:n], "k", "--", "planned"), (log["p"][:n], "tab:red", "-", "real"))
+    for x, color, ls, label in paths:
+        y_cm, z_cm = (x[:, :2] - start[:2]) @ ey * 100, x[:, 2] * 100
+        ax.plot(y_cm, z_cm, color=color, ls=ls, lw=0.6, alpha=0.4)
+        if beside.any():
+            y_cm, z_cm = np.where(beside, y_cm, np.nan), np.where(beside, z_cm, np.nan)
+        ax.plot(y_cm, z_cm, color=color, ls=ls, lw=1.5, label=label)
+    ax.set_aspect("equal", adjustable="datalim")
     ax.legend(fontsize=7)
 
 

@@ -149,3 +149,32 @@ def test_the_pick_place_figure_marks_the_phases_and_where_the_obstacle_appeared(
     assert np.allclose(box, (12.0, 3.6, 2.0))  # the 2 cm box centred at (13, 4.6) cm
     (marker,) = seen["marker"]
     assert np.allclose(marker, p[600, :2] * 100)  # the tool's position when it was announced
+
+
+def test_the_run_figure_draws_the_paths_while_running_and_shades_the_stop():
+    import numpy as np
+
+    from reflexd.daemon.cli import plots
+
+    n = 100
+    t = np.arange(n) * 1e-3
+    p = np.zeros((n, 3))
+    p[:, 0] = np.linspace(0.04, 0.18, n)
+    p_real = p.copy()
+    p_real[80:, 2] -= np.linspace(0.0, 0.04, 20)  # the arm sags in the stop ramp
+    running = np.r_[np.ones(80), np.zeros(20)]
+    log = {"t_arm": t, "p": p_real, "t_ref": t, "p_ref": p, "t_cmd": t, "tau": np.zeros((n, 3)),
+           "running": running, "t_k": t, "k": np.ones(n), "src": np.ones(n), "t_tm": t,
+           "cost": np.full(n, 50.0), "late": np.zeros(n), "obstacles_m": np.array([[0.10, 0.02, 0.04]]),
+           "obstacle_size_m": np.array([0.02])}
+    assert plots._task_ticks(log) == (80, t[80])
+    fig = plots.run_figure(log)
+    err = fig.axes[1].lines[0].get_ydata()
+    assert len(err) == 80 and float(np.max(err)) < 1e-9  # the sag is not drawn as tracking error
+    torques = fig.axes[2]
+    assert any(getattr(p, "get_label", lambda: "")() == "stop ramp" for p in torques.patches)
+    assert fig.axes[4].get_xlabel().startswith("lateral offset")
+    plots._mpl().close(fig)
+    # a log that never left RUNNING draws everything
+    log["running"] = np.ones(n)
+    assert plots._task_ticks(log) == (n, None)
