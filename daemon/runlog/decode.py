@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+from collections.abc import Sequence
 from typing import Any
 
 from reflexd.daemon.runlog.records import (
@@ -86,6 +87,13 @@ def _num(x: float) -> str:
     return repr(x) if math.isfinite(x) else "null"
 
 
+def _distance(a: Sequence[float], b: Sequence[float]) -> float:
+    """|a - b| of two 3-vectors (the tracking error of a tick: the arm state's tool point
+    against the reference's), the same expression on both of the writer's paths."""
+    d0, d1, d2 = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+
+
 def _finite(vals: tuple[Any, ...]) -> bool:
     """True when every number of ``vals`` is finite (one sum; inf - inf and NaN are not 0)."""
     s = sum(vals)
@@ -101,7 +109,7 @@ _COMMAND_JSON = (_STAMP + '"tau_nm":[%r,%r,%r],"tau_unclamped_nm":[%r,%r,%r],'
                  '"tau_e_hat_nm":[%r,%r,%r],"k_imp_nm_s_rad":[%r,%r,%r],"r_rad_s":[%r,%r,%r],'
                  '"saturated":[%s,%s,%s],"supervisor_state":%s}')
 _REFERENCE_JSON = (_STAMP + '"p_board_m":[%r,%r,%r],"v_board_m_s":[%r,%r,%r],'
-                   '"a_board_m_s2":[%r,%r,%r],"q_rad":[%r,%r,%r],"stiffness":%r}')
+                   '"a_board_m_s2":[%r,%r,%r],"q_rad":[%r,%r,%r],"stiffness":%r,"tracking_error_m":%r}')
 _STIFFNESS_JSON = _STAMP + '"stiffness":%r,"activation":%r,"source":%s}'
 _TIMING_JSON = (_STAMP + '"k":%d,"lateness_ns":%d,"tick_cost_ns":%d,"overruns":%d,'
                 '"log_drops":%d}')
@@ -168,6 +176,9 @@ class Encoder:
 
     def __init__(self, state_names: dict[int, str]) -> None:
         self.states = {code: json.dumps(name) for code, name in state_names.items()}
+        # the last arm state's tool point: a tick's /reference follows its /arm/state and
+        # carries the tracking error between them (NaN, written null, before any)
+        self._tool_p: tuple[float, ...] = (math.nan, math.nan, math.nan)
 
     def encode(self, kind: int, buf: bytearray, off: int, length: int
                ) -> tuple[int, int, bytes] | None:
@@ -191,7 +202,9 @@ class Encoder:
             return None
         sec, nsec = divmod(stamp, _NS_PER_S)
         if kind == K_ARM_STATE:
-            data = _fmt(_ARM_JSON, _ARM_SLOW, sec, nsec, v[3:])  # type: ignore[index]
+            assert v is not None
+            self._tool_p = v[13:16]
+            data = _fmt(_ARM_JSON, _ARM_SLOW, sec, nsec, v[3:])
         elif kind == K_COMMAND:
             assert v is not None
             state = self.states.get(v[21])
@@ -200,7 +213,9 @@ class Encoder:
             sat = (_BOOL[v[18]], _BOOL[v[19]], _BOOL[v[20]])
             data = _fmt(_COMMAND_JSON, _COMMAND_SLOW, sec, nsec, v[3:18], (*sat, state))
         elif kind == K_REFERENCE:
-            data = _fmt(_REFERENCE_JSON, _REFERENCE_SLOW, sec, nsec, v[3:])  # type: ignore[index]
+            assert v is not None
+            err = _distance(self._tool_p, v[3:6])
+            data = _fmt(_REFERENCE_JSON, _REFERENCE_SLOW, sec, nsec, (*v[3:], err))
         elif kind == K_STIFFNESS:
             assert v is not None
             source = _SOURCES.get(v[5])
@@ -248,10 +263,14 @@ class Encoder:
         if state is None or source is None or not _finite(v):
             return None
         sec, nsec = divmod(stamp, _NS_PER_S)
+        err = _distance(v[_A + 13:_A + 16], v[_R + 3:_R + 6])
+        if not math.isfinite(err):  # finite points this far apart: encode writes it null
+            return None
+        self._tool_p = v[_A + 13:_A + 16]
         text = _TICK_JSON % (
             sec, nsec, *v[_A + 3:_C],
             sec, nsec, *v[_C + 3:_C + 18], _BOOL[v[_C + 18]], _BOOL[v[_C + 19]], _BOOL[v[_C + 20]], state,
-            sec, nsec, *v[_R + 3:_S],
+            sec, nsec, *v[_R + 3:_S], err,
             sec, nsec, v[_S + 3], v[_S + 4], source,
             sec, nsec, *v[_T + 3:])
         return stamp, text.encode().split(b"\n")

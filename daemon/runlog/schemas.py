@@ -286,6 +286,8 @@ REFERENCE_SCHEMA = _message("reflexd.Reference", "The reference of one tick: too
     "a_board_m_s2": _vector(3, "reference tool acceleration, board frame, m/s^2"),
     "q_rad": _vector(3, "joint reference, rad"),
     "stiffness": _field("number", "stiffness factor X^sf (dimensionless)"),
+    "tracking_error_m": _field("number", "|p_board_tool_m - p_board_m|: the tick's arm state's tool "
+                                         "point against this reference, m (derived by the log writer)"),
 })
 
 EMG_STIFFNESS_SCHEMA = _message("reflexd.Stiffness",

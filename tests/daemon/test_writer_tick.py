@@ -150,3 +150,28 @@ def test_fast_path_writes_the_same_files(tmp_path: Path, kw: dict) -> None:
     for f, s in zip(fast.files, slow.files, strict=True):
         a, b = Path(f).read_bytes(), Path(s).read_bytes()
         assert a.replace(b"fast", b"slow") == b  # the next_file name aside
+
+
+def test_the_reference_carries_the_ticks_tracking_error():
+    import json
+
+    enc = Encoder(STATES)
+    stamp = 1_712_345_678_901_234_567
+    ref = REFERENCE.pack(K_REFERENCE, REFERENCE.size - HEADER.size, stamp, 0.10, 0.05, 0.02, *[0.0] * 9, 1.0)
+    # before any arm state there is nothing to compare with: null
+    assert json.loads(enc.encode(K_REFERENCE, bytearray(ref), 0, REFERENCE.size - HEADER.size)[2])[
+        "tracking_error_m"] is None
+    vals = tick_values(random.Random(3), stamp)
+    vals[13:16] = [0.103, 0.046, 0.02]  # the arm state's tool point
+    vals[41:44] = [0.10, 0.05, 0.02]  # the reference's
+    buf = TICK.pack(*vals)
+    want = math.sqrt(0.003 ** 2 + 0.004 ** 2)
+    stamp_, datas = enc.encode_tick(bytearray(buf), 0)
+    fast = json.loads(datas[2])["tracking_error_m"]
+    slow = json.loads(one_by_one(Encoder(STATES), buf)[2][2])["tracking_error_m"]
+    assert fast == slow and abs(fast - want) < 1e-15
+    # points so far apart that the distance overflows: the fast path leaves the tick to encode, null
+    vals[13] = 1.7976931348623157e308
+    vals[41] = -1.7976931348623157e308
+    assert enc.encode_tick(bytearray(TICK.pack(*vals)), 0) is None
+    assert json.loads(one_by_one(enc, TICK.pack(*vals))[2][2])["tracking_error_m"] is None
