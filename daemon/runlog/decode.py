@@ -263,10 +263,11 @@ class Encoder:
         if state is None or source is None or not _finite(v):
             return None
         sec, nsec = divmod(stamp, _NS_PER_S)
-        err = _distance(v[_A + 13:_A + 16], v[_R + 3:_R + 6])
+        tool = v[_A + 13:_A + 16]
+        err = _distance(tool, v[_R + 3:_R + 6])
         if not math.isfinite(err):  # finite points this far apart: encode writes it null
             return None
-        self._tool_p = v[_A + 13:_A + 16]
+        self._tool_p = tool
         text = _TICK_JSON % (
             sec, nsec, *v[_A + 3:_C],
             sec, nsec, *v[_C + 3:_C + 18], _BOOL[v[_C + 18]], _BOOL[v[_C + 19]], _BOOL[v[_C + 20]], state,
