@@ -92,10 +92,7 @@ def test_what_only_encode_writes_is_left_to_it(where: str, value) -> None:
     v = tick_values(random.Random(1), 10 ** 18)
     v[_index(where)] = value
     buf = bytearray(TICK.size)
-    try:
-        TICK.pack_into(buf, 0, *v)
-    except Exception:  # noqa: BLE001 - a kind or length that does not fit: not the case tested
-        pytest.skip("does not pack")
+    TICK.pack_into(buf, 0, *v)  # every case here packs: a case that did not would be no case
     assert Encoder(STATES).encode_tick(buf, 0) is None
 
 
