@@ -6,7 +6,7 @@ or of the component a section is derived from)::
 
     [run]         arm, emg, skill, clock, rate_hz, duration_s, hold_s, pacing, spin_margin_us,
                   log, log_required, log_rotate_mb, log_rotate_s, socket,
-                  realtime_fifo_priority, realtime_cpu, lock_memory
+                  realtime_fifo_priority, realtime_cpu, lock_memory, idle_poll
     [task]        start_m | start_cm, goal_m | goal_cm, obstacle_m | obstacle_cm,
                   strategy, pick_place
     [controller]  k_per_s, ks_nm_s_rad, gamma, eps_nm, phi_rad_s, law,

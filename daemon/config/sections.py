@@ -162,6 +162,10 @@ class RunConfig:
         realtime_fifo_priority: SCHED_FIFO priority 1-99 asked for, or None (default scheduling).
         realtime_cpu: CPU to pin the control thread to, or None.
         lock_memory: ask for mlockall.
+        idle_poll: keep the CPUs the loop runs on out of their idle state while it
+            runs in real time (:mod:`~reflexd.daemon.loop.idle_poll`: the PM QoS
+            latency request where a cpuidle driver is active, else a SCHED_IDLE
+            poller per CPU; each polled CPU is busy, at a busy CPU's power).
     """
 
     SECTION: ClassVar[str] = "run"
@@ -191,6 +195,7 @@ class RunConfig:
     realtime_fifo_priority: int | None = 80
     realtime_cpu: int | None = None
     lock_memory: bool = True
+    idle_poll: bool = True
 
     def __post_init__(self) -> None:
         set_field(self, "arm", check_choice("run.arm", self.arm, sorted(ARM_BACKENDS)))
@@ -222,6 +227,7 @@ class RunConfig:
         set_field(self, "realtime_cpu",
                   check_integer("run.realtime_cpu", self.realtime_cpu, NONNEGATIVE, optional=True))
         set_field(self, "lock_memory", check_bool("run.lock_memory", self.lock_memory))
+        set_field(self, "idle_poll", check_bool("run.idle_poll", self.idle_poll))
 
     @property
     def period_s(self) -> float:

@@ -5,6 +5,8 @@ Modules:
 * ``clock`` -- the clocks (real time, lockstep, fake) and the fixed-rate pacer.
 * ``realtime`` -- asks the OS for real-time treatment of the control thread
   and reports what it granted.
+* ``idle_poll`` -- keeps the CPUs the loop runs on out of their idle state while
+  it runs in real time (the CPU latency request, or SCHED_IDLE pollers).
 * ``gil_ceiling`` -- the threads that share the loop's interpreter lock run at
   SCHED_FIFO just below it, so no ordinary process can hold the loop up through them.
 * ``tick`` -- the control tick every entry point steps: read, reference,

@@ -2,8 +2,9 @@
 
 :func:`apply_realtime` attempts each step of a :class:`RealtimePolicy`
 independently and never raises for a refusal: where the process may, it gets
-SCHED_FIFO, locked memory, a pinned CPU, a frozen garbage collector and a
-1 ns timer slack; where it may not, the :class:`RealtimeReport` records the
+SCHED_FIFO, locked memory, a pinned CPU, a frozen garbage collector, a
+1 ns timer slack and CPUs kept out of their idle state; where it may not, the
+:class:`RealtimeReport` records the
 reason (the errno text and a hint) and the caller logs it once with
 :meth:`RealtimeReport.log`, then runs anyway: without those privileges the loop
 still runs, with worse timing, and says once why.
@@ -17,6 +18,10 @@ Which steps act on what (Linux):
   start under SCHED_OTHER. CPU affinity and timer slack *are* inherited by
   threads created afterwards, so start helper threads before pinning.
 - ``lock_memory`` (mlockall) and ``freeze_gc`` act on the whole process.
+- ``idle_poll`` (:mod:`~reflexd.daemon.loop.idle_poll`) acts on the CPUs the
+  calling thread may run on, as they are after ``cpu_affinity``: the PM QoS
+  latency request where a cpuidle driver is active (every CPU), else a
+  SCHED_IDLE poller on each of those CPUs.
 
 Timer slack matters only while the thread is not real-time: the kernel
 applies no slack to SCHED_FIFO threads (since Linux 6.7 their slack even
@@ -41,6 +46,8 @@ import os
 import sys
 from dataclasses import dataclass, field
 
+from reflexd.daemon.loop import idle_poll as _idle
+
 __all__ = [
     "STEP_NAMES",
     "RealtimePolicy",
@@ -60,7 +67,7 @@ _MCL_FUTURE = 2
 _PR_SET_TIMERSLACK = 29
 _PR_GET_TIMERSLACK = 30
 
-STEP_NAMES = ("freeze_gc", "lock_memory", "cpu_affinity", "timer_slack", "sched_fifo")
+STEP_NAMES = ("freeze_gc", "lock_memory", "cpu_affinity", "idle_poll", "timer_slack", "sched_fifo")
 """The steps, in the order they are attempted and reported."""
 
 
@@ -74,6 +81,8 @@ class RealtimePolicy:
         cpu: CPU index to pin the calling thread to.
         freeze_gc: ``gc.collect(); gc.freeze(); gc.disable()`` (see :func:`apply_realtime`).
         timer_slack_ns: the calling thread's timer slack, ns (>= 1).
+        idle_poll: keep the CPUs the thread may run on out of their idle state
+            (:mod:`~reflexd.daemon.loop.idle_poll`).
 
     Raises:
         ValueError: a priority outside 1..99, a negative CPU, a slack < 1 ns.
@@ -84,6 +93,7 @@ class RealtimePolicy:
     cpu: int | None = None
     freeze_gc: bool = True
     timer_slack_ns: int | None = 1
+    idle_poll: bool = True
 
     def __post_init__(self) -> None:
         if self.fifo_priority is not None and not 1 <= self.fifo_priority <= 99:
@@ -96,7 +106,8 @@ class RealtimePolicy:
     @classmethod
     def none(cls) -> RealtimePolicy:
         """A policy that requests nothing."""
-        return cls(fifo_priority=None, lock_memory=False, cpu=None, freeze_gc=False, timer_slack_ns=None)
+        return cls(fifo_priority=None, lock_memory=False, cpu=None, freeze_gc=False, timer_slack_ns=None,
+                   idle_poll=False)
 
 
 class StepStatus(enum.StrEnum):
@@ -142,6 +153,7 @@ class _Previous:
     affinity: frozenset[int] | None = None
     timer_slack_ns: int | None = None
     gc_enabled: bool = True
+    idle_hold: _idle.Hold | None = None
 
 
 @dataclass(frozen=True)
@@ -256,6 +268,34 @@ def _pin_cpu(cpu: int) -> StepResult:
     return StepResult("cpu_affinity", StepStatus.APPLIED, f"calling thread pinned to CPU {cpu}")
 
 
+def _keep_awake() -> tuple[StepResult, _idle.Hold | None]:
+    """The ``idle_poll`` step, on the CPUs the calling thread may run on now."""
+    cpus = frozenset(os.sched_getaffinity(0))
+    listed = ",".join(str(c) for c in sorted(cpus))
+    driver = _idle.cpuidle_driver()
+    if driver is not None:
+        try:
+            hold = _idle.hold_dma_latency()
+        except OSError as exc:
+            return StepResult("idle_poll", StepStatus.REFUSED,
+                              f"cpuidle driver {driver}: {_idle.DMA_LATENCY}: "
+                              f"{_errno_text(exc.errno) if exc.errno else exc}; needs root or write access "
+                              "to it (a udev rule; systemd: DeviceAllow=)", exc.errno), None
+        return StepResult("idle_poll", StepStatus.APPLIED,
+                          f"cpuidle driver {driver}: {_idle.DMA_LATENCY} held at 0 us "
+                          "(every CPU polls when idle)"), hold
+    try:
+        hold = _idle.start_pollers(cpus)
+    except ModuleNotFoundError:
+        return StepResult("idle_poll", StepStatus.UNSUPPORTED,
+                          f"no cpuidle driver, and {_idle.POLLER_MODULE} is not built"), None
+    except (OSError, RuntimeError) as exc:
+        return StepResult("idle_poll", StepStatus.REFUSED, f"SCHED_IDLE pollers: {exc}",
+                          getattr(exc, "errno", None)), None
+    return StepResult("idle_poll", StepStatus.APPLIED,
+                      f"no cpuidle driver (idle CPUs halt): a SCHED_IDLE poller on CPU {listed}"), hold
+
+
 def _set_timer_slack(slack_ns: int) -> tuple[StepResult, int | None]:
     try:
         libc = _load_libc()
@@ -302,7 +342,7 @@ def apply_realtime(policy: RealtimePolicy) -> RealtimeReport:
     """Attempt each requested step of ``policy`` independently; never raises for a refusal.
 
     Steps, in order: ``freeze_gc``, ``lock_memory``, ``cpu_affinity``,
-    ``timer_slack``, ``sched_fifo`` (see the module docstring for which act on
+    ``idle_poll``, ``timer_slack``, ``sched_fifo`` (see the module docstring for which act on
     the calling thread). Nothing is logged here: pass the report to
     :meth:`RealtimeReport.log` once.
 
@@ -329,6 +369,7 @@ def apply_realtime(policy: RealtimePolicy) -> RealtimeReport:
         "freeze_gc": policy.freeze_gc,
         "lock_memory": policy.lock_memory,
         "cpu_affinity": policy.cpu is not None,
+        "idle_poll": policy.idle_poll,
         "timer_slack": policy.timer_slack_ns is not None,
         "sched_fifo": policy.fifo_priority is not None,
     }
@@ -351,6 +392,9 @@ def apply_realtime(policy: RealtimePolicy) -> RealtimeReport:
     if policy.cpu is not None:
         previous_affinity = frozenset(os.sched_getaffinity(0))
         results["cpu_affinity"] = _pin_cpu(policy.cpu)
+    idle_hold = None
+    if policy.idle_poll:
+        results["idle_poll"], idle_hold = _keep_awake()
     if policy.timer_slack_ns is not None:
         results["timer_slack"], previous_slack = _set_timer_slack(policy.timer_slack_ns)
     if policy.fifo_priority is not None:
@@ -361,7 +405,8 @@ def apply_realtime(policy: RealtimePolicy) -> RealtimeReport:
     steps = tuple(results.get(name, StepResult(name, StepStatus.NOT_REQUESTED)) for name in STEP_NAMES)
     return RealtimeReport(steps, _Previous(
         scheduler=previous_scheduler, sched_priority=previous_priority,
-        affinity=previous_affinity, timer_slack_ns=previous_slack, gc_enabled=previous_gc))
+        affinity=previous_affinity, timer_slack_ns=previous_slack, gc_enabled=previous_gc,
+        idle_hold=idle_hold))
 
 
 # -- undo ------------------------------------------------------------------------
@@ -426,6 +471,8 @@ def undo_realtime(report: RealtimeReport) -> None:
             os.sched_setaffinity(0, prev.affinity)
         except OSError as exc:
             errors.append(exc)
+    if prev.idle_hold is not None:
+        prev.idle_hold.release()
     if "lock_memory" in applied:
         try:
             unlock_memory()

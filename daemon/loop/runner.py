@@ -883,7 +883,8 @@ class Runner:
             r.server.start()
         if r.realtime:
             r.rt_report = apply_realtime(RealtimePolicy(fifo_priority=run.realtime_fifo_priority,
-                                                        lock_memory=run.lock_memory, cpu=run.realtime_cpu))
+                                                        lock_memory=run.lock_memory, cpu=run.realtime_cpu,
+                                                        idle_poll=run.idle_poll))
             r.rt_report.log(log)
             if r.rt_report.step("sched_fifo").applied:
                 # the threads sharing the interpreter lock run just below the loop (gil_ceiling)

@@ -162,7 +162,7 @@ def test_refusals_are_recorded_with_the_errno_text_and_never_raise(monkeypatch) 
     monkeypatch.setattr(os, "sched_setaffinity", refuse_affinity)
     monkeypatch.setattr(rt, "_libc", _RefusingLibc())
     report = apply_realtime(RealtimePolicy(fifo_priority=50, lock_memory=True, cpu=0,
-                                           freeze_gc=False, timer_slack_ns=1))
+                                           freeze_gc=False, timer_slack_ns=1, idle_poll=False))
     expected = {"sched_fifo": errno.EPERM, "lock_memory": errno.ENOMEM,
                 "cpu_affinity": errno.EINVAL, "timer_slack": errno.EPERM}
     for name, err in expected.items():
@@ -183,7 +183,7 @@ def test_fifo_is_requested_with_reset_on_fork(monkeypatch) -> None:
     monkeypatch.setattr(os, "sched_setscheduler",
                         lambda pid, policy, param: calls.append((pid, policy, param.sched_priority)))
     report = apply_realtime(RealtimePolicy(fifo_priority=70, lock_memory=False, freeze_gc=False,
-                                           timer_slack_ns=None))
+                                           timer_slack_ns=None, idle_poll=False))
     assert calls == [(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, 70)]
     assert report.step("sched_fifo").applied
 
@@ -193,7 +193,7 @@ def test_without_reset_on_fork_it_falls_back_to_plain_fifo_and_says_so(monkeypat
     monkeypatch.setattr(os, "sched_setscheduler", lambda pid, policy, param: calls.append(policy))
     monkeypatch.delattr(os, "SCHED_RESET_ON_FORK", raising=False)
     report = apply_realtime(RealtimePolicy(fifo_priority=70, lock_memory=False, freeze_gc=False,
-                                           timer_slack_ns=None))
+                                           timer_slack_ns=None, idle_poll=False))
     assert calls == [os.SCHED_FIFO]
     fifo = report.step("sched_fifo")
     assert fifo.applied and "unavailable" in fifo.detail and "inherit" in fifo.detail
@@ -207,7 +207,7 @@ def test_other_platforms_report_every_requested_step_unsupported(monkeypatch) ->
     assert all("darwin" in r.detail for r in report.steps)
     assert gc.isenabled() == gc_before and gc.get_freeze_count() == 0
     report = apply_realtime(RealtimePolicy(fifo_priority=None, lock_memory=False, freeze_gc=False,
-                                           timer_slack_ns=None))
+                                           timer_slack_ns=None, idle_poll=False))
     assert all(r.status is StepStatus.NOT_REQUESTED for r in report.steps)
 
 
@@ -243,7 +243,7 @@ def test_nothing_refused_nothing_warned(caplog) -> None:
 def test_restore_gc_undoes_freeze() -> None:
     was_enabled = gc.isenabled()
     report = apply_realtime(RealtimePolicy(fifo_priority=None, lock_memory=False, freeze_gc=True,
-                                           timer_slack_ns=None))
+                                           timer_slack_ns=None, idle_poll=False))
     try:
         assert report.step("freeze_gc").applied
         assert not gc.isenabled() and gc.get_freeze_count() > 0

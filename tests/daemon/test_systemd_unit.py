@@ -119,7 +119,8 @@ def test_required_settings(unit):
     assert one(unit, s, "NoNewPrivileges") == "true"
     assert one(unit, s, "PrivateTmp") == "true"
     assert one(unit, s, "DevicePolicy") == "closed"
-    assert sorted(values(unit, s, "DeviceAllow")) == ["char-ttyACM rw", "char-ttyUSB rw"]
+    assert sorted(values(unit, s, "DeviceAllow")) == [
+        "/dev/cpu_dma_latency w", "char-ttyACM rw", "char-ttyUSB rw"]
     assert sorted(one(unit, s, "RestrictAddressFamilies").split()) == [
         "AF_BLUETOOTH", "AF_CAN", "AF_NETLINK", "AF_UNIX"]
     assert one(unit, s, "KillSignal") == "SIGTERM"
@@ -324,6 +325,15 @@ def test_serial_adapter_rules(rules):
     assert len(latency) == 1
     assert assigned(latency[0], "ATTR", "latency_timer") == "1"
     assert match(latency[0], "SUBSYSTEM") == "usb-serial" and match(latency[0], "DRIVER") == "ftdi_sio"
+
+
+def test_cpu_latency_request_rule(rules):
+    """The service (group reflexd) may write the CPU latency request that run.idle_poll holds."""
+    latency = [r for r in rules if match(r, "KERNEL") == "cpu_dma_latency"]
+    assert len(latency) == 1
+    r = latency[0]
+    assert match(r, "SUBSYSTEM") == "misc"
+    assert assigned(r, "GROUP") == "reflexd" and assigned(r, "MODE") == "0660"
 
 
 def test_rule_grammar_check_catches_mistakes():
