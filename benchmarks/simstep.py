@@ -22,8 +22,9 @@ is deterministic), ``--repeat`` times each:
   ``write in the closed loop`` is the write as ``control.py`` times it;
 * the stage rows come from a second, instrumented replay: ``stepSimulation``
   and the joint-state read (``getJointStates``) timed around the PyBullet
-  calls, the sensor model as the sample's time minus its state read (so it
-  includes the timing wrapper's own cost, well under a microsecond), and the
+  calls, the sensor model as ``SimArm._take_sample``'s time where the arm has
+  it, else as the sample's time minus its state read (so it includes the
+  timing wrapper's own cost, well under a microsecond), and the
   force application (the push's PyBullet call with the tip kinematics) where
   the arm has it as a method of its own (``-`` otherwise).
 
@@ -74,7 +75,7 @@ ROWS = (
     ("write_loop", "write in the closed loop (as control.py)"),
     ("step", "stepSimulation alone"),
     ("read", "state read (getJointStates)"),
-    ("sensor", "sensor model (sample minus state read)"),
+    ("sensor", "sensor model (the measurement and the sample)"),
     ("force", "force application (push, in its window)"),
 )
 
@@ -173,14 +174,18 @@ def replay_stages_ns(cfg, torques: np.ndarray) -> dict[str, np.ndarray]:
     try:
         arm = sim_arm.SimArm(cfg)
         with arm:
-            sample = arm._sample
-            force = getattr(arm, "_apply_tip_force", None)
+            # the measurement and the sample: _take_sample where the arm has it (its
+            # state read is apart), else the whole _sample minus its state read
+            separate = hasattr(arm, "_take_sample")
+            sample_name = "_take_sample" if separate else "_sample"
+            sample = getattr(arm, sample_name)
 
             def timed_sample(*a, **kw):
                 t0 = clock()
                 sample(*a, **kw)
                 sample_ns.append(clock() - t0)
-            arm._sample = timed_sample
+            setattr(arm, sample_name, timed_sample)
+            force = getattr(arm, "_apply_tip_force", None)
             if force is not None:
                 def timed_force(*a, **kw):
                     t0 = clock()
@@ -194,8 +199,9 @@ def replay_stages_ns(cfg, torques: np.ndarray) -> dict[str, np.ndarray]:
     finally:
         sim_arm.p = saved
     read = np.array(timed.ns["getJointStates"])
-    return {"step": np.array(timed.ns["stepSimulation"]), "read": read,
-            "sensor": np.array(sample_ns) - read, "force": np.array(force_ns)}
+    sensor = np.array(sample_ns) - (0 if separate else read)
+    return {"step": np.array(timed.ns["stepSimulation"]), "read": read, "sensor": sensor,
+            "force": np.array(force_ns)}
 
 
 def measure(repeat: int, trajectories: Path | None) -> dict[str, list[int]]:

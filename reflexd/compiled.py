@@ -3,7 +3,8 @@
 The control tick's arithmetic has C implementations beside its Python code
 (``reflexd.skills._ckernels``: the joint reference, the law, the DMP stepper;
 ``reflexd.daemon.safety._cchecks``: the supervisor's healthy-tick test;
-``reflexd.drivers.touch._cmodel``: the Touch model's sample arrays), built by
+``reflexd.drivers.touch._cmodel``: the Touch model's sample arrays;
+``reflexd.sim_backend._csim``: the simulated Touch's write), built by
 ``pip install`` (``setup.py``). Each gives the bits of the Python code it
 replaces (their tests compare them), so the choice is one of speed only.
 

@@ -82,7 +82,11 @@ command, one ``stepSimulation`` and the joint-state read (three PyBullet
 calls, most of its time), plus the sensor model and the sample; the per-step
 Python works in plain floats with the same IEEE operations as the array
 expressions (samples equal bit for bit) and builds the sample with
-:meth:`~reflexd.drivers.types.ArmState.trusted`.
+:meth:`~reflexd.drivers.types.ArmState.trusted`. Where the extension
+``reflexd.sim_backend._csim`` is built (``sim_backend/csim.c``; the Python code
+otherwise, or with ``REFLEXD_KERNELS=python``), the saturation, the friction,
+the three PyBullet calls (through the same Python functions, with the same
+arguments) and the state read are one compiled call, the Python code's bits.
 """
 
 from __future__ import annotations
@@ -93,6 +97,7 @@ from importlib.resources import as_file
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from reflexd import compiled
 from reflexd.checks import config_or_default
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.touch.inertia import urdf_resource
@@ -103,6 +108,8 @@ from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.sim_backend.pybullet_import import load as _load_pybullet
 
 p = _load_pybullet()  # the pybullet module, without its build banner on stdout
+#: the compiled write (``sim_backend/csim.c``), or None (then the Python float code)
+_CSIM = compiled.load("reflexd.sim_backend._csim")
 
 __all__ = ["SimArm"]
 
@@ -200,6 +207,7 @@ class SimArm(TouchModelArm):
         self._q_meas = [0.0, 0.0, 0.0]
         self._p_true: list[float] | None = None  # the true tool point of the sample, if known
         self._state: ArmState | None = None
+        self._cstep = None  # the compiled write of the open simulation (None: the Python code)
 
     # -- lifecycle hooks -------------------------------------------------------
     def _open(self) -> None:
@@ -252,6 +260,9 @@ class SimArm(TouchModelArm):
             p.resetJointState(body, j, q, 0.0, physicsClientId=cid)
         self._add_environment(cid)
         self._body, self._joints, self._tip = body, joints, tip
+        self._cstep = None if _CSIM is None else _CSIM.Stepper(
+            p.setJointMotorControlArray, p.stepSimulation, p.getJointStates, body, joints, p.TORQUE_CONTROL,
+            cid, self._tau_max, self._fric_b, self._fric_c, self._fric_w)
         self._step = 0
         self._rng = np.random.default_rng(cfg.seed)
         self._sample(cid, first=True)
@@ -276,6 +287,7 @@ class SimArm(TouchModelArm):
     def _close(self) -> None:
         cid, self._cid = self._cid, None
         self._state = None
+        self._cstep = None
         if cid is not None and p.isConnected(physicsClientId=cid):
             p.disconnect(physicsClientId=cid)
 
@@ -286,6 +298,22 @@ class SimArm(TouchModelArm):
     def _write(self, tau_nm: np.ndarray) -> None:
         cid = self._cid
         assert cid is not None
+        if self._hand is not None or self._push_steps[0] <= self._step < self._push_steps[1]:
+            # an external force set before the step, like the motor command: their order is the
+            # step's business, not the arm's (both act during it)
+            self._apply_tip_force(cid)
+        cstep = self._cstep
+        if cstep is not None:
+            # the same saturation, friction, calls and state read in one compiled call (csim.c)
+            q_true, qd_true = cstep.step(tau_nm, self._qd_true)
+        else:
+            q_true, qd_true = self._step_python(cid, tau_nm)
+        self._step += 1
+        self._take_sample(q_true, qd_true)
+
+    def _step_python(self, cid: int, tau_nm: np.ndarray) -> tuple[list[float], list[float]]:
+        """Saturation, friction, the motor command, one step and the joint-state read:
+        the true (q, qd) after the step, device joints, three floats each."""
         t1, t2, t3 = tau_nm.tolist()
         m1, m2, m3 = self._tau_max
         # The amplifiers saturate. An accepted command is within the limits up to
@@ -297,14 +325,11 @@ class SimArm(TouchModelArm):
         t1 -= b[0] * w1 + c[0] * math.tanh(w1 / w)
         t2 -= b[1] * w2 + c[1] * math.tanh(w2 / w)
         t3 -= b[2] * w3 + c[2] * math.tanh(w3 / w)
-        if self._hand is not None or self._push_steps[0] <= self._step < self._push_steps[1]:
-            self._apply_tip_force(cid)
         # Device torques -> serial (URDF) joint torques: tau_serial = T^T tau_dev.
         p.setJointMotorControlArray(self._body, self._joints, p.TORQUE_CONTROL,
                                     forces=[t1, t2 + t3, t3], physicsClientId=cid)
         p.stepSimulation(cid)
-        self._step += 1
-        self._sample(cid)
+        return self._joint_states(cid)
 
     def _apply_tip_force(self, cid: int) -> None:
         """The push (inside its window) plus the hand's force, at the true tip, for this step.
@@ -359,10 +384,18 @@ class SimArm(TouchModelArm):
         :meth:`ArmState.trusted`: its arrays are (3,) float64 and its stamp an
         int by construction.
         """
+        q_true, qd_true = self._joint_states(cid)
+        self._take_sample(q_true, qd_true, first)
+
+    def _joint_states(self, cid: int) -> tuple[list[float], list[float]]:
+        """The true (q, qd) of the device joints (the serial elbow made absolute)."""
         s1, s2, s3 = p.getJointStates(self._body, self._joints, cid)
         q2, v2 = s2[_JOINT_STATE_POSITION], s2[_JOINT_STATE_VELOCITY]
-        q_true = [s1[_JOINT_STATE_POSITION], q2, q2 + s3[_JOINT_STATE_POSITION]]
-        qd_true = [s1[_JOINT_STATE_VELOCITY], v2, v2 + s3[_JOINT_STATE_VELOCITY]]
+        return ([s1[_JOINT_STATE_POSITION], q2, q2 + s3[_JOINT_STATE_POSITION]],
+                [s1[_JOINT_STATE_VELOCITY], v2, v2 + s3[_JOINT_STATE_VELOCITY]])
+
+    def _take_sample(self, q_true: list[float], qd_true: list[float], first: bool = False) -> None:
+        """The measurement of the true state (q_true, qd_true) and the sample made of it."""
         self._q_true, self._qd_true = q_true, qd_true
         if self._ideal_sensor:
             q_meas, qd_meas = q_true, qd_true

@@ -1,5 +1,5 @@
 /* What reflexd's C extensions share (``skills/ckernels.c``, ``drivers/touch/cmodel.c``,
- * ``daemon/safety/checks.c``): reading numpy arrays and floats from the arguments,
+ * ``daemon/safety/checks.c``, ``sim_backend/csim.c``): reading numpy arrays and floats from the arguments,
  * Python's two-float max and min, and the Touch's kinematics as the Python code of
  * ``drivers/touch/model.py`` computes them, expression for expression (built without
  * floating-point contraction and with every math function a libm call, so the same
