@@ -9,7 +9,9 @@ Run::
    condition, seed 0) and saved to a temporary folder.
 2. ``realtime``: ``--duration-s`` (60 s; 10 s with ``--quick``) at 1 kHz with
    the MCAP log on, the control socket on and a client process asking
-   ``status`` ``--socket-rate-hz`` times a second (50), so the loop shares the
+   ``status`` ``--socket-rate-hz`` times a second (50), in the daemon's default
+   realtime configuration (``--no-fifo``, ``--no-lock-memory``,
+   ``--no-idle-poll`` and ``--cpu`` change it), so the loop shares the
    GIL with a busy socket thread (the client is another program, as ``reflexd
    status`` is, so it does not take the daemon's GIL). Reported from
    the pacer: period error (lateness of each tick's wake-up after its absolute
@@ -33,9 +35,10 @@ Run::
    write, which the tick itself measures; its goal excludes the hand-off,
    shown beside it), the other every stage: arm read, EMG
    poll, the two reference steppers, the joint reference, the law, the
-   supervisor, the write (its ``check_torque`` also on its own line), the
-   log hand-off, and the rest of :meth:`Tick.step` (the glue and the
-   record). Each stage is summed per tick (two stepper calls a tick), p50 and
+   supervisor, the write (its ``check_torque`` and PyBullet's three calls,
+   the motor command, the step and the joint-state read, also on lines of
+   their own), the log hand-off, and the rest of :meth:`Tick.step` (the glue
+   and the record). Each stage is summed per tick (two stepper calls a tick), p50 and
    p99 over the ticks; a shim adds about ``shim overhead`` to every stage it
    wraps, which is why the controller tick comes from the run with one shim.
    ``--repeats`` runs of each, figures from the run with the lowest p50.
@@ -91,6 +94,7 @@ from reflexd.daemon.runlog.logger import Logger  # noqa: E402
 from reflexd.daemon.safety.supervisor import Supervisor  # noqa: E402
 from reflexd.daemon.safety.types import SupervisorConfig
 from reflexd.drivers import arm as arm_module  # noqa: E402
+from reflexd.sim_backend import arm as sim_arm_module  # noqa: E402
 from reflexd.sim_backend.arm import SimArm  # noqa: E402
 from reflexd.sim_backend.demonstrator.trials import synthesize  # noqa: E402
 from reflexd.skills.impedance import TdeImpedanceLaw  # noqa: E402
@@ -107,6 +111,7 @@ GOAL_LOCKSTEP_TPS = 10000.0
 GOAL_CONTROLLER_P50_US = 40.0
 GOAL_CONTROLLER_P99_US = 100.0
 GOAL_WRITE_P50_US = 20.0
+GOAL_TICK_COST_US = 100.0
 DEFAULT_OVERRUN_LIMIT = SupervisorConfig().max_consecutive_overruns
 
 
@@ -199,6 +204,7 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                                 "run.socket": str(sock), "run.realtime_cpu": args.cpu,
                                 "run.lock_memory": not args.no_lock_memory,
                                 "run.realtime_fifo_priority": None if args.no_fifo else 80,
+                                "run.idle_poll": not args.no_idle_poll,
                                 "supervisor.max_consecutive_overruns": args.overrun_limit,
                                 # nor does a bad second: the measurement runs its full length
                                 "supervisor.max_overrun_fraction": 1.0})
@@ -238,6 +244,10 @@ STAGES = (
     ("check_torque (in the write)", arm_module, "check_torque"),
     ("log hand-off (Logger.put)", Logger, "put"),
 )
+#: PyBullet's functions the simulated arm's write calls, timed as one stage (summed
+#: per tick): the part of the write that is PyBullet's own
+PYBULLET_STAGE = "PyBullet's three calls (motor command, step, state read; in the write)"
+PYBULLET_CALLS = ("setJointMotorControlArray", "stepSimulation", "getJointStates")
 #: stages called inside Tick.step (the rest of Tick.step is its glue and the record)
 IN_STEP = ("arm read", "EMG poll", "reference steppers (2)", "joint reference", "law", "supervisor check",
            "write (check_torque + PyBullet)")
@@ -336,6 +346,8 @@ def staged_run(skill_path: Path, folder: Path, duration_s: float, every_stage: b
     if every_stage:
         for stage, owner, name in STAGES:
             sc.patch(owner, name, stage)
+        for name in PYBULLET_CALLS:  # on the module: the arm takes them when it opens
+            sc.patch(sim_arm_module.p, name, PYBULLET_STAGE)
     else:
         sc.patch(Logger, "put", "log hand-off (Logger.put)")
     sc.patch_step()
@@ -374,7 +386,7 @@ def stage_rows(per_run: list[dict[str, np.ndarray]], controller_runs: list[dict[
              check(w50 <= GOAL_WRITE_P50_US, f"p50 ≤ {GOAL_WRITE_P50_US:g} µs"))]
     best = min(per_run, key=lambda run: q(run["Tick.step"], 50))
     rest = best["Tick.step"] - sum(best[s] for s in IN_STEP)
-    for stage, _, _ in STAGES:
+    for stage in (*(s for s, _, _ in STAGES), PYBULLET_STAGE):
         rows.append((stage, f"{q(best[stage], 50):.1f} µs", f"{q(best[stage], 99):.1f} µs", "—"))
     rows.append(("rest of Tick.step (glue, record)", f"{q(rest, 50):.1f} µs", f"{q(rest, 99):.1f} µs",
                  "—"))
@@ -457,7 +469,8 @@ def realtime_rows(rt: RunResult, rt_wall_s: float, hammer: StatusHammer,
         ("missed deadlines", f"{missed} ({missed_pct:.3f} %) in {t['overruns']} overrun(s), "
                              f"longest streak {t['max_overrun_streak']}",
          check(missed_pct <= GOAL_MISSED_PCT, f"≤ {GOAL_MISSED_PCT:g} %")),
-        ("tick cost p50 / p99", f"{us(t['tick_cost_p50_ns'])} / {us(t['tick_cost_p99_ns'])}", "—"),
+        ("tick cost p50 / p99", f"{us(t['tick_cost_p50_ns'])} / {us(t['tick_cost_p99_ns'])}",
+         check(t["tick_cost_p50_ns"] <= GOAL_TICK_COST_US * 1e3, f"p50 ≤ {GOAL_TICK_COST_US:g} µs")),
         ("tick cost p99.9 / max", f"{us(t['tick_cost_p999_ns'])} / {us(t['tick_cost_max_ns'])}", "—"),
         ("log queue drops", str(rt.log_drops), check(rt.log_drops == 0, "0")),
         ("log written", f"{log_bytes / 1e6:.1f} MB in {len(rt.log_files)} file(s)", "—"),
@@ -467,8 +480,9 @@ def realtime_rows(rt: RunResult, rt_wall_s: float, hammer: StatusHammer,
          f"reply p50 {pct(hammer.latencies_s, 50) * 1e3:.2f} ms, "
          f"p99 {pct(hammer.latencies_s, 99) * 1e3:.2f} ms",
          check(not hammer.errors, "no failures")),
-        ("SCHED_FIFO / mlockall", f"{steps['sched_fifo']['status']} / {steps['lock_memory']['status']}",
-         "—"),
+        ("SCHED_FIFO / mlockall / idle CPUs polled",
+         f"{steps['sched_fifo']['status']} / {steps['lock_memory']['status']} / "
+         f"{steps['idle_poll']['status'] if 'idle_poll' in steps else 'not requested'}", "—"),
     ]
     return rows
 
@@ -559,6 +573,7 @@ def live_runs(skill_path: Path, folder: Path, args: argparse.Namespace) -> list[
                     "run.log_overwrite": True, "run.realtime_cpu": args.cpu,
                     "run.lock_memory": not args.no_lock_memory,
                     "run.realtime_fifo_priority": None if args.no_fifo else 80,
+                    "run.idle_poll": not args.no_idle_poll,
                     "supervisor.max_consecutive_overruns": args.overrun_limit,
                     "supervisor.max_overrun_fraction": 1.0}
             if v != variants[0]:
@@ -603,6 +618,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="with --pacing spin: busy-wait this long before each deadline, us (200)")
     ap.add_argument("--no-fifo", action="store_true",
                     help="default scheduling instead of SCHED_FIFO (run.realtime_fifo_priority = none)")
+    ap.add_argument("--no-idle-poll", action="store_true",
+                    help="let idle CPUs sleep (run.idle_poll = false)")
     ap.add_argument("--no-lock-memory", action="store_true",
                     help="do not ask for mlockall (run.lock_memory = false)")
     ap.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU (not pinned)")

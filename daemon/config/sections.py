@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 from reflexd.checks import Bounds
 from reflexd.daemon.config.loader import Key, derived_section
 from reflexd.daemon.config.values import (
+    AUTO_CPU,
     NO_EMG,
     NONNEGATIVE,
     POSITIVE,
@@ -42,6 +43,7 @@ from reflexd.daemon.config.values import (
     default_socket_path,
     set_field,
     spell,
+    toml_str,
 )
 from reflexd.daemon.loop.backends import ARM_BACKENDS, EMG_BACKENDS
 from reflexd.daemon.loop.clock import Pacing
@@ -160,7 +162,13 @@ class RunConfig:
             (:class:`~reflexd.daemon.safety.latch.StopLatch`), or None for
             :func:`~reflexd.daemon.config.values.default_state_dir`.
         realtime_fifo_priority: SCHED_FIFO priority 1-99 asked for, or None (default scheduling).
-        realtime_cpu: CPU to pin the control thread to, or None.
+        realtime_cpu: CPU to pin the control thread to; ``"auto"`` (the default): the
+            highest-numbered CPU the daemon may use, when it may use two or more
+            (CPU 0 takes most of a machine's housekeeping; a CPU kept for the loop
+            with ``isolcpus=`` is as a rule the last); None (``"none"``): no pinning.
+            A pinned loop keeps its CPU to itself: the log writer runs on the
+            others, and ``idle_poll`` keeps only that CPU polling. Two daemons on one
+            machine each need a CPU of their own.
         lock_memory: ask for mlockall.
         idle_poll: keep the CPUs the loop runs on out of their idle state while it
             runs in real time (:mod:`~reflexd.daemon.loop.idle_poll`: the PM QoS
@@ -193,7 +201,7 @@ class RunConfig:
     socket: Path = field(default_factory=default_socket_path)
     state_dir: Path | None = None
     realtime_fifo_priority: int | None = 80
-    realtime_cpu: int | None = None
+    realtime_cpu: int | str | None = AUTO_CPU
     lock_memory: bool = True
     idle_poll: bool = True
 
@@ -224,8 +232,12 @@ class RunConfig:
         set_field(self, "realtime_fifo_priority",
              check_integer("run.realtime_fifo_priority", self.realtime_fifo_priority, Bounds(ge=1, le=99),
                            optional=True))
-        set_field(self, "realtime_cpu",
-                  check_integer("run.realtime_cpu", self.realtime_cpu, NONNEGATIVE, optional=True))
+        if self.realtime_cpu != AUTO_CPU:
+            if isinstance(self.realtime_cpu, str):
+                raise ConfigError("run.realtime_cpu", f"expected an integer >= 0, {toml_str(AUTO_CPU)} or "
+                                  f"\"none\", got {spell(self.realtime_cpu)}")
+            set_field(self, "realtime_cpu",
+                      check_integer("run.realtime_cpu", self.realtime_cpu, NONNEGATIVE, optional=True))
         set_field(self, "lock_memory", check_bool("run.lock_memory", self.lock_memory))
         set_field(self, "idle_poll", check_bool("run.idle_poll", self.idle_poll))
 

@@ -63,6 +63,9 @@ __all__ = [
 
 #: The EMG backend name that means "no EMG": stiffness comes from the skill.
 NO_EMG = "none"
+#: ``run.realtime_cpu``'s default: the loop pinned to the highest-numbered CPU the
+#: daemon may use (:func:`~reflexd.daemon.loop.setup.loop_cpu`)
+AUTO_CPU = "auto"
 #: File name of the control socket inside the runtime directory.
 SOCKET_NAME = "reflexd.sock"
 #: The service's runtime directory (``RuntimeDirectory=reflexd``).

@@ -5,9 +5,9 @@ Waking from an idle state costs time, and more than the exit latency: on a
 virtual machine the kernel's idle loop halts the vCPU (HLT), the host gives the
 physical core to other work, and the loop's next wake-up pays the host's
 rescheduling and meets cold caches, so every stage of the tick runs slower.
-``benchmarks/loop.py`` measured it on a 2-core VM (10 s runs): the realtime
-tick cost 132 µs at the median with idle CPUs halting and 78 µs with them kept
-polling, against 61 µs back to back in lockstep. Real-time Linux practice is to forbid deep idle states while
+``benchmarks/loop.py`` measured it on a 2-core VM (20 s runs, the loop pinned):
+the realtime tick cost 121-145 µs at the median with the idle CPU halting and
+77-99 µs with it kept polling, against about 60 µs back to back in lockstep. Real-time Linux practice is to forbid deep idle states while
 a control loop runs (cyclictest holds ``/dev/cpu_dma_latency`` at 0 for that
 reason; libfranka's set-up guide turns frequency scaling off for the same one).
 
@@ -22,12 +22,16 @@ How, in two ways, by what the kernel offers:
   or systemd's ``DeviceAllow=``).
 * **no cpuidle driver** (``none``, or no such file: the default HLT idle of
   most VMs, where the request changes nothing): one SCHED_IDLE thread per CPU
-  the loop may run on (only its CPU when ``run.realtime_cpu`` pins it), pinned
-  there, spins on the CPU's pause hint (the C extension
-  ``reflexd.daemon.loop._idlepoll``). SCHED_IDLE means it runs only when nothing
-  else on that CPU wants to: any thread preempts it at its wake-up, so it takes
-  only time that would have been idle. It never takes the interpreter lock.
-  The threads stop with :meth:`Hold.release` and die with the process.
+  the loop may run on, pinned there, spins on the CPU's pause hint (the C
+  extension ``reflexd.daemon.loop._idlepoll``). SCHED_IDLE means it runs only
+  when nothing else on that CPU wants to: any thread preempts it at its
+  wake-up, so it takes only time that would have been idle. It never takes the
+  interpreter lock. The threads stop with :meth:`Hold.release` and die with
+  the process. With ``run.realtime_cpu = "auto"`` (the default) the loop is
+  pinned to one CPU, so one CPU polls: polling every CPU of the 2-core VM made
+  the tick a little cheaper still, but the host then took time back from the
+  busy VM (steal time 4-5 jiffies per 20 s run against 1-2) and the loop missed
+  1-15 deadlines per 20 s where it missed none with one CPU polled.
 
 The cost is the power of a busy CPU on each CPU polled while the loop runs
 (top shows each poller at 100 %). ``run.idle_poll = false`` turns it off: on a

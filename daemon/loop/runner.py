@@ -108,6 +108,7 @@ from reflexd.daemon.loop.setup import (
     build_emg,
     emg_filter_for,
     hold_gravity,
+    loop_cpu,
     make_clock,
     other_cpus,
     supervisor_settings,
@@ -848,7 +849,7 @@ class Runner:
             # lockstep runs as fast as the writer keeps up: wait rather than drop
             block_when_full=not realtime,
             # a loop pinned to a CPU keeps it to itself: the writer runs on the others
-            writer_cpus=other_cpus(run.realtime_cpu) if realtime else None, scene=scene,
+            writer_cpus=other_cpus(loop_cpu(run.realtime_cpu)) if realtime else None, scene=scene,
             live=self.config.live.host_port)
         if lg.live_address is not None:  # a warning: shown by default, and the server has no authentication
             log.warning("live view on ws://%s (Foxglove: Open connection, Foxglove WebSocket); it has no "
@@ -883,7 +884,8 @@ class Runner:
             r.server.start()
         if r.realtime:
             r.rt_report = apply_realtime(RealtimePolicy(fifo_priority=run.realtime_fifo_priority,
-                                                        lock_memory=run.lock_memory, cpu=run.realtime_cpu,
+                                                        lock_memory=run.lock_memory,
+                                                        cpu=loop_cpu(run.realtime_cpu),
                                                         idle_poll=run.idle_poll))
             r.rt_report.log(log)
             if r.rt_report.step("sched_fifo").applied:

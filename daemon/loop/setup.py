@@ -20,7 +20,7 @@ import numpy as np
 
 from reflexd.daemon.config.root import Config
 from reflexd.daemon.config.sections import RunConfig, SupervisorSection
-from reflexd.daemon.config.values import NO_EMG, ClockKind
+from reflexd.daemon.config.values import AUTO_CPU, NO_EMG, ClockKind
 from reflexd.daemon.loop.backends import arm_backend, emg_backend
 from reflexd.daemon.loop.clock import Clock, LockstepClock, RealtimeClock
 from reflexd.daemon.safety.types import SupervisorConfig
@@ -160,6 +160,18 @@ def make_clock(run: RunConfig, arm: Arm | None = None) -> Clock:
                              f'(touch), got run.arm = "{run.arm}"')
         return servo_clock
     return LockstepClock(0)
+
+
+def loop_cpu(setting: int | str | None) -> int | None:
+    """The CPU ``run.realtime_cpu`` pins the loop to: the number as it is, for
+    ``"auto"`` the highest-numbered CPU this process may use when it may use two
+    or more (None with one: there is nothing to keep apart), None for None."""
+    if setting != AUTO_CPU:
+        return None if setting is None else int(setting)
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = os.sched_getaffinity(0)
+    return max(cpus) if len(cpus) > 1 else None
 
 
 def other_cpus(cpu: int | None) -> set[int] | None:

@@ -76,7 +76,7 @@ def test_empty_file_gives_the_defaults():
     assert (r.arm, r.emg, r.skill, r.clock, r.rate_hz, r.duration_s, r.pacing) == (
         "sim", "sim", None, ClockKind.LOCKSTEP, 1000.0, None, Pacing.SLEEP)
     assert (r.log, r.log_required, r.log_rotate_mb, r.log_rotate_s) == (None, False, None, None)
-    assert (r.realtime_fifo_priority, r.realtime_cpu, r.lock_memory) == (80, None, True)
+    assert (r.realtime_fifo_priority, r.realtime_cpu, r.lock_memory, r.idle_poll) == (80, "auto", True, True)
     assert r.period_s == pytest.approx(1e-3)
     assert cfg.task == TaskConfig(None, None, None, None)
     assert cfg.supervisor == SupervisorSection(5.0, 100.0, False, 10, 0.05, 1000, 0.2, 0.01)
@@ -166,6 +166,9 @@ def test_an_error_names_the_file_the_key_and_the_value():
     ("[run]\nduration_s = nan", "run.duration_s", "finite"),
     ("[run]\nrealtime_fifo_priority = 100", "run.realtime_fifo_priority", "from 1 to 99"),
     ("[run]\nrealtime_cpu = -1", "run.realtime_cpu", "an integer >= 0"),
+    ('[run]\nrealtime_cpu = "last"', "run.realtime_cpu",
+     'expected an integer >= 0, "auto" or "none", got "last"'),
+    ("[run]\nidle_poll = 1", "run.idle_poll", "expected true or false, got 1"),
     ("[supervisor]\nmax_consecutive_overruns = 0", "supervisor.max_consecutive_overruns", ">= 1"),
     ("[supervisor]\nstop_ramp_s = -0.1", "supervisor.stop_ramp_s", ">= 0"),
     ("[supervisor]\nmax_overrun_fraction = 1.5", "supervisor.max_overrun_fraction", "in [0, 1], got 1.5"),
@@ -296,6 +299,10 @@ def test_check_for_run():
     with pytest.raises(ConfigError, match=r"^run\.skill: required"):
         Config().check_for_run()
     ok = Config().with_overrides(**{"run.skill": "s.json"})
+    # run.realtime_cpu: "auto" (the default), a CPU, or "none"
+    assert parse_config('[run]\nrealtime_cpu = "auto"').run.realtime_cpu == "auto"
+    assert parse_config("[run]\nrealtime_cpu = 1").run.realtime_cpu == 1
+    assert parse_config('[run]\nrealtime_cpu = "none"').run.realtime_cpu is None
     assert ok.check_for_run() is ok
     with pytest.raises(ConfigError, match=r"^run\.log_required: .* run\.log is none"):
         ok.with_overrides(**{"run.log_required": True}).check_for_run()

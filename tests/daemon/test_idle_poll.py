@@ -192,8 +192,26 @@ def test_a_realtime_run_polls_while_it_runs_and_lets_go_after(tmp_path, learned_
         "run.clock": "realtime", "run.duration_s": 0.3, "run.realtime_fifo_priority": None,
         "run.lock_memory": False, "run.state_dir": str(tmp_path / "state")})
     result = Runner(cfg, serve_socket=False).run()
-    step = result.timing["realtime"]["idle_poll"]
+    steps = result.timing["realtime"]
+    step = steps["idle_poll"]
     assert step["status"] == "applied" and "SCHED_IDLE" in step["detail"]
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) > 1:  # run.realtime_cpu "auto": the last CPU, and the poller on it alone
+        last = max(allowed)
+        assert steps["cpu_affinity"]["status"] == "applied"
+        assert steps["cpu_affinity"]["detail"].endswith(f"CPU {last}")
+        assert step["detail"].endswith(f"on CPU {last}")
     assert _idle_threads() == []
     off = Runner(cfg.with_overrides(**{"run.idle_poll": False}), serve_socket=False).run()
     assert off.timing["realtime"]["idle_poll"]["status"] == "not requested"
+
+
+def test_auto_pins_the_loop_to_the_last_cpu_when_there_are_two_or_more(monkeypatch):
+    from reflexd.daemon.loop.setup import loop_cpu, other_cpus
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 2, 5})
+    assert loop_cpu("auto") == 5 and other_cpus(loop_cpu("auto")) == {0, 2}
+    assert loop_cpu(2) == 2 and loop_cpu(None) is None
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {3})
+    assert loop_cpu("auto") is None  # one CPU: nothing to keep apart, nothing pinned
+    assert loop_cpu(3) == 3
