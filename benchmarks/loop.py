@@ -35,9 +35,10 @@ Run::
    write, which the tick itself measures; its goal excludes the hand-off,
    shown beside it), the other every stage: arm read, EMG
    poll, the two reference steppers, the joint reference, the law, the
-   supervisor, the write (its ``check_torque`` and PyBullet's three calls,
-   the motor command, the step and the joint-state read, also on lines of
-   their own), the log hand-off, and the rest of :meth:`Tick.step` (the glue
+   supervisor, the write (its ``check_torque``, which reads 0 where the
+   simulated arm's compiled write makes the acceptance test itself, and
+   PyBullet's three calls, the motor command, the step and the joint-state
+   read, also on lines of their own), the log hand-off, and the rest of :meth:`Tick.step` (the glue
    and the record). Each stage is summed per tick (two stepper calls a tick), p50 and
    p99 over the ticks; a shim adds about ``shim overhead`` to every stage it
    wraps, which is why the controller tick comes from the run with one shim.
@@ -201,7 +202,9 @@ def realtime_run(skill_path: Path, folder: Path, args: argparse.Namespace
                                 "run.hold_s": args.duration_s,  # the duration bounds the hold
                                 "run.pacing": args.pacing, "run.spin_margin_us": args.spin_margin_us,
                                 "run.log": str(folder / "realtime.mcap"),
-                                "run.socket": str(sock), "run.realtime_cpu": args.cpu,
+                                "run.socket": str(sock),
+                                # the daemon's own default ("auto") unless --cpu names one
+                                **({} if args.cpu is None else {"run.realtime_cpu": args.cpu}),
                                 "run.lock_memory": not args.no_lock_memory,
                                 "run.realtime_fifo_priority": None if args.no_fifo else 80,
                                 "run.idle_poll": not args.no_idle_poll,
@@ -570,7 +573,8 @@ def live_runs(skill_path: Path, folder: Path, args: argparse.Namespace) -> list[
             over = {"run.clock": "realtime", "run.duration_s": args.duration_s, "run.pacing": args.pacing,
                     "run.hold_s": args.duration_s,  # the full duration: the goal held after the task
                     "run.spin_margin_us": args.spin_margin_us, "run.log": str(folder / "live.mcap"),
-                    "run.log_overwrite": True, "run.realtime_cpu": args.cpu,
+                    "run.log_overwrite": True,
+                    **({} if args.cpu is None else {"run.realtime_cpu": args.cpu}),
                     "run.lock_memory": not args.no_lock_memory,
                     "run.realtime_fifo_priority": None if args.no_fifo else 80,
                     "run.idle_poll": not args.no_idle_poll,
@@ -622,7 +626,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="let idle CPUs sleep (run.idle_poll = false)")
     ap.add_argument("--no-lock-memory", action="store_true",
                     help="do not ask for mlockall (run.lock_memory = false)")
-    ap.add_argument("--cpu", type=int, default=None, help="pin the loop's thread to this CPU (not pinned)")
+    ap.add_argument("--cpu", default=None, type=lambda v: "none" if v == "none" else int(v),
+                    help="pin the loop's thread to this CPU, or 'none' (the daemon's default: "
+                         "run.realtime_cpu = \"auto\", the last CPU)")
     ap.add_argument("--overrun-limit", type=int, default=1000,
                     help="supervisor.max_consecutive_overruns of the realtime run (1000, so a stall "
                          f"does not end the measurement; the daemon's default is {DEFAULT_OVERRUN_LIMIT})")

@@ -35,7 +35,7 @@ from reflexd.drivers.device import Device
 from reflexd.drivers.errors import CommandRejected
 from reflexd.drivers.types import ArmState, TimeBase
 
-__all__ = ["Arm", "ArmLimits", "ArmModel", "ServoClock", "check_torque"]
+__all__ = ["TAU_TOLERANCE", "Arm", "ArmLimits", "ArmModel", "ServoClock", "check_torque"]
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ class ServoClock(Protocol):
 _FLOAT64 = np.dtype(np.float64)
 #: Relative tolerance of the torque-limit check: a command clamped to the limit passes
 #: whatever its last bit.
-_TAU_TOLERANCE = 1.0 + 1e-12
+TAU_TOLERANCE = 1.0 + 1e-12
 
 
 def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarray:
@@ -143,8 +143,8 @@ def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarr
         t1, t2, t3 = tau_nm.tolist()
         m1, m2, m3 = limits.tau_max_nm.tolist()
         # NaN and infinities fail these comparisons, as they fail the array check.
-        if (abs(t1) <= m1 * _TAU_TOLERANCE and abs(t2) <= m2 * _TAU_TOLERANCE
-                and abs(t3) <= m3 * _TAU_TOLERANCE):
+        if (abs(t1) <= m1 * TAU_TOLERANCE and abs(t2) <= m2 * TAU_TOLERANCE
+                and abs(t3) <= m3 * TAU_TOLERANCE):
             return tau_nm
     tau = np.asarray(tau_nm, dtype=float)
     if tau.shape != (3,):
@@ -155,7 +155,7 @@ def check_torque(device: str, tau_nm: np.ndarray, limits: ArmLimits) -> np.ndarr
             math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
         raise CommandRejected(device, "non-finite torque", tau.copy())
     m0, m1, m2 = limits.tau_max_nm.tolist()
-    slack = _TAU_TOLERANCE
+    slack = TAU_TOLERANCE
     if abs(t0) > m0 * slack or abs(t1) > m1 * slack or abs(t2) > m2 * slack:
         j = 0 if abs(t0) > m0 * slack else (1 if abs(t1) > m1 * slack else 2)
         raise CommandRejected(

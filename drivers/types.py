@@ -20,6 +20,7 @@ from enum import StrEnum
 import numpy as np
 
 __all__ = [
+    "ARM_STATE_FIELDS",
     "ArmState",
     "TimeBase",
     "EmgBatch",
@@ -91,8 +92,9 @@ _new_object = object.__new__
 # The slots' own setters: they bypass the frozen dataclass's __setattr__ (which
 # refuses every assignment) as dataclasses' generated __init__ does.
 # In the order of ArmState.trusted's arguments (a test checks they are all the fields).
-_ARM_STATE_SET = tuple(ArmState.__dict__[name].__set__ for name in (
-    "stamp_ns", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "p_board_tool_m"))
+#: ArmState's fields in the order of ArmState.trusted's arguments
+ARM_STATE_FIELDS = ("stamp_ns", "q_rad", "qd_rad_s", "gimbal_rad", "buttons", "p_board_tool_m")
+_ARM_STATE_SET = tuple(ArmState.__dict__[name].__set__ for name in ARM_STATE_FIELDS)
 
 
 class TimeBase(StrEnum):

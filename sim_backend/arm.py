@@ -86,7 +86,11 @@ expressions (samples equal bit for bit) and builds the sample with
 ``reflexd.sim_backend._csim`` is built (``sim_backend/csim.c``; the Python code
 otherwise, or with ``REFLEXD_KERNELS=python``), the saturation, the friction,
 the three PyBullet calls (through the same Python functions, with the same
-arguments) and the state read are one compiled call, the Python code's bits.
+arguments) and the state read are one compiled call, the Python code's bits;
+with an ideal sensor and no hand, so is the whole write outside a push: the
+boundary check's acceptance test (check_torque's comparisons; a command it
+does not accept goes to the Python check, which refuses it as for any arm),
+the step and the sample (``SimArm.write``).
 """
 
 from __future__ import annotations
@@ -99,11 +103,12 @@ from scipy.spatial.transform import Rotation
 
 from reflexd import compiled
 from reflexd.checks import config_or_default
+from reflexd.drivers.arm import TAU_TOLERANCE
 from reflexd.drivers.errors import DeviceError, NotOpen
 from reflexd.drivers.touch.inertia import urdf_resource
 from reflexd.drivers.touch.model import GRAVITY_M_S2
 from reflexd.drivers.touch.model_arm import TouchModelArm
-from reflexd.drivers.types import ArmState, Obstacle, TimeBase
+from reflexd.drivers.types import ARM_STATE_FIELDS, ArmState, Obstacle, TimeBase
 from reflexd.sim_backend.arm_config import SimArmConfig
 from reflexd.sim_backend.pybullet_import import load as _load_pybullet
 
@@ -208,6 +213,8 @@ class SimArm(TouchModelArm):
         self._p_true: list[float] | None = None  # the true tool point of the sample, if known
         self._state: ArmState | None = None
         self._cstep = None  # the compiled write of the open simulation (None: the Python code)
+        # ... and its whole write with the sample, for an ideal sensor and no hand (else None)
+        self._cwrite = None
 
     # -- lifecycle hooks -------------------------------------------------------
     def _open(self) -> None:
@@ -263,6 +270,12 @@ class SimArm(TouchModelArm):
         self._cstep = None if _CSIM is None else _CSIM.Stepper(
             p.setJointMotorControlArray, p.stepSimulation, p.getJointStates, body, joints, p.TORQUE_CONTROL,
             cid, self._tau_max, self._fric_b, self._fric_c, self._fric_w)
+        self._cwrite = None
+        if self._cstep is not None and self._ideal_sensor and self._hand is None:
+            # the sample as ArmState.trusted makes it: a bare instance, its slots set
+            self._cstep.enable_sample(ArmState, [ArmState.__dict__[n] for n in ARM_STATE_FIELDS],
+                                      self._model.sample_constants(), TAU_TOLERANCE, self._rate_hz)
+            self._cwrite = self._cstep.write
         self._step = 0
         self._rng = np.random.default_rng(cfg.seed)
         self._sample(cid, first=True)
@@ -287,13 +300,31 @@ class SimArm(TouchModelArm):
     def _close(self) -> None:
         cid, self._cid = self._cid, None
         self._state = None
-        self._cstep = None
+        self._cstep = self._cwrite = None
         if cid is not None and p.isConnected(physicsClientId=cid):
             p.disconnect(physicsClientId=cid)
 
     def _read(self) -> ArmState:
         assert self._state is not None
         return self._state
+
+    def write(self, tau_nm: np.ndarray) -> None:
+        """Command joint torques (3,), N m, for the next period (:meth:`Arm.write`).
+
+        With the compiled write armed (an ideal sensor, no hand) and no push acting,
+        one compiled call does the boundary check's acceptance test, the step and
+        the sample (``sim_backend/csim.c``: the same comparisons and the same bits).
+        A command it does not accept goes through :meth:`Arm.write` untouched, which
+        refuses it as for every arm (zero torque, CommandRejected) or takes it.
+        """
+        cwrite = self._cwrite
+        if cwrite is not None and not self._push_steps[0] <= self._step < self._push_steps[1]:
+            out = cwrite(tau_nm, self._qd_true, self._step + 1)
+            if out is not None:
+                self._state, self._q_true, self._qd_true, self._p_true = out
+                self._step += 1
+                return
+        super().write(tau_nm)
 
     def _write(self, tau_nm: np.ndarray) -> None:
         cid = self._cid

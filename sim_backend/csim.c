@@ -13,6 +13,21 @@
  *     joints: two new lists of three floats. ``tau``: the accepted command, three
  *     numbers (a float64 array, read in place when contiguous).
  *
+ * Stepper.enable_sample(cls, fields, kinematics, tau_tolerance, rate_hz)
+ *     arms write(): ``cls`` the sample's class (ArmState) and ``fields`` its six
+ *     slot descriptors in ArmState.trusted's order (the sample is made as trusted
+ *     makes it: a bare instance, every slot set), ``kinematics`` the model's 14
+ *     constants of fk (TouchModel.sample_constants()), ``tau_tolerance`` the
+ *     boundary check's relative slack (drivers.arm), ``rate_hz`` the step rate.
+ * Stepper.write(tau, qd_true, step) -> (state, q_true, qd_true, p_true) | None
+ *     a whole write of an arm with an ideal sensor and nothing pushing: the boundary
+ *     check's acceptance (check_torque's test on a float64 (3,) array: |tau_i| <=
+ *     tau_max_i * tolerance, NaN failing it), then step(), then the sample of the
+ *     true state stamped ``int(round(step * 1e9 / rate_hz))`` (q, qd, a zero gimbal,
+ *     p = fk(q), buttons 0) and the true tool point as a list. None, with nothing done, for a command the
+ *     test does not accept (a list, another dtype or shape, a NaN, an excess): the
+ *     caller's Python boundary check then refuses or takes it.
+ *
  * The arithmetic is SimArm._write's and _sample's Python float code expression for
  * expression, built without floating-point contraction and with tanh a libm call,
  * so the same bits. It saves the interpreter's work around the three calls, not the
@@ -30,7 +45,8 @@ typedef struct {
     PyObject_HEAD
     PyObject *set_motors, *step, *get_states;
     PyObject *motor_args, *motor_kwargs, *step_args, *state_args, *forces_key;
-    double tau_max[3], fric_b[3], fric_c[3], fric_w;
+    PyObject *state_cls, *fields[6];
+    double tau_max[3], fric_b[3], fric_c[3], fric_w, tau_tol, kin[14], rate_hz;
 } Stepper;
 
 static void stepper_dealloc(Stepper *self)
@@ -43,6 +59,9 @@ static void stepper_dealloc(Stepper *self)
     Py_XDECREF(self->step_args);
     Py_XDECREF(self->state_args);
     Py_XDECREF(self->forces_key);
+    Py_XDECREF(self->state_cls);
+    for (int i = 0; i < 6; i++)
+        Py_XDECREF(self->fields[i]);
     Py_TYPE(self)->tp_free((PyObject *)self);
 }
 
@@ -149,29 +168,11 @@ static PyObject *list3(double a, double b, double c)
     return l;
 }
 
-static PyObject *stepper_step(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
+/* saturation, friction, the motor command, one step and the joint-state read:
+ * the true state after the step in q[3], qd[3] (device joints); -1 with the
+ * exception set */
+static int physics_step(Stepper *self, double *t, const double *w, double *q, double *qd)
 {
-    if (nargs != 2) {
-        PyErr_SetString(PyExc_TypeError, "step(tau, qd_true) takes 2 arguments");
-        return NULL;
-    }
-    if (self->set_motors == NULL) {
-        PyErr_SetString(PyExc_RuntimeError, "Stepper used before __init__");
-        return NULL;
-    }
-    double t[3], w[3];
-    const double *td = NULL;
-    if (PyArray_Check(args[0])) {
-        td = rx_doubles(args[0], 3, 0, 0);
-        if (td == NULL)
-            PyErr_Clear();  /* not a contiguous float64 (3,): read it as a sequence */
-    }
-    if (td != NULL)
-        memcpy(t, td, sizeof t);
-    else if (three_floats(args[0], t, "tau") < 0)
-        return NULL;
-    if (three_floats(args[1], w, "qd_true") < 0)
-        return NULL;
     const double *m = self->tau_max;
     /* the amplifiers saturate (SimArm._write: min(max(t, -m), m) when any is outside) */
     if (!(-m[0] <= t[0] && t[0] <= m[0] && -m[1] <= t[1] && t[1] <= m[1] && -m[2] <= t[2] && t[2] <= m[2])) {
@@ -185,60 +186,230 @@ static PyObject *stepper_step(Stepper *self, PyObject *const *args, Py_ssize_t n
     /* device torques -> serial (URDF) joint torques: tau_serial = T^T tau_dev */
     PyObject *forces = list3(t[0], t[1] + t[2], t[2]);
     if (forces == NULL)
-        return NULL;
+        return -1;
     int err = PyDict_SetItem(self->motor_kwargs, self->forces_key, forces);
     Py_DECREF(forces);
     if (err < 0)
-        return NULL;
+        return -1;
     PyObject *r = PyObject_Call(self->set_motors, self->motor_args, self->motor_kwargs);
     /* drop the command list now: the dict must not keep the tick's floats alive */
     if (PyDict_SetItem(self->motor_kwargs, self->forces_key, Py_None) < 0) {
         Py_XDECREF(r);
-        return NULL;
+        return -1;
     }
     if (r == NULL)
-        return NULL;
+        return -1;
     Py_DECREF(r);
     r = PyObject_Call(self->step, self->step_args, NULL);
     if (r == NULL)
-        return NULL;
+        return -1;
     Py_DECREF(r);
     PyObject *states = PyObject_Call(self->get_states, self->state_args, NULL);
     if (states == NULL)
-        return NULL;
+        return -1;
     double q1, v1, q2, v2, q3, v3;
     if (!PyTuple_Check(states) || PyTuple_GET_SIZE(states) != 3) {
         Py_DECREF(states);
         PyErr_SetString(PyExc_TypeError, "getJointStates: three joint states expected");
-        return NULL;
+        return -1;
     }
     if (joint_state(states, 0, &q1, &v1) < 0 || joint_state(states, 1, &q2, &v2) < 0
             || joint_state(states, 2, &q3, &v3) < 0) {
         Py_DECREF(states);
-        return NULL;
+        return -1;
     }
     Py_DECREF(states);
     /* serial elbow -> the device's absolute q3 */
-    PyObject *q = list3(q1, q2, q2 + q3);
-    PyObject *qd = q ? list3(v1, v2, v2 + v3) : NULL;
-    if (qd == NULL) {
-        Py_XDECREF(q);
-        return NULL;
-    }
-    PyObject *out = PyTuple_New(2);
+    q[0] = q1; q[1] = q2; q[2] = q2 + q3;
+    qd[0] = v1; qd[1] = v2; qd[2] = v2 + v3;
+    return 0;
+}
+
+/* a tuple of the n new references in items (all released when one is NULL) */
+static PyObject *tuple_of(PyObject **items, int n)
+{
+    PyObject *out = NULL;
+    int ok = 1;
+    for (int i = 0; i < n; i++)
+        ok = ok && items[i] != NULL;
+    if (ok)
+        out = PyTuple_New(n);
     if (out == NULL) {
-        Py_DECREF(q);
-        Py_DECREF(qd);
+        for (int i = 0; i < n; i++)
+            Py_XDECREF(items[i]);
         return NULL;
     }
-    PyTuple_SET_ITEM(out, 0, q);
-    PyTuple_SET_ITEM(out, 1, qd);
+    for (int i = 0; i < n; i++)
+        PyTuple_SET_ITEM(out, i, items[i]);
     return out;
+}
+
+static PyObject *stepper_step(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "step(tau, qd_true) takes 2 arguments");
+        return NULL;
+    }
+    if (self->set_motors == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "Stepper used before __init__");
+        return NULL;
+    }
+    double t[3], w[3], q[3], qd[3];
+    const double *td = NULL;
+    if (PyArray_Check(args[0])) {
+        td = rx_doubles(args[0], 3, 0, 0);
+        if (td == NULL)
+            PyErr_Clear();  /* not a contiguous float64 (3,): read it as a sequence */
+    }
+    if (td != NULL)
+        memcpy(t, td, sizeof t);
+    else if (three_floats(args[0], t, "tau") < 0)
+        return NULL;
+    if (three_floats(args[1], w, "qd_true") < 0)
+        return NULL;
+    if (physics_step(self, t, w, q, qd) < 0)
+        return NULL;
+    PyObject *items[2] = {list3(q[0], q[1], q[2]), list3(qd[0], qd[1], qd[2])};
+    return tuple_of(items, 2);
+}
+
+static PyObject *stepper_enable_sample(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 5) {
+        PyErr_SetString(PyExc_TypeError,
+                        "enable_sample(cls, fields, kinematics, tau_tolerance, rate_hz) takes 5 arguments");
+        return NULL;
+    }
+    if (!PyType_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "enable_sample: cls must be a class");
+        return NULL;
+    }
+    PyObject *fields = PySequence_Fast(args[1], "enable_sample: fields must be a sequence");
+    if (fields == NULL)
+        return NULL;
+    if (PySequence_Fast_GET_SIZE(fields) != 6) {
+        Py_DECREF(fields);
+        PyErr_SetString(PyExc_ValueError, "enable_sample: six field descriptors expected");
+        return NULL;
+    }
+    for (int i = 0; i < 6; i++) {
+        PyObject *d = PySequence_Fast_GET_ITEM(fields, i);
+        if (Py_TYPE(d)->tp_descr_set == NULL) {
+            Py_DECREF(fields);
+            PyErr_SetString(PyExc_TypeError, "enable_sample: a field is not a settable slot descriptor");
+            return NULL;
+        }
+    }
+    const double *k = rx_doubles(args[2], 14, 0, 0);
+    double tol = k ? PyFloat_AsDouble(args[3]) : -1.0;
+    double rate = (k && !PyErr_Occurred()) ? PyFloat_AsDouble(args[4]) : -1.0;
+    if (k == NULL || PyErr_Occurred()) {
+        Py_DECREF(fields);
+        return NULL;
+    }
+    memcpy(self->kin, k, sizeof self->kin);
+    self->tau_tol = tol;
+    self->rate_hz = rate;
+    for (int i = 0; i < 6; i++) {
+        PyObject *d = PySequence_Fast_GET_ITEM(fields, i);
+        Py_INCREF(d);
+        Py_XSETREF(self->fields[i], d);
+    }
+    Py_DECREF(fields);
+    Py_INCREF(args[0]);
+    Py_XSETREF(self->state_cls, args[0]);
+    Py_RETURN_NONE;
+}
+
+/* Python's round(x) of a float, to an int: to the nearest, halves to even */
+static PyObject *py_round(double x)
+{
+    double r = round(x);
+    if (fabs(x - r) == 0.5)
+        r = 2.0 * round(x / 2.0);
+    return PyLong_FromDouble(r);
+}
+
+/* ArmState.trusted(values...): a bare instance with its six slots set */
+static PyObject *trusted_state(Stepper *self, PyObject **values)
+{
+    PyTypeObject *cls = (PyTypeObject *)self->state_cls;
+    PyObject *s = cls->tp_alloc(cls, 0);
+    if (s == NULL)
+        return NULL;
+    for (int i = 0; i < 6; i++) {
+        PyObject *d = self->fields[i];
+        if (Py_TYPE(d)->tp_descr_set(d, s, values[i]) < 0) {
+            Py_DECREF(s);
+            return NULL;
+        }
+    }
+    return s;
+}
+
+static PyObject *stepper_write(Stepper *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3) {
+        PyErr_SetString(PyExc_TypeError, "write(tau, qd_true, step) takes 3 arguments");
+        return NULL;
+    }
+    if (self->set_motors == NULL || self->state_cls == NULL) {
+        PyErr_SetString(PyExc_RuntimeError, "Stepper.write used before __init__ and enable_sample");
+        return NULL;
+    }
+    /* check_torque's fast path: an ndarray (exactly), native float64, shape (3,) */
+    PyObject *obj = args[0];
+    if (Py_TYPE(obj) != &PyArray_Type)
+        Py_RETURN_NONE;
+    PyArrayObject *a = (PyArrayObject *)obj;
+    if (PyArray_NDIM(a) != 1 || PyArray_DIM(a, 0) != 3 || PyArray_TYPE(a) != NPY_DOUBLE
+            || !PyArray_ISNOTSWAPPED(a) || !PyArray_IS_C_CONTIGUOUS(a) || !PyArray_ISALIGNED(a))
+        Py_RETURN_NONE;
+    double t[3], w[3], q[3], qd[3];
+    memcpy(t, PyArray_DATA(a), sizeof t);
+    const double *m = self->tau_max;
+    double tol = self->tau_tol;
+    /* NaN and infinities fail these comparisons, as they fail check_torque's */
+    if (!(fabs(t[0]) <= m[0] * tol && fabs(t[1]) <= m[1] * tol && fabs(t[2]) <= m[2] * tol))
+        Py_RETURN_NONE;
+    if (three_floats(args[1], w, "qd_true") < 0)
+        return NULL;
+    long long step = PyLong_AsLongLong(args[2]);
+    if (step == -1 && PyErr_Occurred())
+        return NULL;
+    if (physics_step(self, t, w, q, qd) < 0)
+        return NULL;
+    /* the ideal sensor's sample: q, qd, a zero gimbal, p = fk(q) (TouchModel.sample_arrays) */
+    double p[3], zero[3] = {0.0, 0.0, 0.0};
+    rx_touch_fk(self->kin, q[0], q[1], q[2], p);
+    PyObject *arrays[4] = {rx_new_array(q, 3), rx_new_array(qd, 3), rx_new_array(zero, 3), rx_new_array(p, 3)};
+    if (!arrays[0] || !arrays[1] || !arrays[2] || !arrays[3]) {
+        for (int i = 0; i < 4; i++)
+            Py_XDECREF(arrays[i]);
+        return NULL;
+    }
+    /* SimArm._take_sample's stamp: int(round(step * 1e9 / rate_hz)) */
+    PyObject *stamp = py_round((double)step * 1e9 / self->rate_hz);
+    PyObject *buttons = stamp ? PyLong_FromLong(0) : NULL;
+    PyObject *values[6] = {stamp, arrays[0], arrays[1], arrays[2], buttons, arrays[3]};
+    PyObject *state = buttons ? trusted_state(self, values) : NULL;
+    Py_XDECREF(stamp);
+    Py_XDECREF(buttons);
+    for (int i = 0; i < 4; i++)
+        Py_DECREF(arrays[i]);
+    if (state == NULL)
+        return NULL;
+    PyObject *items[4] = {state, list3(q[0], q[1], q[2]), list3(qd[0], qd[1], qd[2]), list3(p[0], p[1], p[2])};
+    return tuple_of(items, 4);
 }
 
 static PyMethodDef stepper_methods[] = {
     {"step", (PyCFunction)(void (*)(void))stepper_step, METH_FASTCALL,
      "step(tau, qd_true) -> (q_true, qd_true): saturation, friction, motor command, physics step, state read"},
+    {"enable_sample", (PyCFunction)(void (*)(void))stepper_enable_sample, METH_FASTCALL,
+     "enable_sample(cls, fields, kinematics, tau_tolerance, rate_hz): arm write() (an ideal sensor's sample)"},
+    {"write", (PyCFunction)(void (*)(void))stepper_write, METH_FASTCALL,
+     "write(tau, qd_true, step) -> (state, q_true, qd_true, p_true) | None: a whole write"},
     {NULL, NULL, 0, NULL},
 };
 

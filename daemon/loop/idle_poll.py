@@ -7,9 +7,10 @@ physical core to other work, and the loop's next wake-up pays the host's
 rescheduling and meets cold caches, so every stage of the tick runs slower.
 ``benchmarks/loop.py`` measured it on a 2-core VM (20 s runs, the loop pinned):
 the realtime tick cost 121-145 µs at the median with the idle CPU halting and
-77-99 µs with it kept polling, against about 60 µs back to back in lockstep. Real-time Linux practice is to forbid deep idle states while
-a control loop runs (cyclictest holds ``/dev/cpu_dma_latency`` at 0 for that
-reason; libfranka's set-up guide turns frequency scaling off for the same one).
+77-99 µs with it kept polling, against about 60 µs back to back in lockstep.
+Real-time Linux practice is to forbid deep idle states while a control loop
+runs (cyclictest holds ``/dev/cpu_dma_latency`` at 0 for that reason;
+libfranka's set-up guide turns frequency scaling off for the same one).
 
 How, in two ways, by what the kernel offers:
 

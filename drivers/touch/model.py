@@ -221,6 +221,11 @@ class TouchModel:
         return self._c2
 
     # -- kinematics (board frame) ------------------------------------------------
+    def sample_constants(self) -> np.ndarray:
+        """The 14 constants fk computes with in the compiled kernels (R_device_board
+        row-major, the device-frame offset t, l1, l2), a new float64 array."""
+        return self._sample_ctx.copy()
+
     def sample_arrays(self, q_rad: Sequence[float], qd_rad_s: Sequence[float]
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """A simulated sample's arrays from floats: ``(q, qd, gimbal, p)``, four new (3,)

@@ -130,6 +130,20 @@ def test_the_stepper_refuses_bad_arguments_and_passes_pybullet_errors_on():
     with pytest.raises(ValueError, match="qd_true"):
         s.step(np.zeros(3), [0.0, 0.0])
 
+    from reflexd.drivers.types import ARM_STATE_FIELDS, ArmState
+
+    with pytest.raises(RuntimeError, match="enable_sample"):
+        s.write(np.zeros(3), [0.0, 0.0, 0.0], 1)  # not armed
+    fields = [ArmState.__dict__[n] for n in ARM_STATE_FIELDS]
+    with pytest.raises(TypeError, match="class"):
+        s.enable_sample(1, fields, np.zeros(14), 1.0, 1000.0)
+    with pytest.raises(ValueError, match="six"):
+        s.enable_sample(ArmState, fields[:5], np.zeros(14), 1.0, 1000.0)
+    with pytest.raises(TypeError, match="slot descriptor"):
+        s.enable_sample(ArmState, [1] * 6, np.zeros(14), 1.0, 1000.0)
+    with pytest.raises(TypeError, match="14 values"):
+        s.enable_sample(ArmState, fields, np.zeros(13), 1.0, 1000.0)
+
     def odd_states(*_a, **_k):
         return ((0.0, 0.0), (0.0,), (0.0, 0.0))
 
@@ -157,3 +171,52 @@ def test_the_stepper_sends_the_saturated_command_less_friction_in_serial_joints(
     t = [t[i] - (b[i] * qd[i] + c[i] * math.tanh(qd[i] / w)) for i in range(3)]
     assert sent == dict(body=4, joints=[0, 1, 2], mode=7, forces=[t[0], t[1] + t[2], t[2]], client=9)
     assert q_true == [0.1, 0.2, 0.2 + 0.3] and qd_true == [1.0, 2.0, 2.0 + 3.0]
+
+
+def test_the_compiled_write_refuses_what_the_boundary_check_refuses_and_steps_alike(monkeypatch):
+    """Commands the fused write does not accept go to Arm.write: the same refusal
+    (CommandRejected, zero torque stepped) and the same state afterwards."""
+    from reflexd.drivers.errors import CommandRejected, NotOpen
+
+    fast = SimArm()
+    fast.open()
+    slow = _python_arm(SimArmConfig(), monkeypatch)
+    assert fast._cwrite is not None and slow._cwrite is None
+    m = fast.limits.tau_max_nm
+    bad = [np.array([np.nan, 0.0, 0.0]), m * 1.01, -m * 1.5, np.array([np.inf, 0.0, 0.0]),
+           np.zeros(4), [0.01, 0.0, 0.0], np.array([0.01, 0.0, 0.0], dtype=np.float32),
+           np.array([[0.01, 0.0, 0.0]])]
+    try:
+        for tau in bad:
+            outcomes = []
+            for arm in (fast, slow):
+                try:
+                    arm.write(tau)
+                    outcomes.append("accepted")
+                except CommandRejected as exc:
+                    outcomes.append(str(exc))
+            assert outcomes[0] == outcomes[1], tau
+            np.testing.assert_array_equal(bits(fast.read().q_rad), bits(slow.read().q_rad))
+            assert fast.read().stamp_ns == slow.read().stamp_ns
+    finally:
+        fast.close()
+        slow.close()
+    with pytest.raises(NotOpen):
+        fast.write(np.zeros(3))
+
+
+def test_the_compiled_stamp_rounds_as_python_does():
+    """The stamp is int(round(step * 1e9 / rate)): halves to even, as Python rounds."""
+    states = lambda *a: ((0.0, 0.0, (), 0.0),) * 3  # noqa: E731
+    from reflexd.drivers.types import ARM_STATE_FIELDS, ArmState
+
+    for rate in (1000.0, 3.0, 7.0, 333.0, 2e9, 4e9 / 3):
+        s = sim_arm._CSIM.Stepper(lambda *a, **k: None, lambda *a: None, states, 0, (0, 1, 2), 0, 0,
+                                  (1.0,) * 3, (0.0,) * 3, (0.0,) * 3, 0.05)
+        s.enable_sample(ArmState, [ArmState.__dict__[n] for n in ARM_STATE_FIELDS],
+                        np.array([1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0, 0, 0, 0, 0.1, 0.1]), 1.0, rate)
+        for step in (1, 2, 3, 5, 7, 1001, 123457):
+            state = s.write(np.zeros(3), [0.0, 0.0, 0.0], step)[0]
+            want = int(round(step * 1e9 / rate))
+            assert type(state.stamp_ns) is int and state.stamp_ns == want, (rate, step)
+            assert state.buttons == 0 and not state.gimbal_rad.any()
