@@ -98,12 +98,21 @@ def test_the_regression_logs_are_there_and_small() -> None:
         assert p.stat().st_size < 300_000, p
 
 
+#: The settings that act only on a realtime run (scheduling, pinning, idle CPUs,
+#: pacing): in these lockstep logs they act on nothing, and their defaults may change
+#: (``run.realtime_cpu`` became "auto") without the logs' meaning changing.
+_REALTIME_ONLY = {"run.realtime_fifo_priority": None, "run.realtime_cpu": None, "run.lock_memory": False,
+                  "run.idle_poll": False, "run.pacing": "sleep", "run.spin_margin_us": 0.0}
+
+
 def _recipe(log) -> object:
     """A log's config without the paths that depend on where and by whom it was written
-    (the skill, the log, the state directory, the socket's default folder)."""
-    return parse_config(log.config_text).with_overrides(**{"run.skill": None, "run.log": None,
-                                                           "run.state_dir": None,
-                                                           "run.socket": "reflexd.sock"})
+    (the skill, the log, the state directory, the socket's default folder), and with
+    the realtime-only settings of a lockstep log set alike (:data:`_REALTIME_ONLY`)."""
+    cfg = parse_config(log.config_text)
+    assert cfg.run.clock.value == "lockstep", "the regression logs are lockstep runs"
+    return cfg.with_overrides(**{"run.skill": None, "run.log": None, "run.state_dir": None,
+                                 "run.socket": "reflexd.sock", **_REALTIME_ONLY})
 
 
 def test_the_recipe_makes_the_committed_kinds_of_log(fresh_logs: dict[str, Path]) -> None:
