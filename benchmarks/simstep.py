@@ -23,8 +23,9 @@ is deterministic), ``--repeat`` times each:
 * the stage rows come from a second, instrumented replay: ``stepSimulation``
   and the joint-state read (``getJointStates``) timed around the PyBullet
   calls, the sensor model as ``SimArm._take_sample``'s time where the arm has
-  it, else as the sample's time minus its state read (so it includes the
-  timing wrapper's own cost, well under a microsecond), and the
+  it (``-`` where the compiled write makes the sample itself, as it does for
+  the ideal sensor), else as the sample's time minus its state read (so it
+  includes the timing wrapper's own cost, well under a microsecond), and the
   force application (the push's PyBullet call with the tip kinematics) where
   the arm has it as a method of its own (``-`` otherwise).
 
