@@ -230,6 +230,22 @@ class SimArm(TouchModelArm):
             p.disconnect(physicsClientId=cid)
             raise
         self._cid = cid
+        self._arm_compiled_write(cid)
+
+    def _arm_compiled_write(self, cid: int) -> None:
+        """The compiled write of the simulation just opened (``sim_backend/csim.c``), armed
+        only once the open has succeeded: :meth:`write` takes it without the lifecycle
+        check, so a failed open must leave none behind (:meth:`_close` drops it too)."""
+        if _CSIM is None:
+            return
+        self._cstep = _CSIM.Stepper(
+            p.setJointMotorControlArray, p.stepSimulation, p.getJointStates, self._body, self._joints,
+            p.TORQUE_CONTROL, cid, self._tau_max, self._fric_b, self._fric_c, self._fric_w)
+        if self._ideal_sensor and self._hand is None:
+            # the sample as ArmState.trusted makes it: a bare instance, its slots set
+            self._cstep.enable_sample(ArmState, [ArmState.__dict__[n] for n in ARM_STATE_FIELDS],
+                                      self._model.sample_constants(), TAU_TOLERANCE, self._rate_hz)
+            self._cwrite = self._cstep.write
 
     def _setup(self, cid: int) -> None:
         cfg = self.config
@@ -267,15 +283,6 @@ class SimArm(TouchModelArm):
             p.resetJointState(body, j, q, 0.0, physicsClientId=cid)
         self._add_environment(cid)
         self._body, self._joints, self._tip = body, joints, tip
-        self._cstep = None if _CSIM is None else _CSIM.Stepper(
-            p.setJointMotorControlArray, p.stepSimulation, p.getJointStates, body, joints, p.TORQUE_CONTROL,
-            cid, self._tau_max, self._fric_b, self._fric_c, self._fric_w)
-        self._cwrite = None
-        if self._cstep is not None and self._ideal_sensor and self._hand is None:
-            # the sample as ArmState.trusted makes it: a bare instance, its slots set
-            self._cstep.enable_sample(ArmState, [ArmState.__dict__[n] for n in ARM_STATE_FIELDS],
-                                      self._model.sample_constants(), TAU_TOLERANCE, self._rate_hz)
-            self._cwrite = self._cstep.write
         self._step = 0
         self._rng = np.random.default_rng(cfg.seed)
         self._sample(cid, first=True)

@@ -220,3 +220,29 @@ def test_the_compiled_stamp_rounds_as_python_does():
             want = int(round(step * 1e9 / rate))
             assert type(state.stamp_ns) is int and state.stamp_ns == want, (rate, step)
             assert state.buttons == 0 and not state.gimbal_rad.any()
+
+
+def test_a_failed_open_leaves_no_compiled_write_behind(monkeypatch):
+    """SimArm.write takes the compiled write without the lifecycle check, so an open
+    that fails after PyBullet connected must not leave one armed: the write is then
+    refused as before open (NotOpen), not sent to a disconnected simulation."""
+    from reflexd.drivers.errors import NotOpen
+
+    arm = SimArm()
+
+    def failing_sample(*_a, **_k):
+        raise RuntimeError("the first sample failed")
+
+    monkeypatch.setattr(arm, "_take_sample", failing_sample)
+    with pytest.raises(RuntimeError, match="first sample"):
+        arm.open()
+    assert arm._cstep is None and arm._cwrite is None
+    with pytest.raises(NotOpen):
+        arm.write(np.zeros(3))
+    monkeypatch.undo()
+    arm.open()  # and a later open arms it
+    try:
+        assert arm._cwrite is not None
+        arm.write(np.zeros(3))
+    finally:
+        arm.close()
