@@ -127,10 +127,15 @@ def test_a_drop_during_the_carry_is_the_configured_warning_or_fault(skill_path, 
 
 def _dynamixel(skill_path, line, log, **over):
     # the servo stand-in moves in wall time: generous jaw timeouts keep a loaded machine from
-    # failing a grasp or release the servo is still making
+    # failing a grasp or release the servo is still making; and it answers from a thread of
+    # this process, which waits for the interpreter lock behind a lockstep loop running flat
+    # out, so on a loaded machine a few replies in a row can miss the bus's 0.1 s (seen in
+    # CI: the link failed for longer than the default io_error_s, 0.3 s). A link error that
+    # lasts io_error_s is tested on its own (test_a_link_error_counts_only_once_it_has_lasted_io_error_s);
+    # hardware error bits count at once, whatever io_error_s is.
     return config(skill_path, log, **{"gripper.backend": "dynamixel", "gripper.port": line.port,
                                       "gripper.grip_current_a": 0.3, "gripper.grasp_timeout_s": 20.0,
-                                      "gripper.release_timeout_s": 20.0} | over)
+                                      "gripper.release_timeout_s": 20.0, "gripper.io_error_s": 5.0} | over)
 
 
 def test_the_dynamixel_gripper_on_the_simulated_servo_closes_confirms_and_opens(skill_path, tmp_path):
